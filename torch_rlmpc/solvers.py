@@ -1,0 +1,349 @@
+"""QP backends behind one interface: primal solution, duals and a per-sample status.
+
+Every backend solves the structured QP of :class:`torch_rlmpc.qp.MPCQP` for the whole batch at once
+and returns a :class:`QPSolution`. Backends:
+
+- ``"ipm"``: a batched Mehrotra predictor-corrector interior point written in torch. Its Newton
+  systems exploit the MPC's structure: the slack variables enter the normal matrix through a diagonal
+  block, which is eliminated in closed form, so each iteration factorises one ``(nu x nu)`` matrix
+  (nu = N inputs) instead of qpth's ``(m + neq)``-sized systems.
+- ``"qpth"``: qpth's batched PDIPM on the dense form (the differentiable layer of the OptNet paper).
+
+Both return duals. Differentiating the solution (when autograd needs it) goes through
+:func:`polish`: one Newton solve of the KKT system restricted to the detected active set, written in
+differentiable torch operations. At a nondegenerate solution this reproduces the solution to machine
+precision and its derivative is the implicit-function derivative of the QP's solution map. The
+``qpth`` backend can instead back-propagate through qpth's own backward (``differentiate="native"``).
+
+Every solution is checked through its KKT residuals (:func:`kkt_residual`); a sample whose residual
+exceeds the tolerance, or that has non-finite entries, gets a non-zero status.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Callable, Dict, Optional
+
+import torch
+from torch import Tensor
+
+from .qp import MPCQP
+
+
+class SolveStatus(IntEnum):
+    """Per-sample status of a solve."""
+
+    OK = 0
+    """KKT residual within tolerance."""
+    INACCURATE = 1
+    """Finite solution whose KKT residual exceeds the tolerance."""
+    FAILED = 2
+    """Non-finite solution or a failed factorisation."""
+
+
+@dataclass
+class SolverSettings:
+    """Settings shared by the backends."""
+
+    tol: float = 1e-10
+    """Interior point stopping tolerance (relative residuals and complementarity)."""
+    max_iter: int = 60
+    """Maximum interior point iterations."""
+    accept_tol: float = 1e-6
+    """Relative KKT residual above which a solution is flagged INACCURATE."""
+    qpth_eps: float = 1e-8
+    """qpth's eps (its default 1e-12 is never reached; 1e-8 gives the same accuracy)."""
+    qpth_max_iter: int = 25
+    """qpth's maxIter."""
+
+    def __post_init__(self):
+        for name in ("tol", "accept_tol", "qpth_eps"):
+            v = getattr(self, name)
+            if not (v > 0):
+                raise ValueError(f"SolverSettings.{name} must be > 0, got {v!r}")
+        for name in ("max_iter", "qpth_max_iter"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"SolverSettings.{name} must be a positive integer, got {v!r}")
+
+
+@dataclass
+class QPSolution:
+    """Solution of a batch of structured QPs.
+
+    Attributes:
+        u: ``(n, nu)`` free inputs.
+        sigma: ``(n, m2)`` slacks.
+        lam: ``(n, m)`` inequality duals (row order of :class:`MPCQP`).
+        status: ``(n,)`` int64, values of :class:`SolveStatus`.
+        residual: ``(n,)`` relative KKT residual.
+        iterations: iterations used by the backend.
+    """
+
+    u: Tensor
+    sigma: Tensor
+    lam: Tensor
+    status: Tensor
+    residual: Tensor
+    iterations: int
+
+
+def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
+    """Relative KKT residual of a candidate primal-dual point: ``(n,)``.
+
+    The maximum of: stationarity ``||H z + q + G^T lam||_inf``, primal infeasibility
+    ``||max(G z - h, 0)||_inf``, dual infeasibility ``||max(-lam, 0)||_inf`` and complementarity
+    ``|lam^T (h - G z)|``, each divided by ``1 + ||q, w||_inf + ||h||_inf + ||lam||_inf``.
+    """
+    with torch.no_grad():
+        gu, gs = qp.GT_times(lam)
+        r_u = torch.einsum("nij,nj->ni", qp.H, u) + qp.q + gu
+        r_s = qp.rho * sigma + qp.w + gs
+        stat = torch.maximum(r_u.abs().amax(-1), r_s.abs().amax(-1))
+        slack = qp.h() - qp.G_times(u, sigma)
+        prim = (-slack).clamp(min=0).amax(-1)
+        dual = (-lam).clamp(min=0).amax(-1)
+        comp = (lam * slack).sum(-1).abs()
+        scale = (1.0 + torch.maximum(qp.q.abs().amax(-1), qp.w.abs().amax(-1))
+                 + qp.h().abs().amax(-1) + lam.abs().amax(-1))
+        res = torch.stack([stat, prim, dual, comp], dim=-1).amax(-1) / scale
+        finite = torch.isfinite(u).all(-1) & torch.isfinite(sigma).all(-1) & torch.isfinite(lam).all(-1)
+        return torch.where(finite, res, torch.full_like(res, float("inf")))
+
+
+def _status(residual: Tensor, accept_tol: float, failed: Optional[Tensor] = None) -> Tensor:
+    st = torch.full(residual.shape, int(SolveStatus.OK), dtype=torch.int64, device=residual.device)
+    st = torch.where(residual > accept_tol, torch.full_like(st, int(SolveStatus.INACCURATE)), st)
+    bad = ~torch.isfinite(residual)
+    if failed is not None:
+        bad = bad | failed
+    return torch.where(bad, torch.full_like(st, int(SolveStatus.FAILED)), st)
+
+
+def _max_step(v: Tensor, dv: Tensor) -> Tensor:
+    """Largest alpha in [0, 1] with v + alpha dv >= 0, per sample: ``(n,)``."""
+    ratio = torch.where(dv < 0, -v / dv, torch.full_like(v, float("inf")))
+    return ratio.amin(-1).clamp(max=1.0)
+
+
+def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
+    """Batched Mehrotra predictor-corrector on the structured QP (no autograd).
+
+    Newton system ``(Hz + G^T D G) dz = r`` with ``D = lam / s``: the sigma block of the normal matrix
+    is diagonal (``rho + d_up + d_lo + d_nn``) and is eliminated, leaving the ``(nu x nu)`` matrix
+    ``H + T^T diag(d_up + d_lo - (d_lo - d_up)^2 / delta) T + diag(d_bu + d_bl)``, positive definite
+    whenever H is. Samples that converged are frozen, so a sample's iterates do not depend on the
+    rest of the batch.
+    """
+    with torch.no_grad():
+        n, nu, m2 = qp.n, qp.nu, qp.m2
+        H, q, w, rho, T = qp.H, qp.q, qp.w, qp.rho, qp.T
+        h = qp.h()
+        dt, dev = H.dtype, H.device
+        # strictly feasible start: u = 0, sigma large enough, lam = 1
+        u = torch.zeros(n, nu, dtype=dt, device=dev)
+        sigma = torch.maximum(torch.maximum(-qp.hu, -qp.hl), torch.zeros_like(qp.hu)) + 1.0
+        s = h - qp.G_times(u, sigma)
+        lam = torch.ones_like(s)
+        m = s.shape[-1]
+        # same scaling as kkt_residual, so a converged sample passes the final check
+        scale_dp = 1.0 + torch.maximum(q.abs().amax(-1), w.abs().amax(-1)) + h.abs().amax(-1)
+        active = torch.ones(n, dtype=torch.bool, device=dev)
+        failed = torch.zeros(n, dtype=torch.bool, device=dev)
+        iters = 0
+
+        def split(v):
+            return (v[:, :m2], v[:, m2:2 * m2], v[:, 2 * m2:3 * m2], v[:, 3 * m2:3 * m2 + nu], v[:, 3 * m2 + nu:])
+
+        def factor(D):
+            dup, dlo, dnn, dbu, dbl = split(D)
+            delta = rho + dup + dlo + dnn
+            e = dlo - dup
+            diag_rows = dup + dlo - e * e / delta
+            K = H + torch.einsum("nia,ni,nib->nab", T, diag_rows, T) + torch.diag_embed(dbu + dbl)
+            L, info = torch.linalg.cholesky_ex(K)
+            return L, info, delta, e
+
+        def newton(L, delta, e, r_u, r_s):
+            rhs = r_u - torch.einsum("nia,ni->na", T, e * r_s / delta)
+            du = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+            ds = (r_s - e * torch.einsum("nia,na->ni", T, du)) / delta
+            return du, ds
+
+        # Mehrotra-style start (Nocedal & Wright, sec. 16.6): one affine step from the feasible
+        # point, then s, lam = max(1, |s + ds|), max(1, |lam + dlam|), which centres the iterate on
+        # the problem's own dual scale (duals here reach ~w = 100).
+        gu, gs = qp.GT_times(lam)
+        D = lam / s
+        L, info, delta, e = factor(D)
+        tu, ts = qp.GT_times(-lam)
+        du, dsg = newton(L, delta, e, -(torch.einsum("nij,nj->ni", H, u) + q + gu) - tu,
+                         -(rho * sigma + w + gs) - ts)
+        ds = -qp.G_times(du, dsg)
+        dlam = -lam - lam * ds / s
+        ok0 = (info == 0)[:, None]
+        u = torch.where(ok0, u + du, u)
+        sigma = torch.where(ok0, sigma + dsg, sigma)
+        s = torch.where(ok0, (s + ds).abs().clamp(min=1.0), s)
+        lam = torch.where(ok0, (lam + dlam).abs().clamp(min=1.0), lam)
+
+        for it in range(settings.max_iter):
+            gu, gs = qp.GT_times(lam)
+            rd_u = torch.einsum("nij,nj->ni", H, u) + q + gu
+            rd_s = rho * sigma + w + gs
+            Gz = qp.G_times(u, sigma)
+            rp = Gz + s - h
+            mu = (s * lam).sum(-1) / m
+            scale = scale_dp + lam.abs().amax(-1)
+            res = torch.maximum(torch.maximum(rd_u.abs().amax(-1), rd_s.abs().amax(-1)),
+                                torch.maximum(rp.abs().amax(-1), mu * m)) / scale
+            done = res <= settings.tol
+            active = active & ~done & ~failed
+            if not bool(active.any()):
+                break
+            iters = it + 1
+            D = lam / s
+            L, info, delta, e = factor(D)
+            bad = info > 0
+            if bool(bad.any()):
+                failed = failed | (bad & active)
+                eye = torch.eye(nu, dtype=dt, device=dev)
+                L = torch.where(bad.view(n, 1, 1), eye.expand(n, nu, nu), L)
+            # predictor (affine scaling): rc = s * lam
+            t = D * rp - lam
+            tu, ts = qp.GT_times(t)
+            du, dsg = newton(L, delta, e, -rd_u - tu, -rd_s - ts)
+            ds = -rp - qp.G_times(du, dsg)
+            dlam = -lam - lam * ds / s
+            a_aff = torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+            mu_aff = ((s + a_aff[:, None] * ds) * (lam + a_aff[:, None] * dlam)).sum(-1) / m
+            sig = (mu_aff / mu).clamp(min=0.0, max=1.0) ** 3
+            # corrector
+            rc = s * lam + ds * dlam - (sig * mu)[:, None]
+            t = D * rp - rc / s
+            tu, ts = qp.GT_times(t)
+            du, dsg = newton(L, delta, e, -rd_u - tu, -rd_s - ts)
+            ds = -rp - qp.G_times(du, dsg)
+            dlam = -(rc + lam * ds) / s
+            alpha = 0.99 * torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+            alpha = torch.where(active & ~failed, alpha.clamp(max=1.0), torch.zeros_like(alpha))
+            a = alpha[:, None]
+            u = u + a * du
+            sigma = sigma + a * dsg
+            s = s + a * ds
+            lam = lam + a * dlam
+        residual = kkt_residual(qp, u, sigma, lam)
+        status = _status(residual, settings.accept_tol, failed)
+        return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=iters)
+
+
+def _qpth_modules():
+    import qpth.solvers.pdipm.batch as pdipm_b  # imports cvxpy: keep it lazy
+    from qpth.qp import QPFunction
+    return pdipm_b, QPFunction
+
+
+def solve_qpth(qp: MPCQP, settings: SolverSettings, native_grad: bool = False) -> QPSolution:
+    """qpth's batched primal-dual interior point on the dense form.
+
+    With ``native_grad=True`` the returned ``u`` and ``sigma`` carry autograd through qpth's own
+    backward (every tensor is expanded to the batch, which avoids qpth's batch-mean gradient of
+    unbatched inputs). qpth's stdout banners are swallowed; accuracy is judged by the KKT check.
+    """
+    pdipm_b, QPFunction = _qpth_modules()
+    Hd, qd, Gd, hd = qp.dense()
+    empty = Hd.new_zeros(0)
+    sink = io.StringIO()
+    with contextlib.redirect_stdout(sink):
+        if native_grad:
+            z = QPFunction(eps=settings.qpth_eps, verbose=-1, maxIter=settings.qpth_max_iter,
+                           check_Q_spd=False)(Hd, qd, Gd, hd, empty, empty)
+            lam = z.grad_fn.lams.detach().clone()
+        else:
+            with torch.no_grad():
+                Q_LU, S_LU, R = pdipm_b.pre_factor_kkt(Hd, Gd, empty)
+                z, _, lam, _ = pdipm_b.forward(Hd, qd, Gd, hd, empty, empty, Q_LU, S_LU, R,
+                                               settings.qpth_eps, -1, 3, settings.qpth_max_iter)
+    u, sigma = qp.split(z)
+    lam = lam.clamp(min=0.0)
+    residual = kkt_residual(qp, u.detach(), sigma.detach(), lam)
+    status = _status(residual, settings.accept_tol)
+    return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual,
+                      iterations=settings.qpth_max_iter)
+
+
+def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
+    """Re-solve the KKT system on the active set in differentiable torch operations.
+
+    Active rows are those whose dual exceeds their slack (``lam_i > s_i``). With ``M`` the 0/1
+    diagonal of active rows, it solves::
+
+        [ Hd    Gd^T  ] [z  ]   [ -qd  ]
+        [ M Gd  I - M ] [lam] = [ M hd ]
+
+    i.e. stationarity, equality on active rows and zero duals on inactive ones. Gradients flow
+    from ``qp``'s tensors (hence theta, state, action) to ``z``: the implicit-function derivative.
+    If the polished point has a larger KKT residual than the input (a wrong active set), that
+    sample keeps the input point and its status is recomputed from it.
+    """
+    with torch.no_grad():
+        slack = qp.h() - qp.G_times(sol.u, sol.sigma)
+        mask = (sol.lam > slack).to(qp.H.dtype)
+    Hd, qd, Gd, hd = qp.dense()
+    n, nz, m = qp.n, qp.nz, qp.m
+    top = torch.cat([Hd, Gd.transpose(-1, -2)], dim=-1)
+    eye_m = torch.eye(m, dtype=Hd.dtype, device=Hd.device)
+    bottom = torch.cat([mask.unsqueeze(-1) * Gd, torch.diag_embed(1.0 - mask)], dim=-1)
+    K = torch.cat([top, bottom], dim=1)
+    rhs = torch.cat([-qd, mask * hd], dim=-1)
+    sol_vec, info = torch.linalg.solve_ex(K, rhs)
+    z, lam = sol_vec[:, :nz], sol_vec[:, nz:]
+    u, sigma = qp.split(z)
+    residual = kkt_residual(qp, u.detach(), sigma.detach(), lam.detach())
+    keep = (residual <= torch.maximum(sol.residual, torch.full_like(residual, settings.tol))) & (info == 0)
+    keep = keep & torch.isfinite(residual)
+    k = keep[:, None]
+    u = torch.where(k, u, sol.u)
+    sigma = torch.where(k, sigma, sol.sigma)
+    lam = torch.where(k, lam, sol.lam).detach().clamp(min=0.0)
+    residual = torch.where(keep, residual, sol.residual)
+    status = _status(residual, settings.accept_tol)
+    return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=sol.iterations)
+
+
+BACKENDS: Dict[str, Callable[..., QPSolution]] = {
+    "ipm": solve_ipm,
+    "qpth": solve_qpth,
+}
+
+
+def get_backend(name: str) -> Callable[..., QPSolution]:
+    """The solve function of backend ``name``; raises ValueError listing the valid names."""
+    try:
+        return BACKENDS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown QP backend {name!r}; valid backends: {sorted(BACKENDS)}") from None
+
+
+def solve(qp: MPCQP, backend: str = "ipm", settings: Optional[SolverSettings] = None,
+          differentiable: bool = False, native_grad: bool = False) -> QPSolution:
+    """Solve a batch of structured QPs.
+
+    Args:
+        qp: the batch of QPs.
+        backend: a name in :data:`BACKENDS`.
+        settings: solver settings (defaults if None).
+        differentiable: make ``u`` and ``sigma`` differentiable with respect to ``qp``'s tensors
+            (through :func:`polish`, or qpth's backward when ``native_grad``).
+        native_grad: with backend ``"qpth"``, back-propagate through qpth's own backward.
+    """
+    settings = settings or SolverSettings()
+    fn = get_backend(backend)
+    if backend == "qpth" and native_grad and differentiable:
+        return fn(qp, settings, native_grad=True)
+    sol = fn(qp, settings)
+    if differentiable:
+        sol = polish(qp, sol, settings)
+    return sol
