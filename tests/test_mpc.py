@@ -22,7 +22,7 @@ def perturbed_theta(seed):
     return flatten_params(P)
 
 
-@pytest.mark.parametrize("backend", ["ipm", "qpth"])
+@pytest.mark.parametrize("backend", ["ipm", "qpth", "daqp"])
 @pytest.mark.parametrize("with_action", [False, True])
 def test_values_and_actions_match_exact_solver(backend, with_action):
     n = 64
@@ -99,7 +99,7 @@ def test_value_gradient_in_every_parameter_matches_fd(with_action):
 
 @pytest.mark.parametrize("backend,method,differentiate", [
     ("ipm", "lagrangian", "polish"), ("ipm", "autograd", "polish"),
-    ("qpth", "lagrangian", "polish"), ("qpth", "autograd", "native")])
+    ("qpth", "lagrangian", "polish"), ("qpth", "autograd", "native"), ("daqp", "lagrangian", "polish")])
 @pytest.mark.parametrize("with_action", [False, True])
 def test_jacobian_routes_agree_with_fd(backend, method, differentiate, with_action):
     n = 10
@@ -270,3 +270,19 @@ def test_modules_do_not_share_the_scenario_arrays():
         a.A.add_(1.0)
     b = ParametricMPC()
     assert torch.equal(b.A.detach(), torch.tensor([[1.0, 0.25], [0.0, 1.0]], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("with_action", [False, True])
+def test_backends_agree_on_values_and_jacobians(with_action):
+    n = 48
+    th = perturbed_theta(40)
+    s = random_states(n, seed=40)
+    a = random_actions(n, seed=40) if with_action else None
+    out = {}
+    for backend in ("ipm", "qpth", "daqp"):
+        v, J, res = ParametricMPC(backend=backend).jacobian(s, a, theta=th)
+        assert (res.status == SolveStatus.OK).all(), backend
+        out[backend] = (v, J)
+    for b in ("qpth", "daqp"):
+        assert ((out[b][0] - out["ipm"][0]).abs() / (1 + out["ipm"][0].abs())).max() < 1e-8, b
+        assert ((out[b][1] - out["ipm"][1]).abs().max(1).values / (1 + out["ipm"][1].abs().max(1).values)).max() < 1e-6, b

@@ -181,7 +181,7 @@ class MPCQP:
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
         """``G z`` for ``z = [u, sigma]``: ``(n, m)``."""
-        Tu = torch.einsum("nij,nj->ni", self.T, u)
+        Tu = (self.T @ u.unsqueeze(-1)).squeeze(-1)
         return torch.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], dim=-1)
 
     def GT_times(self, lam: Tensor) -> Tuple[Tensor, Tensor]:
@@ -189,13 +189,13 @@ class MPCQP:
         m2, nu = self.m2, self.nu
         lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
         lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
-        gu = torch.einsum("nij,ni->nj", self.T, lup - llo) + lbu - lbl
+        gu = ((lup - llo).unsqueeze(-2) @ self.T).squeeze(-2) + lbu - lbl
         gs = -lup - llo - lnn
         return gu, gs
 
     def objective(self, u: Tensor, sigma: Tensor) -> Tensor:
         """The QP objective (ridge included) at ``(u, sigma)``: ``(n,)``."""
-        quad = 0.5 * torch.einsum("ni,nij,nj->n", u, self.H, u)
+        quad = 0.5 * (u.unsqueeze(-2) @ self.H @ u.unsqueeze(-1)).view(-1)
         return (quad + (self.q * u).sum(-1) + (self.w * sigma).sum(-1)
                 + 0.5 * self.rho * (sigma * sigma).sum(-1) + self.const)
 

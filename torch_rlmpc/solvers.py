@@ -8,6 +8,8 @@ and returns a :class:`QPSolution`. Backends:
   block, which is eliminated in closed form, so each iteration factorises one ``(nu x nu)`` matrix
   (nu = N inputs) instead of qpth's ``(m + neq)``-sized systems.
 - ``"qpth"``: qpth's batched PDIPM on the dense form (the differentiable layer of the OptNet paper).
+- ``"daqp"``: DAQP, a compiled dual active-set solver for embedded MPC, looped over the batch (the
+  speed reference of the benchmark), polished on its active set.
 
 Both return duals. Differentiating the solution (when autograd needs it) goes through
 :func:`polish`: one Newton solve of the KKT system restricted to the detected active set, written in
@@ -47,8 +49,8 @@ class SolveStatus(IntEnum):
 class SolverSettings:
     """Settings shared by the backends."""
 
-    tol: float = 1e-10
-    """Interior point stopping tolerance (relative residuals and complementarity)."""
+    tol: float = 1e-12
+    """Interior point stopping tolerance (relative KKT residual, as in :func:`kkt_residual`)."""
     max_iter: int = 60
     """Maximum interior point iterations."""
     accept_tol: float = 1e-6
@@ -124,8 +126,9 @@ def _status(residual: Tensor, accept_tol: float, failed: Optional[Tensor] = None
 
 def _max_step(v: Tensor, dv: Tensor) -> Tensor:
     """Largest alpha in [0, 1] with v + alpha dv >= 0, per sample: ``(n,)``."""
-    ratio = torch.where(dv < 0, -v / dv, torch.full_like(v, float("inf")))
-    return ratio.amin(-1).clamp(max=1.0)
+    # where dv >= 0 the denominator is clamped to a tiny number and the ratio is huge (v >= 0);
+    # this avoids torch.where on (n, m) tensors, which is ten times slower than arithmetic here
+    return (v / (-dv).clamp(min=1e-300)).amin(-1).clamp(max=1.0)
 
 
 def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
@@ -162,14 +165,14 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
             delta = rho + dup + dlo + dnn
             e = dlo - dup
             diag_rows = dup + dlo - e * e / delta
-            K = H + torch.einsum("nia,ni,nib->nab", T, diag_rows, T) + torch.diag_embed(dbu + dbl)
+            K = H + T.transpose(-1, -2) @ (diag_rows.unsqueeze(-1) * T) + torch.diag_embed(dbu + dbl)
             L, info = torch.linalg.cholesky_ex(K)
             return L, info, delta, e
 
         def newton(L, delta, e, r_u, r_s):
-            rhs = r_u - torch.einsum("nia,ni->na", T, e * r_s / delta)
+            rhs = r_u - ((e * r_s / delta).unsqueeze(-2) @ T).squeeze(-2)
             du = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-            ds = (r_s - e * torch.einsum("nia,na->ni", T, du)) / delta
+            ds = (r_s - e * (T @ du.unsqueeze(-1)).squeeze(-1)) / delta
             return du, ds
 
         # Mehrotra-style start (Nocedal & Wright, sec. 16.6): one affine step from the feasible
@@ -179,7 +182,7 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
         D = lam / s
         L, info, delta, e = factor(D)
         tu, ts = qp.GT_times(-lam)
-        du, dsg = newton(L, delta, e, -(torch.einsum("nij,nj->ni", H, u) + q + gu) - tu,
+        du, dsg = newton(L, delta, e, -((H @ u.unsqueeze(-1)).squeeze(-1) + q + gu) - tu,
                          -(rho * sigma + w + gs) - ts)
         ds = -qp.G_times(du, dsg)
         dlam = -lam - lam * ds / s
@@ -191,7 +194,7 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
 
         for it in range(settings.max_iter):
             gu, gs = qp.GT_times(lam)
-            rd_u = torch.einsum("nij,nj->ni", H, u) + q + gu
+            rd_u = (H @ u.unsqueeze(-1)).squeeze(-1) + q + gu
             rd_s = rho * sigma + w + gs
             Gz = qp.G_times(u, sigma)
             rp = Gz + s - h
@@ -246,7 +249,7 @@ def _qpth_modules():
 
 
 def solve_qpth(qp: MPCQP, settings: SolverSettings, native_grad: bool = False) -> QPSolution:
-    """qpth's batched primal-dual interior point on the dense form.
+    """qpth's batched primal-dual interior point on the dense form, refined by :func:`polish`.
 
     With ``native_grad=True`` the returned ``u`` and ``sigma`` carry autograd through qpth's own
     backward (every tensor is expanded to the batch, which avoids qpth's batch-mean gradient of
@@ -270,8 +273,14 @@ def solve_qpth(qp: MPCQP, settings: SolverSettings, native_grad: bool = False) -
     lam = lam.clamp(min=0.0)
     residual = kkt_residual(qp, u.detach(), sigma.detach(), lam)
     status = _status(residual, settings.accept_tol)
-    return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual,
-                      iterations=settings.qpth_max_iter)
+    sol = QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual,
+                     iterations=settings.qpth_max_iter)
+    if native_grad:
+        return sol
+    # qpth's duals are accurate to about 1e-8 relative; refine on the active set so that values and
+    # Lagrangian Jacobians agree with the other backends to rounding
+    with torch.no_grad():
+        return polish(qp, sol, settings)
 
 
 def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
@@ -313,9 +322,44 @@ def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
     return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=sol.iterations)
 
 
+def solve_daqp(qp: MPCQP, settings: SolverSettings) -> QPSolution:
+    """DAQP (a dual active-set solver made for embedded MPC), one QP at a time on the dense form.
+
+    The compiled reference: each QP is solved by DAQP's C code, the loop over the batch is Python.
+    DAQP's duals are returned as they are; its solutions are accurate to about 1e-8, so the
+    active-set :func:`polish` is applied to every solve (also without autograd).
+    """
+    import daqp
+    import numpy as np
+    Hd, qd, Gd, hd = (t.detach().cpu().numpy() for t in qp.dense())
+    n, nz = qd.shape
+    m = hd.shape[1]
+    lower = np.full(m, -1e30)
+    z = np.zeros((n, nz))
+    lam = np.zeros((n, m))
+    failed = np.zeros(n, dtype=bool)
+    for i in range(n):
+        x, _, exitflag, info = daqp.solve(Hd[i], qd[i], Gd[i], hd[i], lower)
+        if exitflag < 1 or x is None:
+            failed[i] = True
+            continue
+        z[i] = x
+        lam[i] = np.maximum(np.asarray(info["lam"]), 0.0)
+    dev, dt = qp.H.device, qp.H.dtype
+    zt = torch.as_tensor(z, dtype=dt, device=dev)
+    lt = torch.as_tensor(lam, dtype=dt, device=dev)
+    u, sigma = qp.split(zt)
+    residual = kkt_residual(qp, u, sigma, lt)
+    status = _status(residual, settings.accept_tol, torch.as_tensor(failed, device=dev))
+    sol = QPSolution(u=u, sigma=sigma, lam=lt, status=status, residual=residual, iterations=0)
+    with torch.no_grad():
+        return polish(qp, sol, settings)
+
+
 BACKENDS: Dict[str, Callable[..., QPSolution]] = {
     "ipm": solve_ipm,
     "qpth": solve_qpth,
+    "daqp": solve_daqp,
 }
 
 

@@ -22,14 +22,18 @@ def gauss_newton_step(J: Tensor, r: Tensor, lam: float) -> Tensor:
         r: ``(..., M)`` residuals (data minus model).
         lam: ``>= 0`` regulariser (with 0, J must have full column rank).
     Returns:
-        ``(..., p)``.
+        ``(..., p)``; NaN where the regularised Hessian could not be factorised (e.g. overflowing
+        Jacobians), so that callers can reject that step instead of failing.
     """
     if not lam >= 0:
         raise ValueError(f"the regulariser lambda must be >= 0, got {lam!r}")
     p = J.shape[-1]
     JT = J.transpose(-1, -2)
     Hm = JT @ J + lam * torch.eye(p, dtype=J.dtype, device=J.device)
-    return torch.linalg.solve(Hm, (JT @ r.unsqueeze(-1))).squeeze(-1)
+    sol, info = torch.linalg.solve_ex(Hm, JT @ r.unsqueeze(-1))
+    sol = sol.squeeze(-1)
+    bad = (info != 0).unsqueeze(-1)
+    return torch.where(bad, torch.full_like(sol, float("nan")), sol) if bool(bad.any()) else sol
 
 
 def td_errors(cost: Tensor, v_next: Tensor, q: Tensor, gamma: float) -> Tensor:

@@ -1,0 +1,156 @@
+"""The paper's study: scenarios x strategies x seeds as one batched set of learning runs.
+
+    python -m experiments.compare                 # the defaults (see README for the wall time)
+    python -m experiments.compare --steps 300 --seeds 1 --strategies rl,nullspace --out runs/try
+
+Writes into --out (default runs/compare-<timestamp>/): TensorBoard runs at
+<out>/<scenario>/<strategy>/seed<k>/, the figures under <out>/figures/ (also as TensorBoard images
+in the run <out>/figures/), summary.csv (one row per run) and summary.md (mean and 95% CI over seeds).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import List, Optional, Sequence
+
+import numpy as np
+
+from experiments.common import (VALID_SCENARIOS, VALID_STRATEGIES, add_config_arguments, atomic_write_text,
+                                config_from_args, fail, fmt, mean_ci95, parse_names)
+
+DEFAULT_STEPS = 2000
+DEFAULT_SEEDS = 2
+CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "final_td_ma100",
+               "solver_failures", "rejected_steps", "initial_cost_ma100", "initial_param_error", "max_abs_state"]
+
+
+def build_parser(prog: str = "python -m experiments.compare") -> argparse.ArgumentParser:
+    from torch_rlmpc.trainer import TrainerConfig
+    defaults = TrainerConfig(steps=DEFAULT_STEPS)
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="number of seeds per scenario and strategy")
+    p.add_argument("--strategies", default=",".join(VALID_STRATEGIES),
+                   help=f"comma-separated strategies, of: {','.join(VALID_STRATEGIES)}")
+    p.add_argument("--scenarios", default=",".join(VALID_SCENARIOS),
+                   help=f"comma-separated initial-model scenarios, of: {','.join(VALID_SCENARIOS)}")
+    p.add_argument("--out", default=None, help="output folder (default: runs/compare-<timestamp>)")
+    p.add_argument("--overwrite", action="store_true", help="allow writing into an existing non-empty --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_arguments(p, defaults)
+    return p
+
+
+def parse(argv: Optional[Sequence[str]], prog: str = "python -m experiments.compare"):
+    """Parse and validate; on a bad argument print one line and exit 2."""
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    try:
+        strategies = parse_names(args.strategies, VALID_STRATEGIES, "strategies")
+        scenarios = parse_names(args.scenarios, VALID_SCENARIOS, "scenarios")
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
+        config = config_from_args(args)
+    except ValueError as exc:
+        fail(prog.split()[-1], str(exc))
+    out = args.out or os.path.join("runs", "compare-" + time.strftime("%Y%m%d-%H%M%S"))
+    if os.path.isdir(out) and os.listdir(out) and not args.overwrite:
+        fail(prog.split()[-1], f"--out {out!r} exists and is not empty; pass --overwrite or choose another folder")
+    if os.path.exists(out) and not os.path.isdir(out):
+        fail(prog.split()[-1], f"--out {out!r} exists and is not a folder")
+    return args, config, strategies, scenarios, out
+
+
+def summary_rows(runs, history) -> List[dict]:
+    from torch_rlmpc.trainer import moving_average
+    ma_cost = moving_average(history.stage_cost)
+    ma_td = moving_average(np.abs(history.td_abs))
+    rows = []
+    for i, r in enumerate(runs):
+        rows.append({
+            "scenario": r.scenario, "strategy": r.strategy, "seed": r.seed,
+            "final_cost_ma100": ma_cost[i, -1], "final_param_error": history.param_error[i, -1],
+            "final_td_ma100": ma_td[i, -1], "solver_failures": int(history.solver_failures[i]),
+            "rejected_steps": int(history.rejected_steps[i]),
+            "initial_cost_ma100": ma_cost[i, min(99, ma_cost.shape[1] - 1)],
+            "initial_param_error": history.param_error[i, 0],
+            "max_abs_state": float(np.abs(history.states[i]).max()),
+        })
+    return rows
+
+
+def csv_text(rows: List[dict]) -> str:
+    lines = [",".join(CSV_COLUMNS)]
+    for row in rows:
+        vals = []
+        for c in CSV_COLUMNS:
+            v = row[c]
+            vals.append(v if isinstance(v, str) else str(v) if isinstance(v, (int, np.integer)) else fmt(v))
+        lines.append(",".join(str(v) for v in vals))
+    return "\n".join(lines) + "\n"
+
+
+def markdown_summary(rows: List[dict], header: str) -> str:
+    metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
+               ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures")]
+    out = [header, ""]
+    scenarios = sorted({r["scenario"] for r in rows}, key=lambda s: (s != "nominal", s))
+    for sc in scenarios:
+        out += [f"### {sc} initial model", "",
+                "| strategy | seeds | " + " | ".join(m[1] + " (mean ± 95% CI)" for m in metrics) + " |",
+                "|---|---|" + "---|" * len(metrics)]
+        strategies = [s for s in VALID_STRATEGIES if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
+        for st in strategies:
+            sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
+            cells = []
+            for key, _ in metrics:
+                m, h = mean_ci95([float(r[key]) for r in sel])
+                cells.append(f"{m:.4g}" + ("" if not np.isfinite(h) else f" ± {h:.2g}"))
+            out.append(f"| {st} | {len(sel)} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out) + "\n"
+
+
+def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_header=""):
+    """Run the study and write every output; returns (rows, history, wall seconds)."""
+    from tqdm import tqdm
+    from torch_rlmpc.trainer import RunSpec, Trainer
+    from experiments.figures import paper_figures, read_png
+    runs = [RunSpec(sc, st, config.seed + k) for sc in scenarios for st in strategies for k in range(seeds)]
+    logdirs = [os.path.join(out, r.scenario, r.strategy, f"seed{r.seed}") for r in runs]
+    os.makedirs(out, exist_ok=True)
+    trainer = Trainer(runs, config, logdirs=logdirs)
+    t0 = time.perf_counter()
+    bar = tqdm(total=config.steps, desc=f"{len(runs)} runs", unit="step", disable=not progress, file=sys.stderr)
+    history = trainer.run(callback=lambda tr: bar.update(1))
+    bar.close()
+    wall = time.perf_counter() - t0
+    rows = summary_rows(runs, history)
+    trainer.loggers.hparams(trainer.hparams(), {k: np.array([r[k] for r in rows], dtype=float) for k in
+                                                ("final_cost_ma100", "final_param_error", "final_td_ma100")})
+    trainer.close()
+    figs = paper_figures(os.path.join(out, "figures"), runs, history)
+    from torch_rlmpc.logger import RunLoggers
+    fig_logger = RunLoggers([os.path.join(out, "figures")])
+    for name, path in figs.items():
+        fig_logger.image(f"figures/{name}", read_png(path), step=config.steps)
+    fig_logger.close()
+    atomic_write_text(os.path.join(out, "summary.csv"), csv_text(rows))
+    header = (f"# Study summary\n\n{len(runs)} runs ({', '.join(scenarios)} x {', '.join(strategies)} x {seeds} seeds), "
+              f"{config.steps} steps each. {extra_header}")
+    atomic_write_text(os.path.join(out, "summary.md"), markdown_summary(rows, header))
+    return rows, history, wall
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args, config, strategies, scenarios, out = parse(argv)
+    rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress)
+    sys.stderr.write(f"wrote {out} ({len(rows)} runs, {wall:.1f} s of learning)\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

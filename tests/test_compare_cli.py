@@ -1,0 +1,87 @@
+"""Smoke test of the study's command line on a tiny budget, and its argument errors."""
+import csv
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_cli(*args, module="experiments.compare"):
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("study") / "out")
+    proc = run_cli("--steps", "30", "--seeds", "1", "--strategies", "rl,nullspace", "--batch-size", "5",
+                   "--log-every", "10", "--out", out, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_summary_csv_has_every_run_with_finite_numbers(tiny_study):
+    with open(os.path.join(tiny_study, "summary.csv")) as fh:
+        rows = list(csv.DictReader(fh))
+    header = open(os.path.join(tiny_study, "summary.csv")).readline().strip().split(",")
+    assert header[:7] == ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error",
+                          "final_td_ma100", "solver_failures"]
+    assert {(r["scenario"], r["strategy"], r["seed"]) for r in rows} == {
+        (sc, st, "0") for sc in ("nominal", "poor") for st in ("rl", "nullspace")}
+    for r in rows:
+        for k in ("final_cost_ma100", "final_param_error", "final_td_ma100"):
+            assert math.isfinite(float(r[k])), (k, r)
+    md = open(os.path.join(tiny_study, "summary.md")).read()
+    assert "nominal" in md and "nullspace" in md
+
+
+def test_figures_and_event_files_exist(tiny_study):
+    figs = sorted(os.listdir(os.path.join(tiny_study, "figures")))
+    for k in range(1, 7):
+        assert any(f.startswith(f"fig{k}_") and f.endswith(".png") for f in figs), figs
+    for sc in ("nominal", "poor"):
+        for st in ("rl", "nullspace"):
+            d = os.path.join(tiny_study, sc, st, "seed0")
+            assert any(f.startswith("events.out.tfevents") for f in os.listdir(d)), d
+    assert any(f.startswith("events.out.tfevents") for f in figs)
+
+
+def test_existing_out_is_not_overwritten(tiny_study):
+    before = open(os.path.join(tiny_study, "summary.csv")).read()
+    proc = run_cli("--steps", "5", "--out", tiny_study, "--no-progress")
+    assert proc.returncode != 0
+    assert "--overwrite" in proc.stderr and "Traceback" not in proc.stderr
+    assert open(os.path.join(tiny_study, "summary.csv")).read() == before
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--strategies", "rl,bogus"], "valid choices"),
+    (["--scenarios", "terrible"], "valid choices"),
+    (["--steps", "0"], "steps"),
+    (["--seeds", "0"], "seeds"),
+    (["--batch-size", "-2"], "batch_size"),
+    (["--alpha", "-1"], "alpha"),
+    (["--lambda-q", "-0.5"], "lambda_q"),
+    (["--backend", "mosek"], "valid backends"),
+    (["--exploration", "softmax"], "exploration"),
+])
+def test_bad_arguments_fail_cleanly(args, needle, tmp_path):
+    proc = run_cli(*args, "--out", str(tmp_path / "x"), "--no-progress")
+    assert proc.returncode == 2
+    assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not os.path.exists(tmp_path / "x")
+
+
+def test_help_lists_every_hyperparameter():
+    proc = run_cli("--help")
+    assert proc.returncode == 0
+    for flag in ("--steps", "--seeds", "--strategies", "--scenarios", "--out", "--device", "--overwrite",
+                 "--alpha", "--beta", "--lambda-q", "--lambda-f", "--batch-size", "--update-every",
+                 "--exploration", "--exploration-scale", "--max-step-norm", "--fault-rate"):
+        assert flag in proc.stdout, flag

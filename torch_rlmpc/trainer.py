@@ -1,0 +1,411 @@
+"""The online loop of the paper for R learning runs at once: act, observe, store, update, log.
+
+Each run has its own parameter vector theta (row r of ``theta (R, p)``), plant, seed and strategy.
+Every step advances all runs with batched solves: one policy solve of R QPs, and at each update one
+Q(s, a) solve and one V(s') solve of R x batch_size QPs each.
+
+Per step t, for every run:
+
+1. ``a_t = clip(pi_theta(s_t) + exploration noise, -1, 1)``; if the policy solve failed, the last good
+   plan shifted by one step is applied instead (and the failure is counted).
+2. The plant returns ``s_{t+1}`` and the stage cost ``Lbar(s_t, a_t)``; the transition is stored.
+3. Every ``update_every`` steps, once ``batch_size`` transitions are stored, on the last
+   ``batch_size`` transitions: ``delta = Lbar + gamma V(s') - Q(s, a)`` (target held fixed), ``J_Q`` by the
+   Lagrangian sensitivity, ``e = s' - f_theta(s, a)`` and ``J_f`` by autograd, then the run's strategy
+   gives the step, which is capped in norm (``max_step_norm``), applied, and S projected onto the PSD
+   cone. A run whose Q or V solve was not OK (or whose step is not finite) skips that update; the
+   skip is counted in ``solver_failures`` / ``rejected_steps``.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .combine import STRATEGIES, get_strategy
+from .jacobians import model_jacobian, value_jacobian
+from .mpc import get_scenario, initial_params, project_psd, solve_mpc
+from .plant import DEFAULT_X0, LinearPlant, true_model_params
+from .qp import MPCConfig, NUM_PARAMS, PARAM_SHAPES, flatten_params, param_index
+from .solvers import SolverSettings, SolveStatus, get_backend
+from .steps import gauss_newton_step, model_residuals, td_errors
+
+EXPLORATION_KINDS = ("none", "gaussian", "uniform")
+
+
+@dataclass
+class TrainerConfig:
+    """Hyperparameters of the online learning loop (one line of help each)."""
+
+    steps: int = 3000
+    """Number of closed-loop steps of every run."""
+    alpha: float = 0.05
+    """Step length of the RL (Q-learning) Gauss-Newton step dQ."""
+    beta: float = 0.1
+    """Step length of the SYSID (PEM) Gauss-Newton step df."""
+    lambda_q: float = 1.0
+    """Regulariser lambda_Q of the RL Gauss-Newton Hessian J_Q^T J_Q."""
+    lambda_f: float = 0.01
+    """Regulariser lambda_f of the PEM Gauss-Newton Hessian J_f^T J_f."""
+    batch_size: int = 10
+    """Transitions in each update's batch (the most recent ones)."""
+    update_every: int = 1
+    """Update period in steps."""
+    exploration: str = "none"
+    """Exploration noise on the policy's action: none, gaussian or uniform (actions are clipped to the bounds)."""
+    exploration_scale: float = 0.0
+    """Standard deviation (gaussian) or half-width (uniform) of the exploration noise."""
+    max_step_norm: float = 0.5
+    """Trust region: a total parameter step longer than this is scaled down to it (inf disables)."""
+    null_rtol: float = 1e-6
+    """Nullspace / hierarchical strategies: relative singular value tolerance of null(J_Q)."""
+    svd_k: int = -1
+    """Singular-value strategy: number of smallest singular directions kept (-1: use svd_rtol)."""
+    svd_rtol: float = 1e-2
+    """Singular-value strategy: keep directions with singular value of J_Q^T J_Q below svd_rtol x the largest."""
+    seed: int = 0
+    """Base seed: run k of a study uses seed + k for its plant and exploration."""
+    backend: str = "ipm"
+    """QP backend: ipm (batched structured interior point) or qpth."""
+    x0: Tuple[float, float] = DEFAULT_X0
+    """Start state of every run."""
+    log_every: int = 10
+    """TensorBoard logging period in steps."""
+    fault_rate: float = 0.0
+    """Fault drill: probability that any one solve is declared failed on purpose (0 disables)."""
+    device: str = "cpu"
+    """Torch device for the solves (cpu, or cuda when present)."""
+
+    def __post_init__(self):
+        def positive_int(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("steps", "batch_size", "update_every", "log_every"):
+            positive_int(name)
+        for name in ("alpha", "beta"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        for name in ("lambda_q", "lambda_f"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0 (it keeps the Gauss-Newton Hessian invertible), got {v!r}")
+        if self.exploration not in EXPLORATION_KINDS:
+            raise ValueError(f"exploration must be one of {list(EXPLORATION_KINDS)}, got {self.exploration!r}")
+        if not (math.isfinite(self.exploration_scale) and self.exploration_scale >= 0):
+            raise ValueError(f"exploration_scale must be a finite number >= 0, got {self.exploration_scale!r}")
+        if not (self.max_step_norm > 0):
+            raise ValueError(f"max_step_norm must be > 0 (inf disables the cap), got {self.max_step_norm!r}")
+        if not (self.null_rtol > 0 and self.svd_rtol > 0):
+            raise ValueError(f"null_rtol and svd_rtol must be > 0, got {self.null_rtol!r}, {self.svd_rtol!r}")
+        if int(self.svd_k) != self.svd_k or not -1 <= self.svd_k <= NUM_PARAMS:
+            raise ValueError(f"svd_k must be -1 or an integer in [0, {NUM_PARAMS}], got {self.svd_k!r}")
+        if not 0.0 <= self.fault_rate < 1.0:
+            raise ValueError(f"fault_rate must lie in [0, 1), got {self.fault_rate!r}")
+        get_backend(self.backend)
+        x0 = tuple(float(v) for v in self.x0)
+        if len(x0) != 2 or not all(math.isfinite(v) for v in x0):
+            raise ValueError(f"x0 must be 2 finite numbers, got {self.x0!r}")
+        self.x0 = x0
+
+    def strategy_options(self) -> Dict[str, object]:
+        return {"null_rtol": self.null_rtol, "svd_k": None if self.svd_k < 0 else int(self.svd_k),
+                "svd_rtol": self.svd_rtol}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One learning run: its initial guess (scenario), strategy and seed."""
+
+    scenario: str
+    strategy: str
+    seed: int
+
+    def __post_init__(self):
+        get_scenario(self.scenario)
+        get_strategy(self.strategy)
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+
+@dataclass
+class History:
+    """Per-step records of every run (numpy, ``R`` runs x ``T`` steps).
+
+    ``stage_cost (R, T)``, ``td_abs (R, T)`` (|delta| of the newest transition, NaN without an update),
+    ``param_error (R, T)`` (norm of [A, B, b] minus the true [A, B, E e]), ``model_residual (R, T)``
+    (RMS of e over the batch), ``dq_norm``, ``df_norm``, ``step_norm (R, T)``, ``states (R, T+1, 2)``,
+    ``actions (R, T)``, ``solver_failures (R,)``, ``rejected_steps (R,)``, ``theta (R, p)`` (final).
+    """
+
+    stage_cost: np.ndarray
+    td_abs: np.ndarray
+    param_error: np.ndarray
+    model_residual: np.ndarray
+    dq_norm: np.ndarray
+    df_norm: np.ndarray
+    step_norm: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    solver_failures: np.ndarray
+    rejected_steps: np.ndarray
+    theta: np.ndarray
+
+
+def moving_average(x: np.ndarray, window: int = 100) -> np.ndarray:
+    """Trailing mean over the last ``window`` finite entries along the last axis (NaNs ignored)."""
+    x = np.asarray(x, dtype=np.float64)
+    finite = np.isfinite(x)
+    v = np.where(finite, x, 0.0)
+    cs = np.cumsum(v, axis=-1)
+    cn = np.cumsum(finite, axis=-1)
+    cs_lag = np.concatenate([np.zeros_like(cs[..., :window]), cs[..., :-window]], axis=-1)[..., : x.shape[-1]]
+    cn_lag = np.concatenate([np.zeros_like(cn[..., :window]), cn[..., :-window]], axis=-1)[..., : x.shape[-1]]
+    cnt = cn - cn_lag
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, (cs - cs_lag) / np.maximum(cnt, 1), np.nan)
+
+
+def true_model_vector(dtype=torch.float64) -> Tensor:
+    """The true [A, B, b] flattened in theta's order, ``(8,)``."""
+    A, B, b = true_model_params(dtype)
+    return torch.cat([A.reshape(-1), B.reshape(-1), b])
+
+
+MODEL_SLICE = slice(param_index("A").start, param_index("b").stop)
+
+
+class Trainer:
+    """R learning runs advanced together.
+
+    Args:
+        runs: one :class:`RunSpec` per run.
+        config: the hyperparameters.
+        mpc_config: fixed MPC settings (the paper's by default).
+        solver_settings: QP solver tolerances.
+        logdirs: one TensorBoard directory per run, or None for no logging.
+    """
+
+    def __init__(self, runs: Sequence[RunSpec], config: Optional[TrainerConfig] = None,
+                 mpc_config: Optional[MPCConfig] = None, solver_settings: Optional[SolverSettings] = None,
+                 logdirs: Optional[Sequence[str]] = None):
+        if len(runs) == 0:
+            raise ValueError("runs must hold at least one RunSpec")
+        self.runs = list(runs)
+        self.config = config or TrainerConfig()
+        self.mpc_config = mpc_config or MPCConfig()
+        self.settings = solver_settings or SolverSettings()
+        cfg = self.config
+        self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError("device 'cuda' was asked for but torch sees no CUDA device; use device='cpu'")
+        self.dtype = torch.float64
+        R = self.R = len(self.runs)
+        self.theta = torch.stack([flatten_params(initial_params(r.scenario)) for r in self.runs]).to(self.device)
+        self.plant = LinearPlant(R, x0=cfg.x0, u_bound=self.mpc_config.u_bound,
+                                 slack_weight=self.mpc_config.slack_weight)
+        seeds = [int(r.seed) for r in self.runs]
+        self.state, _ = self.plant.reset(seed=seeds)
+        self.explore_rngs = [np.random.default_rng([s, 1]) for s in seeds]
+        self.fault_rng = np.random.default_rng([cfg.seed, 2])
+        N = self.mpc_config.horizon
+        self.plan = torch.zeros(R, N, dtype=self.dtype)
+        B = cfg.batch_size
+        self.buf_s = torch.zeros(R, B, 2, dtype=self.dtype)
+        self.buf_a = torch.zeros(R, B, 1, dtype=self.dtype)
+        self.buf_c = torch.zeros(R, B, dtype=self.dtype)
+        self.buf_s2 = torch.zeros(R, B, 2, dtype=self.dtype)
+        self.stored = 0
+        self.t = 0
+        self.solver_failures = np.zeros(R, dtype=np.int64)
+        self.rejected_steps = np.zeros(R, dtype=np.int64)
+        self.true_model = true_model_vector(self.dtype)
+        self.strategy_groups: Dict[str, Tensor] = {}
+        for name in STRATEGIES:
+            idx = [r for r, spec in enumerate(self.runs) if spec.strategy == name]
+            if idx:
+                self.strategy_groups[name] = torch.tensor(idx, dtype=torch.long)
+        self._records: Dict[str, List[np.ndarray]] = {k: [] for k in (
+            "stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm", "actions")}
+        self._states = [self.state.numpy().copy()]
+        self.loggers = None
+        if logdirs is not None:
+            from .logger import RunLoggers
+            if len(logdirs) != R:
+                raise ValueError(f"logdirs must hold one directory per run ({R}), got {len(logdirs)}")
+            self.loggers = RunLoggers(logdirs)
+
+    # ---- helpers -----------------------------------------------------------------------------
+    def _solve(self, theta: Tensor, state: Tensor, action: Optional[Tensor]):
+        return solve_mpc(theta.to(self.device), state.to(self.device),
+                         None if action is None else action.to(self.device),
+                         self.mpc_config, self.config.backend, self.settings)
+
+    def _faults(self, n: int) -> np.ndarray:
+        """Fault drill: which of n solves are declared failed on purpose."""
+        if self.config.fault_rate <= 0:
+            return np.zeros(n, dtype=bool)
+        return self.fault_rng.random(n) < self.config.fault_rate
+
+    def param_error(self) -> Tensor:
+        """``(R,)`` norm of the model parameters [A, B, b] minus the true ones."""
+        return torch.linalg.norm(self.theta[:, MODEL_SLICE].cpu() - self.true_model, dim=-1)
+
+    # ---- one step ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self) -> Tuple[Tensor, np.ndarray]:
+        """Policy solve for every run; returns ``(actions (R, 1), failed (R,))``."""
+        cfg = self.config
+        res = self._solve(self.theta, self.state, None)
+        ok = (res.status == int(SolveStatus.OK)).cpu().numpy() & ~self._faults(self.R)
+        plan = res.inputs[:, :, 0].cpu()
+        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
+        okt = torch.from_numpy(ok)
+        self.plan = torch.where(okt[:, None], plan, shifted)
+        u = self.plan[:, :1].clone()
+        if cfg.exploration != "none" and cfg.exploration_scale > 0:
+            if cfg.exploration == "gaussian":
+                noise = [g.normal(0.0, cfg.exploration_scale) for g in self.explore_rngs]
+            else:
+                noise = [g.uniform(-cfg.exploration_scale, cfg.exploration_scale) for g in self.explore_rngs]
+            u = u + torch.tensor(noise, dtype=self.dtype).view(-1, 1)
+        ub = self.mpc_config.u_bound
+        return u.clamp(-ub, ub), ~ok
+
+    @torch.no_grad()
+    def update(self) -> Dict[str, np.ndarray]:
+        """One learning update of every run from its last ``batch_size`` transitions."""
+        cfg, R, B, p = self.config, self.R, self.config.batch_size, NUM_PARAMS
+        th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
+        s, a = self.buf_s.reshape(R * B, 2), self.buf_a.reshape(R * B, 1)
+        s2, c = self.buf_s2.reshape(R * B, 2), self.buf_c
+        q, J_Q, res_q = value_jacobian(th, s.to(self.device), a.to(self.device), self.mpc_config,
+                                       cfg.backend, self.settings)
+        res_v = self._solve(th, s2, None)
+        q, J_Q, v2 = q.cpu().view(R, B), J_Q.cpu().view(R, B, p), res_v.value.cpu().view(R, B)
+        ok_q = (res_q.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1).numpy()
+        ok_v = (res_v.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1).numpy()
+        ok = ok_q & ok_v & ~self._faults(R)
+        delta = td_errors(c, v2, q, self.mpc_config.gamma)                       # (R, B)
+        f, J_f = model_jacobian(th.cpu(), s, a)
+        e = model_residuals(self.buf_s2, f.view(R, B, 2))                        # (R, 2B)
+        J_f = J_f.view(R, B * 2, p)
+        finite = (torch.isfinite(delta).all(1) & torch.isfinite(J_Q).flatten(1).all(1)).numpy()
+        ok = ok & finite
+        okt = torch.from_numpy(ok)
+        safe_delta = torch.where(okt[:, None], delta, torch.zeros_like(delta))
+        safe_JQ = torch.where(okt[:, None, None], J_Q, torch.zeros_like(J_Q))
+        step = torch.zeros(R, p, dtype=self.dtype)
+        opts = cfg.strategy_options()
+        for name, idx in self.strategy_groups.items():
+            step[idx] = STRATEGIES[name](safe_JQ[idx], safe_delta[idx], J_f[idx], e[idx], alpha=cfg.alpha,
+                                         beta=cfg.beta, lambda_q=cfg.lambda_q, lambda_f=cfg.lambda_f, **opts)
+        norm = torch.linalg.norm(step, dim=-1)
+        scale = torch.clamp(cfg.max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
+        step = step * scale[:, None]
+        new = self.theta.cpu() + step
+        Sl = param_index("S")
+        new[:, Sl] = project_psd(new[:, Sl].reshape(R, 2, 2)).reshape(R, 4)
+        good = torch.isfinite(new).all(1) & okt
+        self.solver_failures += (~ok).astype(np.int64)
+        self.rejected_steps += (ok & ~good.numpy()).astype(np.int64)
+        self.theta = torch.where(good[:, None], new, self.theta.cpu()).to(self.device)
+        dq = gauss_newton_step(safe_JQ, safe_delta, cfg.lambda_q)
+        df = gauss_newton_step(J_f, e, cfg.lambda_f)
+        newest = (self.stored - 1) % B
+        return {
+            "td_abs": torch.where(okt, delta[:, newest].abs(), torch.full((R,), float("nan"), dtype=self.dtype)).numpy(),
+            "model_residual": (e.pow(2).mean(1).sqrt()).numpy(),
+            "dq_norm": torch.linalg.norm(dq, dim=-1).numpy(),
+            "df_norm": torch.linalg.norm(df, dim=-1).numpy(),
+            "step_norm": torch.where(good, torch.linalg.norm(step, dim=-1), torch.zeros(R, dtype=self.dtype)).numpy(),
+        }
+
+    def step(self) -> None:
+        """Advance every run by one closed-loop step (and update when due)."""
+        cfg, R, B = self.config, self.R, self.config.batch_size
+        u, failed = self.act()
+        self.solver_failures += failed.astype(np.int64)
+        s = self.state
+        s_next, cost, _, _, _ = self.plant.step(u)
+        k = self.stored % B
+        self.buf_s[:, k], self.buf_a[:, k], self.buf_c[:, k], self.buf_s2[:, k] = s, u, cost, s_next
+        self.stored += 1
+        self.state = s_next
+        self.t += 1
+        nan = np.full(R, np.nan)
+        rec = {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(R)}
+        if self.stored >= B and self.t % cfg.update_every == 0:
+            rec = self.update()
+        rec["stage_cost"] = cost.numpy()
+        rec["param_error"] = self.param_error().numpy()
+        rec["actions"] = u[:, 0].numpy()
+        for key, val in rec.items():
+            self._records[key].append(np.asarray(val, dtype=np.float64))
+        self._states.append(s_next.numpy().copy())
+        if self.loggers is not None and (self.t % cfg.log_every == 0 or self.t == cfg.steps):
+            self._log()
+
+    def _log(self) -> None:
+        T = self.t
+        window = {k: np.stack(self._records[k][-100:], axis=1) for k in ("stage_cost", "td_abs")}
+        th = self.theta.cpu().numpy()
+        with np.errstate(invalid="ignore"):
+            vals = {
+                "charts/stage_cost": self._records["stage_cost"][-1],
+                "charts/stage_cost_ma100": window["stage_cost"].mean(1),
+                "losses/td_abs_ma100": np.nanmean(np.where(np.isfinite(window["td_abs"]), window["td_abs"], np.nan), 1)
+                if np.isfinite(window["td_abs"]).any() else np.full(self.R, np.nan),
+                "losses/model_residual": self._records["model_residual"][-1],
+                "params/param_error": self._records["param_error"][-1],
+                "steps/dq_norm": self._records["dq_norm"][-1],
+                "steps/df_norm": self._records["df_norm"][-1],
+                "steps/step_norm": self._records["step_norm"][-1],
+                "charts/solver_failures": self.solver_failures.astype(np.float64),
+                "charts/rejected_steps": self.rejected_steps.astype(np.float64),
+            }
+        for name, shape in PARAM_SHAPES.items():
+            sl = param_index(name)
+            for j in range(sl.stop - sl.start):
+                vals[f"params/{name}_{j}"] = th[:, sl.start + j]
+        self.loggers.scalars(T, vals)
+
+    def run(self, steps: Optional[int] = None, callback: Optional[Callable[["Trainer"], None]] = None) -> History:
+        """Run until ``steps`` (default ``config.steps``) closed-loop steps are done; returns the history.
+
+        ``callback(trainer)`` is called after every step (e.g. a progress bar).
+        """
+        steps = self.config.steps if steps is None else int(steps)
+        while self.t < steps:
+            self.step()
+            if callback is not None:
+                callback(self)
+        if self.loggers is not None:
+            self.loggers.flush()
+        return self.history()
+
+    def history(self) -> History:
+        def stack(key):
+            return (np.stack(self._records[key], axis=1) if self._records[key]
+                    else np.zeros((self.R, 0)))
+        return History(
+            stage_cost=stack("stage_cost"), td_abs=stack("td_abs"), param_error=stack("param_error"),
+            model_residual=stack("model_residual"), dq_norm=stack("dq_norm"), df_norm=stack("df_norm"),
+            step_norm=stack("step_norm"), states=np.stack(self._states, axis=1), actions=stack("actions"),
+            solver_failures=self.solver_failures.copy(), rejected_steps=self.rejected_steps.copy(),
+            theta=self.theta.cpu().numpy().copy())
+
+    def hparams(self) -> List[Dict[str, object]]:
+        """One hyperparameter dict per run (the config plus the run's scenario, strategy and seed)."""
+        base = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in asdict(self.config).items()}
+        return [dict(base, scenario=r.scenario, strategy=r.strategy, seed=r.seed) for r in self.runs]
+
+    def close(self) -> None:
+        if self.loggers is not None:
+            self.loggers.close()
