@@ -8,7 +8,7 @@ import torch
 from torch_rlmpc.trainer import History, RunSpec, Trainer, TrainerConfig, moving_average
 from torch_rlmpc.qp import param_index
 
-FAST = dict(batch_size=10, lambda_q=100.0, alpha=0.01, beta=0.05, lambda_f=0.01)
+FAST = dict()  # the defaults of TrainerConfig (chosen by measurement, see README)
 
 
 def test_batched_runs_equal_separate_runs():
@@ -40,7 +40,7 @@ def test_actions_stay_in_bounds_and_S_stays_psd():
 
 
 def test_step_norm_cap_holds():
-    cfg = TrainerConfig(steps=20, max_step_norm=1e-3, **dict(FAST, alpha=1.0, beta=1.0, lambda_q=1e-3))
+    cfg = TrainerConfig(steps=20, max_step_norm=1e-3, update_every=1, **dict(FAST, alpha=1.0, beta=1.0, lambda_q=1e-3))
     h = Trainer([RunSpec("poor", "sum", 0)], cfg).run()
     assert np.nanmax(h.step_norm) <= 1e-3 * (1 + 1e-9)
 

@@ -154,7 +154,7 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
         # same scaling as kkt_residual, so a converged sample passes the final check
         scale_dp = 1.0 + torch.maximum(q.abs().amax(-1), w.abs().amax(-1)) + h.abs().amax(-1)
         active = torch.ones(n, dtype=torch.bool, device=dev)
-        failed = torch.zeros(n, dtype=torch.bool, device=dev)
+        stalled = torch.zeros(n, dtype=torch.bool, device=dev)
         iters = 0
 
         def split(v):
@@ -203,7 +203,7 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
             res = torch.maximum(torch.maximum(rd_u.abs().amax(-1), rd_s.abs().amax(-1)),
                                 torch.maximum(rp.abs().amax(-1), mu * m)) / scale
             done = res <= settings.tol
-            active = active & ~done & ~failed
+            active = active & ~done & ~stalled
             if not bool(active.any()):
                 break
             iters = it + 1
@@ -211,7 +211,9 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
             L, info, delta, e = factor(D)
             bad = info > 0
             if bool(bad.any()):
-                failed = failed | (bad & active)
+                # a sample whose normal matrix cannot be factorised stops here; its final KKT check
+                # decides whether it is usable (near convergence D = lam/s overflows harmlessly)
+                stalled = stalled | (bad & active)
                 eye = torch.eye(nu, dtype=dt, device=dev)
                 L = torch.where(bad.view(n, 1, 1), eye.expand(n, nu, nu), L)
             # predictor (affine scaling): rc = s * lam
@@ -231,14 +233,15 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
             ds = -rp - qp.G_times(du, dsg)
             dlam = -(rc + lam * ds) / s
             alpha = 0.99 * torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
-            alpha = torch.where(active & ~failed, alpha.clamp(max=1.0), torch.zeros_like(alpha))
+            alpha = torch.where(active & ~stalled, alpha.clamp(max=1.0), torch.zeros_like(alpha))
             a = alpha[:, None]
             u = u + a * du
             sigma = sigma + a * dsg
             s = s + a * ds
             lam = lam + a * dlam
         residual = kkt_residual(qp, u, sigma, lam)
-        status = _status(residual, settings.accept_tol, failed)
+        # a factorisation failure far from a solution (e.g. an indefinite Hessian) is a failure
+        status = _status(residual, settings.accept_tol, stalled & (residual > settings.accept_tol))
         return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=iters)
 
 

@@ -46,15 +46,15 @@ class TrainerConfig:
     """Number of closed-loop steps of every run."""
     alpha: float = 0.05
     """Step length of the RL (Q-learning) Gauss-Newton step dQ."""
-    beta: float = 0.1
+    beta: float = 0.2
     """Step length of the SYSID (PEM) Gauss-Newton step df."""
-    lambda_q: float = 1.0
+    lambda_q: float = 100.0
     """Regulariser lambda_Q of the RL Gauss-Newton Hessian J_Q^T J_Q."""
     lambda_f: float = 0.01
     """Regulariser lambda_f of the PEM Gauss-Newton Hessian J_f^T J_f."""
     batch_size: int = 10
     """Transitions in each update's batch (the most recent ones)."""
-    update_every: int = 1
+    update_every: int = 5
     """Update period in steps."""
     exploration: str = "none"
     """Exploration noise on the policy's action: none, gaussian or uniform (actions are clipped to the bounds)."""
