@@ -46,6 +46,10 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfi
         default = getattr(defaults, f.name)
         flag = "--" + f.name.replace("_", "-")
         kind = type(default)
+        if kind is bool:
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default,
+                                help=f"{helps.get(f.name, '')} (default: {default})")
+            continue
         parser.add_argument(flag, dest=f.name, type=kind, default=default,
                             help=f"{helps.get(f.name, '')} (default: {default})")
     parser.add_argument("--x0", type=float, nargs=2, default=list(defaults.x0), metavar=("X1", "X2"),

@@ -40,6 +40,10 @@ def build_parser(prog: str = "python -m experiments.compare") -> argparse.Argume
     p.add_argument("--out", default=None, help="output folder (default: runs/compare-<timestamp>)")
     p.add_argument("--overwrite", action="store_true", help="allow writing into an existing non-empty --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="write <out>/checkpoints/step<k>/trainer.pt every K steps (0: never)")
+    p.add_argument("--resume", default=None,
+                   help="continue a study from a checkpoint (its runs and hyperparameters) up to --steps, into --out")
     add_config_arguments(p, defaults)
     return p
 
@@ -53,7 +57,20 @@ def parse(argv: Optional[Sequence[str]], prog: str = "python -m experiments.comp
         scenarios = parse_names(args.scenarios, VALID_SCENARIOS, "scenarios")
         if args.seeds < 1:
             raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
+        if args.checkpoint_every < 0:
+            raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
         config = config_from_args(args)
+        args.checkpoint = None
+        if args.resume:
+            import dataclasses
+            from torch_rlmpc.trainer import TrainerConfig, load_checkpoint
+            ckpt = load_checkpoint(args.resume)
+            saved = dict(ckpt["config"], steps=args.steps)
+            saved["x0"] = tuple(saved["x0"])
+            config = TrainerConfig(**saved)
+            if ckpt["t"] > config.steps:
+                raise ValueError(f"--steps {config.steps} is before the checkpoint's step {ckpt['t']}")
+            args.checkpoint = ckpt
     except ValueError as exc:
         fail(prog.split()[-1], str(exc))
     out = args.out or os.path.join("runs", "compare-" + time.strftime("%Y%m%d-%H%M%S"))
@@ -114,18 +131,37 @@ def markdown_summary(rows: List[dict], header: str) -> str:
     return "\n".join(out) + "\n"
 
 
-def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_header=""):
-    """Run the study and write every output; returns (rows, history, wall seconds)."""
+def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_header="", checkpoint_every=0,
+              checkpoint=None):
+    """Run the study and write every output; returns (rows, history, wall seconds).
+
+    With ``checkpoint`` (a loaded checkpoint) the runs come from it and learning continues from its step.
+    """
     from tqdm import tqdm
     from torch_rlmpc.trainer import RunSpec, Trainer
     from experiments.figures import paper_figures, read_png
-    runs = [RunSpec(sc, st, config.seed + k) for sc in scenarios for st in strategies for k in range(seeds)]
+    if checkpoint is not None:
+        runs = [RunSpec(*r) for r in checkpoint["runs"]]
+        scenarios = list(dict.fromkeys(r.scenario for r in runs))
+        strategies = list(dict.fromkeys(r.strategy for r in runs))
+        seeds = len({r.seed for r in runs})
+    else:
+        runs = [RunSpec(sc, st, config.seed + k) for sc in scenarios for st in strategies for k in range(seeds)]
     logdirs = [os.path.join(out, r.scenario, r.strategy, f"seed{r.seed}") for r in runs]
     os.makedirs(out, exist_ok=True)
     trainer = Trainer(runs, config, logdirs=logdirs)
+    if checkpoint is not None:
+        trainer.load_state_dict(checkpoint)
+
+    def after_step(tr):
+        bar.update(1)
+        if checkpoint_every and tr.t % checkpoint_every == 0:
+            tr.save_checkpoint(os.path.join(out, "checkpoints", f"step{tr.t}", "trainer.pt"))
+
     t0 = time.perf_counter()
-    bar = tqdm(total=config.steps, desc=f"{len(runs)} runs", unit="step", disable=not progress, file=sys.stderr)
-    history = trainer.run(callback=lambda tr: bar.update(1))
+    bar = tqdm(total=config.steps, initial=trainer.t, desc=f"{len(runs)} runs", unit="step", disable=not progress,
+               file=sys.stderr)
+    history = trainer.run(callback=after_step)
     bar.close()
     wall = time.perf_counter() - t0
     rows = summary_rows(runs, history)
@@ -147,7 +183,8 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args, config, strategies, scenarios, out = parse(argv)
-    rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress)
+    rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress,
+                              checkpoint_every=args.checkpoint_every, checkpoint=args.checkpoint)
     sys.stderr.write(f"wrote {out} ({len(rows)} runs, {wall:.1f} s of learning)\n")
     return 0
 

@@ -85,3 +85,17 @@ def test_help_lists_every_hyperparameter():
                  "--alpha", "--beta", "--lambda-q", "--lambda-f", "--batch-size", "--update-every",
                  "--exploration", "--exploration-scale", "--max-step-norm", "--fault-rate"):
         assert flag in proc.stdout, flag
+
+
+def test_sensitivity_writes_a_row_per_setting_and_run(tmp_path):
+    out = str(tmp_path / "sens")
+    proc = run_cli("--grid", "batch_size=3,6", "--steps", "12", "--strategies", "rl,svd", "--scenarios", "poor",
+                   "--out", out, "--no-progress", module="experiments.sensitivity")
+    assert proc.returncode == 0, proc.stderr
+    with open(os.path.join(out, "sensitivity.csv")) as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted((r["batch_size"], r["strategy"]) for r in rows) == [("3", "rl"), ("3", "svd"), ("6", "rl"), ("6", "svd")]
+    assert all(math.isfinite(float(r["final_param_error"])) for r in rows)
+    assert os.path.isfile(os.path.join(out, "figures", "sensitivity_poor.png"))
+    bad = run_cli("--grid", "learning_rate=1,2", "--out", str(tmp_path / "bad"), module="experiments.sensitivity")
+    assert bad.returncode == 2 and "valid names" in bad.stderr and "Traceback" not in bad.stderr

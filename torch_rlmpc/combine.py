@@ -170,7 +170,10 @@ def hierarchical(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rt
     M = JfT @ J_f + lambda_f * I
     inner = P @ M @ P + (I - P)
     if lambda_f > 0:
-        restricted = torch.linalg.inv(inner) - (I - P)
+        inv, info = torch.linalg.inv_ex(inner)
+        restricted = inv - (I - P)
+        if bool((info != 0).any()):  # singular: NaN marks the step as unusable, callers reject it
+            restricted = torch.where((info != 0)[..., None, None], torch.full_like(inv, float("nan")), restricted)
     else:
         restricted = P @ torch.linalg.pinv(P @ M @ P, hermitian=True) @ P
     g = _mv(JfT, e) - _mv(JfT @ J_f, dQ)

@@ -62,6 +62,10 @@ class TrainerConfig:
     """Standard deviation (gaussian) or half-width (uniform) of the exploration noise."""
     max_step_norm: float = 0.5
     """Trust region: a total parameter step longer than this is scaled down to it (inf disables)."""
+    max_model_step_norm: float = 0.05
+    """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
+    td_check: bool = False
+    """Reject a step that raises the batch's TD loss sum(delta^2) with the target held fixed (one more Q solve)."""
     null_rtol: float = 1e-6
     """Nullspace / hierarchical strategies: relative singular value tolerance of null(J_Q)."""
     svd_k: int = -1
@@ -100,8 +104,9 @@ class TrainerConfig:
             raise ValueError(f"exploration must be one of {list(EXPLORATION_KINDS)}, got {self.exploration!r}")
         if not (math.isfinite(self.exploration_scale) and self.exploration_scale >= 0):
             raise ValueError(f"exploration_scale must be a finite number >= 0, got {self.exploration_scale!r}")
-        if not (self.max_step_norm > 0):
-            raise ValueError(f"max_step_norm must be > 0 (inf disables the cap), got {self.max_step_norm!r}")
+        for name in ("max_step_norm", "max_model_step_norm"):
+            if not (getattr(self, name) > 0):
+                raise ValueError(f"{name} must be > 0 (inf disables the cap), got {getattr(self, name)!r}")
         if not (self.null_rtol > 0 and self.svd_rtol > 0):
             raise ValueError(f"null_rtol and svd_rtol must be > 0, got {self.null_rtol!r}, {self.svd_rtol!r}")
         if int(self.svd_k) != self.svd_k or not -1 <= self.svd_k <= NUM_PARAMS:
@@ -179,6 +184,37 @@ def true_model_vector(dtype=torch.float64) -> Tensor:
 
 
 MODEL_SLICE = slice(param_index("A").start, param_index("b").stop)
+
+
+def apply_update(theta: Tensor, step: Tensor, ok: Tensor, max_step_norm: float = math.inf,
+                 max_model_step_norm: float = math.inf):
+    """The guarded parameter update of every run.
+
+    The model part (A, B, b) of a step is capped to norm ``max_model_step_norm``, then the whole step
+    to ``max_step_norm`` (trust regions); it is applied and S is projected onto the symmetric PSD
+    cone. Runs with ``ok`` False, or whose step or result is not finite, keep theta.
+
+    Args:
+        theta: ``(R, p)``; step: ``(R, p)``; ok: ``(R,)`` bool.
+    Returns:
+        ``(new_theta (R, p), accepted (R,) bool)``.
+    """
+    R = theta.shape[0]
+    finite_step = torch.isfinite(step).all(-1)
+    step = torch.where(finite_step[:, None], step, torch.zeros_like(step)).clone()
+    mnorm = torch.linalg.norm(step[:, MODEL_SLICE], dim=-1)
+    mscale = torch.clamp(max_model_step_norm / torch.where(mnorm > 0, mnorm, torch.ones_like(mnorm)), max=1.0)
+    step[:, MODEL_SLICE] = step[:, MODEL_SLICE] * mscale[:, None]
+    norm = torch.linalg.norm(step, dim=-1)
+    scale = torch.clamp(max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
+    new = theta + step * scale[:, None]
+    Sl = param_index("S")
+    S = new[:, Sl].reshape(R, 2, 2)
+    finite_S = torch.isfinite(S).flatten(1).all(-1)
+    S = torch.where(finite_S[:, None, None], S, torch.zeros_like(S))
+    new[:, Sl] = project_psd(S).reshape(R, 4)
+    accepted = ok & finite_step & finite_S & torch.isfinite(new).all(-1)
+    return torch.where(accepted[:, None], new, theta), accepted
 
 
 class Trainer:
@@ -304,18 +340,29 @@ class Trainer:
         step = torch.zeros(R, p, dtype=self.dtype)
         opts = cfg.strategy_options()
         for name, idx in self.strategy_groups.items():
-            step[idx] = STRATEGIES[name](safe_JQ[idx], safe_delta[idx], J_f[idx], e[idx], alpha=cfg.alpha,
-                                         beta=cfg.beta, lambda_q=cfg.lambda_q, lambda_f=cfg.lambda_f, **opts)
-        norm = torch.linalg.norm(step, dim=-1)
-        scale = torch.clamp(cfg.max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
-        step = step * scale[:, None]
-        new = self.theta.cpu() + step
-        Sl = param_index("S")
-        new[:, Sl] = project_psd(new[:, Sl].reshape(R, 2, 2)).reshape(R, 4)
-        good = torch.isfinite(new).all(1) & okt
+            try:
+                step[idx] = STRATEGIES[name](safe_JQ[idx], safe_delta[idx], J_f[idx], e[idx], alpha=cfg.alpha,
+                                             beta=cfg.beta, lambda_q=cfg.lambda_q, lambda_f=cfg.lambda_f, **opts)
+            except torch.linalg.LinAlgError:
+                # e.g. an SVD that does not converge: those runs' steps are rejected and counted below
+                step[idx] = float("nan")
+        new, good = apply_update(self.theta.cpu(), step, okt, cfg.max_step_norm, cfg.max_model_step_norm)
+        if cfg.td_check and bool(good.any()):
+            # accept a step only if it does not raise the batch's TD loss (target y held fixed)
+            y = c + self.mpc_config.gamma * v2
+            th_new = new.to(self.device).unsqueeze(1).expand(R, B, p).reshape(R * B, p)
+            res_new = self._solve(th_new, s, a)
+            q_new = res_new.value.cpu().view(R, B)
+            ok_new = (res_new.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1)
+            loss_old = (delta * delta).sum(1)
+            loss_new = ((y - q_new) ** 2).sum(1)
+            passed = ok_new & torch.isfinite(loss_new) & (loss_new <= loss_old * (1 + 1e-9) + 1e-12)
+            good = good & passed
+            new = torch.where(good[:, None], new, self.theta.cpu())
+        step = new - self.theta.cpu()
         self.solver_failures += (~ok).astype(np.int64)
         self.rejected_steps += (ok & ~good.numpy()).astype(np.int64)
-        self.theta = torch.where(good[:, None], new, self.theta.cpu()).to(self.device)
+        self.theta = new.to(self.device)
         dq = gauss_newton_step(safe_JQ, safe_delta, cfg.lambda_q)
         df = gauss_newton_step(J_f, e, cfg.lambda_f)
         newest = (self.stored - 1) % B
@@ -406,6 +453,69 @@ class Trainer:
         base = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in asdict(self.config).items()}
         return [dict(base, scenario=r.scenario, strategy=r.strategy, seed=r.seed) for r in self.runs]
 
+    # ---- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> Dict[str, object]:
+        """Everything needed to continue bit for bit: parameters, plant states, transition buffers,
+        every RNG state, counters and the recorded history (whose length is the logs' position)."""
+        return {
+            "format": 1, "t": self.t, "stored": self.stored,
+            "runs": [(r.scenario, r.strategy, r.seed) for r in self.runs],
+            "config": asdict(self.config), "mpc_config": asdict(self.mpc_config),
+            "theta": self.theta.cpu().clone(), "state": self.state.clone(), "plan": self.plan.clone(),
+            "plant_state": self.plant.state.clone(), "plant_rng": self.plant.get_rng_state(),
+            "explore_rng": [g.bit_generator.state for g in self.explore_rngs],
+            "fault_rng": self.fault_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "buffers": {k: getattr(self, k).clone() for k in ("buf_s", "buf_a", "buf_c", "buf_s2")},
+            "solver_failures": self.solver_failures.copy(), "rejected_steps": self.rejected_steps.copy(),
+            "records": {k: [v.copy() for v in vals] for k, vals in self._records.items()},
+            "states": [x.copy() for x in self._states],
+        }
+
+    def load_state_dict(self, sd: Dict[str, object]) -> None:
+        """Restore a :meth:`state_dict` taken from a trainer with the same runs and batch size."""
+        runs = [tuple(r) for r in sd["runs"]]
+        mine = [(r.scenario, r.strategy, r.seed) for r in self.runs]
+        if runs != mine:
+            raise ValueError(f"checkpoint holds runs {runs[:3]}... but this trainer has {mine[:3]}...; they must match")
+        if sd["config"]["batch_size"] != self.config.batch_size:
+            raise ValueError(f"checkpoint batch_size {sd['config']['batch_size']} differs from {self.config.batch_size}")
+        self.t, self.stored = int(sd["t"]), int(sd["stored"])
+        self.theta = sd["theta"].clone().to(self.device)
+        self.state, self.plan = sd["state"].clone(), sd["plan"].clone()
+        self.plant.state = sd["plant_state"].clone()
+        self.plant.set_rng_state(sd["plant_rng"])
+        for g, st in zip(self.explore_rngs, sd["explore_rng"]):
+            g.bit_generator.state = st
+        self.fault_rng.bit_generator.state = sd["fault_rng"]
+        torch.set_rng_state(sd["torch_rng"])
+        for k, v in sd["buffers"].items():
+            setattr(self, k, v.clone())
+        self.solver_failures = sd["solver_failures"].copy()
+        self.rejected_steps = sd["rejected_steps"].copy()
+        self._records = {k: [v.copy() for v in vals] for k, vals in sd["records"].items()}
+        self._states = [x.copy() for x in sd["states"]]
+
+    def save_checkpoint(self, path: str) -> str:
+        """Write :meth:`state_dict` to ``path`` atomically (temporary file, fsync, rename)."""
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}-{os.getpid()}")
+        with open(tmp, "wb") as fh:
+            torch.save(self.state_dict(), fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        return path
+
     def close(self) -> None:
         if self.loggers is not None:
             self.loggers.close()
+
+
+def load_checkpoint(path: str) -> Dict[str, object]:
+    """Read a checkpoint written by :meth:`Trainer.save_checkpoint`."""
+    if os.path.isdir(path):
+        path = os.path.join(path, "trainer.pt")
+    if not os.path.isfile(path):
+        raise ValueError(f"no checkpoint at {path!r} (expected a file written by --checkpoint-every)")
+    return torch.load(path, weights_only=False)

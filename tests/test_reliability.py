@@ -1,0 +1,119 @@
+"""Reliability: guarded updates, the fault drill, checkpoints and exact resume, atomic writes, determinism."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from torch_rlmpc.qp import NUM_PARAMS, param_index
+from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig, apply_update, load_checkpoint
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_adversarial_steps_keep_S_psd_and_theta_finite():
+    g = torch.Generator().manual_seed(0)
+    R = 200
+    theta = torch.randn(R, NUM_PARAMS, generator=g, dtype=torch.float64)
+    from torch_rlmpc.mpc import project_psd
+    theta[:, param_index("S")] = project_psd(theta[:, param_index("S")].view(R, 2, 2)).reshape(R, 4)
+    step = torch.randn(R, NUM_PARAMS, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(
+        0, 300, (R, 1), generator=g).double()
+    step[::7] = float("nan")
+    step[3::11, 5] = float("inf")
+    ok = torch.ones(R, dtype=torch.bool)
+    for cap in (float("inf"), 1.0):
+        new, accepted = apply_update(theta, step, ok, cap)
+        assert torch.isfinite(new).all()
+        S = new[:, param_index("S")].view(R, 2, 2)
+        rejected = ~accepted
+        assert torch.equal(new[rejected], theta[rejected])      # a rejected step changes nothing
+        S_acc = S[accepted]
+        assert torch.allclose(S_acc, S_acc.transpose(-1, -2))
+        assert torch.linalg.eigvalsh(S_acc).min() >= -1e-9 * (1 + S_acc.abs().amax())
+        assert rejected[::7].all()
+        if cap == 1.0:
+            assert (torch.linalg.norm(new - theta, dim=-1) <= 1.0 + 1e-9).all()
+    new, accepted = apply_update(theta, torch.zeros_like(theta), torch.zeros(R, dtype=torch.bool))
+    assert not accepted.any() and torch.equal(new, theta)
+
+
+def test_fault_drill_counts_failures_and_keeps_learning_finite():
+    cfg = TrainerConfig(steps=60, fault_rate=0.05)
+    runs = [RunSpec("nominal", "rl", 0), RunSpec("poor", "sum", 1), RunSpec("poor", "svd", 2)]
+    h = Trainer(runs, cfg).run()
+    assert np.isfinite(h.theta).all() and np.isfinite(h.stage_cost).all()
+    # 60 policy solves and 11 updates per run at 5%: about 3.5 failures per run
+    assert h.solver_failures.sum() >= 3
+    clean = Trainer(runs, TrainerConfig(steps=60)).run()
+    assert clean.solver_failures.sum() == 0
+
+
+def test_trainer_resume_is_bit_exact(tmp_path):
+    runs = [RunSpec("nominal", "parallel", 0), RunSpec("poor", "hierarchical", 1)]
+    cfg = TrainerConfig(steps=40, exploration="gaussian", exploration_scale=0.05, fault_rate=0.05)
+    full = Trainer(runs, cfg).run()
+    first = Trainer(runs, cfg)
+    first.run(23)
+    path = first.save_checkpoint(str(tmp_path / "ck" / "trainer.pt"))
+    second = Trainer(runs, cfg)
+    second.load_state_dict(load_checkpoint(path))
+    resumed = second.run()
+    for name in ("stage_cost", "param_error", "states", "theta", "solver_failures", "actions"):
+        assert np.array_equal(getattr(full, name), getattr(resumed, name), equal_nan=True), name
+    with pytest.raises(ValueError, match="runs"):
+        Trainer([RunSpec("nominal", "rl", 5)], cfg).load_state_dict(load_checkpoint(path))
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "experiments.compare", "--no-progress", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_cli_resume_gives_a_byte_identical_summary_and_runs_are_deterministic(tmp_path):
+    common = ["--steps", "30", "--seeds", "1", "--strategies", "rl,orthogonal", "--scenarios", "poor",
+              "--batch-size", "5", "--fault-rate", "0.05"]
+    a, b, c = (str(tmp_path / k) for k in "abc")
+    assert cli(*common, "--out", a, "--checkpoint-every", "10").returncode == 0
+    assert os.path.isfile(os.path.join(a, "checkpoints", "step20", "trainer.pt"))
+    proc = cli(*common, "--resume", os.path.join(a, "checkpoints", "step20"), "--out", b)
+    assert proc.returncode == 0, proc.stderr
+    summary = lambda d: open(os.path.join(d, "summary.csv"), "rb").read()
+    assert summary(a) == summary(b)
+    assert cli(*common, "--out", c).returncode == 0
+    assert summary(a) == summary(c)                     # same arguments and seed: same bytes
+    bad = cli(*common, "--resume", str(tmp_path / "nowhere"), "--out", str(tmp_path / "d"))
+    assert bad.returncode == 2 and "no checkpoint" in bad.stderr and "Traceback" not in bad.stderr
+
+
+WRITER = r"""
+import sys, itertools
+sys.path.insert(0, {root!r})
+from experiments.common import atomic_write_text
+path, n = sys.argv[1], int(sys.argv[2])
+print("ready", flush=True)
+for k in itertools.count():
+    atomic_write_text(path, "BC"[k % 2] * n)
+"""
+
+
+def test_atomic_writer_survives_a_kill(tmp_path):
+    from experiments.common import atomic_write_text
+    target = str(tmp_path / "summary.csv")
+    n = 2_000_000
+    atomic_write_text(target, "A" * n)
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER.format(root=ROOT))
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        proc = subprocess.Popen([sys.executable, str(script), target, str(n)], stdout=subprocess.PIPE)
+        proc.stdout.readline()
+        time.sleep(float(rng.uniform(0.01, 0.3)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        text = open(target).read()
+        assert len(text) == n and len(set(text)) == 1      # the old file or a new one, never half
