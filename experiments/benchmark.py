@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['backend']} | {r['batch']} | {r['fwd_ms']:.2f} | {r['fwd_jac_ms']:.2f} | {r['us_per_qp']:.1f} | {r['ok_fraction']:.3f} |")
     print(f"| DAQP C solver looped (reference, no polish) | {ref_n} | {ref * ref_n / 1e3:.2f} | - | {ref:.1f} | - |")
-    study_backend = "ipm"
+    study_backend = "ipm" if "ipm" in backends else backends[0]
     R_list = [14] if args.quick else [14, 140]
     steps = 10 if args.quick else 20
     per_run = {R: learning_step(R, steps, args.device, study_backend) for R in R_list}

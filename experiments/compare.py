@@ -18,11 +18,12 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
+from experiments.figures import LOST_STATE
 from experiments.common import (VALID_SCENARIOS, VALID_STRATEGIES, add_config_arguments, atomic_write_text,
                                 config_from_args, fail, fmt, mean_ci95, parse_names)
 
-DEFAULT_STEPS = 2000
-DEFAULT_SEEDS = 2
+DEFAULT_STEPS = 5000
+DEFAULT_SEEDS = 5
 CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "final_td_ma100",
                "solver_failures", "rejected_steps", "initial_cost_ma100", "initial_param_error", "max_abs_state"]
 
@@ -113,12 +114,14 @@ def csv_text(rows: List[dict]) -> str:
 def markdown_summary(rows: List[dict], header: str) -> str:
     metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
                ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures")]
-    out = [header, ""]
+    out = [header, "", f"A run is *lost* when its state left |x| <= {LOST_STATE:g} (the plant is open-loop unstable "
+           "and |u| <= 1, so it cannot come back); means include lost runs, medians show the typical run.", ""]
     scenarios = sorted({r["scenario"] for r in rows}, key=lambda s: (s != "nominal", s))
     for sc in scenarios:
         out += [f"### {sc} initial model", "",
-                "| strategy | seeds | " + " | ".join(m[1] + " (mean ± 95% CI)" for m in metrics) + " |",
-                "|---|---|" + "---|" * len(metrics)]
+                "| strategy | seeds | " + " | ".join(m[1] + " (mean ± 95% CI)" for m in metrics)
+                + " | median cost | runs lost |",
+                "|---|---|" + "---|" * (len(metrics) + 2)]
         strategies = [s for s in VALID_STRATEGIES if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
         for st in strategies:
             sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
@@ -126,7 +129,9 @@ def markdown_summary(rows: List[dict], header: str) -> str:
             for key, _ in metrics:
                 m, h = mean_ci95([float(r[key]) for r in sel])
                 cells.append(f"{m:.4g}" + ("" if not np.isfinite(h) else f" ± {h:.2g}"))
-            out.append(f"| {st} | {len(sel)} | " + " | ".join(cells) + " |")
+            med = float(np.median([float(r["final_cost_ma100"]) for r in sel]))
+            lost = sum(1 for r in sel if float(r["max_abs_state"]) > LOST_STATE)
+            out.append(f"| {st} | {len(sel)} | " + " | ".join(cells) + f" | {med:.4g} | {lost} |")
         out.append("")
     return "\n".join(out) + "\n"
 
@@ -168,6 +173,8 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     trainer.loggers.hparams(trainer.hparams(), {k: np.array([r[k] for r in rows], dtype=float) for k in
                                                 ("final_cost_ma100", "final_param_error", "final_td_ma100")})
     trainer.close()
+    np.savez_compressed(os.path.join(out, "history.npz"), **{k: v for k, v in vars(history).items()},
+                        runs=np.array([f"{r.scenario},{r.strategy},{r.seed}" for r in runs]))
     figs = paper_figures(os.path.join(out, "figures"), runs, history)
     from torch_rlmpc.logger import RunLoggers
     fig_logger = RunLoggers([os.path.join(out, "figures")])

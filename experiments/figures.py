@@ -11,6 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from torch_rlmpc.plant import X_LOWER, X_UPPER  # noqa: E402
+
+LOST_STATE = 5.0  # |state| beyond this: the run left the recoverable region (|u| <= 1, open-loop eigenvalue 1.1)
 from torch_rlmpc.trainer import moving_average  # noqa: E402
 
 COLORS = {"rl": "black", "sum": "tab:orange", "hierarchical": "tab:purple", "parallel": "tab:blue",
@@ -20,16 +22,24 @@ LABELS = {"rl": "baseline (RL only)", "sum": "weighted sum", "hierarchical": "hi
           "nullspace": "nullspace projection", "svd": "singular value projection"}
 
 
-def _band(ax, series: np.ndarray, strategy: str):
-    """Mean over seeds (rows) with a 95% t-interval band."""
+def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = False):
+    """Mean over seeds (rows) with a 95% t-interval band; ``lost`` runs were left out (said in the legend)."""
     from scipy import stats
+    label = LABELS.get(strategy, strategy) + (f" ({lost} lost run{'s' if lost > 1 else ''} left out)" if lost else "")
+    if series.shape[0] == 0:
+        ax.plot([], [], color=COLORS.get(strategy), label=label)
+        return
     t = np.arange(1, series.shape[1] + 1)
-    mean = np.nanmean(series, axis=0)
-    ax.plot(t, mean, color=COLORS.get(strategy), label=LABELS.get(strategy, strategy), lw=1.4)
-    k = series.shape[0]
-    if k > 1:
-        half = stats.t.ppf(0.975, k - 1) * np.nanstd(series, axis=0, ddof=1) / np.sqrt(k)
-        ax.fill_between(t, mean - half, mean + half, color=COLORS.get(strategy), alpha=0.18, lw=0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        mean = np.nanmean(series, axis=0)
+        ax.plot(t, mean, color=COLORS.get(strategy), label=label, lw=1.4)
+        k = series.shape[0]
+        if k > 1:
+            half = stats.t.ppf(0.975, k - 1) * np.nanstd(series, axis=0, ddof=1) / np.sqrt(k)
+            lo = mean - half
+            if log:  # a band below zero has no place on a log axis: clip it at a fraction of the mean
+                lo = np.maximum(lo, 0.2 * mean)
+            ax.fill_between(t, lo, mean + half, color=COLORS.get(strategy), alpha=0.15, lw=0)
 
 
 def _spans_decades(series: List[np.ndarray]) -> bool:
@@ -38,12 +48,15 @@ def _spans_decades(series: List[np.ndarray]) -> bool:
     return vals.size > 0 and vals.max() / max(vals.min(), 1e-300) > 30
 
 
-def strategy_figure(path: str, curves: Dict[str, np.ndarray], title: str, ylabel: str) -> str:
+def strategy_figure(path: str, curves: Dict[str, np.ndarray], title: str, ylabel: str,
+                    lost: Dict[str, int] = None) -> str:
     """One curve per strategy (mean over seeds with a 95% band); log scale when the data span decades."""
+    lost = lost or {}
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    log = _spans_decades([c for c in curves.values() if c.size])
     for strategy, series in curves.items():
-        _band(ax, series, strategy)
-    if _spans_decades(list(curves.values())):
+        _band(ax, series, strategy, lost.get(strategy, 0), log)
+    if log:
         ax.set_yscale("log")
     ax.set_xlabel("time step")
     ax.set_ylabel(ylabel)
@@ -95,13 +108,18 @@ def paper_figures(folder: str, runs, history) -> Dict[str, str]:
     def rows(scenario, strategy):
         return [i for i, r in enumerate(runs) if r.scenario == scenario and r.strategy == strategy]
 
+    lost_run = np.abs(history.states).reshape(len(runs), -1).max(1) > LOST_STATE
+
     def curves(scenario, data):
-        res = {}
+        """Rows of each strategy, lost runs left out (their costs reach 1e200 and would hide the rest)."""
+        res, lost = {}, {}
         for strategy in COLORS:
             idx = rows(scenario, strategy)
             if idx:
-                res[strategy] = data[idx]
-        return res
+                keep = [i for i in idx if not lost_run[i]]
+                res[strategy] = data[keep]
+                lost[strategy] = len(idx) - len(keep)
+        return res, lost
 
     scenarios = sorted({r.scenario for r in runs}, key=lambda s: (s != "nominal", s))
     base_sc = "nominal" if "nominal" in scenarios else scenarios[0]
@@ -118,8 +136,9 @@ def paper_figures(folder: str, runs, history) -> Dict[str, str]:
     for name, scenario, data, ylabel in specs:
         if scenario not in scenarios:
             continue
-        out[name] = strategy_figure(os.path.join(folder, name + ".png"), curves(scenario, data),
-                                    f"{scenario} initial model", ylabel)
+        series, lost = curves(scenario, data)
+        out[name] = strategy_figure(os.path.join(folder, name + ".png"), series,
+                                    f"{scenario} initial model (mean over seeds, 95% CI)", ylabel, lost)
     return out
 
 

@@ -115,7 +115,7 @@ def _check_tensor(name: str, x, width: int, dtype: torch.dtype, device) -> Tenso
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:
         raise ValueError(f"{name} must have shape (B, {width}) with B >= 1, got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x).all()):
+    if not bool(torch.isfinite(x.detach()).all()):
         raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
     return x.to(dtype=dtype, device=device)
 
@@ -127,7 +127,7 @@ def validate_inputs(state, action, u_bound: float, dtype: torch.dtype, device):
         action = _check_tensor("action", action, 1, dtype, device)
         if action.shape[0] != state.shape[0]:
             raise ValueError(f"action has batch size {action.shape[0]} but state has {state.shape[0]}; they must match")
-        worst = float(action.abs().max())
+        worst = float(action.detach().abs().max())
         if worst > u_bound + 1e-12:
             raise ValueError(f"action must lie in [-{u_bound:g}, {u_bound:g}] (the hard input bounds), got |a| = {worst:g}")
     return state, action

@@ -9,7 +9,7 @@ and returns a :class:`QPSolution`. Backends:
   (nu = N inputs) instead of qpth's ``(m + neq)``-sized systems.
 - ``"qpth"``: qpth's batched PDIPM on the dense form (the differentiable layer of the OptNet paper).
 - ``"daqp"``: DAQP, a compiled dual active-set solver for embedded MPC, looped over the batch (the
-  speed reference of the benchmark), polished on its active set.
+  speed reference of the benchmark), re-solved exactly on its active set.
 
 Both return duals. Differentiating the solution (when autograd needs it) goes through
 :func:`polish`: one Newton solve of the KKT system restricted to the detected active set, written in
@@ -328,9 +328,9 @@ def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
 def solve_daqp(qp: MPCQP, settings: SolverSettings) -> QPSolution:
     """DAQP (a dual active-set solver made for embedded MPC), one QP at a time on the dense form.
 
-    The compiled reference: each QP is solved by DAQP's C code, the loop over the batch is Python.
-    DAQP's duals are returned as they are; its solutions are accurate to about 1e-8, so the
-    active-set :func:`polish` is applied to every solve (also without autograd).
+    The loop over the batch is Python, each solve is DAQP's C code. DAQP's solution is accurate to
+    about 1e-8 and its value to about 1e-5, so each QP is then re-solved exactly on DAQP's active set
+    (a KKT system of size nz + |active|, in numpy), which gives values and duals to rounding.
     """
     import daqp
     import numpy as np
@@ -346,17 +346,28 @@ def solve_daqp(qp: MPCQP, settings: SolverSettings) -> QPSolution:
         if exitflag < 1 or x is None:
             failed[i] = True
             continue
-        z[i] = x
-        lam[i] = np.maximum(np.asarray(info["lam"]), 0.0)
+        li = np.maximum(np.asarray(info["lam"]), 0.0)
+        act = np.flatnonzero(li > 0)
+        GA = Gd[i][act]
+        K = np.zeros((nz + act.size, nz + act.size))
+        K[:nz, :nz] = Hd[i]
+        K[:nz, nz:] = GA.T
+        K[nz:, :nz] = GA
+        try:
+            sol = np.linalg.solve(K, np.concatenate([-qd[i], hd[i][act]]))
+            z[i] = sol[:nz]
+            li = np.zeros(m)
+            li[act] = sol[nz:]
+        except np.linalg.LinAlgError:  # degenerate active set: keep DAQP's own point
+            z[i] = x
+        lam[i] = li
     dev, dt = qp.H.device, qp.H.dtype
     zt = torch.as_tensor(z, dtype=dt, device=dev)
     lt = torch.as_tensor(lam, dtype=dt, device=dev)
     u, sigma = qp.split(zt)
     residual = kkt_residual(qp, u, sigma, lt)
     status = _status(residual, settings.accept_tol, torch.as_tensor(failed, device=dev))
-    sol = QPSolution(u=u, sigma=sigma, lam=lt, status=status, residual=residual, iterations=0)
-    with torch.no_grad():
-        return polish(qp, sol, settings)
+    return QPSolution(u=u, sigma=sigma, lam=lt.clamp(min=0.0), status=status, residual=residual, iterations=0)
 
 
 BACKENDS: Dict[str, Callable[..., QPSolution]] = {

@@ -68,6 +68,8 @@ class TrainerConfig:
     """Reject a step that raises the batch's TD loss sum(delta^2) with the target held fixed (one more Q solve)."""
     null_rtol: float = 1e-6
     """Nullspace / hierarchical strategies: relative singular value tolerance of null(J_Q)."""
+    hier_lambda: float = 1.0
+    """Hierarchical strategy: regulariser of the PEM Hessian restricted to null(J_Q) (see combine.py)."""
     svd_k: int = -1
     """Singular-value strategy: number of smallest singular directions kept (-1: use svd_rtol)."""
     svd_rtol: float = 1e-2
@@ -107,6 +109,8 @@ class TrainerConfig:
         for name in ("max_step_norm", "max_model_step_norm"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0 (inf disables the cap), got {getattr(self, name)!r}")
+        if not (math.isfinite(self.hier_lambda) and self.hier_lambda > 0):
+            raise ValueError(f"hier_lambda must be a finite number > 0, got {self.hier_lambda!r}")
         if not (self.null_rtol > 0 and self.svd_rtol > 0):
             raise ValueError(f"null_rtol and svd_rtol must be > 0, got {self.null_rtol!r}, {self.svd_rtol!r}")
         if int(self.svd_k) != self.svd_k or not -1 <= self.svd_k <= NUM_PARAMS:
@@ -121,7 +125,7 @@ class TrainerConfig:
 
     def strategy_options(self) -> Dict[str, object]:
         return {"null_rtol": self.null_rtol, "svd_k": None if self.svd_k < 0 else int(self.svd_k),
-                "svd_rtol": self.svd_rtol}
+                "svd_rtol": self.svd_rtol, "hier_lambda": self.hier_lambda}
 
 
 @dataclass(frozen=True)
