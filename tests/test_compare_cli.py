@@ -68,6 +68,7 @@ def test_existing_out_is_not_overwritten(tiny_study):
     (["--lambda-q", "-0.5"], "lambda_q"),
     (["--backend", "mosek"], "valid backends"),
     (["--exploration", "softmax"], "exploration"),
+    (["--device", "tpu"], "device"),
 ])
 def test_bad_arguments_fail_cleanly(args, needle, tmp_path):
     proc = run_cli(*args, "--out", str(tmp_path / "x"), "--no-progress")

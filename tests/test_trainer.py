@@ -96,7 +96,8 @@ BAD_CONFIGS = [
     (dict(lambda_q=0.0), "lambda_q"), (dict(lambda_f=-1.0), "lambda_f"), (dict(beta=float("nan")), "beta"),
     (dict(exploration="boltzmann"), "exploration"), (dict(max_step_norm=0.0), "max_step_norm"),
     (dict(backend="gurobi"), "valid backends"), (dict(fault_rate=1.5), "fault_rate"),
-    (dict(svd_k=50), "svd_k"), (dict(x0=(0.0, float("inf"))), "x0"),
+    (dict(svd_k=50), "svd_k"), (dict(x0=(0.0, float("inf"))), "x0"), (dict(device="tpu"), "device"),
+    (dict(hier_lambda=0.0), "hier_lambda"), (dict(max_model_step_norm=-1.0), "max_model_step_norm"),
 ]
 
 

@@ -118,6 +118,14 @@ class TrainerConfig:
         if not 0.0 <= self.fault_rate < 1.0:
             raise ValueError(f"fault_rate must lie in [0, 1), got {self.fault_rate!r}")
         get_backend(self.backend)
+        try:
+            dev = torch.device(self.device)
+        except (RuntimeError, TypeError):
+            raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {self.device!r}") from None
+        if dev.type not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {self.device!r}")
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {self.device!r} was asked for but torch sees no CUDA device; use 'cpu'")
         x0 = tuple(float(v) for v in self.x0)
         if len(x0) != 2 or not all(math.isfinite(v) for v in x0):
             raise ValueError(f"x0 must be 2 finite numbers, got {self.x0!r}")
@@ -243,8 +251,6 @@ class Trainer:
         self.settings = solver_settings or SolverSettings()
         cfg = self.config
         self.device = torch.device(cfg.device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError("device 'cuda' was asked for but torch sees no CUDA device; use device='cpu'")
         self.dtype = torch.float64
         R = self.R = len(self.runs)
         self.theta = torch.stack([flatten_params(initial_params(r.scenario)) for r in self.runs]).to(self.device)
