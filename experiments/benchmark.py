@@ -46,7 +46,6 @@ def _problems(n: int, seed: int = 0):
 
 def backend_rows(batches: List[int], backends: List[str], reps: int, device: str) -> List[Dict]:
     from torch_rlmpc import ParametricMPC
-    from torch_rlmpc.qp import build_qp
     rows = []
     for backend in backends:
         mpc = ParametricMPC(backend=backend).to(device)

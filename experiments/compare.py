@@ -10,7 +10,6 @@ in the run <out>/figures/), summary.csv (one row per run) and summary.md (mean a
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -63,7 +62,6 @@ def parse(argv: Optional[Sequence[str]], prog: str = "python -m experiments.comp
         config = config_from_args(args)
         args.checkpoint = None
         if args.resume:
-            import dataclasses
             from torch_rlmpc.trainer import TrainerConfig, load_checkpoint
             ckpt = load_checkpoint(args.resume)
             saved = dict(ckpt["config"], steps=args.steps)

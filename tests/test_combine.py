@@ -2,10 +2,9 @@
 import pytest
 import torch
 
-from torch_rlmpc import MPCConfig, NUM_PARAMS, initial_params, flatten_params, model_jacobian, param_index
+from torch_rlmpc import NUM_PARAMS, initial_params, flatten_params, model_jacobian, param_index
 from torch_rlmpc.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
                                  _parallel_projector)
-from torch_rlmpc.qp import predict
 from torch_rlmpc.steps import gauss_newton_step, model_residuals
 
 P = 20

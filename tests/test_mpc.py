@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from conftest import exact_values, random_actions, random_states
-from torch_rlmpc import (NUM_PARAMS, MPCConfig, ParametricMPC, SolveStatus, build_qp, dare_terminal_cost,
+from torch_rlmpc import (NUM_PARAMS, MPCConfig, ParametricMPC, SolveStatus,
                          flatten_params, initial_params, project_psd, solve_mpc, unflatten_params)
 
 

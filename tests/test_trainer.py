@@ -1,11 +1,10 @@
 """The batched trainer: equivalence with single runs, learning signals, guards, logging."""
-import os
 
 import numpy as np
 import pytest
 import torch
 
-from torch_rlmpc.trainer import History, RunSpec, Trainer, TrainerConfig, moving_average
+from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig, moving_average
 from torch_rlmpc.qp import param_index
 
 FAST = dict()  # the defaults of TrainerConfig (chosen by measurement, see README)

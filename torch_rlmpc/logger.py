@@ -6,7 +6,7 @@ Tags are grouped by prefix: ``charts/`` (closed-loop performance, solver failure
 from __future__ import annotations
 
 import os
-from typing import Dict, Iterable, List, Mapping, Optional
+from typing import Iterable, List, Mapping
 
 import numpy as np
 

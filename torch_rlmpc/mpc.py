@@ -7,7 +7,6 @@ returns a :class:`MPCResult`.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field
 from typing import Dict, Optional
 

@@ -25,7 +25,7 @@ Parameter layout of the flat vector theta (p = 20), in this order:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
 import torch

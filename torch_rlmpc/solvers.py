@@ -304,9 +304,8 @@ def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
         slack = qp.h() - qp.G_times(sol.u, sol.sigma)
         mask = (sol.lam > slack).to(qp.H.dtype)
     Hd, qd, Gd, hd = qp.dense()
-    n, nz, m = qp.n, qp.nz, qp.m
+    nz = qp.nz
     top = torch.cat([Hd, Gd.transpose(-1, -2)], dim=-1)
-    eye_m = torch.eye(m, dtype=Hd.dtype, device=Hd.device)
     bottom = torch.cat([mask.unsqueeze(-1) * Gd, torch.diag_embed(1.0 - mask)], dim=-1)
     K = torch.cat([top, bottom], dim=1)
     rhs = torch.cat([-qd, mask * hd], dim=-1)
