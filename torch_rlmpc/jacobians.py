@@ -15,8 +15,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .qp import MPCConfig, predict
-from .solvers import SolverSettings
+from .qp import MPCConfig, build_qp, predict
+from .solvers import SolverSettings, solve
 
 JACOBIAN_METHODS = ("lagrangian", "autograd")
 
@@ -33,7 +33,7 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], confi
         ``(values (n,), J (n, p), result)``; values and J are detached. Rows of samples whose solve
         failed are still returned; check ``result.status``.
     """
-    from .mpc import solve_mpc  # circular import at module level
+    from .mpc import mpc_result, solve_mpc  # circular import at module level
     if method not in JACOBIAN_METHODS:
         raise ValueError(f"unknown Jacobian method {method!r}; valid methods: {list(JACOBIAN_METHODS)}")
     th = theta.detach().clone().requires_grad_(True)
@@ -44,11 +44,12 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], confi
             res = solve_mpc(th, state, action, config, backend, settings, differentiate)
             (J,) = torch.autograd.grad(res.value.sum(), th)
         else:
-            with torch.no_grad():
-                res = solve_mpc(th.detach(), state, action, config, backend, settings, differentiate)
-            from .qp import build_qp
+            # one build serves both: the backends read the QP data without autograd, and the
+            # Lagrangian at their primal-dual point is differentiated through the same data
             qp = build_qp(th, state, action, config)
-            sol = res.solution
+            sol = solve(qp, backend, settings, differentiable=False)
+            with torch.no_grad():
+                res = mpc_result(qp, sol, config)
             L = qp.lagrangian(sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
             (J,) = torch.autograd.grad(L.sum(), th)
     return res.value.detach(), J.detach(), res

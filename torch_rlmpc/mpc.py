@@ -289,6 +289,11 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], config: MP
                                                or (action is not None and action.requires_grad))
     qp = build_qp(theta, state, action, config)
     sol = solve(qp, backend, settings, differentiable=needs_grad, native_grad=(differentiate == "native"))
+    return mpc_result(qp, sol, config)
+
+
+def mpc_result(qp: MPCQP, sol: QPSolution, config: MPCConfig) -> MPCResult:
+    """Assemble an :class:`MPCResult` (value, first action, trajectories, status) from a QP and its solution."""
     value = qp.objective(sol.u, sol.sigma)
     inputs = qp.inputs(sol.u)
     N = config.horizon

@@ -104,12 +104,13 @@ def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
         r_u = torch.einsum("nij,nj->ni", qp.H, u) + qp.q + gu
         r_s = qp.rho * sigma + qp.w + gs
         stat = torch.maximum(r_u.abs().amax(-1), r_s.abs().amax(-1))
-        slack = qp.h() - qp.G_times(u, sigma)
+        h = qp.h()
+        slack = h - qp.G_times(u, sigma)
         prim = (-slack).clamp(min=0).amax(-1)
         dual = (-lam).clamp(min=0).amax(-1)
         comp = (lam * slack).sum(-1).abs()
         scale = (1.0 + torch.maximum(qp.q.abs().amax(-1), qp.w.abs().amax(-1))
-                 + qp.h().abs().amax(-1) + lam.abs().amax(-1))
+                 + h.abs().amax(-1) + lam.abs().amax(-1))
         res = torch.stack([stat, prim, dual, comp], dim=-1).amax(-1) / scale
         finite = torch.isfinite(u).all(-1) & torch.isfinite(sigma).all(-1) & torch.isfinite(lam).all(-1)
         return torch.where(finite, res, torch.full_like(res, float("inf")))
