@@ -22,7 +22,7 @@ def perturbed_theta(seed):
     return flatten_params(P)
 
 
-@pytest.mark.parametrize("backend", ["ipm", "qpth", "daqp"])
+@pytest.mark.parametrize("backend", ["active", "ipm", "qpth", "daqp"])
 @pytest.mark.parametrize("with_action", [False, True])
 def test_values_and_actions_match_exact_solver(backend, with_action):
     n = 64
@@ -98,6 +98,7 @@ def test_value_gradient_in_every_parameter_matches_fd(with_action):
 
 
 @pytest.mark.parametrize("backend,method,differentiate", [
+    ("active", "lagrangian", "polish"), ("active", "autograd", "polish"),
     ("ipm", "lagrangian", "polish"), ("ipm", "autograd", "polish"),
     ("qpth", "lagrangian", "polish"), ("qpth", "autograd", "native"), ("daqp", "lagrangian", "polish")])
 @pytest.mark.parametrize("with_action", [False, True])
@@ -216,10 +217,19 @@ def test_psd_projection():
 
 def test_kkt_check_flags_a_truncated_solve():
     from torch_rlmpc import SolverSettings
-    mpc = ParametricMPC(solver_settings=SolverSettings(max_iter=3))
+    mpc = ParametricMPC(backend="ipm", solver_settings=SolverSettings(max_iter=3))
     with torch.no_grad():
         res = mpc(random_states(16, seed=15))
     assert (res.status != SolveStatus.OK).any()
+    # the active-set backend hands what it does not finish to the (here truncated) interior point,
+    # whose unfinished samples are flagged too
+    mpc = ParametricMPC(backend="active", solver_settings=SolverSettings(
+        max_iter=3, active_max_iter=1, active_daqp=False))
+    with torch.no_grad():
+        res = mpc(random_states(16, seed=15))
+    fb = res.solution.fallback
+    assert fb.any() and (res.status[fb] != SolveStatus.OK).any()
+    assert (res.status[~fb] == SolveStatus.OK).all()
 
 
 def test_non_psd_hessian_is_reported_failed():
@@ -279,10 +289,11 @@ def test_backends_agree_on_values_and_jacobians(with_action):
     s = random_states(n, seed=40)
     a = random_actions(n, seed=40) if with_action else None
     out = {}
-    for backend in ("ipm", "qpth", "daqp"):
+    for backend in ("active", "ipm", "qpth", "daqp"):
         v, J, res = ParametricMPC(backend=backend).jacobian(s, a, theta=th)
         assert (res.status == SolveStatus.OK).all(), backend
         out[backend] = (v, J)
-    for b in ("qpth", "daqp"):
-        assert ((out[b][0] - out["ipm"][0]).abs() / (1 + out["ipm"][0].abs())).max() < 1e-8, b
-        assert ((out[b][1] - out["ipm"][1]).abs().max(1).values / (1 + out["ipm"][1].abs().max(1).values)).max() < 1e-6, b
+    for b in ("ipm", "qpth", "daqp"):
+        ref_v, ref_J = out["active"]
+        assert ((out[b][0] - ref_v).abs() / (1 + ref_v.abs())).max() < 1e-8, b
+        assert ((out[b][1] - ref_J).abs().max(1).values / (1 + ref_J.abs().max(1).values)).max() < 1e-8, b

@@ -22,13 +22,15 @@ JACOBIAN_METHODS = ("lagrangian", "autograd")
 
 
 def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], config: MPCConfig,
-                   backend: str = "ipm", settings: Optional[SolverSettings] = None,
-                   method: str = "lagrangian", differentiate: str = "polish"):
+                   backend: str = "active", settings: Optional[SolverSettings] = None,
+                   method: str = "lagrangian", differentiate: str = "polish",
+                   warm_start: Optional[Tensor] = None):
     """Values and per-sample Jacobian of V(s) (``action=None``) or Q(s, a).
 
     Args:
         theta: ``(n, p)``, one parameter set per sample (not modified).
         state: ``(n, 2)``; action: ``(n, 1)`` or None.
+        warm_start: ``(n, m)`` bool active-set guess for backend ``"active"`` (ignored by the others).
     Returns:
         ``(values (n,), J (n, p), result)``; values and J are detached. Rows of samples whose solve
         failed are still returned; check ``result.status``.
@@ -41,13 +43,13 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], confi
     action = None if action is None else action.detach()
     with torch.enable_grad():
         if method == "autograd":
-            res = solve_mpc(th, state, action, config, backend, settings, differentiate)
+            res = solve_mpc(th, state, action, config, backend, settings, differentiate, warm_start)
             (J,) = torch.autograd.grad(res.value.sum(), th)
         else:
             # one build serves both: the backends read the QP data without autograd, and the
             # Lagrangian at their primal-dual point is differentiated through the same data
             qp = build_qp(th, state, action, config)
-            sol = solve(qp, backend, settings, differentiable=False)
+            sol = solve(qp, backend, settings, differentiable=False, warm_start=warm_start)
             with torch.no_grad():
                 res = mpc_result(qp, sol, config)
             L = qp.lagrangian(sol.u.detach(), sol.sigma.detach(), sol.lam.detach())

@@ -103,6 +103,15 @@ class MPCResult:
         """``(B,)`` bool, True where the solve is accurate."""
         return self.status == int(SolveStatus.OK)
 
+    @property
+    def active(self) -> Tensor:
+        """``(B, m)`` bool, the active set of the solution (rows whose dual exceeds their slack), in the
+        row order of :class:`torch_rlmpc.qp.MPCQP`: a warm start for the next solve with backend ``"active"``."""
+        from .active_set import active_mask
+        sol = self.solution
+        with torch.no_grad():
+            return active_mask(self.qp, sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
+
 
 def _check_tensor(name: str, x, width: int, dtype: torch.dtype, device) -> Tensor:
     if not isinstance(x, Tensor):
@@ -159,14 +168,15 @@ class ParametricMPC(nn.Module):
     Args:
         scenario: initial guess, ``"nominal"`` (the default) or ``"poor"`` (double integrator).
         config: fixed MPC settings (horizon, gamma, slack weight, bounds, slack ridge).
-        backend: QP backend name (``"ipm"`` or ``"qpth"``).
+        backend: QP backend name, a key of :data:`torch_rlmpc.BACKENDS` (``"active"``, the default: exact
+            warm-startable active set; ``"ipm"``; ``"qpth"``; ``"daqp"``).
         solver_settings: tolerances and iteration limits.
         differentiate: ``"polish"`` (an active-set KKT solve in torch, any backend) or ``"native"``
             (qpth's own backward; needs backend ``"qpth"``), used when autograd needs the solution.
         dtype: float64 unless you know better (float32 is inaccurate for this QP).
     """
 
-    def __init__(self, scenario: str = "nominal", config: Optional[MPCConfig] = None, backend: str = "ipm",
+    def __init__(self, scenario: str = "nominal", config: Optional[MPCConfig] = None, backend: str = "active",
                  solver_settings: Optional[SolverSettings] = None, differentiate: str = "polish",
                  dtype: torch.dtype = torch.float64):
         super().__init__()
@@ -274,13 +284,15 @@ class ParametricMPC(nn.Module):
                               method=method, differentiate=self.differentiate)
 
 
-def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], config: MPCConfig, backend: str = "ipm",
-              settings: Optional[SolverSettings] = None, differentiate: str = "polish") -> MPCResult:
+def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], config: MPCConfig, backend: str = "active",
+              settings: Optional[SolverSettings] = None, differentiate: str = "polish",
+              warm_start: Optional[Tensor] = None) -> MPCResult:
     """Pure function behind :class:`ParametricMPC`: solve a batch, no input validation.
 
     Args:
         theta: ``(n, p)`` one parameter set per problem.
         state: ``(n, 2)``; action: ``(n, 1)`` or None.
+        warm_start: ``(n, m)`` bool active-set guess for backend ``"active"`` (ignored by the others).
     Returns:
         :class:`MPCResult`. Differentiable (through the solution) when autograd is enabled and any
         input requires grad.
@@ -288,7 +300,8 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], config: MP
     needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
                                                or (action is not None and action.requires_grad))
     qp = build_qp(theta, state, action, config)
-    sol = solve(qp, backend, settings, differentiable=needs_grad, native_grad=(differentiate == "native"))
+    sol = solve(qp, backend, settings, differentiable=needs_grad, native_grad=(differentiate == "native"),
+                warm_start=warm_start)
     return mpc_result(qp, sol, config)
 
 

@@ -203,6 +203,13 @@ class MPCQP:
         """``L = objective + lam^T (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
         return self.objective(u, sigma) + (lam * (self.G_times(u, sigma) - self.h())).sum(-1)
 
+    def select(self, idx: Tensor) -> "MPCQP":
+        """The sub-batch ``idx`` (an index or boolean tensor over the n problems) as a new MPCQP."""
+        fa = None if self.fixed_action is None else self.fixed_action[idx]
+        return MPCQP(H=self.H[idx], q=self.q[idx], w=self.w[idx], rho=self.rho, const=self.const[idx],
+                     T=self.T[idx], hu=self.hu[idx], hl=self.hl[idx], u_bound=self.u_bound, c=self.c[idx],
+                     Tfull=self.Tfull[idx], fixed_action=fa)
+
     def split(self, z: Tensor) -> Tuple[Tensor, Tensor]:
         """``z (n, nz)`` -> ``(u (n, nu), sigma (n, m2))``."""
         return z[:, : self.nu], z[:, self.nu:]

@@ -3,6 +3,10 @@
 Every backend solves the structured QP of :class:`torch_rlmpc.qp.MPCQP` for the whole batch at once
 and returns a :class:`QPSolution`. Backends:
 
+- ``"active"`` (the default): a batched primal-dual active-set method in torch that solves each QP
+  exactly on a guessed active set and checks the KKT conditions; warm-started from a previous active
+  set it usually finishes in one solve. Problems it does not finish go to DAQP's active set, then to
+  the ``"ipm"`` (see :mod:`torch_rlmpc.active_set`).
 - ``"ipm"``: a batched Mehrotra predictor-corrector interior point written in torch. Its Newton
   systems exploit the MPC's structure: the slack variables enter the normal matrix through a diagonal
   block, which is eliminated in closed form, so each iteration factorises one ``(nu x nu)`` matrix
@@ -59,13 +63,20 @@ class SolverSettings:
     """qpth's eps (its default 1e-12 is never reached; 1e-8 gives the same accuracy)."""
     qpth_max_iter: int = 25
     """qpth's maxIter."""
+    active_max_iter: int = 3
+    """Backend ``"active"``: active-set iterations before a sample is handed to the interior point."""
+    active_c: float = 1.0
+    """Backend ``"active"``: the constant c of the primal-dual active-set rule lam + c (G z - h) > 0."""
+    active_daqp: bool = True
+    """Backend ``"active"``: try DAQP's active set on the problems the batched iterations did not
+    finish, before the interior point."""
 
     def __post_init__(self):
-        for name in ("tol", "accept_tol", "qpth_eps"):
+        for name in ("tol", "accept_tol", "qpth_eps", "active_c"):
             v = getattr(self, name)
             if not (v > 0):
                 raise ValueError(f"SolverSettings.{name} must be > 0, got {v!r}")
-        for name in ("max_iter", "qpth_max_iter"):
+        for name in ("max_iter", "qpth_max_iter", "active_max_iter"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"SolverSettings.{name} must be a positive integer, got {v!r}")
@@ -82,6 +93,8 @@ class QPSolution:
         status: ``(n,)`` int64, values of :class:`SolveStatus`.
         residual: ``(n,)`` relative KKT residual.
         iterations: iterations used by the backend.
+        fallback: ``(n,)`` bool, samples the ``"active"`` backend handed to the interior point (None
+            for the other backends).
     """
 
     u: Tensor
@@ -90,6 +103,7 @@ class QPSolution:
     status: Tensor
     residual: Tensor
     iterations: int
+    fallback: Optional[Tensor] = None
 
 
 def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
@@ -132,8 +146,11 @@ def _max_step(v: Tensor, dv: Tensor) -> Tensor:
     return (v / (-dv).clamp(min=1e-300)).amin(-1).clamp(max=1.0)
 
 
-def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
+def solve_ipm(qp: MPCQP, settings: SolverSettings, refine: bool = True) -> QPSolution:
     """Batched Mehrotra predictor-corrector on the structured QP (no autograd).
+
+    With ``refine`` the result is re-solved exactly on its active set where that lowers the KKT
+    residual (:func:`torch_rlmpc.active_set.refine`).
 
     Newton system ``(Hz + G^T D G) dz = r`` with ``D = lam / s``: the sigma block of the normal matrix
     is diagonal (``rho + d_up + d_lo + d_nn``) and is eliminated, leaving the ``(nu x nu)`` matrix
@@ -241,6 +258,10 @@ def solve_ipm(qp: MPCQP, settings: SolverSettings) -> QPSolution:
             s = s + a * ds
             lam = lam + a * dlam
         residual = kkt_residual(qp, u, sigma, lam)
+        if refine:
+            # one exact solve on the detected active set turns ~1e-12 KKT accuracy into rounding
+            from .active_set import refine as _refine
+            u, sigma, lam, residual = _refine(qp, u, sigma, lam, residual)
         # a factorisation failure far from a solution (e.g. an indefinite Hessian) is a failure
         status = _status(residual, settings.accept_tol, stalled & (residual > settings.accept_tol))
         return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=iters)
@@ -287,6 +308,36 @@ def solve_qpth(qp: MPCQP, settings: SolverSettings, native_grad: bool = False) -
         return polish(qp, sol, settings)
 
 
+def canonical_duals(qp: MPCQP, sol: QPSolution, tol: float = 1e-9) -> QPSolution:
+    """Fix the one free choice among optimal duals: constant state rows that sit on their bound.
+
+    A state row whose T row is zero (x_0 = s, and x_1 in Q(s, a)) is a constant. When it sits on its
+    bound (``|h| <= tol``), its bound row and its slack's nonnegativity row coincide, and any split
+    of their total dual (w_j) between the two is optimal. The value is then not differentiable in
+    the bound offsets x_lb / x_ub (one-sided derivatives 0 and w_j); this happens by construction in
+    Q(s, pi(s)), where the action that held x_1 on its bound makes x_1 a constant. Every backend
+    returns the mean of the two one-sided derivatives: the total is split equally, which is where an
+    interior point's central path converges. Values and primal solutions are unchanged.
+
+    Returns:
+        A :class:`QPSolution` with ``lam (n, m)`` adjusted on those rows (a new tensor).
+    """
+    m2 = qp.m2
+    const = qp.T.detach().abs().sum(-1) == 0                                     # (n, m2)
+    on_up = const & (qp.hu.detach().abs() <= tol)
+    on_lo = const & (qp.hl.detach().abs() <= tol) & ~on_up
+    if not bool((on_up | on_lo).any()):
+        return sol
+    lam = sol.lam.clone()
+    lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
+    half = 0.5 * (lup + llo + lnn)
+    lup.copy_(torch.where(on_up, half, lup))
+    llo.copy_(torch.where(on_lo, half, llo))
+    lnn.copy_(torch.where(on_up | on_lo, half, lnn))
+    return QPSolution(u=sol.u, sigma=sol.sigma, lam=lam, status=sol.status, residual=sol.residual,
+                      iterations=sol.iterations, fallback=sol.fallback)
+
+
 def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
     """Re-solve the KKT system on the active set in differentiable torch operations.
 
@@ -303,7 +354,13 @@ def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
     """
     with torch.no_grad():
         slack = qp.h() - qp.G_times(sol.u, sol.sigma)
-        mask = (sol.lam > slack).to(qp.H.dtype)
+        act = sol.lam > slack
+        # a constant state row on its bound duplicates its slack's nonnegativity row: keep only the
+        # latter (the two duals are split again by canonical_duals), else the system is singular
+        m2 = qp.m2
+        const = (qp.T.abs().sum(-1) == 0) & act[:, 2 * m2:3 * m2]
+        act = torch.cat([act[:, :m2] & ~const, act[:, m2:2 * m2] & ~const, act[:, 2 * m2:]], dim=-1)
+        mask = act.to(qp.H.dtype)
     Hd, qd, Gd, hd = qp.dense()
     nz = qp.nz
     top = torch.cat([Hd, Gd.transpose(-1, -2)], dim=-1)
@@ -322,7 +379,8 @@ def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
     lam = torch.where(k, lam, sol.lam).detach().clamp(min=0.0)
     residual = torch.where(keep, residual, sol.residual)
     status = _status(residual, settings.accept_tol)
-    return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=sol.iterations)
+    return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=sol.iterations,
+                      fallback=sol.fallback)
 
 
 def solve_daqp(qp: MPCQP, settings: SolverSettings) -> QPSolution:
@@ -370,7 +428,17 @@ def solve_daqp(qp: MPCQP, settings: SolverSettings) -> QPSolution:
     return QPSolution(u=u, sigma=sigma, lam=lt.clamp(min=0.0), status=status, residual=residual, iterations=0)
 
 
+def solve_active(qp: MPCQP, settings: SolverSettings, warm_start: Optional[Tensor] = None) -> QPSolution:
+    """Batched primal-dual active-set solver, warm-startable, with the ipm as fallback.
+
+    See :mod:`torch_rlmpc.active_set`; every returned point passed the full KKT check.
+    """
+    from .active_set import solve_active as _solve_active
+    return _solve_active(qp, settings, warm_start)
+
+
 BACKENDS: Dict[str, Callable[..., QPSolution]] = {
+    "active": solve_active,
     "ipm": solve_ipm,
     "qpth": solve_qpth,
     "daqp": solve_daqp,
@@ -385,8 +453,9 @@ def get_backend(name: str) -> Callable[..., QPSolution]:
         raise ValueError(f"unknown QP backend {name!r}; valid backends: {sorted(BACKENDS)}") from None
 
 
-def solve(qp: MPCQP, backend: str = "ipm", settings: Optional[SolverSettings] = None,
-          differentiable: bool = False, native_grad: bool = False) -> QPSolution:
+def solve(qp: MPCQP, backend: str = "active", settings: Optional[SolverSettings] = None,
+          differentiable: bool = False, native_grad: bool = False,
+          warm_start: Optional[Tensor] = None) -> QPSolution:
     """Solve a batch of structured QPs.
 
     Args:
@@ -396,12 +465,15 @@ def solve(qp: MPCQP, backend: str = "ipm", settings: Optional[SolverSettings] = 
         differentiable: make ``u`` and ``sigma`` differentiable with respect to ``qp``'s tensors
             (through :func:`polish`, or qpth's backward when ``native_grad``).
         native_grad: with backend ``"qpth"``, back-propagate through qpth's own backward.
+        warm_start: ``(n, m)`` bool guess of the active set, used by backend ``"active"`` (the other
+            backends have no use for it and ignore it).
     """
     settings = settings or SolverSettings()
     fn = get_backend(backend)
     if backend == "qpth" and native_grad and differentiable:
-        return fn(qp, settings, native_grad=True)
-    sol = fn(qp, settings)
+        return canonical_duals(qp, fn(qp, settings, native_grad=True))
+    sol = fn(qp, settings, warm_start=warm_start) if backend == "active" else fn(qp, settings)
+    sol = canonical_duals(qp, sol)
     if differentiable:
-        sol = polish(qp, sol, settings)
+        sol = canonical_duals(qp, polish(qp, sol, settings))
     return sol

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .active_set import shift_v_mask, v_mask_to_q_mask
 from .combine import STRATEGIES, get_strategy
 from .jacobians import model_jacobian, value_jacobian
 from .mpc import get_scenario, initial_params, project_psd, solve_mpc
@@ -76,8 +77,9 @@ class TrainerConfig:
     """Singular-value strategy: keep directions with singular value of J_Q^T J_Q below svd_rtol x the largest."""
     seed: int = 0
     """Base seed: run k of a study uses seed + k for its plant and exploration."""
-    backend: str = "ipm"
-    """QP backend: ipm (batched structured interior point) or qpth."""
+    backend: str = "active"
+    """QP backend (a key of torch_rlmpc.BACKENDS): active (exact active set, warm-started from the
+    previous solves; the fastest here), ipm (batched structured interior point), qpth, daqp."""
     x0: Tuple[float, float] = DEFAULT_X0
     """Start state of every run."""
     log_every: int = 10
@@ -267,6 +269,11 @@ class Trainer:
         self.buf_a = torch.zeros(R, B, 1, dtype=self.dtype)
         self.buf_c = torch.zeros(R, B, dtype=self.dtype)
         self.buf_s2 = torch.zeros(R, B, 2, dtype=self.dtype)
+        # active sets of the policy solves, the warm starts of backend "active" (the other backends
+        # ignore them): the policy at s_t starts from the one at s_{t-1}; at an update Q(s_i, a_i)
+        # starts from the policy solve at s_i and V(s_{i+1}) from the one at s_{i+1}
+        self.buf_active = torch.zeros(R, B, 8 * N, dtype=torch.bool)
+        self.last_active: Optional[Tensor] = None
         self.stored = 0
         self.t = 0
         self.solver_failures = np.zeros(R, dtype=np.int64)
@@ -288,10 +295,11 @@ class Trainer:
             self.loggers = RunLoggers(logdirs)
 
     # ---- helpers -----------------------------------------------------------------------------
-    def _solve(self, theta: Tensor, state: Tensor, action: Optional[Tensor]):
+    def _solve(self, theta: Tensor, state: Tensor, action: Optional[Tensor], warm_start: Optional[Tensor] = None):
         return solve_mpc(theta.to(self.device), state.to(self.device),
                          None if action is None else action.to(self.device),
-                         self.mpc_config, self.config.backend, self.settings)
+                         self.mpc_config, self.config.backend, self.settings,
+                         warm_start=None if warm_start is None else warm_start.to(self.device))
 
     def _faults(self, n: int) -> np.ndarray:
         """Fault drill: which of n solves are declared failed on purpose."""
@@ -308,7 +316,9 @@ class Trainer:
     def act(self) -> Tuple[Tensor, np.ndarray]:
         """Policy solve for every run; returns ``(actions (R, 1), failed (R,))``."""
         cfg = self.config
-        res = self._solve(self.theta, self.state, None)
+        warm = None if self.last_active is None else shift_v_mask(self.last_active, self.mpc_config.horizon)
+        res = self._solve(self.theta, self.state, None, warm)
+        self.last_active = res.active.cpu()
         ok = (res.status == int(SolveStatus.OK)).cpu().numpy() & ~self._faults(self.R)
         plan = res.inputs[:, :, 0].cpu()
         shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
@@ -331,9 +341,14 @@ class Trainer:
         th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
         s, a = self.buf_s.reshape(R * B, 2), self.buf_a.reshape(R * B, 1)
         s2, c = self.buf_s2.reshape(R * B, 2), self.buf_c
+        N = self.mpc_config.horizon
+        newest = (self.stored - 1) % B
+        nxt = torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
+        warm_q = v_mask_to_q_mask(self.buf_active.reshape(R * B, -1), N)
+        warm_v = self.buf_active[:, nxt].reshape(R * B, -1)
         q, J_Q, res_q = value_jacobian(th, s.to(self.device), a.to(self.device), self.mpc_config,
-                                       cfg.backend, self.settings)
-        res_v = self._solve(th, s2, None)
+                                       cfg.backend, self.settings, warm_start=warm_q.to(self.device))
+        res_v = self._solve(th, s2, None, warm_v)
         q, J_Q, v2 = q.cpu().view(R, B), J_Q.cpu().view(R, B, p), res_v.value.cpu().view(R, B)
         ok_q = (res_q.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1).numpy()
         ok_v = (res_v.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1).numpy()
@@ -361,7 +376,7 @@ class Trainer:
             # accept a step only if it does not raise the batch's TD loss (target y held fixed)
             y = c + self.mpc_config.gamma * v2
             th_new = new.to(self.device).unsqueeze(1).expand(R, B, p).reshape(R * B, p)
-            res_new = self._solve(th_new, s, a)
+            res_new = self._solve(th_new, s, a, warm_q)
             q_new = res_new.value.cpu().view(R, B)
             ok_new = (res_new.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1)
             loss_old = (delta * delta).sum(1)
@@ -375,7 +390,6 @@ class Trainer:
         self.theta = new.to(self.device)
         dq = gauss_newton_step(safe_JQ, safe_delta, cfg.lambda_q)
         df = gauss_newton_step(J_f, e, cfg.lambda_f)
-        newest = (self.stored - 1) % B
         return {
             "td_abs": torch.where(okt, delta[:, newest].abs(), torch.full((R,), float("nan"), dtype=self.dtype)).numpy(),
             "model_residual": (e.pow(2).mean(1).sqrt()).numpy(),
@@ -393,6 +407,7 @@ class Trainer:
         s_next, cost, _, _, _ = self.plant.step(u)
         k = self.stored % B
         self.buf_s[:, k], self.buf_a[:, k], self.buf_c[:, k], self.buf_s2[:, k] = s, u, cost, s_next
+        self.buf_active[:, k] = self.last_active
         self.stored += 1
         self.state = s_next
         self.t += 1
@@ -475,7 +490,8 @@ class Trainer:
             "plant_state": self.plant.state.clone(), "plant_rng": self.plant.get_rng_state(),
             "explore_rng": [g.bit_generator.state for g in self.explore_rngs],
             "fault_rng": self.fault_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            "buffers": {k: getattr(self, k).clone() for k in ("buf_s", "buf_a", "buf_c", "buf_s2")},
+            "buffers": {k: getattr(self, k).clone() for k in ("buf_s", "buf_a", "buf_c", "buf_s2", "buf_active")},
+            "last_active": None if self.last_active is None else self.last_active.clone(),
             "solver_failures": self.solver_failures.copy(), "rejected_steps": self.rejected_steps.copy(),
             "records": {k: [v.copy() for v in vals] for k, vals in self._records.items()},
             "states": [x.copy() for x in self._states],
@@ -500,6 +516,8 @@ class Trainer:
         torch.set_rng_state(sd["torch_rng"])
         for k, v in sd["buffers"].items():
             setattr(self, k, v.clone())
+        last = sd.get("last_active")
+        self.last_active = None if last is None else last.clone()
         self.solver_failures = sd["solver_failures"].copy()
         self.rejected_steps = sd["rejected_steps"].copy()
         self._records = {k: [v.copy() for v in vals] for k, vals in sd["records"].items()}
