@@ -4,10 +4,12 @@
     python -m experiments.benchmark --quick    # under a minute
     python -m experiments.benchmark --json bench.json
 
-Prints, on this machine: per backend and batch size, the forward solve time (V(s)) and forward plus
-J_Q (Q(s, a) and its Lagrangian Jacobian); the compiled reference (DAQP, one QP at a time, no
-polishing) on the same QPs; the wall time of whole learning steps of the study's batch of runs;
-and the projected time of the full study (2 scenarios x 7 strategies x 10 seeds x 5000 steps).
+Prints, on this machine: per backend and batch size, the forward solve time (V(s), cold, random
+states) and forward plus J_Q (Q(s, a) and its Lagrangian Jacobian); the compiled reference (DAQP, one
+QP at a time, no polishing) on the same QPs; the solvers side by side on the study's own QPs (one
+step of the study's runs, warm starts as the trainer uses them); the wall time of whole learning
+steps of the study's batch of runs; and the projected time of the full study (2 scenarios x 7
+strategies x 10 seeds x 5000 steps).
 """
 from __future__ import annotations
 
@@ -67,32 +69,73 @@ def backend_rows(batches: List[int], backends: List[str], reps: int, device: str
     return rows
 
 
-def daqp_reference(n: int, reps: int) -> float:
-    """Microseconds per QP of DAQP's C solver called once per QP on the same (dense) QPs."""
+def _daqp_loop(qp) -> float:
+    """Seconds for DAQP's C solver called once per QP of ``qp`` (dense form, no polishing)."""
     import daqp
+    Hd, qd, Gd, hd = (t.detach().cpu().numpy() for t in qp.dense())
+    lower = np.full(hd.shape[1], -1e30)
+    t0 = time.perf_counter()
+    for i in range(hd.shape[0]):
+        daqp.solve(Hd[i], qd[i], Gd[i], hd[i], lower)
+    return time.perf_counter() - t0
+
+
+def daqp_reference(n: int, reps: int) -> float:
+    """Microseconds per QP of DAQP's C solver called once per QP on the backend table's QPs."""
     from torch_rlmpc import ParametricMPC
     from torch_rlmpc.qp import build_qp
     mpc = ParametricMPC()
     s, _ = _problems(n)
     qp = build_qp(mpc.theta().detach().expand(n, -1), s, None, mpc.config)
-    Hd, qd, Gd, hd = (t.numpy() for t in qp.dense())
-    lower = np.full(hd.shape[1], -1e30)
+    _daqp_loop(qp)
+    return statistics.median(_daqp_loop(qp) for _ in range(reps)) / n * 1e6
 
-    def loop():
-        for i in range(n):
-            daqp.solve(Hd[i], qd[i], Gd[i], hd[i], lower)
-    return _time(loop, reps) / n * 1e6
+
+def _study_runs(runs_count: int):
+    from torch_rlmpc.combine import STRATEGIES
+    from torch_rlmpc.trainer import RunSpec
+    names = list(STRATEGIES)
+    return [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(runs_count)]
+
+
+def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str) -> List[Dict]:
+    """Solvers side by side on the study's own QPs: the problems of one step of R runs after
+    ``warm_steps`` steps of learning (R policy solves, R x batch Q(s, a) and V(s') solves)."""
+    from torch_rlmpc.qp import build_qp
+    from torch_rlmpc.solvers import solve
+    from torch_rlmpc.trainer import Trainer, TrainerConfig
+    tr = Trainer(_study_runs(runs_count), TrainerConfig(steps=10_000, device=device))
+    tr.run(warm_steps)
+    rows = []
+    for name, (th, s, a, warm) in tr.problems().items():
+        qp = build_qp(th.to(device), s.to(device), None if a is None else a.to(device), tr.mpc_config)
+        warm = None if warm is None else warm.to(device)
+        row = {"problems": name, "n": qp.n}
+        row["active_warm_ms"] = _time(lambda: solve(qp, "active", warm_start=warm), reps) * 1e3
+        row["active_cold_ms"] = _time(lambda: solve(qp, "active"), reps) * 1e3
+        row["ipm_ms"] = _time(lambda: solve(qp, "ipm"), reps) * 1e3
+        _daqp_loop(qp)
+        row["daqp_loop_ms"] = statistics.median(_daqp_loop(qp) for _ in range(reps)) * 1e3
+        sol = solve(qp, "active", warm_start=warm)
+        row["fallback_fraction"] = float(sol.fallback.double().mean())
+        rows.append(row)
+    per = tr.config.update_every
+    # per learning step of the R runs: one policy batch, and an update batch every update_every steps
+    weights = {"policy": 1.0, "q": 1.0 / per, "v": 1.0 / per}
+    total = {"problems": "per step (amortised)", "n": sum(weights[r["problems"]] * r["n"] for r in rows)}
+    for k in ("active_warm_ms", "active_cold_ms", "ipm_ms", "daqp_loop_ms"):
+        total[k] = sum(weights[r["problems"]] * r[k] for r in rows)
+    total["fallback_fraction"] = sum(weights[r["problems"]] * r["n"] * r["fallback_fraction"] for r in rows) / total["n"]
+    rows.append(total)
+    return rows
 
 
 def learning_step(runs_count: int, steps: int, device: str, backend: str) -> float:
     """Milliseconds of wall time per learning step of ``runs_count`` runs, divided by runs_count."""
-    from torch_rlmpc.combine import STRATEGIES
-    from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig
-    names = list(STRATEGIES)
-    runs = [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(runs_count)]
+    from torch_rlmpc.trainer import Trainer, TrainerConfig
     cfg = TrainerConfig(steps=10_000, device=device, backend=backend)
-    tr = Trainer(runs, cfg)
-    warm = cfg.batch_size + cfg.update_every
+    tr = Trainer(_study_runs(runs_count), cfg)
+    warm = 100
     tr.run(warm)
     k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
     t0 = time.perf_counter()
@@ -105,7 +148,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="smaller batches and fewer repetitions (under a minute)")
     p.add_argument("--json", default=None, help="write the headline numbers to this JSON file")
     p.add_argument("--device", default="cpu", help="torch device for the torch backends (cpu or cuda)")
-    p.add_argument("--backends", default="ipm,qpth,daqp", help="comma-separated backends to time")
+    p.add_argument("--backends", default="active,ipm,qpth,daqp", help="comma-separated backends to time")
     args = p.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         sys.stderr.write("benchmark: error: --device cuda but torch sees no CUDA device\n")
@@ -129,25 +172,42 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['backend']} | {r['batch']} | {r['fwd_ms']:.2f} | {r['fwd_jac_ms']:.2f} | {r['us_per_qp']:.1f} | {r['ok_fraction']:.3f} |")
     print(f"| DAQP C solver looped (reference, no polish) | {ref_n} | {ref * ref_n / 1e3:.2f} | - | {ref:.1f} | - |")
-    study_backend = "ipm" if "ipm" in backends else backends[0]
+    from torch_rlmpc.trainer import TrainerConfig
+    study_backend = TrainerConfig().backend
     R_list = [14] if args.quick else [14, 140]
-    steps = 10 if args.quick else 20
+    steps = 10 if args.quick else 40
+    R_best = max(R_list)
+    qrows = study_qp_rows(R_best, 100, reps, args.device)
+    print(f"\nThe study's own QPs (one step of R = {R_best} runs after 100 learning steps), solvers side by side "
+          "(ms per batch; active warm = warm-started as the trainer does; DAQP = its C solver looped, no polish):\n")
+    print("| problems | QPs | active warm ms | active cold ms | ipm ms | DAQP looped ms | fallback to DAQP/ipm |")
+    print("|---|---|---|---|---|---|---|")
+    for r in qrows:
+        print(f"| {r['problems']} | {r['n']:.0f} | {r['active_warm_ms']:.2f} | {r['active_cold_ms']:.2f} | "
+              f"{r['ipm_ms']:.2f} | {r['daqp_loop_ms']:.2f} | {r['fallback_fraction']:.3f} |")
+    tot = qrows[-1]
+    us_warm = tot["active_warm_ms"] / tot["n"] * 1e3
+    us_daqp = tot["daqp_loop_ms"] / tot["n"] * 1e3
     per_run = {R: learning_step(R, steps, args.device, study_backend) for R in R_list}
-    best = min((r for r in rows if r["backend"] == study_backend), key=lambda r: r["us_per_qp"])
-    print("\n| runs R | ms per learning step (whole batch) | ms per run-step | projected full study (700 000 run-steps) |")
+    best = min((r for r in rows if r["backend"] == study_backend), key=lambda r: r["us_per_qp"]) \
+        if any(r["backend"] == study_backend for r in rows) else min(rows, key=lambda r: r["us_per_qp"])
+    print(f"\n| runs R | ms per learning step (whole batch, backend {study_backend}) | ms per run-step | "
+          "projected full study (700 000 run-steps) |")
     print("|---|---|---|---|")
     for R, ms in per_run.items():
         print(f"| {R} | {ms * R:.1f} | {ms:.3f} | {ms * FULL_STUDY_RUN_STEPS / 1e3 / 60:.1f} min |")
     peer_ms = 7.0
-    R_best = max(per_run)
-    print(f"\nratios: ms per run-step at R={R_best}: {per_run[R_best]:.3f} (peer CasADi+fatrop: {peer_ms} ms, "
-          f"{peer_ms / per_run[R_best]:.1f}x faster); best {study_backend} us per QP {best['us_per_qp']:.1f} at batch "
+    print(f"\nratios (one run, this machine): ms per run-step at R={R_best}: {per_run[R_best]:.3f} "
+          f"(peer CasADi+fatrop: {peer_ms} ms, {peer_ms / per_run[R_best]:.1f}x faster); "
+          f"study QPs: active warm {us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); "
+          f"best {best['backend']} forward (cold, random states) {best['us_per_qp']:.1f} us per QP at batch "
           f"{best['batch']} vs DAQP looped {ref:.1f} ({best['us_per_qp'] / ref:.2f}x)")
     if args.json:
         payload = {"ms_per_run_step": per_run[R_best], "runs": R_best, "us_per_qp": best["us_per_qp"],
                    "us_per_qp_batch": best["batch"], "backend": study_backend, "device": device_name,
-                   "daqp_us_per_qp": ref, "machine": machine, "table": rows,
-                   "projected_full_study_s": per_run[R_best] * FULL_STUDY_RUN_STEPS / 1e3}
+                   "daqp_us_per_qp": ref, "study_us_per_qp_active_warm": us_warm,
+                   "study_us_per_qp_daqp_looped": us_daqp, "machine": machine, "table": rows,
+                   "study_qps": qrows, "projected_full_study_s": per_run[R_best] * FULL_STUDY_RUN_STEPS / 1e3}
         with open(args.json, "w") as fh:
             json.dump(payload, fh, indent=2)
     return 0

@@ -16,7 +16,7 @@ from torch_rlmpc.mpc import SCENARIOS
 from torch_rlmpc.trainer import TrainerConfig
 
 # fields with their own flags or not exposed as plain numbers
-_SPECIAL = {"x0"}
+_SPECIAL: set = set()
 
 
 def field_help(cls) -> Dict[str, str]:
@@ -46,19 +46,24 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfi
         default = getattr(defaults, f.name)
         flag = "--" + f.name.replace("_", "-")
         kind = type(default)
+        if kind is tuple:   # a pair of numbers, e.g. --x0 0 0.15 or --guard-high inf 1.2
+            parser.add_argument(flag, dest=f.name, type=float, nargs=len(default), default=list(default),
+                                metavar=tuple(f"V{i + 1}" for i in range(len(default))),
+                                help=f"{helps.get(f.name, '')} (default: {' '.join(str(v) for v in default)})")
+            continue
         if kind is bool:
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default,
                                 help=f"{helps.get(f.name, '')} (default: {default})")
             continue
         parser.add_argument(flag, dest=f.name, type=kind, default=default,
                             help=f"{helps.get(f.name, '')} (default: {default})")
-    parser.add_argument("--x0", type=float, nargs=2, default=list(defaults.x0), metavar=("X1", "X2"),
-                        help=f"{helps.get('x0', '')} (default: {defaults.x0[0]} {defaults.x0[1]})")
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> TrainerConfig:
     kwargs = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainerConfig) if hasattr(args, f.name)}
-    kwargs["x0"] = tuple(args.x0)
+    for f in dataclasses.fields(TrainerConfig):
+        if isinstance(kwargs.get(f.name), list):
+            kwargs[f.name] = tuple(kwargs[f.name])
     kwargs.update(overrides)
     return TrainerConfig(**kwargs)
 

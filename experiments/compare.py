@@ -22,9 +22,9 @@ from experiments.common import (VALID_SCENARIOS, VALID_STRATEGIES, add_config_ar
                                 config_from_args, fail, fmt, mean_ci95, parse_names)
 
 DEFAULT_STEPS = 5000
-DEFAULT_SEEDS = 5
+DEFAULT_SEEDS = 10
 CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "final_td_ma100",
-               "solver_failures", "rejected_steps", "initial_cost_ma100", "initial_param_error", "max_abs_state"]
+               "solver_failures", "rejected_steps", "rollbacks", "initial_cost_ma100", "initial_param_error", "max_abs_state"]
 
 
 def build_parser(prog: str = "python -m experiments.compare") -> argparse.ArgumentParser:
@@ -91,6 +91,7 @@ def summary_rows(runs, history) -> List[dict]:
             "final_cost_ma100": ma_cost[i, -1], "final_param_error": history.param_error[i, -1],
             "final_td_ma100": ma_td[i, -1], "solver_failures": int(history.solver_failures[i]),
             "rejected_steps": int(history.rejected_steps[i]),
+            "rollbacks": int(history.rollbacks[i]) if history.rollbacks is not None else 0,
             "initial_cost_ma100": ma_cost[i, min(99, ma_cost.shape[1] - 1)],
             "initial_param_error": history.param_error[i, 0],
             "max_abs_state": float(np.abs(history.states[i]).max()),
@@ -111,7 +112,7 @@ def csv_text(rows: List[dict]) -> str:
 
 def markdown_summary(rows: List[dict], header: str) -> str:
     metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
-               ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures")]
+               ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
     out = [header, "", f"A run is *lost* when its state left |x| <= {LOST_STATE:g} (the plant is open-loop unstable "
            "and |u| <= 1, so it cannot come back); means include lost runs, medians show the typical run.", ""]
     scenarios = sorted({r["scenario"] for r in rows}, key=lambda s: (s != "nominal", s))

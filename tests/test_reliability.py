@@ -1,4 +1,5 @@
 """Reliability: guarded updates, the fault drill, checkpoints and exact resume, atomic writes, determinism."""
+import math
 import os
 import signal
 import subprocess
@@ -117,3 +118,33 @@ def test_atomic_writer_survives_a_kill(tmp_path):
         proc.wait()
         text = open(target).read()
         assert len(text) == n and len(set(text)) == 1      # the old file or a new one, never half
+
+
+def test_safety_rollback_restores_the_snapshot_shrinks_the_steps_and_pauses_learning():
+    # the poor scenario starts by violating x_1 >= 0 (its model pushes the state below the bound):
+    # a safety box just under that bound makes the first violation trigger a rollback
+    cfg = TrainerConfig(steps=400, guard_low=(-0.02, -math.inf), guard_high=(math.inf, math.inf),
+                        guard_window=40, guard_shrink=0.5)
+    tr = Trainer([RunSpec("poor", "sum", 0), RunSpec("nominal", "rl", 0)], cfg)
+    theta0 = tr.theta.clone()
+    fired = None
+    for _ in range(400):
+        safe_before = tr.theta_safe.clone()
+        tr.step()
+        if tr.rollbacks[0] == 1 and fired is None:
+            fired = tr.t
+            assert tr.state[0, 0] < -0.02
+            assert torch.equal(tr.theta[0], safe_before[0])          # back to the snapshot
+            assert tr.step_scale[0] == 0.5 and tr.cooldown[0] == cfg.guard_window // 2
+            paused = tr.theta[0].clone()
+        elif fired is not None and tr.t < fired + cfg.guard_window // 2 and tr.rollbacks[0] == 1:
+            assert torch.equal(tr.theta[0], paused)                  # no learning while paused
+    assert fired is not None
+    h = tr.history()
+    assert h.rollbacks[0] >= 1 and np.isfinite(tr.theta.numpy()).all()
+    # a disabled guard never rolls back, and the same run then learns
+    inf = (math.inf, math.inf)
+    tr2 = Trainer([RunSpec("poor", "sum", 0)], TrainerConfig(steps=400, guard_low=(-math.inf, -math.inf), guard_high=inf))
+    tr2.run(400)
+    assert tr2.rollbacks[0] == 0
+    assert not torch.equal(tr2.theta[0], theta0[0])

@@ -67,6 +67,21 @@ class TrainerConfig:
     """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
     td_check: bool = False
     """Reject a step that raises the batch's TD loss sum(delta^2) with the target held fixed (one more Q solve)."""
+    guard_low: Tuple[float, float] = (-math.inf, -1.1)
+    """Safety rollback: lower corner of the safety box of the plant's state. When the state leaves
+    the box, the run's theta goes back to a safe snapshot and its step lengths shrink. The box is
+    the measured edge of healthy operation: x_2 is the plant's unstable mode (eigenvalue 1.1,
+    |u| <= 1: beyond |x_2| ~ 2 nothing brings it back), and lost runs drift to x_1 ~ 2 first; x_1
+    below its bound comes from the disturbance and recovers by itself, so it is not guarded."""
+    guard_high: Tuple[float, float] = (1.7, 1.1)
+    """Safety rollback: upper corner of the safety box (all corners infinite disables the rollback)."""
+    guard_window: int = 500
+    """Safety rollback: a theta is certified after a window of this many steps without leaving the
+    box; a rollback restores the older of the last two certified thetas (at least one window old,
+    measured: recent thetas often cannot recover the state, ones 600-1000 steps old could), and the
+    run then does not learn for half a window."""
+    guard_shrink: float = 0.5
+    """Safety rollback: factor applied to the run's step lengths (alpha and beta) at each rollback."""
     null_rtol: float = 1e-6
     """Nullspace / hierarchical strategies: relative singular value tolerance of null(J_Q)."""
     hier_lambda: float = 1.0
@@ -94,7 +109,7 @@ class TrainerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("steps", "batch_size", "update_every", "log_every"):
+        for name in ("steps", "batch_size", "update_every", "log_every", "guard_window"):
             positive_int(name)
         for name in ("alpha", "beta"):
             v = getattr(self, name)
@@ -111,6 +126,14 @@ class TrainerConfig:
         for name in ("max_step_norm", "max_model_step_norm"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0 (inf disables the cap), got {getattr(self, name)!r}")
+        lo_hi = [tuple(float(v) for v in getattr(self, k)) for k in ("guard_low", "guard_high")]
+        if any(len(c) != 2 or any(math.isnan(v) for v in c) for c in lo_hi) or any(
+                a >= b for a, b in zip(*lo_hi)):
+            raise ValueError(f"guard_low and guard_high must be 2 numbers each with guard_low < guard_high "
+                             f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
+        self.guard_low, self.guard_high = lo_hi
+        if not (0.0 < self.guard_shrink <= 1.0):
+            raise ValueError(f"guard_shrink must lie in (0, 1], got {self.guard_shrink!r}")
         if not (math.isfinite(self.hier_lambda) and self.hier_lambda > 0):
             raise ValueError(f"hier_lambda must be a finite number > 0, got {self.hier_lambda!r}")
         if not (self.null_rtol > 0 and self.svd_rtol > 0):
@@ -160,7 +183,8 @@ class History:
     ``stage_cost (R, T)``, ``td_abs (R, T)`` (|delta| of the newest transition, NaN without an update),
     ``param_error (R, T)`` (norm of [A, B, b] minus the true [A, B, E e]), ``model_residual (R, T)``
     (RMS of e over the batch), ``dq_norm``, ``df_norm``, ``step_norm (R, T)``, ``states (R, T+1, 2)``,
-    ``actions (R, T)``, ``solver_failures (R,)``, ``rejected_steps (R,)``, ``theta (R, p)`` (final).
+    ``actions (R, T)``, ``solver_failures (R,)``, ``rejected_steps (R,)``, ``rollbacks (R,)`` (safety
+    rollbacks), ``theta (R, p)`` (final).
     """
 
     stage_cost: np.ndarray
@@ -175,6 +199,7 @@ class History:
     solver_failures: np.ndarray
     rejected_steps: np.ndarray
     theta: np.ndarray
+    rollbacks: Optional[np.ndarray] = None
 
 
 def moving_average(x: np.ndarray, window: int = 100) -> np.ndarray:
@@ -278,6 +303,15 @@ class Trainer:
         self.t = 0
         self.solver_failures = np.zeros(R, dtype=np.int64)
         self.rejected_steps = np.zeros(R, dtype=np.int64)
+        # safety rollback (see TrainerConfig.guard_*): the safe snapshot, the candidate that becomes
+        # safe after a clean window, each run's step-length factor, its learning pause and count
+        self.theta_safe = self.theta.cpu().clone()          # the older of the last two certified
+        self.theta_recent = self.theta.cpu().clone()        # the newer one
+        self.theta_candidate = self.theta.cpu().clone()
+        self.window_ok = np.ones(R, dtype=bool)
+        self.step_scale = torch.ones(R, dtype=self.dtype)
+        self.cooldown = np.zeros(R, dtype=np.int64)
+        self.rollbacks = np.zeros(R, dtype=np.int64)
         self.true_model = true_model_vector(self.dtype)
         self.strategy_groups: Dict[str, Tensor] = {}
         for name in STRATEGIES:
@@ -313,11 +347,33 @@ class Trainer:
 
     # ---- one step ----------------------------------------------------------------------------
     @torch.no_grad()
+    def problems(self) -> Dict[str, Tuple[Tensor, Tensor, Optional[Tensor], Optional[Tensor]]]:
+        """The batches of MPC problems of the next step, as ``(theta, state, action, warm_start)``.
+
+        ``"policy"``: the R policy solves at the current states (``theta (R, p)``, ``state (R, 2)``,
+        no action, the previous step's active sets shifted along the horizon); ``"q"`` and ``"v"``:
+        the R x batch_size solves of an update, Q(s_i, a_i) and V(s_{i+1}) of the stored transitions,
+        warm-started from the policy solves at s_i and s_{i+1}. The trainer solves exactly these;
+        the benchmark times solvers on them.
+        """
+        R, B, p, N = self.R, self.config.batch_size, NUM_PARAMS, self.mpc_config.horizon
+        warm = None if self.last_active is None else shift_v_mask(self.last_active, N)
+        th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
+        newest = (self.stored - 1) % B
+        nxt = torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
+        warm_q = v_mask_to_q_mask(self.buf_active.reshape(R * B, -1), N)
+        warm_v = self.buf_active[:, nxt].reshape(R * B, -1)
+        return {
+            "policy": (self.theta, self.state, None, warm),
+            "q": (th, self.buf_s.reshape(R * B, 2), self.buf_a.reshape(R * B, 1), warm_q),
+            "v": (th, self.buf_s2.reshape(R * B, 2), None, warm_v),
+        }
+
     def act(self) -> Tuple[Tensor, np.ndarray]:
         """Policy solve for every run; returns ``(actions (R, 1), failed (R,))``."""
         cfg = self.config
-        warm = None if self.last_active is None else shift_v_mask(self.last_active, self.mpc_config.horizon)
-        res = self._solve(self.theta, self.state, None, warm)
+        theta, state, _, warm = self.problems()["policy"]
+        res = self._solve(theta, state, None, warm)
         self.last_active = res.active.cpu()
         ok = (res.status == int(SolveStatus.OK)).cpu().numpy() & ~self._faults(self.R)
         plan = res.inputs[:, :, 0].cpu()
@@ -338,14 +394,11 @@ class Trainer:
     def update(self) -> Dict[str, np.ndarray]:
         """One learning update of every run from its last ``batch_size`` transitions."""
         cfg, R, B, p = self.config, self.R, self.config.batch_size, NUM_PARAMS
-        th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
-        s, a = self.buf_s.reshape(R * B, 2), self.buf_a.reshape(R * B, 1)
-        s2, c = self.buf_s2.reshape(R * B, 2), self.buf_c
-        N = self.mpc_config.horizon
+        probs = self.problems()
+        th, s, a, warm_q = probs["q"]
+        _, s2, _, warm_v = probs["v"]
+        c = self.buf_c
         newest = (self.stored - 1) % B
-        nxt = torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
-        warm_q = v_mask_to_q_mask(self.buf_active.reshape(R * B, -1), N)
-        warm_v = self.buf_active[:, nxt].reshape(R * B, -1)
         q, J_Q, res_q = value_jacobian(th, s.to(self.device), a.to(self.device), self.mpc_config,
                                        cfg.backend, self.settings, warm_start=warm_q.to(self.device))
         res_v = self._solve(th, s2, None, warm_v)
@@ -371,7 +424,9 @@ class Trainer:
             except torch.linalg.LinAlgError:
                 # e.g. an SVD that does not converge: those runs' steps are rejected and counted below
                 step[idx] = float("nan")
-        new, good = apply_update(self.theta.cpu(), step, okt, cfg.max_step_norm, cfg.max_model_step_norm)
+        frozen = torch.from_numpy(self.cooldown > 0)
+        step = step * self.step_scale[:, None]
+        new, good = apply_update(self.theta.cpu(), step, okt & ~frozen, cfg.max_step_norm, cfg.max_model_step_norm)
         if cfg.td_check and bool(good.any()):
             # accept a step only if it does not raise the batch's TD loss (target y held fixed)
             y = c + self.mpc_config.gamma * v2
@@ -386,7 +441,7 @@ class Trainer:
             new = torch.where(good[:, None], new, self.theta.cpu())
         step = new - self.theta.cpu()
         self.solver_failures += (~ok).astype(np.int64)
-        self.rejected_steps += (ok & ~good.numpy()).astype(np.int64)
+        self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
         self.theta = new.to(self.device)
         dq = gauss_newton_step(safe_JQ, safe_delta, cfg.lambda_q)
         df = gauss_newton_step(J_f, e, cfg.lambda_f)
@@ -413,6 +468,7 @@ class Trainer:
         self.t += 1
         nan = np.full(R, np.nan)
         rec = {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(R)}
+        self._guard(s_next)
         if self.stored >= B and self.t % cfg.update_every == 0:
             rec = self.update()
         rec["stage_cost"] = cost.numpy()
@@ -423,6 +479,33 @@ class Trainer:
         self._states.append(s_next.numpy().copy())
         if self.loggers is not None and (self.t % cfg.log_every == 0 or self.t == cfg.steps):
             self._log()
+
+    def _guard(self, x: Tensor) -> None:
+        """Safety rollback on the observed state ``x (R, 2)`` (TrainerConfig.guard_*)."""
+        cfg = self.config
+        lo = torch.tensor(cfg.guard_low, dtype=x.dtype)
+        hi = torch.tensor(cfg.guard_high, dtype=x.dtype)
+        if not bool(torch.isfinite(torch.cat([lo, hi])).any()):
+            return
+        over = ((x < lo) | (x > hi)).any(-1).numpy() | ~torch.isfinite(x).all(-1).numpy()
+        self.window_ok &= ~over
+        self.cooldown = np.maximum(self.cooldown - 1, 0)
+        trig = over & (self.cooldown == 0)
+        if trig.any():
+            idx = torch.from_numpy(np.flatnonzero(trig))
+            safe = self.theta_safe[idx]
+            self.theta[idx] = safe.to(self.device)
+            self.theta_recent[idx] = safe
+            self.theta_candidate[idx] = safe
+            self.step_scale[idx] *= cfg.guard_shrink
+            self.cooldown[trig] = cfg.guard_window // 2
+            self.rollbacks += trig.astype(np.int64)
+        if self.t % cfg.guard_window == 0:
+            good = torch.from_numpy(self.window_ok & (self.cooldown == 0))[:, None]
+            self.theta_safe = torch.where(good, self.theta_recent, self.theta_safe)
+            self.theta_recent = torch.where(good, self.theta_candidate, self.theta_recent)
+            self.theta_candidate = self.theta.cpu().clone()
+            self.window_ok[:] = True
 
     def _log(self) -> None:
         T = self.t
@@ -441,6 +524,7 @@ class Trainer:
                 "steps/step_norm": self._records["step_norm"][-1],
                 "charts/solver_failures": self.solver_failures.astype(np.float64),
                 "charts/rejected_steps": self.rejected_steps.astype(np.float64),
+                "charts/rollbacks": self.rollbacks.astype(np.float64),
             }
         for name, shape in PARAM_SHAPES.items():
             sl = param_index(name)
@@ -471,7 +555,7 @@ class Trainer:
             model_residual=stack("model_residual"), dq_norm=stack("dq_norm"), df_norm=stack("df_norm"),
             step_norm=stack("step_norm"), states=np.stack(self._states, axis=1), actions=stack("actions"),
             solver_failures=self.solver_failures.copy(), rejected_steps=self.rejected_steps.copy(),
-            theta=self.theta.cpu().numpy().copy())
+            theta=self.theta.cpu().numpy().copy(), rollbacks=self.rollbacks.copy())
 
     def hparams(self) -> List[Dict[str, object]]:
         """One hyperparameter dict per run (the config plus the run's scenario, strategy and seed)."""
@@ -493,6 +577,10 @@ class Trainer:
             "buffers": {k: getattr(self, k).clone() for k in ("buf_s", "buf_a", "buf_c", "buf_s2", "buf_active")},
             "last_active": None if self.last_active is None else self.last_active.clone(),
             "solver_failures": self.solver_failures.copy(), "rejected_steps": self.rejected_steps.copy(),
+            "guard": {"theta_safe": self.theta_safe.clone(), "theta_candidate": self.theta_candidate.clone(),
+                      "theta_recent": self.theta_recent.clone(),
+                      "window_ok": self.window_ok.copy(), "step_scale": self.step_scale.clone(),
+                      "cooldown": self.cooldown.copy(), "rollbacks": self.rollbacks.copy()},
             "records": {k: [v.copy() for v in vals] for k, vals in self._records.items()},
             "states": [x.copy() for x in self._states],
         }
@@ -520,6 +608,12 @@ class Trainer:
         self.last_active = None if last is None else last.clone()
         self.solver_failures = sd["solver_failures"].copy()
         self.rejected_steps = sd["rejected_steps"].copy()
+        g = sd.get("guard")
+        if g is not None:
+            self.theta_safe, self.theta_candidate = g["theta_safe"].clone(), g["theta_candidate"].clone()
+            self.theta_recent = g["theta_recent"].clone()
+            self.window_ok, self.step_scale = g["window_ok"].copy(), g["step_scale"].clone()
+            self.cooldown, self.rollbacks = g["cooldown"].copy(), g["rollbacks"].copy()
         self._records = {k: [v.copy() for v in vals] for k, vals in sd["records"].items()}
         self._states = [x.copy() for x in sd["states"]]
 
