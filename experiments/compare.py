@@ -17,14 +17,14 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from experiments.figures import LOST_STATE
+from experiments.figures import lost_steps
 from experiments.common import (VALID_SCENARIOS, VALID_STRATEGIES, add_config_arguments, atomic_write_text,
                                 config_from_args, fail, fmt, mean_ci95, parse_names)
 
 DEFAULT_STEPS = 5000
 DEFAULT_SEEDS = 10
 CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "final_td_ma100",
-               "solver_failures", "rejected_steps", "rollbacks", "initial_cost_ma100", "initial_param_error", "max_abs_state"]
+               "solver_failures", "rejected_steps", "rollbacks", "initial_cost_ma100", "initial_param_error", "max_abs_state", "lost_at_step"]
 
 
 def build_parser(prog: str = "python -m experiments.compare") -> argparse.ArgumentParser:
@@ -95,6 +95,7 @@ def summary_rows(runs, history) -> List[dict]:
             "initial_cost_ma100": ma_cost[i, min(99, ma_cost.shape[1] - 1)],
             "initial_param_error": history.param_error[i, 0],
             "max_abs_state": float(np.abs(history.states[i]).max()),
+            "lost_at_step": int(lost_steps(history)[i]),
         })
     return rows
 
@@ -113,8 +114,9 @@ def csv_text(rows: List[dict]) -> str:
 def markdown_summary(rows: List[dict], header: str) -> str:
     metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
                ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
-    out = [header, "", f"A run is *lost* when its state left |x| <= {LOST_STATE:g} (the plant is open-loop unstable "
-           "and |u| <= 1, so it cannot come back); means include lost runs, medians show the typical run.", ""]
+    out = [header, "", "A run is *lost* when its plant's state can no longer be brought back (|x_2| > 2: x_2 is the "
+           "open-loop unstable mode, eigenvalue 1.1, and |u| <= 1); a lost run stops there. Means, intervals and "
+           "medians are over the runs not lost; the last column counts the lost ones.", ""]
     scenarios = sorted({r["scenario"] for r in rows}, key=lambda s: (s != "nominal", s))
     for sc in scenarios:
         out += [f"### {sc} initial model", "",
@@ -124,12 +126,13 @@ def markdown_summary(rows: List[dict], header: str) -> str:
         strategies = [s for s in VALID_STRATEGIES if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
         for st in strategies:
             sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
+            kept = [r for r in sel if int(r["lost_at_step"]) < 0]
             cells = []
             for key, _ in metrics:
-                m, h = mean_ci95([float(r[key]) for r in sel])
+                m, h = mean_ci95([float(r[key]) for r in kept]) if kept else (float("nan"), float("nan"))
                 cells.append(f"{m:.4g}" + ("" if not np.isfinite(h) else f" ± {h:.2g}"))
-            med = float(np.median([float(r["final_cost_ma100"]) for r in sel]))
-            lost = sum(1 for r in sel if float(r["max_abs_state"]) > LOST_STATE)
+            med = float(np.median([float(r["final_cost_ma100"]) for r in kept])) if kept else float("nan")
+            lost = len(sel) - len(kept)
             out.append(f"| {st} | {len(sel)} | " + " | ".join(cells) + f" | {med:.4g} | {lost} |")
         out.append("")
     return "\n".join(out) + "\n"

@@ -22,6 +22,15 @@ LABELS = {"rl": "baseline (RL only)", "sum": "weighted sum", "hierarchical": "hi
           "nullspace": "nullspace projection", "svd": "singular value projection"}
 
 
+def lost_steps(history) -> np.ndarray:
+    """``(R,)`` the step at which each run was lost (-1: never). The trainer reports it (its plant's
+    ``terminated``); histories without it fall back on |x| > LOST_STATE."""
+    if getattr(history, "terminated_at", None) is not None:
+        return np.asarray(history.terminated_at)
+    big = np.abs(history.states).max(-1) > LOST_STATE
+    return np.where(big.any(1), big.argmax(1), -1)
+
+
 def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = False):
     """Mean over seeds (rows) with a 95% t-interval band; ``lost`` runs were left out (said in the legend)."""
     from scipy import stats
@@ -108,10 +117,10 @@ def paper_figures(folder: str, runs, history) -> Dict[str, str]:
     def rows(scenario, strategy):
         return [i for i, r in enumerate(runs) if r.scenario == scenario and r.strategy == strategy]
 
-    lost_run = np.abs(history.states).reshape(len(runs), -1).max(1) > LOST_STATE
+    lost_run = lost_steps(history) >= 0
 
     def curves(scenario, data):
-        """Rows of each strategy, lost runs left out (their costs reach 1e200 and would hide the rest)."""
+        """Rows of each strategy, lost runs left out (they stop where they were lost)."""
         res, lost = {}, {}
         for strategy in COLORS:
             idx = rows(scenario, strategy)

@@ -90,3 +90,15 @@ def test_plant_rejects_bad_inputs(u, msg):
 def test_step_before_reset():
     with pytest.raises(RuntimeError):
         LinearPlant(1).step(torch.zeros(1, 1))
+
+
+def test_terminated_marks_the_unrecoverable_states():
+    from torch_rlmpc.plant import LinearPlant
+    p = LinearPlant(3)
+    p.reset(seed=[0, 1, 2])
+    assert abs(p.escape_limit - 2.0) < 1e-12            # u_bound |b2| / (a22 - 1) = 0.2 / 0.1
+    # x_2 = 1.9 can still be pulled back with u = -1; 2.05 grows whatever u is
+    p.state = torch.tensor([[0.0, 1.9], [0.0, 2.05], [0.0, -2.05]], dtype=torch.float64)
+    x, _, term, trunc, _ = p.step(torch.tensor([[-1.0], [-1.0], [1.0]], dtype=torch.float64))
+    assert term.tolist() == [False, True, True] and not trunc.any()
+    assert x[0, 1] < 1.9 and x[1, 1] > 2.05 and x[2, 1] < -2.05

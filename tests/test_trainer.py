@@ -113,3 +113,22 @@ def test_bad_run_specs(spec, msg):
     with pytest.raises(ValueError) as info:
         RunSpec(*spec)
     assert msg in str(info.value)
+
+
+def test_a_lost_run_stops_and_does_not_disturb_the_others():
+    cfg = TrainerConfig(steps=40)
+    runs = [RunSpec("nominal", "sum", 0), RunSpec("nominal", "rl", 1)]
+    tr = Trainer(runs, cfg)
+    lost_state = torch.tensor([0.0, 2.1], dtype=torch.float64)
+    tr.plant.state[0] = lost_state
+    tr.state[0] = lost_state
+    tr._states[0][0] = lost_state.numpy()
+    h = tr.run(40)
+    assert h.terminated_at.tolist() == [1, -1]
+    assert np.all(h.states[0, 1:] == h.states[0, 1])          # frozen where it was lost
+    assert np.isnan(h.stage_cost[0, 1:]).all() and np.isfinite(h.stage_cost[1]).all()
+    assert h.solver_failures[0] == 0 and h.rejected_steps[0] == 0
+    assert np.all(h.theta[0] == h.theta[0])                    # finite, untouched after the loss
+    alone = Trainer([runs[1]], cfg).run(40)
+    np.testing.assert_allclose(h.states[1], alone.states[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(h.theta[1], alone.theta[0], rtol=0, atol=1e-9)

@@ -10,6 +10,8 @@ not a reward.
 """
 from __future__ import annotations
 
+import math
+
 from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -64,6 +66,12 @@ class LinearPlant:
         self.B = torch.tensor(TRUE_B, dtype=dtype)
         self.rngs = None
         self.state: Optional[Tensor] = None
+        # x_2 evolves on its own (A[1, 0] = 0, no disturbance): x_2+ = a22 x_2 + b2 u with a22 > 1,
+        # so once |x_2| > u_bound |b2| / (a22 - 1) every admissible input makes |x_2| grow
+        a22, a21, b2 = float(TRUE_A[1][1]), float(TRUE_A[1][0]), float(TRUE_B[1][0])
+        self.escape_limit = (self.u_bound * abs(b2) / (a22 - 1.0)) if (a21 == 0.0 and a22 > 1.0) else math.inf
+        """|x_2| beyond which the state is lost for good (2.0 for the paper's plant); ``step`` reports it
+        as ``terminated``."""
 
     def reset(self, seed: Union[int, Sequence[int], None] = None, options=None) -> Tuple[Tensor, dict]:
         """Reset every plant to x0 and (re)seed its disturbance generator.
@@ -102,7 +110,9 @@ class LinearPlant:
             u: ``(R, 1)`` inputs in [-u_bound, u_bound].
         Returns:
             ``(next_state (R, 2), cost (R,), terminated (R,), truncated (R,), info)`` where cost is
-            Lbar(x, u) of the state the input was applied in; ``info["disturbance"]`` is ``(R,)``.
+            Lbar(x, u) of the state the input was applied in, ``terminated`` marks next states that
+            cannot be brought back (``|x_2| > escape_limit``, or not finite) and ``info["disturbance"]``
+            is ``(R,)``.
         """
         if self.state is None:
             raise RuntimeError("call reset() before step()")
@@ -122,5 +132,5 @@ class LinearPlant:
         x_next = x @ self.A.T + u @ self.B.T
         x_next = x_next + torch.stack([e, torch.zeros_like(e)], dim=-1)
         self.state = x_next
-        zeros = torch.zeros(R, dtype=torch.bool)
-        return x_next.clone(), cost, zeros, zeros.clone(), {"disturbance": e}
+        terminated = (x_next[:, 1].abs() > self.escape_limit) | ~torch.isfinite(x_next).all(-1)
+        return x_next.clone(), cost, terminated, torch.zeros(R, dtype=torch.bool), {"disturbance": e}

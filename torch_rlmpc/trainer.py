@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -184,7 +185,8 @@ class History:
     ``param_error (R, T)`` (norm of [A, B, b] minus the true [A, B, E e]), ``model_residual (R, T)``
     (RMS of e over the batch), ``dq_norm``, ``df_norm``, ``step_norm (R, T)``, ``states (R, T+1, 2)``,
     ``actions (R, T)``, ``solver_failures (R,)``, ``rejected_steps (R,)``, ``rollbacks (R,)`` (safety
-    rollbacks), ``theta (R, p)`` (final).
+    rollbacks), ``terminated_at (R,)`` (the step at which the run was lost, -1 if never; a lost run's
+    later costs are NaN and its state stays put), ``theta (R, p)`` (final).
     """
 
     stage_cost: np.ndarray
@@ -200,6 +202,7 @@ class History:
     rejected_steps: np.ndarray
     theta: np.ndarray
     rollbacks: Optional[np.ndarray] = None
+    terminated_at: Optional[np.ndarray] = None
 
 
 def moving_average(x: np.ndarray, window: int = 100) -> np.ndarray:
@@ -312,6 +315,10 @@ class Trainer:
         self.step_scale = torch.ones(R, dtype=self.dtype)
         self.cooldown = np.zeros(R, dtype=np.int64)
         self.rollbacks = np.zeros(R, dtype=np.int64)
+        # a run whose plant state cannot be brought back (LinearPlant's "terminated") is lost: it is
+        # no longer solved nor updated, and its state stays where it was lost
+        self.alive = np.ones(R, dtype=bool)
+        self.terminated_at = np.full(R, -1, dtype=np.int64)
         self.true_model = true_model_vector(self.dtype)
         self.strategy_groups: Dict[str, Tensor] = {}
         for name in STRATEGIES:
@@ -373,14 +380,23 @@ class Trainer:
         """Policy solve for every run; returns ``(actions (R, 1), failed (R,))``."""
         cfg = self.config
         theta, state, _, warm = self.problems()["policy"]
-        res = self._solve(theta, state, None, warm)
-        self.last_active = res.active.cpu()
-        ok = (res.status == int(SolveStatus.OK)).cpu().numpy() & ~self._faults(self.R)
-        plan = res.inputs[:, :, 0].cpu()
+        faults = self._faults(self.R)
+        live = torch.from_numpy(self.alive)
+        ok = np.zeros(self.R, dtype=bool)
+        plan = self.plan.clone()
+        if bool(live.any()):
+            res = self._solve(theta[live.to(theta.device)], state[live], None, None if warm is None else warm[live])
+            if self.last_active is None:
+                self.last_active = torch.zeros(self.R, res.active.shape[-1], dtype=torch.bool)
+            self.last_active[live] = res.active.cpu()
+            ok[self.alive] = (res.status == int(SolveStatus.OK)).cpu().numpy()
+            plan[live] = res.inputs[:, :, 0].cpu()
+        ok &= ~faults
         shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
         okt = torch.from_numpy(ok)
         self.plan = torch.where(okt[:, None], plan, shifted)
         u = self.plan[:, :1].clone()
+        u[~live] = 0.0
         if cfg.exploration != "none" and cfg.exploration_scale > 0:
             if cfg.exploration == "gaussian":
                 noise = [g.normal(0.0, cfg.exploration_scale) for g in self.explore_rngs]
@@ -388,7 +404,7 @@ class Trainer:
                 noise = [g.uniform(-cfg.exploration_scale, cfg.exploration_scale) for g in self.explore_rngs]
             u = u + torch.tensor(noise, dtype=self.dtype).view(-1, 1)
         ub = self.mpc_config.u_bound
-        return u.clamp(-ub, ub), ~ok
+        return u.clamp(-ub, ub), ~ok & self.alive
 
     @torch.no_grad()
     def update(self) -> Dict[str, np.ndarray]:
@@ -399,12 +415,23 @@ class Trainer:
         _, s2, _, warm_v = probs["v"]
         c = self.buf_c
         newest = (self.stored - 1) % B
-        q, J_Q, res_q = value_jacobian(th, s.to(self.device), a.to(self.device), self.mpc_config,
-                                       cfg.backend, self.settings, warm_start=warm_q.to(self.device))
-        res_v = self._solve(th, s2, None, warm_v)
-        q, J_Q, v2 = q.cpu().view(R, B), J_Q.cpu().view(R, B, p), res_v.value.cpu().view(R, B)
-        ok_q = (res_q.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1).numpy()
-        ok_v = (res_v.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1).numpy()
+        # only the runs still alive are solved (a lost run has nothing left to learn)
+        live = torch.from_numpy(self.alive).repeat_interleave(B)                  # (R * B,)
+        q = torch.full((R * B,), float("nan"), dtype=self.dtype)
+        J_Q = torch.zeros(R * B, p, dtype=self.dtype)
+        v2 = torch.full((R * B,), float("nan"), dtype=self.dtype)
+        st_q = torch.full((R * B,), int(SolveStatus.FAILED), dtype=torch.int64)
+        st_v = st_q.clone()
+        if bool(live.any()):
+            ql, Jl, res_q = value_jacobian(th[live], s[live].to(self.device), a[live].to(self.device),
+                                           self.mpc_config, cfg.backend, self.settings,
+                                           warm_start=warm_q[live].to(self.device))
+            res_v = self._solve(th[live], s2[live], None, warm_v[live])
+            q[live], J_Q[live], v2[live] = ql.cpu(), Jl.cpu(), res_v.value.cpu()
+            st_q[live], st_v[live] = res_q.status.cpu(), res_v.status.cpu()
+        q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
+        ok_q = (st_q == int(SolveStatus.OK)).view(R, B).all(1).numpy()
+        ok_v = (st_v == int(SolveStatus.OK)).view(R, B).all(1).numpy()
         ok = ok_q & ok_v & ~self._faults(R)
         delta = td_errors(c, v2, q, self.mpc_config.gamma)                       # (R, B)
         f, J_f = model_jacobian(th.cpu(), s, a)
@@ -440,7 +467,7 @@ class Trainer:
             good = good & passed
             new = torch.where(good[:, None], new, self.theta.cpu())
         step = new - self.theta.cpu()
-        self.solver_failures += (~ok).astype(np.int64)
+        self.solver_failures += (~ok & self.alive).astype(np.int64)
         self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
         self.theta = new.to(self.device)
         dq = gauss_newton_step(safe_JQ, safe_delta, cfg.lambda_q)
@@ -459,7 +486,16 @@ class Trainer:
         u, failed = self.act()
         self.solver_failures += failed.astype(np.int64)
         s = self.state
-        s_next, cost, _, _, _ = self.plant.step(u)
+        s_next, cost, terminated, _, _ = self.plant.step(u)
+        dead = torch.from_numpy(~self.alive)
+        if bool(dead.any()):
+            # a lost run stays where it was lost: its state no longer changes, its cost is NaN
+            s_next[dead] = s[dead]
+            self.plant.state[dead] = s[dead]
+            cost[dead] = float("nan")
+        newly = terminated.numpy() & self.alive
+        self.terminated_at[newly] = self.t + 1
+        self.alive &= ~newly
         k = self.stored % B
         self.buf_s[:, k], self.buf_a[:, k], self.buf_c[:, k], self.buf_s2[:, k] = s, u, cost, s_next
         self.buf_active[:, k] = self.last_active
@@ -490,7 +526,7 @@ class Trainer:
         over = ((x < lo) | (x > hi)).any(-1).numpy() | ~torch.isfinite(x).all(-1).numpy()
         self.window_ok &= ~over
         self.cooldown = np.maximum(self.cooldown - 1, 0)
-        trig = over & (self.cooldown == 0)
+        trig = over & (self.cooldown == 0) & self.alive
         if trig.any():
             idx = torch.from_numpy(np.flatnonzero(trig))
             safe = self.theta_safe[idx]
@@ -511,7 +547,8 @@ class Trainer:
         T = self.t
         window = {k: np.stack(self._records[k][-100:], axis=1) for k in ("stage_cost", "td_abs")}
         th = self.theta.cpu().numpy()
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # all-NaN windows (lost runs, no update yet)
             vals = {
                 "charts/stage_cost": self._records["stage_cost"][-1],
                 "charts/stage_cost_ma100": window["stage_cost"].mean(1),
@@ -555,7 +592,8 @@ class Trainer:
             model_residual=stack("model_residual"), dq_norm=stack("dq_norm"), df_norm=stack("df_norm"),
             step_norm=stack("step_norm"), states=np.stack(self._states, axis=1), actions=stack("actions"),
             solver_failures=self.solver_failures.copy(), rejected_steps=self.rejected_steps.copy(),
-            theta=self.theta.cpu().numpy().copy(), rollbacks=self.rollbacks.copy())
+            theta=self.theta.cpu().numpy().copy(), rollbacks=self.rollbacks.copy(),
+            terminated_at=self.terminated_at.copy())
 
     def hparams(self) -> List[Dict[str, object]]:
         """One hyperparameter dict per run (the config plus the run's scenario, strategy and seed)."""
@@ -580,7 +618,8 @@ class Trainer:
             "guard": {"theta_safe": self.theta_safe.clone(), "theta_candidate": self.theta_candidate.clone(),
                       "theta_recent": self.theta_recent.clone(),
                       "window_ok": self.window_ok.copy(), "step_scale": self.step_scale.clone(),
-                      "cooldown": self.cooldown.copy(), "rollbacks": self.rollbacks.copy()},
+                      "cooldown": self.cooldown.copy(), "rollbacks": self.rollbacks.copy(),
+                      "alive": self.alive.copy(), "terminated_at": self.terminated_at.copy()},
             "records": {k: [v.copy() for v in vals] for k, vals in self._records.items()},
             "states": [x.copy() for x in self._states],
         }
@@ -614,6 +653,7 @@ class Trainer:
             self.theta_recent = g["theta_recent"].clone()
             self.window_ok, self.step_scale = g["window_ok"].copy(), g["step_scale"].clone()
             self.cooldown, self.rollbacks = g["cooldown"].copy(), g["rollbacks"].copy()
+            self.alive, self.terminated_at = g["alive"].copy(), g["terminated_at"].copy()
         self._records = {k: [v.copy() for v in vals] for k, vals in sd["records"].items()}
         self._states = [x.copy() for x in sd["states"]]
 
