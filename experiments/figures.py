@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Dict, List
 
 import matplotlib
@@ -39,7 +40,8 @@ def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = Fals
         ax.plot([], [], color=COLORS.get(strategy), label=label)
         return
     t = np.arange(1, series.shape[1] + 1)
-    with np.errstate(invalid="ignore", over="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # columns without any finite value
         mean = np.nanmean(series, axis=0)
         ax.plot(t, mean, color=COLORS.get(strategy), label=label, lw=1.4)
         k = series.shape[0]

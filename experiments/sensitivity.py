@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: runs/sensitivity-<timestamp>)")
     p.add_argument("--overwrite", action="store_true", help="allow writing into an existing non-empty --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from experiments.compare import default_workers
+    p.add_argument("--workers", type=int, default=default_workers(),
+                   help="processes that share the runs of each setting (default: the usable cores)")
     add_config_arguments(p, TrainerConfig(steps=1000))
     return p
 
@@ -117,7 +120,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         label = ",".join(f"{k}={v}" for k, v in setting.items())
         sys.stderr.write(f"setting {label}\n")
         rows, _, _ = run_study(cfg, strategies, scenarios, args.seeds, os.path.join(out, label.replace(",", "_")),
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, workers=args.workers)
         for r in rows:
             all_rows.append(dict(r, setting=label, **setting))
     header = names + CSV_COLUMNS

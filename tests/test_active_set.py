@@ -7,7 +7,7 @@ import torch
 from conftest import exact_values, random_actions, random_states
 from test_mpc import perturbed_theta
 from torch_rlmpc import ParametricMPC, SolverSettings, SolveStatus, build_qp, param_index, solve_mpc
-from torch_rlmpc.active_set import active_mask, shift_v_mask, v_mask_to_q_mask
+from torch_rlmpc.active_set import active_mask, v_mask_to_q_mask
 from torch_rlmpc.solvers import solve
 
 
@@ -88,17 +88,6 @@ def test_v_mask_to_q_mask_drops_the_rows_of_u0():
     sol_q = solve(qp_q, "active", SolverSettings(active_max_iter=1, active_daqp=False), warm_start=warm)
     assert sol_q.fallback.float().mean() <= 0.1
     assert torch.allclose(sol_q.u, sol_v.u[:, 1:], atol=1e-9, rtol=0)
-
-
-def test_shift_v_mask_moves_every_row_one_step_earlier():
-    N = 10
-    g = torch.Generator().manual_seed(3)
-    mask = torch.rand(5, 8 * N, generator=g) < 0.5
-    sh = shift_v_mask(mask, N)
-    st, st2 = mask[:, :6 * N].reshape(5, 3, N, 2), sh[:, :6 * N].reshape(5, 3, N, 2)
-    assert torch.equal(st2[:, :, :-1], st[:, :, 1:]) and torch.equal(st2[:, :, -1], st[:, :, -1])
-    bd, bd2 = mask[:, 6 * N:].reshape(5, 2, N), sh[:, 6 * N:].reshape(5, 2, N)
-    assert torch.equal(bd2[:, :, :-1], bd[:, :, 1:]) and torch.equal(bd2[:, :, -1], bd[:, :, -1])
 
 
 def _states_with_x1_on_a_bound(mpc, th, n=400):

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -100,3 +101,19 @@ def test_sensitivity_writes_a_row_per_setting_and_run(tmp_path):
     assert os.path.isfile(os.path.join(out, "figures", "sensitivity_poor.png"))
     bad = run_cli("--grid", "learning_rate=1,2", "--out", str(tmp_path / "bad"), module="experiments.sensitivity")
     assert bad.returncode == 2 and "valid names" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_shards_cover_the_runs_in_order_and_histories_merge_back():
+    from experiments.compare import _merge_histories, _shard_bounds
+    from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig
+    for n, w in ((140, 2), (5, 2), (3, 8), (1, 1)):
+        b = _shard_bounds(n, w)
+        assert [k for r in b for k in r] == list(range(n)) and len(b) == min(n, w)
+    runs = [RunSpec("nominal", "rl", 0), RunSpec("poor", "sum", 1), RunSpec("poor", "svd", 2)]
+    cfg = TrainerConfig(steps=12)
+    whole = Trainer(runs, cfg).run(12)
+    parts = [Trainer(runs[:1], cfg).run(12), Trainer(runs[1:], cfg).run(12)]
+    merged = _merge_histories(parts)
+    np.testing.assert_allclose(merged.states, whole.states, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(merged.stage_cost, whole.stage_cost, rtol=0, atol=1e-9)
+    assert merged.terminated_at.tolist() == whole.terminated_at.tolist()

@@ -77,10 +77,11 @@ def cli(*args):
 
 def test_cli_resume_gives_a_byte_identical_summary_and_runs_are_deterministic(tmp_path):
     common = ["--steps", "30", "--seeds", "1", "--strategies", "rl,orthogonal", "--scenarios", "poor",
-              "--batch-size", "5", "--fault-rate", "0.05"]
+              "--batch-size", "5", "--fault-rate", "0.05", "--workers", "2"]
     a, b, c = (str(tmp_path / k) for k in "abc")
     assert cli(*common, "--out", a, "--checkpoint-every", "10").returncode == 0
-    assert os.path.isfile(os.path.join(a, "checkpoints", "step20", "trainer.pt"))
+    for shard in (0, 1):    # two worker processes, one run each: one checkpoint file per shard
+        assert os.path.isfile(os.path.join(a, "checkpoints", "step20", f"trainer-{shard}.pt"))
     proc = cli(*common, "--resume", os.path.join(a, "checkpoints", "step20"), "--out", b)
     assert proc.returncode == 0, proc.stderr
     summary = lambda d: open(os.path.join(d, "summary.csv"), "rb").read()

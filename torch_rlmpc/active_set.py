@@ -179,20 +179,6 @@ def refine(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, residual: Tensor):
                 torch.where(better, res, residual))
 
 
-def shift_v_mask(mask: Tensor, horizon: int) -> Tensor:
-    """Shift active sets of V(s) (``(n, 8N)``) one step along the horizon: the receding-horizon warm
-    start of the next policy solve (time i takes time i + 1's rows; the last time keeps its own)."""
-    N = int(horizon)
-    if mask.dim() != 2 or mask.shape[-1] != 8 * N:
-        raise ValueError(f"mask must have shape (n, {8 * N}) (active sets of V(s) with N = {N}), got {tuple(mask.shape)}")
-    n = mask.shape[0]
-    st = mask[:, :6 * N].reshape(n, 3, N, 2)
-    st = torch.cat([st[:, :, 1:], st[:, :, -1:]], dim=2).reshape(n, 6 * N)
-    bd = mask[:, 6 * N:].reshape(n, 2, N)
-    bd = torch.cat([bd[:, :, 1:], bd[:, :, -1:]], dim=2).reshape(n, 2 * N)
-    return torch.cat([st, bd], dim=-1)
-
-
 def _daqp_masks(qp: MPCQP) -> Tuple[Tensor, Tensor]:
     """Active sets found by DAQP, one QP at a time: ``(mask (n, m) bool, found (n,) bool)``."""
     import daqp

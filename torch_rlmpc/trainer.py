@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .active_set import shift_v_mask, v_mask_to_q_mask
+from .active_set import v_mask_to_q_mask
 from .combine import STRATEGIES, get_strategy
 from .jacobians import model_jacobian, value_jacobian
 from .mpc import get_scenario, initial_params, project_psd, solve_mpc
@@ -358,13 +358,16 @@ class Trainer:
         """The batches of MPC problems of the next step, as ``(theta, state, action, warm_start)``.
 
         ``"policy"``: the R policy solves at the current states (``theta (R, p)``, ``state (R, 2)``,
-        no action, the previous step's active sets shifted along the horizon); ``"q"`` and ``"v"``:
+        no action, the previous step's active sets); ``"q"`` and ``"v"``:
         the R x batch_size solves of an update, Q(s_i, a_i) and V(s_{i+1}) of the stored transitions,
         warm-started from the policy solves at s_i and s_{i+1}. The trainer solves exactly these;
         the benchmark times solvers on them.
         """
         R, B, p, N = self.R, self.config.batch_size, NUM_PARAMS, self.mpc_config.horizon
-        warm = None if self.last_active is None else shift_v_mask(self.last_active, N)
+        # unshifted: measured at R = 140 after 300 steps, the previous active set passes the check at
+        # the first solve for 44% of the policy solves, shifted one step along the horizon for 11%
+        # (the closed loop rides the x_1 >= 0 bound under the disturbance; the plan is not followed)
+        warm = self.last_active
         th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
         newest = (self.stored - 1) % B
         nxt = torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
