@@ -130,11 +130,19 @@ def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str) -> L
     return rows
 
 
-def learning_step(runs_count: int, steps: int, device: str, backend: str) -> float:
-    """Milliseconds of wall time per learning step of ``runs_count`` runs, divided by runs_count."""
+def learning_step(runs_count: int, steps: int, device: str, backend: str, offset: int = 0, total: int = 0,
+                  threads: int = 0) -> float:
+    """Milliseconds of wall time per learning step of ``runs_count`` runs, divided by runs_count.
+
+    ``offset``/``total``: time runs ``offset .. offset + runs_count`` of a study of ``total`` runs (a
+    worker's shard); ``threads``: torch threads (0 keeps the default).
+    """
     from torch_rlmpc.trainer import Trainer, TrainerConfig
+    if threads:
+        torch.set_num_threads(threads)
     cfg = TrainerConfig(steps=10_000, device=device, backend=backend)
-    tr = Trainer(_study_runs(runs_count), cfg)
+    runs = _study_runs(max(total, runs_count))[offset:offset + runs_count]
+    tr = Trainer(runs, cfg)
     warm = 100
     tr.run(warm)
     k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
@@ -143,12 +151,44 @@ def learning_step(runs_count: int, steps: int, device: str, backend: str) -> flo
     return (time.perf_counter() - t0) / k / runs_count * 1e3
 
 
+def _shard_step(args):
+    return learning_step(*args)
+
+
+def learning_step_workers(runs_count: int, workers: int, steps: int, device: str, backend: str) -> float:
+    """Like :func:`learning_step`, with the runs split over ``workers`` processes run at the same
+    time (one torch thread each), as ``experiments.compare --workers`` does: wall per step / runs."""
+    import multiprocessing as mp
+    from experiments.compare import _shard_bounds
+    bounds = _shard_bounds(runs_count, workers)
+    jobs = [(len(b), steps, device, backend, b.start, runs_count, 1) for b in bounds]
+    with mp.get_context("spawn").Pool(len(jobs)) as pool:
+        per_run = pool.map(_shard_step, jobs)
+    # each shard's ms per run-step times its runs is its ms per step; the slowest shard sets the pace
+    return max(ms * len(b) for ms, b in zip(per_run, bounds)) / runs_count
+
+
+def full_study_seconds(device: str) -> float:
+    """Wall seconds of the full default study (experiments.compare on its defaults, into a temp folder)."""
+    import tempfile
+    from experiments.compare import DEFAULT_SEEDS, DEFAULT_STEPS, default_workers, run_study
+    from experiments.common import VALID_SCENARIOS, VALID_STRATEGIES
+    from torch_rlmpc.trainer import TrainerConfig
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        run_study(TrainerConfig(steps=DEFAULT_STEPS, device=device), list(VALID_STRATEGIES), list(VALID_SCENARIOS),
+                  DEFAULT_SEEDS, out, progress=False, workers=default_workers())
+        return time.perf_counter() - t0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller batches and fewer repetitions (under a minute)")
     p.add_argument("--json", default=None, help="write the headline numbers to this JSON file")
     p.add_argument("--device", default="cpu", help="torch device for the torch backends (cpu or cuda)")
     p.add_argument("--backends", default="active,ipm,qpth,daqp", help="comma-separated backends to time")
+    p.add_argument("--full-study", action="store_true",
+                   help="also run the full default study once and report its measured wall time (~4 min)")
     args = p.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         sys.stderr.write("benchmark: error: --device cuda but torch sees no CUDA device\n")
@@ -189,6 +229,9 @@ def main(argv=None) -> int:
     us_warm = tot["active_warm_ms"] / tot["n"] * 1e3
     us_daqp = tot["daqp_loop_ms"] / tot["n"] * 1e3
     per_run = {R: learning_step(R, steps, args.device, study_backend) for R in R_list}
+    from experiments.compare import default_workers
+    workers = default_workers()
+    per_run_workers = learning_step_workers(R_best, workers, steps, args.device, study_backend) if workers > 1 else None
     best = min((r for r in rows if r["backend"] == study_backend), key=lambda r: r["us_per_qp"]) \
         if any(r["backend"] == study_backend for r in rows) else min(rows, key=lambda r: r["us_per_qp"])
     print(f"\n| runs R | ms per learning step (whole batch, backend {study_backend}) | ms per run-step | "
@@ -196,18 +239,28 @@ def main(argv=None) -> int:
     print("|---|---|---|---|")
     for R, ms in per_run.items():
         print(f"| {R} | {ms * R:.1f} | {ms:.3f} | {ms * FULL_STUDY_RUN_STEPS / 1e3 / 60:.1f} min |")
+    if per_run_workers is not None:
+        ms = per_run_workers
+        print(f"| {R_best} in {workers} worker processes (the study's default) | {ms * R_best:.1f} | {ms:.3f} | "
+              f"{ms * FULL_STUDY_RUN_STEPS / 1e3 / 60:.1f} min |")
+    measured = full_study_seconds(args.device) if args.full_study else None
+    if measured is not None:
+        print(f"\nfull default study measured: {measured:.0f} s wall ({measured / 60:.1f} min), "
+              f"{measured / FULL_STUDY_RUN_STEPS * 1e3:.3f} ms per run-step")
     peer_ms = 7.0
-    print(f"\nratios (one run, this machine): ms per run-step at R={R_best}: {per_run[R_best]:.3f} "
-          f"(peer CasADi+fatrop: {peer_ms} ms, {peer_ms / per_run[R_best]:.1f}x faster); "
+    headline = per_run_workers if per_run_workers is not None else per_run[R_best]
+    print(f"\nratios (one run, this machine): ms per run-step at R={R_best}: {headline:.3f} "
+          f"(peer CasADi+fatrop: {peer_ms} ms, {peer_ms / headline:.1f}x faster); "
           f"study QPs: active warm {us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); "
           f"best {best['backend']} forward (cold, random states) {best['us_per_qp']:.1f} us per QP at batch "
           f"{best['batch']} vs DAQP looped {ref:.1f} ({best['us_per_qp'] / ref:.2f}x)")
     if args.json:
-        payload = {"ms_per_run_step": per_run[R_best], "runs": R_best, "us_per_qp": best["us_per_qp"],
+        payload = {"ms_per_run_step": headline, "ms_per_run_step_one_process": per_run[R_best],
+                   "workers": workers, "measured_full_study_s": measured, "runs": R_best, "us_per_qp": best["us_per_qp"],
                    "us_per_qp_batch": best["batch"], "backend": study_backend, "device": device_name,
                    "daqp_us_per_qp": ref, "study_us_per_qp_active_warm": us_warm,
                    "study_us_per_qp_daqp_looped": us_daqp, "machine": machine, "table": rows,
-                   "study_qps": qrows, "projected_full_study_s": per_run[R_best] * FULL_STUDY_RUN_STEPS / 1e3}
+                   "study_qps": qrows, "projected_full_study_s": headline * FULL_STUDY_RUN_STEPS / 1e3}
         with open(args.json, "w") as fh:
             json.dump(payload, fh, indent=2)
     return 0

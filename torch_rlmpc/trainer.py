@@ -78,9 +78,10 @@ class TrainerConfig:
     """Safety rollback: upper corner of the safety box (all corners infinite disables the rollback)."""
     guard_window: int = 500
     """Safety rollback: a theta is certified after a window of this many steps without leaving the
-    box; a rollback restores the older of the last two certified thetas (at least one window old,
-    measured: recent thetas often cannot recover the state, ones 600-1000 steps old could), and the
-    run then does not learn for half a window."""
+    box (the theta at the window's start); after a rollback the run does not learn for half a window."""
+    guard_restore: str = "best"
+    """Safety rollback: which theta a rollback restores: best (the certified theta whose window had
+    the lowest mean stage cost) or older (the older of the last two certified thetas)."""
     guard_shrink: float = 0.5
     """Safety rollback: factor applied to the run's step lengths (alpha and beta) at each rollback."""
     null_rtol: float = 1e-6
@@ -133,6 +134,8 @@ class TrainerConfig:
             raise ValueError(f"guard_low and guard_high must be 2 numbers each with guard_low < guard_high "
                              f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
         self.guard_low, self.guard_high = lo_hi
+        if self.guard_restore not in ("older", "best"):
+            raise ValueError(f"guard_restore must be 'older' or 'best', got {self.guard_restore!r}")
         if not (0.0 < self.guard_shrink <= 1.0):
             raise ValueError(f"guard_shrink must lie in (0, 1], got {self.guard_shrink!r}")
         if not (math.isfinite(self.hier_lambda) and self.hier_lambda > 0):
@@ -312,6 +315,9 @@ class Trainer:
         self.theta_recent = self.theta.cpu().clone()        # the newer one
         self.theta_candidate = self.theta.cpu().clone()
         self.window_ok = np.ones(R, dtype=bool)
+        self.window_cost = np.zeros(R)
+        self.theta_best = self.theta.cpu().clone()          # the certified theta of the cheapest window
+        self.best_cost = np.full(R, np.inf)
         self.step_scale = torch.ones(R, dtype=self.dtype)
         self.cooldown = np.zeros(R, dtype=np.int64)
         self.rollbacks = np.zeros(R, dtype=np.int64)
@@ -507,7 +513,7 @@ class Trainer:
         self.t += 1
         nan = np.full(R, np.nan)
         rec = {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(R)}
-        self._guard(s_next)
+        self._guard(s_next, cost)
         if self.stored >= B and self.t % cfg.update_every == 0:
             rec = self.update()
         rec["stage_cost"] = cost.numpy()
@@ -519,8 +525,8 @@ class Trainer:
         if self.loggers is not None and (self.t % cfg.log_every == 0 or self.t == cfg.steps):
             self._log()
 
-    def _guard(self, x: Tensor) -> None:
-        """Safety rollback on the observed state ``x (R, 2)`` (TrainerConfig.guard_*)."""
+    def _guard(self, x: Tensor, cost: Tensor) -> None:
+        """Safety rollback on the observed state ``x (R, 2)`` and stage cost ``(R,)`` (TrainerConfig.guard_*)."""
         cfg = self.config
         lo = torch.tensor(cfg.guard_low, dtype=x.dtype)
         hi = torch.tensor(cfg.guard_high, dtype=x.dtype)
@@ -528,11 +534,12 @@ class Trainer:
             return
         over = ((x < lo) | (x > hi)).any(-1).numpy() | ~torch.isfinite(x).all(-1).numpy()
         self.window_ok &= ~over
+        self.window_cost += np.nan_to_num(cost.numpy(), nan=np.inf)
         self.cooldown = np.maximum(self.cooldown - 1, 0)
         trig = over & (self.cooldown == 0) & self.alive
         if trig.any():
             idx = torch.from_numpy(np.flatnonzero(trig))
-            safe = self.theta_safe[idx]
+            safe = (self.theta_best if cfg.guard_restore == "best" else self.theta_safe)[idx]
             self.theta[idx] = safe.to(self.device)
             self.theta_recent[idx] = safe
             self.theta_candidate[idx] = safe
@@ -540,7 +547,13 @@ class Trainer:
             self.cooldown[trig] = cfg.guard_window // 2
             self.rollbacks += trig.astype(np.int64)
         if self.t % cfg.guard_window == 0:
-            good = torch.from_numpy(self.window_ok & (self.cooldown == 0))[:, None]
+            clean = self.window_ok & (self.cooldown == 0)
+            good = torch.from_numpy(clean)[:, None]
+            mean_cost = self.window_cost / cfg.guard_window
+            better = torch.from_numpy(clean & (mean_cost < self.best_cost))[:, None]
+            self.theta_best = torch.where(better, self.theta_candidate, self.theta_best)
+            self.best_cost = np.where(better[:, 0].numpy(), mean_cost, self.best_cost)
+            self.window_cost[:] = 0.0
             self.theta_safe = torch.where(good, self.theta_recent, self.theta_safe)
             self.theta_recent = torch.where(good, self.theta_candidate, self.theta_recent)
             self.theta_candidate = self.theta.cpu().clone()
@@ -619,7 +632,8 @@ class Trainer:
             "last_active": None if self.last_active is None else self.last_active.clone(),
             "solver_failures": self.solver_failures.copy(), "rejected_steps": self.rejected_steps.copy(),
             "guard": {"theta_safe": self.theta_safe.clone(), "theta_candidate": self.theta_candidate.clone(),
-                      "theta_recent": self.theta_recent.clone(),
+                      "theta_recent": self.theta_recent.clone(), "theta_best": self.theta_best.clone(),
+                      "best_cost": self.best_cost.copy(), "window_cost": self.window_cost.copy(),
                       "window_ok": self.window_ok.copy(), "step_scale": self.step_scale.clone(),
                       "cooldown": self.cooldown.copy(), "rollbacks": self.rollbacks.copy(),
                       "alive": self.alive.copy(), "terminated_at": self.terminated_at.copy()},
@@ -654,6 +668,8 @@ class Trainer:
         if g is not None:
             self.theta_safe, self.theta_candidate = g["theta_safe"].clone(), g["theta_candidate"].clone()
             self.theta_recent = g["theta_recent"].clone()
+            self.theta_best, self.best_cost = g["theta_best"].clone(), g["best_cost"].copy()
+            self.window_cost = g["window_cost"].copy()
             self.window_ok, self.step_scale = g["window_ok"].copy(), g["step_scale"].clone()
             self.cooldown, self.rollbacks = g["cooldown"].copy(), g["rollbacks"].copy()
             self.alive, self.terminated_at = g["alive"].copy(), g["terminated_at"].copy()
