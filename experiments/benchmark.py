@@ -220,7 +220,7 @@ def main(argv=None) -> int:
     qrows = study_qp_rows(R_best, 100, reps, args.device)
     print(f"\nThe study's own QPs (one step of R = {R_best} runs after 100 learning steps), solvers side by side "
           "(ms per batch; active warm = warm-started as the trainer does; DAQP = its C solver looped, no polish):\n")
-    print("| problems | QPs | active warm ms | active cold ms | ipm ms | DAQP looped ms | fallback to DAQP/ipm |")
+    print("| problems | QPs | active warm ms | active cold ms | ipm ms | DAQP looped ms | warm: fraction left to the ipm |")
     print("|---|---|---|---|---|---|---|")
     for r in qrows:
         print(f"| {r['problems']} | {r['n']:.0f} | {r['active_warm_ms']:.2f} | {r['active_cold_ms']:.2f} | "

@@ -142,6 +142,32 @@ def csv_text(rows: List[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
+    """Markdown: medians over the runs not lost of the 100-step average cost at several times, the
+    final parameter error and the early |TD| average, per scenario and strategy."""
+    import warnings
+    from torch_rlmpc.trainer import moving_average
+    T = history.stage_cost.shape[1]
+    times = [t for t in times if t <= T] or [T]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ma_cost = moving_average(history.stage_cost)
+        ma_td = moving_average(np.abs(history.td_abs))
+    lost = lost_steps(history) >= 0
+    head = ("| scenario | strategy | " + " | ".join(f"cost ma100 t={t}" for t in times)
+            + f" | param error t={T} | |TD| ma100 t={times[0]} | lost |")
+    out = ["Medians over the runs that were not lost:", "", head, "|---|---|" + "---|" * (len(times) + 3)]
+    seen = list(dict.fromkeys((r.scenario, r.strategy) for r in runs))
+    for sc, st in sorted(seen, key=lambda k: (k[0] != "nominal", k[0], VALID_STRATEGIES.index(k[1]))):
+        idx = [i for i, r in enumerate(runs) if r.scenario == sc and r.strategy == st]
+        keep = [i for i in idx if not lost[i]]
+        med = (lambda a: float(np.nanmedian(a)) if len(keep) else float("nan"))
+        cells = [f"{med(ma_cost[keep, t - 1]):.3g}" for t in times]
+        cells += [f"{med(history.param_error[keep, T - 1]):.3g}", f"{med(ma_td[keep, times[0] - 1]):.3g}"]
+        out.append(f"| {sc} | {st} | " + " | ".join(cells) + f" | {len(idx) - len(keep)} |")
+    return "\n".join(out) + "\n"
+
+
 def markdown_summary(rows: List[dict], header: str) -> str:
     metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
                ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
@@ -326,6 +352,7 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     header = (f"# Study summary\n\n{len(runs)} runs ({', '.join(scenarios)} x {', '.join(strategies)} x {seeds} seeds), "
               f"{config.steps} steps each. {extra_header}")
     atomic_write_text(os.path.join(out, "summary.md"), markdown_summary(rows, header))
+    atomic_write_text(os.path.join(out, "convergence.md"), convergence_table(runs, history))
     return rows, history, wall
 
 

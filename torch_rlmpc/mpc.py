@@ -226,7 +226,8 @@ class ParametricMPC(nn.Module):
         self.S.copy_(project_psd(self.S, min_eig))
 
     # ---- evaluation --------------------------------------------------------------------------
-    def forward(self, state, action=None, *, theta: Optional[Tensor] = None) -> MPCResult:
+    def forward(self, state, action=None, *, theta: Optional[Tensor] = None,
+                warm_start: Optional[Tensor] = None) -> MPCResult:
         """Solve the MPC for a batch of states.
 
         Args:
@@ -234,6 +235,9 @@ class ParametricMPC(nn.Module):
             action: ``(B, 1)`` imposed first inputs a in [-1, 1] for Q(s, a); None for V(s).
             theta: optional parameter override, ``(p,)`` or ``(B, p)`` (one parameter set per sample,
                 e.g. one per run); by default the module's own parameters.
+            warm_start: optional ``(B, m)`` bool active sets, e.g. ``previous_result.active`` of
+                nearby problems of the same kind; the ``"active"`` backend starts from them (a wrong
+                guess costs time, never accuracy), the others ignore them.
         Returns:
             :class:`MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` is pi(s) for V.
         """
@@ -243,7 +247,8 @@ class ParametricMPC(nn.Module):
             th = self.theta().unsqueeze(0).expand(n, NUM_PARAMS)
         else:
             th = validate_theta(theta, n, self.dtype, self.device)
-        return solve_mpc(th, state, action, self.config, self.backend, self.solver_settings, self.differentiate)
+        return solve_mpc(th, state, action, self.config, self.backend, self.solver_settings, self.differentiate,
+                         warm_start=warm_start)
 
     def value(self, state, *, theta=None) -> Tensor:
         """V(s): ``(B,)``."""
