@@ -130,18 +130,18 @@ def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str) -> L
     return rows
 
 
-def learning_step(runs_count: int, steps: int, device: str, backend: str, offset: int = 0, total: int = 0,
-                  threads: int = 0) -> float:
+def learning_step(runs_count: int, steps: int, device: str, backend: str, threads: int = 0,
+                  indices=None) -> float:
     """Milliseconds of wall time per learning step of ``runs_count`` runs, divided by runs_count.
 
-    ``offset``/``total``: time runs ``offset .. offset + runs_count`` of a study of ``total`` runs (a
-    worker's shard); ``threads``: torch threads (0 keeps the default).
+    ``indices``: time these runs of the study's list (a worker's shard); ``threads``: torch threads
+    (0 keeps the default).
     """
     from torch_rlmpc.trainer import Trainer, TrainerConfig
     if threads:
         torch.set_num_threads(threads)
     cfg = TrainerConfig(steps=10_000, device=device, backend=backend)
-    runs = _study_runs(max(total, runs_count))[offset:offset + runs_count]
+    runs = _study_runs(runs_count) if indices is None else [_study_runs(max(indices) + 1)[k] for k in indices]
     tr = Trainer(runs, cfg)
     warm = 100
     tr.run(warm)
@@ -152,7 +152,8 @@ def learning_step(runs_count: int, steps: int, device: str, backend: str, offset
 
 
 def _shard_step(args):
-    return learning_step(*args)
+    idx, steps, device, backend, threads = args
+    return learning_step(len(idx), steps, device, backend, threads=threads, indices=idx)
 
 
 def learning_step_workers(runs_count: int, workers: int, steps: int, device: str, backend: str) -> float:
@@ -161,11 +162,11 @@ def learning_step_workers(runs_count: int, workers: int, steps: int, device: str
     import multiprocessing as mp
     from experiments.compare import _shard_bounds
     bounds = _shard_bounds(runs_count, workers)
-    jobs = [(len(b), steps, device, backend, b.start, runs_count, 1) for b in bounds]
+    jobs = [(idx, steps, device, backend, 1) for idx in bounds]
     with mp.get_context("spawn").Pool(len(jobs)) as pool:
         per_run = pool.map(_shard_step, jobs)
     # each shard's ms per run-step times its runs is its ms per step; the slowest shard sets the pace
-    return max(ms * len(b) for ms, b in zip(per_run, bounds)) / runs_count
+    return max(ms * len(idx) for ms, idx in zip(per_run, bounds)) / runs_count
 
 
 def full_study_seconds(device: str) -> float:

@@ -195,11 +195,11 @@ def markdown_summary(rows: List[dict], header: str) -> str:
     return "\n".join(out) + "\n"
 
 
-def _shard_bounds(n_runs: int, workers: int) -> List[range]:
-    """Contiguous slices of the run list, one per worker."""
+def _shard_bounds(n_runs: int, workers: int) -> List[List[int]]:
+    """The run indices of each worker, dealt round-robin (run k to worker k mod workers), so that
+    every worker gets a similar mix of scenarios and strategies (the slowest worker sets the pace)."""
     workers = max(1, min(workers, n_runs))
-    cuts = [round(i * n_runs / workers) for i in range(workers + 1)]
-    return [range(cuts[i], cuts[i + 1]) for i in range(workers)]
+    return [list(range(i, n_runs, workers)) for i in range(workers)]
 
 
 def _checkpoint_path(out: str, step: int, shard: int, shards: int) -> str:
@@ -244,12 +244,22 @@ def _worker_main(queue, shard, *args):
         queue.put((shard, None, traceback.format_exc()))
 
 
-def _merge_histories(parts):
+def _merge_histories(parts, bounds=None):
+    """One History from the shards' histories; ``bounds`` (each shard's run indices) puts the runs
+    back in their original order (default: the shards' order)."""
     from torch_rlmpc.trainer import History
+    order = None
+    if bounds is not None:
+        flat = [k for idx in bounds for k in idx]
+        order = np.argsort(np.asarray(flat))
     fields = {}
     for name in History.__dataclass_fields__:
         vals = [getattr(h, name) for h in parts]
-        fields[name] = None if any(v is None for v in vals) else np.concatenate(vals, axis=0)
+        if any(v is None for v in vals):
+            fields[name] = None
+            continue
+        merged = np.concatenate(vals, axis=0)
+        fields[name] = merged if order is None else merged[order]
     return History(**fields)
 
 
@@ -257,7 +267,7 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
               checkpoint=None, workers=1):
     """Run the study and write every output; returns (rows, history, wall seconds).
 
-    The runs are split into ``workers`` contiguous shards, each advanced by its own Trainer in its
+    The runs are dealt round-robin into ``workers`` shards, each advanced by its own Trainer in its
     own process (one torch thread each), which uses several cores: on 2 cores two shards of 70 runs
     took 7.2 s for 300 steps where one process with all 140 runs took 12.3 s. A run's numbers depend
     on its shard's batch only through rounding (tested to 1e-9 per step), which long runs amplify:
@@ -269,14 +279,17 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     from torch_rlmpc.trainer import RunSpec
     from experiments.figures import paper_figures, read_png
     if checkpoint is not None:
-        runs = [RunSpec(*r) for ck in checkpoint for r in ck["runs"]]
+        n_total = sum(len(ck["runs"]) for ck in checkpoint)
+        bounds = _shard_bounds(n_total, len(checkpoint))
+        runs = [None] * n_total
+        for ck, idx in zip(checkpoint, bounds):
+            if len(idx) != len(ck["runs"]):
+                raise ValueError("the checkpoint's shards do not match a round-robin split of its runs")
+            for k, r in zip(idx, ck["runs"]):
+                runs[k] = RunSpec(*r)
         scenarios = list(dict.fromkeys(r.scenario for r in runs))
         strategies = list(dict.fromkeys(r.strategy for r in runs))
         seeds = len({r.seed for r in runs})
-        bounds, start = [], 0
-        for ck in checkpoint:
-            bounds.append(range(start, start + len(ck["runs"])))
-            start += len(ck["runs"])
         t_start = int(checkpoint[0]["t"])
     else:
         runs = [RunSpec(sc, st, config.seed + k) for sc in scenarios for st in strategies for k in range(seeds)]
@@ -335,7 +348,7 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
         if errors:
             raise RuntimeError("study worker failed:\n" + errors[0])
         parts = [results[i] for i in range(shards)]
-    history = _merge_histories(parts)
+    history = _merge_histories(parts, bounds)
     bar.update(config.steps - bar.n)
     bar.close()
     wall = time.perf_counter() - t0

@@ -108,12 +108,14 @@ def test_shards_cover_the_runs_in_order_and_histories_merge_back():
     from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig
     for n, w in ((140, 2), (5, 2), (3, 8), (1, 1)):
         b = _shard_bounds(n, w)
-        assert [k for r in b for k in r] == list(range(n)) and len(b) == min(n, w)
+        assert sorted(k for r in b for k in r) == list(range(n)) and len(b) == min(n, w)
+        assert max(map(len, b)) - min(map(len, b)) <= 1
     runs = [RunSpec("nominal", "rl", 0), RunSpec("poor", "sum", 1), RunSpec("poor", "svd", 2)]
     cfg = TrainerConfig(steps=12)
     whole = Trainer(runs, cfg).run(12)
-    parts = [Trainer(runs[:1], cfg).run(12), Trainer(runs[1:], cfg).run(12)]
-    merged = _merge_histories(parts)
+    bounds = _shard_bounds(3, 2)                          # [[0, 2], [1]]
+    parts = [Trainer([runs[k] for k in idx], cfg).run(12) for idx in bounds]
+    merged = _merge_histories(parts, bounds)
     np.testing.assert_allclose(merged.states, whole.states, rtol=0, atol=1e-9)
     np.testing.assert_allclose(merged.stage_cost, whole.stage_cost, rtol=0, atol=1e-9)
     assert merged.terminated_at.tolist() == whole.terminated_at.tolist()

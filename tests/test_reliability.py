@@ -145,7 +145,8 @@ def test_safety_rollback_restores_the_snapshot_shrinks_the_steps_and_pauses_lear
     assert h.rollbacks[0] >= 1 and np.isfinite(tr.theta.numpy()).all()
     # a disabled guard never rolls back, and the same run then learns
     inf = (math.inf, math.inf)
-    tr2 = Trainer([RunSpec("poor", "sum", 0)], TrainerConfig(steps=400, guard_low=(-math.inf, -math.inf), guard_high=inf))
+    tr2 = Trainer([RunSpec("poor", "sum", 0)], TrainerConfig(steps=400, guard_low=(-math.inf, -math.inf), guard_high=inf,
+                                                               guard_cost_factor=math.inf))
     tr2.run(400)
     assert tr2.rollbacks[0] == 0
     assert not torch.equal(tr2.theta[0], theta0[0])

@@ -79,6 +79,9 @@ class TrainerConfig:
     guard_window: int = 500
     """Safety rollback: a theta is certified after a window of this many steps without leaving the
     box (the theta at the window's start); after a rollback the run does not learn for half a window."""
+    guard_cost_factor: float = 20.0
+    """Safety rollback: also roll back when the last 100 steps' mean stage cost exceeds this factor
+    times the mean cost of the best certified window (inf disables this trigger)."""
     guard_restore: str = "best"
     """Safety rollback: which theta a rollback restores: best (the certified theta whose window had
     the lowest mean stage cost) or older (the older of the last two certified thetas)."""
@@ -134,6 +137,8 @@ class TrainerConfig:
             raise ValueError(f"guard_low and guard_high must be 2 numbers each with guard_low < guard_high "
                              f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
         self.guard_low, self.guard_high = lo_hi
+        if not (self.guard_cost_factor > 1.0):
+            raise ValueError(f"guard_cost_factor must be > 1 (inf disables it), got {self.guard_cost_factor!r}")
         if self.guard_restore not in ("older", "best"):
             raise ValueError(f"guard_restore must be 'older' or 'best', got {self.guard_restore!r}")
         if not (0.0 < self.guard_shrink <= 1.0):
@@ -316,6 +321,8 @@ class Trainer:
         self.theta_candidate = self.theta.cpu().clone()
         self.window_ok = np.ones(R, dtype=bool)
         self.window_cost = np.zeros(R)
+        self.cost_ring = np.zeros((R, 100))                 # the last 100 stage costs of each run
+        self.cost_count = np.zeros(R, dtype=np.int64)
         self.theta_best = self.theta.cpu().clone()          # the certified theta of the cheapest window
         self.best_cost = np.full(R, np.inf)
         self.step_scale = torch.ones(R, dtype=self.dtype)
@@ -530,13 +537,19 @@ class Trainer:
         cfg = self.config
         lo = torch.tensor(cfg.guard_low, dtype=x.dtype)
         hi = torch.tensor(cfg.guard_high, dtype=x.dtype)
-        if not bool(torch.isfinite(torch.cat([lo, hi])).any()):
+        if not bool(torch.isfinite(torch.cat([lo, hi])).any()) and math.isinf(cfg.guard_cost_factor):
             return
         over = ((x < lo) | (x > hi)).any(-1).numpy() | ~torch.isfinite(x).all(-1).numpy()
         self.window_ok &= ~over
+        c = np.nan_to_num(cost.numpy(), nan=0.0)
+        self.cost_ring[:, self.t % self.cost_ring.shape[1]] = c
+        self.cost_count += 1
+        full = self.cost_count >= self.cost_ring.shape[1]
+        with np.errstate(invalid="ignore"):
+            costly = full & (self.cost_ring.mean(1) > cfg.guard_cost_factor * self.best_cost)
         self.window_cost += np.nan_to_num(cost.numpy(), nan=np.inf)
         self.cooldown = np.maximum(self.cooldown - 1, 0)
-        trig = over & (self.cooldown == 0) & self.alive
+        trig = (over | costly) & (self.cooldown == 0) & self.alive
         if trig.any():
             idx = torch.from_numpy(np.flatnonzero(trig))
             safe = (self.theta_best if cfg.guard_restore == "best" else self.theta_safe)[idx]
@@ -546,6 +559,7 @@ class Trainer:
             self.step_scale[idx] *= cfg.guard_shrink
             self.cooldown[trig] = cfg.guard_window // 2
             self.rollbacks += trig.astype(np.int64)
+            self.cost_count[trig] = 0
         if self.t % cfg.guard_window == 0:
             clean = self.window_ok & (self.cooldown == 0)
             good = torch.from_numpy(clean)[:, None]
@@ -634,6 +648,7 @@ class Trainer:
             "guard": {"theta_safe": self.theta_safe.clone(), "theta_candidate": self.theta_candidate.clone(),
                       "theta_recent": self.theta_recent.clone(), "theta_best": self.theta_best.clone(),
                       "best_cost": self.best_cost.copy(), "window_cost": self.window_cost.copy(),
+                      "cost_ring": self.cost_ring.copy(), "cost_count": self.cost_count.copy(),
                       "window_ok": self.window_ok.copy(), "step_scale": self.step_scale.clone(),
                       "cooldown": self.cooldown.copy(), "rollbacks": self.rollbacks.copy(),
                       "alive": self.alive.copy(), "terminated_at": self.terminated_at.copy()},
@@ -670,6 +685,7 @@ class Trainer:
             self.theta_recent = g["theta_recent"].clone()
             self.theta_best, self.best_cost = g["theta_best"].clone(), g["best_cost"].copy()
             self.window_cost = g["window_cost"].copy()
+            self.cost_ring, self.cost_count = g["cost_ring"].copy(), g["cost_count"].copy()
             self.window_ok, self.step_scale = g["window_ok"].copy(), g["step_scale"].clone()
             self.cooldown, self.rollbacks = g["cooldown"].copy(), g["rollbacks"].copy()
             self.alive, self.terminated_at = g["alive"].copy(), g["terminated_at"].copy()
