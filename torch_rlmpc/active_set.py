@@ -9,9 +9,10 @@ Optim. 13(3), 2002)::
     active_i  <=>  lam_i + c (G z - h)_i > 0
 
 and it is solved again. Samples that have not passed after ``SolverSettings.active_max_iter``
-iterations, or whose active set is degenerate (a singular reduced system), are handed to the
-interior point (:func:`torch_rlmpc.solvers.solve_ipm`), so the backend is exactly as robust as
-``"ipm"`` and never returns an unverified point.
+iterations (the rule can cycle on ill-conditioned problems) or whose Hessian is not positive
+definite get DAQP's active set (its C solver, one QP at a time), then the same exact solve and
+check; what still fails goes to the interior point (:func:`torch_rlmpc.solvers.solve_ipm`). So the
+backend is as robust as ``"ipm"`` and never returns an unverified point.
 
 Why it is fast here: in the learning loop the active set barely changes from one solve to the next
 (the policy at s_t vs s_{t-1}; Q(s_t, a_t) vs the policy solve that chose a_t), so a warm start from
