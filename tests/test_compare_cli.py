@@ -85,7 +85,8 @@ def test_help_lists_every_hyperparameter():
     assert proc.returncode == 0
     for flag in ("--steps", "--seeds", "--strategies", "--scenarios", "--out", "--device", "--overwrite",
                  "--alpha", "--beta", "--lambda-q", "--lambda-f", "--batch-size", "--update-every",
-                 "--exploration", "--exploration-scale", "--max-step-norm", "--fault-rate"):
+                 "--exploration", "--exploration-scale", "--max-step-norm", "--fault-rate", "--workers",
+                 "--backend", "--guard-low", "--guard-high", "--guard-cost-factor", "--guard-restore"):
         assert flag in proc.stdout, flag
 
 
@@ -119,3 +120,18 @@ def test_shards_cover_the_runs_in_order_and_histories_merge_back():
     np.testing.assert_allclose(merged.states, whole.states, rtol=0, atol=1e-9)
     np.testing.assert_allclose(merged.stage_cost, whole.stage_cost, rtol=0, atol=1e-9)
     assert merged.terminated_at.tolist() == whole.terminated_at.tolist()
+
+
+def test_benchmark_quick_writes_the_headline_json(tmp_path):
+    import json
+    path = str(tmp_path / "bench.json")
+    proc = run_cli("--quick", "--backends", "active", "--json", path, module="experiments.benchmark")
+    assert proc.returncode == 0, proc.stderr
+    data = json.load(open(path))
+    for key in ("ms_per_run_step", "us_per_qp", "backend", "device"):
+        assert key in data, key
+    assert data["backend"] == "active" and data["device"] == "cpu"
+    assert data["ms_per_run_step"] > 0 and data["us_per_qp"] > 0
+    assert "| active | 256 |" in proc.stdout and "DAQP C solver looped" in proc.stdout
+    bad = run_cli("--backends", "nope", module="experiments.benchmark")
+    assert bad.returncode == 2 and "unknown backend 'nope'" in bad.stderr and "Traceback" not in bad.stderr
