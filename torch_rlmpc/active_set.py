@@ -214,7 +214,7 @@ def solve_active(qp: MPCQP, settings, warm_start: Optional[Tensor] = None):
         :class:`torch_rlmpc.solvers.QPSolution` whose ``fallback (n,)`` marks the samples that were
         solved by the interior point.
     """
-    from .solvers import QPSolution, _status, kkt_residual, solve_ipm
+    from .solvers import QPSolution, SolveStatus, _status, kkt_residual, solve_ipm
     with torch.no_grad():
         n, m, nu, m2 = qp.n, qp.m, qp.nu, qp.m2
         dt, dev = qp.H.dtype, qp.H.device
@@ -269,7 +269,7 @@ def solve_active(qp: MPCQP, settings, warm_start: Optional[Tensor] = None):
             sol_f = solve_ipm(qp.select(j), settings)
             u[j], sigma[j], lam[j], residual[j] = sol_f.u, sol_f.sigma, sol_f.lam, sol_f.residual
             failed = torch.zeros(n, dtype=torch.bool, device=dev)
-            failed[j] = sol_f.status == 2
+            failed[j] = sol_f.status == int(SolveStatus.FAILED)
             status = _status(residual, settings.accept_tol, failed)
         else:
             status = _status(residual, settings.accept_tol)

@@ -439,10 +439,11 @@ class Trainer:
         st_q = torch.full((R * B,), int(SolveStatus.FAILED), dtype=torch.int64)
         st_v = st_q.clone()
         if bool(live.any()):
-            ql, Jl, res_q = value_jacobian(th[live], s[live].to(self.device), a[live].to(self.device),
+            th_live = th[live.to(th.device)]
+            ql, Jl, res_q = value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device),
                                            self.mpc_config, cfg.backend, self.settings,
                                            warm_start=warm_q[live].to(self.device))
-            res_v = self._solve(th[live], s2[live], None, warm_v[live])
+            res_v = self._solve(th_live, s2[live], None, warm_v[live])
             q[live], J_Q[live], v2[live] = ql.cpu(), Jl.cpu(), res_v.value.cpu()
             st_q[live], st_v[live] = res_q.status.cpu(), res_v.status.cpu()
         q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
