@@ -79,7 +79,7 @@ class TrainerConfig:
     guard_window: int = 500
     """Safety rollback: a theta is certified after a window of this many steps without leaving the
     box (the theta at the window's start); after a rollback the run does not learn for half a window."""
-    guard_cost_factor: float = 20.0
+    guard_cost_factor: float = 5.0
     """Safety rollback: also roll back when the last 100 steps' mean stage cost exceeds this factor
     times the mean cost of the best certified window (inf disables this trigger)."""
     guard_restore: str = "best"
