@@ -208,11 +208,11 @@ def _checkpoint_path(out: str, step: int, shard: int, shards: int) -> str:
 
 
 def _train_shard(shard, shards, runs, config, logdirs, checkpoint_every, out, checkpoint, threads,
-                 counter=None):
+                 on_step=None):
     """Advance one shard of the study's runs to ``config.steps``; returns its History.
 
-    Runs in a worker process (or in-process for one shard); ``counter`` (a shared integer) reports
-    the steps done for the parent's progress bar.
+    Runs in a worker process (or in-process for one shard); ``on_step(t)`` reports the steps done,
+    for the progress bar.
     """
     import torch
     from torch_rlmpc.trainer import Trainer
@@ -223,8 +223,8 @@ def _train_shard(shard, shards, runs, config, logdirs, checkpoint_every, out, ch
         trainer.load_state_dict(checkpoint)
 
     def after_step(tr):
-        if counter is not None:
-            counter.value = tr.t
+        if on_step is not None:
+            on_step(tr.t)
         if checkpoint_every and tr.t % checkpoint_every == 0:
             tr.save_checkpoint(_checkpoint_path(out, tr.t, shard, shards))
 
@@ -237,8 +237,12 @@ def _train_shard(shard, shards, runs, config, logdirs, checkpoint_every, out, ch
 
 
 def _worker_main(queue, shard, *args):
+    *args, counter = args
+
+    def on_step(t):
+        counter.value = t
     try:
-        queue.put((shard, _train_shard(shard, *args), None))
+        queue.put((shard, _train_shard(shard, *args, on_step=on_step), None))
     except BaseException:  # report any failure to the parent, which raises it
         import traceback
         queue.put((shard, None, traceback.format_exc()))
@@ -308,19 +312,7 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
                 None if checkpoint is None else checkpoint[i], 1 if shards > 1 else 0)
 
     if shards == 1:
-        class _Count:
-            def __init__(self):
-                self._v = t_start
-
-            @property
-            def value(self):
-                return self._v
-
-            @value.setter
-            def value(self, v):
-                bar.update(v - self._v)
-                self._v = v
-        parts = [_train_shard(0, *shard_args(0), counter=_Count())]
+        parts = [_train_shard(0, *shard_args(0), on_step=lambda t: bar.update(t - bar.n))]
     else:
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()

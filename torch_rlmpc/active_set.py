@@ -64,7 +64,7 @@ def _normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None) -> Tenso
     else:
         lo = lo & ~up
         bl = bl & ~bu
-    const = qp.T.abs().sum(-1) == 0                                    # (n, m2)
+    const = qp.constant_rows()
     cup, clo = qp.hu < 0, qp.hl < 0
     up = torch.where(const, cup, up)
     lo = torch.where(const, clo & ~cup, lo)

@@ -203,6 +203,10 @@ class MPCQP:
         """``L = objective + lam^T (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
         return self.objective(u, sigma) + (lam * (self.G_times(u, sigma) - self.h())).sum(-1)
 
+    def constant_rows(self) -> Tensor:
+        """``(n, m2)`` bool: state rows that do not depend on the free inputs (x_0 = s, and x_1 for Q)."""
+        return self.T.detach().abs().sum(-1) == 0
+
     def select(self, idx: Tensor) -> "MPCQP":
         """The sub-batch ``idx`` (an index or boolean tensor over the n problems) as a new MPCQP."""
         fa = None if self.fixed_action is None else self.fixed_action[idx]

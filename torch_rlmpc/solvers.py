@@ -323,7 +323,7 @@ def canonical_duals(qp: MPCQP, sol: QPSolution, tol: float = 1e-9) -> QPSolution
         A :class:`QPSolution` with ``lam (n, m)`` adjusted on those rows (a new tensor).
     """
     m2 = qp.m2
-    const = qp.T.detach().abs().sum(-1) == 0                                     # (n, m2)
+    const = qp.constant_rows()
     on_up = const & (qp.hu.detach().abs() <= tol)
     on_lo = const & (qp.hl.detach().abs() <= tol) & ~on_up
     if not bool((on_up | on_lo).any()):
@@ -358,7 +358,7 @@ def polish(qp: MPCQP, sol: QPSolution, settings: SolverSettings) -> QPSolution:
         # a constant state row on its bound duplicates its slack's nonnegativity row: keep only the
         # latter (the two duals are split again by canonical_duals), else the system is singular
         m2 = qp.m2
-        const = (qp.T.abs().sum(-1) == 0) & act[:, 2 * m2:3 * m2]
+        const = qp.constant_rows() & act[:, 2 * m2:3 * m2]
         act = torch.cat([act[:, :m2] & ~const, act[:, m2:2 * m2] & ~const, act[:, 2 * m2:]], dim=-1)
         mask = act.to(qp.H.dtype)
     Hd, qd, Gd, hd = qp.dense()

@@ -376,18 +376,22 @@ class Trainer:
         warm-started from the policy solves at s_i and s_{i+1}. The trainer solves exactly these;
         the benchmark times solvers on them.
         """
-        R, B, p, N = self.R, self.config.batch_size, NUM_PARAMS, self.mpc_config.horizon
+        return {"policy": self._policy_problem(), **self._update_problems()}
+
+    def _policy_problem(self):
         # unshifted: measured at R = 140 after 300 steps, the previous active set passes the check at
         # the first solve for 44% of the policy solves, shifted one step along the horizon for 11%
         # (the closed loop rides the x_1 >= 0 bound under the disturbance; the plan is not followed)
-        warm = self.last_active
+        return self.theta, self.state, None, self.last_active
+
+    def _update_problems(self):
+        R, B, p, N = self.R, self.config.batch_size, NUM_PARAMS, self.mpc_config.horizon
         th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
         newest = (self.stored - 1) % B
         nxt = torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
         warm_q = v_mask_to_q_mask(self.buf_active.reshape(R * B, -1), N)
         warm_v = self.buf_active[:, nxt].reshape(R * B, -1)
         return {
-            "policy": (self.theta, self.state, None, warm),
             "q": (th, self.buf_s.reshape(R * B, 2), self.buf_a.reshape(R * B, 1), warm_q),
             "v": (th, self.buf_s2.reshape(R * B, 2), None, warm_v),
         }
@@ -395,7 +399,7 @@ class Trainer:
     def act(self) -> Tuple[Tensor, np.ndarray]:
         """Policy solve for every run; returns ``(actions (R, 1), failed (R,))``."""
         cfg = self.config
-        theta, state, _, warm = self.problems()["policy"]
+        theta, state, _, warm = self._policy_problem()
         faults = self._faults(self.R)
         live = torch.from_numpy(self.alive)
         ok = np.zeros(self.R, dtype=bool)
@@ -426,7 +430,7 @@ class Trainer:
     def update(self) -> Dict[str, np.ndarray]:
         """One learning update of every run from its last ``batch_size`` transitions."""
         cfg, R, B, p = self.config, self.R, self.config.batch_size, NUM_PARAMS
-        probs = self.problems()
+        probs = self._update_problems()
         th, s, a, warm_q = probs["q"]
         _, s2, _, warm_v = probs["v"]
         c = self.buf_c
