@@ -1,16 +1,21 @@
 """torch_rlmpc: learning model predictive controllers from data (Q-learning + online system identification)."""
-from .qp import MPCConfig, MPCQP, NUM_PARAMS, PARAM_SHAPES, build_qp, flatten_params, param_index, unflatten_params
-from .solvers import BACKENDS, QPSolution, SolverSettings, SolveStatus, get_backend, solve
-from .mpc import (SCENARIOS, MPCResult, ParametricMPC, dare_terminal_cost, get_scenario, initial_params,
-                  project_psd, solve_mpc)
+from .problem import LinearMPCProblem, PARAM_NAMES, RowLayout
+from .qp import MPCQP, build_qp, predict
+from .kkt import QPSolution, SolveStatus, kkt_residual
+from .backends import BACKENDS, Backend, ActiveSetBackend, IPMBackend, QpthBackend, DAQPBackend, get_backend, solve
+from .functional import MPCResult, solve_mpc
 from .jacobians import model_jacobian, value_jacobian
+from .mpc import ParametricMPC, dare_terminal_cost, project_psd
 from .steps import gauss_newton_step, model_residuals, td_errors
 from .combine import STRATEGIES, get_strategy
+from .history import History, moving_average
+from .trainer import Trainer, TrainerConfig
+from .learn import LearnResult, learn
 
 __all__ = [
-    "MPCConfig", "MPCQP", "NUM_PARAMS", "PARAM_SHAPES", "build_qp", "flatten_params", "param_index",
-    "unflatten_params", "BACKENDS", "QPSolution", "SolverSettings", "SolveStatus", "get_backend", "solve",
-    "SCENARIOS", "MPCResult", "ParametricMPC", "dare_terminal_cost", "get_scenario", "initial_params",
-    "project_psd", "solve_mpc", "model_jacobian", "value_jacobian", "gauss_newton_step", "model_residuals",
-    "td_errors", "STRATEGIES", "get_strategy",
+    "LinearMPCProblem", "PARAM_NAMES", "RowLayout", "MPCQP", "build_qp", "predict", "QPSolution", "SolveStatus",
+    "kkt_residual", "BACKENDS", "Backend", "ActiveSetBackend", "IPMBackend", "QpthBackend", "DAQPBackend",
+    "get_backend", "solve", "MPCResult", "solve_mpc", "model_jacobian", "value_jacobian", "ParametricMPC",
+    "dare_terminal_cost", "project_psd", "gauss_newton_step", "model_residuals", "td_errors", "STRATEGIES",
+    "get_strategy", "History", "moving_average", "Trainer", "TrainerConfig", "LearnResult", "learn",
 ]

@@ -1,125 +1,75 @@
-"""ParametricMPC: the paper's parametric MPC as an nn.Module giving V(s), Q(s, a), pi(s) and f_theta.
+"""ParametricMPC: a linear MPC as an nn.Module giving V(s), Q(s, a), pi(s), predictions and Jacobians.
 
-A thin module over the pure functions of :mod:`torch_rlmpc.qp` (the QP) and
-:mod:`torch_rlmpc.solvers` (the backends): it holds the named parameters, validates inputs, and
-returns a :class:`MPCResult`.
+A thin module over the pure functions of :mod:`torch_rlmpc.functional`: it holds the problem, the
+backend and the named parameters, validates inputs, and returns an
+:class:`~torch_rlmpc.functional.MPCResult`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Dict, Optional, Union
 
 import numpy as np
 import scipy.linalg
 import torch
 from torch import Tensor, nn
 
-from .qp import (MPCConfig, MPCQP, NUM_PARAMS, PARAM_SHAPES, build_qp, flatten_params,
-                 predict as _predict, unflatten_params)
-from .solvers import QPSolution, SolverSettings, SolveStatus, get_backend, solve
-
-# Initial model guesses of the paper's two scenarios (DESIGN.md section 1).
-SCENARIOS: Dict[str, Dict[str, np.ndarray]] = {
-    "nominal": {"A": np.array([[1.0, 0.25], [0.0, 1.0]]), "B": np.array([[0.0312], [0.25]])},
-    "poor": {"A": np.array([[1.0, 1.0], [0.0, 1.0]]), "B": np.array([[0.0], [1.0]])},
-}
+from .backends import Backend, get_backend
+from .functional import MPCResult, solve_mpc
+from .jacobians import value_jacobian
+from .problem import PARAM_NAMES, LinearMPCProblem
+from .qp import predict as _predict
 
 
-def get_scenario(name: str) -> Dict[str, np.ndarray]:
-    """Initial (A, B) of scenario ``name``; raises ValueError listing the valid names."""
-    try:
-        return SCENARIOS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown scenario {name!r}; valid scenarios: {sorted(SCENARIOS)}") from None
-
-
-def dare_terminal_cost(A: np.ndarray, B: np.ndarray, q_weight: float = 1.0, r_weight: float = 0.5) -> np.ndarray:
-    """S = the solution of the discrete-time algebraic Riccati equation for (A, B), Q = q I, R = r I.
+def dare_terminal_cost(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """S, the solution of the discrete-time algebraic Riccati equation for (A, B, Q, R).
 
     Args:
-        A: ``(2, 2)``; B: ``(2, 1)``.
+        A: ``(nx, nx)``; B: ``(nx, nu)``; Q: ``(nx, nx)``; R: ``(nu, nu)``.
     Returns:
-        ``(2, 2)`` symmetric positive semi-definite S.
+        ``(nx, nx)`` symmetric positive semi-definite S. Raises ValueError when the DARE has no
+        stabilising solution (then pass ``S=`` explicitly).
     """
-    S = scipy.linalg.solve_discrete_are(A, B, q_weight * np.eye(A.shape[0]), r_weight * np.eye(B.shape[1]))
+    try:
+        S = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValueError(f"the DARE for the initial (A, B) has no stabilising solution ({exc}); pass S= explicitly") from None
     return 0.5 * (S + S.T)
 
 
-def initial_params(scenario: str = "nominal", dtype: torch.dtype = torch.float64) -> Dict[str, Tensor]:
-    """The paper's initial guess for a scenario: its (A, B), b = 0, S = DARE(A, B, I, 0.5), rest 0.
-
-    Returns:
-        name -> tensor of shape ``PARAM_SHAPES[name]``.
-    """
-    sc = get_scenario(scenario)
-    A, B = sc["A"], sc["B"]
-    out = {name: torch.zeros(shape, dtype=dtype) for name, shape in PARAM_SHAPES.items()}
-    out["A"] = torch.tensor(A, dtype=dtype)  # a copy: never share memory with SCENARIOS
-    out["B"] = torch.tensor(B, dtype=dtype)
-    out["S"] = torch.tensor(dare_terminal_cost(A, B), dtype=dtype)
-    return out
-
-
 def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
-    """Nearest symmetric matrix with eigenvalues >= ``min_eig`` (Frobenius norm): ``(..., 2, 2)``.
-
-    Symmetrises, then clips the eigenvalues of the symmetric part.
-    """
+    """Nearest symmetric matrix with eigenvalues >= ``min_eig`` (Frobenius norm): ``(..., nx, nx)``."""
     sym = 0.5 * (S + S.transpose(-1, -2))
     evals, evecs = torch.linalg.eigh(sym)
     evals = evals.clamp(min=min_eig)
     return (evecs * evals.unsqueeze(-2)) @ evecs.transpose(-1, -2)
 
 
-@dataclass
-class MPCResult:
-    """What one batched MPC solve returns.
-
-    Attributes:
-        value: ``(B,)`` V(s), or Q(s, a) when an action was imposed.
-        action: ``(B, 1)`` the first input u_0 (pi(s) for V; the imposed a for Q).
-        states: ``(B, N+1, 2)`` predicted states x_0..x_N.
-        inputs: ``(B, N, 1)`` predicted inputs u_0..u_{N-1}.
-        slacks: ``(B, N, 2)`` slacks sigma_0..sigma_{N-1}.
-        status: ``(B,)`` int64 per-sample :class:`SolveStatus` (0 = OK).
-        residual: ``(B,)`` relative KKT residual of each sample.
-        qp: the QP that was solved (structured form).
-        solution: the backend's raw solution (primal, duals).
-    """
-
-    value: Tensor
-    action: Tensor
-    states: Tensor
-    inputs: Tensor
-    slacks: Tensor
-    status: Tensor
-    residual: Tensor
-    qp: MPCQP = field(repr=False)
-    solution: QPSolution = field(repr=False)
-
-    @property
-    def ok(self) -> Tensor:
-        """``(B,)`` bool, True where the solve is accurate."""
-        return self.status == int(SolveStatus.OK)
-
-    @property
-    def active(self) -> Tensor:
-        """``(B, m)`` bool, the active set of the solution (rows whose dual exceeds their slack), in the
-        row order of :class:`torch_rlmpc.qp.MPCQP`: a warm start for the next solve with backend ``"active"``."""
-        from .active_set import active_mask
-        sol = self.solution
-        with torch.no_grad():
-            return active_mask(self.qp, sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
+def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
+    if not isinstance(x, Tensor):
+        try:
+            x = torch.as_tensor(np.asarray(x, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise TypeError(f"{name} must be an array of numbers of shape {shape}, got {type(x).__name__}") from None
+    if not x.is_floating_point():
+        x = x.to(torch.float64)
+    if tuple(x.shape) != tuple(shape):
+        if x.numel() == int(np.prod(shape)) and x.dim() <= 1 and len(shape) == 1:
+            x = x.reshape(shape)
+        else:
+            raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(x.shape)}")
+    if not bool(torch.isfinite(x.detach()).all()):
+        raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
+    return x.to(dtype=dtype, device=device)
 
 
-def _check_tensor(name: str, x, width: int, dtype: torch.dtype, device) -> Tensor:
+def _check_batch(name: str, x, width: int, dtype, device) -> Tensor:
     if not isinstance(x, Tensor):
         try:
             x = torch.as_tensor(np.asarray(x, dtype=np.float64))
         except (TypeError, ValueError):
             raise TypeError(f"{name} must be a tensor of shape (B, {width}), got {type(x).__name__}") from None
-    if not (x.is_floating_point()):
+    if not x.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:
         raise ValueError(f"{name} must have shape (B, {width}) with B >= 1, got {tuple(x.shape)}")
@@ -128,76 +78,75 @@ def _check_tensor(name: str, x, width: int, dtype: torch.dtype, device) -> Tenso
     return x.to(dtype=dtype, device=device)
 
 
-def validate_inputs(state, action, u_bound: float, dtype: torch.dtype, device):
-    """Check and convert ``state (B, 2)`` and optional ``action (B, 1)``; raises ValueError/TypeError."""
-    state = _check_tensor("state", state, 2, dtype, device)
-    if action is not None:
-        action = _check_tensor("action", action, 1, dtype, device)
-        if action.shape[0] != state.shape[0]:
-            raise ValueError(f"action has batch size {action.shape[0]} but state has {state.shape[0]}; they must match")
-        worst = float(action.detach().abs().max())
-        if worst > u_bound + 1e-12:
-            raise ValueError(f"action must lie in [-{u_bound:g}, {u_bound:g}] (the hard input bounds), got |a| = {worst:g}")
-    return state, action
-
-
-def validate_theta(theta, batch: int, dtype: torch.dtype, device) -> Tensor:
-    """Check a parameter override: ``(p,)``, ``(1, p)`` or ``(B, p)``; returns ``(B, p)``."""
-    if not isinstance(theta, Tensor):
-        raise TypeError(f"theta must be a tensor of shape (p,) or (B, p) with p={NUM_PARAMS}")
-    if theta.dim() == 1:
-        theta = theta.unsqueeze(0)
-    if theta.dim() != 2 or theta.shape[1] != NUM_PARAMS or theta.shape[0] not in (1, batch):
-        raise ValueError(f"theta must have shape ({NUM_PARAMS},), (1, {NUM_PARAMS}) or ({batch}, {NUM_PARAMS}), "
-                         f"got {tuple(theta.shape)}")
-    if not bool(torch.isfinite(theta).all()):
-        raise ValueError("theta contains NaN or inf; every parameter must be finite")
-    return theta.to(dtype=dtype, device=device).expand(batch, NUM_PARAMS)
-
-
 class ParametricMPC(nn.Module):
-    """The paper's parametric MPC as a differentiable function approximator.
+    """A parametric linear MPC as a differentiable function approximator.
 
-    Parameters (``nn.Parameter``, float64 by default): ``V0 (1,)``, ``f (3,)``, ``S (2, 2)``,
-    ``A (2, 2)``, ``B (2, 1)``, ``b (2,)``, ``x_lb (2,)``, ``x_ub (2,)``; flat order in :data:`PARAM_SHAPES`.
-
-    Convexity: the QP uses the symmetric part of S; :meth:`project_` (called by the trainer after
-    every update) projects S onto the symmetric positive semi-definite cone, and a solve with a
-    non-PSD S reports FAILED where the Hessian is not positive definite.
+    Parameters (``nn.Parameter``, float64 by default), shapes from the problem:
+    ``V0 (1,)``, ``f (nx+nu,)``, ``S (nx, nx)``, ``A (nx, nx)``, ``B (nx, nu)``, ``b (nx,)``,
+    ``x_lb (nx,)``, ``x_ub (nx,)`` (flat order in ``problem.param_shapes``).
 
     Args:
-        scenario: initial guess, ``"nominal"`` (the default) or ``"poor"`` (double integrator).
-        config: fixed MPC settings (horizon, gamma, slack weight, bounds, slack ridge).
-        backend: QP backend name, a key of :data:`torch_rlmpc.BACKENDS` (``"active"``, the default: exact
-            warm-startable active set; ``"ipm"``; ``"qpth"``; ``"daqp"``).
-        solver_settings: tolerances and iteration limits.
-        differentiate: ``"polish"`` (an active-set KKT solve in torch, any backend) or ``"native"``
-            (qpth's own backward; needs backend ``"qpth"``), used when autograd needs the solution.
-        dtype: float64 unless you know better (float32 is inaccurate for this QP).
+        problem: a :class:`~torch_rlmpc.problem.LinearMPCProblem`; or None / a scenario name
+            (``"nominal"``, ``"poor"``) for the paper's problem with that initial model
+            (:mod:`torch_rlmpc.paper`).
+        backend: a backend name (a key of :data:`torch_rlmpc.BACKENDS`: ``"active"``, the default,
+            ``"ipm"``, ``"qpth"``, ``"daqp"``) or a configured :class:`~torch_rlmpc.backends.Backend`.
+        differentiate: ``"polish"`` (an exact re-solve on the active set in torch, any backend) or
+            ``"native"`` (the backend's own backward; qpth), used when autograd needs the solution.
+        dtype: float64 unless you know better (float32 is inaccurate for these QPs).
+        **initial: initial parameters by name (arrays, lists or tensors of the shapes above). S
+            defaults to the DARE solution for (A, B, Q, R), the others to zeros.
+
+    Convexity: the QP uses the symmetric part of S; :meth:`project_` projects S onto the PSD cone.
+    The problem and the backend travel with ``state_dict`` (as extra state) and with pickle; loading
+    a state_dict of another problem raises ValueError.
     """
 
-    def __init__(self, scenario: str = "nominal", config: Optional[MPCConfig] = None, backend: str = "active",
-                 solver_settings: Optional[SolverSettings] = None, differentiate: str = "polish",
-                 dtype: torch.dtype = torch.float64):
+    def __init__(self, problem: Union[LinearMPCProblem, str, None] = None, *, backend: Union[str, Backend] = "active",
+                 differentiate: str = "polish", dtype: torch.dtype = torch.float64, **initial):
         super().__init__()
-        get_backend(backend)
+        if problem is None or isinstance(problem, str):
+            from . import paper
+            scenario = problem or "nominal"
+            initial = {**paper.initial_model(scenario), **initial}
+            problem = paper.PROBLEM
+        if not isinstance(problem, LinearMPCProblem):
+            raise TypeError(f"problem must be a LinearMPCProblem or a scenario name, got {type(problem).__name__}")
+        self.problem = problem
+        self.backend = get_backend(backend)
         if differentiate not in ("polish", "native"):
             raise ValueError(f"differentiate must be 'polish' or 'native', got {differentiate!r}")
-        if differentiate == "native" and backend != "qpth":
-            raise ValueError("differentiate='native' needs backend='qpth' (only qpth has its own backward)")
+        if differentiate == "native" and not self.backend.native_backward:
+            raise ValueError(f"differentiate='native' needs a backend with its own backward (qpth), got {self.backend.name!r}")
         if dtype not in (torch.float32, torch.float64):
             raise TypeError(f"dtype must be torch.float64 (or torch.float32), got {dtype}")
-        self.config = config or MPCConfig()
-        self.backend = backend
-        self.solver_settings = solver_settings or SolverSettings()
         self.differentiate = differentiate
-        for name, value in initial_params(scenario, dtype).items():
-            self.register_parameter(name, nn.Parameter(value))
+        unknown = sorted(set(initial) - set(PARAM_NAMES))
+        if unknown:
+            raise ValueError(f"unknown parameter {unknown[0]!r}; the parameters are {list(PARAM_NAMES)}")
+        shapes = problem.param_shapes
+        values = {name: _to_tensor(name, initial[name], shapes[name], torch.float64, "cpu")
+                  if name in initial else torch.zeros(shapes[name], dtype=torch.float64) for name in PARAM_NAMES}
+        if "S" not in initial:
+            values["S"] = torch.as_tensor(dare_terminal_cost(values["A"].numpy(), values["B"].numpy(),
+                                                             np.array(problem.state_cost), np.array(problem.input_cost)))
+        for name in PARAM_NAMES:
+            self.register_parameter(name, nn.Parameter(values[name].to(dtype)))
 
-    @classmethod
-    def from_scenario(cls, scenario: str, **kwargs) -> "ParametricMPC":
-        """The MPC with the initial guess of ``scenario`` (``"nominal"`` or ``"poor"``)."""
-        return cls(scenario=scenario, **kwargs)
+    # ---- serialisation -----------------------------------------------------------------------
+    def get_extra_state(self) -> Dict[str, object]:
+        return {"problem": self.problem.to_dict(), "backend": self.backend.to_dict(),
+                "differentiate": self.differentiate}
+
+    def set_extra_state(self, state) -> None:
+        if not isinstance(state, dict) or "problem" not in state:
+            raise ValueError("this state_dict holds no LinearMPCProblem; it was not written by ParametricMPC")
+        other = LinearMPCProblem.from_dict(state["problem"])
+        if other != self.problem:
+            raise ValueError(f"the state_dict is of another problem ({other}) than this module's ({self.problem}); "
+                             f"build the module with that problem first")
+        self.backend = get_backend(state["backend"])
+        self.differentiate = state.get("differentiate", self.differentiate)
 
     # ---- parameters -------------------------------------------------------------------------
     @property
@@ -210,13 +159,13 @@ class ParametricMPC(nn.Module):
 
     def theta(self) -> Tensor:
         """The flat parameter vector, ``(p,)``, differentiable in the named parameters."""
-        return flatten_params({name: getattr(self, name) for name in PARAM_SHAPES})
+        return self.problem.flatten({name: getattr(self, name) for name in PARAM_NAMES})
 
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:
         """Overwrite the named parameters from a flat ``(p,)`` vector (S is projected to PSD)."""
-        theta = validate_theta(theta, 1, self.dtype, self.device)[0]
-        for name, value in unflatten_params(theta).items():
+        theta = self._theta(theta, 1)[0]
+        for name, value in self.problem.unflatten(theta).items():
             getattr(self, name).copy_(value)
         self.project_()
 
@@ -225,30 +174,53 @@ class ParametricMPC(nn.Module):
         """Project S in place onto the symmetric PSD matrices."""
         self.S.copy_(project_psd(self.S, min_eig))
 
+    def _theta(self, theta, batch: int) -> Tensor:
+        """Check a parameter override ``(p,)``, ``(1, p)`` or ``(B, p)``; returns ``(B, p)``."""
+        p = self.problem.num_params
+        if not isinstance(theta, Tensor):
+            raise TypeError(f"theta must be a tensor of shape (p,) or (B, p) with p={p}")
+        if theta.dim() == 1:
+            theta = theta.unsqueeze(0)
+        if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] not in (1, batch):
+            raise ValueError(f"theta must have shape ({p},), (1, {p}) or ({batch}, {p}), got {tuple(theta.shape)}")
+        if not bool(torch.isfinite(theta.detach()).all()):
+            raise ValueError("theta contains NaN or inf; every parameter must be finite")
+        return theta.to(dtype=self.dtype, device=self.device).expand(batch, p)
+
+    def _inputs(self, state, action):
+        pb = self.problem
+        state = _check_batch("state", state, pb.nx, self.dtype, self.device)
+        if action is not None:
+            action = _check_batch("action", action, pb.nu, self.dtype, self.device)
+            if action.shape[0] != state.shape[0]:
+                raise ValueError(f"action has batch size {action.shape[0]} but state has {state.shape[0]}; they must match")
+            lo = pb.tensor("u_lower", self.dtype, self.device)
+            hi = pb.tensor("u_upper", self.dtype, self.device)
+            a = action.detach()
+            if bool(((a < lo - 1e-12) | (a > hi + 1e-12)).any()):
+                raise ValueError(f"action must lie within the hard input bounds [{list(pb.u_lower)}, {list(pb.u_upper)}]")
+        return state, action
+
     # ---- evaluation --------------------------------------------------------------------------
     def forward(self, state, action=None, *, theta: Optional[Tensor] = None,
                 warm_start: Optional[Tensor] = None) -> MPCResult:
         """Solve the MPC for a batch of states.
 
         Args:
-            state: ``(B, 2)`` states s.
-            action: ``(B, 1)`` imposed first inputs a in [-1, 1] for Q(s, a); None for V(s).
-            theta: optional parameter override, ``(p,)`` or ``(B, p)`` (one parameter set per sample,
-                e.g. one per run); by default the module's own parameters.
+            state: ``(B, nx)`` states s.
+            action: ``(B, nu)`` imposed first inputs a (within the input bounds) for Q(s, a); None for V(s).
+            theta: optional parameter override, ``(p,)`` or ``(B, p)`` (one parameter set per sample);
+                by default the module's own parameters.
             warm_start: optional ``(B, m)`` bool active sets, e.g. ``previous_result.active`` of
-                nearby problems of the same kind; the ``"active"`` backend starts from them (a wrong
+                nearby problems of the same kind; warm-startable backends start from them (a wrong
                 guess costs time, never accuracy), the others ignore them.
         Returns:
-            :class:`MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` is pi(s) for V.
+            :class:`~torch_rlmpc.functional.MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` pi(s) for V.
         """
-        state, action = validate_inputs(state, action, self.config.u_bound, self.dtype, self.device)
+        state, action = self._inputs(state, action)
         n = state.shape[0]
-        if theta is None:
-            th = self.theta().unsqueeze(0).expand(n, NUM_PARAMS)
-        else:
-            th = validate_theta(theta, n, self.dtype, self.device)
-        return solve_mpc(th, state, action, self.config, self.backend, self.solver_settings, self.differentiate,
-                         warm_start=warm_start)
+        th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
+        return solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
 
     def value(self, state, *, theta=None) -> Tensor:
         """V(s): ``(B,)``."""
@@ -259,62 +231,38 @@ class ParametricMPC(nn.Module):
         return self(state, action, theta=theta).value
 
     def policy(self, state, *, theta=None) -> Tensor:
-        """pi(s) = u_0*: ``(B, 1)``."""
+        """pi(s) = u_0*: ``(B, nu)``."""
         return self(state, theta=theta).action
 
     def predict(self, x, u, *, theta: Optional[Tensor] = None) -> Tensor:
-        """The model's prediction ``f_theta(x, u) = A x + B u + b``: ``(B, 2)`` for x ``(B, 2)``, u ``(B, 1)``."""
-        x, u = validate_inputs(x, u, math.inf, self.dtype, self.device)
-        th = self.theta() if theta is None else validate_theta(theta, x.shape[0], self.dtype, self.device)
-        return _predict(th, x, u)
+        """The model's prediction ``f_theta(x, u) = A x + B u + b``: ``(B, nx)`` for x ``(B, nx)``, u ``(B, nu)``."""
+        pb = self.problem
+        x = _check_batch("x", x, pb.nx, self.dtype, self.device)
+        u = _check_batch("u", u, pb.nu, self.dtype, self.device)
+        if u.shape[0] != x.shape[0]:
+            raise ValueError(f"u has batch size {u.shape[0]} but x has {x.shape[0]}; they must match")
+        th = self.theta() if theta is None else self._theta(theta, x.shape[0])
+        return _predict(th, x, u, pb)
 
-    def jacobian(self, state, action=None, *, method: str = "lagrangian", theta: Optional[Tensor] = None):
+    def jacobian(self, state, action=None, *, method: str = "lagrangian", theta: Optional[Tensor] = None,
+                 warm_start: Optional[Tensor] = None):
         """Values and their Jacobian with respect to the flat parameters, per sample.
 
         Args:
-            state: ``(B, 2)``; action: ``(B, 1)`` or None (then V(s)).
-            method: ``"lagrangian"`` (dL/dtheta at the primal-dual solution, no backward through
-                the solver) or ``"autograd"`` (per-sample parameter copies, one backward through
-                the differentiable solution).
+            state: ``(B, nx)``; action: ``(B, nu)`` or None (then V(s)).
+            method: ``"lagrangian"`` (dL/dtheta at the primal-dual solution, no backward through the
+                solver) or ``"autograd"`` (per-sample parameter copies, one backward through the
+                differentiable solution).
             theta: optional ``(p,)`` or ``(B, p)`` parameter override.
         Returns:
             ``(values (B,), J (B, p), result)``.
         """
-        from .jacobians import value_jacobian
-        state, action = validate_inputs(state, action, self.config.u_bound, self.dtype, self.device)
+        state, action = self._inputs(state, action)
         n = state.shape[0]
-        th = (self.theta().detach().unsqueeze(0).expand(n, NUM_PARAMS) if theta is None
-              else validate_theta(theta, n, self.dtype, self.device))
-        return value_jacobian(th, state, action, self.config, self.backend, self.solver_settings,
-                              method=method, differentiate=self.differentiate)
+        th = self.theta().detach().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
+        return value_jacobian(th, state, action, self.problem, self.backend, method=method,
+                              differentiate=self.differentiate, warm_start=warm_start)
 
-
-def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], config: MPCConfig, backend: str = "active",
-              settings: Optional[SolverSettings] = None, differentiate: str = "polish",
-              warm_start: Optional[Tensor] = None) -> MPCResult:
-    """Pure function behind :class:`ParametricMPC`: solve a batch, no input validation.
-
-    Args:
-        theta: ``(n, p)`` one parameter set per problem.
-        state: ``(n, 2)``; action: ``(n, 1)`` or None.
-        warm_start: ``(n, m)`` bool active-set guess for backend ``"active"`` (ignored by the others).
-    Returns:
-        :class:`MPCResult`. Differentiable (through the solution) when autograd is enabled and any
-        input requires grad.
-    """
-    needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
-                                               or (action is not None and action.requires_grad))
-    qp = build_qp(theta, state, action, config)
-    sol = solve(qp, backend, settings, differentiable=needs_grad, native_grad=(differentiate == "native"),
-                warm_start=warm_start)
-    return mpc_result(qp, sol, config)
-
-
-def mpc_result(qp: MPCQP, sol: QPSolution, config: MPCConfig) -> MPCResult:
-    """Assemble an :class:`MPCResult` (value, first action, trajectories, status) from a QP and its solution."""
-    value = qp.objective(sol.u, sol.sigma)
-    inputs = qp.inputs(sol.u)
-    N = config.horizon
-    return MPCResult(value=value, action=inputs[:, 0, :], states=qp.trajectory(sol.u), inputs=inputs,
-                     slacks=sol.sigma.reshape(-1, N, 2), status=sol.status, residual=sol.residual,
-                     qp=qp, solution=sol)
+    def extra_repr(self) -> str:
+        pb = self.problem
+        return f"nx={pb.nx}, nu={pb.nu}, horizon={pb.horizon}, p={pb.num_params}, backend={self.backend.name!r}"

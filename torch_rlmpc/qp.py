@@ -1,156 +1,56 @@
-"""The parametric MPC of the paper as a condensed, batched QP; no solver code here.
+"""The MPC of a :class:`~torch_rlmpc.problem.LinearMPCProblem` as a condensed, batched QP; no solver code.
 
-The MPC (DESIGN.md section 1), for one state ``s`` and one parameter set ``theta``::
-
-    min_{x,u,sigma}  V0 + sum_{i<N} gamma^i (||x_i||^2 + 0.5 ||u_i||^2 + f^T [x_i; u_i] + w^T sigma_i)
-                     + gamma^N x_N^T S x_N
-    s.t.  x_0 = s,  x_{i+1} = A x_i + B u_i + b,
-          x_low + x_lb - sigma_i <= x_i <= x_up + x_ub + sigma_i,  sigma_i >= 0,   -1 <= u_i <= 1   (i < N)
-
-The states are eliminated (condensed form): ``x_i = c_i + T_i u`` with ``c_i`` and ``T_i`` computed
-from (A, B, b, s), so the QP variables are ``z = [u_free, sigma]`` with ``sigma`` ordered
-``sigma_{0,0}, sigma_{0,1}, sigma_{1,0}, ...``. For Q(s, a) the first input is fixed, ``u_0 = a``: it
-is substituted into the data, so its (now redundant) bounds disappear, which avoids the division by
-zero qpth hits when a bound row is pinned by an equality.
+The states are eliminated: ``x_i = c_i + T_i u`` with ``c_i`` and ``T_i`` computed from
+``(A, B, b, s)``, so the QP's variables are ``z = [u, sigma]``: the free inputs ``u`` (time-major,
+``nu`` per step) and the slacks ``sigma`` (one per time step ``i < N`` and bounded state coordinate).
+For Q(s, a) the first input is fixed, ``u_0 = a``: it is substituted into the data, so its bounds
+disappear.
 
 The condensed data are not affine in theta (powers of A appear), which is fine: gradients are taken
 by autograd through this builder (per-sample parameter copies), not through a constant Jacobian.
-
-The slack block has no quadratic cost in the paper; a ridge ``slack_ridge / 2 ||sigma||^2`` makes the
-Hessian positive definite (qpth refuses a singular one). Its effect on values is of order the ridge.
-All returned values include the ridge term, so values, duals and gradients are mutually consistent.
-
-Parameter layout of the flat vector theta (p = 20), in this order:
-``V0 (1), f (3), S (2,2) row-major (4), A (2,2) row-major (4), B (2,1) (2), b (2), x_lb (2), x_ub (2)``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-# name -> shape, in the order of the flat parameter vector
-PARAM_SHAPES: Dict[str, Tuple[int, ...]] = {
-    "V0": (1,),
-    "f": (3,),
-    "S": (2, 2),
-    "A": (2, 2),
-    "B": (2, 1),
-    "b": (2,),
-    "x_lb": (2,),
-    "x_ub": (2,),
-}
-NX, NU = 2, 1
-
-
-def _sizes() -> Dict[str, Tuple[int, int]]:
-    out, start = {}, 0
-    for name, shape in PARAM_SHAPES.items():
-        size = 1
-        for d in shape:
-            size *= d
-        out[name] = (start, start + size)
-        start += size
-    return out
-
-
-PARAM_SLICES: Dict[str, Tuple[int, int]] = _sizes()
-NUM_PARAMS: int = max(stop for _, stop in PARAM_SLICES.values())
-MODEL_PARAMS = ("A", "B", "b")
-
-
-def param_index(name: str) -> slice:
-    """Slice of the flat parameter vector that holds parameter ``name``."""
-    start, stop = PARAM_SLICES[name]
-    return slice(start, stop)
-
-
-def flatten_params(params: Dict[str, Tensor]) -> Tensor:
-    """Concatenate named parameters into theta.
-
-    Args:
-        params: name -> tensor of shape ``(*batch, *PARAM_SHAPES[name])``.
-    Returns:
-        theta of shape ``(*batch, p)``.
-    """
-    parts = []
-    for name, shape in PARAM_SHAPES.items():
-        t = params[name]
-        batch = t.shape[: t.dim() - len(shape)]
-        parts.append(t.reshape(*batch, -1))
-    return torch.cat(parts, dim=-1)
-
-
-def unflatten_params(theta: Tensor) -> Dict[str, Tensor]:
-    """Split theta ``(*batch, p)`` into named views ``(*batch, *shape)``."""
-    if theta.shape[-1] != NUM_PARAMS:
-        raise ValueError(f"theta must have last dimension p={NUM_PARAMS}, got shape {tuple(theta.shape)}")
-    batch = theta.shape[:-1]
-    return {
-        name: theta[..., PARAM_SLICES[name][0]: PARAM_SLICES[name][1]].reshape(*batch, *shape)
-        for name, shape in PARAM_SHAPES.items()
-    }
-
-
-@dataclass
-class MPCConfig:
-    """Fixed (non-learned) settings of the MPC; defaults are the paper's."""
-
-    horizon: int = 10
-    """N, the prediction horizon."""
-    gamma: float = 0.9
-    """Discount factor of the MPC cost."""
-    slack_weight: Tuple[float, float] = (100.0, 100.0)
-    """w, the linear weight of the slacks (and of the violation term of the stage cost)."""
-    x_lower: Tuple[float, float] = (0.0, -1.0)
-    """Nominal lower state bound, before the learned offset x_lb."""
-    x_upper: Tuple[float, float] = (1.0, 1.0)
-    """Nominal upper state bound, before the learned offset x_ub."""
-    u_bound: float = 1.0
-    """Hard input bound: -u_bound <= u_i <= u_bound."""
-    slack_ridge: float = 1e-6
-    """Ridge on the slack block of the Hessian (needed for a positive definite QP)."""
-
-    def __post_init__(self):
-        if int(self.horizon) != self.horizon or self.horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must lie in (0, 1], got {self.gamma!r}")
-        if len(self.slack_weight) != NX or min(self.slack_weight) < 0:
-            raise ValueError(f"slack_weight must be {NX} non-negative numbers, got {self.slack_weight!r}")
-        if not self.u_bound > 0:
-            raise ValueError(f"u_bound must be > 0, got {self.u_bound!r}")
-        if not self.slack_ridge > 0:
-            raise ValueError(f"slack_ridge must be > 0 (the QP needs a positive definite Hessian), got {self.slack_ridge!r}")
+from .problem import LinearMPCProblem, RowLayout
 
 
 @dataclass
 class MPCQP:
     """The condensed QP of a batch of n problems, in structured form.
 
-    Variables ``z = [u (n, nu), sigma (n, m2)]`` with ``m2 = 2 N``. Objective::
+    Variables ``z = [u (n, n_u), sigma (n, m2)]``. Objective::
 
-        1/2 u^T H u + q^T u + w^T sigma + rho/2 ||sigma||^2 + const
+        1/2 u' H u + q' u + w' sigma + rho/2 ||sigma||^2 + const
 
-    Constraint groups (rows of the dense G, in this order; ``lam`` follows it):
+    Rows (dense ``G z <= h``, in this order; ``lam`` follows it; see :class:`RowLayout`):
     ``up: T u - sigma <= hu``, ``lo: -T u - sigma <= hl``, ``nn: -sigma <= 0``,
-    ``bu: u <= ub``, ``bl: -u <= ub``.
+    ``bu: u <= ub``, ``bl: -u <= -lb``. Rows of infinite bounds are absent (``valid`` False): their
+    entries of ``hu``/``hl`` are 0 placeholders, their duals are 0, and no check counts them.
     """
 
-    H: Tensor          # (n, nu, nu)
-    q: Tensor          # (n, nu)
+    H: Tensor          # (n, n_u, n_u)
+    q: Tensor          # (n, n_u)
     w: Tensor          # (n, m2)
     rho: float
     const: Tensor      # (n,)
-    T: Tensor          # (n, m2, nu): state rows x_{i,k} for i < N as functions of u
+    T: Tensor          # (n, m2, n_u): the bounded state rows x_{i,k}, i < N, as functions of u
     hu: Tensor         # (n, m2)
     hl: Tensor         # (n, m2)
-    u_bound: float
-    c: Tensor          # (n, N+1, 2): state offsets, x = c + Tfull u
-    Tfull: Tensor      # (n, N+1, 2, nu)
-    fixed_action: Optional[Tensor] = None  # (n, 1) when u_0 is imposed (Q), else None
+    ub: Tensor         # (n_u,) upper input bounds of the free inputs
+    lb: Tensor         # (n_u,) lower input bounds
+    layout: RowLayout
+    c: Tensor          # (n, N+1, nx): state offsets, x = c + Tfull u
+    Tfull: Tensor      # (n, N+1, nx, n_u)
+    bounded: Tuple[int, ...]  # the state coordinates that have slacks
+    nu_step: int       # inputs per time step
+    fixed_action: Optional[Tensor] = None  # (n, nu) when u_0 is imposed (Q), else None
 
     @property
     def n(self) -> int:
@@ -158,11 +58,12 @@ class MPCQP:
 
     @property
     def nu(self) -> int:
+        """Number of free inputs ``n_u`` (the u part of z)."""
         return self.H.shape[-1]
 
     @property
     def m2(self) -> int:
-        return self.w.shape[-1]
+        return self.layout.m2
 
     @property
     def nz(self) -> int:
@@ -170,22 +71,47 @@ class MPCQP:
 
     @property
     def m(self) -> int:
-        return 3 * self.m2 + 2 * self.nu
+        return self.layout.m
+
+    @property
+    def has_up(self) -> Tensor:
+        """``(m2,)`` bool: the slack coordinate has an upper bound row."""
+        return self._valid[: self.m2]
+
+    @property
+    def has_lo(self) -> Tensor:
+        return self._valid[self.m2: 2 * self.m2]
+
+    @property
+    def valid(self) -> Tensor:
+        """``(m,)`` bool: rows that exist (False for infinite bounds)."""
+        return self._valid
+
+    @property
+    def _valid(self) -> Tensor:
+        v = getattr(self, "_valid_t", None)
+        if v is None:
+            v = torch.tensor(self.layout.valid, dtype=torch.bool, device=self.H.device)
+            object.__setattr__(self, "_valid_t", v)
+        return v
+
+    @property
+    def all_valid(self) -> bool:
+        return all(self.layout.valid)
 
     def h(self) -> Tensor:
-        """Right-hand side of all rows, ``(n, m)``."""
+        """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""
         n = self.n
         zeros = self.hu.new_zeros(n, self.m2)
-        ones = self.hu.new_full((n, 2 * self.nu), self.u_bound)
-        return torch.cat([self.hu, self.hl, zeros, ones], dim=-1)
+        return torch.cat([self.hu, self.hl, zeros, self.ub.expand(n, -1), -self.lb.expand(n, -1)], dim=-1)
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
-        """``G z`` for ``z = [u, sigma]``: ``(n, m)``."""
+        """``G z`` for ``z = [u, sigma]``: ``(n, m)`` (absent rows included, as if they existed)."""
         Tu = (self.T @ u.unsqueeze(-1)).squeeze(-1)
         return torch.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], dim=-1)
 
     def GT_times(self, lam: Tensor) -> Tuple[Tensor, Tensor]:
-        """``G^T lam`` split into its u part ``(n, nu)`` and sigma part ``(n, m2)``."""
+        """``G' lam`` split into its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
         m2, nu = self.m2, self.nu
         lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
         lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
@@ -194,14 +120,17 @@ class MPCQP:
         return gu, gs
 
     def objective(self, u: Tensor, sigma: Tensor) -> Tensor:
-        """The QP objective (ridge included) at ``(u, sigma)``: ``(n,)``."""
+        """The QP objective (ridge and constant included) at ``(u, sigma)``: ``(n,)``."""
         quad = 0.5 * (u.unsqueeze(-2) @ self.H @ u.unsqueeze(-1)).view(-1)
         return (quad + (self.q * u).sum(-1) + (self.w * sigma).sum(-1)
                 + 0.5 * self.rho * (sigma * sigma).sum(-1) + self.const)
 
     def lagrangian(self, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
-        """``L = objective + lam^T (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
-        return self.objective(u, sigma) + (lam * (self.G_times(u, sigma) - self.h())).sum(-1)
+        """``L = objective + lam' (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
+        r = self.G_times(u, sigma) - self.h()
+        if not self.all_valid:
+            r = torch.where(self.valid, r, torch.zeros_like(r))
+        return self.objective(u, sigma) + (lam * r).sum(-1)
 
     def constant_rows(self) -> Tensor:
         """``(n, m2)`` bool: state rows that do not depend on the free inputs (x_0 = s, and x_1 for Q)."""
@@ -211,18 +140,20 @@ class MPCQP:
         """The sub-batch ``idx`` (an index or boolean tensor over the n problems) as a new MPCQP."""
         fa = None if self.fixed_action is None else self.fixed_action[idx]
         return MPCQP(H=self.H[idx], q=self.q[idx], w=self.w[idx], rho=self.rho, const=self.const[idx],
-                     T=self.T[idx], hu=self.hu[idx], hl=self.hl[idx], u_bound=self.u_bound, c=self.c[idx],
-                     Tfull=self.Tfull[idx], fixed_action=fa)
+                     T=self.T[idx], hu=self.hu[idx], hl=self.hl[idx], ub=self.ub, lb=self.lb, layout=self.layout,
+                     c=self.c[idx], Tfull=self.Tfull[idx], bounded=self.bounded, nu_step=self.nu_step,
+                     fixed_action=fa)
 
     def split(self, z: Tensor) -> Tuple[Tensor, Tensor]:
-        """``z (n, nz)`` -> ``(u (n, nu), sigma (n, m2))``."""
+        """``z (n, nz)`` -> ``(u (n, n_u), sigma (n, m2))``."""
         return z[:, : self.nu], z[:, self.nu:]
 
     def dense(self) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-        """The same QP as dense tensors for generic solvers: ``min 1/2 z^T Hd z + qd^T z s.t. Gd z <= hd``.
+        """The same QP as dense tensors for generic solvers: ``min 1/2 z' Hd z + qd' z s.t. Gd z <= hd``.
 
-        Returns ``Hd (n, nz, nz)``, ``qd (n, nz)``, ``Gd (n, m, nz)``, ``hd (n, m)`` (the constant is
-        left out; add ``const``).
+        Only the rows that exist are included (``valid``; see :meth:`full_duals` to map their duals
+        back). Returns ``Hd (n, nz, nz)``, ``qd (n, nz)``, ``Gd (n, m_valid, nz)``, ``hd (n, m_valid)``
+        (the constant is left out; add ``const``).
         """
         n, nu, m2 = self.n, self.nu, self.m2
         dt, dev = self.H.dtype, self.H.device
@@ -241,103 +172,140 @@ class MPCQP:
             torch.cat([I_u, Z_us], -1),
             torch.cat([-I_u, Z_us], -1),
         ], dim=1)
-        return Hd, qd, Gd, self.h()
+        hd = self.h()
+        if not self.all_valid:
+            Gd, hd = Gd[:, self.valid], hd[:, self.valid]
+        return Hd, qd, Gd, hd
+
+    def full_duals(self, lam_dense: Tensor) -> Tensor:
+        """Duals of :meth:`dense`'s rows ``(n, m_valid)`` placed in the full row order ``(n, m)``."""
+        if self.all_valid:
+            return lam_dense
+        out = lam_dense.new_zeros(lam_dense.shape[0], self.m)
+        out[:, self.valid] = lam_dense
+        return out
 
     def trajectory(self, u: Tensor) -> Tensor:
-        """Predicted states ``x_0..x_N`` for free inputs ``u (n, nu)``: ``(n, N+1, 2)``."""
+        """Predicted states ``x_0..x_N`` for free inputs ``u (n, n_u)``: ``(n, N+1, nx)``."""
         return self.c + torch.einsum("nikj,nj->nik", self.Tfull, u)
 
     def inputs(self, u: Tensor) -> Tensor:
-        """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, 1)``."""
+        """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, nu)``."""
         if self.fixed_action is not None:
             u = torch.cat([self.fixed_action, u], dim=-1)
-        return u.unsqueeze(-1)
+        return u.reshape(u.shape[0], -1, self.nu_step)
+
+    def slacks(self, sigma: Tensor, nx: int) -> Tensor:
+        """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
+        n, nb = sigma.shape[0], len(self.bounded)
+        s = sigma.reshape(n, -1, nb) if nb else sigma.new_zeros(n, self.c.shape[1] - 1, 0)
+        if nb == nx:
+            return s
+        out = sigma.new_zeros(n, s.shape[1], nx)
+        out[:, :, list(self.bounded)] = s
+        return out
 
 
-def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], cfg: MPCConfig) -> MPCQP:
+def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
     """Build the condensed QP for a batch of (theta, state[, action]) triples.
 
     Differentiable in ``theta``, ``state`` and ``action`` through plain torch operations.
 
     Args:
         theta: ``(n, p)`` one parameter set per problem (expand a shared one with ``theta.expand(n, -1)``).
-        state: ``(n, 2)`` initial states s.
-        action: ``(n, 1)`` imposed first inputs a for Q(s, a), or None for V(s).
-        cfg: the fixed settings.
+        state: ``(n, nx)`` initial states s.
+        action: ``(n, nu)`` imposed first inputs a for Q(s, a), or None for V(s).
+        problem: the fixed data.
     Returns:
         The structured QP (see :class:`MPCQP`).
     """
     n = state.shape[0]
-    N, gamma = int(cfg.horizon), float(cfg.gamma)
+    pb = problem
+    N, gamma, nx, nu = pb.horizon, pb.gamma, pb.nx, pb.nu
     dt, dev = theta.dtype, theta.device
-    P = unflatten_params(theta)
-    A, Bm, bvec, S = P["A"], P["B"], P["b"], P["S"]
-    f = P["f"]
-    fx, fu = f[:, :NX], f[:, NX:]
+    P = pb.unflatten(theta)
+    A, Bm, bvec, S, f = P["A"], P["B"], P["b"], P["S"], P["f"]
+    fx, fu = f[:, :nx], f[:, nx:]
     fixed = action is not None
-    nu = N - 1 if fixed else N
+    steps = N - 1 if fixed else N          # free input steps
+    n_u = steps * nu
     offset = 1 if fixed else 0
 
-    eye_nu = torch.eye(nu, dtype=dt, device=dev)
-    c_list = [state]
-    T_list = [state.new_zeros(n, NX, nu)]
+    c_list, T_list = [state], [state.new_zeros(n, nx, n_u)]
     c_i, T_i = state, T_list[0]
     for i in range(N):
-        c_next = torch.einsum("nij,nj->ni", A, c_i) + bvec
-        T_next = torch.einsum("nij,njk->nik", A, T_i)
+        c_next = (A @ c_i.unsqueeze(-1)).squeeze(-1) + bvec
+        T_next = A @ T_i
         if fixed and i == 0:
-            c_next = c_next + Bm[:, :, 0] * action
+            c_next = c_next + (Bm @ action.unsqueeze(-1)).squeeze(-1)
         else:
-            T_next = T_next + Bm * eye_nu[i - offset].view(1, 1, nu)
+            j = i - offset
+            T_next = T_next + F.pad(Bm, (j * nu, n_u - (j + 1) * nu))
         c_list.append(c_next)
         T_list.append(T_next)
         c_i, T_i = c_next, T_next
-    c = torch.stack(c_list, dim=1)          # (n, N+1, 2)
-    Tfull = torch.stack(T_list, dim=1)       # (n, N+1, 2, nu)
+    c = torch.stack(c_list, dim=1)          # (n, N+1, nx)
+    Tfull = torch.stack(T_list, dim=1)       # (n, N+1, nx, n_u)
 
     disc = gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
+    Qc = pb.tensor("state_cost", dt, dev)
+    Rc = pb.tensor("input_cost", dt, dev)
     S_sym = 0.5 * (S + S.transpose(-1, -2))
-    eye_x = torch.eye(NX, dtype=dt, device=dev)
-    W = torch.cat([
-        (2.0 * disc[:N]).view(1, N, 1, 1) * eye_x.expand(n, N, NX, NX),
-        (2.0 * disc[N]) * S_sym.unsqueeze(1),
-    ], dim=1)                                                        # (n, N+1, 2, 2): 1/2 x^T W x
-    g = torch.cat([disc[:N].view(1, N, 1) * fx.unsqueeze(1), fx.new_zeros(n, 1, NX)], dim=1)  # (n, N+1, 2)
-
-    WT = torch.einsum("nikl,nilj->nikj", W, Tfull)
-    Wc = torch.einsum("nikl,nil->nik", W, c)
-    u_disc = disc[offset:N]                                          # (nu,)
-    H = torch.einsum("nika,nikb->nab", Tfull, WT) + torch.diag(u_disc).unsqueeze(0)
+    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S
+    Ts, cs = Tfull[:, :N], c[:, :N]
+    QT = torch.einsum("kl,nilj->nikj", Qc, Ts)                        # (n, N, nx, n_u)
+    Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
+    wd = (2.0 * disc[:N]).view(1, N, 1)
+    TN, cN = Tfull[:, N], c[:, N]
+    ST = S_sym @ TN                                                  # (n, nx, n_u)
+    Sc = (S_sym @ cN.unsqueeze(-1)).squeeze(-1)                      # (n, nx)
+    H = (torch.einsum("nika,nikb,i->nab", Ts, QT, 2.0 * disc[:N])
+         + (2.0 * disc[N]) * TN.transpose(-1, -2) @ ST)
+    u_disc = disc[offset:N]                                          # (steps,)
+    if steps:
+        H = H + torch.kron(torch.diag(2.0 * u_disc), Rc).unsqueeze(0)
     H = 0.5 * (H + H.transpose(-1, -2))
-    q = torch.einsum("nika,nik->na", Tfull, Wc + g) + u_disc.unsqueeze(0) * fu
-    const = (0.5 * (c * Wc).sum((-1, -2)) + (g * c).sum((-1, -2)) + P["V0"][:, 0])
+    g = disc[:N].view(1, N, 1) * fx.unsqueeze(1)                     # (n, N, nx)
+    q = (torch.einsum("nika,nik->na", Ts, wd * Qcs + g) + (2.0 * disc[N]) * (TN.transpose(-1, -2) @ Sc.unsqueeze(-1)).squeeze(-1)
+         + (u_disc.view(1, steps, 1) * fu.unsqueeze(1)).reshape(n, n_u))
+    const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + P["V0"][:, 0]
     if fixed:
-        a = action[:, 0]
-        const = const + 0.5 * a * a + fu[:, 0] * a
+        const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
 
-    wvec = torch.tensor(cfg.slack_weight, dtype=dt, device=dev)
-    w = (disc[:N].view(N, 1) * wvec.view(1, NX)).reshape(1, 2 * N).expand(n, 2 * N)
-    x_up = torch.tensor(cfg.x_upper, dtype=dt, device=dev) + P["x_ub"]   # (n, 2)
-    x_lo = torch.tensor(cfg.x_lower, dtype=dt, device=dev) + P["x_lb"]
-    c_rows = c[:, :N].reshape(n, 2 * N)
-    T_rows = Tfull[:, :N].reshape(n, 2 * N, nu)
+    layout = pb.rows(fixed)
+    bidx = list(pb.bounded)
+    nb = len(bidx)
+    w_b = pb.tensor("slack_weight", dt, dev)[bidx]
+    w = (disc[:N].view(N, 1) * w_b.view(1, nb)).reshape(1, N * nb).expand(n, N * nb)
+    xl, xu = pb.tensor("x_lower", dt, dev)[bidx], pb.tensor("x_upper", dt, dev)[bidx]
+    fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
+    x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + P["x_ub"][:, bidx]      # (n, nb)
+    x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + P["x_lb"][:, bidx]
+    c_rows = cs[:, :, bidx].reshape(n, N * nb)
+    T_rows = Ts[:, :, bidx].reshape(n, N * nb, n_u)
     hu = x_up.repeat(1, N) - c_rows
     hl = c_rows - x_lo.repeat(1, N)
-    return MPCQP(H=H, q=q, w=w, rho=float(cfg.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl,
-                 u_bound=float(cfg.u_bound), c=c, Tfull=Tfull, fixed_action=action if fixed else None)
+    if not (bool(fin_u.all()) and bool(fin_l.all())):
+        hu = torch.where(fin_u.repeat(N), hu, torch.zeros_like(hu))
+        hl = torch.where(fin_l.repeat(N), hl, torch.zeros_like(hl))
+    ub = pb.tensor("u_upper", dt, dev).repeat(steps)
+    lb = pb.tensor("u_lower", dt, dev).repeat(steps)
+    return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,
+                 layout=layout, c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=nu,
+                 fixed_action=action if fixed else None)
 
 
-def predict(theta: Tensor, x: Tensor, u: Tensor) -> Tensor:
+def predict(theta: Tensor, x: Tensor, u: Tensor, problem: LinearMPCProblem) -> Tensor:
     """The MPC's model ``f_theta(x, u) = A x + B u + b``.
 
     Args:
         theta: ``(n, p)`` or ``(p,)``.
-        x: ``(n, 2)``; u: ``(n, 1)``.
+        x: ``(n, nx)``; u: ``(n, nu)``.
     Returns:
-        ``(n, 2)``.
+        ``(n, nx)``.
     """
-    P = unflatten_params(theta)
+    P = problem.unflatten(theta)
     A, Bm, b = P["A"], P["B"], P["b"]
     if theta.dim() == 1:
         return x @ A.T + u @ Bm.T + b
-    return torch.einsum("nij,nj->ni", A, x) + torch.einsum("nij,nj->ni", Bm, u) + b
+    return (A @ x.unsqueeze(-1)).squeeze(-1) + (Bm @ u.unsqueeze(-1)).squeeze(-1) + b
