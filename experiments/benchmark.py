@@ -86,29 +86,39 @@ def daqp_reference(n: int, reps: int) -> float:
     from torch_rlmpc.qp import build_qp
     mpc = ParametricMPC()
     s, _ = _problems(n)
-    qp = build_qp(mpc.theta().detach().expand(n, -1), s, None, mpc.config)
+    qp = build_qp(mpc.theta().detach().expand(n, -1), s, None, mpc.problem)
     _daqp_loop(qp)
     return statistics.median(_daqp_loop(qp) for _ in range(reps)) / n * 1e6
 
 
 def _study_runs(runs_count: int):
     from torch_rlmpc.combine import STRATEGIES
-    from torch_rlmpc.trainer import RunSpec
+    from experiments.cases import RunSpec
     names = list(STRATEGIES)
     return [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(runs_count)]
+
+
+def _study_trainer(runs, config):
+    """A trainer of the paper's study for the given RunSpecs (as experiments.compare builds it)."""
+    from torch_rlmpc.trainer import Trainer
+    from experiments.cases import get_case
+    case = get_case("paper")
+    theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
+    return Trainer(case.problem, theta, [case.make_env(case.x0) for _ in runs], [r.strategy for r in runs],
+                   [r.seed for r in runs], config, true_model=case.true_model)
 
 
 def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str) -> List[Dict]:
     """Solvers side by side on the study's own QPs: the problems of one step of R runs after
     ``warm_steps`` steps of learning (R policy solves, R x batch Q(s, a) and V(s') solves)."""
     from torch_rlmpc.qp import build_qp
-    from torch_rlmpc.solvers import solve
-    from torch_rlmpc.trainer import Trainer, TrainerConfig
-    tr = Trainer(_study_runs(runs_count), TrainerConfig(steps=10_000, device=device))
+    from torch_rlmpc.backends import solve
+    from torch_rlmpc.trainer import TrainerConfig
+    tr = _study_trainer(_study_runs(runs_count), TrainerConfig(steps=10_000, device=device))
     tr.run(warm_steps)
     rows = []
     for name, (th, s, a, warm) in tr.problems().items():
-        qp = build_qp(th.to(device), s.to(device), None if a is None else a.to(device), tr.mpc_config)
+        qp = build_qp(th.to(device), s.to(device), None if a is None else a.to(device), tr.problem)
         warm = None if warm is None else warm.to(device)
         row = {"problems": name, "n": qp.n}
         row["active_warm_ms"] = _time(lambda: solve(qp, "active", warm_start=warm), reps) * 1e3
@@ -137,12 +147,12 @@ def learning_step(runs_count: int, steps: int, device: str, backend: str, thread
     ``indices``: time these runs of the study's list (a worker's shard); ``threads``: torch threads
     (0 keeps the default).
     """
-    from torch_rlmpc.trainer import Trainer, TrainerConfig
+    from torch_rlmpc.trainer import TrainerConfig
     if threads:
         torch.set_num_threads(threads)
     cfg = TrainerConfig(steps=10_000, device=device, backend=backend)
     runs = _study_runs(runs_count) if indices is None else [_study_runs(max(indices) + 1)[k] for k in indices]
-    tr = Trainer(runs, cfg)
+    tr = _study_trainer(runs, cfg)
     warm = 100
     tr.run(warm)
     k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
@@ -195,7 +205,7 @@ def main(argv=None) -> int:
         sys.stderr.write("benchmark: error: --device cuda but torch sees no CUDA device\n")
         return 2
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
-    from torch_rlmpc.solvers import BACKENDS
+    from torch_rlmpc.backends import BACKENDS
     for b in backends:
         if b not in BACKENDS:
             sys.stderr.write(f"benchmark: error: unknown backend {b!r}; valid backends: {','.join(BACKENDS)}\n")

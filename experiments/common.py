@@ -5,6 +5,7 @@ import argparse
 import dataclasses
 import math
 import os
+import re
 import sys
 import tempfile
 from typing import Dict, Iterable, List, Sequence
@@ -12,8 +13,10 @@ from typing import Dict, Iterable, List, Sequence
 import numpy as np
 
 from torch_rlmpc.combine import STRATEGIES
-from torch_rlmpc.mpc import SCENARIOS
 from torch_rlmpc.trainer import TrainerConfig
+
+# argparse takes "-inf" or "-1e3" after a flag for an option unless it looks like a negative number
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+|inf|infinity)([eE][-+]?\d+)?$", re.IGNORECASE)
 
 # fields with their own flags or not exposed as plain numbers
 _SPECIAL: set = set()
@@ -40,12 +43,17 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfi
     """One ``--flag`` per TrainerConfig field, with its help line and default."""
     helps = field_help(TrainerConfig)
     skip = set(skip) | _SPECIAL
+    parser._negative_number_matcher = NEGATIVE_NUMBER
     for f in dataclasses.fields(TrainerConfig):
         if f.name in skip:
             continue
         default = getattr(defaults, f.name)
         flag = "--" + f.name.replace("_", "-")
         kind = type(default)
+        if default is None:   # an optional tuple of numbers, e.g. --guard-low -inf -1.1
+            parser.add_argument(flag, dest=f.name, type=float, nargs="+", default=None, metavar="V",
+                                help=f"{helps.get(f.name, '')} (default: None)")
+            continue
         if kind is tuple:   # a pair of numbers, e.g. --x0 0 0.15 or --guard-high inf 1.2
             parser.add_argument(flag, dest=f.name, type=float, nargs=len(default), default=list(default),
                                 metavar=tuple(f"V{i + 1}" for i in range(len(default))),
@@ -122,4 +130,4 @@ def fmt(x: float) -> str:
 
 
 VALID_STRATEGIES = list(STRATEGIES)
-VALID_SCENARIOS = list(SCENARIOS)
+VALID_SCENARIOS = ["nominal", "poor"]

@@ -1,6 +1,7 @@
 """The paper's study: scenarios x strategies x seeds as one batched set of learning runs.
 
-    python -m experiments.compare                 # the defaults (see README for the wall time)
+    python -m experiments.compare                 # the paper's study on its defaults (see README)
+    python -m experiments.compare --problem pointmass   # the point-mass case study
     python -m experiments.compare --steps 300 --seeds 1 --strategies rl,nullspace --out runs/try
 
 Writes into --out (default runs/compare-<timestamp>/): TensorBoard runs at
@@ -45,6 +46,10 @@ def build_parser(prog: str = "python -m experiments.compare") -> argparse.Argume
                    help=f"comma-separated strategies, of: {','.join(VALID_STRATEGIES)}")
     p.add_argument("--scenarios", default=",".join(VALID_SCENARIOS),
                    help=f"comma-separated initial-model scenarios, of: {','.join(VALID_SCENARIOS)}")
+    from experiments.cases import CASES
+    p.add_argument("--problem", default="paper", help=f"the case study, of: {','.join(CASES)}")
+    p.add_argument("--x0", type=float, nargs="+", default=None, metavar="V",
+                   help="start state of every run (default: the case study's)")
     p.add_argument("--out", default=None, help="output folder (default: runs/compare-<timestamp>)")
     p.add_argument("--overwrite", action="store_true", help="allow writing into an existing non-empty --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -60,7 +65,8 @@ def build_parser(prog: str = "python -m experiments.compare") -> argparse.Argume
 
 
 def load_study_checkpoint(path: str) -> list:
-    """The checkpoints of a study step: ``trainer.pt``, or one ``trainer-<i>.pt`` per shard."""
+    """The checkpoints of a study step: ``trainer.pt``, or one ``trainer-<i>.pt`` per shard; each holds
+    the trainer's state and the study's ``"study"`` entry (case, runs, x0)."""
     import glob
     from torch_rlmpc.trainer import load_checkpoint
     if os.path.isdir(path):
@@ -70,8 +76,16 @@ def load_study_checkpoint(path: str) -> list:
             ckpts = [load_checkpoint(f) for f in shards]
             if len({int(c["t"]) for c in ckpts}) != 1:
                 raise ValueError(f"the shard checkpoints in {path!r} are from different steps")
-            return ckpts
-    return [load_checkpoint(path)]
+            return _check_study(ckpts, path)
+    return _check_study([load_checkpoint(path)], path)
+
+
+def _check_study(ckpts: list, path: str) -> list:
+    for ck in ckpts:
+        st = ck.get("study")
+        if not isinstance(st, dict) or not {"case", "runs", "x0"} <= set(st):
+            raise ValueError(f"the checkpoint in {path!r} was not written by the study (no 'study' entry)")
+    return ckpts
 
 
 def parse(argv: Optional[Sequence[str]], prog: str = "python -m experiments.compare"):
@@ -87,12 +101,18 @@ def parse(argv: Optional[Sequence[str]], prog: str = "python -m experiments.comp
             raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
         config = config_from_args(args)
         args.checkpoint = None
+        from experiments.cases import get_case
+        case = get_case(args.problem)
+        if args.x0 is not None and (len(args.x0) != case.problem.nx or not all(np.isfinite(args.x0))):
+            raise ValueError(f"--x0 must be {case.problem.nx} finite numbers for --problem {args.problem}, got {args.x0}")
+        args.x0 = tuple(args.x0) if args.x0 is not None else case.x0
         if args.workers < 1:
             raise ValueError(f"--workers must be a positive integer, got {args.workers}")
         if args.resume:
             from torch_rlmpc.trainer import TrainerConfig
             ckpts = load_study_checkpoint(args.resume)
             ckpt = ckpts[0]
+            args.problem, args.x0 = ckpt["study"]["case"], tuple(ckpt["study"]["x0"])
             saved = dict(ckpt["config"], steps=args.steps)
             for k, v in saved.items():
                 if isinstance(v, list):
@@ -112,7 +132,7 @@ def parse(argv: Optional[Sequence[str]], prog: str = "python -m experiments.comp
 
 
 def summary_rows(runs, history) -> List[dict]:
-    from torch_rlmpc.trainer import moving_average
+    from torch_rlmpc.history import moving_average
     ma_cost = moving_average(history.stage_cost)
     ma_td = moving_average(np.abs(history.td_abs))
     rows = []
@@ -146,7 +166,7 @@ def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
     """Markdown: medians over the runs not lost of the 100-step average cost at several times, the
     final parameter error and the early |TD| average, per scenario and strategy."""
     import warnings
-    from torch_rlmpc.trainer import moving_average
+    from torch_rlmpc.history import moving_average
     T = history.stage_cost.shape[1]
     times = [t for t in times if t <= T] or [T]
     with warnings.catch_warnings():
@@ -171,8 +191,9 @@ def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
 def markdown_summary(rows: List[dict], header: str) -> str:
     metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
                ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
-    out = [header, "", "A run is *lost* when its plant's state can no longer be brought back (|x_2| > 2: x_2 is the "
-           "open-loop unstable mode, eigenvalue 1.1, and |u| <= 1); a lost run stops there. Means, intervals and "
+    out = [header, "", "A run is *lost* when its environment reports `terminated`: the plant's state can no longer be "
+           "brought back (for the paper's plant |x_2| > 2: x_2 is the open-loop unstable mode, eigenvalue 1.1, "
+           "and |u| <= 1); a lost run stops there. Means, intervals and "
            "medians are over the runs not lost; the last column counts the lost ones.", ""]
     scenarios = sorted({r["scenario"] for r in rows}, key=lambda s: (s != "nominal", s))
     for sc in scenarios:
@@ -207,7 +228,7 @@ def _checkpoint_path(out: str, step: int, shard: int, shards: int) -> str:
     return os.path.join(out, "checkpoints", f"step{step}", name)
 
 
-def _train_shard(shard, shards, runs, config, logdirs, checkpoint_every, out, checkpoint, threads,
+def _train_shard(shard, shards, case_name, x0, runs, config, logdirs, checkpoint_every, out, checkpoint, threads,
                  on_step=None):
     """Advance one shard of the study's runs to ``config.steps``; returns its History.
 
@@ -216,21 +237,27 @@ def _train_shard(shard, shards, runs, config, logdirs, checkpoint_every, out, ch
     """
     import torch
     from torch_rlmpc.trainer import Trainer
+    from experiments.cases import get_case
     if threads:
         torch.set_num_threads(threads)
-    trainer = Trainer(runs, config, logdirs=logdirs)
+    case = get_case(case_name)
+    theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
+    trainer = Trainer(case.problem, theta, [case.make_env(x0) for _ in runs], [r.strategy for r in runs],
+                      [r.seed for r in runs], config, logdirs=logdirs, true_model=case.true_model)
     if checkpoint is not None:
         trainer.load_state_dict(checkpoint)
+    study = {"case": case_name, "x0": list(x0), "runs": [[r.scenario, r.strategy, r.seed] for r in runs]}
 
     def after_step(tr):
         if on_step is not None:
             on_step(tr.t)
         if checkpoint_every and tr.t % checkpoint_every == 0:
-            tr.save_checkpoint(_checkpoint_path(out, tr.t, shard, shards))
+            tr.save_checkpoint(_checkpoint_path(out, tr.t, shard, shards), extra={"study": study})
 
     history = trainer.run(callback=after_step)
     rows = summary_rows(runs, history)
-    trainer.loggers.hparams(trainer.hparams(), {k: np.array([r[k] for r in rows], dtype=float) for k in
+    hp = [dict(h, scenario=r.scenario, problem=case_name) for h, r in zip(trainer.hparams(), runs)]
+    trainer.loggers.hparams(hp, {k: np.array([r[k] for r in rows], dtype=float) for k in
                                                 ("final_cost_ma100", "final_param_error", "final_td_ma100")})
     trainer.close()
     return history
@@ -251,7 +278,7 @@ def _worker_main(queue, shard, *args):
 def _merge_histories(parts, bounds=None):
     """One History from the shards' histories; ``bounds`` (each shard's run indices) puts the runs
     back in their original order (default: the shards' order)."""
-    from torch_rlmpc.trainer import History
+    from torch_rlmpc.history import History
     order = None
     if bounds is not None:
         flat = [k for idx in bounds for k in idx]
@@ -268,7 +295,7 @@ def _merge_histories(parts, bounds=None):
 
 
 def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_header="", checkpoint_every=0,
-              checkpoint=None, workers=1):
+              checkpoint=None, workers=1, problem="paper", x0=None):
     """Run the study and write every output; returns (rows, history, wall seconds).
 
     The runs are dealt round-robin into ``workers`` shards, each advanced by its own Trainer in its
@@ -280,16 +307,18 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     """
     import multiprocessing as mp
     from tqdm import tqdm
-    from torch_rlmpc.trainer import RunSpec
+    from experiments.cases import RunSpec, get_case
     from experiments.figures import paper_figures, read_png
+    case = get_case(problem)
+    x0 = tuple(case.x0 if x0 is None else x0)
     if checkpoint is not None:
-        n_total = sum(len(ck["runs"]) for ck in checkpoint)
+        n_total = sum(len(ck["study"]["runs"]) for ck in checkpoint)
         bounds = _shard_bounds(n_total, len(checkpoint))
         runs = [None] * n_total
         for ck, idx in zip(checkpoint, bounds):
-            if len(idx) != len(ck["runs"]):
+            if len(idx) != len(ck["study"]["runs"]):
                 raise ValueError("the checkpoint's shards do not match a round-robin split of its runs")
-            for k, r in zip(idx, ck["runs"]):
+            for k, r in zip(idx, ck["study"]["runs"]):
                 runs[k] = RunSpec(*r)
         scenarios = list(dict.fromkeys(r.scenario for r in runs))
         strategies = list(dict.fromkeys(r.strategy for r in runs))
@@ -308,7 +337,7 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
 
     def shard_args(i):
         b = bounds[i]
-        return (shards, [runs[k] for k in b], config, [logdirs[k] for k in b], checkpoint_every, out,
+        return (shards, problem, x0, [runs[k] for k in b], config, [logdirs[k] for k in b], checkpoint_every, out,
                 None if checkpoint is None else checkpoint[i], 1 if shards > 1 else 0)
 
     if shards == 1:
@@ -347,14 +376,14 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     rows = summary_rows(runs, history)
     np.savez_compressed(os.path.join(out, "history.npz"), **{k: v for k, v in vars(history).items() if v is not None},
                         runs=np.array([f"{r.scenario},{r.strategy},{r.seed}" for r in runs]))
-    figs = paper_figures(os.path.join(out, "figures"), runs, history)
+    figs = paper_figures(os.path.join(out, "figures"), runs, history, case)
     from torch_rlmpc.logger import RunLoggers
     fig_logger = RunLoggers([os.path.join(out, "figures")])
     for name, path in figs.items():
         fig_logger.image(f"figures/{name}", read_png(path), step=config.steps)
     fig_logger.close()
     atomic_write_text(os.path.join(out, "summary.csv"), csv_text(rows))
-    header = (f"# Study summary\n\n{len(runs)} runs ({', '.join(scenarios)} x {', '.join(strategies)} x {seeds} seeds), "
+    header = (f"# Study summary: {case.description}\n\n{len(runs)} runs ({', '.join(scenarios)} x {', '.join(strategies)} x {seeds} seeds), "
               f"{config.steps} steps each. {extra_header}")
     atomic_write_text(os.path.join(out, "summary.md"), markdown_summary(rows, header))
     atomic_write_text(os.path.join(out, "convergence.md"), convergence_table(runs, history))
@@ -365,7 +394,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args, config, strategies, scenarios, out = parse(argv)
     rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress,
                               checkpoint_every=args.checkpoint_every, checkpoint=args.checkpoint,
-                              workers=args.workers)
+                              workers=args.workers, problem=args.problem, x0=args.x0)
     sys.stderr.write(f"wrote {out} ({len(rows)} runs, {wall:.1f} s of learning)\n")
     return 0
 

@@ -11,10 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from torch_rlmpc.plant import X_LOWER, X_UPPER  # noqa: E402
-
-LOST_STATE = 5.0  # |state| beyond this: the run left the recoverable region (|u| <= 1, open-loop eigenvalue 1.1)
-from torch_rlmpc.trainer import moving_average  # noqa: E402
+from torch_rlmpc.history import moving_average  # noqa: E402
 
 COLORS = {"rl": "black", "sum": "tab:orange", "hierarchical": "tab:purple", "parallel": "tab:blue",
           "orthogonal": "tab:red", "nullspace": "tab:green", "svd": "tab:brown"}
@@ -24,12 +21,8 @@ LABELS = {"rl": "baseline (RL only)", "sum": "weighted sum", "hierarchical": "hi
 
 
 def lost_steps(history) -> np.ndarray:
-    """``(R,)`` the step at which each run was lost (-1: never). The trainer reports it (its plant's
-    ``terminated``); histories without it fall back on |x| > LOST_STATE."""
-    if getattr(history, "terminated_at", None) is not None:
-        return np.asarray(history.terminated_at)
-    big = np.abs(history.states).max(-1) > LOST_STATE
-    return np.where(big.any(1), big.argmax(1), -1)
+    """``(R,)`` the step at which each run was lost (its env's ``terminated``; -1: never)."""
+    return np.asarray(history.terminated_at)
 
 
 def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = False):
@@ -54,6 +47,8 @@ def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = Fals
 
 
 def _spans_decades(series: List[np.ndarray]) -> bool:
+    if not series:
+        return False
     vals = np.concatenate([np.ravel(s) for s in series])
     vals = vals[np.isfinite(vals) & (vals > 0)]
     return vals.size > 0 and vals.max() / max(vals.min(), 1e-300) > 30
@@ -80,23 +75,35 @@ def strategy_figure(path: str, curves: Dict[str, np.ndarray], title: str, ylabel
     return path
 
 
-def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: str) -> str:
-    """States x1, x2 and action u of one run over time, with the constraint bounds."""
-    fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.0), dpi=110, sharex=True)
+def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: str, case) -> str:
+    """Every state and input of one run over time, with the constraint bounds.
+
+    Args:
+        states: ``(T+1, nx)``; actions: ``(T, nu)``; case: the case study (bounds, labels).
+    """
+    pb = case.problem
+    nx, nu = pb.nx, pb.nu
+    actions = actions.reshape(actions.shape[0], -1)
+    fig, axes = plt.subplots(nx + nu, 1, figsize=(7.5, 2.0 * (nx + nu)), dpi=110, sharex=True, squeeze=False)
+    axes = axes[:, 0]
     t = np.arange(states.shape[0])
-    for i, ax in enumerate(axes[:2]):
+    for i in range(nx):
+        ax = axes[i]
         ax.plot(t, states[:, i], lw=0.8, color="tab:blue")
-        ax.axhline(X_LOWER[i], color="tab:red", ls="--", lw=1, label="bounds")
-        ax.axhline(X_UPPER[i], color="tab:red", ls="--", lw=1)
-        ax.set_ylabel(f"$x_{i + 1}$")
+        for k, bound in enumerate((pb.x_lower[i], pb.x_upper[i])):
+            if np.isfinite(bound):
+                ax.axhline(bound, color="tab:red", ls="--", lw=1, label="bounds" if k == 0 else None)
+        ax.set_ylabel(f"${case.state_labels[i]}$")
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
-    axes[2].plot(np.arange(actions.shape[0]), actions, lw=0.8, color="tab:green")
-    axes[2].axhline(-1, color="tab:red", ls="--", lw=1)
-    axes[2].axhline(1, color="tab:red", ls="--", lw=1)
-    axes[2].set_ylabel("$u$")
-    axes[2].set_xlabel("time step")
-    axes[2].grid(True, alpha=0.3)
+    for j in range(nu):
+        ax = axes[nx + j]
+        ax.plot(np.arange(actions.shape[0]), actions[:, j], lw=0.8, color="tab:green")
+        ax.axhline(pb.u_lower[j], color="tab:red", ls="--", lw=1)
+        ax.axhline(pb.u_upper[j], color="tab:red", ls="--", lw=1)
+        ax.set_ylabel(f"$u_{j + 1}$" if nu > 1 else "$u$")
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time step")
     axes[0].set_title(title)
     fig.tight_layout()
     fig.savefig(path)
@@ -104,12 +111,13 @@ def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: s
     return path
 
 
-def paper_figures(folder: str, runs, history) -> Dict[str, str]:
-    """Write the six figures into ``folder``; returns name -> path.
+def paper_figures(folder: str, runs, history, case) -> Dict[str, str]:
+    """Write the six figures of the paper's layout into ``folder``; returns name -> path.
 
     Args:
         runs: the RunSpec of each row of the history.
-        history: the trainer's :class:`History`.
+        history: the trainer's :class:`~torch_rlmpc.history.History`.
+        case: the case study (bounds and labels for fig. 1).
     """
     os.makedirs(folder, exist_ok=True)
     out = {}
@@ -138,7 +146,8 @@ def paper_figures(folder: str, runs, history) -> Dict[str, str]:
     i0 = rows(base_sc, base_strategy)[0]
     out["fig1_baseline"] = baseline_figure(os.path.join(folder, "fig1_baseline.png"), history.states[i0],
                                            history.actions[i0],
-                                           f"{LABELS.get(base_strategy, base_strategy)}, {base_sc} scenario, seed {runs[i0].seed}")
+                                           f"{LABELS.get(base_strategy, base_strategy)}, {base_sc} scenario, seed {runs[i0].seed}",
+                                           case)
     specs = [("fig2_stage_cost_nominal", "nominal", ma_cost, "100-step moving average of stage cost"),
              ("fig3_param_error_nominal", "nominal", history.param_error, "parameter error ||[A,B,b] - true||"),
              ("fig4_td_error_nominal", "nominal", ma_td, "100-step moving average of |TD error|"),

@@ -37,8 +37,8 @@ def parse_grid(items: Sequence[str]) -> Dict[str, List]:
             raise ValueError(f"--grid takes NAME=V1,V2,..., got {item!r}")
         name, values = item.split("=", 1)
         name = name.strip().replace("-", "_")
-        if name not in kinds or name in ("x0", "steps", "seed"):
-            valid = [k for k in kinds if k not in ("x0", "steps", "seed")]
+        if name not in kinds or name in ("steps", "seed", "guard_low", "guard_high"):
+            valid = [k for k in kinds if k not in ("steps", "seed", "guard_low", "guard_high")]
             raise ValueError(f"unknown hyperparameter {name!r} in --grid; valid names: {','.join(valid)}")
         try:
             vals = [kinds[name](v) for v in values.split(",") if v.strip()]

@@ -1,20 +1,21 @@
-"""The online loop of the paper for R learning runs at once: act, observe, store, update, log.
+"""The online loop of the paper for R learning runs at once: act, step the plants, store, guard, update, log.
 
-Each run has its own parameter vector theta (row r of ``theta (R, p)``), plant, seed and strategy.
+Each run has its own parameter vector (row r of ``theta (R, p)``), environment, seed and strategy.
 Every step advances all runs with batched solves: one policy solve of R QPs, and at each update one
-Q(s, a) solve and one V(s') solve of R x batch_size QPs each.
+Q(s, a) solve and one V(s') solve of R x batch_size QPs.
 
 Per step t, for every run:
 
-1. ``a_t = clip(pi_theta(s_t) + exploration noise, -1, 1)``; if the policy solve failed, the last good
-   plan shifted by one step is applied instead (and the failure is counted).
-2. The plant returns ``s_{t+1}`` and the stage cost ``Lbar(s_t, a_t)``; the transition is stored.
-3. Every ``update_every`` steps, once ``batch_size`` transitions are stored, on the last
-   ``batch_size`` transitions: ``delta = Lbar + gamma V(s') - Q(s, a)`` (target held fixed), ``J_Q`` by the
-   Lagrangian sensitivity, ``e = s' - f_theta(s, a)`` and ``J_f`` by autograd, then the run's strategy
-   gives the step, which is capped in norm (``max_step_norm``), applied, and S projected onto the PSD
-   cone. A run whose Q or V solve was not OK (or whose step is not finite) skips that update; the
-   skip is counted in ``solver_failures`` / ``rejected_steps``.
+1. ``a_t = clip(pi_theta(s_t) + exploration noise)``; if the policy solve failed, the last good plan
+   shifted by one step is applied instead (and the failure is counted).
+2. The environment returns ``s_{t+1}`` and the stage cost; the transition is stored (:mod:`.buffer`).
+3. The safety guard may roll theta back (:mod:`.guard`).
+4. Every ``update_every`` steps, once ``batch_size`` transitions are stored, on the last
+   ``batch_size`` transitions: ``delta = cost + gamma V(s') - Q(s, a)`` (target held fixed), ``J_Q`` by
+   the Lagrangian sensitivity, ``e = s' - f_theta(s, a)`` and ``J_f`` by autograd; the run's strategy
+   gives the step, which is capped in norm, applied, and S projected onto the PSD cone. A run whose
+   Q or V solve was not OK, or whose step is not finite, skips that update (counted).
+5. Records and TensorBoard scalars.
 """
 from __future__ import annotations
 
@@ -28,16 +29,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .active_set import v_mask_to_q_mask
+from .backends import get_backend
+from .buffer import ReplayBuffer
 from .combine import STRATEGIES, get_strategy
+from .envs import PlantBatch
+from .functional import solve_mpc
+from .guard import SafetyGuard
+from .history import History, Recorder
 from .jacobians import model_jacobian, value_jacobian
-from .mpc import get_scenario, initial_params, project_psd, solve_mpc
-from .plant import DEFAULT_X0, LinearPlant, true_model_params
-from .qp import MPCConfig, NUM_PARAMS, PARAM_SHAPES, flatten_params, param_index
-from .solvers import SolverSettings, SolveStatus, get_backend
+from .kkt import SolveStatus
+from .mpc import project_psd
+from .problem import LinearMPCProblem
 from .steps import gauss_newton_step, model_residuals, td_errors
 
 EXPLORATION_KINDS = ("none", "gaussian", "uniform")
+CHECKPOINT_FORMAT = 2
 
 
 @dataclass
@@ -66,25 +72,16 @@ class TrainerConfig:
     """Trust region: a total parameter step longer than this is scaled down to it (inf disables)."""
     max_model_step_norm: float = 0.05
     """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
-    td_check: bool = False
-    """Reject a step that raises the batch's TD loss sum(delta^2) with the target held fixed (one more Q solve)."""
-    guard_low: Tuple[float, float] = (-math.inf, -1.1)
-    """Safety rollback: lower corner of the safety box of the plant's state. When the state leaves
-    the box, the run's theta goes back to a safe snapshot and its step lengths shrink. The box is
-    the measured edge of healthy operation: x_2 is the plant's unstable mode (eigenvalue 1.1,
-    |u| <= 1: beyond |x_2| ~ 2 nothing brings it back), and lost runs drift to x_1 ~ 2 first; x_1
-    below its bound comes from the disturbance and recovers by itself, so it is not guarded."""
-    guard_high: Tuple[float, float] = (1.7, 1.1)
-    """Safety rollback: upper corner of the safety box (all corners infinite disables the rollback)."""
+    guard_low: Optional[Tuple[float, ...]] = None
+    """Safety rollback: lower corner of the safety box of the state (None: the envs' safety_box, if any)."""
+    guard_high: Optional[Tuple[float, ...]] = None
+    """Safety rollback: upper corner of the safety box (None: the envs' safety_box; all corners infinite: no box)."""
     guard_window: int = 500
-    """Safety rollback: a theta is certified after a window of this many steps without leaving the
-    box (the theta at the window's start); after a rollback the run does not learn for half a window."""
+    """Safety rollback: a theta is certified after a window of this many steps inside the box; after a
+    rollback the run does not learn for half a window."""
     guard_cost_factor: float = 5.0
     """Safety rollback: also roll back when the last 100 steps' mean stage cost exceeds this factor
     times the mean cost of the best certified window (inf disables this trigger)."""
-    guard_restore: str = "best"
-    """Safety rollback: which theta a rollback restores: best (the certified theta whose window had
-    the lowest mean stage cost) or older (the older of the last two certified thetas)."""
     guard_shrink: float = 0.5
     """Safety rollback: factor applied to the run's step lengths (alpha and beta) at each rollback."""
     null_rtol: float = 1e-6
@@ -100,8 +97,6 @@ class TrainerConfig:
     backend: str = "active"
     """QP backend (a key of torch_rlmpc.BACKENDS): active (exact active set, warm-started from the
     previous solves; the fastest here), ipm (batched structured interior point), qpth, daqp."""
-    x0: Tuple[float, float] = DEFAULT_X0
-    """Start state of every run."""
     log_every: int = 10
     """TensorBoard logging period in steps."""
     fault_rate: float = 0.0
@@ -131,24 +126,25 @@ class TrainerConfig:
         for name in ("max_step_norm", "max_model_step_norm"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0 (inf disables the cap), got {getattr(self, name)!r}")
-        lo_hi = [tuple(float(v) for v in getattr(self, k)) for k in ("guard_low", "guard_high")]
-        if any(len(c) != 2 or any(math.isnan(v) for v in c) for c in lo_hi) or any(
-                a >= b for a, b in zip(*lo_hi)):
-            raise ValueError(f"guard_low and guard_high must be 2 numbers each with guard_low < guard_high "
-                             f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
-        self.guard_low, self.guard_high = lo_hi
+        if (self.guard_low is None) != (self.guard_high is None):
+            raise ValueError("guard_low and guard_high must be given together (or both None)")
+        if self.guard_low is not None:
+            lo_hi = [tuple(float(v) for v in getattr(self, k)) for k in ("guard_low", "guard_high")]
+            if len(lo_hi[0]) != len(lo_hi[1]) or any(math.isnan(v) for c in lo_hi for v in c) or any(
+                    a >= b for a, b in zip(*lo_hi)):
+                raise ValueError(f"guard_low and guard_high must be numbers of equal count with guard_low < guard_high "
+                                 f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
+            self.guard_low, self.guard_high = lo_hi
         if not (self.guard_cost_factor > 1.0):
             raise ValueError(f"guard_cost_factor must be > 1 (inf disables it), got {self.guard_cost_factor!r}")
-        if self.guard_restore not in ("older", "best"):
-            raise ValueError(f"guard_restore must be 'older' or 'best', got {self.guard_restore!r}")
         if not (0.0 < self.guard_shrink <= 1.0):
             raise ValueError(f"guard_shrink must lie in (0, 1], got {self.guard_shrink!r}")
         if not (math.isfinite(self.hier_lambda) and self.hier_lambda > 0):
             raise ValueError(f"hier_lambda must be a finite number > 0, got {self.hier_lambda!r}")
         if not (self.null_rtol > 0 and self.svd_rtol > 0):
             raise ValueError(f"null_rtol and svd_rtol must be > 0, got {self.null_rtol!r}, {self.svd_rtol!r}")
-        if int(self.svd_k) != self.svd_k or not -1 <= self.svd_k <= NUM_PARAMS:
-            raise ValueError(f"svd_k must be -1 or an integer in [0, {NUM_PARAMS}], got {self.svd_k!r}")
+        if int(self.svd_k) != self.svd_k or self.svd_k < -1:
+            raise ValueError(f"svd_k must be -1 or a non-negative integer, got {self.svd_k!r}")
         if not 0.0 <= self.fault_rate < 1.0:
             raise ValueError(f"fault_rate must lie in [0, 1), got {self.fault_rate!r}")
         get_backend(self.backend)
@@ -160,84 +156,14 @@ class TrainerConfig:
             raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {self.device!r}")
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {self.device!r} was asked for but torch sees no CUDA device; use 'cpu'")
-        x0 = tuple(float(v) for v in self.x0)
-        if len(x0) != 2 or not all(math.isfinite(v) for v in x0):
-            raise ValueError(f"x0 must be 2 finite numbers, got {self.x0!r}")
-        self.x0 = x0
 
     def strategy_options(self) -> Dict[str, object]:
         return {"null_rtol": self.null_rtol, "svd_k": None if self.svd_k < 0 else int(self.svd_k),
                 "svd_rtol": self.svd_rtol, "hier_lambda": self.hier_lambda}
 
 
-@dataclass(frozen=True)
-class RunSpec:
-    """One learning run: its initial guess (scenario), strategy and seed."""
-
-    scenario: str
-    strategy: str
-    seed: int
-
-    def __post_init__(self):
-        get_scenario(self.scenario)
-        get_strategy(self.strategy)
-        if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-
-
-@dataclass
-class History:
-    """Per-step records of every run (numpy, ``R`` runs x ``T`` steps).
-
-    ``stage_cost (R, T)``, ``td_abs (R, T)`` (|delta| of the newest transition, NaN without an update),
-    ``param_error (R, T)`` (norm of [A, B, b] minus the true [A, B, E e]), ``model_residual (R, T)``
-    (RMS of e over the batch), ``dq_norm``, ``df_norm``, ``step_norm (R, T)``, ``states (R, T+1, 2)``,
-    ``actions (R, T)``, ``solver_failures (R,)``, ``rejected_steps (R,)``, ``rollbacks (R,)`` (safety
-    rollbacks), ``terminated_at (R,)`` (the step at which the run was lost, -1 if never; a lost run's
-    later costs are NaN and its state stays put), ``theta (R, p)`` (final).
-    """
-
-    stage_cost: np.ndarray
-    td_abs: np.ndarray
-    param_error: np.ndarray
-    model_residual: np.ndarray
-    dq_norm: np.ndarray
-    df_norm: np.ndarray
-    step_norm: np.ndarray
-    states: np.ndarray
-    actions: np.ndarray
-    solver_failures: np.ndarray
-    rejected_steps: np.ndarray
-    theta: np.ndarray
-    rollbacks: Optional[np.ndarray] = None
-    terminated_at: Optional[np.ndarray] = None
-
-
-def moving_average(x: np.ndarray, window: int = 100) -> np.ndarray:
-    """Trailing mean over the last ``window`` finite entries along the last axis (NaNs ignored)."""
-    x = np.asarray(x, dtype=np.float64)
-    finite = np.isfinite(x)
-    v = np.where(finite, x, 0.0)
-    cs = np.cumsum(v, axis=-1)
-    cn = np.cumsum(finite, axis=-1)
-    cs_lag = np.concatenate([np.zeros_like(cs[..., :window]), cs[..., :-window]], axis=-1)[..., : x.shape[-1]]
-    cn_lag = np.concatenate([np.zeros_like(cn[..., :window]), cn[..., :-window]], axis=-1)[..., : x.shape[-1]]
-    cnt = cn - cn_lag
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(cnt > 0, (cs - cs_lag) / np.maximum(cnt, 1), np.nan)
-
-
-def true_model_vector(dtype=torch.float64) -> Tensor:
-    """The true [A, B, b] flattened in theta's order, ``(8,)``."""
-    A, B, b = true_model_params(dtype)
-    return torch.cat([A.reshape(-1), B.reshape(-1), b])
-
-
-MODEL_SLICE = slice(param_index("A").start, param_index("b").stop)
-
-
-def apply_update(theta: Tensor, step: Tensor, ok: Tensor, max_step_norm: float = math.inf,
-                 max_model_step_norm: float = math.inf):
+def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
+                 max_step_norm: float = math.inf, max_model_step_norm: float = math.inf):
     """The guarded parameter update of every run.
 
     The model part (A, B, b) of a step is capped to norm ``max_model_step_norm``, then the whole step
@@ -249,20 +175,21 @@ def apply_update(theta: Tensor, step: Tensor, ok: Tensor, max_step_norm: float =
     Returns:
         ``(new_theta (R, p), accepted (R,) bool)``.
     """
-    R = theta.shape[0]
+    R, nx = theta.shape[0], problem.nx
+    ms = problem.model_slice
     finite_step = torch.isfinite(step).all(-1)
     step = torch.where(finite_step[:, None], step, torch.zeros_like(step)).clone()
-    mnorm = torch.linalg.norm(step[:, MODEL_SLICE], dim=-1)
+    mnorm = torch.linalg.norm(step[:, ms], dim=-1)
     mscale = torch.clamp(max_model_step_norm / torch.where(mnorm > 0, mnorm, torch.ones_like(mnorm)), max=1.0)
-    step[:, MODEL_SLICE] = step[:, MODEL_SLICE] * mscale[:, None]
+    step[:, ms] = step[:, ms] * mscale[:, None]
     norm = torch.linalg.norm(step, dim=-1)
     scale = torch.clamp(max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
     new = theta + step * scale[:, None]
-    Sl = param_index("S")
-    S = new[:, Sl].reshape(R, 2, 2)
+    Sl = problem.param_slices["S"]
+    S = new[:, Sl].reshape(R, nx, nx)
     finite_S = torch.isfinite(S).flatten(1).all(-1)
     S = torch.where(finite_S[:, None, None], S, torch.zeros_like(S))
-    new[:, Sl] = project_psd(S).reshape(R, 4)
+    new[:, Sl] = project_psd(S).reshape(R, nx * nx)
     accepted = ok & finite_step & finite_S & torch.isfinite(new).all(-1)
     return torch.where(accepted[:, None], new, theta), accepted
 
@@ -271,343 +198,73 @@ class Trainer:
     """R learning runs advanced together.
 
     Args:
-        runs: one :class:`RunSpec` per run.
+        problem: the MPC's fixed data.
+        theta: ``(R, p)`` initial parameters, one row per run.
+        envs: one ``gymnasium.Env`` per run (a list, or a SyncVectorEnv); see :mod:`torch_rlmpc.envs`.
+        strategies: one strategy name per run (keys of :data:`torch_rlmpc.STRATEGIES`).
+        seeds: one seed per run (its env's reset seed and its exploration noise).
         config: the hyperparameters.
-        mpc_config: fixed MPC settings (the paper's by default).
-        solver_settings: QP solver tolerances.
         logdirs: one TensorBoard directory per run, or None for no logging.
+        true_model: ``(A, B, b)`` to measure the parameter error against, or None.
+        backend: a configured backend overriding ``config.backend`` (e.g. an MPC's own), or None.
     """
 
-    def __init__(self, runs: Sequence[RunSpec], config: Optional[TrainerConfig] = None,
-                 mpc_config: Optional[MPCConfig] = None, solver_settings: Optional[SolverSettings] = None,
-                 logdirs: Optional[Sequence[str]] = None):
-        if len(runs) == 0:
-            raise ValueError("runs must hold at least one RunSpec")
-        self.runs = list(runs)
-        self.config = config or TrainerConfig()
-        self.mpc_config = mpc_config or MPCConfig()
-        self.settings = solver_settings or SolverSettings()
-        cfg = self.config
+    def __init__(self, problem: LinearMPCProblem, theta: Tensor, envs, strategies: Sequence[str],
+                 seeds: Sequence[int], config: Optional[TrainerConfig] = None,
+                 logdirs: Optional[Sequence[str]] = None, true_model=None, backend=None):
+        self.problem, self.config = problem, config or TrainerConfig()
+        cfg, pb = self.config, problem
         self.device = torch.device(cfg.device)
-        self.dtype = torch.float64
-        R = self.R = len(self.runs)
-        self.theta = torch.stack([flatten_params(initial_params(r.scenario)) for r in self.runs]).to(self.device)
-        self.plant = LinearPlant(R, x0=cfg.x0, u_bound=self.mpc_config.u_bound,
-                                 slack_weight=self.mpc_config.slack_weight)
-        seeds = [int(r.seed) for r in self.runs]
-        self.state, _ = self.plant.reset(seed=seeds)
-        self.explore_rngs = [np.random.default_rng([s, 1]) for s in seeds]
+        self.backend = get_backend(cfg.backend if backend is None else backend)
+        theta = torch.as_tensor(theta, dtype=torch.float64)
+        if theta.dim() != 2 or theta.shape[1] != pb.num_params or theta.shape[0] < 1:
+            raise ValueError(f"theta must have shape (R, {pb.num_params}) with R >= 1, got {tuple(theta.shape)}")
+        R = self.R = theta.shape[0]
+        self.plants = PlantBatch(envs, pb.nx, pb.nu)
+        for name, seq in (("strategies", strategies), ("seeds", seeds)):
+            if len(seq) != R:
+                raise ValueError(f"{name} must hold one entry per run ({R}), got {len(seq)}")
+        for s in strategies:
+            get_strategy(s)
+        if self.plants.num_plants != R:
+            raise ValueError(f"envs must hold one environment per run ({R}), got {self.plants.num_plants}")
+        self.strategies, self.seeds = list(strategies), [int(s) for s in seeds]
+        self.theta = theta.clone().to(self.device)
+        self.state = self.plants.reset(self.seeds)
+        self.explore_rngs = [np.random.default_rng([s, 1]) for s in self.seeds]
         self.fault_rng = np.random.default_rng([cfg.seed, 2])
-        N = self.mpc_config.horizon
-        self.plan = torch.zeros(R, N, dtype=self.dtype)
-        B = cfg.batch_size
-        self.buf_s = torch.zeros(R, B, 2, dtype=self.dtype)
-        self.buf_a = torch.zeros(R, B, 1, dtype=self.dtype)
-        self.buf_c = torch.zeros(R, B, dtype=self.dtype)
-        self.buf_s2 = torch.zeros(R, B, 2, dtype=self.dtype)
-        # active sets of the policy solves, the warm starts of backend "active" (the other backends
-        # ignore them): the policy at s_t starts from the one at s_{t-1}; at an update Q(s_i, a_i)
-        # starts from the policy solve at s_i and V(s_{i+1}) from the one at s_{i+1}
-        self.buf_active = torch.zeros(R, B, 8 * N, dtype=torch.bool)
-        self.last_active: Optional[Tensor] = None
-        self.stored = 0
+        self.plan = torch.zeros(R, pb.horizon, pb.nu, dtype=torch.float64)
+        self.buffer = ReplayBuffer(R, cfg.batch_size, pb.nx, pb.nu, pb.rows(False).m)
+        # warm starts: the policy at s_t starts from the active set of the one at s_{t-1}
+        self.last_active = torch.zeros(R, pb.rows(False).m, dtype=torch.bool)
+        box = (cfg.guard_low, cfg.guard_high) if cfg.guard_low is not None else self.plants.safety_box
+        self.guard = SafetyGuard(self.theta.cpu(), box, cfg.guard_window, cfg.guard_cost_factor, cfg.guard_shrink)
         self.t = 0
         self.solver_failures = np.zeros(R, dtype=np.int64)
         self.rejected_steps = np.zeros(R, dtype=np.int64)
-        # safety rollback (see TrainerConfig.guard_*): the safe snapshot, the candidate that becomes
-        # safe after a clean window, each run's step-length factor, its learning pause and count
-        self.theta_safe = self.theta.cpu().clone()          # the older of the last two certified
-        self.theta_recent = self.theta.cpu().clone()        # the newer one
-        self.theta_candidate = self.theta.cpu().clone()
-        self.window_ok = np.ones(R, dtype=bool)
-        self.window_cost = np.zeros(R)
-        self.cost_ring = np.zeros((R, 100))                 # the last 100 stage costs of each run
-        self.cost_count = np.zeros(R, dtype=np.int64)
-        self.theta_best = self.theta.cpu().clone()          # the certified theta of the cheapest window
-        self.best_cost = np.full(R, np.inf)
-        self.step_scale = torch.ones(R, dtype=self.dtype)
-        self.cooldown = np.zeros(R, dtype=np.int64)
-        self.rollbacks = np.zeros(R, dtype=np.int64)
-        # a run whose plant state cannot be brought back (LinearPlant's "terminated") is lost: it is
-        # no longer solved nor updated, and its state stays where it was lost
         self.alive = np.ones(R, dtype=bool)
         self.terminated_at = np.full(R, -1, dtype=np.int64)
-        self.true_model = true_model_vector(self.dtype)
-        self.strategy_groups: Dict[str, Tensor] = {}
-        for name in STRATEGIES:
-            idx = [r for r, spec in enumerate(self.runs) if spec.strategy == name]
-            if idx:
-                self.strategy_groups[name] = torch.tensor(idx, dtype=torch.long)
-        self._records: Dict[str, List[np.ndarray]] = {k: [] for k in (
-            "stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm", "actions")}
-        self._states = [self.state.numpy().copy()]
+        self.true_model = None
+        if true_model is not None:
+            A, B, b = (torch.as_tensor(np.asarray(v, dtype=np.float64)) for v in true_model)
+            self.true_model = torch.cat([A.reshape(-1), B.reshape(-1), b.reshape(-1)])
+            if self.true_model.numel() != pb.model_slice.stop - pb.model_slice.start:
+                raise ValueError("true_model must be (A (nx, nx), B (nx, nu), b (nx,)) of the problem's sizes")
+        self.groups = {name: torch.tensor([r for r in range(R) if strategies[r] == name])
+                       for name in STRATEGIES if name in strategies}
+        self.recorder = Recorder(self.state.numpy())
         self.loggers = None
         if logdirs is not None:
             from .logger import RunLoggers
             if len(logdirs) != R:
                 raise ValueError(f"logdirs must hold one directory per run ({R}), got {len(logdirs)}")
-            self.loggers = RunLoggers(logdirs)
+            self.loggers = RunLoggers(logdirs, pb)
 
-    # ---- helpers -----------------------------------------------------------------------------
-    def _solve(self, theta: Tensor, state: Tensor, action: Optional[Tensor], warm_start: Optional[Tensor] = None):
-        return solve_mpc(theta.to(self.device), state.to(self.device),
-                         None if action is None else action.to(self.device),
-                         self.mpc_config, self.config.backend, self.settings,
-                         warm_start=None if warm_start is None else warm_start.to(self.device))
-
-    def _faults(self, n: int) -> np.ndarray:
-        """Fault drill: which of n solves are declared failed on purpose."""
-        if self.config.fault_rate <= 0:
-            return np.zeros(n, dtype=bool)
-        return self.fault_rng.random(n) < self.config.fault_rate
-
-    def param_error(self) -> Tensor:
-        """``(R,)`` norm of the model parameters [A, B, b] minus the true ones."""
-        return torch.linalg.norm(self.theta[:, MODEL_SLICE].cpu() - self.true_model, dim=-1)
-
-    # ---- one step ----------------------------------------------------------------------------
-    @torch.no_grad()
-    def problems(self) -> Dict[str, Tuple[Tensor, Tensor, Optional[Tensor], Optional[Tensor]]]:
-        """The batches of MPC problems of the next step, as ``(theta, state, action, warm_start)``.
-
-        ``"policy"``: the R policy solves at the current states (``theta (R, p)``, ``state (R, 2)``,
-        no action, the previous step's active sets); ``"q"`` and ``"v"``:
-        the R x batch_size solves of an update, Q(s_i, a_i) and V(s_{i+1}) of the stored transitions,
-        warm-started from the policy solves at s_i and s_{i+1}. The trainer solves exactly these;
-        the benchmark times solvers on them.
-        """
-        return {"policy": self._policy_problem(), **self._update_problems()}
-
-    def _policy_problem(self):
-        # unshifted: measured at R = 140 after 300 steps, the previous active set passes the check at
-        # the first solve for 44% of the policy solves, shifted one step along the horizon for 11%
-        # (the closed loop rides the x_1 >= 0 bound under the disturbance; the plan is not followed)
-        return self.theta, self.state, None, self.last_active
-
-    def _update_problems(self):
-        R, B, p, N = self.R, self.config.batch_size, NUM_PARAMS, self.mpc_config.horizon
-        th = self.theta.unsqueeze(1).expand(R, B, p).reshape(R * B, p)
-        newest = (self.stored - 1) % B
-        nxt = torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
-        warm_q = v_mask_to_q_mask(self.buf_active.reshape(R * B, -1), N)
-        warm_v = self.buf_active[:, nxt].reshape(R * B, -1)
-        return {
-            "q": (th, self.buf_s.reshape(R * B, 2), self.buf_a.reshape(R * B, 1), warm_q),
-            "v": (th, self.buf_s2.reshape(R * B, 2), None, warm_v),
-        }
-
-    def act(self) -> Tuple[Tensor, np.ndarray]:
-        """Policy solve for every run; returns ``(actions (R, 1), failed (R,))``."""
-        cfg = self.config
-        theta, state, _, warm = self._policy_problem()
-        faults = self._faults(self.R)
-        live = torch.from_numpy(self.alive)
-        ok = np.zeros(self.R, dtype=bool)
-        plan = self.plan.clone()
-        if bool(live.any()):
-            res = self._solve(theta[live.to(theta.device)], state[live], None, None if warm is None else warm[live])
-            if self.last_active is None:
-                self.last_active = torch.zeros(self.R, res.active.shape[-1], dtype=torch.bool)
-            self.last_active[live] = res.active.cpu()
-            ok[self.alive] = (res.status == int(SolveStatus.OK)).cpu().numpy()
-            plan[live] = res.inputs[:, :, 0].cpu()
-        ok &= ~faults
-        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
-        okt = torch.from_numpy(ok)
-        self.plan = torch.where(okt[:, None], plan, shifted)
-        u = self.plan[:, :1].clone()
-        u[~live] = 0.0
-        if cfg.exploration != "none" and cfg.exploration_scale > 0:
-            if cfg.exploration == "gaussian":
-                noise = [g.normal(0.0, cfg.exploration_scale) for g in self.explore_rngs]
-            else:
-                noise = [g.uniform(-cfg.exploration_scale, cfg.exploration_scale) for g in self.explore_rngs]
-            u = u + torch.tensor(noise, dtype=self.dtype).view(-1, 1)
-        ub = self.mpc_config.u_bound
-        return u.clamp(-ub, ub), ~ok & self.alive
-
-    @torch.no_grad()
-    def update(self) -> Dict[str, np.ndarray]:
-        """One learning update of every run from its last ``batch_size`` transitions."""
-        cfg, R, B, p = self.config, self.R, self.config.batch_size, NUM_PARAMS
-        probs = self._update_problems()
-        th, s, a, warm_q = probs["q"]
-        _, s2, _, warm_v = probs["v"]
-        c = self.buf_c
-        newest = (self.stored - 1) % B
-        # only the runs still alive are solved (a lost run has nothing left to learn)
-        live = torch.from_numpy(self.alive).repeat_interleave(B)                  # (R * B,)
-        q = torch.full((R * B,), float("nan"), dtype=self.dtype)
-        J_Q = torch.zeros(R * B, p, dtype=self.dtype)
-        v2 = torch.full((R * B,), float("nan"), dtype=self.dtype)
-        st_q = torch.full((R * B,), int(SolveStatus.FAILED), dtype=torch.int64)
-        st_v = st_q.clone()
-        if bool(live.any()):
-            th_live = th[live.to(th.device)]
-            ql, Jl, res_q = value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device),
-                                           self.mpc_config, cfg.backend, self.settings,
-                                           warm_start=warm_q[live].to(self.device))
-            res_v = self._solve(th_live, s2[live], None, warm_v[live])
-            q[live], J_Q[live], v2[live] = ql.cpu(), Jl.cpu(), res_v.value.cpu()
-            st_q[live], st_v[live] = res_q.status.cpu(), res_v.status.cpu()
-        q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
-        ok_q = (st_q == int(SolveStatus.OK)).view(R, B).all(1).numpy()
-        ok_v = (st_v == int(SolveStatus.OK)).view(R, B).all(1).numpy()
-        ok = ok_q & ok_v & ~self._faults(R)
-        delta = td_errors(c, v2, q, self.mpc_config.gamma)                       # (R, B)
-        f, J_f = model_jacobian(th.cpu(), s, a)
-        e = model_residuals(self.buf_s2, f.view(R, B, 2))                        # (R, 2B)
-        J_f = J_f.view(R, B * 2, p)
-        finite = (torch.isfinite(delta).all(1) & torch.isfinite(J_Q).flatten(1).all(1)).numpy()
-        ok = ok & finite
-        okt = torch.from_numpy(ok)
-        safe_delta = torch.where(okt[:, None], delta, torch.zeros_like(delta))
-        safe_JQ = torch.where(okt[:, None, None], J_Q, torch.zeros_like(J_Q))
-        step = torch.zeros(R, p, dtype=self.dtype)
-        opts = cfg.strategy_options()
-        for name, idx in self.strategy_groups.items():
-            try:
-                step[idx] = STRATEGIES[name](safe_JQ[idx], safe_delta[idx], J_f[idx], e[idx], alpha=cfg.alpha,
-                                             beta=cfg.beta, lambda_q=cfg.lambda_q, lambda_f=cfg.lambda_f, **opts)
-            except torch.linalg.LinAlgError:
-                # e.g. an SVD that does not converge: those runs' steps are rejected and counted below
-                step[idx] = float("nan")
-        frozen = torch.from_numpy(self.cooldown > 0)
-        step = step * self.step_scale[:, None]
-        new, good = apply_update(self.theta.cpu(), step, okt & ~frozen, cfg.max_step_norm, cfg.max_model_step_norm)
-        if cfg.td_check and bool(good.any()):
-            # accept a step only if it does not raise the batch's TD loss (target y held fixed)
-            y = c + self.mpc_config.gamma * v2
-            th_new = new.to(self.device).unsqueeze(1).expand(R, B, p).reshape(R * B, p)
-            res_new = self._solve(th_new, s, a, warm_q)
-            q_new = res_new.value.cpu().view(R, B)
-            ok_new = (res_new.status.cpu() == int(SolveStatus.OK)).view(R, B).all(1)
-            loss_old = (delta * delta).sum(1)
-            loss_new = ((y - q_new) ** 2).sum(1)
-            passed = ok_new & torch.isfinite(loss_new) & (loss_new <= loss_old * (1 + 1e-9) + 1e-12)
-            good = good & passed
-            new = torch.where(good[:, None], new, self.theta.cpu())
-        step = new - self.theta.cpu()
-        self.solver_failures += (~ok & self.alive).astype(np.int64)
-        self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
-        self.theta = new.to(self.device)
-        dq = gauss_newton_step(safe_JQ, safe_delta, cfg.lambda_q)
-        df = gauss_newton_step(J_f, e, cfg.lambda_f)
-        return {
-            "td_abs": torch.where(okt, delta[:, newest].abs(), torch.full((R,), float("nan"), dtype=self.dtype)).numpy(),
-            "model_residual": (e.pow(2).mean(1).sqrt()).numpy(),
-            "dq_norm": torch.linalg.norm(dq, dim=-1).numpy(),
-            "df_norm": torch.linalg.norm(df, dim=-1).numpy(),
-            "step_norm": torch.where(good, torch.linalg.norm(step, dim=-1), torch.zeros(R, dtype=self.dtype)).numpy(),
-        }
-
-    def step(self) -> None:
-        """Advance every run by one closed-loop step (and update when due)."""
-        cfg, R, B = self.config, self.R, self.config.batch_size
-        u, failed = self.act()
-        self.solver_failures += failed.astype(np.int64)
-        s = self.state
-        s_next, cost, terminated, _, _ = self.plant.step(u)
-        dead = torch.from_numpy(~self.alive)
-        if bool(dead.any()):
-            # a lost run stays where it was lost: its state no longer changes, its cost is NaN
-            s_next[dead] = s[dead]
-            self.plant.state[dead] = s[dead]
-            cost[dead] = float("nan")
-        newly = terminated.numpy() & self.alive
-        self.terminated_at[newly] = self.t + 1
-        self.alive &= ~newly
-        k = self.stored % B
-        self.buf_s[:, k], self.buf_a[:, k], self.buf_c[:, k], self.buf_s2[:, k] = s, u, cost, s_next
-        self.buf_active[:, k] = self.last_active
-        self.stored += 1
-        self.state = s_next
-        self.t += 1
-        nan = np.full(R, np.nan)
-        rec = {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(R)}
-        self._guard(s_next, cost)
-        if self.stored >= B and self.t % cfg.update_every == 0:
-            rec = self.update()
-        rec["stage_cost"] = cost.numpy()
-        rec["param_error"] = self.param_error().numpy()
-        rec["actions"] = u[:, 0].numpy()
-        for key, val in rec.items():
-            self._records[key].append(np.asarray(val, dtype=np.float64))
-        self._states.append(s_next.numpy().copy())
-        if self.loggers is not None and (self.t % cfg.log_every == 0 or self.t == cfg.steps):
-            self._log()
-
-    def _guard(self, x: Tensor, cost: Tensor) -> None:
-        """Safety rollback on the observed state ``x (R, 2)`` and stage cost ``(R,)`` (TrainerConfig.guard_*)."""
-        cfg = self.config
-        lo = torch.tensor(cfg.guard_low, dtype=x.dtype)
-        hi = torch.tensor(cfg.guard_high, dtype=x.dtype)
-        if not bool(torch.isfinite(torch.cat([lo, hi])).any()) and math.isinf(cfg.guard_cost_factor):
-            return
-        over = ((x < lo) | (x > hi)).any(-1).numpy() | ~torch.isfinite(x).all(-1).numpy()
-        self.window_ok &= ~over
-        c = np.nan_to_num(cost.numpy(), nan=0.0)
-        self.cost_ring[:, self.t % self.cost_ring.shape[1]] = c
-        self.cost_count += 1
-        full = self.cost_count >= self.cost_ring.shape[1]
-        with np.errstate(invalid="ignore"):
-            costly = full & (self.cost_ring.mean(1) > cfg.guard_cost_factor * self.best_cost)
-        self.window_cost += np.nan_to_num(cost.numpy(), nan=np.inf)
-        self.cooldown = np.maximum(self.cooldown - 1, 0)
-        trig = (over | costly) & (self.cooldown == 0) & self.alive
-        if trig.any():
-            idx = torch.from_numpy(np.flatnonzero(trig))
-            safe = (self.theta_best if cfg.guard_restore == "best" else self.theta_safe)[idx]
-            self.theta[idx] = safe.to(self.device)
-            self.theta_recent[idx] = safe
-            self.theta_candidate[idx] = safe
-            self.step_scale[idx] *= cfg.guard_shrink
-            self.cooldown[trig] = cfg.guard_window // 2
-            self.rollbacks += trig.astype(np.int64)
-            self.cost_count[trig] = 0
-        if self.t % cfg.guard_window == 0:
-            clean = self.window_ok & (self.cooldown == 0)
-            good = torch.from_numpy(clean)[:, None]
-            mean_cost = self.window_cost / cfg.guard_window
-            better = torch.from_numpy(clean & (mean_cost < self.best_cost))[:, None]
-            self.theta_best = torch.where(better, self.theta_candidate, self.theta_best)
-            self.best_cost = np.where(better[:, 0].numpy(), mean_cost, self.best_cost)
-            self.window_cost[:] = 0.0
-            self.theta_safe = torch.where(good, self.theta_recent, self.theta_safe)
-            self.theta_recent = torch.where(good, self.theta_candidate, self.theta_recent)
-            self.theta_candidate = self.theta.cpu().clone()
-            self.window_ok[:] = True
-
-    def _log(self) -> None:
-        T = self.t
-        window = {k: np.stack(self._records[k][-100:], axis=1) for k in ("stage_cost", "td_abs")}
-        th = self.theta.cpu().numpy()
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)   # all-NaN windows (lost runs, no update yet)
-            vals = {
-                "charts/stage_cost": self._records["stage_cost"][-1],
-                "charts/stage_cost_ma100": window["stage_cost"].mean(1),
-                "losses/td_abs_ma100": np.nanmean(np.where(np.isfinite(window["td_abs"]), window["td_abs"], np.nan), 1)
-                if np.isfinite(window["td_abs"]).any() else np.full(self.R, np.nan),
-                "losses/model_residual": self._records["model_residual"][-1],
-                "params/param_error": self._records["param_error"][-1],
-                "steps/dq_norm": self._records["dq_norm"][-1],
-                "steps/df_norm": self._records["df_norm"][-1],
-                "steps/step_norm": self._records["step_norm"][-1],
-                "charts/solver_failures": self.solver_failures.astype(np.float64),
-                "charts/rejected_steps": self.rejected_steps.astype(np.float64),
-                "charts/rollbacks": self.rollbacks.astype(np.float64),
-            }
-        for name, shape in PARAM_SHAPES.items():
-            sl = param_index(name)
-            for j in range(sl.stop - sl.start):
-                vals[f"params/{name}_{j}"] = th[:, sl.start + j]
-        self.loggers.scalars(T, vals)
-
+    # ---- the loop ------------------------------------------------------------------------------
     def run(self, steps: Optional[int] = None, callback: Optional[Callable[["Trainer"], None]] = None) -> History:
         """Run until ``steps`` (default ``config.steps``) closed-loop steps are done; returns the history.
 
-        ``callback(trainer)`` is called after every step (e.g. a progress bar).
+        ``callback(trainer)`` is called after every step (e.g. a progress bar or a checkpoint).
         """
         steps = self.config.steps if steps is None else int(steps)
         while self.t < steps:
@@ -618,95 +275,239 @@ class Trainer:
             self.loggers.flush()
         return self.history()
 
+    def step(self) -> None:
+        """Advance every run by one closed-loop step (and update when due)."""
+        cfg = self.config
+        u, failed = self.act()
+        self.solver_failures += failed.astype(np.int64)
+        s = self.state
+        s_next, cost, terminated = self.plants.step(u, self.alive)
+        newly = terminated & self.alive
+        self.terminated_at[newly] = self.t + 1
+        self.alive &= ~newly
+        self.buffer.add(s, u, cost, s_next, self.last_active)
+        self.state = s_next
+        self.t += 1
+        self.theta = self.guard.observe(self.t, s_next, cost, self.alive, self.theta)
+        rec = self.update() if self.buffer.full and self.t % cfg.update_every == 0 else self._no_update()
+        rec.update(stage_cost=cost.numpy(), param_error=self.param_error(), actions=u.numpy())
+        self.recorder.append(rec, s_next.numpy())
+        if self.loggers is not None and (self.t % cfg.log_every == 0 or self.t == cfg.steps):
+            self.loggers.log(self.t, self.recorder, self.counters(), self.theta.cpu().numpy())
+
+    def _solve(self, theta, state, action=None, warm_start=None):
+        dev = self.device
+        return solve_mpc(theta.to(dev), state.to(dev), None if action is None else action.to(dev), self.problem,
+                         self.backend, warm_start=None if warm_start is None else warm_start.to(dev))
+
+    def _faults(self, n: int) -> np.ndarray:
+        """Fault drill: which of n solves are declared failed on purpose."""
+        if self.config.fault_rate <= 0:
+            return np.zeros(n, dtype=bool)
+        return self.fault_rng.random(n) < self.config.fault_rate
+
+    def param_error(self) -> np.ndarray:
+        """``(R,)`` norm of the model parameters [A, B, b] minus the true ones (NaN without a true model)."""
+        if self.true_model is None:
+            return np.full(self.R, np.nan)
+        return torch.linalg.norm(self.theta[:, self.problem.model_slice].cpu() - self.true_model, dim=-1).numpy()
+
+    def counters(self) -> Dict[str, np.ndarray]:
+        return {"solver_failures": self.solver_failures, "rejected_steps": self.rejected_steps,
+                "rollbacks": self.guard.rollbacks}
+
+    # ---- acting ----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def problems(self) -> Dict[str, Tuple[Tensor, Tensor, Optional[Tensor], Optional[Tensor]]]:
+        """The batches of MPC problems of the next step, as ``(theta, state, action, warm_start)``.
+
+        ``"policy"``: the R policy solves at the current states, warm-started from the previous
+        step's; ``"q"`` and ``"v"``: the R x batch_size solves of an update, Q(s_i, a_i) and V(s_{i+1})
+        of the stored transitions, warm-started from the policy solves at s_i and s_{i+1}. The trainer
+        solves exactly these; the benchmark times solvers on them.
+        """
+        return {"policy": (self.theta, self.state, None, self.last_active), **self._update_problems()}
+
+    def _update_problems(self):
+        R, B, buf = self.R, self.config.batch_size, self.buffer
+        th = self.theta.unsqueeze(1).expand(R, B, -1).reshape(R * B, -1)
+        warm_q = self.problem.v_to_q_mask(buf.active.reshape(R * B, -1))
+        warm_v = buf.active[:, buf.next_slots()].reshape(R * B, -1)
+        return {"q": (th, buf.s.reshape(R * B, -1), buf.a.reshape(R * B, -1), warm_q),
+                "v": (th, buf.s2.reshape(R * B, -1), None, warm_v)}
+
+    def act(self) -> Tuple[Tensor, np.ndarray]:
+        """Policy solve for every live run; returns ``(actions (R, nu), failed (R,))``."""
+        cfg, pb = self.config, self.problem
+        live = torch.from_numpy(self.alive)
+        ok = np.zeros(self.R, dtype=bool)
+        plan = self.plan.clone()
+        if bool(live.any()):
+            res = self._solve(self.theta[live.to(self.device)], self.state[live], None, self.last_active[live])
+            self.last_active[live] = res.active.cpu()
+            ok[self.alive] = res.ok.cpu().numpy()
+            plan[live] = res.inputs.cpu()
+        ok &= ~self._faults(self.R)
+        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
+        self.plan = torch.where(torch.from_numpy(ok)[:, None, None], plan, shifted)
+        u = self.plan[:, 0].clone()
+        u[~live] = 0.0
+        if cfg.exploration != "none" and cfg.exploration_scale > 0:
+            sc, nu = cfg.exploration_scale, pb.nu
+            draw = ((lambda g: g.normal(0.0, sc, size=nu)) if cfg.exploration == "gaussian"
+                    else (lambda g: g.uniform(-sc, sc, size=nu)))
+            u = u + torch.tensor(np.stack([draw(g) for g in self.explore_rngs]), dtype=torch.float64)
+        lo, hi = pb.tensor("u_lower"), pb.tensor("u_upper")
+        return torch.maximum(torch.minimum(u, hi), lo), ~ok & self.alive
+
+    # ---- learning --------------------------------------------------------------------------------
+    def _no_update(self) -> Dict[str, np.ndarray]:
+        nan = np.full(self.R, np.nan)
+        return {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(self.R)}
+
+    @torch.no_grad()
+    def update(self) -> Dict[str, np.ndarray]:
+        """One learning update of every run from its last ``batch_size`` transitions."""
+        cfg, R, B, pb = self.config, self.R, self.config.batch_size, self.problem
+        p = pb.num_params
+        probs = self._update_problems()
+        th, s, a, warm_q = probs["q"]
+        _, s2, _, warm_v = probs["v"]
+        # only the runs still alive are solved (a lost run has nothing left to learn)
+        live = torch.from_numpy(self.alive).repeat_interleave(B)
+        q = torch.full((R * B,), float("nan"), dtype=torch.float64)
+        J_Q = torch.zeros(R * B, p, dtype=torch.float64)
+        v2 = q.clone()
+        ok_qv = torch.zeros(R * B, dtype=torch.bool)
+        if bool(live.any()):
+            th_live = th[live.to(th.device)]
+            ql, Jl, res_q = value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device), pb,
+                                           self.backend, warm_start=warm_q[live].to(self.device))
+            res_v = self._solve(th_live, s2[live], None, warm_v[live])
+            q[live], J_Q[live], v2[live] = ql.cpu(), Jl.cpu(), res_v.value.cpu()
+            ok_qv[live] = (res_q.ok & res_v.ok).cpu()
+        q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
+        delta = td_errors(self.buffer.cost, v2, q, pb.gamma)                      # (R, B)
+        f, J_f = model_jacobian(th.cpu(), s, a, pb)
+        e = model_residuals(self.buffer.s2, f.view(R, B, pb.nx))                  # (R, nx B)
+        J_f = J_f.view(R, B * pb.nx, p)
+        ok = (ok_qv.view(R, B).all(1).numpy() & ~self._faults(R)
+              & (torch.isfinite(delta).all(1) & torch.isfinite(J_Q).flatten(1).all(1)).numpy())
+        okt = torch.from_numpy(ok)
+        delta = torch.where(okt[:, None], delta, torch.zeros_like(delta))
+        J_Q = torch.where(okt[:, None, None], J_Q, torch.zeros_like(J_Q))
+        step = torch.zeros(R, p, dtype=torch.float64)
+        opts = cfg.strategy_options()
+        for name, idx in self.groups.items():
+            try:
+                step[idx] = STRATEGIES[name](J_Q[idx], delta[idx], J_f[idx], e[idx], alpha=cfg.alpha, beta=cfg.beta,
+                                             lambda_q=cfg.lambda_q, lambda_f=cfg.lambda_f, **opts)
+            except torch.linalg.LinAlgError:
+                step[idx] = float("nan")   # e.g. an SVD that does not converge: rejected and counted below
+        frozen = torch.from_numpy(self.guard.frozen)
+        step = step * self.guard.step_scale[:, None]
+        old = self.theta.cpu()
+        new, good = apply_update(old, step, okt & ~frozen, pb, cfg.max_step_norm, cfg.max_model_step_norm)
+        self.solver_failures += (~ok & self.alive).astype(np.int64)
+        self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
+        self.theta = new.to(self.device)
+        # the two Gauss-Newton steps themselves, for the logs (the strategies combine them)
+        dq = gauss_newton_step(J_Q, delta, cfg.lambda_q)
+        df = gauss_newton_step(J_f, e, cfg.lambda_f)
+        nan = torch.full((R,), float("nan"), dtype=torch.float64)
+        return {"td_abs": torch.where(okt, delta[:, self.buffer.newest].abs(), nan).numpy(),
+                "model_residual": e.pow(2).mean(1).sqrt().numpy(),
+                "dq_norm": torch.linalg.norm(dq, dim=-1).numpy(), "df_norm": torch.linalg.norm(df, dim=-1).numpy(),
+                "step_norm": torch.where(good, torch.linalg.norm(new - old, dim=-1), torch.zeros(R, dtype=torch.float64)).numpy()}
+
+    # ---- results and checkpoints -----------------------------------------------------------------
     def history(self) -> History:
-        def stack(key):
-            return (np.stack(self._records[key], axis=1) if self._records[key]
-                    else np.zeros((self.R, 0)))
+        rec, R = self.recorder, self.R
         return History(
-            stage_cost=stack("stage_cost"), td_abs=stack("td_abs"), param_error=stack("param_error"),
-            model_residual=stack("model_residual"), dq_norm=stack("dq_norm"), df_norm=stack("df_norm"),
-            step_norm=stack("step_norm"), states=np.stack(self._states, axis=1), actions=stack("actions"),
+            stage_cost=rec.stack("stage_cost", R), td_abs=rec.stack("td_abs", R), param_error=rec.stack("param_error", R),
+            model_residual=rec.stack("model_residual", R), dq_norm=rec.stack("dq_norm", R),
+            df_norm=rec.stack("df_norm", R), step_norm=rec.stack("step_norm", R),
+            states=np.stack(rec.states, axis=1), actions=rec.stack("actions", R),
             solver_failures=self.solver_failures.copy(), rejected_steps=self.rejected_steps.copy(),
-            theta=self.theta.cpu().numpy().copy(), rollbacks=self.rollbacks.copy(),
+            theta=self.theta.cpu().numpy().copy(), rollbacks=self.guard.rollbacks.copy(),
             terminated_at=self.terminated_at.copy())
 
     def hparams(self) -> List[Dict[str, object]]:
-        """One hyperparameter dict per run (the config plus the run's scenario, strategy and seed)."""
+        """One hyperparameter dict per run (the config plus the run's strategy and seed)."""
         base = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in asdict(self.config).items()}
-        return [dict(base, scenario=r.scenario, strategy=r.strategy, seed=r.seed) for r in self.runs]
+        return [dict(base, strategy=st, seed=sd) for st, sd in zip(self.strategies, self.seeds)]
 
-    # ---- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, object]:
-        """Everything needed to continue bit for bit: parameters, plant states, transition buffers,
-        every RNG state, counters and the recorded history (whose length is the logs' position)."""
+        """Everything needed to continue bit for bit, as plain data and tensors (loadable with
+        ``torch.load(weights_only=True)``): parameters, env states, buffer, every RNG, counters, guard,
+        records."""
         return {
-            "format": 1, "t": self.t, "stored": self.stored,
-            "runs": [(r.scenario, r.strategy, r.seed) for r in self.runs],
-            "config": asdict(self.config), "mpc_config": asdict(self.mpc_config),
+            "format": CHECKPOINT_FORMAT, "t": self.t, "problem": self.problem.to_dict(),
+            "strategies": list(self.strategies), "seeds": list(self.seeds), "config": asdict(self.config),
             "theta": self.theta.cpu().clone(), "state": self.state.clone(), "plan": self.plan.clone(),
-            "plant_state": self.plant.state.clone(), "plant_rng": self.plant.get_rng_state(),
+            "envs": self.plants.get_state(),
             "explore_rng": [g.bit_generator.state for g in self.explore_rngs],
             "fault_rng": self.fault_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            "buffers": {k: getattr(self, k).clone() for k in ("buf_s", "buf_a", "buf_c", "buf_s2", "buf_active")},
-            "last_active": None if self.last_active is None else self.last_active.clone(),
-            "solver_failures": self.solver_failures.copy(), "rejected_steps": self.rejected_steps.copy(),
-            "guard": {"theta_safe": self.theta_safe.clone(), "theta_candidate": self.theta_candidate.clone(),
-                      "theta_recent": self.theta_recent.clone(), "theta_best": self.theta_best.clone(),
-                      "best_cost": self.best_cost.copy(), "window_cost": self.window_cost.copy(),
-                      "cost_ring": self.cost_ring.copy(), "cost_count": self.cost_count.copy(),
-                      "window_ok": self.window_ok.copy(), "step_scale": self.step_scale.clone(),
-                      "cooldown": self.cooldown.copy(), "rollbacks": self.rollbacks.copy(),
-                      "alive": self.alive.copy(), "terminated_at": self.terminated_at.copy()},
-            "records": {k: [v.copy() for v in vals] for k, vals in self._records.items()},
-            "states": [x.copy() for x in self._states],
+            "buffer": self.buffer.state_dict(), "last_active": self.last_active.clone(),
+            "counters": {k: torch.from_numpy(v.copy()) for k, v in (("solver_failures", self.solver_failures),
+                                                                    ("rejected_steps", self.rejected_steps),
+                                                                    ("terminated_at", self.terminated_at))},
+            "alive": torch.from_numpy(self.alive.copy()), "guard": self.guard.state_dict(),
+            "records": self.recorder.state_dict(),
         }
 
     def load_state_dict(self, sd: Dict[str, object]) -> None:
-        """Restore a :meth:`state_dict` taken from a trainer with the same runs and batch size."""
-        runs = [tuple(r) for r in sd["runs"]]
-        mine = [(r.scenario, r.strategy, r.seed) for r in self.runs]
-        if runs != mine:
-            raise ValueError(f"checkpoint holds runs {runs[:3]}... but this trainer has {mine[:3]}...; they must match")
-        if sd["config"]["batch_size"] != self.config.batch_size:
-            raise ValueError(f"checkpoint batch_size {sd['config']['batch_size']} differs from {self.config.batch_size}")
-        self.t, self.stored = int(sd["t"]), int(sd["stored"])
-        self.theta = sd["theta"].clone().to(self.device)
-        self.state, self.plan = sd["state"].clone(), sd["plan"].clone()
-        self.plant.state = sd["plant_state"].clone()
-        self.plant.set_rng_state(sd["plant_rng"])
-        for g, st in zip(self.explore_rngs, sd["explore_rng"]):
-            g.bit_generator.state = st
-        self.fault_rng.bit_generator.state = sd["fault_rng"]
-        torch.set_rng_state(sd["torch_rng"])
-        for k, v in sd["buffers"].items():
-            setattr(self, k, v.clone())
-        last = sd.get("last_active")
-        self.last_active = None if last is None else last.clone()
-        self.solver_failures = sd["solver_failures"].copy()
-        self.rejected_steps = sd["rejected_steps"].copy()
-        g = sd.get("guard")
-        if g is not None:
-            self.theta_safe, self.theta_candidate = g["theta_safe"].clone(), g["theta_candidate"].clone()
-            self.theta_recent = g["theta_recent"].clone()
-            self.theta_best, self.best_cost = g["theta_best"].clone(), g["best_cost"].copy()
-            self.window_cost = g["window_cost"].copy()
-            self.cost_ring, self.cost_count = g["cost_ring"].copy(), g["cost_count"].copy()
-            self.window_ok, self.step_scale = g["window_ok"].copy(), g["step_scale"].clone()
-            self.cooldown, self.rollbacks = g["cooldown"].copy(), g["rollbacks"].copy()
-            self.alive, self.terminated_at = g["alive"].copy(), g["terminated_at"].copy()
-        self._records = {k: [v.copy() for v in vals] for k, vals in sd["records"].items()}
-        self._states = [x.copy() for x in sd["states"]]
+        """Restore a :meth:`state_dict` of a trainer with the same problem, runs and batch size;
+        raises ValueError naming what does not match."""
+        if not isinstance(sd, dict) or sd.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"not a trainer checkpoint of format {CHECKPOINT_FORMAT} "
+                             f"(format {sd.get('format') if isinstance(sd, dict) else type(sd).__name__})")
+        try:
+            if LinearMPCProblem.from_dict(sd["problem"]) != self.problem:
+                raise ValueError("the checkpoint is of another MPC problem than this trainer's")
+            if list(sd["strategies"]) != self.strategies or [int(s) for s in sd["seeds"]] != self.seeds:
+                raise ValueError("the checkpoint's runs (strategies, seeds) differ from this trainer's")
+            if sd["config"]["batch_size"] != self.config.batch_size:
+                raise ValueError(f"checkpoint batch_size {sd['config']['batch_size']} differs from {self.config.batch_size}")
+            theta = sd["theta"]
+            if not isinstance(theta, Tensor) or theta.shape != self.theta.shape or not bool(torch.isfinite(theta).all()):
+                raise ValueError(f"checkpoint theta must be a finite tensor of shape {tuple(self.theta.shape)}")
+            self.t = int(sd["t"])
+            self.theta = theta.clone().to(self.device)
+            self.state, self.plan = sd["state"].clone(), sd["plan"].clone()
+            self.plants.set_state(sd["envs"])
+            for g, st in zip(self.explore_rngs, sd["explore_rng"]):
+                g.bit_generator.state = st
+            self.fault_rng.bit_generator.state = sd["fault_rng"]
+            torch.set_rng_state(sd["torch_rng"])
+            self.buffer.load_state_dict(sd["buffer"])
+            self.last_active = sd["last_active"].clone()
+            c = sd["counters"]
+            self.solver_failures = c["solver_failures"].numpy().copy()
+            self.rejected_steps = c["rejected_steps"].numpy().copy()
+            self.terminated_at = c["terminated_at"].numpy().copy()
+            self.alive = sd["alive"].numpy().copy()
+            self.guard.load_state_dict(sd["guard"])
+            self.recorder.load_state_dict(sd["records"])
+        except (KeyError, TypeError, AttributeError, IndexError) as exc:
+            raise ValueError(f"damaged trainer checkpoint: {type(exc).__name__}: {exc}") from None
 
-    def save_checkpoint(self, path: str) -> str:
-        """Write :meth:`state_dict` to ``path`` atomically (temporary file, fsync, rename)."""
+    def save_checkpoint(self, path: str, extra: Optional[Dict[str, object]] = None) -> str:
+        """Write :meth:`state_dict` (plus the plain-data entries of ``extra``) to ``path`` atomically
+        (temporary file, fsync, rename; the temporary file is removed on any error)."""
         folder = os.path.dirname(os.path.abspath(path))
         os.makedirs(folder, exist_ok=True)
         tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}-{os.getpid()}")
-        with open(tmp, "wb") as fh:
-            torch.save(self.state_dict(), fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as fh:
+                torch.save({**self.state_dict(), **(extra or {})}, fh)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
         return path
 
     def close(self) -> None:
@@ -715,9 +516,21 @@ class Trainer:
 
 
 def load_checkpoint(path: str) -> Dict[str, object]:
-    """Read a checkpoint written by :meth:`Trainer.save_checkpoint`."""
+    """Read a checkpoint written by :meth:`Trainer.save_checkpoint`; never runs code from the file.
+
+    Raises ValueError (one line, naming the path) for a missing, damaged or foreign file.
+    """
     if os.path.isdir(path):
         path = os.path.join(path, "trainer.pt")
     if not os.path.isfile(path):
         raise ValueError(f"no checkpoint at {path!r} (expected a file written by --checkpoint-every)")
-    return torch.load(path, weights_only=False)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sd = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # the unpickler's errors vary by damage: all mean "not a checkpoint"
+        raise ValueError(f"{path!r} is not a readable trainer checkpoint ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0][:200] if str(exc) else 'no detail'})") from None
+    if not isinstance(sd, dict) or sd.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path!r} is not a trainer checkpoint of format {CHECKPOINT_FORMAT}")
+    return sd

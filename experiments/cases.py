@@ -1,0 +1,67 @@
+"""The case studies the study CLI runs: each a problem, its initial models, its plant and its truth."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Dict, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from torch_rlmpc import LinearMPCProblem, ParametricMPC
+
+
+@dataclass(frozen=True)
+class CaseStudy:
+    """One case study: everything the study needs to build its runs."""
+
+    name: str
+    problem: LinearMPCProblem
+    scenarios: Dict[str, Dict[str, np.ndarray]]   # scenario -> initial parameters by name
+    make_env: Callable[[Sequence[float]], object]  # x0 -> a fresh gymnasium.Env
+    true_model: Tuple[np.ndarray, np.ndarray, np.ndarray]
+    x0: Tuple[float, ...]
+    state_labels: Tuple[str, ...]
+    description: str
+
+    def initial_theta(self, scenario: str) -> torch.Tensor:
+        """The flat initial parameters ``(p,)`` of a scenario (S from the DARE, as ParametricMPC does)."""
+        return ParametricMPC(self.problem, **self.scenarios[scenario]).theta().detach()
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One learning run of a study: its initial model (scenario), strategy and seed."""
+
+    scenario: str
+    strategy: str
+    seed: int
+
+
+def _paper() -> CaseStudy:
+    from torch_rlmpc import paper
+    return CaseStudy("paper", paper.PROBLEM, paper.SCENARIOS, lambda x0: paper.PaperPlant(x0), paper.true_model(),
+                     paper.DEFAULT_X0, ("x_1", "x_2"),
+                     "the paper's 2-state, 1-input system (N = 10)")
+
+
+def _pointmass() -> CaseStudy:
+    from torch_rlmpc import pointmass as pm
+    return CaseStudy("pointmass", LinearMPCProblem(**pm.problem_kwargs()), pm.SCENARIOS,
+                     lambda x0: pm.PointMassEnv(x0), pm.true_model(), tuple(pm.DEFAULT_X0),
+                     ("p_x", "p_y", "v_x", "v_y"),
+                     "a point mass in the plane pushed by a wind vortex (4 states, 2 inputs, N = 20)")
+
+
+CASES: Dict[str, Callable[[], CaseStudy]] = {"paper": _paper, "pointmass": _pointmass}
+
+
+def get_case(name: str) -> CaseStudy:
+    """The case study ``name``; raises ValueError listing the valid names."""
+    try:
+        return CASES[name]()
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown problem {name!r}; valid problems: {','.join(CASES)}") from None
+
+
+def scenario_names(case: Optional[str] = None) -> list:
+    return list(get_case(case or "paper").scenarios)

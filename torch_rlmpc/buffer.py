@@ -1,0 +1,62 @@
+"""The replay buffer of the online loop: the last ``capacity`` transitions of every run."""
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+from torch import Tensor
+
+
+class ReplayBuffer:
+    """A ring of the newest transitions ``(s, a, cost, s')`` of R runs, with the active sets of the
+    policy solves that chose each action (the warm starts of the update's Q and V solves).
+
+    Args:
+        runs: R; capacity: B transitions per run; nx, nu: sizes; m: rows of a policy QP.
+    """
+
+    def __init__(self, runs: int, capacity: int, nx: int, nu: int, m: int, dtype=torch.float64):
+        R, B = runs, capacity
+        self.capacity = B
+        self.s = torch.zeros(R, B, nx, dtype=dtype)
+        self.a = torch.zeros(R, B, nu, dtype=dtype)
+        self.cost = torch.zeros(R, B, dtype=dtype)
+        self.s2 = torch.zeros(R, B, nx, dtype=dtype)
+        self.active = torch.zeros(R, B, m, dtype=torch.bool)
+        self.stored = 0
+
+    @property
+    def full(self) -> bool:
+        return self.stored >= self.capacity
+
+    @property
+    def newest(self) -> int:
+        """Slot of the newest transition."""
+        return (self.stored - 1) % self.capacity
+
+    def add(self, s: Tensor, a: Tensor, cost: Tensor, s2: Tensor, active: Tensor) -> None:
+        """Store one transition per run: ``s (R, nx)``, ``a (R, nu)``, ``cost (R,)``, ``s2 (R, nx)``,
+        ``active (R, m)`` (the policy solve's active set at s)."""
+        k = self.stored % self.capacity
+        self.s[:, k], self.a[:, k], self.cost[:, k], self.s2[:, k] = s, a, cost, s2
+        self.active[:, k] = active
+        self.stored += 1
+
+    def next_slots(self) -> Tensor:
+        """``(B,)`` for each slot, the slot holding the policy solve at its s' (the next transition's
+        s); the newest transition has none yet and uses its own."""
+        B, newest = self.capacity, self.newest
+        return torch.tensor([k if k == newest else (k + 1) % B for k in range(B)])
+
+    def state_dict(self) -> Dict[str, object]:
+        return {"s": self.s.clone(), "a": self.a.clone(), "cost": self.cost.clone(), "s2": self.s2.clone(),
+                "active": self.active.clone(), "stored": self.stored}
+
+    def load_state_dict(self, sd: Dict[str, object]) -> None:
+        for k in ("s", "a", "cost", "s2", "active"):
+            v = sd[k]
+            if not isinstance(v, Tensor) or v.shape != getattr(self, k).shape:
+                raise ValueError(f"checkpoint buffer {k!r} has shape {getattr(v, 'shape', None)}, expected "
+                                 f"{tuple(getattr(self, k).shape)}")
+            setattr(self, k, v.clone())
+        self.stored = int(sd["stored"])

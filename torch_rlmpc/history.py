@@ -1,0 +1,85 @@
+"""What the online loop records for every run and step, and the moving average used to read it."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+
+STEP_RECORDS = ("stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm")
+
+
+@dataclass
+class History:
+    """Per-step records of R runs over T steps (numpy).
+
+    ``stage_cost (R, T)``, ``td_abs (R, T)`` (|delta| of the newest transition, NaN without an update),
+    ``param_error (R, T)`` (norm of [A, B, b] minus the true model; NaN when none was given),
+    ``model_residual (R, T)`` (RMS of the model's prediction errors over the batch), ``dq_norm``,
+    ``df_norm``, ``step_norm (R, T)``, ``states (R, T+1, nx)``, ``actions (R, T, nu)``,
+    ``solver_failures (R,)``, ``rejected_steps (R,)``, ``rollbacks (R,)`` (safety rollbacks),
+    ``terminated_at (R,)`` (the step at which the run's env terminated, -1 if never; later costs are
+    NaN and the state stays put), ``theta (R, p)`` (final).
+    """
+
+    stage_cost: np.ndarray
+    td_abs: np.ndarray
+    param_error: np.ndarray
+    model_residual: np.ndarray
+    dq_norm: np.ndarray
+    df_norm: np.ndarray
+    step_norm: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    solver_failures: np.ndarray
+    rejected_steps: np.ndarray
+    theta: np.ndarray
+    rollbacks: np.ndarray
+    terminated_at: np.ndarray
+
+
+class Recorder:
+    """Owns the per-step records of a run batch (appended each step) and their checkpoint form."""
+
+    def __init__(self, x0: np.ndarray):
+        self.records: Dict[str, List[np.ndarray]] = {k: [] for k in STEP_RECORDS + ("actions",)}
+        self.states: List[np.ndarray] = [np.array(x0, dtype=np.float64)]
+
+    def append(self, values: Dict[str, np.ndarray], state: np.ndarray) -> None:
+        for key, val in values.items():
+            self.records[key].append(np.asarray(val, dtype=np.float64))
+        self.states.append(np.array(state, dtype=np.float64))
+
+    def last(self, key: str, n: int = 1) -> np.ndarray:
+        """The last ``n`` records of ``key`` stacked along axis 1: ``(R, n)`` (or ``(R, n, nu)``)."""
+        return np.stack(self.records[key][-n:], axis=1)
+
+    def stack(self, key: str, R: int) -> np.ndarray:
+        vals = self.records[key]
+        return np.stack(vals, axis=1) if vals else np.zeros((R, 0))
+
+    def state_dict(self) -> Dict[str, object]:
+        out = {k: torch.from_numpy(np.stack(v)) if v else None for k, v in self.records.items()}
+        out["states"] = torch.from_numpy(np.stack(self.states))
+        return out
+
+    def load_state_dict(self, sd: Dict[str, object]) -> None:
+        for k in self.records:
+            v = sd.get(k)
+            self.records[k] = [] if v is None else [row.numpy().copy() for row in v]
+        self.states = [row.numpy().copy() for row in sd["states"]]
+
+
+def moving_average(x: np.ndarray, window: int = 100) -> np.ndarray:
+    """Trailing mean over the last ``window`` finite entries along the last axis (NaNs ignored)."""
+    x = np.asarray(x, dtype=np.float64)
+    finite = np.isfinite(x)
+    v = np.where(finite, x, 0.0)
+    cs = np.cumsum(v, axis=-1)
+    cn = np.cumsum(finite, axis=-1)
+    cs_lag = np.concatenate([np.zeros_like(cs[..., :window]), cs[..., :-window]], axis=-1)[..., : x.shape[-1]]
+    cn_lag = np.concatenate([np.zeros_like(cn[..., :window]), cn[..., :-window]], axis=-1)[..., : x.shape[-1]]
+    cnt = cn - cn_lag
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, (cs - cs_lag) / np.maximum(cnt, 1), np.nan)
