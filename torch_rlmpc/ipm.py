@@ -47,6 +47,10 @@ def solve_ipm(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter:
         def mask(v):
             return v * vm if masked else v
 
+        # absent rows keep lam = 0 and dlam = 0: lift them to 1 in the step-length ratio so that
+        # they never limit the step (0 / 0 would stop every iteration)
+        lift = (1.0 - vm) if masked else 0.0
+
         # strictly feasible start: u at the middle of its box, sigma large enough, lam = 1
         u = (0.5 * (qp.lb + qp.ub)).expand(n, nu).clone()
         Tu = (T @ u.unsqueeze(-1)).squeeze(-1)
@@ -125,7 +129,7 @@ def solve_ipm(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter:
             du, dsg = newton(L, delta, e, -rd_u - tu, -rd_s - ts)
             ds = mask(-rp - qp.G_times(du, dsg))
             dlam = -lam - lam * ds / s
-            a_aff = torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+            a_aff = torch.minimum(_max_step(s, ds), _max_step(lam + lift, dlam))
             mu_aff = ((s + a_aff[:, None] * ds) * (lam + a_aff[:, None] * dlam)).sum(-1) / m
             sig = (mu_aff / mu).clamp(min=0.0, max=1.0) ** 3
             # corrector
@@ -135,7 +139,7 @@ def solve_ipm(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter:
             du, dsg = newton(L, delta, e, -rd_u - tu, -rd_s - ts)
             ds = mask(-rp - qp.G_times(du, dsg))
             dlam = -(rc + lam * ds) / s
-            alpha = 0.99 * torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+            alpha = 0.99 * torch.minimum(_max_step(s, ds), _max_step(lam + lift, dlam))
             alpha = torch.where(active & ~stalled, alpha.clamp(max=1.0), torch.zeros_like(alpha))
             a = alpha[:, None]
             u = u + a * du
