@@ -86,7 +86,7 @@ def test_help_lists_every_hyperparameter():
     for flag in ("--steps", "--seeds", "--strategies", "--scenarios", "--out", "--device", "--overwrite",
                  "--alpha", "--beta", "--lambda-q", "--lambda-f", "--batch-size", "--update-every",
                  "--exploration", "--exploration-scale", "--max-step-norm", "--fault-rate", "--workers",
-                 "--backend", "--guard-low", "--guard-high", "--guard-cost-factor", "--guard-restore"):
+                 "--backend", "--guard-low", "--guard-high", "--guard-cost-factor", "--problem", "--x0"):
         assert flag in proc.stdout, flag
 
 
@@ -105,17 +105,24 @@ def test_sensitivity_writes_a_row_per_setting_and_run(tmp_path):
 
 
 def test_shards_cover_the_runs_in_order_and_histories_merge_back():
+    from experiments.cases import RunSpec, get_case
     from experiments.compare import _merge_histories, _shard_bounds
-    from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig
+    from torch_rlmpc.trainer import Trainer, TrainerConfig
+    case = get_case("paper")
+
+    def Trainer_(specs, cfg):
+        theta = np.stack([case.initial_theta(r.scenario).numpy() for r in specs])
+        return Trainer(case.problem, theta, [case.make_env(case.x0) for _ in specs], [r.strategy for r in specs],
+                       [r.seed for r in specs], cfg, true_model=case.true_model)
     for n, w in ((140, 2), (5, 2), (3, 8), (1, 1)):
         b = _shard_bounds(n, w)
         assert sorted(k for r in b for k in r) == list(range(n)) and len(b) == min(n, w)
         assert max(map(len, b)) - min(map(len, b)) <= 1
     runs = [RunSpec("nominal", "rl", 0), RunSpec("poor", "sum", 1), RunSpec("poor", "svd", 2)]
     cfg = TrainerConfig(steps=12)
-    whole = Trainer(runs, cfg).run(12)
+    whole = Trainer_(runs, cfg).run(12)
     bounds = _shard_bounds(3, 2)                          # [[0, 2], [1]]
-    parts = [Trainer([runs[k] for k in idx], cfg).run(12) for idx in bounds]
+    parts = [Trainer_([runs[k] for k in idx], cfg).run(12) for idx in bounds]
     merged = _merge_histories(parts, bounds)
     np.testing.assert_allclose(merged.states, whole.states, rtol=0, atol=1e-9)
     np.testing.assert_allclose(merged.stage_cost, whole.stage_cost, rtol=0, atol=1e-9)
@@ -135,3 +142,35 @@ def test_benchmark_quick_writes_the_headline_json(tmp_path):
     assert "| active | 256 |" in proc.stdout and "DAQP C solver looped" in proc.stdout
     bad = run_cli("--backends", "nope", module="experiments.benchmark")
     assert bad.returncode == 2 and "unknown backend 'nope'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_pointmass_study_runs_from_the_cli(tmp_path):
+    out = str(tmp_path / "pm")
+    proc = run_cli("--problem", "pointmass", "--steps", "25", "--seeds", "1", "--strategies", "rl,svd",
+                   "--batch-size", "5", "--out", out, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    with open(os.path.join(out, "summary.csv")) as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 4 and all(math.isfinite(float(r["final_param_error"])) for r in rows)
+    assert "point mass" in open(os.path.join(out, "summary.md")).read()
+    assert os.path.isfile(os.path.join(out, "figures", "fig1_baseline.png"))
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--problem", "moon"], "valid problems"),
+    (["--problem", "pointmass", "--x0", "1", "2"], "--x0 must be 4"),
+    (["--x0", "nan", "0"], "--x0 must be 2 finite"),
+])
+def test_bad_problem_arguments_fail_cleanly(args, needle, tmp_path):
+    proc = run_cli(*args, "--out", str(tmp_path / "x"), "--no-progress")
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr and "Traceback" not in proc.stderr
+    assert not os.path.exists(tmp_path / "x")
+
+
+def test_negative_and_infinite_guard_corners_parse(tmp_path):
+    out = str(tmp_path / "g")
+    proc = run_cli("--steps", "6", "--seeds", "1", "--strategies", "rl", "--scenarios", "nominal", "--batch-size", "3",
+                   "--guard-low", "-inf", "-1.1", "--guard-high", "1e3", "inf", "--out", out, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+
