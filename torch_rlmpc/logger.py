@@ -13,6 +13,21 @@ from typing import Dict, Iterable, List, Mapping
 import numpy as np
 
 
+DESCRIPTIONS = {
+    "charts/stage_cost": "stage cost of the step (the plant's baseline cost, violation term included)",
+    "charts/stage_cost_ma100": "headline: mean stage cost of the last 100 steps",
+    "charts/param_error": "headline: norm of the model parameters [A, B, b] minus the true model (when known)",
+    "losses/td_abs_ma100": "mean |TD error| of the newest transition over the last 100 steps with an update",
+    "losses/model_residual": "RMS one-step prediction error of the model over the update's batch",
+    "steps/dq_norm": "norm of the RL Gauss-Newton step dQ (computed for every strategy, applied as each strategy says)",
+    "steps/df_norm": "norm of the PEM Gauss-Newton step df (computed for every strategy; the rl strategy never applies it)",
+    "steps/step_norm": "norm of the parameter step actually applied (after the trust regions; 0 without an update)",
+    "counters/solver_failures": "solves that were not OK so far (their update was skipped)",
+    "counters/rejected_steps": "updates rejected so far (non-finite step or result)",
+    "counters/rollbacks": "safety rollbacks so far (state left the safety box, or the cost blew up)",
+}
+
+
 class RunLoggers:
     """One ``torch.utils.tensorboard.SummaryWriter`` per run.
 
@@ -29,6 +44,7 @@ class RunLoggers:
             labels = problem.param_labels()
             self.param_tags = [(j, f"params/{lab}") for j, lab in enumerate(labels)
                                if not (lab.startswith("S[") and int(lab[2:-1].split(",")[0]) > int(lab[2:-1].split(",")[1]))]
+        self._described = set()
         self.writers = []
         for d in self.logdirs:
             os.makedirs(d, exist_ok=True)
@@ -40,15 +56,24 @@ class RunLoggers:
         All tags of one step go into one event (one Summary with many values), which is about ten
         times cheaper than one ``add_scalar`` call per tag; TensorBoard reads them the same way.
         """
-        from tensorboard.compat.proto.summary_pb2 import Summary
+        from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
         R = len(self.writers)
         tags = list(values)
         table = np.stack([np.asarray(values[t], dtype=np.float64).reshape(R) for t in tags], axis=1)
         finite = np.isfinite(table)
         for r, w in enumerate(self.writers):
-            summary = Summary(value=[Summary.Value(tag=t, simple_value=float(table[r, j]))
-                                     for j, t in enumerate(tags) if finite[r, j]])
-            w._get_file_writer().add_summary(summary, int(step))
+            vals = []
+            for j, t in enumerate(tags):
+                if not finite[r, j]:
+                    continue
+                v = Summary.Value(tag=t, simple_value=float(table[r, j]))
+                if (r, t) not in self._described:   # the first event of a tag carries its description
+                    self._described.add((r, t))
+                    v.metadata.CopyFrom(SummaryMetadata(
+                        plugin_data=SummaryMetadata.PluginData(plugin_name="scalars"),
+                        summary_description=DESCRIPTIONS.get(t, _param_description(t))))
+                vals.append(v)
+            w._get_file_writer().add_summary(Summary(value=vals), int(step))
 
     def log(self, step: int, recorder, counters: Mapping[str, np.ndarray], theta: np.ndarray) -> None:
         """The trainer's scalars at ``step``: the newest records, 100-step averages, counters, parameters."""
@@ -69,12 +94,25 @@ class RunLoggers:
             vals[tag] = theta[:, j]
         self.scalars(step, vals)
 
-    def hparams(self, per_run: List[Mapping[str, object]], metrics: Mapping[str, np.ndarray]) -> None:
-        """Hyperparameters of each run (one dict per run) with its final metrics, for the hparams plugin."""
+    def hparams(self, per_run: List[Mapping[str, object]], metrics: Mapping[str, np.ndarray], step: int = 0) -> None:
+        """Hyperparameters of each run (one dict per run) with its final metrics (logged at ``step``,
+        the last step), for the hparams plugin.
+
+        Only each run's session start and end are written, not torch's per-run experiment summary:
+        TensorBoard then builds the experiment from all sessions, which puts the hyperparameters
+        that differ between runs (scenario, strategy, seed) first and lets their values be filtered.
+        """
+        from torch.utils.tensorboard.summary import hparams as hparams_summary
         for r, w in enumerate(self.writers):
             hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in per_run[r].items()}
-            w.add_hparams(hp, {f"hparams/{k}": float(np.asarray(v).reshape(-1)[r]) for k, v in metrics.items()},
-                          run_name=".")
+            final = {f"hparams/{k}": float(np.asarray(v).reshape(-1)[r]) for k, v in metrics.items()}
+            _, ssi, sei = hparams_summary(hp, final)
+            fw = w._get_file_writer()
+            fw.add_summary(ssi)
+            fw.add_summary(sei)
+            for k, v in final.items():
+                if np.isfinite(v):
+                    w.add_scalar(k, v, int(step))
 
     def image(self, tag: str, image_hwc: np.ndarray, step: int = 0, run: int = 0) -> None:
         """Log an RGB(A) image ``(H, W, C)`` uint8 to one run's writer."""
@@ -87,3 +125,11 @@ class RunLoggers:
     def close(self) -> None:
         for w in self.writers:
             w.close()
+
+
+def _param_description(tag: str) -> str:
+    if tag.startswith("params/"):
+        return f"the learned parameter entry {tag[len('params/'):]} (theta's layout: V0, f, S, A, B, b, x_lb, x_ub)"
+    if tag.startswith("hparams/final_"):
+        return "a run's final value, also shown in the HPARAMS tab"
+    return ""
