@@ -1,9 +1,25 @@
 """Shared fixtures and the exact QP oracle of the tests."""
+import os
+import sys
+
 import numpy as np
 import pytest
 import torch
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from torch_rlmpc import ParametricMPC, paper, project_psd  # noqa: E402
+from torch_rlmpc.paper import PaperPlant  # noqa: E402
+
 quadprog = pytest.importorskip("quadprog")
+
+# The tests' QPs are tiny (batches of 1-1000 problems of 10-30 variables): one intra-op thread is
+# fastest, and on a loaded machine a second thread makes each small LAPACK call ~1000x slower
+# (measured: cholesky_ex of a (10, 10, 10) batch 6 ms with 2 threads, 6 us with 1).
+torch.set_num_threads(1)
+
+PROBLEM = paper.PROBLEM
+"""The paper's MPC problem (N = 10, nx = 2, nu = 1): every test here that needs no other size uses it."""
 
 
 def exact_qp(Hd, qd, Gd, hd):
@@ -32,7 +48,7 @@ def exact_qp(Hd, qd, Gd, hd):
 
 
 def exact_values(qp):
-    """Exact optimal values (n,) of a batch of structured QPs (numpy oracle)."""
+    """Exact optimal values (n,) and primal solutions (n, nz) of a batch of structured QPs (numpy oracle)."""
     Hd, qd, Gd, hd = (t.detach().numpy() for t in qp.dense())
     const = qp.const.detach().numpy()
     vals, zs = [], []
@@ -56,3 +72,30 @@ def random_states(n, seed, violate=True):
 def random_actions(n, seed):
     g = torch.Generator().manual_seed(seed + 1000)
     return torch.rand(n, 1, generator=g, dtype=torch.float64) * 2 - 1
+
+
+def scenario_theta(scenario="nominal"):
+    """The paper's initial theta ``(p,)`` of a scenario (its (A, B), S from the DARE, the rest 0)."""
+    return ParametricMPC(scenario).theta().detach().clone()
+
+
+def perturbed_theta(seed):
+    """The nominal theta with random, moderate changes of every parameter (S stays PSD)."""
+    g = torch.Generator().manual_seed(seed)
+    P = {k: v.clone() for k, v in PROBLEM.unflatten(scenario_theta("nominal")).items()}
+    P = {k: v + 0.05 * torch.randn(v.shape, generator=g, dtype=torch.float64) for k, v in P.items()}
+    P["S"] = project_psd(P["S"], 0.1)
+    return PROBLEM.flatten(P)
+
+
+def make_trainer(runs, config=None, envs=None, **kwargs):
+    """A Trainer of the paper's problem for ``runs``, a list of ``(scenario, strategy, seed)``.
+
+    Run r starts from ``scenario_theta(scenario)`` on its own ``PaperPlant()`` (or ``envs[r]``), with
+    the true model given for the parameter error.
+    """
+    from torch_rlmpc import Trainer
+    theta = torch.stack([scenario_theta(sc) for sc, _, _ in runs])
+    envs = [PaperPlant() for _ in runs] if envs is None else envs
+    kwargs.setdefault("true_model", paper.true_model())
+    return Trainer(PROBLEM, theta, envs, [st for _, st, _ in runs], [sd for _, _, sd in runs], config, **kwargs)

@@ -2,12 +2,14 @@
 import pytest
 import torch
 
-from torch_rlmpc import NUM_PARAMS, initial_params, flatten_params, model_jacobian, param_index
+from conftest import PROBLEM, scenario_theta
+from torch_rlmpc import model_jacobian
 from torch_rlmpc.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
                                  _parallel_projector)
 from torch_rlmpc.steps import gauss_newton_step, model_residuals
 
-P = 20
+P = PROBLEM.num_params     # 20
+MODEL = PROBLEM.model_slice  # the (A, B, b) block of theta: entries 8..15
 KW = dict(alpha=1.0, beta=1.0, lambda_q=1e-12, lambda_f=1e-12)
 
 
@@ -17,7 +19,7 @@ def random_problem(seed, B=6, M=10, runs=None):
     J_Q = torch.randn(*lead, B, P, generator=g, dtype=torch.float64)
     delta = torch.randn(*lead, B, generator=g, dtype=torch.float64)
     J_f = torch.zeros(*lead, M, P, dtype=torch.float64)
-    J_f[..., 8:16] = torch.randn(*lead, M, 8, generator=g, dtype=torch.float64)  # a model block, as in the MPC
+    J_f[..., MODEL] = torch.randn(*lead, M, 8, generator=g, dtype=torch.float64)  # a model block, as in the MPC
     e = torch.randn(*lead, M, generator=g, dtype=torch.float64)
     return J_Q, delta, J_f, e
 
@@ -30,8 +32,9 @@ def test_pem_step_on_a_linear_model_is_least_squares():
     u = torch.rand(n, 1, generator=g, dtype=torch.float64) * 2 - 1
     x_next = x @ torch.tensor([[0.9, 0.35], [0, 1.1]]).double().T + 0.2 * u - 0.05 \
         + 0.01 * torch.randn(n, 2, generator=g, dtype=torch.float64)
-    theta = flatten_params(initial_params("poor"))
-    f, J = model_jacobian(theta.expand(n, -1), x, u)
+    theta = scenario_theta("poor")
+    f, J = model_jacobian(theta.expand(n, -1), x, u, PROBLEM)
+    assert f.shape == (n, 2) and J.shape == (n, 2, P)
     e = model_residuals(x_next, f)
     step = gauss_newton_step(J.reshape(2 * n, -1), e, 1e-10)
     new = theta + step
@@ -39,13 +42,14 @@ def test_pem_step_on_a_linear_model_is_least_squares():
     X = torch.cat([x, u, torch.ones(n, 1, dtype=torch.float64)], dim=1)
     W = torch.linalg.lstsq(X, x_next).solution            # (4, 2)
     A_ls, B_ls, b_ls = W[:2].T, W[2:3].T, W[3]
-    assert torch.allclose(new[param_index("A")].view(2, 2), A_ls, atol=1e-8)
-    assert torch.allclose(new[param_index("B")].view(2, 1), B_ls, atol=1e-8)
-    assert torch.allclose(new[param_index("b")], b_ls, atol=1e-8)
+    sl = PROBLEM.param_slices
+    assert torch.allclose(new[sl["A"]].view(2, 2), A_ls, atol=1e-8)
+    assert torch.allclose(new[sl["B"]].view(2, 1), B_ls, atol=1e-8)
+    assert torch.allclose(new[sl["b"]], b_ls, atol=1e-8)
+    assert (sl["A"].start, sl["b"].stop) == (MODEL.start, MODEL.stop)
     # nothing else moved, because J_f is zero there (autograd, no mask)
-    others = torch.ones(NUM_PARAMS, dtype=torch.bool)
-    for k in ("A", "B", "b"):
-        others[param_index(k)] = False
+    others = torch.ones(P, dtype=torch.bool)
+    others[MODEL] = False
     assert float(J[..., others].abs().max()) == 0.0
     assert torch.allclose(new[others], theta[others])
 

@@ -1,25 +1,20 @@
 """ParametricMPC against oracles: exact QP solutions, the Bellman identities, finite differences."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from conftest import exact_values, random_actions, random_states
-from torch_rlmpc import (NUM_PARAMS, MPCConfig, ParametricMPC, SolveStatus,
-                         flatten_params, initial_params, project_psd, solve_mpc, unflatten_params)
+from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
+from torch_rlmpc import (PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus, paper, project_psd,
+                         solve_mpc)
+
+P = PROBLEM.num_params
 
 
 @pytest.fixture(scope="module")
 def mpc():
     return ParametricMPC()
-
-
-def perturbed_theta(seed):
-    """The nominal theta with random, moderate changes of every parameter (S stays PSD)."""
-    g = torch.Generator().manual_seed(seed)
-    P = initial_params("nominal")
-    P = {k: v + 0.05 * torch.randn(v.shape, generator=g, dtype=torch.float64) for k, v in P.items()}
-    P["S"] = project_psd(P["S"], 0.1)
-    return flatten_params(P)
 
 
 @pytest.mark.parametrize("backend", ["active", "ipm", "qpth", "daqp"])
@@ -49,7 +44,7 @@ def test_trajectory_is_the_models_rollout(mpc):
     with torch.no_grad():
         res = mpc(s)
     x = res.states
-    for i in range(mpc.config.horizon):
+    for i in range(mpc.problem.horizon):
         assert torch.allclose(x[:, i + 1], mpc.predict(x[:, i], res.inputs[:, i]).detach(), atol=1e-12)
     assert torch.allclose(x[:, 0], s)
     assert res.inputs.abs().max() <= 1 + 1e-9
@@ -88,9 +83,9 @@ def test_value_gradient_in_every_parameter_matches_fd(with_action):
     a = random_actions(n, seed=5) if with_action else None
     res = mpc(s, a)
     res.value.sum().backward()
-    grad = torch.cat([getattr(mpc, k).grad.reshape(-1) for k in unflatten_params(mpc.theta().detach())])
+    grad = torch.cat([getattr(mpc, k).grad.reshape(-1) for k in PARAM_NAMES])
     th0 = mpc.theta().detach()
-    fd = finite_difference(lambda t: solve_mpc(t.expand(n, -1), s, a, mpc.config).value.sum(), th0)
+    fd = finite_difference(lambda t: solve_mpc(t.expand(n, -1), s, a, mpc.problem).value.sum(), th0)
     assert torch.linalg.norm(grad - fd) / torch.linalg.norm(fd) < 1e-6
     # both regimes are covered: some samples have active state constraints, some none
     active = (res.slacks.detach().abs() > 1e-6).flatten(1).any(1)
@@ -109,8 +104,8 @@ def test_jacobian_routes_agree_with_fd(backend, method, differentiate, with_acti
     s = random_states(n, seed=7)
     a = random_actions(n, seed=7) if with_action else None
     v, J, res = mpc.jacobian(s, a, method=method, theta=th)
-    assert J.shape == (n, NUM_PARAMS)
-    fd = finite_difference(lambda t: solve_mpc(t.expand(n, -1), s, a, mpc.config).value, th)
+    assert J.shape == (n, P)
+    fd = finite_difference(lambda t: solve_mpc(t.expand(n, -1), s, a, mpc.problem).value, th)
     assert torch.linalg.norm(J - fd) / torch.linalg.norm(fd) < 1e-6
     assert (torch.linalg.norm(J - fd, dim=1) / (1 + torch.linalg.norm(fd, dim=1))).max() < 1e-5
 
@@ -126,10 +121,12 @@ def test_action_gradient_matches_fd():
     interior = (u0.abs() < 0.99).detach()
     assert interior.any()
     weights = torch.linspace(1, 2, n, dtype=torch.float64) * interior
+
     (g,) = torch.autograd.grad((u0 * weights).sum(), th)
+
     def polished_action(t):  # a differentiable solve is polished on its active set: exact to rounding
         t = t.expand(n, -1).clone().requires_grad_(True)
-        return (solve_mpc(t, s, None, mpc.config).action[:, 0] * weights).sum().detach()
+        return (solve_mpc(t, s, None, mpc.problem).action[:, 0] * weights).sum().detach()
     fd = finite_difference(polished_action, th.detach())
     assert g.abs().max() > 1e-3
     assert torch.linalg.norm(g - fd) / torch.linalg.norm(fd) < 1e-5
@@ -187,44 +184,82 @@ def test_predict_is_the_affine_model_and_differentiable():
 
 
 def test_initial_guesses_and_dare():
-    P = initial_params("poor")
-    assert torch.equal(P["A"], torch.tensor([[1.0, 1.0], [0.0, 1.0]], dtype=torch.float64))
-    A, B = P["A"].numpy(), P["B"].numpy()
-    S = P["S"].numpy()
+    init = paper.initial_model("poor")
+    assert set(init) == {"A", "B"}
+    np.testing.assert_array_equal(init["A"], [[1.0, 1.0], [0.0, 1.0]])
+    poor = ParametricMPC("poor")
+    A, B = init["A"], init["B"]
+    S = poor.S.detach().numpy()
     R = 0.5
     # the DARE: S = A'SA - A'SB (R + B'SB)^-1 B'SA + I
     rhs = A.T @ S @ A - A.T @ S @ B @ np.linalg.inv(R + B.T @ S @ B) @ B.T @ S @ A + np.eye(2)
     assert np.allclose(S, rhs, atol=1e-10)
-    mpc = ParametricMPC.from_scenario("poor")
-    assert torch.allclose(mpc.S.detach(), P["S"])
+    # a scenario name is the paper's problem with that scenario's initial model
+    explicit = ParametricMPC(paper.PROBLEM, **paper.initial_model("poor"))
+    assert explicit.problem == poor.problem == PROBLEM
+    assert torch.equal(explicit.theta(), poor.theta())
     nominal = ParametricMPC()
+    assert torch.equal(nominal.theta(), ParametricMPC("nominal").theta())
     assert torch.allclose(nominal.B.detach(), torch.tensor([[0.0312], [0.25]], dtype=torch.float64))
     for name in ("V0", "f", "b", "x_lb", "x_ub"):
         assert float(getattr(nominal, name).detach().abs().max()) == 0.0
     assert nominal.V0.shape == (1,) and nominal.f.shape == (3,) and nominal.B.shape == (2, 1)
     assert nominal.A.dtype == torch.float64
+    assert PROBLEM.num_params == 20
+
+
+def test_other_horizon_is_a_problem_of_its_own():
+    """``dataclasses.replace`` gives the same MPC with another horizon: every size follows it."""
+    pb15 = dataclasses.replace(PROBLEM, horizon=15)
+    assert pb15 != PROBLEM and pb15.num_params == PROBLEM.num_params
+    mpc = ParametricMPC(pb15, **paper.initial_model("nominal"))
+    s = random_states(6, seed=17)
+    with torch.no_grad():
+        res = mpc(s)
+        res_q = mpc(s, res.action)
+    assert res.states.shape == (6, 16, 2) and res.inputs.shape == (6, 15, 1) and res.slacks.shape == (6, 15, 2)
+    assert res.qp.m == pb15.rows(False).m == 3 * 30 + 2 * 15 and res_q.qp.m == 3 * 30 + 2 * 14
+    ref_v, _ = exact_values(res.qp)
+    assert (res.status == SolveStatus.OK).all()
+    assert np.max(np.abs(res.value.numpy() - ref_v) / (1 + np.abs(ref_v))) < 1e-8
+    assert torch.allclose(res_q.value, res.value, rtol=1e-8, atol=1e-8)   # Q(s, pi(s)) = V(s)
+    # a longer horizon of the same discounted cost gives a different (larger) value
+    with torch.no_grad():
+        v10 = ParametricMPC()(s).value
+    assert not torch.allclose(v10, res.value)
+
+
+def test_state_dict_carries_the_problem():
+    pb15 = dataclasses.replace(PROBLEM, horizon=15)
+    src = ParametricMPC(pb15, backend=IPMBackend(max_iter=40), **paper.initial_model("poor"))
+    with torch.no_grad():
+        src.b.add_(0.1)
+    dst = ParametricMPC(pb15)
+    dst.load_state_dict(src.state_dict())
+    assert torch.equal(dst.theta(), src.theta())
+    assert dst.backend == src.backend and dst.backend.max_iter == 40
+    with pytest.raises(ValueError, match="another problem"):
+        ParametricMPC().load_state_dict(src.state_dict())
 
 
 def test_psd_projection():
     g = torch.Generator().manual_seed(0)
     S = torch.randn(50, 2, 2, generator=g, dtype=torch.float64) * 10
-    P = project_psd(S)
-    assert torch.allclose(P, P.transpose(-1, -2))
-    assert torch.linalg.eigvalsh(P).min() >= -1e-12
-    psd = project_psd(P)
-    assert torch.allclose(psd, P, atol=1e-12)   # idempotent
+    Pr = project_psd(S)
+    assert torch.allclose(Pr, Pr.transpose(-1, -2))
+    assert torch.linalg.eigvalsh(Pr).min() >= -1e-12
+    psd = project_psd(Pr)
+    assert torch.allclose(psd, Pr, atol=1e-12)   # idempotent
 
 
 def test_kkt_check_flags_a_truncated_solve():
-    from torch_rlmpc import SolverSettings
-    mpc = ParametricMPC(backend="ipm", solver_settings=SolverSettings(max_iter=3))
+    mpc = ParametricMPC(backend=IPMBackend(max_iter=3))
     with torch.no_grad():
         res = mpc(random_states(16, seed=15))
     assert (res.status != SolveStatus.OK).any()
     # the active-set backend hands what it does not finish to the (here truncated) interior point,
     # whose unfinished samples are flagged too
-    mpc = ParametricMPC(backend="active", solver_settings=SolverSettings(
-        max_iter=3, active_max_iter=1, active_daqp=False))
+    mpc = ParametricMPC(backend=ActiveSetBackend(max_iter=1, use_daqp=False, ipm_max_iter=3))
     with torch.no_grad():
         res = mpc(random_states(16, seed=15))
     fb = res.solution.fallback
@@ -234,11 +269,11 @@ def test_kkt_check_flags_a_truncated_solve():
 
 def test_non_psd_hessian_is_reported_failed():
     th = perturbed_theta(1)
-    P = unflatten_params(th.clone())
-    P["S"] = -100.0 * torch.eye(2, dtype=torch.float64)
-    th_bad = flatten_params(P)
+    Pm = {k: v.clone() for k, v in PROBLEM.unflatten(th).items()}
+    Pm["S"] = -100.0 * torch.eye(2, dtype=torch.float64)
+    th_bad = PROBLEM.flatten(Pm)
     with torch.no_grad():
-        res = solve_mpc(th_bad.expand(4, -1), random_states(4, seed=16), None, MPCConfig())
+        res = solve_mpc(th_bad.expand(4, -1), random_states(4, seed=16), None, PROBLEM)
     assert (res.status == SolveStatus.FAILED).all()
 
 
@@ -248,27 +283,33 @@ BAD_INPUTS = [
     ("state NaN", lambda m: m(torch.tensor([[float("nan"), 0.0]])), ValueError, "NaN"),
     ("state inf", lambda m: m(torch.tensor([[float("inf"), 0.0]])), ValueError, "NaN or inf"),
     ("state int dtype", lambda m: m(torch.zeros(2, 2, dtype=torch.int64)), TypeError, "floating"),
-    ("action outside bounds", lambda m: m(torch.zeros(2, 2), torch.full((2, 1), 1.5)), ValueError, "[-1, 1]"),
+    ("action outside bounds", lambda m: m(torch.zeros(2, 2), torch.full((2, 1), 1.5)), ValueError,
+     "hard input bounds"),
     ("action NaN", lambda m: m(torch.zeros(1, 2), torch.tensor([[float("nan")]])), ValueError, "action"),
     ("action width 2", lambda m: m(torch.zeros(2, 2), torch.zeros(2, 2)), ValueError, "action"),
     ("batch mismatch", lambda m: m(torch.zeros(3, 2), torch.zeros(2, 1)), ValueError, "batch size"),
     ("empty batch", lambda m: m(torch.zeros(0, 2)), ValueError, "B >= 1"),
     ("theta wrong length", lambda m: m(torch.zeros(2, 2), theta=torch.zeros(5)), ValueError, "theta"),
-    ("theta NaN", lambda m: m(torch.zeros(2, 2), theta=torch.full((NUM_PARAMS,), float("nan"))), ValueError, "theta"),
+    ("theta NaN", lambda m: m(torch.zeros(2, 2), theta=torch.full((P,), float("nan"))), ValueError, "theta"),
     ("unknown backend", lambda m: ParametricMPC(backend="cplex"), ValueError, "valid backends"),
+    ("unknown backend setting", lambda m: ParametricMPC(backend={"name": "ipm", "max_iters": 3}), ValueError,
+     "max_iters"),
+    ("bad backend setting", lambda m: IPMBackend(max_iter=0), ValueError, "max_iter"),
     ("unknown scenario", lambda m: ParametricMPC("awful"), ValueError, "valid scenarios"),
+    ("unknown parameter", lambda m: ParametricMPC(PROBLEM, C=[1.0]), ValueError, "unknown parameter"),
+    ("parameter shape", lambda m: ParametricMPC(PROBLEM, A=[[1.0, 0.0, 0.0]]), ValueError, "A must have shape"),
     ("native without qpth", lambda m: ParametricMPC(differentiate="native"), ValueError, "qpth"),
-    ("horizon 0", lambda m: MPCConfig(horizon=0), ValueError, "horizon"),
-    ("gamma > 1", lambda m: MPCConfig(gamma=1.5), ValueError, "gamma"),
-    ("ridge 0", lambda m: MPCConfig(slack_ridge=0.0), ValueError, "slack_ridge"),
-    ("predict width", lambda m: m.predict(torch.zeros(2, 3), torch.zeros(2, 1)), ValueError, "state"),
+    ("horizon 0", lambda m: dataclasses.replace(PROBLEM, horizon=0), ValueError, "horizon"),
+    ("gamma > 1", lambda m: dataclasses.replace(PROBLEM, gamma=1.5), ValueError, "gamma"),
+    ("ridge 0", lambda m: dataclasses.replace(PROBLEM, slack_ridge=0.0), ValueError, "slack_ridge"),
+    ("predict width", lambda m: m.predict(torch.zeros(2, 3), torch.zeros(2, 1)), ValueError, "x must have shape"),
 ]
 
 
 @pytest.mark.parametrize("name,call,exc,msg", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
 def test_bad_inputs_raise_clear_errors(mpc, name, call, exc, msg):
     before = mpc.theta().detach().clone()
-    with pytest.raises(exc, match=None) as info:
+    with pytest.raises(exc) as info:
         call(mpc)
     assert msg in str(info.value)
     assert torch.equal(mpc.theta().detach(), before)   # nothing lost
@@ -278,8 +319,12 @@ def test_modules_do_not_share_the_scenario_arrays():
     a = ParametricMPC()
     with torch.no_grad():
         a.A.add_(1.0)
+    init = paper.initial_model("nominal")
+    init["A"] += 1.0                                 # initial_model hands out copies
     b = ParametricMPC()
     assert torch.equal(b.A.detach(), torch.tensor([[1.0, 0.25], [0.0, 1.0]], dtype=torch.float64))
+    np.testing.assert_array_equal(paper.SCENARIOS["nominal"]["A"], [[1.0, 0.25], [0.0, 1.0]])
+    assert torch.equal(scenario_theta("nominal"), b.theta().detach())
 
 
 @pytest.mark.parametrize("with_action", [False, True])

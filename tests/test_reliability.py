@@ -1,4 +1,6 @@
-"""Reliability: guarded updates, the fault drill, checkpoints and exact resume, atomic writes, determinism."""
+"""Reliability: guarded updates, the fault drill, checkpoints and exact resume, safe checkpoint loading,
+atomic writes, determinism, the safety rollback."""
+import dataclasses
 import math
 import os
 import signal
@@ -10,27 +12,29 @@ import numpy as np
 import pytest
 import torch
 
-from torch_rlmpc.qp import NUM_PARAMS, param_index
-from torch_rlmpc.trainer import RunSpec, Trainer, TrainerConfig, apply_update, load_checkpoint
+from conftest import PROBLEM, make_trainer
+from torch_rlmpc import TrainerConfig, project_psd
+from torch_rlmpc.trainer import Trainer, apply_update, load_checkpoint
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+P = PROBLEM.num_params
+S_SL = PROBLEM.param_slices["S"]
 
 
 def test_adversarial_steps_keep_S_psd_and_theta_finite():
     g = torch.Generator().manual_seed(0)
     R = 200
-    theta = torch.randn(R, NUM_PARAMS, generator=g, dtype=torch.float64)
-    from torch_rlmpc.mpc import project_psd
-    theta[:, param_index("S")] = project_psd(theta[:, param_index("S")].view(R, 2, 2)).reshape(R, 4)
-    step = torch.randn(R, NUM_PARAMS, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(
+    theta = torch.randn(R, P, generator=g, dtype=torch.float64)
+    theta[:, S_SL] = project_psd(theta[:, S_SL].view(R, 2, 2)).reshape(R, 4)
+    step = torch.randn(R, P, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(
         0, 300, (R, 1), generator=g).double()
     step[::7] = float("nan")
     step[3::11, 5] = float("inf")
     ok = torch.ones(R, dtype=torch.bool)
     for cap in (float("inf"), 1.0):
-        new, accepted = apply_update(theta, step, ok, cap)
+        new, accepted = apply_update(theta, step, ok, PROBLEM, cap)
         assert torch.isfinite(new).all()
-        S = new[:, param_index("S")].view(R, 2, 2)
+        S = new[:, S_SL].view(R, 2, 2)
         rejected = ~accepted
         assert torch.equal(new[rejected], theta[rejected])      # a rejected step changes nothing
         S_acc = S[accepted]
@@ -39,35 +43,100 @@ def test_adversarial_steps_keep_S_psd_and_theta_finite():
         assert rejected[::7].all()
         if cap == 1.0:
             assert (torch.linalg.norm(new - theta, dim=-1) <= 1.0 + 1e-9).all()
-    new, accepted = apply_update(theta, torch.zeros_like(theta), torch.zeros(R, dtype=torch.bool))
+    new, accepted = apply_update(theta, torch.zeros_like(theta), torch.zeros(R, dtype=torch.bool), PROBLEM)
     assert not accepted.any() and torch.equal(new, theta)
+
+
+def test_model_trust_region_caps_the_model_part_first():
+    """A step's (A, B, b) part is scaled to at most max_model_step_norm, the rest is left alone."""
+    R = 3
+    theta = torch.zeros(R, P, dtype=torch.float64)
+    step = torch.zeros(R, P, dtype=torch.float64)
+    ms = PROBLEM.model_slice
+    step[:, ms] = torch.tensor([1.0, 0.01, 3.0])[:, None]           # 8 entries: norms 2.8, 0.028, 8.5
+    step[:, PROBLEM.param_slices["f"]] = 0.5
+    new, accepted = apply_update(theta, step, torch.ones(R, dtype=torch.bool), PROBLEM, math.inf, 0.05)
+    assert accepted.all()
+    dm = torch.linalg.norm(new[:, ms] - theta[:, ms], dim=-1)
+    assert torch.allclose(dm, torch.tensor([0.05, 0.01 * math.sqrt(8), 0.05], dtype=torch.float64))
+    assert torch.allclose(new[:, PROBLEM.param_slices["f"]], torch.full((R, 3), 0.5, dtype=torch.float64))
 
 
 def test_fault_drill_counts_failures_and_keeps_learning_finite():
     cfg = TrainerConfig(steps=60, fault_rate=0.05)
-    runs = [RunSpec("nominal", "rl", 0), RunSpec("poor", "sum", 1), RunSpec("poor", "svd", 2)]
-    h = Trainer(runs, cfg).run()
+    runs = [("nominal", "rl", 0), ("poor", "sum", 1), ("poor", "svd", 2)]
+    h = make_trainer(runs, cfg).run()
     assert np.isfinite(h.theta).all() and np.isfinite(h.stage_cost).all()
     # 60 policy solves and 11 updates per run at 5%: about 3.5 failures per run
     assert h.solver_failures.sum() >= 3
-    clean = Trainer(runs, TrainerConfig(steps=60)).run()
+    clean = make_trainer(runs, TrainerConfig(steps=60)).run()
     assert clean.solver_failures.sum() == 0
 
 
 def test_trainer_resume_is_bit_exact(tmp_path):
-    runs = [RunSpec("nominal", "parallel", 0), RunSpec("poor", "hierarchical", 1)]
+    runs = [("nominal", "parallel", 0), ("poor", "hierarchical", 1)]
     cfg = TrainerConfig(steps=40, exploration="gaussian", exploration_scale=0.05, fault_rate=0.05)
-    full = Trainer(runs, cfg).run()
-    first = Trainer(runs, cfg)
+    full = make_trainer(runs, cfg).run()
+    first = make_trainer(runs, cfg)
     first.run(23)
     path = first.save_checkpoint(str(tmp_path / "ck" / "trainer.pt"))
-    second = Trainer(runs, cfg)
+    assert sorted(os.listdir(tmp_path / "ck")) == ["trainer.pt"]      # no temporary file left behind
+    second = make_trainer(runs, cfg)
     second.load_state_dict(load_checkpoint(path))
+    assert second.t == 23
     resumed = second.run()
-    for name in ("stage_cost", "param_error", "states", "theta", "solver_failures", "actions"):
+    for name in ("stage_cost", "param_error", "states", "theta", "solver_failures", "actions", "td_abs",
+                 "step_norm", "rollbacks", "terminated_at"):
         assert np.array_equal(getattr(full, name), getattr(resumed, name), equal_nan=True), name
+    assert load_checkpoint(str(tmp_path / "ck"))["t"] == 23          # a folder means its trainer.pt
     with pytest.raises(ValueError, match="runs"):
-        Trainer([RunSpec("nominal", "rl", 5)], cfg).load_state_dict(load_checkpoint(path))
+        make_trainer([("nominal", "rl", 5)], cfg).load_state_dict(load_checkpoint(path))
+    other = dataclasses.replace(PROBLEM, horizon=5)
+    tr_other = Trainer(other, first.theta.clone(), [type(e)() for e in first.plants.envs], [r[1] for r in runs],
+                       [r[2] for r in runs], cfg)
+    with pytest.raises(ValueError, match="another MPC problem"):
+        tr_other.load_state_dict(load_checkpoint(path))
+
+
+class _Payload:
+    """Unpickling this object would call ``open(marker, "w")``: code run from a data file."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_load_checkpoint_refuses_pickled_code(tmp_path):
+    marker = str(tmp_path / "payload-ran")
+    path = str(tmp_path / "evil.pt")
+    torch.save({"format": 2, "t": 0, "payload": _Payload(marker)}, path)
+    with pytest.raises(ValueError, match="not a readable trainer checkpoint"):
+        load_checkpoint(path)
+    assert not os.path.exists(marker)                                  # the payload never ran
+    # the payload is real: an unrestricted unpickler runs it
+    torch.load(path, weights_only=False)
+    assert os.path.exists(marker)
+
+
+def test_load_checkpoint_refuses_missing_damaged_and_foreign_files(tmp_path):
+    with pytest.raises(ValueError, match="no checkpoint"):
+        load_checkpoint(str(tmp_path / "nowhere.pt"))
+    tr = make_trainer([("nominal", "rl", 0)], TrainerConfig(steps=3))
+    tr.run()
+    path = tr.save_checkpoint(str(tmp_path / "ok.pt"))
+    data = open(path, "rb").read()
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="damaged.pt"):
+        load_checkpoint(str(damaged))
+    foreign = str(tmp_path / "foreign.pt")
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="format"):
+        load_checkpoint(foreign)
+    with pytest.raises(ValueError, match="format"):
+        tr.load_state_dict({"format": 1})
 
 
 def cli(*args):
@@ -84,7 +153,7 @@ def test_cli_resume_gives_a_byte_identical_summary_and_runs_are_deterministic(tm
         assert os.path.isfile(os.path.join(a, "checkpoints", "step20", f"trainer-{shard}.pt"))
     proc = cli(*common, "--resume", os.path.join(a, "checkpoints", "step20"), "--out", b)
     assert proc.returncode == 0, proc.stderr
-    summary = lambda d: open(os.path.join(d, "summary.csv"), "rb").read()
+    summary = lambda d: open(os.path.join(d, "summary.csv"), "rb").read()  # noqa: E731
     assert summary(a) == summary(b)
     assert cli(*common, "--out", c).returncode == 0
     assert summary(a) == summary(c)                     # same arguments and seed: same bytes
@@ -121,32 +190,33 @@ def test_atomic_writer_survives_a_kill(tmp_path):
         assert len(text) == n and len(set(text)) == 1      # the old file or a new one, never half
 
 
-def test_safety_rollback_restores_the_snapshot_shrinks_the_steps_and_pauses_learning():
+def test_safety_rollback_restores_the_certified_theta_shrinks_the_steps_and_pauses_learning():
     # the poor scenario starts by violating x_1 >= 0 (its model pushes the state below the bound):
     # a safety box just under that bound makes the first violation trigger a rollback
-    cfg = TrainerConfig(steps=400, guard_low=(-0.02, -math.inf), guard_high=(math.inf, math.inf),
+    cfg = TrainerConfig(steps=80, guard_low=(-0.02, -math.inf), guard_high=(math.inf, math.inf),
                         guard_window=40, guard_shrink=0.5)
-    tr = Trainer([RunSpec("poor", "sum", 0), RunSpec("nominal", "rl", 0)], cfg)
+    tr = make_trainer([("poor", "sum", 0), ("nominal", "rl", 0)], cfg)
     theta0 = tr.theta.clone()
     fired = None
-    for _ in range(400):
-        safe_before = tr.theta_safe.clone()
+    for _ in range(80):
+        safe_before = tr.guard.theta_best.clone()
         tr.step()
-        if tr.rollbacks[0] == 1 and fired is None:
+        if tr.guard.rollbacks[0] == 1 and fired is None:
             fired = tr.t
             assert tr.state[0, 0] < -0.02
-            assert torch.equal(tr.theta[0], safe_before[0])          # back to the snapshot
-            assert tr.step_scale[0] == 0.5 and tr.cooldown[0] == cfg.guard_window // 2
+            assert torch.equal(tr.theta[0], safe_before[0])          # back to the certified theta
+            assert tr.guard.step_scale[0] == 0.5 and tr.guard.cooldown[0] == cfg.guard_window // 2
             paused = tr.theta[0].clone()
-        elif fired is not None and tr.t < fired + cfg.guard_window // 2 and tr.rollbacks[0] == 1:
+        elif fired is not None and tr.t < fired + cfg.guard_window // 2 and tr.guard.rollbacks[0] == 1:
             assert torch.equal(tr.theta[0], paused)                  # no learning while paused
-    assert fired is not None
+    assert fired is not None and fired + cfg.guard_window // 2 < 80
     h = tr.history()
     assert h.rollbacks[0] >= 1 and np.isfinite(tr.theta.numpy()).all()
     # a disabled guard never rolls back, and the same run then learns
     inf = (math.inf, math.inf)
-    tr2 = Trainer([RunSpec("poor", "sum", 0)], TrainerConfig(steps=400, guard_low=(-math.inf, -math.inf), guard_high=inf,
-                                                               guard_cost_factor=math.inf))
-    tr2.run(400)
-    assert tr2.rollbacks[0] == 0
+    tr2 = make_trainer([("poor", "sum", 0)], TrainerConfig(steps=80, guard_low=(-math.inf, -math.inf), guard_high=inf,
+                                                           guard_cost_factor=math.inf))
+    assert not tr2.guard.enabled
+    tr2.run(80)
+    assert tr2.guard.rollbacks[0] == 0
     assert not torch.equal(tr2.theta[0], theta0[0])

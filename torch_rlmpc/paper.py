@@ -98,12 +98,13 @@ class PaperPlant(gymnasium.Env):
         return u
 
     def step(self, action):
+        if self._np_random is None:
+            raise RuntimeError("call reset() before step()")
         u = self._check_action(action)
-        x = self.state
-        e = self.np_random.uniform(DISTURBANCE_LOW, DISTURBANCE_HIGH)
-        cost = _stage_cost(x[None], u[None])[0]
-        self.state = TRUE_A @ x + TRUE_B @ u + np.array([e, 0.0])
-        return self.state.copy(), -float(cost), bool(_lost(self.state[None])[0]), False, {"stage_cost": float(cost)}
+        e = np.array([self.np_random.uniform(DISTURBANCE_LOW, DISTURBANCE_HIGH)])
+        X2, cost = _dynamics(self.state[None], u[None], e)
+        self.state = X2[0]
+        return self.state.copy(), -float(cost[0]), bool(_lost(X2)[0]), False, {"stage_cost": float(cost[0])}
 
     @staticmethod
     def step_batch(envs: List["PaperPlant"], actions: np.ndarray):
@@ -113,13 +114,13 @@ class PaperPlant(gymnasium.Env):
             actions: ``(R, 1)``. Returns ``(next (R, 2), cost (R,), terminated (R,))``.
         """
         X = np.stack([env.state for env in envs])
-        U = np.asarray(actions, dtype=np.float64)
+        U = np.asarray(actions, dtype=np.float64).reshape(len(envs), 1)
         for env, u in zip(envs, U):
+            if env._np_random is None:
+                raise RuntimeError("call reset() before step()")
             env._check_action(u)
         e = np.array([env.np_random.uniform(DISTURBANCE_LOW, DISTURBANCE_HIGH) for env in envs])
-        cost = _stage_cost(X, U)
-        X2 = X @ TRUE_A.T + U @ TRUE_B.T
-        X2[:, 0] += e
+        X2, cost = _dynamics(X, U, e)
         for env, x in zip(envs, X2):
             env.state = x.copy()
         return X2, cost, _lost(X2)
@@ -133,10 +134,21 @@ class PaperPlant(gymnasium.Env):
         self.np_random.bit_generator.state = d["rng"]
 
 
+def _dynamics(X: np.ndarray, U: np.ndarray, e: np.ndarray):
+    """Next states ``(k, 2)`` and stage costs ``(k,)`` of k plants, elementwise so that one plant and a
+    batch round the same way."""
+    (a11, a12), (a21, a22) = TRUE_A
+    b1, b2 = TRUE_B[:, 0]
+    x1, x2, u = X[:, 0], X[:, 1], U[:, 0]
+    X2 = np.stack([a11 * x1 + a12 * x2 + b1 * u + e, a21 * x1 + a22 * x2 + b2 * u], axis=-1)
+    return X2, _stage_cost(X, U)
+
+
 def _stage_cost(X: np.ndarray, U: np.ndarray) -> np.ndarray:
     lo, hi = np.array(PROBLEM.x_lower), np.array(PROBLEM.x_upper)
-    viol = np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)
-    return (X * X).sum(-1) + 0.5 * (U * U).sum(-1) + viol @ np.array(PROBLEM.slack_weight)
+    viol = (np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)) * np.array(PROBLEM.slack_weight)
+    x1, x2 = X[:, 0], X[:, 1]
+    return x1 * x1 + x2 * x2 + 0.5 * U[:, 0] * U[:, 0] + viol[:, 0] + viol[:, 1]
 
 
 def _lost(X: np.ndarray) -> np.ndarray:
