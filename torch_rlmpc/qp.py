@@ -187,7 +187,8 @@ class MPCQP:
 
     def trajectory(self, u: Tensor) -> Tensor:
         """Predicted states ``x_0..x_N`` for free inputs ``u (n, n_u)``: ``(n, N+1, nx)``."""
-        return self.c + torch.einsum("nikj,nj->nik", self.Tfull, u)
+        n, K, nx, n_u = self.Tfull.shape
+        return self.c + (self.Tfull.reshape(n, K * nx, n_u) @ u.unsqueeze(-1)).reshape(n, K, nx)
 
     def inputs(self, u: Tensor) -> Tensor:
         """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, nu)``."""
@@ -251,22 +252,24 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     Qc = pb.tensor("state_cost", dt, dev)
     Rc = pb.tensor("input_cost", dt, dev)
     S_sym = 0.5 * (S + S.transpose(-1, -2))
-    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S
+    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
+    # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
     Ts, cs = Tfull[:, :N], c[:, :N]
-    QT = torch.einsum("kl,nilj->nikj", Qc, Ts)                        # (n, N, nx, n_u)
+    X = Ts.reshape(n, N * nx, n_u)
+    QT = (Qc @ Ts) * (2.0 * disc[:N]).view(1, N, 1, 1)               # (n, N, nx, n_u): W_i T_i
     Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
     wd = (2.0 * disc[:N]).view(1, N, 1)
     TN, cN = Tfull[:, N], c[:, N]
     ST = S_sym @ TN                                                  # (n, nx, n_u)
     Sc = (S_sym @ cN.unsqueeze(-1)).squeeze(-1)                      # (n, nx)
-    H = (torch.einsum("nika,nikb,i->nab", Ts, QT, 2.0 * disc[:N])
-         + (2.0 * disc[N]) * TN.transpose(-1, -2) @ ST)
+    H = X.transpose(-1, -2) @ QT.reshape(n, N * nx, n_u) + (2.0 * disc[N]) * TN.transpose(-1, -2) @ ST
     u_disc = disc[offset:N]                                          # (steps,)
     if steps:
         H = H + torch.kron(torch.diag(2.0 * u_disc), Rc).unsqueeze(0)
     H = 0.5 * (H + H.transpose(-1, -2))
     g = disc[:N].view(1, N, 1) * fx.unsqueeze(1)                     # (n, N, nx)
-    q = (torch.einsum("nika,nik->na", Ts, wd * Qcs + g) + (2.0 * disc[N]) * (TN.transpose(-1, -2) @ Sc.unsqueeze(-1)).squeeze(-1)
+    q = ((X.transpose(-1, -2) @ (wd * Qcs + g).reshape(n, N * nx, 1)).squeeze(-1)
+         + (2.0 * disc[N]) * (TN.transpose(-1, -2) @ Sc.unsqueeze(-1)).squeeze(-1)
          + (u_disc.view(1, steps, 1) * fu.unsqueeze(1)).reshape(n, n_u))
     const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + P["V0"][:, 0]
     if fixed:
