@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, Optional, Sequence, Tuple
+from typing import Callable, Dict, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -62,6 +62,3 @@ def get_case(name: str) -> CaseStudy:
     except (KeyError, TypeError):
         raise ValueError(f"unknown problem {name!r}; valid problems: {','.join(CASES)}") from None
 
-
-def scenario_names(case: Optional[str] = None) -> list:
-    return list(get_case(case or "paper").scenarios)
