@@ -1,14 +1,18 @@
-"""Shared pieces of the experiment scripts: the dataclass-driven parser, atomic writes, statistics."""
+"""Shared pieces of the experiment scripts: the dataclass-driven parser, value parsing and limits,
+output folders, atomic writes, one-line errors, statistics."""
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import re
+import shutil
+import signal
 import sys
 import tempfile
-from typing import Dict, Iterable, List, Sequence
+from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 
@@ -18,8 +22,122 @@ from torch_rlmpc.trainer import TrainerConfig
 # argparse takes "-inf" or "-1e3" after a flag for an option unless it looks like a negative number
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+|inf|infinity)([eE][-+]?\d+)?$", re.IGNORECASE)
 
+# the largest integer any count, period or seed of the CLI takes (the trainer keeps them in int64
+# arrays and numpy seeds them; far above anything that runs on one machine)
+MAX_INT = 2 ** 31 - 1
+
+# the marker every study folder holds: what wrote it (so that --overwrite knows what it may delete)
+MARKER = "study.json"
+
 # fields with their own flags or not exposed as plain numbers
 _SPECIAL: set = set()
+
+_SINGULAR = {"strategies": "strategy", "scenarios": "scenario", "backends": "backend"}
+
+
+class CliError(ValueError):
+    """A bad command-line value (the message is the whole error line)."""
+
+
+# ---- the parser ---------------------------------------------------------------------------------
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds "(default: ...)" to a help line only when the line does not say its default already."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or "%(default)" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (``prog: error: ...``, exit status 2), no usage block."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER
+
+    def error(self, message):
+        fail(self.prog, f"{message} (see --help)")
+
+    def parse_known_args(self, args=None, namespace=None):
+        # "--guard-low=-inf -1.1": argparse gives an "=" option one value only; for the options that
+        # take several, "--flag=v w" means "--flag v w"
+        args = list(sys.argv[1:] if args is None else args)
+        multi = {o for a in self._actions if a.nargs == "+" or (isinstance(a.nargs, int) and a.nargs > 1)
+                 for o in a.option_strings}
+        fixed = []
+        for k, tok in enumerate(args):
+            if tok == "--":
+                fixed += args[k:]
+                break
+            head = tok.split("=", 1)[0]
+            fixed += tok.split("=", 1) if tok.startswith("--") and "=" in tok and head in multi else [tok]
+        return super().parse_known_args(fixed, namespace)
+
+
+def explicit_dests(parser: argparse.ArgumentParser, argv: Optional[Sequence[str]]) -> set:
+    """The destinations of the options the command line gives (not those left at their default)."""
+    import copy
+    quiet = copy.deepcopy(parser)
+    for action in quiet._actions:
+        if action.dest != "help":
+            action.default = argparse.SUPPRESS
+    return set(vars(quiet.parse_args(argv)))
+
+
+def int_value(text: str) -> int:
+    """An integer: ``12``, ``-1``, or an integral number written as ``1e3``."""
+    s = str(text).strip()
+    try:
+        return int(s)
+    except ValueError:
+        pass
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid integer: {text!r}") from None
+    if not math.isfinite(v) or v != int(v):
+        raise argparse.ArgumentTypeError(f"invalid integer: {text!r} (not a whole finite number)")
+    return int(v)
+
+
+int_value.__name__ = "int"
+
+
+def float_value(text: str) -> float:
+    """A number (``inf``, ``-inf`` and ``1e-3`` included; NaN is refused by the checks that follow)."""
+    try:
+        return float(str(text).strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+
+
+float_value.__name__ = "float"
+
+_TRUE = {"true", "1", "yes", "on", "y", "t"}
+_FALSE = {"false", "0", "no", "off", "n", "f"}
+
+
+def bool_value(text: str) -> bool:
+    s = str(text).strip().lower()
+    if s in _TRUE:
+        return True
+    if s in _FALSE:
+        return False
+    raise argparse.ArgumentTypeError(f"invalid boolean: {text!r} (use true or false)")
+
+
+bool_value.__name__ = "bool"
+
+
+def field_kind(field: dataclasses.Field) -> Optional[Callable[[str], object]]:
+    """The parser of one value of a TrainerConfig field (None for the optional tuples)."""
+    if field.default is None or isinstance(field.default, tuple):
+        return None
+    kind = type(field.default)
+    return {bool: bool_value, int: int_value, float: float_value, str: str}[kind]
 
 
 def field_help(cls) -> Dict[str, str]:
@@ -49,22 +167,22 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfi
             continue
         default = getattr(defaults, f.name)
         flag = "--" + f.name.replace("_", "-")
-        kind = type(default)
+        text = helps.get(f.name, "").replace("%", "%%")
         if default is None:   # an optional tuple of numbers, e.g. --guard-low -inf -1.1
-            parser.add_argument(flag, dest=f.name, type=float, nargs="+", default=None, metavar="V",
-                                help=f"{helps.get(f.name, '')} (default: None)")
+            parser.add_argument(flag, dest=f.name, type=float_value, nargs="+", default=None, metavar="V",
+                                help=f"{text} (default: None)")
             continue
-        if kind is tuple:   # a pair of numbers, e.g. --x0 0 0.15 or --guard-high inf 1.2
-            parser.add_argument(flag, dest=f.name, type=float, nargs=len(default), default=list(default),
+        if isinstance(default, tuple):   # a fixed count of numbers
+            parser.add_argument(flag, dest=f.name, type=float_value, nargs=len(default), default=list(default),
                                 metavar=tuple(f"V{i + 1}" for i in range(len(default))),
-                                help=f"{helps.get(f.name, '')} (default: {' '.join(str(v) for v in default)})")
+                                help=f"{text} (default: {' '.join(str(v) for v in default)})")
             continue
-        if kind is bool:
+        if isinstance(default, bool):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default,
-                                help=f"{helps.get(f.name, '')} (default: {default})")
+                                help=f"{text} (default: {default})")
             continue
-        parser.add_argument(flag, dest=f.name, type=kind, default=default,
-                            help=f"{helps.get(f.name, '')} (default: {default})")
+        parser.add_argument(flag, dest=f.name, type=field_kind(f), default=default,
+                            help=f"{text} (default: {default})")
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> TrainerConfig:
@@ -77,40 +195,266 @@ def config_from_args(args: argparse.Namespace, **overrides) -> TrainerConfig:
 
 
 def parse_names(text: str, valid: Sequence[str], what: str) -> List[str]:
-    names = [t.strip() for t in text.split(",") if t.strip()]
+    names = [t.strip() for t in str(text).split(",") if t.strip()]
+    one = _SINGULAR.get(what, what)
     if not names:
-        raise ValueError(f"--{what} must name at least one of: {','.join(valid)}")
+        raise ValueError(f"--{what} must name at least one {one}, of: {','.join(valid)}")
     for n in names:
         if n not in valid:
-            raise ValueError(f"unknown {what[:-1]} {n!r} in --{what}; valid choices: {','.join(valid)}")
+            raise ValueError(f"unknown {one} {n!r} in --{what}; valid choices: {','.join(valid)}")
     if len(set(names)) != len(names):
-        raise ValueError(f"--{what} names one twice: {text!r}")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"--{what} names {','.join(twice)} twice: {text!r}")
     return names
 
 
+# ---- checks of a study before any work ------------------------------------------------------------
+def _memory_bytes() -> Optional[int]:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_study_size(config: TrainerConfig, runs: int, shards: int, nx: int, nu: int, rows: int) -> None:
+    """Refuse (ValueError) what no machine runs: integers past :data:`MAX_INT`, negative seeds,
+    records or a replay buffer larger than this machine's memory, more TensorBoard files open than
+    the process may hold."""
+    check_device(config.device)
+    for f in dataclasses.fields(TrainerConfig):
+        v = getattr(config, f.name)
+        if isinstance(v, int) and not isinstance(v, bool) and abs(v) > MAX_INT:
+            raise ValueError(f"--{f.name.replace('_', '-')} {v} is too large (at most {MAX_INT})")
+    if config.seed < 0:
+        raise ValueError(f"--seed must be >= 0 (numpy and gymnasium seeds are non-negative), got {config.seed}")
+    # records: 7 numbers per run and step, the action and the state; the shards' copies, the merged
+    # history and a checkpoint's serialised copy hold them about four times over
+    need = 4 * 8 * runs * (config.steps + 1) * (7 + nu + nx)
+    need += runs * config.batch_size * (8 * (2 * nx + nu + 1) + rows) * 3
+    mem = _memory_bytes()
+    if mem is not None and need > 0.8 * mem:
+        raise ValueError(f"a study of {runs} runs x {config.steps} steps (batch {config.batch_size}) needs about "
+                         f"{need / 2 ** 30:.3g} GiB of memory for its records, more than this machine's "
+                         f"{mem / 2 ** 30:.3g} GiB; lower --steps, --seeds or --batch-size")
+    if config.seed + runs - 1 > MAX_INT:
+        raise ValueError(f"--seed {config.seed} plus the study's {runs} runs passes {MAX_INT}; choose a smaller --seed")
+    try:
+        import resource
+        soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+        unlimited = soft == resource.RLIM_INFINITY or soft < 0
+    except (ImportError, ValueError, OSError):
+        soft, unlimited = 0, True
+    per_shard = -(-runs // max(1, shards))
+    if not unlimited and per_shard + 64 > soft:
+        raise ValueError(f"a shard of {per_shard} runs keeps {per_shard} TensorBoard files open, more than this "
+                         f"process may ({soft}, ulimit -n); use more --workers or fewer --seeds")
+
+
+def check_device(text: str, flag: str = "--device") -> str:
+    """A torch device this machine has: ``cpu`` or ``cuda[:k]``; raises ValueError otherwise."""
+    import torch
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{flag} must be cpu or cuda[:k], got {text!r}") from None
+    if dev.type not in ("cpu", "cuda") or (dev.type == "cpu" and dev.index not in (None, 0)):
+        raise ValueError(f"{flag} must be cpu or cuda[:k], got {text!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{flag} {text} but torch sees no CUDA device; use cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{flag} {text}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+    return text
+
+
+def check_guard_box(low, high, nx: int) -> None:
+    """--guard-low / --guard-high: ``nx`` numbers each (or neither given)."""
+    for flag, v in (("--guard-low", low), ("--guard-high", high)):
+        if v is not None and len(v) != nx:
+            raise ValueError(f"{flag} must give {nx} numbers (one per state of the problem), got "
+                             f"{' '.join(str(x) for x in v)}")
+
+
+def fill_guard_box(args: argparse.Namespace, safety_box) -> None:
+    """Only one of --guard-low / --guard-high given: the other corner is the plant's own safety box."""
+    lo, hi = getattr(args, "guard_low", None), getattr(args, "guard_high", None)
+    if (lo is None) == (hi is None):
+        return
+    if safety_box is None:
+        raise ValueError("--guard-low and --guard-high must be given together (the plant has no safety box "
+                         "to take the other corner from)")
+    if lo is None:
+        args.guard_low = list(safety_box[0])
+    else:
+        args.guard_high = list(safety_box[1])
+
+
+# ---- errors ---------------------------------------------------------------------------------------
 def fail(prog: str, message: str) -> None:
     """One line on stderr, exit status 2, no traceback."""
-    sys.stderr.write(f"{prog}: error: {message}\n")
+    name = str(prog).split()[-1] if str(prog).strip() else "error"
+    text = " ".join(str(message).split())     # one line, whatever the message held
+    sys.stderr.write(f"{name}: error: {text}\n")
+    sys.stderr.flush()
     raise SystemExit(2)
+
+
+def os_error_text(exc: OSError, default_path: str = "") -> str:
+    """``cannot write PATH: cause`` for an OSError."""
+    path = exc.filename if exc.filename is not None else default_path
+    cause = exc.strerror or str(exc) or type(exc).__name__
+    extra = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+    return f"cannot write {path!s}{extra}: {cause}" if path else f"cannot write the output: {cause}"
+
+
+def quiet_thread_errors() -> None:
+    """Errors in background threads (e.g. TensorBoard's writer on a full disk) are not printed as
+    tracebacks: the writer raises them again in the main thread, which reports them in one line."""
+    import threading
+
+    def hook(args):
+        if issubclass(args.exc_type, (OSError, ValueError)):
+            return
+        sys.__excepthook__(args.exc_type, args.exc_value, args.exc_traceback)
+    threading.excepthook = hook
+
+
+def sigterm_as_interrupt() -> None:
+    """SIGTERM raises KeyboardInterrupt in the main thread (so temporary files are cleaned up and the
+    workers stopped), like Ctrl-C."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except (ValueError, OSError):   # not the main thread
+        pass
+
+
+# ---- output folders -------------------------------------------------------------------------------
+def _owned_entries(folder: str, kind: str) -> Optional[List[str]]:
+    """The entries of an existing study folder, or None if something in it was not written by a study."""
+    entries = os.listdir(folder)
+    marker = os.path.join(folder, MARKER)
+    if os.path.isfile(marker):
+        try:
+            with open(marker) as fh:
+                info = json.load(fh)
+            if isinstance(info, dict) and info.get("written_by") == "torch_rlmpc experiments":
+                return entries
+        except (OSError, ValueError):
+            pass
+    # a folder from before the marker: only the names a study writes
+    known = {"summary.csv", "summary.md", "convergence.md", "history.npz", "figures", "checkpoints",
+             "sensitivity.csv", MARKER, "nominal", "poor"}
+    if all(e in known or e.startswith(".tmp-") for e in entries) and (
+            {"summary.csv", "history.npz", "checkpoints", "sensitivity.csv"} & set(entries)):
+        return entries
+    return None
+
+
+def prepare_out(prog: str, out: str, overwrite: bool, kind: str, argv: Optional[Sequence[str]],
+                keep: Sequence[str] = ()) -> None:
+    """Make ``out`` ready for a new study, after every other check has passed.
+
+    A missing folder is created; an empty one is used; a non-empty one needs ``overwrite`` and must
+    be a study folder (its marker, or only the names a study writes), whose entries are then removed
+    (so a folder never mixes two studies); ``keep`` are paths that must survive (e.g. the checkpoint
+    being resumed): overwriting a folder that holds one is refused. A probe file checks that the
+    folder is writable. Any failure is one line (``fail``) naming the path and the cause. Writes the
+    marker file.
+    """
+    if os.path.lexists(out) and not os.path.isdir(out):
+        fail(prog, f"--out {out!r} exists and is not a folder")
+    if os.path.isdir(out) and os.listdir(out):
+        if not overwrite:
+            fail(prog, f"--out {out!r} exists and is not empty; pass --overwrite (it deletes the old study's "
+                       f"files) or choose another folder")
+        real = os.path.realpath(out)
+        for k in keep:
+            rk = os.path.realpath(k)
+            if rk == real or rk.startswith(real + os.sep):
+                fail(prog, f"--overwrite would delete {k!r}, which this command reads; choose another --out")
+        entries = _owned_entries(out, kind)
+        if entries is None:
+            fail(prog, f"--out {out!r} holds files that no study wrote (no {MARKER}); --overwrite deletes only "
+                       f"a study's folder: choose another folder")
+        try:
+            for e in entries:
+                p = os.path.join(out, e)
+                if os.path.isdir(p) and not os.path.islink(p):
+                    shutil.rmtree(p)
+                else:
+                    os.unlink(p)
+        except OSError as exc:
+            fail(prog, f"--overwrite could not delete the old study in {out!r}: " + os_error_text(exc))
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe_fd, probe = tempfile.mkstemp(prefix=".tmp-probe-", dir=out)
+        os.close(probe_fd)
+        os.unlink(probe)
+        atomic_write_text(os.path.join(out, MARKER), json.dumps(
+            {"written_by": "torch_rlmpc experiments", "kind": kind, "argv": list(argv or sys.argv[1:])}, indent=1) + "\n")
+    except OSError as exc:
+        fail(prog, os_error_text(exc, out))
+
+
+def check_out_path(prog: str, out: str) -> None:
+    """Checks of --out that need no file: not a file, and under a folder that can hold it."""
+    if os.path.lexists(out) and not os.path.isdir(out):
+        fail(prog, f"--out {out!r} exists and is not a folder")
+    parent = os.path.dirname(os.path.abspath(out))
+    while parent and not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if parent and not os.path.isdir(parent):
+        fail(prog, f"cannot write --out {out!r}: {parent!r} is a file, not a folder")
+
+
+# ---- atomic writes --------------------------------------------------------------------------------
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def atomic_write(path: str, write: Callable[[object], None], binary: bool = True) -> str:
+    """Write ``path`` atomically: ``write(fh)`` into a temporary file in the same folder, fsync,
+    rename. The temporary file is removed on any error (a full disk included)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix="-" + os.path.basename(path), dir=folder)
+    try:
+        os.chmod(tmp, 0o666 & ~_UMASK)     # mkstemp's 0600 would hide the results from the group
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""})) as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError) and exc.filename is None:   # a write or fsync: say which file
+            raise OSError(exc.errno, exc.strerror or str(exc), path) from exc
+        raise
+    return path
 
 
 def atomic_write_text(path: str, text: str) -> None:
     """Write ``text`` to ``path`` atomically: a temporary file in the same folder, fsync, rename."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda fh: fh.write(text), binary=False)
 
 
+def remove_temp_files(folder: str) -> None:
+    """Remove the ``.tmp-*`` files that a killed process left in ``folder`` and below."""
+    for root, _, files in os.walk(folder):
+        for f in files:
+            if f.startswith(".tmp-"):
+                try:
+                    os.unlink(os.path.join(root, f))
+                except OSError:
+                    pass
+
+
+# ---- statistics -----------------------------------------------------------------------------------
 def mean_ci95(values: Sequence[float]):
     """Mean and half-width of the 95% confidence interval (Student t over seeds); NaN width for one seed."""
     from scipy import stats
