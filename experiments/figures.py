@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from torch_rlmpc.history import moving_average  # noqa: E402
+from experiments.common import atomic_write  # noqa: E402
 
 COLORS = {"rl": "black", "sum": "tab:orange", "hierarchical": "tab:purple", "parallel": "tab:blue",
           "orthogonal": "tab:red", "nullspace": "tab:green", "svd": "tab:brown"}
@@ -46,6 +47,15 @@ def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = Fals
             ax.fill_between(t, lo, mean + half, color=COLORS.get(strategy), alpha=0.15, lw=0)
 
 
+def save_figure(fig, path: str) -> str:
+    """Write ``fig`` as a PNG at ``path`` atomically (a temporary file, then a rename), and close it."""
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png"))
+    finally:
+        plt.close(fig)
+    return path
+
+
 def _spans_decades(series: List[np.ndarray]) -> bool:
     if not series:
         return False
@@ -70,8 +80,7 @@ def strategy_figure(path: str, curves: Dict[str, np.ndarray], title: str, ylabel
     ax.grid(True, alpha=0.3, which="both")
     ax.legend(fontsize=8, ncol=2, loc="best")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -106,8 +115,7 @@ def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: s
     axes[-1].set_xlabel("time step")
     axes[0].set_title(title)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
