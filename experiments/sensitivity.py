@@ -21,31 +21,47 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from experiments.common import (VALID_SCENARIOS, VALID_STRATEGIES, add_config_arguments, atomic_write_text,
-                                config_from_args, fail, fmt, parse_names)
-from experiments.compare import CSV_COLUMNS, run_study
+from experiments.common import (MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Parser, add_config_arguments,
+                                atomic_write_text, check_guard_box, check_out_path, check_study_size,
+                                config_from_args, fail, field_kind, fill_guard_box, fmt, int_value, parse_names, prepare_out,
+                                sigterm_as_interrupt)
+from experiments.compare import CSV_COLUMNS, StudyError, report_failure, run_study
 
 PROG = "python -m experiments.sensitivity"
+NAME = "experiments.sensitivity"
+NOT_IN_GRID = ("steps", "seed", "guard_low", "guard_high")
 
 
 def parse_grid(items: Sequence[str]) -> Dict[str, List]:
+    """``NAME=V1,V2,...`` items -> {field: [values]}, each value parsed as its TrainerConfig field
+    (booleans as true/false, integers also as 1e3); a name given twice or a value listed twice is refused."""
     from torch_rlmpc.trainer import TrainerConfig
-    kinds = {f.name: type(f.default) for f in dataclasses.fields(TrainerConfig)}
+    kinds = {f.name: field_kind(f) for f in dataclasses.fields(TrainerConfig)}
+    valid = [k for k in kinds if k not in NOT_IN_GRID and kinds[k] is not None]
     grid = {}
     for item in items:
         if "=" not in item:
             raise ValueError(f"--grid takes NAME=V1,V2,..., got {item!r}")
         name, values = item.split("=", 1)
         name = name.strip().replace("-", "_")
-        if name not in kinds or name in ("steps", "seed", "guard_low", "guard_high"):
-            valid = [k for k in kinds if k not in ("steps", "seed", "guard_low", "guard_high")]
+        if name not in valid:
             raise ValueError(f"unknown hyperparameter {name!r} in --grid; valid names: {','.join(valid)}")
-        try:
-            vals = [kinds[name](v) for v in values.split(",") if v.strip()]
-        except ValueError:
-            raise ValueError(f"--grid {name}: values must be of type {kinds[name].__name__}, got {values!r}") from None
-        if not vals:
+        if name in grid:
+            raise ValueError(f"--grid names {name} twice; give all its values in one NAME=V1,V2,...")
+        texts = [v.strip() for v in values.split(",")]
+        if not any(texts):
             raise ValueError(f"--grid {name} lists no values")
+        if not all(texts):
+            raise ValueError(f"--grid {name} has an empty value in {values!r}")
+        vals = []
+        for v in texts:
+            try:
+                vals.append(kinds[name](v))
+            except (ValueError, argparse.ArgumentTypeError) as exc:
+                raise ValueError(f"--grid {name}: {exc}") from None
+        twice = [v for k, v in enumerate(vals) if v in vals[:k]]
+        if twice:
+            raise ValueError(f"--grid {name} lists {twice[0]!r} twice (in {values!r}); each setting runs once")
         grid[name] = vals
     if len(grid) > 2:
         raise ValueError(f"--grid takes one or two hyperparameters, got {len(grid)}")
@@ -54,84 +70,117 @@ def parse_grid(items: Sequence[str]) -> Dict[str, List]:
 
 def build_parser() -> argparse.ArgumentParser:
     from torch_rlmpc.trainer import TrainerConfig
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(prog=PROG, description=__doc__.split("\n")[0])
     p.add_argument("--grid", action="append", default=None,
                    help="NAME=V1,V2,... (repeat once for a 2-D grid); default batch_size=1,5,20,50 and lambda_q=1,100")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per scenario, strategy and setting")
+    p.add_argument("--seeds", type=int_value, default=1, help="seeds per scenario, strategy and setting")
     p.add_argument("--strategies", default=",".join(VALID_STRATEGIES), help="comma-separated strategies")
     p.add_argument("--scenarios", default=",".join(VALID_SCENARIOS), help="comma-separated scenarios")
     p.add_argument("--out", default=None, help="output folder (default: runs/sensitivity-<timestamp>)")
-    p.add_argument("--overwrite", action="store_true", help="allow writing into an existing non-empty --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an existing sensitivity folder: its old files are deleted first")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     from experiments.compare import default_workers
-    p.add_argument("--workers", type=int, default=default_workers(),
+    p.add_argument("--workers", type=int_value, default=default_workers(),
                    help="processes that share the runs of each setting (default: the usable cores)")
     add_config_arguments(p, TrainerConfig(steps=1000))
     return p
 
 
 def figure(path: str, rows: List[dict], names: List[str], scenario: str) -> None:
+    import warnings
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from experiments.figures import COLORS, LABELS
+    from experiments.figures import COLORS, LABELS, save_figure
     settings = list(dict.fromkeys(r["setting"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    positive = {0: False, 1: False}
     for strategy in COLORS:
         sel = [r for r in rows if r["strategy"] == strategy and r["scenario"] == scenario]
         if not sel:
             continue
-        for ax, key in zip(axes, ("final_cost_ma100", "final_param_error")):
-            ys = [np.nanmean([float(r[key]) for r in sel if r["setting"] == s]) for s in settings]
+        for j, (ax, key) in enumerate(zip(axes, ("final_cost_ma100", "final_param_error"))):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)   # a setting whose runs were all lost
+                ys = [np.nanmean([float(r[key]) for r in sel if r["setting"] == s]) for s in settings]
+            positive[j] |= any(np.isfinite(y) and y > 0 for y in ys)
             ax.plot(range(len(settings)), ys, marker="o", color=COLORS[strategy], label=LABELS[strategy])
-    for ax, label in zip(axes, ("final 100-step average stage cost", "final parameter error")):
+    for j, (ax, label) in enumerate(zip(axes, ("final 100-step average stage cost", "final parameter error"))):
         ax.set_xticks(range(len(settings)))
         ax.set_xticklabels(settings, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(label)
-        ax.set_yscale("log")
+        if positive[j]:
+            ax.set_yscale("log")
         ax.grid(True, alpha=0.3, which="both")
-    axes[0].legend(fontsize=7)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=7)
     fig.suptitle(f"sensitivity to {', '.join(names)} ({scenario} initial model)")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
+
+
+def csv_lines(names: List[str], rows: List[dict]) -> str:
+    header = names + CSV_COLUMNS
+    lines = [",".join(header)]
+    for r in rows:
+        lines.append(",".join(str(r[c]) if isinstance(r[c], (str, int, np.integer)) else fmt(float(r[c]))
+                              for c in header))
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    sigterm_as_interrupt()
     args = build_parser().parse_args(argv)
     try:
+        from experiments.cases import get_case
         grid = parse_grid(args.grid or ["batch_size=1,5,20,50", "lambda_q=1,100"])
         strategies = parse_names(args.strategies, VALID_STRATEGIES, "strategies")
         scenarios = parse_names(args.scenarios, VALID_SCENARIOS, "scenarios")
-        if args.seeds < 1:
+        if args.seeds < 1 or args.seeds > MAX_INT:
             raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
+        if args.workers < 1 or args.workers > MAX_INT:
+            raise ValueError(f"--workers must be a positive integer, got {args.workers}")
+        case = get_case("paper")
+        check_guard_box(args.guard_low, args.guard_high, case.problem.nx)
+        fill_guard_box(args, getattr(case.make_env(case.x0).unwrapped, "safety_box", None))
         base = config_from_args(args)
         names = list(grid)
         settings = [dict(zip(names, combo)) for combo in itertools.product(*grid.values())]
-        configs = [dataclasses.replace(base, **s) for s in settings]
+        runs = len(scenarios) * len(strategies) * args.seeds
+        check_study_size(base, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,
+                         case.problem.rows(False).m)
+        configs = []
+        for st in settings:
+            try:
+                cfg = dataclasses.replace(base, **st)
+                check_study_size(cfg, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,
+                                 case.problem.rows(False).m)
+            except ValueError as exc:
+                label = ",".join(f"{k}={v}" for k, v in st.items())
+                raise ValueError(f"--grid setting {label}: {exc}") from None
+            configs.append(cfg)
     except ValueError as exc:
-        fail("sensitivity", str(exc))
+        fail(NAME, str(exc))
     out = args.out or os.path.join("runs", "sensitivity-" + time.strftime("%Y%m%d-%H%M%S"))
-    if os.path.isdir(out) and os.listdir(out) and not args.overwrite:
-        fail("sensitivity", f"--out {out!r} exists and is not empty; pass --overwrite or choose another folder")
+    check_out_path(NAME, out)
+    prepare_out(NAME, out, args.overwrite, "sensitivity", argv)
     all_rows = []
-    for setting, cfg in zip(settings, configs):
-        label = ",".join(f"{k}={v}" for k, v in setting.items())
-        sys.stderr.write(f"setting {label}\n")
-        rows, _, _ = run_study(cfg, strategies, scenarios, args.seeds, os.path.join(out, label.replace(",", "_")),
-                               progress=not args.no_progress, workers=args.workers)
-        for r in rows:
-            all_rows.append(dict(r, setting=label, **setting))
-    header = names + CSV_COLUMNS
-    lines = [",".join(header)]
-    for r in all_rows:
-        lines.append(",".join(str(r[c]) if isinstance(r[c], (str, int, np.integer)) else fmt(float(r[c]))
-                              for c in header))
-    atomic_write_text(os.path.join(out, "sensitivity.csv"), "\n".join(lines) + "\n")
-    os.makedirs(os.path.join(out, "figures"), exist_ok=True)
-    for sc in scenarios:
-        figure(os.path.join(out, "figures", f"sensitivity_{sc}.png"), all_rows, names, sc)
+    try:
+        for setting, cfg in zip(settings, configs):
+            label = ",".join(f"{k}={v}" for k, v in setting.items())
+            sys.stderr.write(f"setting {label}\n")
+            rows, _, _ = run_study(cfg, strategies, scenarios, args.seeds, os.path.join(out, label.replace(",", "_")),
+                                   progress=not args.no_progress, workers=args.workers)
+            for r in rows:
+                all_rows.append(dict(r, setting=label, **setting))
+            # the table so far, as soon as each setting is done (a stopped sweep keeps what it ran)
+            atomic_write_text(os.path.join(out, "sensitivity.csv"), csv_lines(names, all_rows))
+        os.makedirs(os.path.join(out, "figures"), exist_ok=True)
+        for sc in scenarios:
+            figure(os.path.join(out, "figures", f"sensitivity_{sc}.png"), all_rows, names, sc)
+    except (OSError, ValueError, StudyError, KeyboardInterrupt) as exc:
+        report_failure(NAME, out, exc)
     sys.stderr.write(f"wrote {out} ({len(all_rows)} rows)\n")
     return 0
 
