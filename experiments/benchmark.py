@@ -192,8 +192,29 @@ def full_study_seconds(device: str) -> float:
         return time.perf_counter() - t0
 
 
+def check_json_path(path: str) -> None:
+    """--json must name a file in an existing, writable folder (checked with a probe file, before the
+    benchmark runs); raises ValueError."""
+    import tempfile
+    from experiments.common import os_error_text
+    if os.path.isdir(path):
+        raise ValueError(f"--json {path!r} is a folder; give a file name")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"--json {path!r}: the folder {folder!r} does not exist")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".tmp-probe-", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"--json {path!r}: " + os_error_text(exc, folder)) from None
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__.split("\n")[0])
+    from experiments.common import Parser, check_device, fail, os_error_text, parse_names, sigterm_as_interrupt
+    name = "experiments.benchmark"
+    sigterm_as_interrupt()
+    p = Parser(prog="python -m experiments.benchmark", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller batches and fewer repetitions (under a minute)")
     p.add_argument("--json", default=None, help="write the headline numbers to this JSON file")
     p.add_argument("--device", default="cpu", help="torch device for the torch backends (cpu or cuda)")
@@ -201,15 +222,24 @@ def main(argv=None) -> int:
     p.add_argument("--full-study", action="store_true",
                    help="also run the full default study once and report its measured wall time (~4 min)")
     args = p.parse_args(argv)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        sys.stderr.write("benchmark: error: --device cuda but torch sees no CUDA device\n")
-        return 2
-    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     from torch_rlmpc.backends import BACKENDS
-    for b in backends:
-        if b not in BACKENDS:
-            sys.stderr.write(f"benchmark: error: unknown backend {b!r}; valid backends: {','.join(BACKENDS)}\n")
-            return 2
+    try:
+        backends = parse_names(args.backends, list(BACKENDS), "backends")
+        check_device(args.device)
+        if args.json:
+            check_json_path(args.json)
+    except ValueError as exc:
+        fail(name, str(exc))
+    try:
+        return _run(args, backends)
+    except OSError as exc:
+        fail(name, os_error_text(exc))
+    except KeyboardInterrupt:
+        fail(name, "interrupted")
+
+
+def _run(args, backends) -> int:
+    from experiments.common import atomic_write_text
     batches = [1, 16, 256] if args.quick else [1, 16, 256, 1024]
     reps = 2 if args.quick else 5
     machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
@@ -272,8 +302,7 @@ def main(argv=None) -> int:
                    "daqp_us_per_qp": ref, "study_us_per_qp_active_warm": us_warm,
                    "study_us_per_qp_daqp_looped": us_daqp, "machine": machine, "table": rows,
                    "study_qps": qrows, "projected_full_study_s": headline * FULL_STUDY_RUN_STEPS / 1e3}
-        with open(args.json, "w") as fh:
-            json.dump(payload, fh, indent=2)
+        atomic_write_text(args.json, json.dumps(payload, indent=2))
     return 0
 
 
