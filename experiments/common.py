@@ -300,11 +300,15 @@ def fail(prog: str, message: str) -> None:
 
 
 def os_error_text(exc: OSError, default_path: str = "") -> str:
-    """``cannot write PATH: cause`` for an OSError."""
-    path = exc.filename if exc.filename is not None else default_path
+    """``cannot write PATH: cause`` for an OSError; an error that names no file (e.g. TensorBoard's
+    writer thread on a full disk) names the folder being written, ``default_path``."""
     cause = exc.strerror or str(exc) or type(exc).__name__
-    extra = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
-    return f"cannot write {path!s}{extra}: {cause}" if path else f"cannot write the output: {cause}"
+    if exc.filename is not None:
+        extra = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+        return f"cannot write {exc.filename!s}{extra}: {cause}"
+    if default_path:
+        return f"cannot write under {default_path}: {cause}"
+    return f"cannot write the output: {cause}"
 
 
 def quiet_thread_errors() -> None:

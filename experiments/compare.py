@@ -25,6 +25,7 @@ from experiments.common import (MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Pars
                                 atomic_write, atomic_write_text, check_guard_box, check_out_path, check_study_size,
                                 config_from_args, explicit_dests, fail, fill_guard_box, float_value, fmt,
                                 int_value, mean_ci95, os_error_text, parse_names, prepare_out, quiet_thread_errors,
+                                remove_temp_files,
                                 sigterm_as_interrupt)
 
 PROG = "python -m experiments.compare"
@@ -584,7 +585,7 @@ def _worker_main(queue, parent_pid, shard, *args):
     except SystemExit:
         os._exit(143)
     except OSError as exc:
-        queue.put(("error", shard, os_error_text(exc)))
+        queue.put(("error", shard, os_error_text(exc, args[7])))      # args[7]: the study's folder
     except ValueError as exc:
         queue.put(("error", shard, str(exc)))
     except BaseException:  # a bug: the parent shows its traceback
@@ -623,21 +624,26 @@ def _train_in_workers(shards, shard_args, counters_start, bar, out, checkpoint_e
                          name=f"study-shard-{i}") for i in range(shards)]
     results: Dict[int, object] = {}
     written: Dict[int, set] = {}
-    suspects: set = set()
+    exited_at: Dict[int, float] = {}
     try:
         for pr in procs:
             pr.start()
         while len(results) < shards:
+            kind = None
             try:
                 kind, i, payload = q.get(timeout=0.5)
             except queue_mod.Empty:
-                dead = {k for k, pr in enumerate(procs) if k not in results and pr.exitcode is not None}
-                gone = dead & suspects            # dead for two waits in a row with nothing left to read
-                if gone:
-                    k = min(gone)
-                    raise StudyError(f"study worker {k} died without a result (exit code {procs[k].exitcode})")
-                suspects = dead
-                kind = None
+                pass
+            for k, pr in enumerate(procs):
+                if k in results or pr.exitcode is None:
+                    continue
+                # a worker that exits normally has sent its result or its error before; one killed
+                # (or stopped by SIGTERM) has not
+                exited_at.setdefault(k, time.monotonic())
+                if pr.exitcode != 0 or time.monotonic() - exited_at[k] > 10.0:
+                    if kind in ("done", "error") and i == k:
+                        break
+                    raise StudyError(f"study worker {k} died without a result (exit code {pr.exitcode})")
             if kind == "done":
                 results[i] = payload
             elif kind == "error":
@@ -662,6 +668,8 @@ def _train_in_workers(shards, shard_args, counters_start, bar, out, checkpoint_e
                     pr.join(timeout=5)
         q.close()
         q.cancel_join_thread()
+        # a worker killed while writing its checkpoint leaves its temporary file: never a checkpoint
+        remove_temp_files(os.path.join(out, "checkpoints"))
     return [results[i] for i in range(shards)]
 
 
@@ -772,7 +780,7 @@ def report_failure(name: str, out: str, exc: BaseException) -> None:
     if isinstance(exc, KeyboardInterrupt):
         fail(name, f"interrupted{where}")
     if isinstance(exc, OSError):
-        fail(name, os_error_text(exc) + where)
+        fail(name, os_error_text(exc, out) + where)
     text = str(exc)
     if isinstance(exc, StudyError) and "Traceback (most recent call last)" in text:
         sys.stderr.write(text + "\n")        # a bug in a worker: its traceback is the report
