@@ -228,6 +228,8 @@ class Trainer:
             get_strategy(s)
         if self.plants.num_plants != R:
             raise ValueError(f"envs must hold one environment per run ({R}), got {self.plants.num_plants}")
+        if any(isinstance(s, bool) or int(s) != s or s < 0 for s in seeds):
+            raise ValueError(f"seeds must be non-negative integers, got {list(seeds)[:5]}...")
         self.strategies, self.seeds = list(strategies), [int(s) for s in seeds]
         self.theta = theta.clone().to(self.device)
         self.state = self.plants.reset(self.seeds)
