@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -22,6 +22,7 @@ class CaseStudy:
     x0: Tuple[float, ...]
     state_labels: Tuple[str, ...]
     description: str
+    backend: Optional[object] = None   # the default backend's settings for this case (None: the library's)
 
     def initial_theta(self, scenario: str) -> torch.Tensor:
         """The flat initial parameters ``(p,)`` of a scenario (S from the DARE, as ParametricMPC does)."""
@@ -45,11 +46,16 @@ def _paper() -> CaseStudy:
 
 
 def _pointmass() -> CaseStudy:
+    from torch_rlmpc import ActiveSetBackend
     from torch_rlmpc import pointmass as pm
+    # 40 free inputs: more batched active-set iterations are cheaper than handing the stragglers to
+    # DAQP one QP at a time (measured on the study's QPs: update solves 131 ms with 20 iterations vs
+    # 342 ms with 3 at R x B = 200; the paper's 10-input QPs are fastest with 3)
     return CaseStudy("pointmass", LinearMPCProblem(**pm.problem_kwargs()), pm.SCENARIOS,
                      lambda x0: pm.PointMassEnv(x0), pm.true_model(), tuple(pm.DEFAULT_X0),
                      ("p_x", "p_y", "v_x", "v_y"),
-                     "a point mass in the plane pushed by a wind vortex (4 states, 2 inputs, N = 20)")
+                     "a point mass in the plane pushed by a wind vortex (4 states, 2 inputs, N = 20)",
+                     backend=ActiveSetBackend(max_iter=20))
 
 
 CASES: Dict[str, Callable[[], CaseStudy]] = {"paper": _paper, "pointmass": _pointmass}

@@ -270,7 +270,8 @@ def _checkpoint_trial(ckpts: list) -> None:
             cfg = TrainerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["config"].items()})
             theta = torch.stack([case.initial_theta(r[0]) for r in ck["study"]["runs"]])
             tr = Trainer(case.problem, theta, [case.make_env(tuple(ck["study"]["x0"])) for _ in ck["strategies"]],
-                         ck["strategies"], ck["seeds"], cfg, true_model=case.true_model)
+                         ck["strategies"], ck["seeds"], cfg, true_model=case.true_model,
+                         backend=case.backend if cfg.backend == "active" else None)
             try:
                 tr.load_state_dict(ck)
             except ValueError as exc:
@@ -507,7 +508,8 @@ def _train_shard(shard, shards, case_name, x0, runs, config, logdirs, checkpoint
     case = get_case(case_name)
     theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
     trainer = Trainer(case.problem, theta, [case.make_env(x0) for _ in runs], [r.strategy for r in runs],
-                      [r.seed for r in runs], config, logdirs=logdirs, true_model=case.true_model)
+                      [r.seed for r in runs], config, logdirs=logdirs, true_model=case.true_model,
+                      backend=case.backend if config.backend == "active" else None)
     try:
         if checkpoint is not None:
             trainer.load_state_dict(checkpoint)
@@ -526,7 +528,8 @@ def _train_shard(shard, shards, case_name, x0, runs, config, logdirs, checkpoint
         rows = summary_rows(runs, history)
         hp = [dict(h, scenario=r.scenario, problem=case_name) for h, r in zip(trainer.hparams(), runs)]
         trainer.loggers.hparams(hp, {k: np.array([r[k] for r in rows], dtype=float) for k in
-                                     ("final_cost_ma100", "final_param_error", "final_td_ma100")})
+                                     ("final_cost_ma100", "final_param_error", "final_td_ma100")},
+                                step=trainer.t)
     finally:
         trainer.close()
     return history
