@@ -537,17 +537,15 @@ def _train_shard(shard, shards, case_name, x0, runs, config, logdirs, checkpoint
 
 def _die_with_parent(parent_pid: int) -> None:
     """Make this worker exit when the study's process dies: the kernel's parent-death signal on Linux
-    (SIGTERM, prctl PR_SET_PDEATHSIG), and a watchdog thread that sees the parent change anywhere;
-    SIGTERM cleans up (a checkpoint being written is removed) and exits; the watchdog exits hard
-    3 s later if that did not happen."""
+    (SIGTERM, prctl PR_SET_PDEATHSIG), and a watchdog thread that sees the parent change anywhere and
+    sends SIGTERM again every 0.5 s (a SIGTERM that lands in a finaliser is swallowed there). SIGTERM
+    raises SystemExit, which cleans up (a checkpoint being written is removed) and exits; the
+    watchdog exits hard 3 s after the parent died if that did not happen."""
     import signal
     import threading
-    state = {"stopping": False}
 
     def on_term(signum, frame):
-        if not state["stopping"]:
-            state["stopping"] = True
-            raise SystemExit(143)
+        raise SystemExit(143)
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C goes to the parent, which stops the workers
     if sys.platform.startswith("linux"):
@@ -563,11 +561,12 @@ def _die_with_parent(parent_pid: int) -> None:
     def watch():
         while os.getppid() == parent_pid:
             time.sleep(0.5)
-        try:
-            os.kill(os.getpid(), signal.SIGTERM)
-        except OSError:
-            pass
-        time.sleep(3.0)
+        for _ in range(6):
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+            except OSError:
+                pass
+            time.sleep(0.5)
         os._exit(143)
     threading.Thread(target=watch, daemon=True, name="parent-watchdog").start()
 
