@@ -505,5 +505,6 @@ def test_8_smaller_items(batch):
     for key in ("help_compare", "help_sensitivity"):
         text = " ".join(batch[key]["stdout"].split())
         assert batch[key]["code"] == 0 and "--guard-window" in text, batch[key]
+        assert "--guard-restore" not in text                             # removed by the redesign
         assert "(default: 500)" in text                                  # a default is printed ...
         assert not re.search(r"\(default: ([^)]*)\) ?\(default: \1\)", text), key   # ... once
