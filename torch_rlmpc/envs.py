@@ -106,9 +106,11 @@ class PlantBatch:
                                 f"cannot be checkpointed")
         return [env.unwrapped.get_state() for env in self.envs]
 
-    def set_state(self, states: Sequence[dict]) -> None:
+    def set_state(self, states: Sequence[dict], observed: np.ndarray) -> None:
+        """Give env r its ``get_state()`` entry ``states[r]`` back; ``observed (R, nx)`` are the states
+        the trainer last saw (each env's own state format is its business)."""
         if len(states) != self.num_plants:
             raise ValueError(f"checkpoint holds {len(states)} env states, this trainer has {self.num_plants} envs")
         for env, st in zip(self.envs, states):
             env.unwrapped.set_state(st)
-        self.state = np.stack([np.asarray(st["state"], dtype=np.float64) for st in states])
+        self.state = np.array(observed, dtype=np.float64).reshape(self.num_plants, self.nx)

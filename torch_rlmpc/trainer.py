@@ -479,12 +479,7 @@ class Trainer:
         try:
             # the environments first: a plant that refuses its state leaves the trainer as it was
             # (the plant batch's view of the states is the checkpoint's own state tensor)
-            if len(sd["envs"]) != self.plants.num_plants:
-                raise ValueError(f"checkpoint holds {len(sd['envs'])} env states, this trainer has "
-                                 f"{self.plants.num_plants} envs")
-            for env, st in zip(self.plants.envs, sd["envs"]):
-                env.unwrapped.set_state(st)
-            self.plants.state = sd["state"].numpy().copy()
+            self.plants.set_state(sd["envs"], sd["state"].numpy())
             for g, st in zip(self.explore_rngs, sd["explore_rng"]):
                 g.bit_generator.state = st
             self.fault_rng.bit_generator.state = sd["fault_rng"]
