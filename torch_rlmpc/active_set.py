@@ -28,8 +28,16 @@ from torch import Tensor
 
 from .daqp_qp import daqp_active_sets
 from .ipm import solve_ipm
-from .kkt import QPSolution, SolveStatus, kkt_residual, normalise, pdas_mask, solve_on_active_set, status_of
+from .kkt import QPSolution, SolveStatus, _relative_parts, _solve, normalise, pdas_mask, relative_residual, status_of
 from .qp import MPCQP
+
+
+def check_warm_start(qp: MPCQP, warm_start) -> None:
+    """Raise ValueError unless ``warm_start`` is a tensor of shape ``(n, m)``."""
+    n, m = qp.n, qp.m
+    if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
+        shape = tuple(warm_start.shape) if isinstance(warm_start, Tensor) else type(warm_start).__name__
+        raise ValueError(f"warm_start must be a bool tensor of shape ({n}, {m}) (one active set per QP), got {shape}")
 
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
@@ -56,9 +64,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         if warm_start is None:
             mask = torch.zeros(n, m, dtype=torch.bool, device=dev)
         else:
-            if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
-                shape = tuple(warm_start.shape) if isinstance(warm_start, Tensor) else type(warm_start).__name__
-                raise ValueError(f"warm_start must be a bool tensor of shape ({n}, {m}) (one active set per QP), got {shape}")
+            check_warm_start(qp, warm_start)
             mask = warm_start.to(device=dev, dtype=torch.bool)
         mask = normalise(qp, mask)
         u = torch.zeros(n, nu, dtype=dt, device=dev)
@@ -66,24 +72,28 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         lam = torch.zeros(n, m, dtype=dt, device=dev)
         residual = torch.full((n,), float("inf"), dtype=dt, device=dev)
         solved = torch.zeros(n, dtype=torch.bool, device=dev)
+        solved_on = torch.zeros(n, m, dtype=torch.bool, device=dev)      # the active set of each solved sample
+        exact = torch.zeros(n, dtype=torch.bool, device=dev)             # ... and whether it is well-posed
+        bound = torch.full((n,), float("inf"), dtype=dt, device=dev)     # ... and its largest KKT violation
         idx = torch.arange(n, device=dev)
         sub = qp
         iters = 0
         for it in range(int(max_iter)):
             iters = it + 1
-            uu, ss, ll, ok = solve_on_active_set(sub, mask)
-            res = kkt_residual(sub, uu, ss, ll)
+            uu, ss, ll, ok, fac = _solve(sub, mask, check=False)
+            res, num, slack = _relative_parts(sub, uu, ss, ll)
             passed = ok & (res <= tol)
             if bool(passed.any()):
                 j = idx[passed]
-                u[j], sigma[j], lam[j], residual[j] = uu[passed], ss[passed], ll[passed], res[passed]
-                solved[j] = True
+                u[j], sigma[j], lam[j], residual[j], bound[j] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
+                solved[j], solved_on[j], exact[j] = True, mask[passed], fac.well(passed)[passed]
             go_on = ok & ~passed
             if not bool(go_on.any()):
                 break
             if not bool(go_on.all()):
                 sub, uu, ss, ll, idx = sub.select(go_on), uu[go_on], ss[go_on], ll[go_on], idx[go_on]
-            mask = pdas_mask(sub, uu, ss, ll, float(c))
+                slack = slack[go_on]
+            mask = pdas_mask(sub, uu, ss, ll, float(c), slack)
         rest = ~solved
         if bool(rest.any()) and use_daqp:
             # stragglers (the active-set rule cycles on some ill-conditioned problems): DAQP's dual
@@ -92,19 +102,22 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             sub = qp.select(j)
             guess, found = daqp_active_sets(sub)
             if bool(found.any()):
-                uu, ss, ll, ok = solve_on_active_set(sub, normalise(sub, guess))
-                res = kkt_residual(sub, uu, ss, ll)
+                guess = normalise(sub, guess)
+                uu, ss, ll, ok, fac = _solve(sub, guess, check=False)
+                res, num = relative_residual(sub, uu, ss, ll, with_bound=True)
                 passed = found & ok & (res <= tol)
                 k = j[passed]
-                u[k], sigma[k], lam[k], residual[k] = uu[passed], ss[passed], ll[passed], res[passed]
-                solved[k] = True
+                u[k], sigma[k], lam[k], residual[k], bound[k] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
+                solved[k], solved_on[k], exact[k] = True, guess[passed], fac.well(passed)[passed]
         fallback = ~solved
         failed = None
         if bool(fallback.any()):
             j = fallback.nonzero().squeeze(-1)
             sol_f = solve_ipm(qp.select(j), tol=tol, accept_tol=accept_tol, max_iter=ipm_max_iter)
             u[j], sigma[j], lam[j], residual[j] = sol_f.u, sol_f.sigma, sol_f.lam, sol_f.residual
+            solved_on[j], exact[j], bound[j] = sol_f.mask, sol_f.exact, float("inf")
             failed = torch.zeros(n, dtype=torch.bool, device=dev)
             failed[j] = sol_f.status == int(SolveStatus.FAILED)
         return QPSolution(u=u, sigma=sigma, lam=lam, status=status_of(residual, accept_tol, failed),
-                          residual=residual, iterations=iters, fallback=fallback)
+                          residual=residual, iterations=iters, fallback=fallback, mask=solved_on, exact=exact,
+                          bound=bound)

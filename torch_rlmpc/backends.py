@@ -5,9 +5,12 @@ A backend is a dataclass that owns its settings and declares what it can do:
 - ``warm_start``: it uses an active-set guess (``solve(qp, warm_start=mask)``); the others ignore it;
 - ``native_backward``: it has its own backward (``ParametricMPC(differentiate="native")``).
 
-Every backend solves the whole batch and returns a :class:`~torch_rlmpc.kkt.QPSolution` checked by
-its KKT residuals. When autograd needs the solution, :func:`solve` polishes it
-(:func:`torch_rlmpc.kkt.polish`), which makes every backend differentiable the same way.
+Every backend's ``solve`` checks the QPs' convexity first (a Hessian that is not positive definite
+is FAILED, not solved), solves the whole batch and certifies it (:func:`torch_rlmpc.kkt.certify`):
+a sample is OK only as the exact solution on a well-posed active set that passes the scaled KKT
+check. When autograd needs the solution, :func:`solve` polishes it (:func:`torch_rlmpc.kkt.polish`:
+the same system, differentiated), which makes every backend differentiable the same way and leaves
+the status as it was.
 
 Registered (:data:`BACKENDS`, by name; :func:`get_backend` builds one with its settings):
 
@@ -27,22 +30,74 @@ from typing import ClassVar, Dict, Mapping, Optional, Type, Union
 import torch
 from torch import Tensor
 
-from .active_set import solve_active
+from .active_set import check_warm_start, solve_active
 from .daqp_qp import daqp_active_sets
 from .ipm import solve_ipm
-from .kkt import (QPSolution, canonical_duals, kkt_residual, normalise, polish, solve_on_active_set,
-                  status_of)
+from .kkt import (EXCLUDED, QPSolution, SolveStatus, _solve, active_mask, canonical_duals, certify, hessian_reason, normalise,
+                  polish, relative_residual, status_of)
 from .qp import MPCQP
+
+
+class _KeepGrad(torch.autograd.Function):
+    """Identity whose backward passes the gradient of the samples in ``keep`` and exactly zero for the
+    others (``keep`` may be filled in after the forward, before the backward)."""
+
+    @staticmethod
+    def forward(ctx, x, keep):
+        ctx.keep = keep
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g):
+        k = ctx.keep.view(-1, *([1] * (g.dim() - 1)))
+        return torch.where(k, g, torch.zeros_like(g)), None
+
+
+def _all_failed(qp: MPCQP, reason: Tensor) -> QPSolution:
+    n, dt, dev = qp.n, qp.H.dtype, qp.H.device
+    nan = float("nan")
+    return QPSolution(u=torch.full((n, qp.nu), nan, dtype=dt, device=dev),
+                      sigma=torch.full((n, qp.m2), nan, dtype=dt, device=dev),
+                      lam=torch.full((n, qp.m), nan, dtype=dt, device=dev),
+                      status=torch.full((n,), int(SolveStatus.FAILED), dtype=torch.int64, device=dev),
+                      residual=torch.full((n,), float("inf"), dtype=dt, device=dev), iterations=0,
+                      reason=reason.clone(), mask=torch.zeros(n, qp.m, dtype=torch.bool, device=dev),
+                      exact=torch.zeros(n, dtype=torch.bool, device=dev))
+
+
+def _scatter(qp: MPCQP, j: Tensor, sub: QPSolution, reason: Tensor) -> QPSolution:
+    """A sub-batch's solution placed into a batch whose other samples are FAILED with ``reason``."""
+    out = _all_failed(qp, reason)
+
+    def put(full, part):
+        full = full.clone() if part.requires_grad else full
+        full[j] = part.to(full.dtype) if part.dtype != full.dtype else part
+        return full
+    fb = None
+    if sub.fallback is not None:
+        fb = torch.zeros(qp.n, dtype=torch.bool, device=qp.H.device)
+        fb[j] = sub.fallback
+    return out.replace(u=put(out.u, sub.u), sigma=put(out.sigma, sub.sigma), lam=put(out.lam, sub.lam),
+                       status=put(out.status, sub.status), residual=put(out.residual, sub.residual),
+                       reason=put(out.reason, sub.reason), mask=put(out.mask, sub.mask),
+                       exact=put(out.exact, sub.exact), iterations=sub.iterations, fallback=fb)
 
 
 @dataclass
 class Backend:
-    """Base class: the accuracy settings every backend shares."""
+    """Base class: the accuracy settings every backend shares, and the checks around every solve.
+
+    :meth:`solve` checks the QPs first (a Hessian that is not positive definite, data that are not
+    finite: FAILED with that reason, not solved; an ill-conditioned Hessian: solved, at best
+    INACCURATE), solves the rest (``_solve``, each backend's own) and
+    certifies the result (:func:`torch_rlmpc.kkt.certify`: OK only for the exact solution on a
+    well-posed active set passing the KKT check at ``accept_tol``).
+    """
 
     tol: float = 1e-12
-    """Target relative KKT residual (a solve stops, or a point is accepted, at this level)."""
+    """Target scaled KKT residual (a solve stops, or a point is accepted, at this level)."""
     accept_tol: float = 1e-6
-    """Relative KKT residual above which a solution is flagged INACCURATE."""
+    """Scaled KKT residual above which a solution is flagged INACCURATE."""
 
     name: ClassVar[str] = ""
     warm_start: ClassVar[bool] = False
@@ -59,8 +114,40 @@ class Backend:
             elif isinstance(f.default, float) and not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"{type(self).__name__}.{f.name} must be a number > 0, got {v!r}")
 
-    def solve(self, qp: MPCQP, warm_start: Optional[Tensor] = None) -> QPSolution:
+    def _solve(self, qp: MPCQP, warm_start: Optional[Tensor] = None) -> QPSolution:
         raise NotImplementedError
+
+    def _checked(self, qp: MPCQP, reason: Optional[Tensor]):
+        """``(reason (n,), kept sample indices or None for all)`` after the checks of the QP data."""
+        pre = hessian_reason(qp)
+        if reason is not None:
+            pre = torch.where(reason != 0, reason.to(pre.device, torch.int64), pre)
+        if not bool(pre.any()):
+            return pre, None
+        keep = ~((pre == EXCLUDED[0]) | (pre == EXCLUDED[1]) | (pre == EXCLUDED[2]))
+        return pre, (None if bool(keep.all()) else keep.nonzero().squeeze(-1))
+
+    def solve(self, qp: MPCQP, warm_start: Optional[Tensor] = None, reason: Optional[Tensor] = None) -> QPSolution:
+        """Check, solve and certify a batch of QPs (no autograd through the result).
+
+        Args:
+            qp: the QPs; warm_start: ``(n, m)`` bool active-set guess (warm-startable backends only).
+            reason: ``(n,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` already known for some
+                samples (e.g. S not PSD): those are FAILED with it and not solved.
+        """
+        with torch.no_grad():
+            if warm_start is not None and self.warm_start:
+                check_warm_start(qp, warm_start)
+            else:
+                warm_start = None
+            pre, j = self._checked(qp, reason)
+            if j is None:
+                return certify(qp, self._solve(qp, warm_start), self.accept_tol, pre)
+            if j.numel() == 0:
+                return _all_failed(qp, pre)
+            sub = qp.select(j)
+            ws = None if warm_start is None else warm_start[j.to(warm_start.device)]
+            return _scatter(qp, j, certify(sub, self._solve(sub, ws), self.accept_tol, pre[j]), pre)
 
     def to_dict(self) -> Dict[str, object]:
         """``{"name": ..., <settings>}``: plain data; :func:`get_backend` rebuilds it."""
@@ -83,7 +170,7 @@ class ActiveSetBackend(Backend):
     name: ClassVar[str] = "active"
     warm_start: ClassVar[bool] = True
 
-    def solve(self, qp, warm_start=None):
+    def _solve(self, qp, warm_start=None):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
                             warm_start)
 
@@ -97,7 +184,7 @@ class IPMBackend(Backend):
 
     name: ClassVar[str] = "ipm"
 
-    def solve(self, qp, warm_start=None):
+    def _solve(self, qp, warm_start=None):
         return solve_ipm(qp, self.tol, self.accept_tol, self.max_iter)
 
 
@@ -107,13 +194,15 @@ class DAQPBackend(Backend):
 
     name: ClassVar[str] = "daqp"
 
-    def solve(self, qp, warm_start=None):
+    def _solve(self, qp, warm_start=None):
         with torch.no_grad():
             mask, found = daqp_active_sets(qp)
-            u, sigma, lam, ok = solve_on_active_set(qp, normalise(qp, mask))
-            residual = kkt_residual(qp, u, sigma, lam)
+            mask = normalise(qp, mask)
+            u, sigma, lam, ok, well = _solve(qp, mask)
+            residual = relative_residual(qp, u, sigma, lam)
             return QPSolution(u=u, sigma=sigma, lam=lam, residual=residual, iterations=0,
-                              status=status_of(residual, self.accept_tol, ~(found & ok)))
+                              status=status_of(residual, self.accept_tol, ~(found & ok)), mask=mask,
+                              exact=found & ok & well)
 
 
 @dataclass
@@ -128,19 +217,23 @@ class QpthBackend(Backend):
     name: ClassVar[str] = "qpth"
     native_backward: ClassVar[bool] = True
 
-    def solve(self, qp, warm_start=None, native_grad: bool = False):
-        """With ``native_grad`` the returned ``u`` and ``sigma`` carry autograd through qpth's own
-        backward (every tensor expanded to the batch, avoiding qpth's batch-mean gradient of unbatched
-        inputs). qpth's stdout banners are swallowed; accuracy is judged by the KKT check."""
+    def _qpth(self, qp, keep: Optional[Tensor] = None) -> QPSolution:
+        """qpth's own point; with ``keep`` (a bool tensor, filled in before the backward) differentiable
+        through qpth's backward, every tensor expanded to the batch (avoiding qpth's batch-mean
+        gradient of unbatched inputs) and gradients cut for the samples not in ``keep``. qpth's
+        stdout banners are swallowed; accuracy is judged by the KKT check."""
         import qpth.solvers.pdipm.batch as pdipm_b  # imports cvxpy: keep it lazy
         from qpth.qp import QPFunction
         Hd, qd, Gd, hd = qp.dense()
         empty = Hd.new_zeros(0)
         with contextlib.redirect_stdout(io.StringIO()):
-            if native_grad:
+            if keep is not None:
+                Hd, qd, Gd, hd = (_KeepGrad.apply(t, keep) if t.requires_grad else t for t in (Hd, qd, Gd, hd))
                 z = QPFunction(eps=self.eps, verbose=-1, maxIter=self.max_iter, check_Q_spd=False)(
                     Hd, qd, Gd, hd, empty, empty)
-                lam = z.grad_fn.lams.detach().clone()
+                lam = z.grad_fn.lams.detach().clone() if z.grad_fn is not None else None
+                if lam is None:
+                    raise RuntimeError("qpth returned no duals")
             else:
                 with torch.no_grad():
                     Q_LU, S_LU, R = pdipm_b.pre_factor_kkt(Hd, Gd, empty)
@@ -148,15 +241,53 @@ class QpthBackend(Backend):
                                                    self.eps, -1, 3, self.max_iter)
         u, sigma = qp.split(z)
         lam = qp.full_duals(lam.clamp(min=0.0))
-        residual = kkt_residual(qp, u.detach(), sigma.detach(), lam)
-        sol = QPSolution(u=u, sigma=sigma, lam=lam, status=status_of(residual, self.accept_tol),
-                         residual=residual, iterations=self.max_iter)
-        if native_grad:
-            return sol
-        # qpth's duals are accurate to about 1e-8 relative; refine on the active set so that values and
-        # Lagrangian Jacobians agree with the other backends to rounding
+        residual = relative_residual(qp, u.detach(), sigma.detach(), lam)
+        return QPSolution(u=u, sigma=sigma, lam=lam, status=status_of(residual, self.accept_tol),
+                          residual=residual, iterations=self.max_iter)
+
+    def _refined(self, qp, raw: QPSolution) -> QPSolution:
+        """qpth's duals are accurate to about 1e-8 relative: its point re-solved exactly on its active set
+        where that is no worse, so that values and Lagrangian Jacobians agree with the other backends
+        to rounding."""
         with torch.no_grad():
-            return polish(qp, sol, self.tol, self.accept_tol)
+            u0, s0 = raw.u.detach(), raw.sigma.detach()
+            mask = normalise(qp, active_mask(qp, u0, s0, raw.lam))
+            u, sigma, lam, ok, well = _solve(qp, mask)
+            res = relative_residual(qp, u, sigma, lam)
+            keep = ok & torch.isfinite(res) & (res <= torch.clamp(raw.residual, min=self.tol))
+            k = keep.unsqueeze(-1)
+            residual = torch.where(keep, res, raw.residual)
+            return raw.replace(u=torch.where(k, u, u0), sigma=torch.where(k, sigma, s0),
+                               lam=torch.where(k, lam, raw.lam).clamp(min=0.0), residual=residual,
+                               status=status_of(residual, self.accept_tol), mask=mask, exact=keep & well)
+
+    def _solve(self, qp, warm_start=None):
+        with torch.no_grad():
+            return self._refined(qp, self._qpth(qp))
+
+    def solve(self, qp, warm_start=None, reason=None, native_grad: bool = False):
+        """With ``native_grad`` the returned ``u`` and ``sigma`` of OK samples carry autograd through
+        qpth's own backward (values are those of the certified exact point; the gradient is qpth's);
+        the other samples have no gradient path (their gradients are exactly zero)."""
+        if not native_grad:
+            return super().solve(qp, warm_start, reason)
+        with torch.no_grad():
+            pre, j = self._checked(qp, reason)
+        if j is not None and j.numel() == 0:
+            return _all_failed(qp, pre)
+        sub = qp if j is None else qp.select(j)
+        keep = torch.zeros(sub.n, dtype=torch.bool, device=qp.H.device)
+        raw = self._qpth(sub, keep)
+        with torch.no_grad():
+            cert = certify(sub, self._refined(sub, raw), self.accept_tol, pre if j is None else pre[j])
+        ok = cert.status == int(SolveStatus.OK)
+        keep.copy_(ok)
+        k = ok.unsqueeze(-1)
+        # the certified point's values with qpth's derivative (straight-through on OK samples)
+        u = torch.where(k, cert.u + (raw.u - raw.u.detach()), cert.u)
+        sigma = torch.where(k, cert.sigma + (raw.sigma - raw.sigma.detach()), cert.sigma)
+        out = cert.replace(u=u, sigma=sigma)
+        return out if j is None else _scatter(qp, j, out, pre)
 
 
 BACKENDS: Dict[str, Type[Backend]] = {b.name: b for b in (ActiveSetBackend, IPMBackend, QpthBackend, DAQPBackend)}
@@ -183,23 +314,30 @@ def get_backend(spec: Union[str, Backend, Mapping[str, object]] = "active", **se
 
 
 def solve(qp: MPCQP, backend: Union[str, Backend] = "active", differentiable: bool = False,
-          native_grad: bool = False, warm_start: Optional[Tensor] = None) -> QPSolution:
+          native_grad: bool = False, warm_start: Optional[Tensor] = None,
+          reason: Optional[Tensor] = None) -> QPSolution:
     """Solve a batch of structured QPs.
 
     Args:
         qp: the batch of QPs.
         backend: a :class:`Backend` or a name in :data:`BACKENDS`.
-        differentiable: make ``u`` and ``sigma`` differentiable with respect to ``qp``'s tensors
-            (through :func:`~torch_rlmpc.kkt.polish`, or the backend's own backward when ``native_grad``).
+        differentiable: make ``u`` and ``sigma`` of the OK samples differentiable with respect to
+            ``qp``'s tensors (through :func:`~torch_rlmpc.kkt.polish`, or the backend's own backward
+            when ``native_grad``); the other samples carry no gradient (exactly zero, never NaN).
         native_grad: use the backend's own backward (needs ``backend.native_backward``).
         warm_start: ``(n, m)`` bool guess of the active set, used by backends with ``warm_start``.
+        reason: ``(n,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` known before the solve (e.g.
+            S not PSD, from :func:`~torch_rlmpc.functional.solve_mpc`): FAILED, not solved.
+    Returns:
+        :class:`~torch_rlmpc.kkt.QPSolution` with ``status`` and ``reason``; the status does not
+        depend on ``differentiable``.
     """
     be = get_backend(backend)
     if native_grad and differentiable:
         if not be.native_backward:
             raise ValueError(f"backend {be.name!r} has no native backward; use differentiate='polish'")
-        return canonical_duals(qp, be.solve(qp, native_grad=True))
-    sol = canonical_duals(qp, be.solve(qp, warm_start=warm_start) if be.warm_start else be.solve(qp))
+        return canonical_duals(qp, be.solve(qp, reason=reason, native_grad=True))
+    sol = canonical_duals(qp, be.solve(qp, warm_start=warm_start, reason=reason))
     if differentiable:
         sol = canonical_duals(qp, polish(qp, sol, be.tol, be.accept_tol))
     return sol

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .kkt import QPSolution, kkt_residual, refine as refine_on_active_set, status_of
+from .kkt import QPSolution, refine as refine_on_active_set, relative_residual, status_of
 from .qp import MPCQP
 
 
@@ -146,9 +146,11 @@ def solve_ipm(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter:
             sigma = sigma + a * dsg
             s = s + a * ds
             lam = lam + a * dlam
-        residual = kkt_residual(qp, u, sigma, lam)
+        residual = relative_residual(qp, u, sigma, lam)
+        mask = exact = None
         if refine:
-            u, sigma, lam, residual = refine_on_active_set(qp, u, sigma, lam, residual)
+            u, sigma, lam, residual, mask, exact = refine_on_active_set(qp, u, sigma, lam, residual, with_mask=True)
         # a factorisation failure far from a solution (e.g. an indefinite Hessian) is a failure
         status = status_of(residual, accept_tol, stalled & (residual > accept_tol))
-        return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=iters)
+        return QPSolution(u=u, sigma=sigma, lam=lam, status=status, residual=residual, iterations=iters,
+                          mask=mask, exact=exact)
