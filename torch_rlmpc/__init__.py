@@ -1,7 +1,7 @@
 """torch_rlmpc: learning model predictive controllers from data (Q-learning + online system identification)."""
 from .problem import LinearMPCProblem, PARAM_NAMES, RowLayout
 from .qp import MPCQP, build_qp, predict
-from .kkt import QPSolution, SolveStatus, kkt_residual
+from .kkt import FailureReason, MPCSolveError, MPCSolveWarning, QPSolution, SolveStatus, kkt_residual
 from .backends import BACKENDS, Backend, ActiveSetBackend, IPMBackend, QpthBackend, DAQPBackend, get_backend, solve
 from .functional import MPCResult, solve_mpc
 from .jacobians import model_jacobian, value_jacobian
@@ -14,6 +14,7 @@ from .learn import LearnResult, learn
 
 __all__ = [
     "LinearMPCProblem", "PARAM_NAMES", "RowLayout", "MPCQP", "build_qp", "predict", "QPSolution", "SolveStatus",
+    "FailureReason", "MPCSolveError", "MPCSolveWarning",
     "kkt_residual", "BACKENDS", "Backend", "ActiveSetBackend", "IPMBackend", "QpthBackend", "DAQPBackend",
     "get_backend", "solve", "MPCResult", "solve_mpc", "model_jacobian", "value_jacobian", "ParametricMPC",
     "dare_terminal_cost", "project_psd", "gauss_newton_step", "model_residuals", "td_errors", "STRATEGIES",

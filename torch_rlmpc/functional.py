@@ -1,16 +1,38 @@
-"""The MPC as pure functions: build the QP, solve it, assemble the result (no module state)."""
+"""The MPC as pure functions: build the QP, solve it, assemble the result (no module state).
+
+Precision: the QP is always built and solved in float64. The condensed QPs are too ill-conditioned
+for float32 arithmetic (powers of A, slack weights 1e2 against a slack ridge 1e-6: the exact active-set
+solves need ~1e-12 accuracy to certify a solution), so float32 inputs are promoted, solved in float64,
+and the results returned in float32 (autograd flows through both casts). half / bfloat16 are refused.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Optional, Tuple, Union
 
 import torch
 from torch import Tensor
 
 from .backends import Backend, solve
-from .kkt import QPSolution, SolveStatus, active_mask
+from .kkt import FailureReason, QPSolution, SolveStatus, active_mask, describe_failures
 from .problem import LinearMPCProblem
 from .qp import MPCQP, build_qp
+
+COMPUTE_DTYPE = torch.float64
+"""The dtype every QP is built and solved in."""
+S_PSD_TOL = 1e-10
+"""S counts as positive semidefinite when ``S_sym + S_PSD_TOL max(1, |S|_max) I`` has a Cholesky factor."""
+
+
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Check a user dtype: float64 or float32 (promoted to float64 for the solve); raises TypeError else."""
+    if dtype in (torch.float16, torch.bfloat16):
+        raise TypeError(f"dtype {dtype} is not supported: the MPC's QPs need float64 accuracy (half precision "
+                        f"cannot even represent the slack ridge 1e-6 next to the slack weights); use torch.float64, "
+                        f"or torch.float32 (solved in float64 internally)")
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
+    return COMPUTE_DTYPE
 
 
 @dataclass
@@ -18,15 +40,19 @@ class MPCResult:
     """What one batched MPC solve returns.
 
     Attributes:
-        value: ``(B,)`` V(s), or Q(s, a) when an action was imposed.
-        action: ``(B, nu)`` the first input u_0 (pi(s) for V; the imposed a for Q).
+        value: ``(B,)`` V(s), or Q(s, a) when an action was imposed (NaN for FAILED samples).
+        action: ``(B, nu)`` the first input u_0 (pi(s) for V; the imposed a for Q; NaN for FAILED).
         states: ``(B, N+1, nx)`` predicted states x_0..x_N.
         inputs: ``(B, N, nu)`` predicted inputs u_0..u_{N-1}.
         slacks: ``(B, N, nx)`` slacks sigma_0..sigma_{N-1} (0 for coordinates without a finite bound).
         status: ``(B,)`` int64 per-sample :class:`~torch_rlmpc.kkt.SolveStatus` (0 = OK).
-        residual: ``(B,)`` relative KKT residual of each sample.
-        qp: the QP that was solved (structured form).
-        solution: the backend's raw solution (primal, duals).
+        residual: ``(B,)`` scaled KKT residual of each sample.
+        qp: the QP that was solved (structured form, float64).
+        solution: the backend's raw solution (primal, duals; float64).
+        reason: ``(B,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` of each sample (0 for OK).
+
+    Under autograd only OK samples carry gradients: the outputs of the others are constants (their
+    gradients are exactly zero, so masking them out of a loss is safe), and FAILED ones are NaN.
     """
 
     value: Tensor
@@ -38,10 +64,11 @@ class MPCResult:
     residual: Tensor
     qp: MPCQP = field(repr=False)
     solution: QPSolution = field(repr=False)
+    reason: Optional[Tensor] = None
 
     @property
     def ok(self) -> Tensor:
-        """``(B,)`` bool, True where the solve is accurate."""
+        """``(B,)`` bool, True where the solve is certified (see :class:`~torch_rlmpc.kkt.SolveStatus`)."""
         return self.status == int(SolveStatus.OK)
 
     @property
@@ -52,13 +79,92 @@ class MPCResult:
         with torch.no_grad():
             return active_mask(self.qp, sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
 
+    def failures(self) -> str:
+        """A message naming the samples that are not OK and why (empty when all are OK)."""
+        if bool(self.ok.all()):
+            return ""
+        return describe_failures(self.status, self.reason, self.residual)[0]
 
-def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem) -> MPCResult:
-    """Assemble an :class:`MPCResult` (value, first action, trajectories, status) from a QP and its solution."""
-    inputs = qp.inputs(sol.u)
-    return MPCResult(value=qp.objective(sol.u, sol.sigma), action=inputs[:, 0, :], states=qp.trajectory(sol.u),
-                     inputs=inputs, slacks=qp.slacks(sol.sigma, problem.nx), status=sol.status,
-                     residual=sol.residual, qp=qp, solution=sol)
+
+def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem,
+               dtype: Optional[torch.dtype] = None) -> MPCResult:
+    """Assemble an :class:`MPCResult` (value, first action, trajectories, status) from a QP and its solution.
+
+    FAILED samples get NaN results; under autograd the samples that are not OK are detached (built
+    from finite placeholders first, so that no NaN reaches a backward). ``dtype``: of the results.
+    """
+    status = sol.status
+    failed = status == int(SolveStatus.FAILED)
+    any_failed = bool(failed.any())
+    u, sigma = sol.u, sol.sigma
+    if any_failed:
+        u = torch.where(failed.unsqueeze(-1), torch.zeros_like(u), u)
+        sigma = torch.where(failed.unsqueeze(-1), torch.zeros_like(sigma), sigma)
+    outs = [qp.objective(u, sigma), qp.inputs(u), qp.trajectory(u), qp.slacks(sigma, problem.nx)]
+    if torch.is_grad_enabled() and any(o.requires_grad for o in outs):
+        ok = status == int(SolveStatus.OK)
+        if not bool(ok.all()):
+            outs = [torch.where(ok.view(-1, *([1] * (o.dim() - 1))), o, o.detach()) for o in outs]
+    if any_failed:
+        outs = [torch.where(failed.view(-1, *([1] * (o.dim() - 1))), torch.full_like(o, float("nan")), o)
+                for o in outs]
+    if dtype is not None and dtype != outs[0].dtype:
+        outs = [o.to(dtype) for o in outs]
+    value, inputs, states, slacks = outs
+    residual = sol.residual if dtype is None else sol.residual.to(dtype)
+    return MPCResult(value=value, action=inputs[:, 0, :], states=states, inputs=inputs, slacks=slacks,
+                     status=status, residual=residual, qp=qp, solution=sol, reason=sol.reason)
+
+
+def s_reason(theta: Tensor, problem: LinearMPCProblem) -> Tensor:
+    """``(n,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason`: S_NOT_PSD where the symmetric part of S
+    has an eigenvalue below ``-S_PSD_TOL max(1, |S|_max)`` (the MPC is then not convex), else NONE."""
+    with torch.no_grad():
+        n, nx = theta.shape[0], problem.nx
+        th = theta[:1] if (n > 1 and theta.stride(0) == 0) else theta     # one shared parameter set
+        S = th.detach()[:, problem.param_slices["S"]].reshape(-1, nx, nx)
+        S2 = S + S.transpose(-1, -2)                                        # 2 S_sym
+        scale = S2.abs().amax((-2, -1)).clamp(min=2.0)
+        eye = torch.eye(nx, dtype=S.dtype, device=S.device)
+        _, info = torch.linalg.cholesky_ex(S2 + (S_PSD_TOL * scale).view(-1, 1, 1) * eye)
+        r = (info != 0).to(torch.int64) * int(FailureReason.S_NOT_PSD)
+        return r.expand(n) if r.shape[0] != n else r
+
+
+def _qp_finite(qp: MPCQP) -> Tensor:
+    with torch.no_grad():
+        return (torch.isfinite(qp.H).flatten(1).all(-1) & torch.isfinite(qp.q).all(-1)
+                & torch.isfinite(qp.T).flatten(1).all(-1) & torch.isfinite(qp.hu).all(-1)
+                & torch.isfinite(qp.hl).all(-1) & torch.isfinite(qp.const)
+                & torch.isfinite(qp.c).flatten(1).all(-1) & torch.isfinite(qp.Tfull).flatten(1).all(-1))
+
+
+def build_checked(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
+                  needs_grad: bool) -> Tuple[MPCQP, Tensor, Tensor, Tensor, Optional[Tensor]]:
+    """Build the QPs (float64) and the reasons known before solving them.
+
+    Returns ``(qp, reason (n,), theta, state, action)`` (the float64 inputs the QP was built from).
+    With ``needs_grad``, samples whose QP data overflow are rebuilt from zeros (and FAILED with
+    NOT_FINITE): a backward through an overflowed build would turn their zero gradients into NaN.
+    """
+    compute_dtype(theta.dtype)
+    cd = COMPUTE_DTYPE
+    theta, state = theta.to(cd), state.to(cd)
+    action = None if action is None else action.to(cd)
+    qp = build_qp(theta, state, action, problem)
+    reason = s_reason(theta, problem)
+    if not needs_grad:
+        return qp, reason, theta, state, action          # the backends' checks flag overflowed data
+    finite = _qp_finite(qp)
+    if not bool(finite.all()):
+        reason = torch.where(finite, reason, torch.full_like(reason, int(FailureReason.NOT_FINITE)))
+        if True:
+            b = ~finite.unsqueeze(-1)
+            theta = torch.where(b, torch.zeros_like(theta), theta)
+            state = torch.where(b, torch.zeros_like(state), state)
+            action = None if action is None else torch.where(b, torch.zeros_like(action), action)
+            qp = build_qp(theta, state, action, problem)
+    return qp, reason, theta, state, action
 
 
 def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
@@ -67,19 +173,21 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
     """Solve a batch of MPCs (no input validation: see :class:`~torch_rlmpc.mpc.ParametricMPC`).
 
     Args:
-        theta: ``(n, p)`` one parameter set per problem.
+        theta: ``(n, p)`` one parameter set per problem (float64, or float32: see the module docstring).
         state: ``(n, nx)``; action: ``(n, nu)`` or None (then V(s)).
         backend: a backend or its name.
         differentiate: ``"polish"`` or ``"native"`` (the backend's own backward), used when autograd
             needs the solution.
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
     Returns:
-        :class:`MPCResult`, differentiable (through the solution) when autograd is enabled and an
-        input requires grad.
+        :class:`MPCResult` (in theta's dtype), differentiable (through the solution of its OK samples)
+        when autograd is enabled and an input requires grad. A non-PSD S or a Hessian that is not
+        positive definite is FAILED (reason S_NOT_PSD / HESSIAN_NOT_PD) without being solved.
     """
+    out_dtype = theta.dtype
     needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
                                                or (action is not None and action.requires_grad))
-    qp = build_qp(theta, state, action, problem)
+    qp, reason, _, _, _ = build_checked(theta, state, action, problem, needs_grad)
     sol = solve(qp, backend, differentiable=needs_grad, native_grad=(differentiate == "native"),
-                warm_start=warm_start)
-    return mpc_result(qp, sol, problem)
+                warm_start=warm_start, reason=reason)
+    return mpc_result(qp, sol, problem, None if out_dtype == COMPUTE_DTYPE else out_dtype)

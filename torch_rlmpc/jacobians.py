@@ -7,6 +7,8 @@ Two routes to J_Q (they agree to solver precision, see the tests):
   backward through the QP builder with per-sample parameter copies; nothing goes back through the solver.
 - ``"autograd"``: per-sample parameter copies ``(n, p)``, a differentiable solve, and one backward of
   ``values.sum()`` (each sample's value depends on its own copy only, so the gradient rows are J_Q).
+
+Rows of samples that are not OK are NaN in both routes (their status and reason say why).
 """
 from __future__ import annotations
 
@@ -16,9 +18,10 @@ import torch
 from torch import Tensor
 
 from .backends import Backend, solve
-from .functional import mpc_result, solve_mpc
+from .functional import COMPUTE_DTYPE, build_checked, mpc_result, solve_mpc
+from .kkt import SolveStatus
 from .problem import LinearMPCProblem
-from .qp import build_qp, predict
+from .qp import predict
 
 JACOBIAN_METHODS = ("lagrangian", "autograd")
 
@@ -29,32 +32,47 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
     """Values and per-sample Jacobian of V(s) (``action=None``) or Q(s, a).
 
     Args:
-        theta: ``(n, p)``, one parameter set per sample (not modified).
+        theta: ``(n, p)``, one parameter set per sample (not modified; float64 or float32).
         state: ``(n, nx)``; action: ``(n, nu)`` or None.
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
     Returns:
-        ``(values (n,), J (n, p), result)``; values and J are detached. Rows of samples whose solve
-        failed are still returned; check ``result.status``.
+        ``(values (n,), J (n, p), result)``; values and J are detached, in theta's dtype. Rows of
+        samples that are not OK are NaN in J (values NaN where FAILED); check ``result.status``.
     """
     if method not in JACOBIAN_METHODS:
         raise ValueError(f"unknown Jacobian method {method!r}; valid methods: {list(JACOBIAN_METHODS)}")
-    th = theta.detach().clone().requires_grad_(True)
-    state = state.detach()
-    action = None if action is None else action.detach()
+    out_dtype = theta.dtype
+    th = theta.detach().to(COMPUTE_DTYPE).clone().requires_grad_(True)
+    state = state.detach().to(COMPUTE_DTYPE)
+    action = None if action is None else action.detach().to(COMPUTE_DTYPE)
     with torch.enable_grad():
         if method == "autograd":
             res = solve_mpc(th, state, action, problem, backend, differentiate, warm_start)
-            (J,) = torch.autograd.grad(res.value.sum(), th)
+            if res.value.requires_grad:
+                (J,) = torch.autograd.grad(res.value.sum(), th, allow_unused=True)
+            else:
+                J = None
+            J = torch.zeros_like(th) if J is None else J
         else:
             # one build serves both: the backends read the QP data without autograd, and the
             # Lagrangian at their primal-dual point is differentiated through the same data
-            qp = build_qp(th, state, action, problem)
-            sol = solve(qp, backend, differentiable=False, warm_start=warm_start)
+            qp, reason, th_b, _, _ = build_checked(th, state, action, problem, needs_grad=True)
+            sol = solve(qp, backend, differentiable=False, warm_start=warm_start, reason=reason)
             with torch.no_grad():
                 res = mpc_result(qp, sol, problem)
-            L = qp.lagrangian(sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
+            ok = (sol.status == int(SolveStatus.OK)).unsqueeze(-1)
+            zero = torch.zeros((), dtype=COMPUTE_DTYPE, device=th.device)
+            u, sigma, lam = (torch.where(ok, t.detach(), zero) for t in (sol.u, sol.sigma, sol.lam))
+            L = qp.lagrangian(u, sigma, lam)
             (J,) = torch.autograd.grad(L.sum(), th)
-    return res.value.detach(), J.detach(), res
+    ok = (res.status == int(SolveStatus.OK)).unsqueeze(-1)
+    J = torch.where(ok, J.detach(), torch.full_like(J, float("nan")))
+    value = res.value.detach()
+    if out_dtype != COMPUTE_DTYPE:
+        value, J = value.to(out_dtype), J.to(out_dtype)
+        if method == "lagrangian":
+            res = mpc_result(res.qp, res.solution, problem, out_dtype)
+    return value, J, res
 
 
 def model_jacobian(theta: Tensor, x: Tensor, u: Tensor, problem: LinearMPCProblem) -> Tuple[Tensor, Tensor]:

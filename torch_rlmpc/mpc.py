@@ -7,6 +7,7 @@ backend and the named parameters, validates inputs, and returns an
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Dict, Optional, Union
 
 import numpy as np
@@ -15,8 +16,9 @@ import torch
 from torch import Tensor, nn
 
 from .backends import Backend, get_backend
-from .functional import MPCResult, solve_mpc
+from .functional import MPCResult, compute_dtype, solve_mpc
 from .jacobians import value_jacobian
+from .kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
 from .problem import PARAM_NAMES, LinearMPCProblem
 from .qp import predict as _predict
 
@@ -78,6 +80,10 @@ def _check_batch(name: str, x, width: int, dtype, device) -> Tensor:
     return x.to(dtype=dtype, device=device)
 
 
+ON_FAILURE = ("flag", "warn", "raise")
+"""The values of ``ParametricMPC(on_failure=...)``."""
+
+
 class ParametricMPC(nn.Module):
     """A parametric linear MPC as a differentiable function approximator.
 
@@ -93,17 +99,34 @@ class ParametricMPC(nn.Module):
             ``"ipm"``, ``"qpth"``, ``"daqp"``) or a configured :class:`~torch_rlmpc.backends.Backend`.
         differentiate: ``"polish"`` (an exact re-solve on the active set in torch, any backend) or
             ``"native"`` (the backend's own backward; qpth), used when autograd needs the solution.
-        dtype: float64 unless you know better (float32 is inaccurate for these QPs).
+        dtype: of the parameters, inputs and results: ``torch.float64`` (default) or ``torch.float32``.
+            Every QP is built and solved in float64 whatever this dtype (float32 arithmetic cannot
+            certify these QPs' solutions); with float32 the parameters, inputs and results are
+            rounded to float32, on every backend. Measured against float64 on the paper's MPC (64
+            random states, both scenarios, every backend): values to 1e-6 relative, actions to 5e-8,
+            gradients of the parameters to 2e-7 relative, J_Q rows to 5e-6 relative: the float32
+            rounding of the inputs (tests/test_layer_trust.py). float16 / bfloat16 are refused (TypeError).
+        on_failure: what a solve with samples that are not OK does: ``"flag"`` (default: only the
+            result's ``status`` / ``reason`` say it; FAILED samples' results are NaN), ``"warn"``
+            (also a :class:`~torch_rlmpc.kkt.MPCSolveWarning` naming the samples and the reason) or
+            ``"raise"`` (a :class:`~torch_rlmpc.kkt.MPCSolveError` naming them instead of a result).
         **initial: initial parameters by name (arrays, lists or tensors of the shapes above). S
             defaults to the DARE solution for (A, B, Q, R), the others to zeros.
 
-    Convexity: the QP uses the symmetric part of S; :meth:`project_` projects S onto the PSD cone.
+    Convexity: the QP uses the symmetric part of S; :meth:`project_` projects S onto the PSD cone. A
+    sample whose S is not PSD (or whose condensed Hessian is not positive definite) is FAILED with
+    that reason, without being solved.
+
+    Trust: a sample is OK only when its point is the exact solution on a well-posed active set and
+    passes a scaled KKT check (hard input bounds absolutely); under autograd only OK samples carry
+    gradients, the others' are exactly zero (see :class:`~torch_rlmpc.kkt.SolveStatus`).
     The problem and the backend travel with ``state_dict`` (as extra state) and with pickle; loading
     a state_dict of another problem raises ValueError.
     """
 
     def __init__(self, problem: Union[LinearMPCProblem, str, None] = None, *, backend: Union[str, Backend] = "active",
-                 differentiate: str = "polish", dtype: torch.dtype = torch.float64, **initial):
+                 differentiate: str = "polish", dtype: torch.dtype = torch.float64, on_failure: str = "flag",
+                 **initial):
         super().__init__()
         if problem is None or isinstance(problem, str):
             from . import paper
@@ -118,8 +141,10 @@ class ParametricMPC(nn.Module):
             raise ValueError(f"differentiate must be 'polish' or 'native', got {differentiate!r}")
         if differentiate == "native" and not self.backend.native_backward:
             raise ValueError(f"differentiate='native' needs a backend with its own backward (qpth), got {self.backend.name!r}")
-        if dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float64 (or torch.float32), got {dtype}")
+        compute_dtype(dtype)
+        if on_failure not in ON_FAILURE:
+            raise ValueError(f"on_failure must be one of {list(ON_FAILURE)}, got {on_failure!r}")
+        self.on_failure = on_failure
         self.differentiate = differentiate
         unknown = sorted(set(initial) - set(PARAM_NAMES))
         if unknown:
@@ -136,7 +161,7 @@ class ParametricMPC(nn.Module):
     # ---- serialisation -----------------------------------------------------------------------
     def get_extra_state(self) -> Dict[str, object]:
         return {"problem": self.problem.to_dict(), "backend": self.backend.to_dict(),
-                "differentiate": self.differentiate}
+                "differentiate": self.differentiate, "on_failure": self.on_failure}
 
     def set_extra_state(self, state) -> None:
         if not isinstance(state, dict) or "problem" not in state:
@@ -147,6 +172,7 @@ class ParametricMPC(nn.Module):
                              f"build the module with that problem first")
         self.backend = get_backend(state["backend"])
         self.differentiate = state.get("differentiate", self.differentiate)
+        self.on_failure = state.get("on_failure", getattr(self, "on_failure", "flag"))
 
     # ---- parameters -------------------------------------------------------------------------
     @property
@@ -220,19 +246,36 @@ class ParametricMPC(nn.Module):
         state, action = self._inputs(state, action)
         n = state.shape[0]
         th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
-        return solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
+        res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
+        self._report(res.status, res.reason, res.residual)
+        return res
 
-    def value(self, state, *, theta=None) -> Tensor:
-        """V(s): ``(B,)``."""
-        return self(state, theta=theta).value
+    def _report(self, status: Tensor, reason: Optional[Tensor], residual: Optional[Tensor]) -> None:
+        """Act on samples that are not OK as ``on_failure`` says."""
+        mode = getattr(self, "on_failure", "flag")
+        if mode == "flag" or bool((status == int(SolveStatus.OK)).all()):
+            return
+        msg, idx = describe_failures(status, reason, residual)
+        if mode == "raise":
+            st = status.detach().cpu()
+            rs = reason.detach().cpu() if reason is not None else st.new_zeros(st.shape)
+            raise MPCSolveError(msg, idx, [int(st[i]) for i in idx], [int(rs[i]) for i in idx])
+        warnings.warn(msg, MPCSolveWarning, stacklevel=3)
 
-    def q_value(self, state, action, *, theta=None) -> Tensor:
-        """Q(s, a): ``(B,)``."""
-        return self(state, action, theta=theta).value
+    def value(self, state, *, theta=None, with_status: bool = False):
+        """V(s): ``(B,)`` (NaN where FAILED); with ``with_status`` the pair ``(values, status (B,))``."""
+        res = self(state, theta=theta)
+        return (res.value, res.status) if with_status else res.value
 
-    def policy(self, state, *, theta=None) -> Tensor:
-        """pi(s) = u_0*: ``(B, nu)``."""
-        return self(state, theta=theta).action
+    def q_value(self, state, action, *, theta=None, with_status: bool = False):
+        """Q(s, a): ``(B,)`` (NaN where FAILED); with ``with_status`` the pair ``(values, status (B,))``."""
+        res = self(state, action, theta=theta)
+        return (res.value, res.status) if with_status else res.value
+
+    def policy(self, state, *, theta=None, with_status: bool = False):
+        """pi(s) = u_0*: ``(B, nu)`` (NaN where FAILED); with ``with_status`` the pair ``(actions, status (B,))``."""
+        res = self(state, theta=theta)
+        return (res.action, res.status) if with_status else res.action
 
     def predict(self, x, u, *, theta: Optional[Tensor] = None) -> Tensor:
         """The model's prediction ``f_theta(x, u) = A x + B u + b``: ``(B, nx)`` for x ``(B, nx)``, u ``(B, nu)``."""
@@ -255,13 +298,15 @@ class ParametricMPC(nn.Module):
                 differentiable solution).
             theta: optional ``(p,)`` or ``(B, p)`` parameter override.
         Returns:
-            ``(values (B,), J (B, p), result)``.
+            ``(values (B,), J (B, p), result)``; rows of samples that are not OK are NaN in J.
         """
         state, action = self._inputs(state, action)
         n = state.shape[0]
         th = self.theta().detach().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
-        return value_jacobian(th, state, action, self.problem, self.backend, method=method,
-                              differentiate=self.differentiate, warm_start=warm_start)
+        values, J, res = value_jacobian(th, state, action, self.problem, self.backend, method=method,
+                                        differentiate=self.differentiate, warm_start=warm_start)
+        self._report(res.status, res.reason, res.residual)
+        return values, J, res
 
     def extra_repr(self) -> str:
         pb = self.problem
