@@ -45,6 +45,7 @@ kink (it lies between the one-sided finite differences), the derivative where it
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace as _dc_replace
 from enum import IntEnum
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -92,7 +93,8 @@ class FailureReason(IntEnum):
 REASON_TEXT: Dict[int, str] = {
     FailureReason.NONE: "ok",
     FailureReason.S_NOT_PSD: "the QP is not convex: the terminal cost S is not positive semidefinite",
-    FailureReason.HESSIAN_NOT_PD: "the QP is not convex: its condensed Hessian is not (numerically) positive definite",
+    FailureReason.HESSIAN_NOT_PD: ("the condensed Hessian is not (numerically) positive definite: the QP is not convex, "
+                                   "or too ill-conditioned to factor (e.g. an unstable A over a long horizon)"),
     FailureReason.NOT_FINITE: "the QP's data are not finite (overflow: e.g. an unstable A over a long horizon)",
     FailureReason.SOLVER_FAILED: "the solver returned no usable point (failed factorisation or no finite solution)",
     FailureReason.KKT_VIOLATED: "the KKT conditions do not hold at the returned point (residual above accept_tol)",
@@ -131,7 +133,8 @@ def describe_failures(status: Tensor, reason: Optional[Tensor], residual: Option
     parts = []
     for i in idx[:limit]:
         text = REASON_TEXT.get(int(rs[i]), "unknown") if rs is not None else "see status"
-        res = "" if residual is None else f", residual {float(residual[i]):.3g}"
+        r = None if residual is None else float(residual[i])
+        res = "" if r is None or not math.isfinite(r) else f", residual {r:.3g}"
         parts.append(f"sample {i}: {SolveStatus(int(st[i])).name} ({text}{res})")
     more = f"; and {len(idx) - limit} more" if len(idx) > limit else ""
     return f"{len(idx)} of {st.numel()} MPC solves are not OK: " + "; ".join(parts) + more, idx
