@@ -9,7 +9,6 @@ the same with and without autograd, and its autograd gradient matches central fi
 (and, at a kink of the value, lies between the one-sided ones).
 """
 import dataclasses
-import math
 import warnings
 
 import numpy as np
