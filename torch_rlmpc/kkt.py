@@ -684,13 +684,20 @@ def _data_finite(qp: MPCQP) -> Tensor:
             & torch.isfinite(qp.hl).all(-1) & torch.isfinite(qp.const))
 
 
+LOOSE_RANK_TOL = 1e-9
+"""The dependency tolerance of the crossover for a point whose own active set gives no passing exact
+solution: rows that are numerically dependent at this level (an interior point's active set on a
+plan that rides a bound for many steps) make the exact solve meaningless."""
+
+
 def _exact_near(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, accept_tol: float, max_iter: int = 3):
     """The exact solution on a well-posed active set near a primal-dual point, where one is found.
 
     Starts from the point's active set (rows whose dual exceeds their slack: an interior point's
-    nearly active rows can be misjudged), re-solves exactly (on :func:`reduce_active_set`'s set
-    where that system is singular), checks, and moves what does not pass by the primal-dual
-    active-set rule, up to ``max_iter`` times. Returns ``(u, sigma, lam, mask, certified, residual)``.
+    nearly active rows can be misjudged), re-solves exactly and checks; where that does not pass, on
+    the set :func:`reduce_active_set` makes of it (numerically dependent rows at
+    :data:`LOOSE_RANK_TOL`); what still does not pass moves by the primal-dual active-set rule, up to
+    ``max_iter`` times. Returns ``(u, sigma, lam, mask, certified, residual)``.
     """
     n = qp.n
     mask = normalise(qp, active_mask(qp, u, sigma, lam))
@@ -702,14 +709,23 @@ def _exact_near(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, accept_tol: fl
     sub, lam_p = qp, lam
     for it in range(max_iter):
         uu, ss, ll, _, well = _solve(sub, mask)
-        if not bool(well.all()):
-            k = (~well).nonzero().squeeze(-1)
-            sk = sub.select(k)
-            m1 = reduce_active_set(sk, mask[k], lam_p[k])
-            u2, s2, l2, _, w2 = _solve(sk, m1)
-            uu, ss, ll, well, mask = uu.clone(), ss.clone(), ll.clone(), well.clone(), mask.clone()
-            uu[k], ss[k], ll[k], well[k], mask[k] = u2, s2, l2, w2, m1
         res = kkt_residual(sub, uu, ss, ll)
+        bad = ~(well & (res <= accept_tol))
+        if bool(bad.any()):
+            k = bad.nonzero().squeeze(-1)
+            sk = sub.select(k)
+            m1 = reduce_active_set(sk, mask[k], lam_p[k], rank_tol=LOOSE_RANK_TOL)
+            changed = (m1 != mask[k]).any(-1)
+            if bool(changed.any()):
+                c = changed.nonzero().squeeze(-1)
+                u2, s2, l2, _, w2 = _solve(sk.select(c), m1[c])
+                r2 = kkt_residual(sk.select(c), u2, s2, l2)
+                better = w2 & (r2 <= accept_tol)
+                if bool(better.any()):
+                    t = k[c[better]]
+                    uu, ss, ll, well, res, mask = uu.clone(), ss.clone(), ll.clone(), well.clone(), res.clone(), mask.clone()
+                    uu[t], ss[t], ll[t], well[t], res[t] = u2[better], s2[better], l2[better], True, r2[better]
+                    mask[t] = m1[c[better]]
         good = well & (res <= accept_tol)
         if bool(good.any()):
             g = idx[good]
