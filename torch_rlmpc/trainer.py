@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .atomic import atomic_write
 from .backends import get_backend
 from .buffer import ReplayBuffer
 from .combine import STRATEGIES, get_strategy
@@ -517,23 +518,7 @@ class Trainer:
         _check_plain(extra, "extra")
         buf = io.BytesIO()
         torch.save({**sd, **extra}, buf)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}-{os.getpid()}")
-        try:
-            with open(tmp, "wb") as fh:
-                fh.write(buf.getbuffer())
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException as exc:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            if isinstance(exc, OSError) and exc.filename is None:   # a write or fsync: say which file
-                raise OSError(exc.errno, exc.strerror or str(exc), path) from exc
-            raise
+        atomic_write(path, lambda fh: fh.write(buf.getbuffer()))
         return path
 
     def close(self) -> None:
