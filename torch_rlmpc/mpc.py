@@ -47,12 +47,24 @@ def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
     return (evecs * evals.unsqueeze(-2)) @ evecs.transpose(-1, -2)
 
 
+def _as_tensor(name: str, x, expected: str) -> Tensor:
+    """``x`` as a tensor (arrays and lists converted as float64); TypeError naming ``expected``."""
+    if isinstance(x, Tensor):
+        return x
+    try:
+        return torch.as_tensor(np.asarray(x, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be {expected}, got {type(x).__name__}") from None
+
+
+def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
+    if not bool(torch.isfinite(x.detach()).all()):
+        raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
+    return x.to(dtype=dtype, device=device)
+
+
 def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
-    if not isinstance(x, Tensor):
-        try:
-            x = torch.as_tensor(np.asarray(x, dtype=np.float64))
-        except (TypeError, ValueError):
-            raise TypeError(f"{name} must be an array of numbers of shape {shape}, got {type(x).__name__}") from None
+    x = _as_tensor(name, x, f"an array of numbers of shape {shape}")
     if not x.is_floating_point():
         x = x.to(torch.float64)
     if tuple(x.shape) != tuple(shape):
@@ -60,24 +72,16 @@ def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
             x = x.reshape(shape)
         else:
             raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x.detach()).all()):
-        raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
-    return x.to(dtype=dtype, device=device)
+    return _finite(name, x, dtype, device)
 
 
 def _check_batch(name: str, x, width: int, dtype, device) -> Tensor:
-    if not isinstance(x, Tensor):
-        try:
-            x = torch.as_tensor(np.asarray(x, dtype=np.float64))
-        except (TypeError, ValueError):
-            raise TypeError(f"{name} must be a tensor of shape (B, {width}), got {type(x).__name__}") from None
+    x = _as_tensor(name, x, f"a tensor of shape (B, {width})")
     if not x.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:
         raise ValueError(f"{name} must have shape (B, {width}) with B >= 1, got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x.detach()).all()):
-        raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
-    return x.to(dtype=dtype, device=device)
+    return _finite(name, x, dtype, device)
 
 
 ON_FAILURE = ("flag", "warn", "raise")
