@@ -12,7 +12,9 @@ Per step t, for every run:
 3. The safety guard may roll theta back (:mod:`.guard`).
 4. Every ``update_every`` steps, once ``batch_size`` transitions are stored, on the last
    ``batch_size`` transitions: ``delta = cost + gamma V(s') - Q(s, a)`` (target held fixed), ``J_Q`` by
-   the Lagrangian sensitivity, ``e = s' - f_theta(s, a)`` and ``J_f`` by autograd; the run's strategy
+   the Lagrangian sensitivity; the model residuals ``e = s' - f_theta(s, a)`` and ``J_f`` of every
+   transition so far, exponentially forgotten (:mod:`.pem`; ``pem_data="batch"``: of the RL batch
+   only, the paper's setting); the run's strategy
    gives the step, which is capped in norm, applied, and S projected onto the PSD cone. A run whose
    Q or V solve was not OK, or whose step is not finite, skips that update (counted).
 5. Records and TensorBoard scalars.
@@ -40,11 +42,14 @@ from .history import History, Recorder
 from .jacobians import model_jacobian, value_jacobian
 from .kkt import SolveStatus
 from .mpc import project_psd
+from .pem import PEMWindow
+from .qp import predict
 from .problem import LinearMPCProblem
 from .steps import gauss_newton_step, model_residuals, td_errors
 
 EXPLORATION_KINDS = ("none", "gaussian", "uniform")
-CHECKPOINT_FORMAT = 2
+PEM_DATA = ("window", "batch")
+CHECKPOINT_FORMAT = 3
 
 
 @dataclass
@@ -63,6 +68,11 @@ class TrainerConfig:
     """Regulariser lambda_f of the PEM Gauss-Newton Hessian J_f^T J_f."""
     batch_size: int = 10
     """Transitions in each update's batch (the most recent ones)."""
+    pem_data: str = "window"
+    """Data of the PEM step: window (every transition so far, exponentially forgotten with memory
+    pem_memory; see pem.py) or batch (the RL update's batch, the paper's setting)."""
+    pem_memory: float = 500.0
+    """PEM window: effective number of transitions remembered (forgetting factor 1 - 1/pem_memory; inf: none)."""
     update_every: int = 5
     """Update period in steps."""
     exploration: str = "none"
@@ -120,6 +130,10 @@ class TrainerConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0 (it keeps the Gauss-Newton Hessian invertible), got {v!r}")
+        if self.pem_data not in PEM_DATA:
+            raise ValueError(f"pem_data must be one of {list(PEM_DATA)}, got {self.pem_data!r}")
+        if not (self.pem_memory >= 1):
+            raise ValueError(f"pem_memory must be >= 1 transition (inf: no forgetting), got {self.pem_memory!r}")
         if self.exploration not in EXPLORATION_KINDS:
             raise ValueError(f"exploration must be one of {list(EXPLORATION_KINDS)}, got {self.exploration!r}")
         if not (math.isfinite(self.exploration_scale) and self.exploration_scale >= 0):
@@ -238,6 +252,7 @@ class Trainer:
         self.fault_rng = np.random.default_rng([cfg.seed, 2])
         self.plan = torch.zeros(R, pb.horizon, pb.nu, dtype=torch.float64)
         self.buffer = ReplayBuffer(R, cfg.batch_size, pb.nx, pb.nu, pb.rows(False).m)
+        self.pem = PEMWindow(R, pb, cfg.pem_memory)
         # warm starts: the policy at s_t starts from the active set of the one at s_{t-1}
         self.last_active = torch.zeros(R, pb.rows(False).m, dtype=torch.bool)
         box = (cfg.guard_low, cfg.guard_high) if cfg.guard_low is not None else self.plants.safety_box
@@ -285,6 +300,7 @@ class Trainer:
         self.solver_failures += failed.astype(np.int64)
         s = self.state
         s_next, cost, terminated = self.plants.step(u, self.alive)
+        self.pem.add(s, u, s_next, torch.from_numpy(self.alive))
         newly = terminated & self.alive
         self.terminated_at[newly] = self.t + 1
         self.alive &= ~newly
@@ -391,9 +407,15 @@ class Trainer:
             ok_qv[live] = (res_q.ok & res_v.ok).cpu()
         q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
         delta = td_errors(self.buffer.cost, v2, q, pb.gamma)                      # (R, B)
-        f, J_f = model_jacobian(th.cpu(), s, a, pb)
-        e = model_residuals(self.buffer.s2, f.view(R, B, pb.nx))                  # (R, nx B)
-        J_f = J_f.view(R, B * pb.nx, p)
+        if cfg.pem_data == "batch":       # the paper's setting: PEM on the RL batch
+            f, J_f = model_jacobian(th.cpu(), s, a, pb)
+            J_f = J_f.view(R, B * pb.nx, p)
+        else:                             # the forgotten window of every transition (pem.py)
+            f = predict(th.cpu(), s, a, pb)
+        e_batch = model_residuals(self.buffer.s2, f.view(R, B, pb.nx))          # (R, nx B)
+        e = e_batch
+        if cfg.pem_data == "window":
+            J_f, e = self.pem.compressed(self.theta.cpu())                        # (R, nx d, p), (R, nx d)
         ok = (ok_qv.view(R, B).all(1).numpy() & ~self._faults(R)
               & (torch.isfinite(delta).all(1) & torch.isfinite(J_Q).flatten(1).all(1)).numpy())
         okt = torch.from_numpy(ok)
@@ -419,7 +441,7 @@ class Trainer:
         df = gauss_newton_step(J_f, e, cfg.lambda_f)
         nan = torch.full((R,), float("nan"), dtype=torch.float64)
         return {"td_abs": torch.where(okt, delta[:, self.buffer.newest].abs(), nan).numpy(),
-                "model_residual": e.pow(2).mean(1).sqrt().numpy(),
+                "model_residual": e_batch.pow(2).mean(1).sqrt().numpy(),
                 "dq_norm": torch.linalg.norm(dq, dim=-1).numpy(), "df_norm": torch.linalg.norm(df, dim=-1).numpy(),
                 "step_norm": torch.where(good, torch.linalg.norm(new - old, dim=-1), torch.zeros(R, dtype=torch.float64)).numpy()}
 
@@ -451,7 +473,7 @@ class Trainer:
             "envs": self.plants.get_state(),
             "explore_rng": [g.bit_generator.state for g in self.explore_rngs],
             "fault_rng": self.fault_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            "buffer": self.buffer.state_dict(), "last_active": self.last_active.clone(),
+            "buffer": self.buffer.state_dict(), "pem": self.pem.state_dict(), "last_active": self.last_active.clone(),
             "counters": {k: torch.from_numpy(v.copy()) for k, v in (("solver_failures", self.solver_failures),
                                                                     ("rejected_steps", self.rejected_steps),
                                                                     ("terminated_at", self.terminated_at))},
@@ -491,6 +513,7 @@ class Trainer:
         self.theta = sd["theta"].clone().to(self.device)
         self.state, self.plan = sd["state"].clone(), sd["plan"].clone()
         self.buffer.load_state_dict(sd["buffer"])
+        self.pem.load_state_dict(sd["pem"])
         self.last_active = sd["last_active"].clone()
         c = sd["counters"]
         self.solver_failures = c["solver_failures"].numpy().copy()
@@ -547,7 +570,7 @@ def _check_plain(obj, where: str, depth: int = 0) -> None:
 
 
 _CHECKPOINT_KEYS = ("format", "t", "problem", "strategies", "seeds", "config", "theta", "state", "plan", "envs",
-                    "explore_rng", "fault_rng", "torch_rng", "buffer", "last_active", "counters", "alive", "guard",
+                    "explore_rng", "fault_rng", "torch_rng", "buffer", "pem", "last_active", "counters", "alive", "guard",
                     "records")
 
 
@@ -637,6 +660,12 @@ def check_checkpoint(sd) -> None:
                          ("s2", (R, B, nx), f64), ("active", (R, B, m), torch.bool)):
         tensor(f"buffer.{k}", buf.get(k), shape, dt)
     integer("buffer.stored", buf.get("stored"))
+    pem = sd["pem"]
+    if not isinstance(pem, dict):
+        raise bad("pem", "must be a dict")
+    d = nx + nu + 1
+    tensor("pem.G", pem.get("G"), (R, d, d), f64, finite=True)
+    tensor("pem.Y", pem.get("Y"), (R, d, nx), f64, finite=True)
     if buf["stored"] > t:
         raise bad("buffer.stored", f"({buf['stored']}) is more than the steps done ({t})")
     c = sd["counters"]

@@ -1,0 +1,108 @@
+"""The data of the prediction error method (PEM): a window over all past transitions with
+exponential forgetting, kept as the sufficient statistics of the linear model's regression.
+
+The MPC's model is linear in its parameters: ``f(s, a) = A s + B a + b = W z`` with
+``W = [A, B, b] (nx, d)`` and the regressor ``z = (s, a, 1) (d,)``, ``d = nx + nu + 1``. The PEM loss
+over the window, with weight ``w_k = lam^(n - k)`` on transition k of n (``lam = 1 - 1 / memory``),
+
+    phi(W) = sum_k w_k ||s'_k - W z_k||^2 = sum_i (W_i G W_i^T - 2 W_i g_i) + const,
+
+depends on the data only through ``G = sum_k w_k z_k z_k^T (d, d)`` and ``Y = sum_k w_k z_k s'_k^T
+(d, nx)`` (``g_i`` its column i): two small matrices per run, updated in O(d^2) per step however long
+the memory. This is recursive least squares in its information form; a Gauss-Newton step on phi
+is the step towards the weighted least-squares fit.
+
+The strategies take a Jacobian ``J_f (M, p)`` and residuals ``e (M,)``. :meth:`PEMWindow.compressed`
+gives a square-root form with exactly the same normal equations: with ``G = C C^T``
+(``C = U diag(sqrt(l))`` from the eigendecomposition), for each output i the rows
+``J_i = C^T`` (placed in the columns of W_i's entries of theta) and ``e_i = C^+ g_i - C^T W_i^T``,
+so that ``J^T J = blockdiag(G)`` and ``J^T e = g_i - G W_i^T`` (= ``sum_k w_k z_k (s'_k - W z_k)_i``,
+since g_i lies in range(G)). M = nx d rows, whatever the memory.
+"""
+from __future__ import annotations
+
+import math
+from typing import Dict, Tuple
+
+import torch
+from torch import Tensor
+
+from .problem import LinearMPCProblem
+
+
+def model_index(problem: LinearMPCProblem) -> Tensor:
+    """``(nx, d)`` the index in theta of ``W[i, j]``, ``W = [A, B, b]``."""
+    nx, nu, sl = problem.nx, problem.nu, problem.param_slices
+    rows = []
+    for i in range(nx):
+        rows.append([sl["A"].start + i * nx + j for j in range(nx)] + [sl["B"].start + i * nu + j for j in range(nu)]
+                    + [sl["b"].start + i])
+    return torch.tensor(rows, dtype=torch.long)
+
+
+def regressors(s: Tensor, a: Tensor) -> Tensor:
+    """``z = (s, a, 1)``: ``(..., nx), (..., nu) -> (..., d)``."""
+    return torch.cat([s, a, torch.ones_like(s[..., :1])], dim=-1)
+
+
+class PEMWindow:
+    """The exponentially forgotten regression statistics of R runs.
+
+    Args:
+        runs: R; problem: the MPC problem (sizes and the layout of theta);
+        memory: the effective number of transitions remembered, ``>= 1`` (the forgetting factor is
+            ``1 - 1 / memory``; ``inf``: no forgetting).
+    """
+
+    def __init__(self, runs: int, problem: LinearMPCProblem, memory: float, dtype=torch.float64):
+        if not (memory >= 1):
+            raise ValueError(f"memory must be >= 1 transition (inf: no forgetting), got {memory!r}")
+        self.problem = problem
+        self.forgetting = 1.0 - 1.0 / float(memory) if math.isfinite(memory) else 1.0
+        d = problem.nx + problem.nu + 1
+        self.G = torch.zeros(runs, d, d, dtype=dtype)
+        self.Y = torch.zeros(runs, d, problem.nx, dtype=dtype)
+        self.index = model_index(problem)
+
+    def add(self, s: Tensor, a: Tensor, s2: Tensor, live: Tensor) -> None:
+        """Take one transition per run: ``s (R, nx)``, ``a (R, nu)``, ``s2 (R, nx)``; runs with
+        ``live (R,)`` False keep their statistics."""
+        z = regressors(s, a)
+        lam = self.forgetting
+        G = lam * self.G + z.unsqueeze(-1) * z.unsqueeze(-2)
+        Y = lam * self.Y + z.unsqueeze(-1) * s2.unsqueeze(-2)
+        ok = live & torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
+        self.G = torch.where(ok[:, None, None], G, self.G)
+        self.Y = torch.where(ok[:, None, None], Y, self.Y)
+
+    def compressed(self, theta: Tensor, rtol: float = 1e-12) -> Tuple[Tensor, Tensor]:
+        """The square-root PEM problem at ``theta (R, p)``: ``(J_f (R, nx d, p), e (R, nx d))`` with
+        ``J_f^T J_f`` and ``J_f^T e`` those of the whole forgotten window (see the module doc).
+        Eigenvalues of G below ``rtol`` times the largest are dropped (no data in that direction)."""
+        R, p = theta.shape
+        nx, d = self.index.shape
+        lam, U = torch.linalg.eigh(self.G)                                   # (R, d), (R, d, d)
+        keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
+        root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
+        inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
+        Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                         # C^T = diag(sqrt l) U^T
+        W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
+        data = inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y: (R, d, nx)
+        e = (data - Ct @ W.transpose(-1, -2)).transpose(-1, -2).reshape(R, nx * d)
+        J = torch.zeros(R, nx, d, p, dtype=theta.dtype)
+        for i in range(nx):
+            J[:, i][..., self.index[i]] = Ct
+        return J.reshape(R, nx * d, p), e
+
+    def state_dict(self) -> Dict[str, Tensor]:
+        return {"G": self.G.clone(), "Y": self.Y.clone()}
+
+    def load_state_dict(self, sd: Dict[str, object]) -> None:
+        for k in ("G", "Y"):
+            v = sd[k]
+            if not isinstance(v, Tensor) or v.shape != getattr(self, k).shape or v.dtype != getattr(self, k).dtype:
+                raise ValueError(f"checkpoint PEM window entry {k!r} has shape {tuple(getattr(v, 'shape', ()))}, "
+                                 f"expected {tuple(getattr(self, k).shape)}")
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"checkpoint PEM window entry {k!r} is not finite")
+            setattr(self, k, v.clone())
