@@ -1,6 +1,7 @@
 """The case studies the study CLI runs: each a problem, its initial models, its plant and its truth."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Dict, Optional, Sequence, Tuple
 
@@ -23,6 +24,7 @@ class CaseStudy:
     state_labels: Tuple[str, ...]
     description: str
     backend: Optional[object] = None   # the default backend's settings for this case (None: the library's)
+    divergence_cost: float = math.inf  # a run whose last 100 steps cost at least this on average has diverged
 
     def initial_theta(self, scenario: str) -> torch.Tensor:
         """The flat initial parameters ``(p,)`` of a scenario (S from the DARE, as ParametricMPC does)."""
@@ -42,7 +44,8 @@ def _paper() -> CaseStudy:
     from torch_rlmpc import paper
     return CaseStudy("paper", paper.PROBLEM, paper.SCENARIOS, lambda x0: paper.PaperPlant(x0), paper.true_model(),
                      paper.DEFAULT_X0, ("x_1", "x_2"),
-                     "the paper's 2-state, 1-input system (N = 10)")
+                     "the paper's 2-state, 1-input system (N = 10)",
+                     divergence_cost=10.0)   # about the cost level of the poor model's first 100 steps
 
 
 def _pointmass() -> CaseStudy:

@@ -83,3 +83,21 @@ def moving_average(x: np.ndarray, window: int = 100) -> np.ndarray:
     cnt = cn - cn_lag
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(cnt > 0, (cs - cs_lag) / np.maximum(cnt, 1), np.nan)
+
+
+def divergence(stage_cost: np.ndarray, cost_limit: float = np.inf, ratio: float = 2.0, window: int = 100):
+    """Which runs ended badly: ``(diverged (R,), above_start (R,))`` from ``stage_cost (R, T)``.
+
+    With ``first`` and ``last`` the mean stage cost of a run's first and last ``window`` steps, a
+    run has *diverged* when ``last >= cost_limit`` or ``last > ratio * first``, and ended *above its
+    start* when ``last > first``. A run whose last window holds no finite cost (it was lost) is
+    neither: lost runs are counted on their own.
+    """
+    ma = moving_average(stage_cost, window)
+    T = ma.shape[-1]
+    if T == 0:
+        none = np.zeros(ma.shape[:-1], dtype=bool)
+        return none, none.copy()
+    first, last = ma[..., min(window, T) - 1], ma[..., -1]
+    with np.errstate(invalid="ignore"):
+        return (last >= cost_limit) | (last > ratio * first), last > first
