@@ -36,7 +36,8 @@ CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_
 STUDY_FORMAT = 1
 """Version of the study's entry in a checkpoint (``"study"``) and of a step folder's manifest."""
 MANIFEST = "manifest.json"
-RESUME_MAY_CHANGE = ("steps", "log_every", "checkpoint_every", "out", "overwrite", "no_progress", "resume")
+RESUME_MAY_CHANGE = ("steps", "log_every", "checkpoint_every", "out", "overwrite", "no_progress", "resume", "engine",
+                     "ray_address")
 """The flags that may be given with --resume (the rest of the study comes from the checkpoint)."""
 
 
@@ -79,6 +80,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    help="continue a study from a checkpoint (a step folder, or a checkpoints folder or study "
                         "folder: its newest complete step) into a new --out; its runs and hyperparameters come "
                         "from the checkpoint, and it runs to the checkpoint's own --steps unless --steps is given")
+    from experiments.engines import add_engine_arguments
+    add_engine_arguments(p)
     add_config_arguments(p, defaults)
     return p
 
@@ -347,7 +350,7 @@ def _resume_plan(args, given: set, ckpts: list):
 def parse(argv: Optional[Sequence[str]], prog: str = PROG):
     """Parse and validate everything before any work or any file; on a bad argument print one line and
     exit 2. Returns ``(args, config, strategies, scenarios, out)``; ``args.checkpoint`` holds the
-    loaded checkpoints of --resume (one per shard), else None."""
+    loaded checkpoints of --resume (one per shard), else None; ``args.study_engine`` the checked engine."""
     name = prog.split()[-1]
     parser = build_parser(prog)
     args = parser.parse_args(argv)
@@ -358,6 +361,8 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
             raise ValueError(f"--workers must be a positive integer, got {args.workers}")
         if args.checkpoint_every < 0 or args.checkpoint_every > MAX_INT:
             raise ValueError(f"--checkpoint-every must be >= 0 (0: never), got {args.checkpoint_every}")
+        from experiments.engines import engine_from_args
+        args.study_engine = engine_from_args(args)
         from experiments.cases import get_case
         args.checkpoint = None
         if args.resume:
@@ -628,8 +633,10 @@ def _train_in_workers(shards, shard_args, counters_start, bar, out, checkpoint_e
     written: Dict[int, set] = {}
     exited_at: Dict[int, float] = {}
     try:
-        for pr in procs:
-            pr.start()
+        from experiments.engines import one_thread_env
+        with one_thread_env():       # the workers' BLAS threads, as the Ray engine's tasks
+            for pr in procs:
+                pr.start()
         while len(results) < shards:
             kind = None
             try:
@@ -701,7 +708,7 @@ def write_results(out, runs, history, case, config, scenarios, strategies, seeds
 
 
 def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_header="", checkpoint_every=0,
-              checkpoint=None, workers=1, problem="paper", x0=None):
+              checkpoint=None, workers=1, problem="paper", x0=None, engine=None):
     """Run the study and write every output; returns (rows, history, wall seconds).
 
     The runs are dealt round-robin into ``workers`` shards, each advanced by its own Trainer in its
@@ -713,8 +720,9 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
 
     With ``checkpoint_every`` K, every K steps each shard writes its checkpoint into
     ``<out>/checkpoints/step<k>/`` and, once all have, ``manifest.json`` marks the step complete.
-    Worker processes exit when this process dies. Raises OSError for a file that cannot be written
-    and :class:`StudyError` when a worker fails.
+    Worker processes exit when this process dies. ``engine`` (``experiments.engines``, entered;
+    default: local worker processes) runs the shards, e.g. as Ray tasks. Raises OSError for a file
+    that cannot be written and :class:`StudyError` when a worker fails.
     """
     from tqdm import tqdm
     from experiments.cases import RunSpec, get_case
@@ -750,14 +758,17 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
         return (shards, problem, x0, [runs[k] for k in b], config, [logdirs[k] for k in b], checkpoint_every, out,
                 None if checkpoint is None else checkpoint[i], 1 if shards > 1 else 0)
 
+    if engine is None:
+        from experiments.engines import LocalEngine
+        engine = LocalEngine()
     try:
-        if shards == 1:
+        if shards == 1 and engine.in_process_single_shard:
             def on_checkpoint(t, path):
                 write_manifest(os.path.dirname(path), t, 1)
             parts = [_train_shard(0, *shard_args(0), on_step=lambda t: bar.update(t - bar.n),
                                   on_checkpoint=on_checkpoint)]
         else:
-            parts = _train_in_workers(shards, shard_args, t_start, bar, out, checkpoint_every)
+            parts = engine.train(shards, shard_args, t_start, bar, out, checkpoint_every)
         history = _merge_histories(parts, bounds)
         bar.update(config.steps - bar.n)
     finally:
@@ -798,9 +809,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         fail(name, "interrupted")
     try:
-        rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress,
-                                  checkpoint_every=args.checkpoint_every, checkpoint=args.checkpoint,
-                                  workers=args.workers, problem=args.problem, x0=args.x0)
+        with args.study_engine as engine:
+            rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress,
+                                      checkpoint_every=args.checkpoint_every, checkpoint=args.checkpoint,
+                                      workers=args.workers, problem=args.problem, x0=args.x0, engine=engine)
     except (OSError, ValueError, StudyError, KeyboardInterrupt) as exc:
         report_failure(name, out, exc)
     sys.stderr.write(f"wrote {out} ({len(rows)} runs, {wall:.1f} s of learning)\n")

@@ -83,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     from experiments.compare import default_workers
     p.add_argument("--workers", type=int_value, default=default_workers(),
                    help="processes that share the runs of each setting (default: the usable cores)")
+    from experiments.engines import add_engine_arguments
+    add_engine_arguments(p)
     add_config_arguments(p, TrainerConfig(steps=1000))
     return p
 
@@ -141,6 +143,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
         if args.workers < 1 or args.workers > MAX_INT:
             raise ValueError(f"--workers must be a positive integer, got {args.workers}")
+        from experiments.engines import engine_from_args
+        engine = engine_from_args(args)
         case = get_case("paper")
         check_guard_box(args.guard_low, args.guard_high, case.problem.nx)
         fill_guard_box(args, getattr(case.make_env(case.x0).unwrapped, "safety_box", None))
@@ -167,23 +171,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     prepare_out(NAME, out, args.overwrite, "sensitivity", argv)
     all_rows = []
     try:
-        for setting, cfg in zip(settings, configs):
-            label = ",".join(f"{k}={v}" for k, v in setting.items())
-            sys.stderr.write(f"setting {label}\n")
-            rows, _, _ = run_study(cfg, strategies, scenarios, args.seeds, os.path.join(out, label.replace(",", "_")),
-                                   progress=not args.no_progress, workers=args.workers)
-            for r in rows:
-                all_rows.append(dict(r, setting=label, **setting))
-            # the table so far, as soon as each setting is done (a stopped sweep keeps what it ran)
-            atomic_write_text(os.path.join(out, "sensitivity.csv"), csv_lines(names, all_rows))
-        os.makedirs(os.path.join(out, "figures"), exist_ok=True)
-        for sc in scenarios:
-            figure(os.path.join(out, "figures", f"sensitivity_{sc}.png"), all_rows, names, sc)
+        with engine:   # one connection (or local Ray instance) for every setting
+            _run_settings(engine, args, out, names, settings, configs, scenarios, strategies, all_rows)
     except (OSError, ValueError, StudyError, KeyboardInterrupt) as exc:
         report_failure(NAME, out, exc)
     sys.stderr.write(f"wrote {out} ({len(all_rows)} rows)\n")
     return 0
 
+
+def _run_settings(engine, args, out, names, settings, configs, scenarios, strategies, all_rows) -> None:
+    """Run the study of every setting (appending its rows to ``all_rows``), then the figures."""
+    for setting, cfg in zip(settings, configs):
+        label = ",".join(f"{k}={v}" for k, v in setting.items())
+        sys.stderr.write(f"setting {label}\n")
+        rows, _, _ = run_study(cfg, strategies, scenarios, args.seeds, os.path.join(out, label.replace(",", "_")),
+                               progress=not args.no_progress, workers=args.workers, engine=engine)
+        for r in rows:
+            all_rows.append(dict(r, setting=label, **setting))
+        # the table so far, as soon as each setting is done (a stopped sweep keeps what it ran)
+        atomic_write_text(os.path.join(out, "sensitivity.csv"), csv_lines(names, all_rows))
+    os.makedirs(os.path.join(out, "figures"), exist_ok=True)
+    for sc in scenarios:
+        figure(os.path.join(out, "figures", f"sensitivity_{sc}.png"), all_rows, names, sc)
 
 if __name__ == "__main__":
     raise SystemExit(main())
