@@ -3,7 +3,9 @@
 A backend is a dataclass that owns its settings and declares what it can do:
 
 - ``warm_start``: it uses an active-set guess (``solve(qp, warm_start=mask)``); the others ignore it;
-- ``native_backward``: it has its own backward (``ParametricMPC(differentiate="native")``).
+- ``native_backward``: it has its own backward (``ParametricMPC(differentiate="native")``);
+- ``small_batch``: a small batch that needs no autograd may be solved on the numpy/DAQP path
+  instead (:mod:`torch_rlmpc.small`: the same active-set method and exact solve, the same results).
 
 Every backend's ``solve`` checks the QPs' convexity first (a Hessian that is not positive definite
 is FAILED, not solved), solves the whole batch and certifies it (:func:`torch_rlmpc.kkt.certify`):
@@ -102,6 +104,7 @@ class Backend:
     name: ClassVar[str] = ""
     warm_start: ClassVar[bool] = False
     native_backward: ClassVar[bool] = False
+    small_batch: ClassVar[bool] = False
 
     def __post_init__(self):
         for f in fields(self):
@@ -169,6 +172,7 @@ class ActiveSetBackend(Backend):
 
     name: ClassVar[str] = "active"
     warm_start: ClassVar[bool] = True
+    small_batch: ClassVar[bool] = True
 
     def _solve(self, qp, warm_start=None):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
@@ -193,6 +197,7 @@ class DAQPBackend(Backend):
     """DAQP's active set, one QP at a time in C, then the exact solve on it."""
 
     name: ClassVar[str] = "daqp"
+    small_batch: ClassVar[bool] = True
 
     def _solve(self, qp, warm_start=None):
         with torch.no_grad():

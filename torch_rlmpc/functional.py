@@ -13,7 +13,8 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from .backends import Backend, solve
+from . import small
+from .backends import Backend, get_backend, solve
 from .kkt import FailureReason, QPSolution, SolveStatus, active_mask, describe_failures
 from .problem import LinearMPCProblem
 from .qp import MPCQP, build_qp
@@ -50,6 +51,7 @@ class MPCResult:
         qp: the QP that was solved (structured form, float64).
         solution: the backend's raw solution (primal, duals; float64).
         reason: ``(B,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` of each sample (0 for OK).
+        active_cache: ``(B, m)`` bool, :attr:`active` when the solver already has it (else computed on demand).
 
     Under autograd only OK samples carry gradients: the outputs of the others are constants (their
     gradients are exactly zero, so masking them out of a loss is safe), and FAILED ones are NaN.
@@ -65,6 +67,7 @@ class MPCResult:
     qp: MPCQP = field(repr=False)
     solution: QPSolution = field(repr=False)
     reason: Optional[Tensor] = None
+    active_cache: Optional[Tensor] = field(default=None, repr=False)
 
     @property
     def ok(self) -> Tensor:
@@ -75,6 +78,8 @@ class MPCResult:
     def active(self) -> Tensor:
         """``(B, m)`` bool, the active set of the solution in the row order of
         :class:`~torch_rlmpc.problem.RowLayout`: a warm start for the next solve of the same kind."""
+        if self.active_cache is not None:
+            return self.active_cache
         sol = self.solution
         with torch.no_grad():
             return active_mask(self.qp, sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
@@ -169,7 +174,7 @@ def build_checked(theta: Tensor, state: Tensor, action: Optional[Tensor], proble
 
 def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
               backend: Union[str, Backend] = "active", differentiate: str = "polish",
-              warm_start: Optional[Tensor] = None) -> MPCResult:
+              warm_start: Optional[Tensor] = None, small_batch: Optional[bool] = None) -> MPCResult:
     """Solve a batch of MPCs (no input validation: see :class:`~torch_rlmpc.mpc.ParametricMPC`).
 
     Args:
@@ -179,6 +184,10 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
         differentiate: ``"polish"`` or ``"native"`` (the backend's own backward), used when autograd
             needs the solution.
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
+        small_batch: None (default) picks the path: a small CPU batch that needs no autograd, on a
+            backend that declares ``small_batch``, is solved in numpy and DAQP
+            (:mod:`torch_rlmpc.small`; the same results), the rest in batched torch; False forces
+            the torch path, True the small path wherever it is allowed (still no autograd).
     Returns:
         :class:`MPCResult` (in theta's dtype), differentiable (through the solution of its OK samples)
         when autograd is enabled and an input requires grad. A non-PSD S or a Hessian that is not
@@ -187,7 +196,15 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
     out_dtype = theta.dtype
     needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
                                                or (action is not None and action.requires_grad))
+    be = get_backend(backend)
+    if small_batch is not False and not needs_grad and (
+            small.eligible(theta.shape[0], theta.device, be, needs_grad) or
+            (small_batch and getattr(be, "small_batch", False) and theta.device.type == "cpu")):
+        compute_dtype(theta.dtype)
+        res = small.solve_small(theta, state, action, problem, be, warm_start)
+        if res is not None:
+            return res
     qp, reason, _, _, _ = build_checked(theta, state, action, problem, needs_grad)
-    sol = solve(qp, backend, differentiable=needs_grad, native_grad=(differentiate == "native"),
+    sol = solve(qp, be, differentiable=needs_grad, native_grad=(differentiate == "native"),
                 warm_start=warm_start, reason=reason)
     return mpc_result(qp, sol, problem, None if out_dtype == COMPUTE_DTYPE else out_dtype)

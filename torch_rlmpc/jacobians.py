@@ -17,8 +17,9 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from .backends import Backend, solve
-from .functional import COMPUTE_DTYPE, build_checked, mpc_result, solve_mpc
+from . import small
+from .backends import Backend, get_backend, solve
+from .functional import COMPUTE_DTYPE, build_checked, compute_dtype, mpc_result, solve_mpc
 from .kkt import SolveStatus
 from .problem import LinearMPCProblem
 from .qp import predict
@@ -28,26 +29,38 @@ JACOBIAN_METHODS = ("lagrangian", "autograd")
 
 def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
                    backend: Union[str, Backend] = "active", method: str = "lagrangian",
-                   differentiate: str = "polish", warm_start: Optional[Tensor] = None):
+                   differentiate: str = "polish", warm_start: Optional[Tensor] = None,
+                   small_batch: Optional[bool] = None):
     """Values and per-sample Jacobian of V(s) (``action=None``) or Q(s, a).
 
     Args:
         theta: ``(n, p)``, one parameter set per sample (not modified; float64 or float32).
         state: ``(n, nx)``; action: ``(n, nu)`` or None.
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
+        small_batch: as in :func:`~torch_rlmpc.functional.solve_mpc`: None picks the path (a small
+            CPU batch with the ``"lagrangian"`` method goes to :mod:`torch_rlmpc.small`, whose J_Q
+            is the same sensitivity by the costates of the uncondensed problem), False forces torch.
     Returns:
         ``(values (n,), J (n, p), result)``; values and J are detached, in theta's dtype. Rows of
         samples that are not OK are NaN in J (values NaN where FAILED); check ``result.status``.
     """
     if method not in JACOBIAN_METHODS:
         raise ValueError(f"unknown Jacobian method {method!r}; valid methods: {list(JACOBIAN_METHODS)}")
+    be = get_backend(backend)
+    if method == "lagrangian" and small_batch is not False and theta.device.type == "cpu" and (
+            small.eligible(theta.shape[0], theta.device, be, False) or (small_batch and be.small_batch)):
+        compute_dtype(theta.dtype)
+        out = small.value_jacobian_small(theta, state, action, problem, be, warm_start)
+        if out is not None:
+            return out
+    backend = be
     out_dtype = theta.dtype
     th = theta.detach().to(COMPUTE_DTYPE).clone().requires_grad_(True)
     state = state.detach().to(COMPUTE_DTYPE)
     action = None if action is None else action.detach().to(COMPUTE_DTYPE)
     with torch.enable_grad():
         if method == "autograd":
-            res = solve_mpc(th, state, action, problem, backend, differentiate, warm_start)
+            res = solve_mpc(th, state, action, problem, backend, differentiate, warm_start, small_batch=False)
             if res.value.requires_grad:
                 (J,) = torch.autograd.grad(res.value.sum(), th, allow_unused=True)
             else:
@@ -76,17 +89,32 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
 
 
 def model_jacobian(theta: Tensor, x: Tensor, u: Tensor, problem: LinearMPCProblem) -> Tuple[Tensor, Tensor]:
-    """The model's predictions and their Jacobian with respect to theta, by autograd.
+    """The model's predictions and their Jacobian with respect to theta.
 
     Args:
         theta: ``(n, p)`` one parameter set per transition; x: ``(n, nx)``; u: ``(n, nu)``.
     Returns:
-        ``(f (n, nx), J_f (n, nx, p))``. J_f is zero outside the model entries (A, B, b) because the
-        model does not depend on the other parameters, not because of a mask.
+        ``(f (n, nx), J_f (n, nx, p))``. J_f is the model's exact derivative, written out (it is
+        affine in (A, B, b): ``df_j/dA_jk = x_k``, ``df_j/dB_jk = u_k``, ``df_j/db_j = 1``) and zero
+        outside (A, B, b), where the model does not depend on theta; tests check it against
+        ``vmap(jacrev(predict))``.
     """
+    theta, x, u = theta.detach(), x.detach(), u.detach()
+    n, nx, nu = x.shape[0], problem.nx, problem.nu
+    sl = problem.param_slices
+    J = theta.new_zeros(n, nx, problem.num_params)
+    eye = torch.eye(nx, dtype=theta.dtype, device=theta.device)
+    a0, b0, c0 = sl["A"].start, sl["B"].start, sl["b"].start
+    J[:, :, a0:a0 + nx * nx] = (eye[None, :, :, None] * x.to(theta.dtype)[:, None, None, :]).reshape(n, nx, nx * nx)
+    J[:, :, b0:b0 + nx * nu] = (eye[None, :, :, None] * u.to(theta.dtype)[:, None, None, :]).reshape(n, nx, nx * nu)
+    J[:, :, c0:c0 + nx] = eye
+    return predict(theta, x, u, problem), J
+
+
+def model_jacobian_autograd(theta: Tensor, x: Tensor, u: Tensor, problem: LinearMPCProblem) -> Tensor:
+    """``J_f (n, nx, p)`` by ``vmap(jacrev(predict))``: the oracle of :func:`model_jacobian`."""
     theta, x, u = theta.detach(), x.detach(), u.detach()
 
     def one(th, xi, ui):
         return predict(th, xi.unsqueeze(0), ui.unsqueeze(0), problem)[0]
-    J = torch.func.vmap(torch.func.jacrev(one))(theta, x, u)
-    return predict(theta, x, u, problem), J
+    return torch.func.vmap(torch.func.jacrev(one))(theta, x, u)

@@ -1,0 +1,301 @@
+"""The small-batch path (torch_rlmpc/small.py, numpy + DAQP) against the batched torch path, its oracle.
+
+Every comparison solves the same QPs both ways (``small_batch=True`` / ``False``) and asks for the
+same values, actions, trajectories, slacks, duals, statuses and reasons (1e-9 on the problem's
+scale), the same active sets (up to rows that are active only by rounding: dual and slack both
+below 1e-9) and the same J_Q; on random states, states exactly on their bounds, states so far out
+that every input saturates, infeasible-without-slack states, Q at the policy's own action (the kink
+of canonical_duals), duplicated rows, ill-conditioned and non-convex QPs, float32, and a hypothesis
+property test over all of them. Where the small path declines a batch, the torch path's answer is
+what the caller gets, so the results are the same by construction; the tests also check that it
+declines only what it must (the common cases are solved on it).
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from conftest import PROBLEM, perturbed_theta, random_actions, random_states, scenario_theta
+from test_layer_trust import _theta
+from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend, small
+from torch_rlmpc import pointmass as pm
+from torch_rlmpc.functional import solve_mpc
+from torch_rlmpc.jacobians import value_jacobian
+
+TOL = 1e-9
+POINTMASS = LinearMPCProblem(**pm.problem_kwargs())
+CART = LinearMPCProblem(nx=2, nu=1, horizon=15, gamma=0.95, state_cost=np.eye(2), input_cost=[[0.1]],
+                        x_lower=[0.0, -np.inf], x_upper=[np.inf, np.inf], slack_weight=[100.0, 0.0],
+                        u_lower=[-1.0], u_upper=[1.0])
+"""The README's own problem: infinite bounds (absent rows), an unbounded coordinate (no slacks)."""
+
+
+def _close(a, b, what):
+    a, b = a.detach().double(), b.detach().double()
+    both_nan = torch.isnan(a) & torch.isnan(b)
+    assert torch.equal(torch.isnan(a), torch.isnan(b)), f"{what}: NaN pattern differs"
+    a, b = torch.where(both_nan, 0.0, a), torch.where(both_nan, 0.0, b)
+    err = float((a - b).abs().max()) if a.numel() else 0.0
+    scale = 1.0 + (float(b.abs().max()) if b.numel() else 0.0)
+    assert err <= TOL * scale, f"{what}: differs by {err:.3g} (scale {scale:.3g})"
+    return err / scale
+
+
+def compare(pb, theta, state, action=None, backend="active", warm=None, expect_small=None):
+    """Solve both ways and compare everything; returns ``(torch result, small result or None)``."""
+    be = get_backend(backend)
+    n = state.shape[0]
+    T = theta.expand(n, -1) if theta.dim() == 1 else theta
+    with torch.no_grad():
+        ref = solve_mpc(T, state, action, pb, be, warm_start=warm, small_batch=False)
+        got = solve_mpc(T, state, action, pb, be, warm_start=warm, small_batch=True)
+        direct = small.solve_small(T, state, action, pb, be, warm)
+    if expect_small is not None:
+        assert (direct is not None) == expect_small, "the small path declined" if expect_small else "not declined"
+    assert torch.equal(got.status, ref.status)
+    assert torch.equal(got.reason, ref.reason)
+    for name in ("value", "action", "states", "inputs", "slacks", "residual"):
+        if name == "residual":
+            continue                        # each path's own stopping measure (both below tol)
+        _close(getattr(got, name), getattr(ref, name), name)
+    ok = ref.ok
+    _close(got.solution.lam[ok], ref.solution.lam[ok], "duals")
+    _close(got.solution.u[ok], ref.solution.u[ok], "u")
+    if bool(ok.all()):
+        sol = ref.solution
+        slack = (ref.qp.h() - ref.qp.G_times(sol.u, sol.sigma)).abs()
+        tiny = (sol.lam.abs() < 1e-9) & (slack < 1e-9)
+        assert torch.equal(got.active | tiny, ref.active | tiny), "active sets differ"
+        for name in ("H", "q", "T", "hu", "hl", "const", "c", "Tfull"):
+            _close(getattr(got.qp, name), getattr(ref.qp, name), f"qp.{name}")
+    return ref, direct
+
+
+CASES = [("paper-nominal", PROBLEM, lambda: scenario_theta("nominal")),
+         ("paper-poor", PROBLEM, lambda: scenario_theta("poor")),
+         ("paper-perturbed", PROBLEM, lambda: perturbed_theta(3)),
+         ("pointmass", POINTMASS, lambda: ParametricMPC(POINTMASS, **pm.SCENARIOS["nominal"]).theta().detach()),
+         ("cart", CART, lambda: ParametricMPC(CART, A=[[1.0, 0.1], [0.0, 1.0]], B=[[0.0], [0.1]]).theta().detach())]
+
+
+def _states(pb, n, seed):
+    g = torch.Generator().manual_seed(seed)
+    if pb.nx == 2:
+        return random_states(n, seed)
+    return torch.rand(n, pb.nx, generator=g, dtype=torch.float64) * 1.4 - 0.2
+
+
+@pytest.mark.parametrize("name,pb,theta", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("n", [1, 4, 16])
+@pytest.mark.parametrize("with_action", [False, True])
+def test_random_states_give_the_batched_results(name, pb, theta, n, with_action):
+    th = theta()
+    s = _states(pb, n, 10 + n)
+    a = None
+    if with_action:
+        g = torch.Generator().manual_seed(n)
+        a = torch.rand(n, pb.nu, generator=g, dtype=torch.float64) * 2 - 1
+    ref, direct = compare(pb, th, s, a, expect_small=True)
+    assert bool(ref.ok.all())
+
+
+@pytest.mark.parametrize("backend", ["active", "daqp"])
+def test_degenerate_states(backend):
+    """States exactly on a bound, outside it (infeasible without the slack), so far out that every
+    input saturates, and Q at the policy's own action (the state held on its bound becomes a
+    constant row on it: the duals split by canonical_duals)."""
+    th = scenario_theta("nominal")
+    s = torch.tensor([[0.0, 0.0], [0.0, -0.5], [-0.2, 0.3], [1.0, 1.0], [4.0, -4.0], [-3.0, 3.0],
+                      [0.0, 1.1], [1.7, 1.1]], dtype=torch.float64)
+    for i in range(s.shape[0]):
+        compare(PROBLEM, th, s[i:i + 1], backend=backend)
+    compare(PROBLEM, th, s, backend=backend)
+    with torch.no_grad():
+        pi = solve_mpc(th.expand(8, -1), s, None, PROBLEM, backend, small_batch=False)
+    ref, _ = compare(PROBLEM, th, s, pi.action.clamp(-1, 1), backend=backend)
+    compare(PROBLEM, th, s, torch.full((8, 1), 1.0, dtype=torch.float64), backend=backend)   # saturated a
+
+
+def test_warm_starts_any_guess_gives_the_same_solution():
+    th = scenario_theta("poor")
+    s = random_states(6, 5)
+    m = PROBLEM.rows(False).m
+    g = torch.Generator().manual_seed(0)
+    for guess in (torch.zeros(6, m, dtype=torch.bool), torch.ones(6, m, dtype=torch.bool),
+                  torch.rand(6, m, generator=g) > 0.5):
+        compare(PROBLEM, th, s, warm=guess, expect_small=True)
+        for i in range(6):
+            compare(PROBLEM, th, s[i:i + 1], warm=guess[i:i + 1], expect_small=True)
+    with pytest.raises(ValueError, match="warm_start must be a bool tensor of shape"):
+        with torch.no_grad():
+            solve_mpc(th[None], s[:1], None, PROBLEM, "active", warm_start=torch.zeros(1, 3, dtype=torch.bool),
+                      small_batch=True)
+
+
+def test_a_closed_loop_trajectory_warm_started_matches_step_by_step():
+    """The controller in the loop: one state at a time, warm-started from the previous solve (the
+    cached factorisations of the active sets met before are reused along the way)."""
+    from torch_rlmpc.paper import PaperPlant
+    mpc = ParametricMPC("poor")
+    th = mpc.theta().detach()
+    env = PaperPlant()
+    x, _ = env.reset(seed=3)
+    ws_s = ws_t = None
+    for _ in range(60):
+        s = torch.tensor(x[None], dtype=torch.float64)
+        with torch.no_grad():
+            ref = solve_mpc(th[None], s, None, PROBLEM, "active", warm_start=ws_t, small_batch=False)
+            got = solve_mpc(th[None], s, None, PROBLEM, "active", warm_start=ws_s, small_batch=True)
+        assert torch.equal(got.status, ref.status)
+        _close(got.value, ref.value, "value")
+        _close(got.action, ref.action, "action")
+        ws_s, ws_t = got.active, ref.active
+        x, *_ = env.step(got.action[0].numpy())
+
+
+def test_unsolvable_batches_go_to_the_torch_path():
+    """A non-PSD S, an indefinite Hessian, an ill-conditioned one (unstable A over N = 20): the small
+    path declines, and the caller gets the torch path's statuses and reasons."""
+    th = scenario_theta("nominal").clone()
+    P = PROBLEM.unflatten(th.clone())
+    P["S"] = -torch.eye(2, dtype=torch.float64)
+    bad = PROBLEM.flatten(P)
+    s = random_states(3, 1)
+    ref, direct = compare(PROBLEM, bad, s, expect_small=False)
+    assert bool((ref.status == SolveStatus.FAILED).all())
+    mixed = torch.stack([th, bad, th])
+    ref, direct = compare(PROBLEM, mixed, s, expect_small=False)
+    assert ref.status.tolist() == [0, 2, 0]
+    pb, th_u = _theta("unstable", 0.0, 0)
+    ref, _ = compare(pb, th_u, torch.tensor([[0.5, 0.2], [2.0, -1.0]], dtype=torch.float64))
+    assert not bool(ref.ok.all())
+
+
+def test_dispatch_rule():
+    """No autograd and a small CPU batch on a backend that declares small_batch: the small path;
+    autograd, a larger batch, or an ipm/qpth backend: the torch path (same results either way)."""
+    mpc = ParametricMPC()
+    s = random_states(3, 2)
+    Small = type(small.solve_small(mpc.theta().detach()[None], s[:1], None, PROBLEM, mpc.backend))
+    with torch.no_grad():
+        assert isinstance(mpc(s), Small)
+        assert isinstance(ParametricMPC(backend="daqp")(s), Small)
+        assert not isinstance(ParametricMPC(backend="ipm")(s), Small)
+        assert not isinstance(mpc(random_states(small.SMALL_BATCH_MAX + 1, 0)), Small)
+    res = mpc(s)                                        # parameters require grad: polished torch path
+    assert not isinstance(res, Small) and res.value.requires_grad
+    res.value.sum().backward()
+    assert torch.isfinite(mpc.A.grad).all()
+
+
+@pytest.mark.parametrize("with_action", [False, True])
+@pytest.mark.parametrize("name,pb,theta", CASES, ids=[c[0] for c in CASES])
+def test_jacobian_matches_the_lagrangian_route(name, pb, theta, with_action):
+    """J_Q by the costates of the uncondensed problem equals autograd through the condensed
+    Lagrangian (and, per sample, the batched route)."""
+    th = theta()
+    n = 10
+    s = _states(pb, n, 7)
+    a = None
+    if with_action:
+        g = torch.Generator().manual_seed(1)
+        a = torch.rand(n, pb.nu, generator=g, dtype=torch.float64) * 2 - 1
+    T = th.expand(n, -1)
+    v0, J0, r0 = value_jacobian(T, s, a, pb, "active", small_batch=False)
+    v1, J1, r1 = value_jacobian(T, s, a, pb, "active", small_batch=True)
+    assert torch.equal(r0.status, r1.status)
+    _close(v1, v0, "values")
+    _close(J1, J0, "J_Q")
+    assert small.value_jacobian_small(T, s, a, pb, get_backend("active")) is not None
+
+
+def test_jacobian_of_the_kink_and_per_sample_thetas():
+    th = torch.stack([scenario_theta("nominal"), perturbed_theta(1), scenario_theta("poor")])
+    s = torch.tensor([[0.0, 0.5], [0.4, -0.2], [-0.1, 0.9]], dtype=torch.float64)
+    with torch.no_grad():
+        pi = solve_mpc(th, s, None, PROBLEM, "active", small_batch=False)
+    for a in (pi.action, None):
+        v0, J0, _ = value_jacobian(th, s, a, PROBLEM, "active", small_batch=False)
+        v1, J1, _ = value_jacobian(th, s, a, PROBLEM, "active", small_batch=True)
+        _close(J1, J0, "J_Q")
+
+
+def test_float32_gives_the_batched_float32_results():
+    mpc = ParametricMPC(dtype=torch.float32)
+    th = mpc.theta().detach()
+    s = random_states(5, 4).float()
+    with torch.no_grad():
+        ref = solve_mpc(th.expand(5, -1), s, None, PROBLEM, "active", small_batch=False)
+        got = solve_mpc(th.expand(5, -1), s, None, PROBLEM, "active", small_batch=True)
+    assert got.value.dtype == torch.float32 and got.action.dtype == torch.float32
+    assert torch.equal(got.value, ref.value) or float((got.value - ref.value).abs().max()) <= 1e-5
+    assert float((got.action - ref.action).abs().max()) <= 1e-6
+    v, J, _ = value_jacobian(th.expand(5, -1), s, None, PROBLEM, "active", small_batch=True)
+    assert J.dtype == torch.float32
+
+
+def test_results_pickle_and_read_lazily():
+    with torch.no_grad():
+        res = ParametricMPC()(random_states(2, 0))
+    import pickle
+    back = pickle.loads(pickle.dumps(res))
+    assert torch.equal(back.states, res.states) and back.qp.H.shape == res.qp.H.shape
+    assert [f.name for f in dataclasses.fields(res)][:3] == ["value", "action", "states"]
+    assert res.failures() == ""
+
+
+_coord = st.one_of(st.floats(-1.6, 1.6, allow_nan=False), st.sampled_from([0.0, 1.0, -1.0]),
+                   st.integers(-12, 12).map(lambda k: 0.25 * k), st.floats(-4.0, 4.0, allow_nan=False))
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(kind=st.sampled_from(["paper", "dup", "unstable"]), noise=st.sampled_from([0.0, 0.05, 0.2]),
+       seed=st.integers(0, 10_000), states=st.lists(st.tuples(_coord, _coord), min_size=1, max_size=5),
+       mode=st.sampled_from(["v", "q", "q_pi"]), action=st.sampled_from([-1.0, 1.0, 0.3]),
+       backend=st.sampled_from(["active", "daqp"]), warm=st.booleans())
+def test_property_small_path_equals_batched_path(kind, noise, seed, states, mode, action, backend, warm):
+    """States on bounds, saturating states, plans landing exactly on a bound, duplicated rows
+    (dependent active sets: the small path must decline or agree) and an unstable model (ill-
+    conditioned QPs): statuses, reasons, values, actions, duals and J_Q of the two paths agree."""
+    pb, th = _theta(kind, noise, seed)
+    s = torch.tensor(states, dtype=torch.float64)
+    if kind == "dup":
+        s[:, 1] = s[:, 0]
+    n = s.shape[0]
+    a = None
+    if mode == "q":
+        a = torch.full((n, 1), action, dtype=torch.float64)
+    elif mode == "q_pi":
+        with torch.no_grad():
+            pi = solve_mpc(th.expand(n, -1), s, None, pb, backend, small_batch=False)
+        a = torch.where(pi.ok.unsqueeze(-1), pi.action, torch.zeros_like(pi.action)).clamp(-1.0, 1.0)
+    ws = None
+    if warm:
+        with torch.no_grad():
+            ws = solve_mpc(th.expand(n, -1), s.flip(0), a if a is None else a.flip(0), pb, backend,
+                           small_batch=False).active
+    ref, direct = compare(pb, th, s, a, backend=backend, warm=ws)
+    if kind == "paper" and bool(ref.ok.all()) and direct is None:
+        pytest.fail("the small path declined a batch of well-posed paper QPs that the torch path solved")
+    if bool(ref.ok.all()):
+        _, J0, _ = value_jacobian(th.expand(n, -1), s, a, pb, backend, small_batch=False)
+        _, J1, _ = value_jacobian(th.expand(n, -1), s, a, pb, backend, small_batch=True)
+        _close(J1, J0, "J_Q")
+
+
+@pytest.mark.parametrize("name,pb,theta", CASES, ids=[c[0] for c in CASES])
+def test_model_jacobian_written_out_equals_autograd(name, pb, theta):
+    """J_f written out (affine in A, B, b) against vmap(jacrev(predict)); per-sample thetas."""
+    from torch_rlmpc.jacobians import model_jacobian, model_jacobian_autograd
+    g = torch.Generator().manual_seed(2)
+    n = 9
+    th = theta().expand(n, -1) + 0.1 * torch.randn(n, pb.num_params, generator=g, dtype=torch.float64)
+    x = torch.randn(n, pb.nx, generator=g, dtype=torch.float64)
+    u = torch.randn(n, pb.nu, generator=g, dtype=torch.float64)
+    f, J = model_jacobian(th, x, u, pb)
+    assert torch.equal(J, model_jacobian_autograd(th, x, u, pb))
+    from torch_rlmpc.qp import predict
+    assert torch.equal(f, predict(th, x, u, pb))

@@ -1,0 +1,1149 @@
+"""The small-batch path: the same QPs built and solved in numpy and DAQP's C solver, no torch per operation.
+
+At batch 1 the torch path costs torch's per-operation overhead (some hundred small tensor
+operations), not arithmetic: a 10-input QP needs a 10 x 10 factorisation and a few matrix products.
+Here the condensed QP (:func:`torch_rlmpc.qp.build_qp`'s arithmetic) is built in numpy, solved
+exactly on the warm-start active set (the reduced KKT system of :mod:`torch_rlmpc.kkt`, the same
+equations), updated by the primal-dual active-set rule up to the backend's ``max_iter`` times, and
+what is left gets DAQP's active set (warm-started from the last guess) and the same exact solve.
+
+The path only returns results it can certify the way :func:`torch_rlmpc.kkt.certify` does on its
+fast path: every sample the exact solution on a well-posed active set (the same condition estimate
+of the Schur complement), with a relative KKT residual at most the backend's ``tol`` and a largest
+absolute violation at most half its ``accept_tol``, a Hessian that factors with an estimated
+condition number at most 1e12 and a PSD S. Anything else (a degenerate or ill-conditioned set, a
+non-convex or non-finite QP, a straggler DAQP does not settle) returns None and the caller solves the
+whole batch on the torch path, which owns every other status. Values, actions, duals and statuses
+are then those of the torch path (the same unique solution of a strictly convex QP with independent
+active rows; tests compare them to 1e-9).
+
+J_Q (:func:`value_jacobian_small`) is the Lagrangian sensitivity of the *uncondensed* problem, with
+the costates of the dynamics from a backward recursion: ``dL/dtheta`` of the condensed Lagrangian
+equals it for any primal-dual point (the costates zero the state derivative of the uncondensed
+Lagrangian, which is the condensed one where the dynamics hold), so it equals the torch route's
+autograd of the condensed Lagrangian to rounding.
+
+When it is used (:func:`eligible`): no autograd needed, a CPU batch of at most
+:data:`SMALL_BATCH_MAX` problems, a backend that declares ``small_batch`` (``active``, ``daqp``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .kkt import RANK_TOL, QPSolution, _probe
+from .problem import LinearMPCProblem
+from .qp import MPCQP
+
+SMALL_BATCH_MAX = 16
+"""Largest batch solved on this path (measured crossover with the batched torch path: see the README's speed section)."""
+S_PSD_TOL = 1e-10          # as functional.S_PSD_TOL (not imported: functional imports this module)
+BOUND_TOL = 1e-9           # as kkt._on_bound's tolerance (canonical duals)
+INF = 1e30                 # DAQP's infinity
+
+
+class _Decline(Exception):
+    """This batch is not for the small path (the torch path solves it)."""
+
+
+def eligible(n: int, device, backend, needs_grad: bool) -> bool:
+    """Whether a batch of ``n`` problems goes to the small path (see the module docstring)."""
+    return (not needs_grad and 1 <= n <= SMALL_BATCH_MAX and getattr(backend, "small_batch", False)
+            and torch.device(device).type == "cpu")
+
+
+@dataclass
+class _Consts:
+    """The problem's fixed data of one QP kind (V or Q) as numpy arrays, cached on the problem."""
+
+    N: int
+    nx: int
+    nu: int
+    steps: int
+    n_u: int
+    offset: int
+    disc: np.ndarray        # (N+1,)
+    Qc: np.ndarray          # (nx, nx)
+    Rc: np.ndarray          # (nu, nu)
+    Rk: np.ndarray          # (n_u, n_u) kron(diag(2 gamma^i), R) of the free inputs
+    bidx: np.ndarray        # (nb,)
+    w: np.ndarray           # (m2,)
+    xu_f: np.ndarray        # (nb,) finite upper bounds (0 where infinite)
+    xl_f: np.ndarray
+    fin_u: np.ndarray       # (m2,) bool
+    fin_l: np.ndarray
+    ub: np.ndarray          # (n_u,)
+    lb: np.ndarray
+    valid: np.ndarray       # (m,) bool
+    hconst: np.ndarray      # (m2 + 2 n_u,) the right-hand sides of the nn, bu and bl rows
+    wmax: float             # max |w| (0 without slacks)
+    all_valid: bool
+    m2: int
+    m: int
+    rho: float
+    slices: dict
+    tidx: np.ndarray        # (N+1, steps): which power A^k B is block (i, j) of T (N: zero)
+    layout: object          # the RowLayout
+    bounded: tuple
+    tensors: tuple          # w, ub, lb as tensors
+
+
+def _consts(pb: LinearMPCProblem, fixed: bool) -> _Consts:
+    key = ("small", fixed)
+    c = pb._cache.get(key)
+    if c is not None:
+        return c
+    N, nx, nu = pb.horizon, pb.nx, pb.nu
+    steps = N - 1 if fixed else N
+    disc = pb.gamma ** np.arange(N + 1, dtype=np.float64)
+    offset = 1 if fixed else 0
+    Rc = np.array(pb.input_cost, dtype=np.float64)
+    bidx = np.array(pb.bounded, dtype=np.int64)
+    nb = len(bidx)
+    w = (disc[:N, None] * np.array(pb.slack_weight)[bidx][None, :]).reshape(N * nb)
+    xl, xu = np.array(pb.x_lower)[bidx], np.array(pb.x_upper)[bidx]
+    layout = pb.rows(fixed)
+    c = _Consts(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, disc=disc,
+                Qc=np.array(pb.state_cost, dtype=np.float64), Rc=Rc,
+                Rk=np.kron(np.diag(2.0 * disc[offset:N]), Rc) if steps else np.zeros((0, 0)),
+                bidx=bidx, w=w, xu_f=np.where(np.isfinite(xu), xu, 0.0), xl_f=np.where(np.isfinite(xl), xl, 0.0),
+                fin_u=np.tile(np.isfinite(xu), N), fin_l=np.tile(np.isfinite(xl), N),
+                ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
+                valid=np.array(layout.valid),
+                wmax=float(np.abs(w).max()) if w.size else 0.0,
+                hconst=np.concatenate([np.zeros(layout.m2), np.tile(np.array(pb.u_upper), steps),
+                                       -np.tile(np.array(pb.u_lower), steps)]),
+                all_valid=all(layout.valid), m2=layout.m2, m=layout.m,
+                rho=float(pb.slack_ridge), slices=dict(pb.param_slices), layout=layout,
+                tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
+                               for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
+                tensors=(torch.from_numpy(w.copy()), torch.from_numpy(np.tile(np.array(pb.u_upper), steps)),
+                         torch.from_numpy(np.tile(np.array(pb.u_lower), steps))))
+    pb._cache[key] = c
+    return c
+
+
+@dataclass
+class _QP:
+    """The condensed QP in numpy (:class:`torch_rlmpc.qp.MPCQP`'s fields). Arrays of the parameters
+    alone (``H``, ``T``, ``Tfull``) have a leading dimension of 1 when the batch shares one theta."""
+
+    H: np.ndarray           # (n1, n_u, n_u)
+    q: np.ndarray           # (n, n_u)
+    const: np.ndarray       # (n,)
+    T: np.ndarray           # (n1, m2, n_u)
+    hu: np.ndarray          # (n, m2)
+    hl: np.ndarray          # (n, m2)
+    c: np.ndarray           # (n, N+1, nx)
+    Tfull: np.ndarray       # (n1, N+1, nx, n_u)
+    const_rows: np.ndarray  # (n1, m2) bool: rows that do not depend on u
+    k: _Consts
+    theta: np.ndarray       # (n1, p)
+    action: Optional[np.ndarray]
+    param: Optional["_Param"] = None   # the shared theta's cache, when built from it
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[0]
+
+
+def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> _QP:
+    """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
+    and ``action (n, nu)`` or None: :func:`torch_rlmpc.qp.build_qp`'s arithmetic in numpy."""
+    k = _consts(pb, action is not None)
+    N, nx, nu, n_u, off = k.N, k.nx, k.nu, k.n_u, k.offset
+    n1, n = theta.shape[0], state.shape[0]
+    sl = k.slices
+    A = theta[:, sl["A"]].reshape(n1, nx, nx)
+    Bm = theta[:, sl["B"]].reshape(n1, nx, nu)
+    bvec = theta[:, sl["b"]]
+    S = theta[:, sl["S"]].reshape(n1, nx, nx)
+    f = theta[:, sl["f"]]
+    fx, fu = f[:, :nx], f[:, nx:]
+    # powers P_i = A^i; x_i = P_i s + sum_{j<i} P_j b + sum_{t<i} P_{i-1-t} B u_t
+    P = np.empty((n1, N + 1, nx, nx))
+    P[:, 0] = np.eye(nx)
+    for i in range(N):
+        P[:, i + 1] = A @ P[:, i]
+    AB = np.concatenate([P[:, :N] @ Bm[:, None], np.zeros((n1, 1, nx, nu))], axis=1)     # (n1, N+1, nx, nu)
+    Tfull = AB[:, k.tidx].transpose(0, 1, 3, 2, 4).reshape(n1, N + 1, nx, n_u)
+    Pb = np.matmul(P[:, :N], bvec[:, None, :, None])[..., 0]                          # (n1, N, nx)
+    cb = np.concatenate([np.zeros((n1, 1, nx)), np.cumsum(Pb, axis=1)], axis=1)
+    c = np.matmul(P, state[:, None, :, None])[..., 0] + cb                          # (n, N+1, nx)
+    if action is not None:
+        c[:, 1:] += np.matmul(AB[:, :N], action[:, None, :, None])[..., 0]
+    disc = k.disc
+    Ts, cs = Tfull[:, :N], c[:, :N]
+    X = Ts.reshape(n1, N * nx, n_u)
+    Xt = X.transpose(0, 2, 1)
+    QT = (k.Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)
+    Qcs = cs @ k.Qc
+    S_sym = 0.5 * (S + S.transpose(0, 2, 1))
+    TN, cN = Tfull[:, N], c[:, N]
+    TNt = TN.transpose(0, 2, 1)
+    H = Xt @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * (TNt @ (S_sym @ TN))
+    if k.steps:
+        H = H + k.Rk
+    H = 0.5 * (H + H.transpose(0, 2, 1))
+    Sc = np.matmul(cN[:, None, :], S_sym.transpose(0, 2, 1))[:, 0]            # (n, nx)
+    g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                               # (n1, N, nx)
+    wd = (2.0 * disc[:N]).reshape(1, N, 1)
+    q = (np.matmul(Xt, (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
+         + (2.0 * disc[N]) * np.matmul(TNt, Sc[..., None])[..., 0]
+         + (disc[off:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(-1, n_u))
+    const = ((disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2))
+             + theta[:, sl["V0"]][:, 0])
+    if action is not None:
+        const = const + ((action @ k.Rc) * action).sum(-1) + (fu * action).sum(-1)
+    bidx, nb = k.bidx, len(k.bidx)
+    x_up = k.xu_f + theta[:, sl["x_ub"]][:, bidx]
+    x_lo = k.xl_f + theta[:, sl["x_lb"]][:, bidx]
+    c_rows = cs[:, :, bidx].reshape(n, N * nb)
+    T = Ts[:, :, bidx].reshape(n1, N * nb, n_u)
+    hu = np.tile(x_up, (1, N)) - c_rows
+    hl = c_rows - np.tile(x_lo, (1, N))
+    if not k.all_valid:
+        hu = np.where(k.fin_u, hu, 0.0)
+        hl = np.where(k.fin_l, hl, 0.0)
+    return _QP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
+               const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
+
+
+# ---- a shared theta: its QP data once, the state's part as affine maps ---------------------------
+
+PARAM_CACHE = 8
+"""Parameter sets whose QP data are kept per problem and QP kind (the policy and update solves of a run share one)."""
+MASK_CACHE = 512
+"""Active sets whose factorised reduced KKT system is kept per parameter set."""
+
+
+@dataclass
+class _Param:
+    """The QP data of one theta that do not depend on the state (and action), and affine maps
+    ``e -> data`` for those that do (``e = s`` for V, ``e = [s; a]`` for Q): the QP data are affine
+    in ``e`` and the constant quadratic, so ``c = c0 + e Ce`` etc. hold exactly (to rounding)."""
+
+    qp0: _QP                # the QP at e = 0 (H, T, Tfull, const_rows with a leading 1)
+    Ce: np.ndarray          # (ne, (N+1) nx)
+    Qe: np.ndarray          # (ne, n_u)
+    Hue: np.ndarray         # (ne, m2)
+    Hle: np.ndarray         # (ne, m2)
+    Kq: np.ndarray          # (ne, ne)
+    kl: np.ndarray          # (ne,)
+    declined: bool          # the data checks failed (the torch path owns this theta)
+    ops: dict               # active set (bytes) -> _Operator
+    daqp: Optional[tuple] = None   # DAQP's form of the theta part (see _daqp_dense)
+    tensors: Optional[tuple] = None   # H, T, Tfull as tensors (see _theta_tensors)
+    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs
+    dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
+    cr: Optional[np.ndarray] = None   # indices of the constant state rows
+
+
+def _param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> _Param:
+    store = pb._cache.setdefault(("small-param", fixed), {})
+    key = theta1.tobytes()
+    hit = store.get(key)
+    if hit is not None:
+        return hit
+    k = _consts(pb, fixed)
+    nx, nu = k.nx, k.nu
+    ne = nx + (nu if fixed else 0)
+    E = np.concatenate([np.zeros((1, ne)), np.eye(ne)], 0)
+    qb = build(theta1, E[:, :nx], E[:, nx:] if fixed else None, pb)
+    flat_c = qb.c.reshape(ne + 1, -1)
+    qp0 = _QP(H=qb.H, q=qb.q[:1], const=qb.const[:1], T=qb.T, hu=qb.hu[:1], hl=qb.hl[:1], c=qb.c[:1],
+              Tfull=qb.Tfull, const_rows=qb.const_rows, k=k, theta=theta1, action=None if not fixed else qb.action[:1])
+    # the constant's quadratic part from the state map: x_i = c0_i + e Ce_i
+    N = k.N
+    Ce = (flat_c[1:] - flat_c[:1])                                      # (ne, (N+1) nx)
+    Ci = Ce.reshape(ne, N + 1, nx).transpose(1, 0, 2)                   # (N+1, ne, nx)
+    S = theta1[0, k.slices["S"]].reshape(nx, nx)
+    S_sym = 0.5 * (S + S.T)
+    Kq = np.einsum("i,iak,kl,ibl->ab", k.disc[:N], Ci[:N], k.Qc, Ci[:N]) + k.disc[N] * Ci[N] @ S_sym @ Ci[N].T
+    if fixed:
+        Kq[nx:, nx:] += k.Rc
+    c1 = qb.const[1:] - qb.const[0]                                     # const(e_j) - k0 = kl_j + K_jj
+    p = _Param(cr=np.flatnonzero(qb.const_rows[0]), qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
+               Kq=Kq, kl=c1 - np.diagonal(Kq), declined=False, ops={})
+    try:
+        check_data(qp0)
+    except _Decline:
+        p.declined = True
+    if len(store) >= PARAM_CACHE:
+        store.pop(next(iter(store)))
+    store[key] = p
+    return p
+
+
+def build_shared(p: _Param, state: np.ndarray, action: Optional[np.ndarray]) -> _QP:
+    """The QPs of a batch sharing the theta of ``p``: ``state (n, nx)``, ``action (n, nu)`` or None."""
+    q0 = p.qp0
+    e = state if action is None else np.concatenate([state, action], -1)
+    n = e.shape[0]
+    const = q0.const + e @ p.kl + ((e @ p.Kq) * e).sum(-1)
+    return _QP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
+               c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
+               const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
+
+
+# ---- checks before solving ----------------------------------------------------------------------
+
+def _well(M: np.ndarray, Minv_p: np.ndarray, p: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
+    """:func:`torch_rlmpc.kkt._well_conditioned`'s estimate ``max diag(M) p' M^-1 p <= |p|^2 / RANK_TOL``."""
+    dia = np.abs(np.diagonal(M, axis1=-2, axis2=-1))
+    if valid is not None:
+        dia = dia * valid
+    est = dia.max(-1) * (p * Minv_p).sum(-1)
+    return est <= (p * p).sum(-1) / RANK_TOL
+
+
+def check_data(qp: _QP) -> None:
+    """Raise :class:`_Decline` unless every QP is finite and convex with a well-conditioned Hessian
+    and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
+    k = qp.k
+    if not (np.isfinite(qp.H).all() and np.isfinite(qp.q).all() and np.isfinite(qp.hu).all()
+            and np.isfinite(qp.hl).all() and np.isfinite(qp.const).all() and np.isfinite(qp.T).all()):
+        raise _Decline
+    nx = k.nx
+    S = qp.theta[:, k.slices["S"]].reshape(-1, nx, nx)
+    S2 = S + S.transpose(0, 2, 1)
+    scale = np.maximum(np.abs(S2).max((-2, -1)), 2.0)
+    try:
+        np.linalg.cholesky(S2 + (S_PSD_TOL * scale)[:, None, None] * np.eye(nx))
+        np.linalg.cholesky(qp.H)
+    except np.linalg.LinAlgError:
+        raise _Decline from None
+    n_u = k.n_u
+    if n_u:
+        p = _probe_np(n_u)
+        y = np.linalg.solve(qp.H, np.broadcast_to(p, qp.H.shape[:-1])[..., None])[..., 0]
+        if not _well(qp.H, y, p).all():
+            raise _Decline
+
+
+_PROBES = {}
+
+
+def _probe_np(k: int) -> np.ndarray:
+    if k not in _PROBES:
+        _PROBES[k] = _probe(k, torch.float64, "cpu").numpy().copy()
+    return _PROBES[k]
+
+
+# ---- the reduced KKT system on an active set (kkt._system / kkt._solve in numpy) ---------------
+
+def _split(k: _Consts, v: np.ndarray):
+    m2, n_u = k.m2, k.n_u
+    return v[:, :m2], v[:, m2:2 * m2], v[:, 2 * m2:3 * m2], v[:, 3 * m2:3 * m2 + n_u], v[:, 3 * m2 + n_u:]
+
+
+def normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> np.ndarray:
+    """:func:`torch_rlmpc.kkt.normalise` (without the half mode): ``(n, m)`` bool."""
+    if score is None and qp.n == 1 and qp.param is not None:
+        # a warm start of one QP: the result depends on the mask and the signs of the constant rows only
+        cr = qp.const_rows[0]
+        key = mask.tobytes() + (qp.hu[0][cr] < 0).tobytes() + (qp.hl[0][cr] < 0).tobytes()
+        out = qp.param.norm.get(key)
+        if out is None:
+            out = _normalise(qp, mask, None)
+            if len(qp.param.norm) >= MASK_CACHE:
+                qp.param.norm.pop(next(iter(qp.param.norm)))
+            qp.param.norm[key] = out
+        return out
+    return _normalise(qp, mask, score)
+
+
+def _normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray]) -> np.ndarray:
+    k = qp.k
+    up, lo, nn, bu, bl = _split(k, mask)
+    has_up, has_lo = k.valid[:k.m2], k.valid[k.m2:2 * k.m2]
+    if not k.all_valid:
+        up, lo = up & has_up, lo & has_lo
+    if score is not None:
+        su, sl, _, sbu, sbl = _split(k, score)
+        both = up & lo
+        up, lo = up & ~(both & (sl > su)), lo & ~(both & (sl <= su))
+        bboth = bu & bl
+        bu, bl = bu & ~(bboth & (sbl > sbu)), bl & ~(bboth & (sbl <= sbu))
+    else:
+        lo = lo & ~up
+        bl = bl & ~bu
+    const = qp.const_rows
+    cup, clo = qp.hu < 0, qp.hl < 0
+    if not k.all_valid:
+        cup, clo = cup & has_up, clo & has_lo
+    up = np.where(const, cup, up)
+    lo = np.where(const, clo & ~cup, lo)
+    nn = np.where(const, ~(cup | clo), nn)
+    nn = nn | ~(up | lo)
+    return np.concatenate([up, lo, nn, bu, bl], axis=-1)
+
+
+def solve_on(qp: _QP, mask: np.ndarray):
+    """The exact solution on the active sets ``mask (n, m)``: ``(u, sigma, lam, well (n,) bool)``.
+
+    ``well``: the Schur complement of the equality rows is well conditioned (the estimate of
+    :meth:`torch_rlmpc.kkt._Factors.well`); where it is not, the point is meaningless."""
+    if qp.n == 1 and qp.param is not None:
+        out = _solve_cached(qp, mask)
+        if out is not None:
+            return out
+    k = qp.k
+    n, m2, n_u, rho = qp.n, k.m2, k.n_u, k.rho
+    up, lo, nn, bu, bl = _split(k, mask)
+    side = up | lo
+    pen = (side & ~nn).astype(np.float64)
+    eqs = (side & nn).astype(np.float64)
+    sgn = 1.0 - 2.0 * lo
+    T = qp.T
+    r = sgn[..., None] * T                                               # (n, m2, n_u)
+    hr = np.where(lo, qp.hl, qp.hu)
+    Hp = qp.H + rho * (T.transpose(0, 2, 1) @ (pen[..., None] * T))      # (n, n_u, n_u)
+    qv = qp.q + np.matmul((pen * (k.w - rho * hr))[:, None, :], r)[:, 0]
+    E = np.concatenate([eqs, (bu | bl).astype(np.float64)], axis=-1)     # (n, m2 + n_u)
+    counts = E.sum(-1).astype(np.int64)
+    kmax = int(counts.max()) if n else 0
+    if kmax == 0:
+        u = np.linalg.solve(Hp, -qv[..., None])[..., 0]
+        mu = np.zeros_like(E)
+        well = np.ones(n, dtype=bool)
+    else:
+        bsgn = 1.0 - 2.0 * bl
+        C = np.concatenate([r, bsgn[..., None] * np.eye(n_u)], axis=1)   # (n, m2 + n_u, n_u)
+        d = np.concatenate([hr, np.where(bl, -k.lb, k.ub)], axis=-1)
+        order = np.argsort(-E, axis=-1, kind="stable")[:, :kmax]
+        valid = (np.arange(kmax)[None, :] < counts[:, None]).astype(np.float64)
+        Cc = np.take_along_axis(C, order[..., None], axis=1) * valid[..., None]      # (n, kmax, n_u)
+        dc = np.take_along_axis(d, order, axis=1) * valid
+        Y = np.linalg.solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
+        y0, W = Y[..., :1], Y[..., 1:]                                   # Hp^-1 (-qv), Hp^-1 Cc'
+        Sm = Cc @ W
+        ii = np.arange(kmax)
+        Sm[:, ii, ii] += 1.0 - valid
+        rhs = valid * (Cc @ y0)[..., 0] - dc
+        p = _probe_np(kmax) * valid
+        bad = np.zeros(n, dtype=bool)
+        try:
+            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))         # (n, kmax, 2)
+        except np.linalg.LinAlgError:
+            # dependent equality rows (too many bounds held at once): regularised as kkt._solve does
+            # (huge multipliers send the offending rows to penalty mode at the next update); never well
+            for i in range(n):
+                try:
+                    np.linalg.cholesky(Sm[i])
+                    np.linalg.solve(Sm[i], rhs[i])
+                except np.linalg.LinAlgError:
+                    bad[i] = True
+            scale = np.maximum(np.abs(np.diagonal(Sm, axis1=-2, axis2=-1)).max(-1), 1.0)
+            Sm = Sm + ((1e-10 * scale * bad)[:, None] * valid)[:, :, None] * np.eye(kmax)
+            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
+        muc = Z[..., 0]
+        well = (_well(Sm, Z[..., 1], p, valid) | (valid[:, 0] == 0)) & ~bad
+        u = (y0 - W @ muc[..., None])[..., 0]
+        mu = np.zeros_like(E)
+        np.put_along_axis(mu, order, muc * valid, axis=1)
+    mu_s, mu_b = mu[:, :m2], mu[:, m2:]
+    sigma = pen * (np.matmul(r, u[..., None])[..., 0] - hr)
+    lam_side = eqs * mu_s + pen * (k.w + rho * sigma)
+    lam = np.concatenate([lam_side * up, lam_side * lo, (1.0 - pen) * (k.w - eqs * mu_s), mu_b * bu, mu_b * bl],
+                         axis=-1)
+    return u, sigma, lam, well & np.isfinite(u).all(-1)
+
+
+@dataclass
+class _Operator:
+    """The reduced KKT system of one active set of one theta, factorised (see :func:`solve_on`)."""
+
+    up: np.ndarray          # (m2,) bool, and lo, bu, bl likewise
+    lo: np.ndarray
+    bu: np.ndarray
+    bl: np.ndarray
+    pen: np.ndarray         # (m2,) float
+    eqs: np.ndarray         # (m2,) float
+    r: np.ndarray           # (m2, n_u) signed T rows
+    rp: np.ndarray          # (n_u, m2) r' diag(pen)
+    LH: np.ndarray          # Cholesky factor of Hp
+    s_idx: np.ndarray       # equality-mode state rows
+    b_idx: np.ndarray       # held input bounds
+    C: np.ndarray           # (k, n_u) the equality rows
+    bval: np.ndarray        # (len(b_idx),) their bound values
+    W: np.ndarray           # (n_u, k) Hp^-1 C'
+    LS: Optional[np.ndarray]  # Cholesky factor of the Schur complement C Hp^-1 C'
+    well: bool
+    p_idx: np.ndarray       # penalty-mode state rows, and where their data and duals sit:
+    p_pos: np.ndarray       # ... their right-hand side in [hu; hl]
+    pos_pen: np.ndarray     # ... their dual in lam
+    rpp: np.ndarray         # (n_u, len(p_idx)) their signed T rows, transposed
+    w_p: np.ndarray         # their weights
+    s_pos: np.ndarray       # the equality rows' right-hand side in [hu; hl]
+    pos_side: np.ndarray    # ... their dual in lam (up or lo block)
+    pos_nn: np.ndarray      # ... their nonnegativity row in lam
+    pos_b: np.ndarray       # the held input bounds' duals in lam
+    d0: np.ndarray          # (k,) the equality rows' right-hand sides with the state rows' left 0
+    lam0: np.ndarray        # (m,) the duals' constant part (w on free rows' nn, on equality rows' nn, on penalty rows)
+
+
+def _operator(p: "_Param", mask: np.ndarray) -> Optional[_Operator]:
+    """The factorised system of active set ``mask (m,)`` for the theta of ``p`` (cached); None where a
+    factorisation fails (a degenerate set: the vectorised :func:`solve_on` regularises it)."""
+    key = mask.tobytes()
+    op = p.ops.get(key, False)
+    if op is not False:
+        return op
+    from scipy.linalg import lapack
+    qp = p.qp0
+    k = qp.k
+    m2, n_u, rho = k.m2, k.n_u, k.rho
+    up, lo, nn, bu, bl = mask[:m2], mask[m2:2 * m2], mask[2 * m2:3 * m2], mask[3 * m2:3 * m2 + n_u], mask[3 * m2 + n_u:]
+    side = up | lo
+    pen = (side & ~nn).astype(np.float64)
+    eqs = (side & nn).astype(np.float64)
+    T = qp.T[0]
+    r = (1.0 - 2.0 * lo)[:, None] * T
+    Hp = qp.H[0] + rho * (T.T @ (pen[:, None] * T))
+    s_idx = np.flatnonzero(eqs)
+    b_idx = np.flatnonzero(bu | bl)
+    C = np.concatenate([r[s_idx], (1.0 - 2.0 * bl[b_idx])[:, None] * np.eye(n_u)[b_idx]], 0)
+    LH, info = lapack.dpotrf(Hp, lower=1, clean=1)
+    op = None
+    if info == 0:
+        W, _ = lapack.dpotrs(LH, C.T.copy(), lower=1) if C.shape[0] else (np.zeros((n_u, 0)), 0)
+        LS, well = None, True
+        if C.shape[0]:
+            Sm = C @ W
+            LS, info_s = lapack.dpotrf(Sm, lower=1, clean=1)
+            if info_s == 0:
+                pr = _probe_np(C.shape[0])
+                y, _ = lapack.dpotrs(LS, pr, lower=1)
+                well = bool(_well(Sm[None], y[None], pr[None])[0])
+            else:
+                LS = None
+        if LS is not None or not C.shape[0]:
+            p_idx = np.flatnonzero(pen)
+            lo_i = lo.astype(np.int64)
+            bval = np.where(bl, -k.lb, k.ub)[b_idx]
+            lam0 = np.zeros(k.m)
+            free = ~side
+            lam0[2 * m2:3 * m2][free] = k.w[free]
+            lam0[2 * m2 + s_idx] = k.w[s_idx]
+            pos_pen = p_idx + m2 * lo_i[p_idx]
+            lam0[pos_pen] = k.w[p_idx]
+            op = _Operator(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, rp=(r * pen[:, None]).T, LH=LH,
+                           s_idx=s_idx, b_idx=b_idx, C=C, bval=bval, W=W, LS=LS, well=well,
+                           p_idx=p_idx, p_pos=p_idx + m2 * lo_i[p_idx], pos_pen=pos_pen,
+                           rpp=np.ascontiguousarray(r[p_idx].T), w_p=k.w[p_idx],
+                           s_pos=s_idx + m2 * lo_i[s_idx], pos_side=s_idx + m2 * lo_i[s_idx], pos_nn=2 * m2 + s_idx,
+                           pos_b=np.where(bl[b_idx], 3 * m2 + n_u + b_idx, 3 * m2 + b_idx),
+                           d0=np.concatenate([np.zeros(len(s_idx)), bval]), lam0=lam0)
+    if len(p.ops) >= MASK_CACHE:
+        p.ops.pop(next(iter(p.ops)))
+    p.ops[key] = op
+    return op
+
+
+def _solve_cached(qp: _QP, mask: np.ndarray):
+    """:func:`solve_on` for one QP of a cached theta, by its cached factorisation; None if there is none."""
+    op = _operator(qp.param, mask[0])
+    if op is None:
+        return None
+    k = qp.k
+    h_ul = np.concatenate([qp.hu[0], qp.hl[0]])
+    q = qp.q[0]
+    if op.p_idx.size:
+        hr_p = h_ul[op.p_pos]
+        q = q + op.rpp @ (op.w_p - k.rho * hr_p)
+    y0 = _potrs(op.LH, -q)
+    ns = op.s_idx.size
+    if op.LS is not None:
+        d = op.d0.copy()
+        d[:ns] = h_ul[op.s_pos]
+        mu_c = _potrs(op.LS, op.C @ y0 - d)
+        u = y0 - op.W @ mu_c
+    else:
+        mu_c = op.d0
+        u = y0
+    lam = op.lam0.copy()
+    sigma = np.zeros(k.m2)
+    if ns:
+        lam[op.pos_side] = mu_c[:ns]
+        lam[op.pos_nn] -= mu_c[:ns]
+    if op.b_idx.size:
+        lam[op.pos_b] = mu_c[ns:]
+    if op.p_idx.size:
+        sp = op.r[op.p_idx] @ u - hr_p
+        sigma[op.p_idx] = sp
+        lam[op.pos_pen] += k.rho * sp
+    return u[None], sigma[None], lam[None], np.array([op.well and bool(np.isfinite(u).all())])
+
+
+def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.linalg import lapack
+    x, _ = lapack.dpotrs(L, b, lower=1)
+    return x
+
+
+def _h(qp: _QP) -> np.ndarray:
+    """The right-hand sides of all rows ``(n, m)`` (0 on absent rows)."""
+    return np.concatenate([qp.hu, qp.hl, np.broadcast_to(qp.k.hconst, (qp.n, qp.k.hconst.shape[0]))], axis=-1)
+
+
+def _Gz(qp: _QP, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    Tu = np.matmul(qp.T, u[..., None])[..., 0]
+    return np.concatenate([Tu - sigma, -Tu - sigma, -sigma, u, -u], axis=-1)
+
+
+def _amax(v: np.ndarray) -> np.ndarray:
+    return v.max(-1) if v.shape[-1] else np.zeros(v.shape[0])
+
+
+def relative_parts(qp: _QP, u, sigma, lam):
+    """:func:`torch_rlmpc.kkt._relative_parts`: ``(res (n,), numerator (n,), slack (n, m))``."""
+    k = qp.k
+    m2, n_u = k.m2, k.n_u
+    lam_v = lam if k.all_valid else np.where(k.valid, lam, 0.0)
+    lup, llo, lnn = lam_v[:, :m2], lam_v[:, m2:2 * m2], lam_v[:, 2 * m2:3 * m2]
+    gu = np.matmul((lup - llo)[:, None, :], qp.T)[:, 0] + lam_v[:, 3 * m2:3 * m2 + n_u] - lam_v[:, 3 * m2 + n_u:]
+    r_u = np.matmul(qp.H, u[..., None])[..., 0] + qp.q + gu
+    r_s = k.rho * sigma + k.w - lup - llo - lnn
+    h = _h(qp)
+    slack = h - _Gz(qp, u, sigma)
+    if not k.all_valid:
+        slack = np.where(k.valid, slack, 0.0)
+    num = np.maximum.reduce([_amax(np.abs(r_u)), _amax(np.abs(r_s)), np.maximum(-slack.min(-1), 0.0),
+                             np.maximum(-lam_v.min(-1), 0.0), np.abs((lam_v * slack).sum(-1))])
+    if not k.all_valid:
+        num = np.maximum(num, _amax(np.abs(lam - lam_v)))
+    scale = 1.0 + np.maximum(_amax(np.abs(qp.q)), k.wmax) + np.abs(h).max(-1) + np.abs(lam_v).max(-1)
+    res = num / scale
+    bad = ~np.isfinite(res)
+    if bad.any():
+        res, num = np.where(bad, np.inf, res), np.where(bad, np.inf, num)
+    return res, num, slack
+
+
+def _select(qp: _QP, j: np.ndarray) -> _QP:
+    shared = qp.H.shape[0] == 1 and qp.n != 1
+    pj = slice(None) if shared else j
+    return _QP(H=qp.H[pj], q=qp.q[j], const=qp.const[j], T=qp.T[pj], hu=qp.hu[j], hl=qp.hl[j], c=qp.c[j],
+               Tfull=qp.Tfull[pj], const_rows=qp.const_rows[pj], k=qp.k, theta=qp.theta[pj],
+               action=None if qp.action is None else qp.action[j], param=qp.param)
+
+
+def _daqp_dense(qp: _QP, i: int):
+    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's :class:`_Param`).
+
+    The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
+    general rows (absent ones left out)."""
+    if qp.param is not None and qp.param.daqp is not None:
+        return qp.param.daqp
+    k = qp.k
+    m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    pi = 0 if qp.H.shape[0] == 1 else i
+    Hd = np.zeros((nz, nz))
+    Hd[:n_u, :n_u] = qp.H[pi]
+    Hd[n_u:, n_u:] = k.rho * np.eye(m2)
+    T, eye = qp.T[pi], np.eye(m2)
+    Ad = np.ascontiguousarray(np.concatenate([np.concatenate([T, -eye], 1)[vu], np.concatenate([-T, -eye], 1)[vl]], 0))
+    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -INF)])
+    out = (Hd, Ad, lower)
+    if qp.param is not None:
+        qp.param.daqp = out
+    return out
+
+
+def _daqp_masks(qp: _QP, guess: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """DAQP's active sets, one QP at a time, warm-started from ``guess (n, m)``: ``(mask, found (n,))``."""
+    import daqp
+    k = qp.k
+    n, m2, n_u, nz = qp.n, k.m2, k.n_u, k.n_u + k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    nvu = int(vu.sum())
+    mask = np.zeros((n, k.m), dtype=bool)
+    found = np.zeros(n, dtype=bool)
+    inf_s = np.full(m2, INF)
+    for i in range(n):
+        Hd, Ad, lower = _daqp_dense(qp, i)
+        upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
+        qd = np.concatenate([qp.q[i], k.w])
+        g = guess[i]
+        gu, gl, gn = g[:m2], g[m2:2 * m2], g[2 * m2:3 * m2]
+        sense = np.concatenate([g[3 * m2:3 * m2 + n_u] | g[3 * m2 + n_u:], gn & ~(gu | gl), gu[vu], gl[vl]]).astype(np.intc)
+        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower, sense)
+        if exitflag < 1 or x is None:
+            continue
+        lam = np.asarray(info["lam"])
+        z_u, z_s = x[:n_u], x[n_u:]
+        full = np.zeros(k.m)
+        rows = np.maximum(lam[nz:], 0.0)
+        full[:m2][vu] = rows[:nvu]
+        full[m2:2 * m2][vl] = rows[nvu:]
+        full[2 * m2:3 * m2] = np.maximum(-lam[n_u:nz], 0.0)
+        full[3 * m2:3 * m2 + n_u] = np.maximum(lam[:n_u], 0.0)
+        full[3 * m2 + n_u:] = np.maximum(-lam[:n_u], 0.0)
+        Tu = qp.T[0 if qp.T.shape[0] == 1 else i] @ z_u
+        h = np.concatenate([qp.hu[i], qp.hl[i], k.hconst])
+        slack = h - np.concatenate([Tu - z_s, -Tu - z_s, -z_s, z_u, -z_u])
+        mask[i] = (full > slack) & k.valid
+        found[i] = True
+    return mask, found
+
+
+SMALL_TRIES = 1
+"""Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
+goes to DAQP (measured: see the README's speed section)."""
+
+
+def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int, c: float,
+             use_daqp: bool):
+    """Certified exact solutions of every QP of the batch, or :class:`_Decline`.
+
+    Tries the warm start (or the unconstrained solution), then DAQP's active set warm-started from
+    it (without DAQP: up to ``max_iter`` primal-dual active-set updates).
+    Returns ``(u, sigma, lam, mask, residual, bound, iterations, slack)``."""
+    k = qp.k
+    n = qp.n
+    mask = normalise(qp, np.zeros((n, k.m), dtype=bool) if warm is None else warm)
+    out_u = np.zeros((n, k.n_u))
+    out_s = np.zeros((n, k.m2))
+    out_l = np.zeros((n, k.m))
+    out_m = np.zeros((n, k.m), dtype=bool)
+    out_r = np.full(n, np.inf)
+    out_b = np.full(n, np.inf)
+    out_sl = np.zeros((n, k.m))
+    done = np.zeros(n, dtype=bool)
+    idx = np.arange(n)
+    sub = qp
+    iters = 0
+    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    for it in range(max(tries, 1)):
+        iters = it + 1
+        u, s, lam, well = solve_on(sub, mask)
+        res, num, slack = relative_parts(sub, u, s, lam)
+        passed = well & (res <= tol)
+        if passed.any():
+            j = idx[passed]
+            out_u[j], out_s[j], out_l[j], out_m[j], out_r[j], out_b[j], out_sl[j] = \
+                u[passed], s[passed], lam[passed], mask[passed], res[passed], num[passed], slack[passed]
+            done[j] = True
+        go = ~passed
+        if not go.any():
+            break
+        if not go.all():
+            sub, u, s, lam, slack, idx = _select(sub, go), u[go], s[go], lam[go], slack[go], idx[go]
+            mask = mask[go]
+        if it + 1 < tries:
+            score = lam - c * slack
+            mask = normalise(sub, score > 0, score)
+    if not done.all():
+        if not use_daqp:
+            raise _Decline
+        guess, found = _daqp_masks(sub, mask)
+        if not found.all():
+            raise _Decline
+        guess = normalise(sub, guess)
+        u, s, lam, well = solve_on(sub, guess)
+        res, num, slack = relative_parts(sub, u, s, lam)
+        if not (well & (res <= tol)).all():
+            raise _Decline
+        out_u[idx], out_s[idx], out_l[idx], out_m[idx], out_r[idx], out_b[idx], out_sl[idx] = \
+            u, s, lam, guess, res, num, slack
+    if not (out_b <= 0.5 * accept_tol).all():
+        raise _Decline              # the scaled check decides this one (torch path)
+    return out_u, out_s, out_l, out_m, out_r, out_b, iters, out_sl
+
+
+def _dense(p: _Param):
+    """``(Hd (nz, nz), Gd (m, nz))``: the theta's QP in dense form (absent rows zero), cached."""
+    if p.dense is None:
+        qp = p.qp0
+        k = qp.k
+        m2, n_u = k.m2, k.n_u
+        Hd = np.zeros((n_u + m2, n_u + m2))
+        Hd[:n_u, :n_u] = qp.H[0]
+        Hd[n_u:, n_u:] = k.rho * np.eye(m2)
+        T, I_s, I_u = qp.T[0], np.eye(m2), np.eye(n_u)
+        Z_su, Z_us = np.zeros((m2, n_u)), np.zeros((n_u, m2))
+        Gd = np.block([[T, -I_s], [-T, -I_s], [Z_su, -I_s], [I_u, Z_us], [-I_u, Z_us]])
+        Gd[~k.valid] = 0.0
+        p.dense = (Hd, np.ascontiguousarray(Gd))
+    return p.dense
+
+
+def _one_residual(qp: _QP, u, sigma, lam):
+    """:func:`relative_parts` of one QP of a cached theta (1-D arrays, the dense form):
+    ``(res, numerator, slack (m,))`` as floats and an array."""
+    k = qp.k
+    Hd, Gd = _dense(qp.param)
+    z = np.concatenate([u, sigma])
+    qd = np.concatenate([qp.q[0], k.w])
+    r = Hd @ z + qd + lam @ Gd
+    h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])
+    slack = h - Gd @ z
+    num = max(float(np.abs(r).max()) if r.size else 0.0, -float(slack.min()), -float(lam.min()),
+              abs(float(lam @ slack)), 0.0)
+    scale = 1.0 + max(float(np.abs(qd).max()) if qd.size else 0.0, 0.0) + float(np.abs(h).max()) \
+        + float(np.abs(lam).max())
+    res = num / scale
+    if not np.isfinite(res):
+        return float("inf"), float("inf"), slack
+    return res, num, slack
+
+
+def _one_daqp(qp: _QP, guess: np.ndarray) -> Optional[np.ndarray]:
+    """DAQP's active set of one QP of a cached theta, warm-started from ``guess (m,)``: its working
+    set (the rows with non-zero multipliers), or None where DAQP finds no solution."""
+    import daqp
+    k = qp.k
+    m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    Hd, Ad, lower = _daqp_dense(qp, 0)
+    upper = np.concatenate([k.ub, np.full(m2, INF), qp.hu[0][vu], qp.hl[0][vl]])
+    qd = np.concatenate([qp.q[0], k.w])
+    g = guess
+    gu, gl, gn = g[:m2], g[m2:2 * m2], g[2 * m2:3 * m2]
+    sense = np.concatenate([g[3 * m2:3 * m2 + n_u] | g[3 * m2 + n_u:], gn & ~(gu | gl), gu[vu], gl[vl]]).astype(np.intc)
+    x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower, sense)
+    if exitflag < 1 or x is None:
+        return None
+    lam = np.asarray(info["lam"])
+    mask = np.zeros(k.m, dtype=bool)
+    rows = lam[nz:] > 0
+    nvu = int(vu.sum())
+    mask[:m2][vu] = rows[:nvu]
+    mask[m2:2 * m2][vl] = rows[nvu:]
+    mask[2 * m2:3 * m2] = lam[n_u:nz] < 0
+    mask[3 * m2:3 * m2 + n_u] = lam[:n_u] > 0
+    mask[3 * m2 + n_u:] = lam[:n_u] < 0
+    return mask
+
+
+def _one_try(qp: _QP, mask: np.ndarray):
+    """The exact solve of one QP on ``mask (m,)`` and its residual:
+    ``(u, sigma, lam, well, res, num, slack)`` (1-D arrays and floats)."""
+    out = _solve_cached(qp, mask[None])
+    if out is None:                         # a singular system: the regularised batched solve
+        out = solve_on(_QP(**{**qp.__dict__, "param": None}), mask[None])
+    u, sigma, lam, well = (v[0] for v in out)
+    res, num, slack = _one_residual(qp, u, sigma, lam)
+    return u, sigma, lam, bool(well), res, num, slack
+
+
+def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int, c: float,
+              use_daqp: bool):
+    """:func:`solve_qp` for one QP of a cached theta (``qp.n == 1``, ``qp.param`` set), with 1-D
+    arrays and the factorisations of the active sets met before (cached per theta)."""
+    k = qp.k
+    mask = normalise(qp, np.zeros((1, k.m), dtype=bool) if warm is None else warm)[0]
+    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    it = 0
+    while True:
+        it += 1
+        u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
+        if well and res <= tol:
+            break
+        if it >= max(tries, 1):
+            if not use_daqp:
+                raise _Decline
+            guess = _one_daqp(qp, mask)
+            if guess is None:
+                raise _Decline
+            mask = _normalise(qp, guess[None], None)[0]
+            u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
+            if not (well and res <= tol):
+                raise _Decline
+            break
+        score = lam - c * slack
+        mask = _normalise(qp, (score > 0)[None], score[None])[0]
+    if not num <= 0.5 * accept_tol:
+        raise _Decline
+    return (u[None], sigma[None], lam[None], mask[None], np.array([res]), np.array([num]), it, slack[None])
+
+
+def canonical_duals(qp: _QP, lam: np.ndarray) -> np.ndarray:
+    """:func:`torch_rlmpc.kkt.canonical_duals`: the duals of a constant row on its bound split equally."""
+    k = qp.k
+    m2 = k.m2
+    if qp.n == 1 and qp.param is not None:
+        cr = qp.param.cr
+        if not (np.abs(qp.hu[0, cr]) <= BOUND_TOL).any() and not (np.abs(qp.hl[0, cr]) <= BOUND_TOL).any():
+            return lam
+    on_up = qp.const_rows & (np.abs(qp.hu) <= BOUND_TOL)
+    on_lo = qp.const_rows & (np.abs(qp.hl) <= BOUND_TOL) & ~on_up
+    if not k.all_valid:
+        on_up, on_lo = on_up & k.valid[:m2], on_lo & k.valid[m2:2 * m2]
+    if not (on_up | on_lo).any():
+        return lam
+    lam = lam.copy()
+    lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
+    half = 0.5 * (lup + llo + lnn)
+    lup[:] = np.where(on_up, half, lup)
+    llo[:] = np.where(on_lo, half, llo)
+    lnn[:] = np.where(on_up | on_lo, half, lnn)
+    return lam
+
+
+# ---- the result ----------------------------------------------------------------------------------
+
+def _t(a: np.ndarray, n: Optional[int] = None) -> Tensor:
+    t = torch.from_numpy(np.ascontiguousarray(a))
+    return t.expand(n, *t.shape[1:]) if (n is not None and t.shape[0] != n) else t
+
+
+def _theta_tensors(qp: _QP, n: int):
+    """``H, T, Tfull`` as tensors of batch n (a shared theta's made once)."""
+    p = qp.param
+    if p is None:
+        return _t(qp.H, n), _t(qp.T, n), _t(qp.Tfull, n)
+    if p.tensors is None:
+        p.tensors = (_t(qp.H), _t(qp.T), _t(qp.Tfull))
+    return tuple(t.expand(n, *t.shape[1:]) for t in p.tensors)
+
+
+def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound, iters, fallback: bool,
+            dtype: torch.dtype, slack: Optional[np.ndarray] = None):
+    """The :class:`~torch_rlmpc.functional.MPCResult` of certified solutions (every sample OK).
+
+    Value, action, inputs, status, residual, reason and the active set are made at once; the
+    predicted states, slacks, the QP and the raw solution when first read (the same tensors the
+    batched path gives, made only for a caller that reads them)."""
+    k = qp.k
+    n = qp.n
+    lam = canonical_duals(qp, lam)
+    if slack is None:
+        slack = _h(qp) - _Gz(qp, u, sigma)
+    active = (lam > slack) & k.valid if not k.all_valid else lam > slack
+    quad = 0.5 * np.matmul(u[:, None, :], np.matmul(qp.H, u[..., None]))[:, 0, 0]
+    value = quad + (qp.q * u).sum(-1) + (k.w * sigma).sum(-1) + 0.5 * k.rho * (sigma * sigma).sum(-1) + qp.const
+    uu = u if qp.action is None else np.concatenate([qp.action, u], axis=-1)
+    inputs = _t(uu.reshape(n, k.N, k.nu))
+    value_t, res_t = _t(value), _t(residual)
+    if dtype != torch.float64:
+        inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
+    zeros_i = torch.zeros(n, dtype=torch.int64)
+    return _result_class()(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
+                       reason=zeros_i, active_cache=_t(active),
+                       lazy=(qp, u, sigma, lam, mask, residual, bound, iters, fallback, dtype))
+
+
+def _lazy_parts(qp: _QP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):
+    """``(states, slacks, MPCQP, QPSolution)`` of a :class:`SmallResult`."""
+    k = qp.k
+    n = qp.n
+    K = k.N + 1
+    states = qp.c + np.matmul(qp.Tfull.reshape(-1, K * k.nx, k.n_u), u[..., None]).reshape(n, K, k.nx)
+    nb = len(k.bidx)
+    sl = sigma.reshape(n, k.N, nb)
+    if nb != k.nx:
+        full = np.zeros((n, k.N, k.nx))
+        full[:, :, k.bidx] = sl
+        sl = full
+    H_t, T_t, Tfull_t = _theta_tensors(qp, n)
+    w_t, ub_t, lb_t = k.tensors
+    tq = MPCQP(H=H_t, q=_t(qp.q), w=w_t.expand(n, -1), rho=k.rho, const=_t(qp.const), T=T_t,
+               hu=_t(qp.hu), hl=_t(qp.hl), ub=ub_t, lb=lb_t, layout=k.layout, c=_t(qp.c),
+               Tfull=Tfull_t, bounded=k.bounded, nu_step=k.nu,
+               fixed_action=None if qp.action is None else _t(qp.action))
+    zeros_i = torch.zeros(n, dtype=torch.int64)
+    sol = QPSolution(u=_t(u), sigma=_t(sigma), lam=_t(lam), status=zeros_i, residual=_t(residual),
+                     iterations=iters, fallback=torch.zeros(n, dtype=torch.bool) if fallback else None,
+                     reason=zeros_i.clone(), mask=_t(mask), exact=torch.ones(n, dtype=torch.bool), bound=_t(bound))
+    states_t, slacks_t = _t(states), _t(sl)
+    if dtype != torch.float64:
+        states_t, slacks_t = states_t.to(dtype), slacks_t.to(dtype)
+    return states_t, slacks_t, tq, sol
+
+
+def _make_result_class():
+    from .functional import MPCResult
+
+    class SmallResult(MPCResult):
+        """An :class:`~torch_rlmpc.functional.MPCResult` whose ``states``, ``slacks``, ``qp`` and
+        ``solution`` are made when first read (a controller in the loop reads only the action)."""
+
+        def __init__(self, *, value, action, inputs, status, residual, reason, active_cache, lazy):
+            d = self.__dict__
+            d.update(value=value, action=action, inputs=inputs, status=status, residual=residual, reason=reason,
+                     active_cache=active_cache, _lazy=lazy)
+
+        def _fill(self):
+            d = self.__dict__
+            if "_lazy" in d:
+                d["states"], d["slacks"], d["qp"], d["solution"] = _lazy_parts(*d.pop("_lazy"))
+
+        def __getattr__(self, name):          # only called for attributes not set yet
+            if name in ("states", "slacks", "qp", "solution") and "_lazy" in self.__dict__:
+                self._fill()
+                return self.__dict__[name]
+            raise AttributeError(name)
+
+        def __reduce__(self):
+            self._fill()
+            from .functional import MPCResult as Base
+            return (_rebuild, (Base, {f: getattr(self, f) for f in Base.__dataclass_fields__}))
+
+    return SmallResult
+
+
+def _rebuild(cls, kwargs):
+    return cls(**kwargs)
+
+
+_RESULT_CLASS = []
+
+
+def _result_class():
+    if not _RESULT_CLASS:
+        _RESULT_CLASS.append(_make_result_class())
+    return _RESULT_CLASS[0]
+
+
+def _np(t: Tensor) -> np.ndarray:
+    t = t.detach()
+    if t.dtype != torch.float64:
+        t = t.to(torch.float64)
+    return t.numpy() if t.is_contiguous() else np.ascontiguousarray(t.numpy())
+
+
+def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor]):
+    th = theta.detach()
+    if th.shape[0] > 1 and (th.stride(0) == 0 or bool((th == th[:1]).all())):
+        th = th[:1]
+    return _np(th), _np(state), None if action is None else _np(action)
+
+
+def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
+    if warm_start is None or not getattr(backend, "warm_start", False):
+        return None
+    if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
+        from .active_set import check_warm_start
+        check_warm_start(_Shape(n, m), warm_start)       # raises the usual error
+    w = warm_start.detach()
+    if w.dtype != torch.bool or w.device.type != "cpu":
+        w = w.to(device="cpu", dtype=torch.bool)
+    return w.numpy()
+
+
+@dataclass
+class _Shape:
+    n: int
+    m: int
+
+
+def _solve_np(theta, state, action, problem, backend, warm_start):
+    th, s, a = _numpy_inputs(theta, state, action)
+    if th.shape[0] == 1:
+        p = _param(th, problem, a is not None)
+        if p.declined:
+            raise _Decline
+        qp = build_shared(p, s, a)
+        # a sum of finite numbers that overflows declines too (harmless: the torch path decides)
+        if not np.isfinite(qp.q.sum() + qp.hu.sum() + qp.hl.sum() + qp.const.sum()):
+            raise _Decline
+    else:
+        qp = build(th, s, a, problem)
+        check_data(qp)
+    warm = _warm(warm_start, qp.n, qp.k.m, backend)
+    solver = solve_one if (qp.n == 1 and qp.param is not None) else solve_qp
+    out = solver(qp, warm, backend.tol, backend.accept_tol, getattr(backend, "max_iter", 0),
+                   getattr(backend, "c", 1.0), getattr(backend, "use_daqp", True))
+    return qp, out
+
+
+def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
+                warm_start: Optional[Tensor] = None):
+    """The small-batch path of :func:`torch_rlmpc.functional.solve_mpc` (same arguments, no autograd).
+
+    Args:
+        theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
+    Returns:
+        :class:`~torch_rlmpc.functional.MPCResult` (every sample OK, float64 tensors, or theta's
+        dtype), or None when the batch needs the torch path (see the module docstring).
+    """
+    try:
+        qp, (u, s, lam, mask, res, bound, iters, slack) = _solve_np(theta, state, action, problem, backend, warm_start)
+    except _Decline:
+        return None
+    return _result(qp, problem, u, s, lam, mask, res, bound, iters, backend.name == "active", theta.dtype, slack)
+
+
+def lagrangian_jacobian(qp: _QP, u: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """``dL/dtheta (n, p)`` at ``(u, lam)`` by the costates of the uncondensed problem.
+
+    With x the predicted states and u_i all inputs (u_0 = a for Q), the costates
+    ``p_N = 2 gamma^N S_sym x_N``, ``p_i = 2 gamma^i Q x_i + gamma^i f_x + A' p_{i+1} + (lam_up_i - lam_lo_i)``
+    (1 <= i < N, the state rows' duals placed on their coordinates) zero the state derivative of the
+    uncondensed Lagrangian; then ``dL/dA = sum_i p_{i+1} x_i'``, ``dL/dB = sum_i p_{i+1} u_i'``,
+    ``dL/db = sum_i p_{i+1}``, ``dL/df = sum_i gamma^i [x_i; u_i]``, ``dL/dS = gamma^N x_N x_N'``,
+    ``dL/dV0 = 1``, ``dL/dx_ub = -sum_i lam_up_i``, ``dL/dx_lb = sum_i lam_lo_i``.
+    """
+    k = qp.k
+    n, N, nx, nu, m2 = qp.n, k.N, k.nx, k.nu, k.m2
+    sl = k.slices
+    th = np.broadcast_to(qp.theta, (n, qp.theta.shape[1]))
+    A = th[:, sl["A"]].reshape(n, nx, nx)
+    S = th[:, sl["S"]].reshape(n, nx, nx)
+    fx = th[:, sl["f"]][:, :nx]
+    K = N + 1
+    x = qp.c + np.matmul(qp.Tfull.reshape(-1, K * nx, k.n_u), u[..., None]).reshape(n, K, nx)
+    uu = (u if qp.action is None else np.concatenate([qp.action, u], axis=-1)).reshape(n, N, nu)
+    nb, bidx = len(k.bidx), k.bidx
+    lup = lam[:, :m2].reshape(n, N, nb)
+    llo = lam[:, m2:2 * m2].reshape(n, N, nb)
+    if not k.all_valid:
+        lup = lup * k.valid[:m2].reshape(N, nb)
+        llo = llo * k.valid[m2:2 * m2].reshape(N, nb)
+    dlam = np.zeros((n, N, nx))
+    dlam[:, :, bidx] = lup - llo
+    disc = k.disc
+    S_sym = 0.5 * (S + S.transpose(0, 2, 1))
+    P = np.empty((n, K, nx))                    # P[:, i] = p_i, i = 1..N
+    P[:, N] = 2.0 * disc[N] * np.matmul(S_sym, x[:, N, :, None])[..., 0]
+    At = A.transpose(0, 2, 1)
+    xQ = x @ k.Qc                               # (n, K, nx)
+    for i in range(N - 1, 0, -1):
+        P[:, i] = (2.0 * disc[i]) * xQ[:, i] + disc[i] * fx + np.matmul(At, P[:, i + 1, :, None])[..., 0] + dlam[:, i]
+    Pn = P[:, 1:]                               # p_{i+1}, i = 0..N-1: (n, N, nx)
+    xs = x[:, :N]
+    J = np.zeros((n, th.shape[1]))
+    J[:, sl["V0"]] = 1.0
+    dn = disc[:N].reshape(1, N, 1)
+    J[:, sl["f"]] = np.concatenate([(dn * xs).sum(1), (dn * uu).sum(1)], axis=-1)
+    J[:, sl["S"]] = (disc[N] * x[:, N, :, None] * x[:, N, None, :]).reshape(n, nx * nx)
+    J[:, sl["A"]] = np.matmul(Pn.transpose(0, 2, 1), xs).reshape(n, nx * nx)
+    J[:, sl["B"]] = np.matmul(Pn.transpose(0, 2, 1), uu).reshape(n, nx * nu)
+    J[:, sl["b"]] = Pn.sum(1)
+    xub = np.zeros((n, nx))
+    xlb = np.zeros((n, nx))
+    xub[:, bidx] = -lup.sum(1)
+    xlb[:, bidx] = llo.sum(1)
+    J[:, sl["x_ub"]] = xub
+    J[:, sl["x_lb"]] = xlb
+    return J
+
+
+def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
+                         backend, warm_start: Optional[Tensor] = None):
+    """The small-batch path of :func:`torch_rlmpc.jacobians.value_jacobian` (the Lagrangian route).
+
+    Args:
+        theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
+    Returns:
+        ``(values (n,), J (n, p), result)`` as the torch route gives them, or None when the batch
+        needs the torch path.
+    """
+    try:
+        qp, (u, s, lam, mask, res, bound, iters, slack) = _solve_np(theta, state, action, problem, backend, warm_start)
+    except _Decline:
+        return None
+    result = _result(qp, problem, u, s, lam, mask, res, bound, iters, backend.name == "active", torch.float64, slack)
+    J = torch.from_numpy(lagrangian_jacobian(qp, u, canonical_duals(qp, lam)))
+    value = result.value
+    if theta.dtype != torch.float64:
+        value, J = value.to(theta.dtype), J.to(theta.dtype)
+        result = _result(qp, problem, u, s, lam, mask, res, bound, iters, backend.name == "active", theta.dtype, slack)
+    return value, J, result
