@@ -185,6 +185,10 @@ def test_dispatch_rule():
         assert isinstance(ParametricMPC(backend="daqp")(s), Small)
         assert not isinstance(ParametricMPC(backend="ipm")(s), Small)
         assert not isinstance(mpc(random_states(small.SMALL_BATCH_MAX + 1, 0)), Small)
+        big = ParametricMPC(POINTMASS, **pm.SCENARIOS["nominal"])          # 40 free inputs per QP
+        n_max = small.SMALL_WORK_MAX // (POINTMASS.horizon * POINTMASS.nu)
+        assert isinstance(big(torch.full((n_max, 4), 0.5, dtype=torch.float64)), Small)
+        assert not isinstance(big(torch.full((n_max + 1, 4), 0.5, dtype=torch.float64)), Small)
     res = mpc(s)                                        # parameters require grad: polished torch path
     assert not isinstance(res, Small) and res.value.requires_grad
     res.value.sum().backward()

@@ -198,7 +198,7 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
                                                or (action is not None and action.requires_grad))
     be = get_backend(backend)
     if small_batch is not False and not needs_grad and (
-            small.eligible(theta.shape[0], theta.device, be, needs_grad) or
+            small.eligible(theta.shape[0], theta.device, be, needs_grad, problem) or
             (small_batch and getattr(be, "small_batch", False) and theta.device.type == "cpu")):
         compute_dtype(theta.dtype)
         res = small.solve_small(theta, state, action, problem, be, warm_start)

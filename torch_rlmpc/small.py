@@ -24,7 +24,8 @@ Lagrangian, which is the condensed one where the dynamics hold), so it equals th
 autograd of the condensed Lagrangian to rounding.
 
 When it is used (:func:`eligible`): no autograd needed, a CPU batch of at most
-:data:`SMALL_BATCH_MAX` problems, a backend that declares ``small_batch`` (``active``, ``daqp``).
+:data:`SMALL_BATCH_MAX` problems and :data:`SMALL_WORK_MAX` free inputs in all, a backend that
+declares ``small_batch`` (``active``, ``daqp``).
 """
 from __future__ import annotations
 
@@ -39,8 +40,13 @@ from .kkt import RANK_TOL, QPSolution, _probe
 from .problem import LinearMPCProblem
 from .qp import MPCQP
 
-SMALL_BATCH_MAX = 16
-"""Largest batch solved on this path (measured crossover with the batched torch path: see the README's speed section)."""
+SMALL_BATCH_MAX = 32
+"""Largest batch solved on this path (0 turns the path off)."""
+SMALL_WORK_MAX = 480
+"""Largest batch x free inputs (n x N nu) solved on this path. Measured crossover with the batched
+torch path along closed-loop trajectories (one thread, README's speed section): the paper's QPs
+(10 inputs) are faster here up to batch 64 (0.4x the torch path's time), the point mass's
+(40 inputs) up to about 16 (0.5x at 8, 1.05x at 16, 1.5x at 32)."""
 S_PSD_TOL = 1e-10          # as functional.S_PSD_TOL (not imported: functional imports this module)
 BOUND_TOL = 1e-9           # as kkt._on_bound's tolerance (canonical duals)
 INF = 1e30                 # DAQP's infinity
@@ -50,10 +56,12 @@ class _Decline(Exception):
     """This batch is not for the small path (the torch path solves it)."""
 
 
-def eligible(n: int, device, backend, needs_grad: bool) -> bool:
-    """Whether a batch of ``n`` problems goes to the small path (see the module docstring)."""
-    return (not needs_grad and 1 <= n <= SMALL_BATCH_MAX and getattr(backend, "small_batch", False)
-            and torch.device(device).type == "cpu")
+def eligible(n: int, device, backend, needs_grad: bool, problem: Optional[LinearMPCProblem] = None) -> bool:
+    """Whether a batch of ``n`` problems goes to the small path: no autograd needed, CPU, a backend
+    that declares ``small_batch``, ``n <= SMALL_BATCH_MAX`` and ``n N nu <= SMALL_WORK_MAX``."""
+    work = n * (problem.horizon * problem.nu if problem is not None else 1)
+    return (not needs_grad and 1 <= n <= SMALL_BATCH_MAX and work <= SMALL_WORK_MAX
+            and getattr(backend, "small_batch", False) and torch.device(device).type == "cpu")
 
 
 @dataclass
