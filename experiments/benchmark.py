@@ -1,15 +1,17 @@
-"""Benchmark: QP backends against a compiled solver, and the cost of one learning step of the study.
+"""Benchmark: the MPC against a compiled solver, from one controller solve to the whole study.
 
-    python -m experiments.benchmark            # full table (a few minutes)
-    python -m experiments.benchmark --quick    # under a minute
+    python -m experiments.benchmark            # every table (several minutes)
+    python -m experiments.benchmark --quick    # under about a minute
     python -m experiments.benchmark --json bench.json
 
-Prints, on this machine: per backend and batch size, the forward solve time (V(s), cold, random
-states) and forward plus J_Q (Q(s, a) and its Lagrangian Jacobian); the compiled reference (DAQP, one
-QP at a time, no polishing) on the same QPs; the solvers side by side on the study's own QPs (one
-step of the study's runs, warm starts as the trainer uses them); the wall time of whole learning
-steps of the study's batch of runs; and the projected time of the full study (2 scenarios x 7
-strategies x 10 seeds x 5000 steps).
+Prints, on this machine, for the paper's problem and the point-mass problem (4 states, 2 inputs,
+N = 20): the policy latency (V(s) and pi(s), no autograd, warm-started along closed-loop
+trajectories) at batch 1, 16 and 256, side by side with the batched torch path, DAQP's C solver
+looped over the same QPs, and cvxpylayers when it is installed (an optional dependency of the
+benchmark only); the milliseconds per run-step of learning for R = 1, 14, 140 (and 1400) runs;
+per backend and batch size the cold forward and forward + J_Q times; the solvers side by side on
+the study's own QPs; and the projected time of the full study. Ratios are measured interleaved in
+one process (the machine's load moves absolute times); the main process uses one torch thread.
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import platform
 import statistics
 import sys
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -192,6 +194,187 @@ def full_study_seconds(device: str) -> float:
         return time.perf_counter() - t0
 
 
+# ---- the small end: one controller, one run ---------------------------------------------------------
+
+PEER_MS = 7.0
+"""The peer implementation's (CasADi + fatrop) milliseconds per learning step of one run (6.1-7.1 measured)."""
+
+
+class torch_path_only:
+    """Within the block every solve takes the batched torch path (the small-batch path is off)."""
+
+    def __enter__(self):
+        from torch_rlmpc import small
+        self._saved, small.SMALL_BATCH_MAX = small.SMALL_BATCH_MAX, 0
+
+    def __exit__(self, *exc):
+        from torch_rlmpc import small
+        small.SMALL_BATCH_MAX = self._saved
+
+
+def _case_mpc(case):
+    from torch_rlmpc import ParametricMPC
+    kw = {} if case.backend is None else {"backend": case.backend}
+    return ParametricMPC(case.problem, **case.scenarios["nominal"], **kw)
+
+
+def trajectories(case, batch: int, steps: int, device: str = "cpu"):
+    """States ``(steps, batch, nx)`` of ``batch`` closed loops of the case's plant under its nominal
+    MPC (plant seeds 0..batch-1), no learning."""
+    from torch_rlmpc.envs import PlantBatch
+    mpc = _case_mpc(case).to(device)
+    plants = PlantBatch([case.make_env(case.x0) for _ in range(batch)], case.problem.nx, case.problem.nu)
+    x = plants.reset(list(range(batch)))
+    alive = np.ones(batch, dtype=bool)
+    out, ws = [], None
+    with torch.no_grad():
+        for _ in range(steps):
+            out.append(x.clone())
+            res = mpc(x.to(device), warm_start=ws)
+            ws = res.active
+            u = torch.where(res.ok.unsqueeze(-1), res.action, torch.zeros_like(res.action)).cpu()
+            x, _, _ = plants.step(u, alive)
+    return torch.stack(out), mpc
+
+
+def _closed_loop_ms(mpc, states) -> float:
+    """Milliseconds per solve of the batch along the trajectory, each warm-started from the previous."""
+    ws = None
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        for s in states:
+            ws = mpc(s, warm_start=ws).active
+        return (time.perf_counter() - t0) / len(states) * 1e3
+
+
+def _dense_qps(mpc, states):
+    from torch_rlmpc.qp import build_qp
+    th = mpc.theta().detach()
+    qps = []
+    for s in states:
+        Hd, qd, Gd, hd = (t.cpu().numpy() for t in build_qp(th.expand(s.shape[0], -1), s, None, mpc.problem).dense())
+        qps.append((Hd, qd, Gd, hd))
+    return qps
+
+
+def _daqp_ms(qps) -> float:
+    """Milliseconds per batch of DAQP's C solver called once per QP (dense form, cold, no polishing)."""
+    import daqp
+    lower = np.full(qps[0][3].shape[1], -1e30)
+    t0 = time.perf_counter()
+    for Hd, qd, Gd, hd in qps:
+        for i in range(hd.shape[0]):
+            daqp.solve(Hd[i], qd[i], Gd[i], hd[i], lower)
+    return (time.perf_counter() - t0) / len(qps) * 1e3
+
+
+def _cvxpylayers_ms(qps, reps: int) -> Optional[float]:
+    """Milliseconds per batch of cvxpylayers (its default solver) on the same dense QPs, or None when
+    cvxpylayers is not installed (it is no dependency of the library)."""
+    try:
+        import cvxpy as cp
+        from cvxpylayers.torch import CvxpyLayer
+    except Exception:
+        return None
+    Hd, qd, Gd, hd = qps[0]
+    nz, m = Hd.shape[-1], hd.shape[-1]
+    L = cp.Parameter((nz, nz))
+    q, G, h = cp.Parameter(nz), cp.Parameter((m, nz)), cp.Parameter(m)
+    z = cp.Variable(nz)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(L.T @ z) + q @ z), [G @ z <= h])
+    layer = CvxpyLayer(prob, parameters=[L, q, G, h], variables=[z])
+    data = [tuple(torch.as_tensor(a) for a in (np.linalg.cholesky(Hd), qd, Gd, hd)) for Hd, qd, Gd, hd in qps]
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for args in data:
+            layer(*args)
+        times.append((time.perf_counter() - t0) / len(data) * 1e3)
+    return statistics.median(times)
+
+
+def policy_rows(case, batches: List[int], steps: int, reps: int, cvx_batches=(1, 256)) -> List[Dict]:
+    """Policy latency per batch: the library (its automatic path), the batched torch path, DAQP
+    looped over the same QPs, each interleaved ``reps`` times (medians); cvxpylayers where installed."""
+    rows = []
+    for B in batches:
+        n_steps = steps if B <= 16 else max(3, steps // 4)
+        states, mpc = trajectories(case, B, n_steps)
+        qps = _dense_qps(mpc, states)
+        lib, tor, dq = [], [], []
+        _closed_loop_ms(mpc, states)
+        for _ in range(reps):
+            lib.append(_closed_loop_ms(mpc, states))
+            dq.append(_daqp_ms(qps))
+            with torch_path_only():
+                tor.append(_closed_loop_ms(mpc, states))
+        with torch.no_grad():
+            ok = float(np.mean([float(mpc(s).ok.double().mean()) for s in states[:3]]))
+        med = {k: statistics.median(v) for k, v in (("lib", lib), ("torch", tor), ("daqp", dq))}
+        cvx = _cvxpylayers_ms(qps[:3], 1) if B in cvx_batches else None
+        rows.append({"problem": case.name, "batch": B, "library_ms": med["lib"], "torch_path_ms": med["torch"],
+                     "daqp_ms": med["daqp"], "ratio_vs_daqp": med["lib"] / med["daqp"],
+                     "torch_ratio_vs_daqp": med["torch"] / med["daqp"], "cvxpylayers_ms": cvx, "ok_fraction": ok})
+    return rows
+
+
+def case_runs(case, R: int):
+    """R runs of a case's study: scenarios x strategies x seeds in the study's order (R = 1: nominal, svd)."""
+    from torch_rlmpc.combine import STRATEGIES
+    from experiments.cases import RunSpec
+    if R == 1:
+        return [RunSpec("nominal", "svd", 0)]
+    names = list(STRATEGIES)
+    return [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(R)]
+
+
+def case_trainer(case, runs, config):
+    from torch_rlmpc.trainer import Trainer
+    theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
+    return Trainer(case.problem, theta, [case.make_env(case.x0) for _ in runs], [r.strategy for r in runs],
+                   [r.seed for r in runs], config, true_model=case.true_model, backend=case.backend)
+
+
+def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int) -> List[Dict]:
+    """Milliseconds per run-step of learning (wall per step / R) after ``warm`` steps, per R; for
+    R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks)."""
+    from torch_rlmpc.trainer import TrainerConfig
+    cfg = TrainerConfig(steps=10 ** 6)
+    k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
+    rows = []
+    for R in Rs:
+        runs = case_runs(case, R)
+        tr = case_trainer(case, runs, cfg)
+        tr.run(warm)
+        tr_t = None
+        if R <= 16:
+            tr_t = case_trainer(case, runs, cfg)
+            with torch_path_only():
+                tr_t.run(warm)
+        lib, tor = [], []
+        for _ in range(reps if R <= 140 else 1):
+            t0 = time.perf_counter()
+            tr.run(tr.t + k)
+            lib.append((time.perf_counter() - t0) / k / R * 1e3)
+            if tr_t is not None:
+                with torch_path_only():
+                    t0 = time.perf_counter()
+                    tr_t.run(tr_t.t + k)
+                    tor.append((time.perf_counter() - t0) / k / R * 1e3)
+        ms = statistics.median(lib)
+        rows.append({"problem": case.name, "R": R, "ms_per_run_step": ms,
+                     "torch_path_ms_per_run_step": statistics.median(tor) if tor else None,
+                     "x_faster_than_peer": PEER_MS / ms})
+    return rows
+
+
+def load_average() -> str:
+    try:
+        return " / ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
 def check_json_path(path: str) -> None:
     """--json must name a file in an existing, writable folder (checked with a probe file, before the
     benchmark runs); raises ValueError."""
@@ -217,8 +400,11 @@ def main(argv=None) -> int:
     p = Parser(prog="python -m experiments.benchmark", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller batches and fewer repetitions (under a minute)")
     p.add_argument("--json", default=None, help="write the headline numbers to this JSON file")
-    p.add_argument("--device", default="cpu", help="torch device for the torch backends (cpu or cuda)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device for the torch backends (cpu, or cuda: untested, no GPU was available)")
     p.add_argument("--backends", default="active,ipm,qpth,daqp", help="comma-separated backends to time")
+    p.add_argument("--smoke", action="store_true",
+                   help="a seconds-long run with tiny sizes, for the tests (its numbers mean nothing)")
     p.add_argument("--full-study", action="store_true",
                    help="also run the full default study once and report its measured wall time (~4 min)")
     args = p.parse_args(argv)
@@ -238,16 +424,56 @@ def main(argv=None) -> int:
         fail(name, "interrupted")
 
 
+def _fmt(v, spec=".3f"):
+    return "-" if v is None else format(v, spec)
+
+
 def _run(args, backends) -> int:
+    from experiments.cases import get_case
     from experiments.common import atomic_write_text
-    batches = [1, 16, 256] if args.quick else [1, 16, 256, 1024]
-    reps = 2 if args.quick else 5
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    torch.set_num_threads(1)          # small LAPACK calls under load: a second thread makes them very slow
+    smoke, quick = args.smoke, args.quick or args.smoke
+    batches = [1, 256] if quick else [1, 16, 256, 1024]
+    reps = 1 if smoke else (2 if quick else 5)
+    load0 = load_average()
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} thread"
     device_name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu"
-    print(f"# benchmark on {machine}, device {device_name}, float64, N = 10\n")
+    print(f"# benchmark on {machine}, device {device_name}, float64; load average at start {load0}\n")
+    cases = [get_case("paper"), get_case("pointmass")]
+
+    # 1. policy latency and run-steps, both problems, side by side
+    pol_batches = [1, 16] if smoke else [1, 16, 256]
+    traj = 4 if smoke else (12 if quick else 40)
+    prows = [r for c in cases for r in policy_rows(c, pol_batches, traj, 1 if smoke else (3 if quick else 5))]
+    print("Policy latency: V(s) and pi(s), no autograd, warm-started along closed-loop trajectories (ms per call of "
+          "the batch; library = its automatic path; torch path = every solve batched in torch; DAQP = its C solver "
+          "called once per QP on the same QPs, cold, no polishing):\n")
+    print("| problem | batch | library ms | torch path ms | DAQP looped ms | library / DAQP | torch path / DAQP | "
+          "cvxpylayers ms | OK fraction |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in prows:
+        print(f"| {r['problem']} | {r['batch']} | {r['library_ms']:.3f} | {r['torch_path_ms']:.3f} | {r['daqp_ms']:.3f} | "
+              f"{r['ratio_vs_daqp']:.2f} | {r['torch_ratio_vs_daqp']:.1f} | {_fmt(r['cvxpylayers_ms'])} | "
+              f"{r['ok_fraction']:.3f} |")
+    if all(r["cvxpylayers_ms"] is None for r in prows):
+        print("\n(cvxpylayers is not installed: its column is empty)")
+    Rs = {"paper": [1, 14] if smoke else ([1, 14, 140] if quick else [1, 14, 140, 1400]),
+          "pointmass": [1] if smoke else ([1, 14] if quick else [1, 14, 140, 1400])}
+    warm, steps = (12, 5) if smoke else ((20, 10) if quick else (100, 40))
+    srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3)]
+    print(f"\nLearning: ms per run-step (wall per step of R runs / R, after {warm} steps; torch path = every solve "
+          f"batched in torch, interleaved; the peer implementation, CasADi + fatrop: {PEER_MS} ms per step of one run):\n")
+    print("| problem | runs R | ms per run-step | torch path ms per run-step | x faster than the peer |")
+    print("|---|---|---|---|---|")
+    for r in srows:
+        print(f"| {r['problem']} | {r['R']} | {r['ms_per_run_step']:.3f} | {_fmt(r['torch_path_ms_per_run_step'])} | "
+              f"{r['x_faster_than_peer']:.1f} |")
+
+    # 2. the backends, cold, and the study's own QPs
     rows = backend_rows(batches, backends, reps, args.device)
     ref_n = 256
-    ref = daqp_reference(ref_n, 1 if args.quick else 3)
+    ref = daqp_reference(ref_n, 1 if quick else 3)
+    print("\nBackends, cold on random states (paper problem): forward = V(s); forward+J_Q = Q(s, a) and its Jacobian\n")
     print("| backend | batch | forward ms | forward+J_Q ms | us per QP (forward) | OK fraction |")
     print("|---|---|---|---|---|---|")
     for r in rows:
@@ -255,11 +481,9 @@ def _run(args, backends) -> int:
     print(f"| DAQP C solver looped (reference, no polish) | {ref_n} | {ref * ref_n / 1e3:.2f} | - | {ref:.1f} | - |")
     from torch_rlmpc.trainer import TrainerConfig
     study_backend = TrainerConfig().backend
-    R_list = [14] if args.quick else [14, 140]
-    steps = 10 if args.quick else 40
-    R_best = max(R_list)
-    qrows = study_qp_rows(R_best, 100, reps, args.device)
-    print(f"\nThe study's own QPs (one step of R = {R_best} runs after 100 learning steps), solvers side by side "
+    R_best = 14 if smoke else 140
+    qrows = study_qp_rows(R_best, 20 if quick else 100, reps, args.device)
+    print(f"\nThe study's own QPs (one step of R = {R_best} runs), solvers side by side "
           "(ms per batch; active warm = warm-started as the trainer does; DAQP = its C solver looped, no polish):\n")
     print("| problems | QPs | active warm ms | active cold ms | ipm ms | DAQP looped ms | warm: fraction left to the ipm |")
     print("|---|---|---|---|---|---|---|")
@@ -269,39 +493,38 @@ def _run(args, backends) -> int:
     tot = qrows[-1]
     us_warm = tot["active_warm_ms"] / tot["n"] * 1e3
     us_daqp = tot["daqp_loop_ms"] / tot["n"] * 1e3
-    per_run = {R: learning_step(R, steps, args.device, study_backend) for R in R_list}
     from experiments.compare import default_workers
     workers = default_workers()
-    per_run_workers = learning_step_workers(R_best, workers, steps, args.device, study_backend) if workers > 1 else None
-    best = min((r for r in rows if r["backend"] == study_backend), key=lambda r: r["us_per_qp"]) \
-        if any(r["backend"] == study_backend for r in rows) else min(rows, key=lambda r: r["us_per_qp"])
-    print(f"\n| runs R | ms per learning step (whole batch, backend {study_backend}) | ms per run-step | "
-          "projected full study (700 000 run-steps) |")
-    print("|---|---|---|---|")
-    for R, ms in per_run.items():
-        print(f"| {R} | {ms * R:.1f} | {ms:.3f} | {ms * FULL_STUDY_RUN_STEPS / 1e3 / 60:.1f} min |")
-    if per_run_workers is not None:
-        ms = per_run_workers
-        print(f"| {R_best} in {workers} worker processes (the study's default) | {ms * R_best:.1f} | {ms:.3f} | "
-              f"{ms * FULL_STUDY_RUN_STEPS / 1e3 / 60:.1f} min |")
+    per_run_workers = None
+    if not quick and workers > 1:
+        per_run_workers = learning_step_workers(R_best, workers, 40, args.device, study_backend)
+        print(f"\nR = {R_best} in {workers} worker processes (the study's default): "
+              f"{per_run_workers:.3f} ms per run-step ({PEER_MS / per_run_workers:.1f}x faster than the peer)")
     measured = full_study_seconds(args.device) if args.full_study else None
     if measured is not None:
         print(f"\nfull default study measured: {measured:.0f} s wall ({measured / 60:.1f} min), "
               f"{measured / FULL_STUDY_RUN_STEPS * 1e3:.3f} ms per run-step")
-    peer_ms = 7.0
-    headline = per_run_workers if per_run_workers is not None else per_run[R_best]
-    print(f"\nratios (one run, this machine): ms per run-step at R={R_best}: {headline:.3f} "
-          f"(peer CasADi+fatrop: {peer_ms} ms, {peer_ms / headline:.1f}x faster); "
-          f"study QPs: active warm {us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); "
-          f"best {best['backend']} forward (cold, random states) {best['us_per_qp']:.1f} us per QP at batch "
-          f"{best['batch']} vs DAQP looped {ref:.1f} ({best['us_per_qp'] / ref:.2f}x)")
+    p1 = next(r for r in prows if r["problem"] == "paper" and r["batch"] == 1)
+    r1 = next(r for r in srows if r["problem"] == "paper" and r["R"] == 1)
+    rb = next((r for r in srows if r["problem"] == "paper" and r["R"] == R_best), srows[-1])
+    load1 = load_average()
+    print(f"\nheadline (paper problem, one run of this benchmark): policy at batch 1 {p1['library_ms']:.3f} ms = "
+          f"{p1['ratio_vs_daqp']:.2f}x DAQP looped on the same QPs (torch path {p1['torch_ratio_vs_daqp']:.1f}x); "
+          f"one learning run {r1['ms_per_run_step']:.3f} ms per step ({r1['x_faster_than_peer']:.1f}x faster than the "
+          f"peer's {PEER_MS} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
+          f"{us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); load average at the end "
+          f"{load1}")
     if args.json:
-        payload = {"ms_per_run_step": headline, "ms_per_run_step_one_process": per_run[R_best],
-                   "workers": workers, "measured_full_study_s": measured, "runs": R_best, "us_per_qp": best["us_per_qp"],
-                   "us_per_qp_batch": best["batch"], "backend": study_backend, "device": device_name,
-                   "daqp_us_per_qp": ref, "study_us_per_qp_active_warm": us_warm,
-                   "study_us_per_qp_daqp_looped": us_daqp, "machine": machine, "table": rows,
-                   "study_qps": qrows, "projected_full_study_s": headline * FULL_STUDY_RUN_STEPS / 1e3}
+        headline = per_run_workers if per_run_workers is not None else rb["ms_per_run_step"]
+        payload = {"policy_ms_batch1": p1["library_ms"], "policy_ms_batch1_torch_path": p1["torch_path_ms"],
+                   "policy_daqp_ms_batch1": p1["daqp_ms"], "policy_ratio_vs_daqp_batch1": p1["ratio_vs_daqp"],
+                   "ms_per_step_R1": r1["ms_per_run_step"], "ms_per_step_R1_torch_path": r1["torch_path_ms_per_run_step"],
+                   f"ms_per_run_step_R{rb['R']}": rb["ms_per_run_step"], "ms_per_run_step": headline,
+                   "ms_per_run_step_workers": per_run_workers, "workers": workers, "runs": rb["R"],
+                   "us_per_qp": us_warm, "daqp_us_per_qp": us_daqp, "backend": study_backend, "device": device_name,
+                   "cold_daqp_us_per_qp": ref, "measured_full_study_s": measured, "machine": machine,
+                   "load_average": {"start": load0, "end": load1}, "policy": prows, "run_steps": srows,
+                   "table": rows, "study_qps": qrows, "cuda_tested": False}
         atomic_write_text(args.json, json.dumps(payload, indent=2))
     return 0
 

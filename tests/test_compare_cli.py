@@ -132,14 +132,16 @@ def test_shards_cover_the_runs_in_order_and_histories_merge_back():
 def test_benchmark_quick_writes_the_headline_json(tmp_path):
     import json
     path = str(tmp_path / "bench.json")
-    proc = run_cli("--quick", "--backends", "active", "--json", path, module="experiments.benchmark")
+    # --smoke: the benchmark's code paths at tiny sizes (its numbers mean nothing; no timing is asserted)
+    proc = run_cli("--smoke", "--backends", "active", "--json", path, module="experiments.benchmark")
     assert proc.returncode == 0, proc.stderr
     data = json.load(open(path))
-    for key in ("ms_per_run_step", "us_per_qp", "backend", "device"):
-        assert key in data, key
+    smoke_R = "ms_per_run_step_R14"         # --smoke stops at R = 14; --quick and the full run report R = 140
+    for key in ("policy_ms_batch1", "ms_per_step_R1", smoke_R, "us_per_qp", "daqp_us_per_qp", "ms_per_run_step"):
+        assert key in data and math.isfinite(data[key]) and data[key] > 0, key
     assert data["backend"] == "active" and data["device"] == "cpu"
-    assert data["ms_per_run_step"] > 0 and data["us_per_qp"] > 0
     assert "| active | 256 |" in proc.stdout and "DAQP C solver looped" in proc.stdout
+    assert "| paper | 1 |" in proc.stdout and "| pointmass | 1 |" in proc.stdout
     bad = run_cli("--backends", "nope", module="experiments.benchmark")
     assert bad.returncode == 2 and "unknown backend 'nope'" in bad.stderr and "Traceback" not in bad.stderr
 
