@@ -4,8 +4,8 @@ At batch 1 the torch path costs torch's per-operation overhead (some hundred sma
 operations), not arithmetic: a 10-input QP needs a 10 x 10 factorisation and a few matrix products.
 Here the condensed QP (:func:`torch_rlmpc.qp.build_qp`'s arithmetic) is built in numpy, solved
 exactly on the warm-start active set (the reduced KKT system of :mod:`torch_rlmpc.kkt`, the same
-equations), updated by the primal-dual active-set rule up to the backend's ``max_iter`` times, and
-what is left gets DAQP's active set (warm-started from the last guess) and the same exact solve.
+equations); what does not pass gets DAQP's active set and the same exact solve (without DAQP: up to
+the backend's ``max_iter`` updates by the primal-dual active-set rule).
 
 The path only returns results it can certify the way :func:`torch_rlmpc.kkt.certify` does on its
 fast path: every sample the exact solution on a well-posed active set (the same condition estimate
@@ -664,8 +664,9 @@ def _daqp_dense(qp: _QP, i: int):
     return out
 
 
-def _daqp_masks(qp: _QP, guess: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """DAQP's active sets, one QP at a time, warm-started from ``guess (n, m)``: ``(mask, found (n,))``."""
+def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
+    """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
+    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``."""
     import daqp
     k = qp.k
     n, m2, n_u, nz = qp.n, k.m2, k.n_u, k.n_u + k.m2
@@ -678,10 +679,7 @@ def _daqp_masks(qp: _QP, guess: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         Hd, Ad, lower = _daqp_dense(qp, i)
         upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
         qd = np.concatenate([qp.q[i], k.w])
-        g = guess[i]
-        gu, gl, gn = g[:m2], g[m2:2 * m2], g[2 * m2:3 * m2]
-        sense = np.concatenate([g[3 * m2:3 * m2 + n_u] | g[3 * m2 + n_u:], gn & ~(gu | gl), gu[vu], gl[vl]]).astype(np.intc)
-        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower, sense)
+        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
         if exitflag < 1 or x is None:
             continue
         lam = np.asarray(info["lam"])
@@ -701,6 +699,9 @@ def _daqp_masks(qp: _QP, guess: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return mask, found
 
 
+SKIP_UNCACHED = True
+"""A single QP whose warm start has no cached factorisation for its theta goes to DAQP directly
+(measured on one learning run: see the README's speed section)."""
 SMALL_TRIES = 1
 """Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
 goes to DAQP (measured: see the README's speed section)."""
@@ -710,8 +711,8 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
              use_daqp: bool):
     """Certified exact solutions of every QP of the batch, or :class:`_Decline`.
 
-    Tries the warm start (or the unconstrained solution), then DAQP's active set warm-started from
-    it (without DAQP: up to ``max_iter`` primal-dual active-set updates).
+    Tries the warm start (or the unconstrained solution), then DAQP's active set (without DAQP: up
+    to ``max_iter`` primal-dual active-set updates).
     Returns ``(u, sigma, lam, mask, residual, bound, iterations, slack)``."""
     k = qp.k
     n = qp.n
@@ -750,7 +751,7 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
     if not done.all():
         if not use_daqp:
             raise _Decline
-        guess, found = _daqp_masks(sub, mask)
+        guess, found = _daqp_masks(sub)
         if not found.all():
             raise _Decline
         guess = normalise(sub, guess)
@@ -802,9 +803,9 @@ def _one_residual(qp: _QP, u, sigma, lam):
     return res, num, slack
 
 
-def _one_daqp(qp: _QP, guess: np.ndarray) -> Optional[np.ndarray]:
-    """DAQP's active set of one QP of a cached theta, warm-started from ``guess (m,)``: its working
-    set (the rows with non-zero multipliers), or None where DAQP finds no solution."""
+def _one_daqp(qp: _QP) -> Optional[np.ndarray]:
+    """DAQP's active set of one QP of a cached theta (cold, as :func:`_daqp_masks`): its working set
+    (the rows with non-zero multipliers), or None where DAQP finds no solution."""
     import daqp
     k = qp.k
     m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
@@ -812,10 +813,7 @@ def _one_daqp(qp: _QP, guess: np.ndarray) -> Optional[np.ndarray]:
     Hd, Ad, lower = _daqp_dense(qp, 0)
     upper = np.concatenate([k.ub, np.full(m2, INF), qp.hu[0][vu], qp.hl[0][vl]])
     qd = np.concatenate([qp.q[0], k.w])
-    g = guess
-    gu, gl, gn = g[:m2], g[m2:2 * m2], g[2 * m2:3 * m2]
-    sense = np.concatenate([g[3 * m2:3 * m2 + n_u] | g[3 * m2 + n_u:], gn & ~(gu | gl), gu[vu], gl[vl]]).astype(np.intc)
-    x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower, sense)
+    x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
     if exitflag < 1 or x is None:
         return None
     lam = np.asarray(info["lam"])
@@ -849,15 +847,19 @@ def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float
     mask = normalise(qp, np.zeros((1, k.m), dtype=bool) if warm is None else warm)[0]
     tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
     it = 0
+    # a warm start whose system was never factorised for this theta (its first solves after a
+    # learning update) goes to DAQP at once: its first try fails more often than not there
+    cold = use_daqp and SKIP_UNCACHED and mask.tobytes() not in qp.param.ops
     while True:
         it += 1
-        u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
-        if well and res <= tol:
-            break
-        if it >= max(tries, 1):
+        if not cold:
+            u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
+            if well and res <= tol:
+                break
+        if cold or it >= max(tries, 1):
             if not use_daqp:
                 raise _Decline
-            guess = _one_daqp(qp, mask)
+            guess = _one_daqp(qp)
             if guess is None:
                 raise _Decline
             mask = _normalise(qp, guess[None], None)[0]
