@@ -531,8 +531,7 @@ def _train_shard(shard, shards, case_name, x0, runs, config, logdirs, checkpoint
 
         history = trainer.run(callback=after_step)
         rows = summary_rows(runs, history)
-        hp = [dict(h, scenario=r.scenario, problem=case_name) for h, r in zip(trainer.hparams(), runs)]
-        trainer.loggers.hparams(hp, {k: np.array([r[k] for r in rows], dtype=float) for k in
+        trainer.loggers.hparams(run_hparams(config, runs, case_name), {k: np.array([r[k] for r in rows], dtype=float) for k in
                                      ("final_cost_ma100", "final_param_error", "final_td_ma100")},
                                 step=trainer.t)
     finally:
@@ -682,11 +681,22 @@ def _train_in_workers(shards, shard_args, counters_start, bar, out, checkpoint_e
     return [results[i] for i in range(shards)]
 
 
-def write_results(out, runs, history, case, config, scenarios, strategies, seeds, extra_header="") -> List[dict]:
+def run_hparams(config, runs, problem: str) -> List[dict]:
+    """The hyperparameters of each run for TensorBoard's HPARAMS tab: the config, then the run's
+    strategy, seed and scenario, and the case study's name."""
+    import dataclasses
+    base = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in dataclasses.asdict(config).items()}
+    return [dict(base, strategy=r.strategy, seed=r.seed, scenario=r.scenario, problem=problem) for r in runs]
+
+
+def write_results(out, runs, history, case, config, scenarios, strategies, seeds, extra_header="",
+                  hparams_experiment=True) -> List[dict]:
     """Every output of a finished study, each written atomically as soon as it is known: the summaries
     first (summary.csv, summary.md, convergence.md), then history.npz, then the figures. Returns the
-    summary rows. Raises OSError (with the path) when a file cannot be written."""
-    from experiments.figures import paper_figures, read_png
+    summary rows. With ``hparams_experiment`` the run ``figures`` also holds the study's one hparams
+    experiment (every run's hyperparameters and their domains; see RunLoggers.experiment). Raises
+    OSError (with the path) when a file cannot be written."""
+    from experiments.figures import DESCRIPTIONS as FIGURE_DESCRIPTIONS, paper_figures, read_png
     rows = summary_rows(runs, history)
     atomic_write_text(os.path.join(out, "summary.csv"), csv_text(rows))
     header = (f"# Study summary: {case.description}\n\n{len(runs)} runs ({', '.join(scenarios)} x "
@@ -701,14 +711,16 @@ def write_results(out, runs, history, case, config, scenarios, strategies, seeds
     fig_logger = RunLoggers([os.path.join(out, "figures")])
     try:
         for name, path in figs.items():
-            fig_logger.image(f"figures/{name}", read_png(path), step=config.steps)
+            fig_logger.image(f"figures/{name}", read_png(path), step=config.steps, description=FIGURE_DESCRIPTIONS[name])
+        if hparams_experiment:
+            fig_logger.experiment(run_hparams(config, runs, case.name))
     finally:
         fig_logger.close()
     return rows
 
 
 def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_header="", checkpoint_every=0,
-              checkpoint=None, workers=1, problem="paper", x0=None, engine=None):
+              checkpoint=None, workers=1, problem="paper", x0=None, engine=None, hparams_experiment=True):
     """Run the study and write every output; returns (rows, history, wall seconds).
 
     The runs are dealt round-robin into ``workers`` shards, each advanced by its own Trainer in its
@@ -722,7 +734,8 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     ``<out>/checkpoints/step<k>/`` and, once all have, ``manifest.json`` marks the step complete.
     Worker processes exit when this process dies. ``engine`` (``experiments.engines``, entered;
     default: local worker processes) runs the shards, e.g. as Ray tasks. Raises OSError for a file
-    that cannot be written and :class:`StudyError` when a worker fails.
+    that cannot be written and :class:`StudyError` when a worker fails. ``hparams_experiment``: see
+    :func:`write_results` (a sweep of several studies writes one for all of them instead).
     """
     from tqdm import tqdm
     from experiments.cases import RunSpec, get_case
@@ -774,7 +787,8 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    rows = write_results(out, runs, history, case, config, scenarios, strategies, seeds, extra_header)
+    rows = write_results(out, runs, history, case, config, scenarios, strategies, seeds, extra_header,
+                         hparams_experiment)
     return rows, history, wall
 
 

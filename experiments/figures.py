@@ -14,6 +14,20 @@ import numpy as np  # noqa: E402
 from torch_rlmpc.history import moving_average  # noqa: E402
 from experiments.common import atomic_write  # noqa: E402
 
+FIG_DPI = 160
+"""Dots per inch of the figures: 7.5 inches wide makes 1200 px (TensorBoard shows images as
+thumbnails of its card width; "Show actual image size" shows them whole)."""
+FONT = {"font.size": 12, "axes.titlesize": 13, "legend.fontsize": 10}
+"""Text sizes of the figures: legible in a TensorBoard thumbnail of about 340 px."""
+DESCRIPTIONS = {
+    "fig1_baseline": "fig. 1 of the paper: one baseline (RL-only) run's states and input over time, with the bounds",
+    "fig2_stage_cost_nominal": "fig. 2: 100-step moving average of the stage cost per strategy, nominal initial model",
+    "fig3_param_error_nominal": "fig. 3: parameter error ||[A,B,b] - true|| per strategy, nominal initial model",
+    "fig4_td_error_nominal": "fig. 4: 100-step moving average of |TD error| per strategy, nominal initial model",
+    "fig5_stage_cost_poor": "fig. 5: 100-step moving average of the stage cost per strategy, poor initial model",
+    "fig6_param_error_poor": "fig. 6: parameter error ||[A,B,b] - true|| per strategy, poor initial model",
+}
+"""What each figure of :func:`paper_figures` shows (its TensorBoard description)."""
 COLORS = {"rl": "black", "sum": "tab:orange", "hierarchical": "tab:purple", "parallel": "tab:blue",
           "orthogonal": "tab:red", "nullspace": "tab:green", "svd": "tab:brown"}
 LABELS = {"rl": "baseline (RL only)", "sum": "weighted sum", "hierarchical": "hierarchical",
@@ -64,11 +78,23 @@ def _spans_decades(series: List[np.ndarray]) -> bool:
     return vals.size > 0 and vals.max() / max(vals.min(), 1e-300) > 30
 
 
+def _font(fn):
+    """Draw the figure of ``fn`` with the FONT sizes."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with plt.rc_context(FONT):
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+@_font
 def strategy_figure(path: str, curves: Dict[str, np.ndarray], title: str, ylabel: str,
                     lost: Dict[str, int] = None) -> str:
     """One curve per strategy (mean over seeds with a 95% band); log scale when the data span decades."""
     lost = lost or {}
-    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=FIG_DPI)
     log = _spans_decades([c for c in curves.values() if c.size])
     for strategy, series in curves.items():
         _band(ax, series, strategy, lost.get(strategy, 0), log)
@@ -78,12 +104,13 @@ def strategy_figure(path: str, curves: Dict[str, np.ndarray], title: str, ylabel
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3, which="both")
-    ax.legend(fontsize=8, ncol=2, loc="best")
+    ax.legend(ncol=2, loc="best")
     fig.tight_layout()
     save_figure(fig, path)
     return path
 
 
+@_font
 def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: str, case) -> str:
     """Every state and input of one run over time, with the constraint bounds.
 
@@ -93,7 +120,7 @@ def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: s
     pb = case.problem
     nx, nu = pb.nx, pb.nu
     actions = actions.reshape(actions.shape[0], -1)
-    fig, axes = plt.subplots(nx + nu, 1, figsize=(7.5, 2.0 * (nx + nu)), dpi=110, sharex=True, squeeze=False)
+    fig, axes = plt.subplots(nx + nu, 1, figsize=(7.5, 2.0 * (nx + nu)), dpi=FIG_DPI, sharex=True, squeeze=False)
     axes = axes[:, 0]
     t = np.arange(states.shape[0])
     for i in range(nx):
@@ -104,7 +131,7 @@ def baseline_figure(path: str, states: np.ndarray, actions: np.ndarray, title: s
                 ax.axhline(bound, color="tab:red", ls="--", lw=1, label="bounds" if k == 0 else None)
         ax.set_ylabel(f"${case.state_labels[i]}$")
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8, loc="upper right")
+    axes[0].legend(loc="upper right")
     for j in range(nu):
         ax = axes[nx + j]
         ax.plot(np.arange(actions.shape[0]), actions[:, j], lw=0.8, color="tab:green")

@@ -180,12 +180,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def _run_settings(engine, args, out, names, settings, configs, scenarios, strategies, all_rows) -> None:
-    """Run the study of every setting (appending its rows to ``all_rows``), then the figures."""
+    """Run the study of every setting (appending its rows to ``all_rows``), then the figures and the
+    one TensorBoard hparams experiment of all settings' runs (in the run <out>/figures)."""
+    from experiments.cases import RunSpec
+    from experiments.compare import run_hparams
+    from torch_rlmpc.logger import RunLoggers
+    hparams = []
     for setting, cfg in zip(settings, configs):
         label = ",".join(f"{k}={v}" for k, v in setting.items())
         sys.stderr.write(f"setting {label}\n")
         rows, _, _ = run_study(cfg, strategies, scenarios, args.seeds, os.path.join(out, label.replace(",", "_")),
-                               progress=not args.no_progress, workers=args.workers, engine=engine)
+                               progress=not args.no_progress, workers=args.workers, engine=engine,
+                               hparams_experiment=False)
+        hparams += run_hparams(cfg, [RunSpec(r["scenario"], r["strategy"], r["seed"]) for r in rows], "paper")
         for r in rows:
             all_rows.append(dict(r, setting=label, **setting))
         # the table so far, as soon as each setting is done (a stopped sweep keeps what it ran)
@@ -193,6 +200,11 @@ def _run_settings(engine, args, out, names, settings, configs, scenarios, strate
     os.makedirs(os.path.join(out, "figures"), exist_ok=True)
     for sc in scenarios:
         figure(os.path.join(out, "figures", f"sensitivity_{sc}.png"), all_rows, names, sc)
+    logger = RunLoggers([os.path.join(out, "figures")])
+    try:
+        logger.experiment(hparams)
+    finally:
+        logger.close()
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -11,7 +11,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from experiments.compare import load_study_checkpoint, main, run_study  # noqa: E402
+from experiments.compare import load_study_checkpoint, parse, run_study  # noqa: E402
 from experiments.engines import LocalEngine, RayEngine  # noqa: E402
 from torch_rlmpc.trainer import TrainerConfig  # noqa: E402
 
@@ -122,7 +122,7 @@ def test_engine_errors_are_one_line_before_any_file(argv, needle, tmp_path, monk
     monkeypatch.setitem(sys.modules, "ray", None)       # `import ray` raises ImportError: Ray not installed
     out = str(tmp_path / "x")
     with pytest.raises(SystemExit) as exc:
-        main([*argv, "--out", out, "--no-progress"])
+        parse([*argv, "--out", out, "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert exc.value.code == 2 and len(err) == 1 and needle in err[0], err
     assert not os.path.exists(out)
@@ -131,6 +131,7 @@ def test_engine_errors_are_one_line_before_any_file(argv, needle, tmp_path, monk
 def test_sensitivity_takes_the_engine_flags(tmp_path, monkeypatch, capsys):
     from experiments import sensitivity
     monkeypatch.setitem(sys.modules, "ray", None)
+    monkeypatch.setattr(sensitivity, "sigterm_as_interrupt", lambda: None)   # leave pytest's SIGTERM alone
     with pytest.raises(SystemExit) as exc:
         sensitivity.main(["--engine", "ray", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err

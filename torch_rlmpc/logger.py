@@ -2,7 +2,10 @@
 
 Tags are grouped by prefix: ``charts/`` (closed-loop performance), ``counters/`` (solver failures,
 rejected steps, rollbacks), ``losses/`` (TD and model errors), ``params/`` (every parameter entry by
-name, e.g. ``params/A[0,1]``; the lower triangle of the symmetric S is left out), ``steps/`` (step norms).
+name, e.g. ``params/A[0,1]``; the lower triangle of the symmetric S is left out), ``steps/`` (step norms),
+``hparams/`` (each run's finals, at its last step). Every tag carries a description. A run's
+hyperparameters go into its hparams session; a study writes one hparams experiment for all its runs
+(:meth:`RunLoggers.experiment`).
 """
 from __future__ import annotations
 
@@ -25,7 +28,15 @@ DESCRIPTIONS = {
     "counters/solver_failures": "solves that were not OK so far (their update was skipped)",
     "counters/rejected_steps": "updates rejected so far (non-finite step or result)",
     "counters/rollbacks": "safety rollbacks so far (state left the safety box, or the cost blew up)",
+    "hparams/final_cost_ma100": "the run's mean stage cost over its last 100 steps (a metric column of the HPARAMS tab)",
+    "hparams/final_param_error": "the run's parameter error at its last step (a metric column of the HPARAMS tab)",
+    "hparams/final_td_ma100": "the run's mean |TD error| over its last 100 steps (a metric column of the HPARAMS tab)",
 }
+
+
+FINAL_METRICS = {"hparams/final_cost_ma100": "final cost (ma100)", "hparams/final_param_error": "final param error",
+                 "hparams/final_td_ma100": "final |TD| (ma100)"}
+"""The metric columns of the HPARAMS tab: tag -> column title."""
 
 
 class RunLoggers:
@@ -98,25 +109,66 @@ class RunLoggers:
         """Hyperparameters of each run (one dict per run) with its final metrics (logged at ``step``,
         the last step), for the hparams plugin.
 
-        Only each run's session start and end are written, not torch's per-run experiment summary:
-        TensorBoard then builds the experiment from all sessions, which puts the hyperparameters
-        that differ between runs (scenario, strategy, seed) first and lets their values be filtered.
+        Only each run's session start and end are written, not torch's per-run experiment summary
+        (which made TensorBoard show the first five hyperparameters by name, identical in every run):
+        the study writes one experiment for all its runs with :meth:`experiment`.
         """
         from torch.utils.tensorboard.summary import hparams as hparams_summary
         for r, w in enumerate(self.writers):
-            hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in per_run[r].items()}
+            hp = {k: _primitive(v) for k, v in per_run[r].items()}
             final = {f"hparams/{k}": float(np.asarray(v).reshape(-1)[r]) for k, v in metrics.items()}
             _, ssi, sei = hparams_summary(hp, final)
             fw = w._get_file_writer()
             fw.add_summary(ssi)
             fw.add_summary(sei)
-            for k, v in final.items():
-                if np.isfinite(v):
-                    w.add_scalar(k, v, int(step))
+        # the finals as scalars too (at the last step, with their descriptions; NaN ones left out)
+        self.scalars(step, {f"hparams/{k}": np.asarray(v, dtype=np.float64).reshape(-1) for k, v in metrics.items()})
 
-    def image(self, tag: str, image_hwc: np.ndarray, step: int = 0, run: int = 0) -> None:
-        """Log an RGB(A) image ``(H, W, C)`` uint8 to one run's writer."""
-        self.writers[run].add_image(tag, image_hwc, step, dataformats="HWC")
+    def experiment(self, per_run: List[Mapping[str, object]], discrete: Iterable[str] = ("seed",), run: int = 0) -> None:
+        """One hparams experiment summary (into run ``run``) for the sessions of ``per_run`` (one dict
+        per learning run, as given to :meth:`hparams`): every hyperparameter with its domain (strings,
+        booleans and the ``discrete`` names as their list of values, other numbers as an interval;
+        ``differs`` where the runs disagree) and the FINAL_METRICS as the only metric columns.
+
+        TensorBoard then shows and filters scenario, strategy and seed by value, lists the
+        hyperparameters that differ first, and shows the final metrics rather than every scalar tag.
+        """
+        from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
+        from tensorboard.plugins.hparams import api_pb2, metadata, plugin_data_pb2
+        names = sorted({k for hp in per_run for k in hp})
+        infos = []
+        for name in names:
+            vals = [_primitive(hp[name]) for hp in per_run if name in hp]
+            distinct = sorted(set(vals), key=lambda v: (str(type(v)), v))
+            kinds = {type(v) for v in vals}
+            info = api_pb2.HParamInfo(name=name, differs=len(distinct) > 1)
+            if kinds == {bool}:
+                info.type = api_pb2.DATA_TYPE_BOOL
+                info.domain_discrete.extend(distinct)
+            elif kinds <= {int, float} and name in discrete:
+                info.type = api_pb2.DATA_TYPE_FLOAT64
+                info.domain_discrete.extend([float(v) for v in distinct])
+            elif kinds <= {int, float}:
+                info.type = api_pb2.DATA_TYPE_FLOAT64
+                info.domain_interval.min_value, info.domain_interval.max_value = float(min(vals)), float(max(vals))
+            else:
+                info.type = api_pb2.DATA_TYPE_STRING
+                info.domain_discrete.extend(sorted({str(v) for v in vals}))
+            infos.append(info)
+        metrics = [api_pb2.MetricInfo(name=api_pb2.MetricName(tag=tag), display_name=title,
+                                      description=DESCRIPTIONS.get(tag, "")) for tag, title in FINAL_METRICS.items()]
+        content = plugin_data_pb2.HParamsPluginData(version=metadata.PLUGIN_DATA_VERSION, experiment=api_pb2.Experiment(
+            hparam_infos=infos, metric_infos=metrics)).SerializeToString()
+        md = SummaryMetadata(plugin_data=SummaryMetadata.PluginData(plugin_name=metadata.PLUGIN_NAME, content=content))
+        self.writers[run]._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=metadata.EXPERIMENT_TAG,
+                                                                                      metadata=md)]))
+
+    def image(self, tag: str, image_hwc: np.ndarray, step: int = 0, run: int = 0, description: str = "") -> None:
+        """Log an RGB(A) image ``(H, W, C)`` uint8 to one run's writer, with its description."""
+        from torch.utils.tensorboard.summary import image as image_summary
+        summary = image_summary(tag, image_hwc, dataformats="HWC")
+        summary.value[0].metadata.summary_description = description
+        self.writers[run]._get_file_writer().add_summary(summary, int(step))
 
     def flush(self) -> None:
         for w in self.writers:
@@ -125,6 +177,15 @@ class RunLoggers:
     def close(self) -> None:
         for w in self.writers:
             w.close()
+
+
+def _primitive(v):
+    """A hyperparameter value as TensorBoard stores it: a number, string or boolean (else its str)."""
+    if isinstance(v, (bool, str)):
+        return v
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return v.item() if isinstance(v, np.generic) else v
+    return str(v)
 
 
 def _param_description(tag: str) -> str:
