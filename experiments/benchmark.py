@@ -110,7 +110,7 @@ def _study_trainer(runs, config):
                    [r.seed for r in runs], config, true_model=case.true_model)
 
 
-def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str) -> List[Dict]:
+def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str, with_ipm: bool = True) -> List[Dict]:
     """Solvers side by side on the study's own QPs: the problems of one step of R runs after
     ``warm_steps`` steps of learning (R policy solves, R x batch Q(s, a) and V(s') solves)."""
     from torch_rlmpc.qp import build_qp
@@ -125,7 +125,7 @@ def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str) -> L
         row = {"problems": name, "n": qp.n}
         row["active_warm_ms"] = _time(lambda: solve(qp, "active", warm_start=warm), reps) * 1e3
         row["active_cold_ms"] = _time(lambda: solve(qp, "active"), reps) * 1e3
-        row["ipm_ms"] = _time(lambda: solve(qp, "ipm"), reps) * 1e3
+        row["ipm_ms"] = _time(lambda: solve(qp, "ipm"), reps) * 1e3 if with_ipm else float("nan")
         _daqp_loop(qp)
         row["daqp_loop_ms"] = statistics.median(_daqp_loop(qp) for _ in range(reps)) * 1e3
         sol = solve(qp, "active", warm_start=warm)
@@ -345,13 +345,15 @@ def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int) -> List
     for R in Rs:
         runs = case_runs(case, R)
         tr = case_trainer(case, runs, cfg)
-        tr.run(warm)
+        tr.run(warm if R <= 140 else min(warm, 2 * cfg.batch_size))
         tr_t = None
         if R <= 16:
             tr_t = case_trainer(case, runs, cfg)
             with torch_path_only():
                 tr_t.run(warm)
         lib, tor = [], []
+        if R > 140:                    # one block of the least steps: the whole batch is one solve per kind
+            k = cfg.update_every
         for _ in range(reps if R <= 140 else 1):
             t0 = time.perf_counter()
             tr.run(tr.t + k)
@@ -443,8 +445,8 @@ def _run(args, backends) -> int:
 
     # 1. policy latency and run-steps, both problems, side by side
     pol_batches = [1, 16] if smoke else [1, 16, 256]
-    traj = 4 if smoke else (12 if quick else 40)
-    prows = [r for c in cases for r in policy_rows(c, pol_batches, traj, 1 if smoke else (3 if quick else 5))]
+    traj = 4 if smoke else (10 if quick else 40)
+    prows = [r for c in cases for r in policy_rows(c, pol_batches, traj, 1 if smoke else (2 if quick else 5))]
     print("Policy latency: V(s) and pi(s), no autograd, warm-started along closed-loop trajectories (ms per call of "
           "the batch; library = its automatic path; torch path = every solve batched in torch; DAQP = its C solver "
           "called once per QP on the same QPs, cold, no polishing):\n")
@@ -457,7 +459,7 @@ def _run(args, backends) -> int:
               f"{r['ok_fraction']:.3f} |")
     if all(r["cvxpylayers_ms"] is None for r in prows):
         print("\n(cvxpylayers is not installed: its column is empty)")
-    Rs = {"paper": [1, 14] if smoke else ([1, 14, 140] if quick else [1, 14, 140, 1400]),
+    Rs = {"paper": [1, 14] if smoke else [1, 14, 140, 1400],
           "pointmass": [1] if smoke else ([1, 14] if quick else [1, 14, 140, 1400])}
     warm, steps = (12, 5) if smoke else ((20, 10) if quick else (100, 40))
     srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3)]
@@ -482,7 +484,7 @@ def _run(args, backends) -> int:
     from torch_rlmpc.trainer import TrainerConfig
     study_backend = TrainerConfig().backend
     R_best = 14 if smoke else 140
-    qrows = study_qp_rows(R_best, 20 if quick else 100, reps, args.device)
+    qrows = study_qp_rows(R_best, 20 if quick else 100, reps, args.device, with_ipm=not quick)
     print(f"\nThe study's own QPs (one step of R = {R_best} runs), solvers side by side "
           "(ms per batch; active warm = warm-started as the trainer does; DAQP = its C solver looped, no polish):\n")
     print("| problems | QPs | active warm ms | active cold ms | ipm ms | DAQP looped ms | warm: fraction left to the ipm |")
