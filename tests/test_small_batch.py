@@ -18,7 +18,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import PROBLEM, perturbed_theta, random_actions, random_states, scenario_theta
+from conftest import PROBLEM, perturbed_theta, random_states, scenario_theta
 from test_layer_trust import _theta
 from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend, small
 from torch_rlmpc import pointmass as pm

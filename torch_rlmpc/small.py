@@ -249,7 +249,6 @@ class _Param:
     norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs
     dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
     cr: Optional[np.ndarray] = None   # indices of the constant state rows
-    seen: set = field(default_factory=set)   # active sets (bytes) that single solves of this theta returned
 
 
 def _param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> _Param:
@@ -700,9 +699,6 @@ def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
     return mask, found
 
 
-SKIP_UNCACHED = True
-"""A single QP whose warm start is no active set a solve of its theta returned (it comes from
-before a learning update) goes to DAQP directly (measured: see the README's speed section)."""
 SMALL_TRIES = 1
 """Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
 goes to DAQP (measured: see the README's speed section)."""
@@ -848,16 +844,15 @@ def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float
     mask = normalise(qp, np.zeros((1, k.m), dtype=bool) if warm is None else warm)[0]
     tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
     it = 0
-    # a warm start that no solve of this theta returned (one from before a learning update) goes to
-    # DAQP at once: its first try fails more often than not there
-    cold = use_daqp and SKIP_UNCACHED and warm is not None and warm.tobytes() not in qp.param.seen
+    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
+    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
+    # solves seen before, was measured 9% faster in learning and removed for this reason)
     while True:
         it += 1
-        if not cold:
-            u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
-            if well and res <= tol:
-                break
-        if cold or it >= max(tries, 1):
+        u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
+        if well and res <= tol:
+            break
+        if it >= max(tries, 1):
             if not use_daqp:
                 raise _Decline
             guess = _one_daqp(qp)
@@ -928,11 +923,6 @@ def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound,
     if slack is None:
         slack = _h(qp) - _Gz(qp, u, sigma)
     active = (lam > slack) & k.valid if not k.all_valid else lam > slack
-    if n == 1 and qp.param is not None:
-        seen = qp.param.seen
-        if len(seen) >= MASK_CACHE:
-            seen.clear()
-        seen.add(active.tobytes())
     quad = 0.5 * np.matmul(u[:, None, :], np.matmul(qp.H, u[..., None]))[:, 0, 0]
     value = quad + (qp.q * u).sum(-1) + (k.w * sigma).sum(-1) + 0.5 * k.rho * (sigma * sigma).sum(-1) + qp.const
     uu = u if qp.action is None else np.concatenate([qp.action, u], axis=-1)
