@@ -9,7 +9,9 @@ step scale and the trust regions act on the whole step, so on both parts alike) 
 ``u``. A positive pull moves the model towards the truth. The table gives, per strategy, the mean pull
 per update of each part over the first and the second half of the updates, and the parameter error
 at the end: a rule whose RL part pulls away as fast as its PEM part pulls back keeps the model from
-the truth however good the PEM data are.
+the truth however good the PEM data are. The "sideways" columns give the mean norm of the applied
+model step orthogonal to ``u`` (it moves the model along a sphere around the truth, and so away
+from it at second order).
 """
 from __future__ import annotations
 
@@ -66,11 +68,14 @@ def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int
             c = _applied_factor(step, trainer.guard.step_scale[idx], pb, config)
             u = truth - th[:, ms]
             u = u / torch.linalg.norm(u, dim=-1, keepdim=True).clamp(min=1e-300)
+            applied = c[:, None] * step[:, ms]
             pr = c * (rl[:, ms] * u).sum(-1)
             pp = c * ((step - rl)[:, ms] * u).sum(-1)
+            side = torch.linalg.norm(applied - (applied * u).sum(-1, keepdim=True) * u, dim=-1)
             for k, r in enumerate(idx.tolist()):
-                if torch.isfinite(pr[k]) and torch.isfinite(pp[k]) and not trainer.guard.frozen[r]:
-                    pulls.setdefault(r, []).append(np.array([float(pr[k]), float(pp[k])]))
+                vals = torch.stack([pr[k], pp[k], side[k]])
+                if bool(torch.isfinite(vals).all()) and not trainer.guard.frozen[r]:
+                    pulls.setdefault(r, []).append(vals.numpy().copy())
             return step
         return fn
     try:
@@ -84,13 +89,13 @@ def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int
         idx = [r for r, (s, _) in enumerate(runs) if s == st]
         first, second = [], []
         for r in idx:
-            p = np.array(pulls.get(r, np.zeros((0, 2))))
+            p = np.array(pulls.get(r, np.zeros((0, 3))))
             half = len(p) // 2
-            first.append(p[:half].mean(0) if half else np.full(2, np.nan))
-            second.append(p[half:].mean(0) if len(p) - half else np.full(2, np.nan))
+            first.append(p[:half].mean(0) if half else np.full(3, np.nan))
+            second.append(p[half:].mean(0) if len(p) - half else np.full(3, np.nan))
         first, second = np.nanmean(first, 0), np.nanmean(second, 0)
-        rows.append({"strategy": st, "rl_first": first[0], "pem_first": first[1], "rl_second": second[0],
-                     "pem_second": second[1], "param_error_start": float(history.param_error[idx, 0].mean()),
+        rows.append({"strategy": st, "rl_first": first[0], "pem_first": first[1], "side_first": first[2],
+                     "rl_second": second[0], "pem_second": second[1], "side_second": second[2], "param_error_start": float(history.param_error[idx, 0].mean()),
                      "param_error_end": float(history.param_error[idx, -1].mean())})
     return rows
 
@@ -98,11 +103,12 @@ def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int
 def markdown(rows: List[dict], scenario: str, seeds: int, steps: int) -> str:
     out = [f"Mean pull towards the true model per update (x 1e-3), {scenario} initial model, {seeds} seeds x "
            f"{steps} steps:", "",
-           "| strategy | RL part, 1st half | PEM part, 1st half | RL part, 2nd half | PEM part, 2nd half | "
-           "param error start -> end |", "|---|---|---|---|---|---|"]
+           "| strategy | RL part, 1st half | PEM part, 1st half | sideways, 1st half | RL part, 2nd half | "
+           "PEM part, 2nd half | sideways, 2nd half | param error start -> end |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['strategy']} | {1e3 * r['rl_first']:+.3f} | {1e3 * r['pem_first']:+.3f} | "
-                   f"{1e3 * r['rl_second']:+.3f} | {1e3 * r['pem_second']:+.3f} | "
+                   f"{1e3 * r['side_first']:.3f} | {1e3 * r['rl_second']:+.3f} | {1e3 * r['pem_second']:+.3f} | "
+                   f"{1e3 * r['side_second']:.3f} | "
                    f"{r['param_error_start']:.3f} -> {r['param_error_end']:.3f} |")
     return "\n".join(out) + "\n"
 
