@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -32,7 +33,8 @@ PROG = "python -m experiments.compare"
 DEFAULT_STEPS = 5000
 DEFAULT_SEEDS = 10
 CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "final_td_ma100",
-               "solver_failures", "rejected_steps", "rollbacks", "initial_cost_ma100", "initial_param_error", "max_abs_state", "lost_at_step"]
+               "solver_failures", "rejected_steps", "rollbacks", "initial_cost_ma100", "initial_param_error", "max_abs_state", "lost_at_step",
+               "diverged", "above_start"]
 STUDY_FORMAT = 1
 """Version of the study's entry in a checkpoint (``"study"``) and of a step folder's manifest."""
 MANIFEST = "manifest.json"
@@ -402,9 +404,13 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
     return args, config, strategies, scenarios, out
 
 
-def summary_rows(runs, history) -> List[dict]:
-    from torch_rlmpc.history import moving_average
+def summary_rows(runs, history, divergence_cost: float = math.inf) -> List[dict]:
+    """One row per run (the columns of summary.csv). ``diverged`` (0/1): the last 100 steps' mean
+    cost is at least ``divergence_cost`` (the case study's) or more than twice the first 100 steps';
+    ``above_start`` (0/1): it is above the first 100 steps' (torch_rlmpc.history.divergence)."""
+    from torch_rlmpc.history import divergence, moving_average
     ma_cost = moving_average(history.stage_cost)
+    div, above = divergence(history.stage_cost, divergence_cost)
     ma_td = moving_average(np.abs(history.td_abs))
     rows = []
     for i, r in enumerate(runs):
@@ -418,6 +424,7 @@ def summary_rows(runs, history) -> List[dict]:
             "initial_param_error": history.param_error[i, 0],
             "max_abs_state": float(np.abs(history.states[i]).max()),
             "lost_at_step": int(lost_steps(history)[i]),
+            "diverged": int(div[i]), "above_start": int(above[i]),
         })
     return rows
 
@@ -464,14 +471,16 @@ def markdown_summary(rows: List[dict], header: str) -> str:
                ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
     out = [header, "", "A run is *lost* when its environment reports `terminated`: the plant's state can no longer be "
            "brought back (for the paper's plant |x_2| > 2: x_2 is the open-loop unstable mode, eigenvalue 1.1, "
-           "and |u| <= 1); a lost run stops there. Means, intervals and "
-           "medians are over the runs not lost; the last column counts the lost ones.", ""]
+           "and |u| <= 1); a lost run stops there. A run has *diverged* when its last 100 steps' mean cost is at "
+           "least the case study's limit (the paper's: 10) or more than twice its first 100 steps'; *above start* "
+           "counts the runs whose last 100 steps cost more than their first 100. Means, intervals and "
+           "medians are over the runs not lost.", ""]
     scenarios = sorted({r["scenario"] for r in rows}, key=lambda s: (s != "nominal", s))
     for sc in scenarios:
         out += [f"### {sc} initial model", "",
                 "| strategy | seeds | " + " | ".join(m[1] + " (mean ± 95% CI)" for m in metrics)
-                + " | median cost | runs lost |",
-                "|---|---|" + "---|" * (len(metrics) + 2)]
+                + " | median cost | runs lost | diverged | above start |",
+                "|---|---|" + "---|" * (len(metrics) + 4)]
         strategies = [s for s in VALID_STRATEGIES if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
         for st in strategies:
             sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
@@ -482,7 +491,9 @@ def markdown_summary(rows: List[dict], header: str) -> str:
                 cells.append(f"{m:.4g}" + ("" if not np.isfinite(h) else f" ± {h:.2g}"))
             med = float(np.median([float(r["final_cost_ma100"]) for r in kept])) if kept else float("nan")
             lost = len(sel) - len(kept)
-            out.append(f"| {st} | {len(sel)} | " + " | ".join(cells) + f" | {med:.4g} | {lost} |")
+            div = sum(int(r.get("diverged", 0)) for r in sel)
+            above = sum(int(r.get("above_start", 0)) for r in sel)
+            out.append(f"| {st} | {len(sel)} | " + " | ".join(cells) + f" | {med:.4g} | {lost} | {div} | {above} |")
         out.append("")
     return "\n".join(out) + "\n"
 
@@ -530,7 +541,7 @@ def _train_shard(shard, shards, case_name, x0, runs, config, logdirs, checkpoint
                     on_checkpoint(tr.t, path)
 
         history = trainer.run(callback=after_step)
-        rows = summary_rows(runs, history)
+        rows = summary_rows(runs, history, case.divergence_cost)
         trainer.loggers.hparams(run_hparams(config, runs, case_name), {k: np.array([r[k] for r in rows], dtype=float) for k in
                                      ("final_cost_ma100", "final_param_error", "final_td_ma100")},
                                 step=trainer.t)
@@ -692,17 +703,22 @@ def run_hparams(config, runs, problem: str) -> List[dict]:
 def write_results(out, runs, history, case, config, scenarios, strategies, seeds, extra_header="",
                   hparams_experiment=True) -> List[dict]:
     """Every output of a finished study, each written atomically as soon as it is known: the summaries
-    first (summary.csv, summary.md, convergence.md), then history.npz, then the figures. Returns the
+    first (summary.csv, summary.md, convergence.md, and claims.md for the paper's case), then
+    history.npz, then the figures. Returns the
     summary rows. With ``hparams_experiment`` the run ``figures`` also holds the study's one hparams
     experiment (every run's hyperparameters and their domains; see RunLoggers.experiment). Raises
     OSError (with the path) when a file cannot be written."""
     from experiments.figures import DESCRIPTIONS as FIGURE_DESCRIPTIONS, paper_figures, read_png
-    rows = summary_rows(runs, history)
+    rows = summary_rows(runs, history, case.divergence_cost)
     atomic_write_text(os.path.join(out, "summary.csv"), csv_text(rows))
     header = (f"# Study summary: {case.description}\n\n{len(runs)} runs ({', '.join(scenarios)} x "
               f"{', '.join(strategies)} x {seeds} seeds), {config.steps} steps each. {extra_header}")
     atomic_write_text(os.path.join(out, "summary.md"), markdown_summary(rows, header))
     atomic_write_text(os.path.join(out, "convergence.md"), convergence_table(runs, history))
+    if case.name == "paper":      # the paper's section-4 claims, with 95% CIs over the seeds
+        from experiments.claims import evaluate, markdown
+        atomic_write_text(os.path.join(out, "claims.md"), markdown(evaluate(
+            [(r.scenario, r.strategy, r.seed) for r in runs], history)))
     arrays = {k: v for k, v in vars(history).items() if v is not None}
     arrays["runs"] = np.array([f"{r.scenario},{r.strategy},{r.seed}" for r in runs])
     atomic_write(os.path.join(out, "history.npz"), lambda fh: np.savez_compressed(fh, **arrays))

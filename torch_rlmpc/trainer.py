@@ -71,7 +71,7 @@ class TrainerConfig:
     pem_data: str = "window"
     """Data of the PEM step: window (every transition so far, exponentially forgotten with memory
     pem_memory; see pem.py) or batch (the RL update's batch, the paper's setting)."""
-    pem_memory: float = 500.0
+    pem_memory: float = 2000.0
     """PEM window: effective number of transitions remembered (forgetting factor 1 - 1/pem_memory; inf: none)."""
     update_every: int = 5
     """Update period in steps."""
