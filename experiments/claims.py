@@ -162,10 +162,9 @@ def markdown(rows: List[dict]) -> str:
         c = r["claim"]
         vs = "its start" if c.against is None else LABELS[c.against]
         ci = f"{r['mean']:+.3g}" + ("" if not np.isfinite(r["half"]) else f" ± {r['half']:.2g}")
-        same = all(v == r["verdict"] for _, _, v in r["halves"])
-        out.append(f"| {c.paper} | {LABELS[c.strategy]} | {METRIC_TEXT[c.metric]} vs {vs} | {ci} | {r['n']} | "
-                   f"**{r['verdict']}** | " + " | ".join(v for _, _, v in r["halves"]) + " |"
-                   + ("" if same else ""))
+        cells = [c.paper, LABELS[c.strategy], f"{METRIC_TEXT[c.metric]} vs {vs}", ci, str(r["n"]),
+                 f"**{r['verdict']}**"] + [v for _, _, v in r["halves"]]
+        out.append("| " + " | ".join(x.replace("|", "\\|") for x in cells) + " |")
     stable = sum(all(v == r["verdict"] for _, _, v in r["halves"]) for r in rows)
     out += ["", f"{stable} of {len(rows)} verdicts are the same on both halves of the seeds as on all of them."]
     return "\n".join(out) + "\n"

@@ -453,7 +453,7 @@ def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
         ma_td = moving_average(np.abs(history.td_abs))
     lost = lost_steps(history) >= 0
     head = ("| scenario | strategy | " + " | ".join(f"cost ma100 t={t}" for t in times)
-            + f" | param error t={T} | |TD| ma100 t={times[0]} | lost |")
+            + f" | param error t={T} | \\|TD\\| ma100 t={times[0]} | lost |")
     out = ["Medians over the runs that were not lost:", "", head, "|---|---|" + "---|" * (len(times) + 3)]
     seen = list(dict.fromkeys((r.scenario, r.strategy) for r in runs))
     for sc, st in sorted(seen, key=lambda k: (k[0] != "nominal", k[0], VALID_STRATEGIES.index(k[1]))):
@@ -468,7 +468,7 @@ def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
 
 def markdown_summary(rows: List[dict], header: str) -> str:
     metrics = [("final_cost_ma100", "cost (ma100)"), ("final_param_error", "param error"),
-               ("final_td_ma100", "|TD| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
+               ("final_td_ma100", "\\|TD\\| (ma100)"), ("solver_failures", "solver failures"), ("rollbacks", "rollbacks")]
     out = [header, "", "A run is *lost* when its environment reports `terminated`: the plant's state can no longer be "
            "brought back (for the paper's plant |x_2| > 2: x_2 is the open-loop unstable mode, eigenvalue 1.1, "
            "and |u| <= 1); a lost run stops there. A run has *diverged* when its last 100 steps' mean cost is at "
