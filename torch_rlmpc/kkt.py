@@ -309,6 +309,31 @@ def _on_bound(qp: MPCQP, tol: float = 1e-9) -> Tuple[Tensor, Tensor]:
     return on_up, on_lo
 
 
+def consistent_parts(parts, score_parts, has, const, cup, clo, where):
+    """The rule of :func:`normalise` on a mask's five parts ``(up, lo, nn, bu, bl)``, for torch
+    tensors and numpy arrays alike (``where`` is ``torch.where`` or ``np.where``): absent rows
+    dropped (``has = (has_up, has_lo)``, or None when every row is present), at most one of up/lo and
+    of bu/bl (by ``score_parts`` when given, else up and bu win), constant rows decided by the signs
+    ``cup = hu < 0``, ``clo = hl < 0``. Returns the five parts."""
+    up, lo, nn, bu, bl = parts
+    if has is not None:
+        up, lo = up & has[0], lo & has[1]
+        cup, clo = cup & has[0], clo & has[1]
+    if score_parts is not None:
+        su, sl, _, sbu, sbl = score_parts
+        both = up & lo
+        up, lo = up & ~(both & (sl > su)), lo & ~(both & (sl <= su))
+        bboth = bu & bl
+        bu, bl = bu & ~(bboth & (sbl > sbu)), bl & ~(bboth & (sbl <= sbu))
+    else:
+        lo = lo & ~up
+        bl = bl & ~bu
+    up = where(const, cup, up)
+    lo = where(const, clo & ~cup, lo)
+    nn = where(const, ~(cup | clo), nn)
+    return up, lo, nn, bu, bl
+
+
 def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_constant: bool = False) -> Tensor:
     """Make a mask consistent: no absent row, at most one of up/lo per state row and of bu/bl per
     input (by ``score`` when given), constant rows decided by the data, and the nonnegativity row
@@ -318,25 +343,9 @@ def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_cons
     :func:`canonical_duals`) gets both its bound row and its nonnegativity row: the *half* mode of
     :func:`solve_on_active_set`, whose derivative is the mean of the two one-sided derivatives.
     """
-    up, lo, nn, bu, bl = _split(qp, mask)
-    if not qp.all_valid:
-        up, lo = up & qp.has_up, lo & qp.has_lo
-    if score is not None:
-        su, sl, _, sbu, sbl = _split(qp, score)
-        both = up & lo
-        up, lo = up & ~(both & (sl > su)), lo & ~(both & (sl <= su))
-        bboth = bu & bl
-        bu, bl = bu & ~(bboth & (sbl > sbu)), bl & ~(bboth & (sbl <= sbu))
-    else:
-        lo = lo & ~up
-        bl = bl & ~bu
-    const = qp.constant_rows()
-    cup, clo = qp.hu < 0, qp.hl < 0
-    if not qp.all_valid:
-        cup, clo = cup & qp.has_up, clo & qp.has_lo
-    up = torch.where(const, cup, up)
-    lo = torch.where(const, clo & ~cup, lo)
-    nn = torch.where(const, ~(cup | clo), nn)
+    has = None if qp.all_valid else (qp.has_up, qp.has_lo)
+    up, lo, nn, bu, bl = consistent_parts(_split(qp, mask), None if score is None else _split(qp, score), has,
+                                          qp.constant_rows(), qp.hu < 0, qp.hl < 0, torch.where)
     if half_constant:
         on_up, on_lo = _on_bound(qp)
         up = torch.where(on_up, torch.ones_like(up), torch.where(on_lo, torch.zeros_like(up), up))

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .kkt import RANK_TOL, QPSolution, _probe
+from .kkt import RANK_TOL, QPSolution, _probe, consistent_parts
 from .problem import LinearMPCProblem
 from .qp import MPCQP
 
@@ -367,26 +367,9 @@ def normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> 
 
 def _normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray]) -> np.ndarray:
     k = qp.k
-    up, lo, nn, bu, bl = _split(k, mask)
-    has_up, has_lo = k.valid[:k.m2], k.valid[k.m2:2 * k.m2]
-    if not k.all_valid:
-        up, lo = up & has_up, lo & has_lo
-    if score is not None:
-        su, sl, _, sbu, sbl = _split(k, score)
-        both = up & lo
-        up, lo = up & ~(both & (sl > su)), lo & ~(both & (sl <= su))
-        bboth = bu & bl
-        bu, bl = bu & ~(bboth & (sbl > sbu)), bl & ~(bboth & (sbl <= sbu))
-    else:
-        lo = lo & ~up
-        bl = bl & ~bu
-    const = qp.const_rows
-    cup, clo = qp.hu < 0, qp.hl < 0
-    if not k.all_valid:
-        cup, clo = cup & has_up, clo & has_lo
-    up = np.where(const, cup, up)
-    lo = np.where(const, clo & ~cup, lo)
-    nn = np.where(const, ~(cup | clo), nn)
+    has = None if k.all_valid else (k.valid[:k.m2], k.valid[k.m2:2 * k.m2])
+    up, lo, nn, bu, bl = consistent_parts(_split(k, mask), None if score is None else _split(k, score), has,
+                                          qp.const_rows, qp.hu < 0, qp.hl < 0, np.where)
     nn = nn | ~(up | lo)
     return np.concatenate([up, lo, nn, bu, bl], axis=-1)
 
