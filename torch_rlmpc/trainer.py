@@ -413,9 +413,8 @@ class Trainer:
         else:                             # the forgotten window of every transition (pem.py)
             f = predict(th.cpu(), s, a, pb)
         e_batch = model_residuals(self.buffer.s2, f.view(R, B, pb.nx))          # (R, nx B)
-        e = e_batch
-        if cfg.pem_data == "window":
-            J_f, e = self.pem.compressed(self.theta.cpu())                        # (R, nx d, p), (R, nx d)
+        # the PEM problem: the batch's own (paper), or the window's square-root form (R, nx d, p), (R, nx d)
+        J_f, e = (J_f, e_batch) if cfg.pem_data == "batch" else self.pem.compressed(self.theta.cpu())
         ok = (ok_qv.view(R, B).all(1).numpy() & ~self._faults(R)
               & (torch.isfinite(delta).all(1) & torch.isfinite(J_Q).flatten(1).all(1)).numpy())
         okt = torch.from_numpy(ok)
