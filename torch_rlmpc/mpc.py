@@ -188,23 +188,13 @@ class ParametricMPC(nn.Module):
         return self.A.device
 
     def theta(self) -> Tensor:
-        """The flat parameter vector, ``(p,)``, differentiable in the named parameters."""
-        return self.problem.flatten({name: getattr(self, name) for name in PARAM_NAMES})
+        """The flat parameter vector, ``(p,)``, differentiable in the named parameters.
 
-    def _solve_theta(self) -> Tensor:
-        """:meth:`theta` for a solve: without autograd the flat vector is made once per change of the
-        parameters (keyed by their identity, storage and in-place version counter), since a
-        controller in the loop solves with the same parameters many times."""
-        params = [getattr(self, name) for name in PARAM_NAMES]
-        if torch.is_grad_enabled() and any(p.requires_grad for p in params):
-            return self.theta()
-        key = tuple((id(p), p.data_ptr(), p._version) for p in params)
-        cached = self.__dict__.get("_theta_cache")
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        th = self.theta().detach()
-        self.__dict__["_theta_cache"] = (key, th)
-        return th
+        Made afresh from the parameters' current values at every call (and so at every solve): no
+        cache keyed on identity, storage or version counter, which writes through ``.data`` and
+        ``torch.no_grad()`` edits do not all bump. It costs one concatenation of the parameters.
+        """
+        return self.problem.flatten({name: getattr(self, name) for name in PARAM_NAMES})
 
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:
@@ -264,7 +254,7 @@ class ParametricMPC(nn.Module):
         """
         state, action = self._inputs(state, action)
         n = state.shape[0]
-        th = self._solve_theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
+        th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
         res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
         self._report(res.status, res.reason, res.residual)
         return res
