@@ -18,6 +18,44 @@ quadprog = pytest.importorskip("quadprog")
 # (measured: cholesky_ex of a (10, 10, 10) batch 6 ms with 2 threads, 6 us with 1).
 torch.set_num_threads(1)
 
+# ---- the two tiers: `python -m pytest -q -m "not slow"` while working, everything in CI ----------
+
+SLOW_MODULES = {"test_ray_engine.py"}
+"""Modules that start Ray: slow as a whole."""
+SLOW_FIXTURES = {"studies", "study", "runs", "tensorboard_app", "tiny_study", "batch", "crafted", "ray_session"}
+"""Module fixtures that run studies in subprocesses: every test that uses one is slow."""
+SLOW_TESTS = {
+    "test_cli_resume_gives_a_byte_identical_summary_and_runs_are_deterministic",   # two subprocess studies
+    "test_atomic_writer_survives_a_kill",                                           # kills a writer process
+    "test_sensitivity_writes_a_row_per_setting_and_run",                            # a sensitivity study
+    "test_benchmark_quick_writes_the_headline_json",                                # the benchmark
+    "test_pointmass_study_runs_from_the_cli",                                       # a point-mass study
+    "test_2_and_5_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temp_file",
+}
+"""Single tests that run a study, a benchmark or a process of their own."""
+TIER = {"quick": False}
+"""Set from the marker expression: ``-m "not slow"`` runs the quick tier (fewer property examples)."""
+
+
+def pytest_configure(config):
+    TIER["quick"] = "not slow" in (config.getoption("markexpr", default="") or "")
+
+
+def pytest_collection_modifyitems(config, items):
+    slow = pytest.mark.slow
+    for item in items:
+        name = getattr(item, "originalname", None) or item.name
+        if (item.path.name in SLOW_MODULES or name in SLOW_TESTS
+                or SLOW_FIXTURES.intersection(getattr(item, "fixturenames", ()))):
+            item.add_marker(slow)
+
+
+def examples(full: int) -> int:
+    """A property test's number of examples: ``full`` in the full tier, an eighth (at least 4) in the
+    quick tier, where the property tests still run every module's checks on fewer draws."""
+    return max(4, full // 8) if TIER["quick"] else full
+
+
 PROBLEM = paper.PROBLEM
 """The paper's MPC problem (N = 10, nx = 2, nu = 1): every test here that needs no other size uses it."""
 

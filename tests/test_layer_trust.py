@@ -14,10 +14,10 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import PROBLEM, random_actions, random_states
+from conftest import PROBLEM, examples, random_actions, random_states
 from oracle_cvxpy import MPCSpec, solve_oracle
 from torch_rlmpc import (FailureReason, LinearMPCProblem, MPCSolveError, MPCSolveWarning, ParametricMPC, QpthBackend,
                          SolveStatus, build_qp, get_backend, kkt, paper)
@@ -32,7 +32,21 @@ ACCEPT = get_backend("active").accept_tol
 FD_H = 1e-5
 VALUE_NOISE = 1e-15
 """A floor for the relative rounding of the values; the rounding itself is measured on each sample
-(dV/dV0 = 1 exactly, so the error of that finite difference is pure rounding)."""
+(dV/dV0 = 1 exactly, so the error of that finite difference is pure rounding of the sum)."""
+SOLVE_ROUNDING = 1.0
+"""The values' rounding in a solve, in units of ``eps cond(H) (1 + |V|)``: the forward error of a
+linear solve with the condensed Hessian (the largest seen: 0.4 of it, |V| = 7276, cond(H) = 339). A change of V0 does not change the QP, so the V0
+measurement above cannot see this part; the two paths of a batch (torch, numpy) and two LAPACK
+builds round differently within it."""
+
+
+def _solve_rounding(pb, theta, states, actions, V0):
+    """``(n, 1)``: the rounding of the values a QP's conditioning allows, divided by the step ``FD_H``."""
+    n = states.shape[0]
+    qp = build_qp(theta.expand(n, -1), states, actions, pb)
+    ev = torch.linalg.eigvalsh(qp.H)
+    cond = (ev[:, -1] / ev[:, 0].clamp(min=1e-300)).unsqueeze(-1)
+    return SOLVE_ROUNDING * torch.finfo(torch.float64).eps * cond * (1 + V0.abs()) / FD_H
 
 
 def _spec(pb):
@@ -69,6 +83,7 @@ def _fd_check(pb, theta, states, actions, backend, extra=()):
     k0 = pb.param_slices["V0"].start
     noise = torch.maximum(VALUE_NOISE * (1 + V0.abs()) / h,
                           3 * torch.maximum((c1[:, k0:k0 + 1] - 1).abs(), (c2[:, k0:k0 + 1] - 1).abs()))
+    noise = torch.maximum(noise, _solve_rounding(pb, theta, states, actions, V0))
     out = []
     for i in range(n):
         rec = {"status": int(r0.status[i]), "reason": int(r0.reason[i]), "same": int(rg.status[i]) == int(r0.status[i]),
@@ -174,6 +189,12 @@ def test_case2_status_is_the_same_with_and_without_autograd(backend, N, a, S):
     it is the same with autograd on; an OK sample satisfies the hard input bounds and the scaled KKT
     check; FAILED samples are NaN; samples that are not OK get exactly zero gradients."""
     pb, init = _unstable(N, a, None if S is None else np.eye(2))
+    if S is None:
+        # (A = 3 I, one input) is not stabilisable: no stabilising DARE solution exists, and the
+        # default S is refused on every machine (LAPACK builds differ in what they return here)
+        with pytest.raises(ValueError, match="no stabilising solution"):
+            ParametricMPC(pb, backend=backend, **init)
+        init["S"] = np.diag([1.0, -1.0])                # an indefinite S given explicitly instead
     mpc = ParametricMPC(pb, backend=backend, **init)
     n = 6
     s = random_states(n, seed=11)
@@ -183,7 +204,7 @@ def test_case2_status_is_the_same_with_and_without_autograd(backend, N, a, S):
     r1 = mpc(s, theta=th)
     assert torch.equal(r0.status, r1.status) and torch.equal(r0.reason, r1.reason)
     ok = r1.ok
-    if S is None:        # the DARE of an uncontrollable (A, B) gives an indefinite S: not convex
+    if S is None:        # an indefinite S: not convex, FAILED before any solver runs
         assert (r1.reason == FailureReason.S_NOT_PSD).all() and (r1.status == SolveStatus.FAILED).all()
     for i in range(n):
         if bool(ok[i]):
@@ -423,7 +444,11 @@ _coord = st.one_of(st.floats(-1.6, 1.6, allow_nan=False), st.sampled_from([0.0, 
                    st.integers(-12, 12).map(lambda k: 0.25 * k), st.floats(-4.0, 4.0, allow_nan=False))
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@example(kind="paper", noise=0.2, seed=6, states=[(-1.0, 1.0)], mode="q", action=-1.0, backend="active")
+# (|V| = 7276: its rounding in a solve, eps cond(H) |V| / h, is the finite differences' noise)
+@example(kind="unstable", noise=0.05, seed=2135, states=[(0.5, 0.0), (0.0, 0.0), (-1.0, 0.5)], mode="q_pi",
+         action=-1.0, backend="active")     # the re-solve of polish once lost an OK status to rounding
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(kind=st.sampled_from(["paper", "dup", "unstable"]), noise=st.sampled_from([0.0, 0.05, 0.2]), seed=st.integers(0, 10_000),
        states=st.lists(st.tuples(_coord, _coord), min_size=1, max_size=4),
        mode=st.sampled_from(["v", "q", "q_pi"]), action=st.sampled_from([-1.0, 1.0, 0.3]),
@@ -473,4 +498,7 @@ def test_property_summary():
           f"({STATS['kinks']} kinked coordinates), {STATS['ok_unchecked']} OK whose finite differences are too "
           f"noisy to check (ill-conditioned: KKT and status checked only); largest gradient error among the "
           f"checked OK samples {STATS['max_grad_err']:.2e} (relative to 1 + |dV/dtheta|, where the value is smooth)")
-    assert STATS["ok_checked"] >= STATS["samples"] // 3 and STATS["flagged"] > 0
+    # at least a third of the certified samples have finite differences accurate enough to check
+    # their gradients (the others are too ill-conditioned for 1e-5: their KKT and status are checked)
+    ok = STATS["ok_checked"] + STATS["ok_unchecked"]
+    assert STATS["ok_checked"] >= ok // 3 and STATS["ok_checked"] > 0 and STATS["flagged"] > 0

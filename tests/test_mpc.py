@@ -208,6 +208,33 @@ def test_initial_guesses_and_dare():
     assert PROBLEM.num_params == 20
 
 
+@pytest.mark.parametrize("A,B", [(3 * np.eye(2), [[0.0813], [0.2]]),     # both modes 3, one input
+                                 (np.eye(2), [[1.0], [0.0]]),               # an uncontrollable integrator
+                                 ([[1.2, 0.0], [0.0, 0.5]], [[0.0], [1.0]])])   # the unstable mode unreachable
+def test_dare_of_a_pair_that_is_not_stabilisable_is_refused(A, B):
+    """No stabilising S exists: building with the default S is refused, naming the way out."""
+    with pytest.raises(ValueError, match="no stabilising solution.*pass S= explicitly"):
+        ParametricMPC(PROBLEM, A=A, B=B)
+    ParametricMPC(PROBLEM, A=A, B=B, S=np.eye(2))             # an explicit S is the user's choice
+
+
+def test_dare_answer_is_checked_not_trusted(monkeypatch):
+    """Where a LAPACK build returns a number for a DARE without a stabilising solution (as one did
+    for A = 3 I), the module refuses all the same: the closed loop and the residual are checked."""
+    from torch_rlmpc import mpc as mpc_module
+    A, B = 3 * np.eye(2), np.array([[0.0813], [0.2]])
+    fake = np.array([[2.0, -1.0], [-1.0, 0.3]])                 # indefinite, not a solution
+    monkeypatch.setattr(mpc_module.scipy.linalg, "solve_discrete_are", lambda *a, **k: fake)
+    with pytest.raises(ValueError, match="not stabilisable"):
+        mpc_module.dare_terminal_cost(A, B, np.eye(2), 0.5 * np.eye(1))
+    good = np.array([[0.9, 0.35], [0.0, 1.1]]), np.array([[0.0813], [0.2]])
+    monkeypatch.undo()
+    S = mpc_module.dare_terminal_cost(*good, np.eye(2), 0.5 * np.eye(1))
+    monkeypatch.setattr(mpc_module.scipy.linalg, "solve_discrete_are", lambda *a, **k: S * 1.001)
+    with pytest.raises(ValueError, match="Riccati residual"):                # close, but not a solution
+        mpc_module.dare_terminal_cost(*good, np.eye(2), 0.5 * np.eye(1))
+
+
 def test_other_horizon_is_a_problem_of_its_own():
     """``dataclasses.replace`` gives the same MPC with another horizon: every size follows it."""
     pb15 = dataclasses.replace(PROBLEM, horizon=15)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import make_trainer
+from conftest import examples, make_trainer
 from torch_rlmpc import LinearMPCProblem, TrainerConfig
 from torch_rlmpc.history import divergence
 from torch_rlmpc.jacobians import model_jacobian
@@ -33,7 +33,7 @@ def _stacked(theta, S, A, S2, weights, pb):
     return Jf, e
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(nx=st.integers(1, 4), nu=st.integers(1, 3), K=st.integers(1, 12), memory=st.sampled_from([math.inf, 1.0, 3.0, 50.0]),
        seed=st.integers(0, 10_000))
 def test_compressed_window_has_the_normal_equations_of_the_stacked_problem(nx, nu, K, memory, seed):

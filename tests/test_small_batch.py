@@ -15,12 +15,13 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from torch import Tensor
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import PROBLEM, perturbed_theta, random_states, scenario_theta
+from conftest import PROBLEM, examples, perturbed_theta, random_states, scenario_theta
 from test_layer_trust import _theta
-from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend, small
+from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend, kkt, small
 from torch_rlmpc import pointmass as pm
 from torch_rlmpc.functional import solve_mpc
 from torch_rlmpc.jacobians import value_jacobian
@@ -33,15 +34,49 @@ CART = LinearMPCProblem(nx=2, nu=1, horizon=15, gamma=0.95, state_cost=np.eye(2)
 """The README's own problem: infinite bounds (absent rows), an unbounded coordinate (no slacks)."""
 
 
-def _close(a, b, what):
+ROUNDING = 10.0
+"""Two exact solutions of one QP (the torch path, the numpy path) agree to ``ROUNDING eps cond(H)``
+relative: the forward error of a solve with the condensed Hessian. Never looser than ``TOL``."""
+
+
+def _tolerance(qp) -> float:
+    """The agreement that the conditioning of a batch's condensed Hessians allows (relative)."""
+    H = qp.H.detach().double()
+    if H.numel() == 0 or not bool(torch.isfinite(H).all()):
+        return TOL
+    ev = torch.linalg.eigvalsh(H)
+    if not bool((ev[:, 0] > 0).all()):
+        return TOL
+    cond = float((ev[:, -1] / ev[:, 0]).max())
+    return max(TOL, ROUNDING * torch.finfo(torch.float64).eps * cond)
+
+
+def _close(a, b, what, tol=TOL):
     a, b = a.detach().double(), b.detach().double()
     both_nan = torch.isnan(a) & torch.isnan(b)
     assert torch.equal(torch.isnan(a), torch.isnan(b)), f"{what}: NaN pattern differs"
     a, b = torch.where(both_nan, 0.0, a), torch.where(both_nan, 0.0, b)
     err = float((a - b).abs().max()) if a.numel() else 0.0
     scale = 1.0 + (float(b.abs().max()) if b.numel() else 0.0)
-    assert err <= TOL * scale, f"{what}: differs by {err:.3g} (scale {scale:.3g})"
+    assert err <= tol * scale, f"{what}: differs by {err:.3g} (scale {scale:.3g}, tolerance {tol:.3g})"
     return err / scale
+
+
+def weakly_active(res) -> Tensor:
+    """``(n,)`` bool: a row sits on its bound with a zero dual (no strict complementarity), or a
+    constant row sits on its bound, where the optimal duals form a set rather than a point: each path returns one member of it (both pass the
+    KKT check), and J_Q, the Lagrangian's derivative at those duals, is one subgradient of a value
+    that has a kink there."""
+    sol = res.solution
+    slack = (res.qp.h() - res.qp.G_times(sol.u, sol.sigma)).abs()
+    on = slack <= 1e-9 * (1.0 + res.qp.h().abs())
+    if not res.qp.all_valid:
+        on = on & res.qp.valid
+    weak = (on & (sol.lam.abs() <= 1e-9)).any(-1)
+    # a constant state row on its bound (x_1 in Q(s, pi(s))): its bound row and its slack's row
+    # coincide, any split of their dual is optimal, and the value has one-sided derivatives there
+    up, lo = kkt._on_bound(res.qp)
+    return weak | (up | lo).any(-1)
 
 
 def compare(pb, theta, state, action=None, backend="active", warm=None, expect_small=None):
@@ -57,17 +92,22 @@ def compare(pb, theta, state, action=None, backend="active", warm=None, expect_s
         assert (direct is not None) == expect_small, "the small path declined" if expect_small else "not declined"
     assert torch.equal(got.status, ref.status)
     assert torch.equal(got.reason, ref.reason)
+    tol = _tolerance(ref.qp)
     for name in ("value", "action", "states", "inputs", "slacks", "residual"):
         if name == "residual":
             continue                        # each path's own stopping measure (both below tol)
-        _close(getattr(got, name), getattr(ref, name), name)
+        _close(getattr(got, name), getattr(ref, name), name, tol)
     ok = ref.ok
-    _close(got.solution.lam[ok], ref.solution.lam[ok], "duals")
-    _close(got.solution.u[ok], ref.solution.u[ok], "u")
+    _close(got.solution.u[ok], ref.solution.u[ok], "u", tol)
+    unique = ok & ~weakly_active(ref) & ~weakly_active(got)
+    _close(got.solution.lam[unique], ref.solution.lam[unique], "duals", tol)
+    for i in (ok & ~unique).nonzero().flatten().tolist():     # each path's duals are optimal duals
+        qi, gs = ref.qp.select(torch.tensor([i])), got.solution
+        assert float(kkt.kkt_residual(qi, gs.u[i:i + 1], gs.sigma[i:i + 1], gs.lam[i:i + 1])) <= 1e-6
     if bool(ok.all()):
         sol = ref.solution
         slack = (ref.qp.h() - ref.qp.G_times(sol.u, sol.sigma)).abs()
-        tiny = (sol.lam.abs() < 1e-9) & (slack < 1e-9)
+        tiny = (torch.minimum(sol.lam.abs(), got.solution.lam.abs()) < 1e-9) & (slack < 1e-9)   # weakly active
         assert torch.equal(got.active | tiny, ref.active | tiny), "active sets differ"
         for name in ("H", "q", "T", "hu", "hl", "const", "c", "Tfull"):
             _close(getattr(got.qp, name), getattr(ref.qp, name), f"qp.{name}")
@@ -169,9 +209,22 @@ def test_unsolvable_batches_go_to_the_torch_path():
     mixed = torch.stack([th, bad, th])
     ref, direct = compare(PROBLEM, mixed, s, expect_small=False)
     assert ref.status.tolist() == [0, 2, 0]
+    # an unstable model over N = 20 (condensed Hessian of condition number 5.6e10, below the 1e12
+    # gate): the maths has an answer, so whether a sample is certified depends on the machine's
+    # rounding near accept_tol; the contract is that both paths give the same statuses (compare),
+    # and that every OK sample is an exact KKT point with its hard bounds
     pb, th_u = _theta("unstable", 0.0, 0)
     ref, _ = compare(pb, th_u, torch.tensor([[0.5, 0.2], [2.0, -1.0]], dtype=torch.float64))
-    assert not bool(ref.ok.all())
+    sol = ref.solution
+    for i in ref.ok.nonzero().flatten().tolist():
+        qi = ref.qp.select(torch.tensor([i]))
+        assert float(kkt.kkt_residual(qi, sol.u[i:i + 1], sol.sigma[i:i + 1], sol.lam[i:i + 1])) <= 1e-6
+        assert float(ref.inputs[i].abs().max()) <= 1.0 + 2e-6
+    # and a Hessian past the gate (A = 10 I over N = 10) is never certified by either path
+    pb10 = dataclasses.replace(PROBLEM, horizon=10)
+    th10 = ParametricMPC(pb10, A=10 * np.eye(2), B=[[0.0312], [0.25]], S=np.eye(2)).theta().detach()
+    ref10, direct10 = compare(pb10, th10, torch.tensor([[0.5, 0.2], [-0.3, 0.1]], dtype=torch.float64))
+    assert direct10 is None and not bool(ref10.ok.any())
 
 
 def test_dispatch_rule():
@@ -255,7 +308,15 @@ _coord = st.one_of(st.floats(-1.6, 1.6, allow_nan=False), st.sampled_from([0.0, 
                    st.integers(-12, 12).map(lambda k: 0.25 * k), st.floats(-4.0, 4.0, allow_nan=False))
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@example(kind="paper", noise=0.2, seed=2965, states=[(0.0, 0.0)], mode="q_pi", action=-1.0, backend="active",
+         warm=False)     # a weakly active row: the two paths return different optimal duals
+@example(kind="paper", noise=0.0, seed=0, states=[(0.0, 1.5)], mode="q_pi", action=-1.0, backend="active",
+         warm=False)     # a kink: J_Q differs by 117 between the paths, both between the one-sided derivatives
+@example(kind="paper", noise=0.0, seed=0, states=[(-1.0, 1.75)], mode="q_pi", action=-1.0, backend="active",
+         warm=False)
+@example(kind="unstable", noise=0.0, seed=0, states=[(0.0, 0.25)], mode="q", action=-1.0, backend="active",
+         warm=False)     # cond(H) 5.6e10: the paths agree to what that allows, not to 1e-9
+@settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(kind=st.sampled_from(["paper", "dup", "unstable"]), noise=st.sampled_from([0.0, 0.05, 0.2]),
        seed=st.integers(0, 10_000), states=st.lists(st.tuples(_coord, _coord), min_size=1, max_size=5),
        mode=st.sampled_from(["v", "q", "q_pi"]), action=st.sampled_from([-1.0, 1.0, 0.3]),
@@ -282,12 +343,35 @@ def test_property_small_path_equals_batched_path(kind, noise, seed, states, mode
             ws = solve_mpc(th.expand(n, -1), s.flip(0), a if a is None else a.flip(0), pb, backend,
                            small_batch=False).active
     ref, direct = compare(pb, th, s, a, backend=backend, warm=ws)
-    if kind == "paper" and bool(ref.ok.all()) and direct is None:
+    degenerate = bool(weakly_active(ref).any())
+    if kind == "paper" and bool(ref.ok.all()) and direct is None and not degenerate:
         pytest.fail("the small path declined a batch of well-posed paper QPs that the torch path solved")
     if bool(ref.ok.all()):
         _, J0, _ = value_jacobian(th.expand(n, -1), s, a, pb, backend, small_batch=False)
         _, J1, _ = value_jacobian(th.expand(n, -1), s, a, pb, backend, small_batch=True)
-        _close(J1, J0, "J_Q")
+        try:
+            _close(J1, J0, "J_Q", _tolerance(ref.qp))
+        except AssertionError:
+            # where the value has a kink in theta, J_Q is one subgradient and the paths may pick
+            # different ones: each must lie between the one-sided derivatives
+            _assert_between_one_sided(pb, th, s, a, backend, J0, J1)
+
+
+def _assert_between_one_sided(pb, th, s, a, backend, *Js, h=1e-6):
+    n, p = s.shape[0], th.shape[0]
+    E = h * torch.eye(p, dtype=torch.float64)
+    with torch.no_grad():
+        def V(T):
+            k = T.shape[0]
+            return solve_mpc(T.repeat_interleave(n, 0), s.repeat(k, 1), None if a is None else a.repeat(k, 1), pb,
+                             backend, small_batch=False).value.view(k, n).T          # (n, k)
+        v0 = V(th[None])
+        fwd, bwd = (V(th + E) - v0) / h, (v0 - V(th - E)) / h
+    lo, hi = torch.minimum(fwd, bwd), torch.maximum(fwd, bwd)
+    slack = 1e-4 * (1 + torch.maximum(lo.abs(), hi.abs()))
+    for J in Js:
+        inside = (J >= lo - slack) & (J <= hi + slack)
+        assert bool(inside.all()), f"J_Q outside the one-sided derivatives: {J[~inside]} not in [{lo[~inside]}, {hi[~inside]}]"
 
 
 @pytest.mark.parametrize("name,pb,theta", CASES, ids=[c[0] for c in CASES])

@@ -693,6 +693,10 @@ def _data_finite(qp: MPCQP) -> Tensor:
             & torch.isfinite(qp.hl).all(-1) & torch.isfinite(qp.const))
 
 
+RESOLVE_TOL = 10.0 * torch.finfo(torch.float64).eps / RANK_TOL
+"""Largest scaled KKT residual of a re-solve (in :func:`polish`) on a system that passed the
+conditioning gates: an exact solve with condition number kappa <= 1 / RANK_TOL rounds to about
+kappa eps; a larger residual means the system is not the one that was certified."""
 LOOSE_RANK_TOL = 1e-9
 """The dependency tolerance of the crossover for a point whose own active set gives no passing exact
 solution: rows that are numerically dependent at this level (an interior point's active set on a
@@ -842,8 +846,9 @@ def polish(qp: MPCQP, sol: QPSolution, tol: Optional[float] = None, accept_tol: 
     Only OK samples are differentiated: each is re-solved on the well-posed active set that
     :func:`certify` found for it (constant rows sitting on their bound in the half mode of
     :func:`normalise`, so that the derivative there is the mean of the one-sided ones, as
-    :func:`canonical_duals` makes it for the Lagrangian route); this reproduces the point to rounding
-    and its derivative is the implicit-function derivative of the QP's solution map. Every other
+    :func:`canonical_duals` makes it for the Lagrangian route; where that system does not reproduce
+    the point, on certify's own one-sided system); the values stay certify's point and the derivative
+    is the re-solve's, the implicit-function derivative of the QP's solution map. Every other
     sample keeps its point without a gradient path (its gradients are exactly zero, never NaN), and
     the status is not changed: the same inputs give the same status with and without autograd. A
     solution that was not certified yet (``sol.exact`` None) is certified first. ``tol`` is unused
@@ -855,15 +860,31 @@ def polish(qp: MPCQP, sol: QPSolution, tol: Optional[float] = None, accept_tol: 
     with torch.no_grad():
         base = torch.where(ok.unsqueeze(-1), sol.mask, torch.zeros_like(sol.mask))
         mask = normalise(qp, base, half_constant=True)
-    u, sigma, lam, solved, well = _solve(_gated(qp, ok), mask, half=True)
-    residual = kkt_residual(qp, u.detach(), sigma.detach(), lam.detach())
-    good = ok & solved & well & (residual <= accept_tol)
+    gated = _gated(qp, ok)
+    u, sigma, lam, solved, well = _solve(gated, mask, half=True)
+    good = ok & solved & well & (kkt_residual(qp, u.detach(), sigma.detach(), lam.detach()) <= RESOLVE_TOL)
+    retry = ok & ~good
+    if bool(retry.any()):
+        # the half mode's system (a constant row on its bound) can sit on the other side of the
+        # conditioning threshold than the one-sided system certify judged: near that edge the two
+        # round apart from one LAPACK build to the next. Those samples are differentiated on certify's
+        # own system instead (a one-sided derivative there)
+        with torch.no_grad():
+            one_sided = normalise(qp, base)
+        u2, sigma2, lam2, solved2, well2 = _solve(gated, one_sided)
+        fix = retry & solved2 & well2 & (kkt_residual(qp, u2.detach(), sigma2.detach(), lam2.detach()) <= RESOLVE_TOL)
+        f = fix.unsqueeze(-1)
+        u, sigma, lam = torch.where(f, u2, u), torch.where(f, sigma2, sigma), torch.where(f, lam2, lam)
+        good = good | fix
     k = good.unsqueeze(-1)
-    u = torch.where(k, u, sol.u.detach())
-    sigma = torch.where(k, sigma, sol.sigma.detach())
+    # the values are certify's point, the derivative the re-solve's: the two differ by the rounding of
+    # one more solve on the same system (on an ill-conditioned QP that alone can push a re-solved point
+    # past accept_tol), so the point, its residual and its status are the same with and without autograd
+    u = torch.where(k, sol.u.detach() + (u - u.detach()), sol.u.detach())
+    sigma = torch.where(k, sol.sigma.detach() + (sigma - sigma.detach()), sol.sigma.detach())
     lam = torch.where(k, lam, sol.lam).detach().clamp(min=0.0)
-    residual = torch.where(good, residual, sol.residual)
-    lost = ok & ~good          # not expected: the same system as certify's, so the same point
+    residual = sol.residual
+    lost = ok & ~good          # no well-posed system reproduces the point: its derivative is not known
     status = torch.where(lost, torch.full_like(sol.status, int(SolveStatus.INACCURATE)), sol.status)
     reason = torch.where(lost, torch.full_like(sol.reason, int(FailureReason.DEGENERATE)), sol.reason)
     return sol.replace(u=u, sigma=sigma, lam=lam, residual=residual, status=status, reason=reason)
