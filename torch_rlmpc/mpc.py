@@ -21,6 +21,7 @@ from .jacobians import value_jacobian
 from .kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
 from .problem import PARAM_NAMES, LinearMPCProblem
 from .qp import predict as _predict
+from .validation import check_device, check_solve_memory, real_tensor
 
 
 DARE_RESIDUAL_TOL = 1e-8
@@ -73,13 +74,10 @@ def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
 
 
 def _as_tensor(name: str, x, expected: str) -> Tensor:
-    """``x`` as a tensor (arrays and lists converted as float64); TypeError naming ``expected``."""
-    if isinstance(x, Tensor):
-        return x
-    try:
-        return torch.as_tensor(np.asarray(x, dtype=np.float64))
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be {expected}, got {type(x).__name__}") from None
+    """``x`` as a real tensor on a supported device under the number rule of :mod:`.validation`
+    (arrays and lists of integers or floats converted as float64; a tensor must be floating point;
+    complex and bool refused); TypeError / ValueError naming ``name`` and ``expected``."""
+    return real_tensor(name, x, expected)
 
 
 def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
@@ -90,8 +88,6 @@ def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
 
 def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
     x = _as_tensor(name, x, f"an array of numbers of shape {shape}")
-    if not x.is_floating_point():
-        x = x.to(torch.float64)
     if tuple(x.shape) != tuple(shape):
         if x.numel() == int(np.prod(shape)) and x.dim() <= 1 and len(shape) == 1:
             x = x.reshape(shape)
@@ -239,6 +235,7 @@ class ParametricMPC(nn.Module):
         p = self.problem.num_params
         if not isinstance(theta, Tensor):
             raise TypeError(f"theta must be a tensor of shape (p,) or (B, p) with p={p}")
+        theta = real_tensor("theta", theta, f"a float tensor of shape ({p},) or (B, {p})")
         if theta.dim() == 1:
             theta = theta.unsqueeze(0)
         if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] not in (1, batch):
@@ -249,6 +246,7 @@ class ParametricMPC(nn.Module):
 
     def _inputs(self, state, action):
         pb = self.problem
+        check_device("the module's parameter A", self.A)
         state = _check_batch("state", state, pb.nx, self.dtype, self.device)
         if action is not None:
             action = _check_batch("action", action, pb.nu, self.dtype, self.device)
@@ -259,7 +257,22 @@ class ParametricMPC(nn.Module):
             a = action.detach()
             if bool(((a < lo - 1e-12) | (a > hi + 1e-12)).any()):
                 raise ValueError(f"action must lie within the hard input bounds [{list(pb.u_lower)}, {list(pb.u_upper)}]")
+        check_solve_memory(pb, state.shape[0])
         return state, action
+
+    def _warm(self, warm_start, n: int, fixed_action: bool):
+        """Check a warm start: None or a bool tensor ``(n, m)`` of the problem kind's rows."""
+        if warm_start is None:
+            return None
+        m = self.problem.rows(fixed_action).m
+        if not isinstance(warm_start, Tensor) or warm_start.dtype != torch.bool:
+            got = warm_start.dtype if isinstance(warm_start, Tensor) else type(warm_start).__name__
+            raise TypeError(f"warm_start must be a bool tensor of shape ({n}, {m}) (active sets), got {got}")
+        if tuple(warm_start.shape) != (n, m):
+            raise ValueError(f"warm_start must have shape ({n}, {m}) (active sets of these problems), "
+                             f"got {tuple(warm_start.shape)}")
+        check_device("warm_start", warm_start)
+        return warm_start
 
     # ---- evaluation --------------------------------------------------------------------------
     def forward(self, state, action=None, *, theta: Optional[Tensor] = None,
@@ -279,6 +292,7 @@ class ParametricMPC(nn.Module):
         """
         state, action = self._inputs(state, action)
         n = state.shape[0]
+        warm_start = self._warm(warm_start, n, action is not None)
         th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
         res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
         self._report(res.status, res.reason, res.residual)
@@ -314,6 +328,7 @@ class ParametricMPC(nn.Module):
     def predict(self, x, u, *, theta: Optional[Tensor] = None) -> Tensor:
         """The model's prediction ``f_theta(x, u) = A x + B u + b``: ``(B, nx)`` for x ``(B, nx)``, u ``(B, nu)``."""
         pb = self.problem
+        check_device("the module's parameter A", self.A)
         x = _check_batch("x", x, pb.nx, self.dtype, self.device)
         u = _check_batch("u", u, pb.nu, self.dtype, self.device)
         if u.shape[0] != x.shape[0]:
@@ -336,6 +351,7 @@ class ParametricMPC(nn.Module):
         """
         state, action = self._inputs(state, action)
         n = state.shape[0]
+        warm_start = self._warm(warm_start, n, action is not None)
         th = self.theta().detach().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
         values, J, res = value_jacobian(th, state, action, self.problem, self.backend, method=method,
                                         differentiate=self.differentiate, warm_start=warm_start)

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .validation import MAX_HORIZON, MAX_SOLVE_BYTES, real_array, solve_bytes
+
 PARAM_NAMES = ("V0", "f", "S", "A", "B", "b", "x_lb", "x_ub")
 """The learned parameters, in the order of the flat vector theta."""
 MODEL_NAMES = ("A", "B", "b")
@@ -35,10 +37,10 @@ MODEL_NAMES = ("A", "B", "b")
 
 def _array(name: str, value, shape: Tuple[int, ...]) -> np.ndarray:
     try:
-        if isinstance(value, Tensor):
-            value = value.detach().cpu().numpy()
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+        arr = real_array(name, value, f"an array of real numbers of shape {shape}")
+    except TypeError as exc:
+        if value is None or "complex" in str(exc) or "boolean" in str(exc) or "floating-point" in str(exc):
+            raise
         raise ValueError(f"{name} must be an array of numbers of shape {shape}, got {type(value).__name__}") from None
     if arr.shape != shape:
         if arr.size == int(np.prod(shape)) and arr.ndim <= 1 and len(shape) == 1:
@@ -50,9 +52,11 @@ def _array(name: str, value, shape: Tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def _int(name: str, value, low: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+def _int(name: str, value, low: int = 1, high: Optional[int] = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low or (
+            high is not None and value > high):
+        rng = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be an integer {rng}, got {value!r}")
     return int(value)
 
 
@@ -108,7 +112,9 @@ class LinearMPCProblem:
 
     Args:
         nx, nu: state and input dimensions (>= 1).
-        horizon: N >= 1.
+        horizon: N in ``[1, 10000]`` (:data:`~torch_rlmpc.validation.MAX_HORIZON`), and short enough that
+            one QP fits :data:`~torch_rlmpc.validation.MAX_SOLVE_BYTES` (4 GiB; the condensed QP's dense
+            blocks grow as N^2: about 20 GB for one QP at N = 10^4 and nx = 2, nu = 1).
         gamma: discount factor in (0, 1].
         state_cost: ``(nx, nx)`` symmetric positive semi-definite Q.
         input_cost: ``(nu, nu)`` symmetric positive definite R.
@@ -120,7 +126,9 @@ class LinearMPCProblem:
 
     Arrays, lists or tensors are accepted; they are stored as tuples (the object is immutable and
     hashable, and compares by value). Every field is validated; a bad one raises ``ValueError``
-    naming the field and the valid range.
+    naming the field and the valid range, or ``TypeError`` for complex or boolean values or an
+    integer tensor (lists and numpy arrays of integers convert to float64; the number rule of
+    :mod:`torch_rlmpc.validation`).
     """
 
     nx: int
@@ -139,8 +147,10 @@ class LinearMPCProblem:
 
     def __post_init__(self):
         nx, nu = _int("nx", self.nx), _int("nu", self.nu)
-        N = _int("horizon", self.horizon)
+        N = _int("horizon", self.horizon, 1, MAX_HORIZON)
         try:
+            if isinstance(self.gamma, (complex, np.complexfloating, bool, np.bool_)):
+                raise TypeError
             gamma = float(self.gamma)
         except (TypeError, ValueError):
             raise ValueError(f"gamma must be a number in (0, 1], got {self.gamma!r}") from None
@@ -187,6 +197,12 @@ class LinearMPCProblem:
                             ("slack_weight", _tuple(w)), ("u_lower", _tuple(ul)), ("u_upper", _tuple(uu)),
                             ("slack_ridge", ridge)):
             object.__setattr__(self, name, value)
+        need = solve_bytes(self, 1)
+        if need > MAX_SOLVE_BYTES:
+            raise ValueError(f"horizon={N} with nx={nx}, nu={nu} makes one condensed QP that needs about "
+                             f"{need / 2 ** 30:.3g} GiB (its dense blocks grow as horizon^2), over the limit of "
+                             f"{MAX_SOLVE_BYTES / 2 ** 30:.3g} GiB (torch_rlmpc.validation.MAX_SOLVE_BYTES): use a "
+                             f"shorter horizon")
 
     # ---- serialisation -------------------------------------------------------------------------
     def to_dict(self) -> Dict[str, object]:
