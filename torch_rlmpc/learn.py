@@ -9,9 +9,13 @@ from typing import List, Optional, Sequence, Union
 
 import torch
 
+from .combine import STRATEGIES
+from .config import MAX_SEED
+from .envs import _as_env_list
 from .history import History
 from .mpc import ParametricMPC
 from .trainer import Trainer, TrainerConfig
+from .validation import MAX_STEPS, check_device, check_true_model, describe, integer
 
 
 @dataclass
@@ -34,25 +38,56 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
 
     Args:
         mpc: the initial MPC (not modified); every run starts from a copy of its parameters.
-        envs: one ``gymnasium.Env`` (one run) or a list of them (one run each), with Box spaces of the
-            problem's sizes; the stage cost is ``info["stage_cost"]`` if the env gives it, else ``-reward``.
+        envs: one ``gymnasium.Env`` (one run), a list or other iterable of them (one run each, distinct
+            objects) or a ``SyncVectorEnv``, with Box spaces of the problem's sizes; the stage cost is
+            ``info["stage_cost"]`` if the env gives it, else ``-reward``. Their output is checked on
+            every reset and step (:mod:`torch_rlmpc.envs`): a NaN or infinite observation or cost
+            (except on the step that terminates the env) raises ValueError naming the env, the step
+            and the value.
         strategy: how RL and SYSID steps combine: a key of :data:`torch_rlmpc.STRATEGIES` (``"rl"``,
             ``"sum"``, ``"hierarchical"``, ``"parallel"``, ``"orthogonal"``, ``"nullspace"``, ``"svd"``),
             or one per run.
-        steps: closed-loop steps of every run.
-        seed: run r resets its env with ``seed + r`` (and draws its exploration noise from it).
+        steps: closed-loop steps of every run, an integer in ``[1, 2**31 - 1]``; refused when the
+            records of ``steps x runs`` would not fit in half the machine's memory.
+        seed: a non-negative integer; run r resets its env with ``seed + r`` (and draws its
+            exploration noise from it).
         config: the other hyperparameters (:class:`~torch_rlmpc.trainer.TrainerConfig`); its
             ``steps`` and ``seed`` are replaced by the arguments.
         logdir: TensorBoard folder (``<logdir>/run<r>`` per run), or None.
         true_model: ``(A, B, b)`` of the plant, to record the parameter error; or None.
     Returns:
         :class:`LearnResult`.
+
+    Every argument is checked before any env is reset: a bad one raises TypeError / ValueError
+    naming it and what it must be.
     """
     if not isinstance(mpc, ParametricMPC):
         raise TypeError(f"mpc must be a ParametricMPC, got {type(mpc).__name__}")
-    env_list = [envs] if not isinstance(envs, (list, tuple)) else list(envs)
+    if envs is None:
+        raise TypeError("envs must be a gymnasium.Env or a list of them (one per run), got None")
+    env_list = _as_env_list(envs)
     R = len(env_list)
-    strategies = [strategy] * R if isinstance(strategy, str) else list(strategy)
+    if isinstance(strategy, str):
+        strategies = [strategy] * R
+    elif isinstance(strategy, (list, tuple)):
+        strategies = list(strategy)
+        if len(strategies) != R:
+            raise ValueError(f"strategy must be one strategy name, or a list of one per run ({R} envs), got a list of "
+                             f"{len(strategies)}")
+    else:
+        raise TypeError(f"strategy must be a strategy name (valid strategies: {sorted(STRATEGIES)}) or a list of one "
+                        f"per run, got {describe(strategy)}")
+    for s in strategies:
+        if not isinstance(s, str) or s not in STRATEGIES:
+            raise ValueError(f"strategy must name a strategy (valid strategies: {sorted(STRATEGIES)}), got {describe(s)}")
+    steps = integer("steps", steps, 1, MAX_STEPS)
+    seed = integer("seed", seed, 0, MAX_SEED - R)
+    if config is not None and not isinstance(config, TrainerConfig):
+        raise TypeError(f"config must be a TrainerConfig or None, got {type(config).__name__}")
+    if logdir is not None and not isinstance(logdir, (str, os.PathLike)):
+        raise TypeError(f"logdir must be a folder (str or path) or None, got {describe(logdir)}")
+    check_true_model(true_model, mpc.problem.nx, mpc.problem.nu)
+    check_device("mpc's parameter A", mpc.A)
     cfg = dataclasses.replace(config or TrainerConfig(steps=steps), steps=steps, seed=seed)
     theta = mpc.theta().detach().to(torch.float64).cpu().unsqueeze(0).expand(R, -1).clone()
     logdirs = None if logdir is None else [os.path.join(logdir, f"run{r}") for r in range(R)]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -34,11 +34,13 @@ from torch import Tensor
 from .atomic import atomic_write
 from .backends import get_backend
 from .buffer import ReplayBuffer
+from .config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
 from .combine import STRATEGIES, get_strategy
 from .envs import PlantBatch
 from .functional import solve_mpc
 from .guard import SafetyGuard
-from .history import History, Recorder
+from .config import MAX_SEED
+from .history import STEP_RECORDS, History, Recorder
 from .jacobians import model_jacobian, value_jacobian
 from .kkt import SolveStatus
 from .mpc import project_psd
@@ -46,135 +48,10 @@ from .pem import PEMWindow
 from .qp import predict
 from .problem import LinearMPCProblem
 from .steps import gauss_newton_step, model_residuals, td_errors
+from .validation import (MAX_STEPS, check_record_memory, check_solve_memory, check_true_model, describe, integer,
+                         real_tensor)
 
-EXPLORATION_KINDS = ("none", "gaussian", "uniform")
-PEM_DATA = ("window", "batch")
 CHECKPOINT_FORMAT = 3
-
-
-@dataclass
-class TrainerConfig:
-    """Hyperparameters of the online learning loop (one line of help each)."""
-
-    steps: int = 3000
-    """Number of closed-loop steps of every run."""
-    alpha: float = 0.05
-    """Step length of the RL (Q-learning) Gauss-Newton step dQ."""
-    beta: float = 0.2
-    """Step length of the SYSID (PEM) Gauss-Newton step df."""
-    lambda_q: float = 100.0
-    """Regulariser lambda_Q of the RL Gauss-Newton Hessian J_Q^T J_Q."""
-    lambda_f: float = 0.01
-    """Regulariser lambda_f of the PEM Gauss-Newton Hessian J_f^T J_f."""
-    batch_size: int = 10
-    """Transitions in each update's batch (the most recent ones)."""
-    pem_data: str = "window"
-    """Data of the PEM step: window (every transition so far, exponentially forgotten with memory
-    pem_memory; see pem.py) or batch (the RL update's batch, the paper's setting)."""
-    pem_memory: float = 2000.0
-    """PEM window: effective number of transitions remembered (forgetting factor 1 - 1/pem_memory; inf: none)."""
-    update_every: int = 5
-    """Update period in steps."""
-    exploration: str = "none"
-    """Exploration noise on the policy's action: none, gaussian or uniform (actions are clipped to the bounds)."""
-    exploration_scale: float = 0.0
-    """Standard deviation (gaussian) or half-width (uniform) of the exploration noise."""
-    max_step_norm: float = 0.5
-    """Trust region: a total parameter step longer than this is scaled down to it (inf disables)."""
-    max_model_step_norm: float = 0.05
-    """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
-    guard_low: Optional[Tuple[float, ...]] = None
-    """Safety rollback: lower corner of the safety box of the state (None: the envs' safety_box, if any)."""
-    guard_high: Optional[Tuple[float, ...]] = None
-    """Safety rollback: upper corner of the safety box (None: the envs' safety_box; all corners infinite: no box)."""
-    guard_window: int = 500
-    """Safety rollback: a theta is certified after a window of this many steps inside the box; after a
-    rollback the run does not learn for half a window."""
-    guard_cost_factor: float = 5.0
-    """Safety rollback: also roll back when the last 100 steps' mean stage cost exceeds this factor
-    times the mean cost of the best certified window (inf disables this trigger)."""
-    guard_shrink: float = 0.5
-    """Safety rollback: factor applied to the run's step lengths (alpha and beta) at each rollback."""
-    null_rtol: float = 1e-6
-    """Nullspace / hierarchical strategies: relative singular value tolerance of null(J_Q)."""
-    hier_lambda: float = 1.0
-    """Hierarchical strategy: regulariser of the PEM Hessian restricted to null(J_Q) (see combine.py)."""
-    svd_k: int = -1
-    """Singular-value strategy: number of smallest singular directions kept (-1: use svd_rtol)."""
-    svd_rtol: float = 1e-2
-    """Singular-value strategy: keep directions with singular value of J_Q^T J_Q below svd_rtol x the largest."""
-    seed: int = 0
-    """Base seed: run k of a study uses seed + k for its plant and exploration."""
-    backend: str = "active"
-    """QP backend (a key of torch_rlmpc.BACKENDS): active (exact active set, warm-started from the
-    previous solves; the fastest here), ipm (batched structured interior point), qpth, daqp."""
-    log_every: int = 10
-    """TensorBoard logging period in steps."""
-    fault_rate: float = 0.0
-    """Fault drill: probability that any one solve is declared failed on purpose (0 disables)."""
-    device: str = "cpu"
-    """Torch device for the solves (cpu, or cuda when present)."""
-
-    def __post_init__(self):
-        def positive_int(name):
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("steps", "batch_size", "update_every", "log_every", "guard_window"):
-            positive_int(name)
-        for name in ("alpha", "beta"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        for name in ("lambda_q", "lambda_f"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0 (it keeps the Gauss-Newton Hessian invertible), got {v!r}")
-        if self.pem_data not in PEM_DATA:
-            raise ValueError(f"pem_data must be one of {list(PEM_DATA)}, got {self.pem_data!r}")
-        if not (self.pem_memory >= 1):
-            raise ValueError(f"pem_memory must be >= 1 transition (inf: no forgetting), got {self.pem_memory!r}")
-        if self.exploration not in EXPLORATION_KINDS:
-            raise ValueError(f"exploration must be one of {list(EXPLORATION_KINDS)}, got {self.exploration!r}")
-        if not (math.isfinite(self.exploration_scale) and self.exploration_scale >= 0):
-            raise ValueError(f"exploration_scale must be a finite number >= 0, got {self.exploration_scale!r}")
-        for name in ("max_step_norm", "max_model_step_norm"):
-            if not (getattr(self, name) > 0):
-                raise ValueError(f"{name} must be > 0 (inf disables the cap), got {getattr(self, name)!r}")
-        if (self.guard_low is None) != (self.guard_high is None):
-            raise ValueError("guard_low and guard_high must be given together (or both None)")
-        if self.guard_low is not None:
-            lo_hi = [tuple(float(v) for v in getattr(self, k)) for k in ("guard_low", "guard_high")]
-            if len(lo_hi[0]) != len(lo_hi[1]) or any(math.isnan(v) for c in lo_hi for v in c) or any(
-                    a >= b for a, b in zip(*lo_hi)):
-                raise ValueError(f"guard_low and guard_high must be numbers of equal count with guard_low < guard_high "
-                                 f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
-            self.guard_low, self.guard_high = lo_hi
-        if not (self.guard_cost_factor > 1.0):
-            raise ValueError(f"guard_cost_factor must be > 1 (inf disables it), got {self.guard_cost_factor!r}")
-        if not (0.0 < self.guard_shrink <= 1.0):
-            raise ValueError(f"guard_shrink must lie in (0, 1], got {self.guard_shrink!r}")
-        if not (math.isfinite(self.hier_lambda) and self.hier_lambda > 0):
-            raise ValueError(f"hier_lambda must be a finite number > 0, got {self.hier_lambda!r}")
-        if not (self.null_rtol > 0 and self.svd_rtol > 0):
-            raise ValueError(f"null_rtol and svd_rtol must be > 0, got {self.null_rtol!r}, {self.svd_rtol!r}")
-        if int(self.svd_k) != self.svd_k or self.svd_k < -1:
-            raise ValueError(f"svd_k must be -1 or a non-negative integer, got {self.svd_k!r}")
-        if not 0.0 <= self.fault_rate < 1.0:
-            raise ValueError(f"fault_rate must lie in [0, 1), got {self.fault_rate!r}")
-        get_backend(self.backend)
-        try:
-            dev = torch.device(self.device)
-        except (RuntimeError, TypeError):
-            raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {self.device!r}") from None
-        if dev.type not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {self.device!r}")
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"device {self.device!r} was asked for but torch sees no CUDA device; use 'cpu'")
-
-    def strategy_options(self) -> Dict[str, object]:
-        return {"null_rtol": self.null_rtol, "svd_k": None if self.svd_k < 0 else int(self.svd_k),
-                "svd_rtol": self.svd_rtol, "hier_lambda": self.hier_lambda}
 
 
 def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
@@ -227,25 +104,43 @@ class Trainer:
     def __init__(self, problem: LinearMPCProblem, theta: Tensor, envs, strategies: Sequence[str],
                  seeds: Sequence[int], config: Optional[TrainerConfig] = None,
                  logdirs: Optional[Sequence[str]] = None, true_model=None, backend=None):
-        self.problem, self.config = problem, config or TrainerConfig()
+        if not isinstance(problem, LinearMPCProblem):
+            raise TypeError(f"problem must be a LinearMPCProblem, got {type(problem).__name__}")
+        if config is not None and not isinstance(config, TrainerConfig):
+            raise TypeError(f"config must be a TrainerConfig or None, got {type(config).__name__}")
+        # validated again here: a field changed after the config was made is caught too
+        self.problem, self.config = problem, (config or TrainerConfig()).check_for(problem.nx)
         cfg, pb = self.config, problem
         self.device = torch.device(cfg.device)
         self.backend = get_backend(cfg.backend if backend is None else backend)
-        theta = torch.as_tensor(theta, dtype=torch.float64)
+        theta = real_tensor("theta", theta, f"a float tensor of shape (R, {pb.num_params})").to(torch.float64)
         if theta.dim() != 2 or theta.shape[1] != pb.num_params or theta.shape[0] < 1:
             raise ValueError(f"theta must have shape (R, {pb.num_params}) with R >= 1, got {tuple(theta.shape)}")
+        if not bool(torch.isfinite(theta).all()):
+            raise ValueError("theta contains NaN or inf; every initial parameter must be finite")
         R = self.R = theta.shape[0]
-        self.plants = PlantBatch(envs, pb.nx, pb.nu)
         for name, seq in (("strategies", strategies), ("seeds", seeds)):
+            if isinstance(seq, (str, bytes)) or not hasattr(seq, "__len__"):
+                raise TypeError(f"{name} must be a list of one entry per run ({R}), got {describe(seq)}")
             if len(seq) != R:
                 raise ValueError(f"{name} must hold one entry per run ({R}), got {len(seq)}")
         for s in strategies:
+            if not isinstance(s, str):
+                raise TypeError(f"strategies must be strategy names (valid strategies: {sorted(STRATEGIES)}), got {s!r}")
             get_strategy(s)
+        self.seeds = [integer("seeds", s, 0, MAX_SEED) for s in seeds]
+        self.strategies = list(strategies)
+        self.true_model = check_true_model(true_model, pb.nx, pb.nu)
+        if logdirs is not None and (isinstance(logdirs, (str, bytes)) or not hasattr(logdirs, "__len__")
+                                    or not all(isinstance(d, (str, os.PathLike)) for d in logdirs)):
+            raise TypeError(f"logdirs must be a list of one folder (str or path) per run, got {describe(logdirs)}")
+        if logdirs is not None and len(logdirs) != R:
+            raise ValueError(f"logdirs must hold one directory per run ({R}), got {len(logdirs)}")
+        check_record_memory(cfg.steps, R, pb.nx, pb.nu, len(STEP_RECORDS))
+        check_solve_memory(pb, R * cfg.batch_size, "an update's Q(s, a) solve")
+        self.plants = PlantBatch(envs, pb.nx, pb.nu)
         if self.plants.num_plants != R:
             raise ValueError(f"envs must hold one environment per run ({R}), got {self.plants.num_plants}")
-        if any(isinstance(s, bool) or int(s) != s or s < 0 for s in seeds):
-            raise ValueError(f"seeds must be non-negative integers, got {list(seeds)[:5]}...")
-        self.strategies, self.seeds = list(strategies), [int(s) for s in seeds]
         self.theta = theta.clone().to(self.device)
         self.state = self.plants.reset(self.seeds)
         self.explore_rngs = [np.random.default_rng([s, 1]) for s in self.seeds]
@@ -262,20 +157,12 @@ class Trainer:
         self.rejected_steps = np.zeros(R, dtype=np.int64)
         self.alive = np.ones(R, dtype=bool)
         self.terminated_at = np.full(R, -1, dtype=np.int64)
-        self.true_model = None
-        if true_model is not None:
-            A, B, b = (torch.as_tensor(np.asarray(v, dtype=np.float64)) for v in true_model)
-            self.true_model = torch.cat([A.reshape(-1), B.reshape(-1), b.reshape(-1)])
-            if self.true_model.numel() != pb.model_slice.stop - pb.model_slice.start:
-                raise ValueError("true_model must be (A (nx, nx), B (nx, nu), b (nx,)) of the problem's sizes")
         self.groups = {name: torch.tensor([r for r in range(R) if strategies[r] == name])
                        for name in STRATEGIES if name in strategies}
         self.recorder = Recorder(self.state.numpy())
         self.loggers = None
         if logdirs is not None:
             from .logger import RunLoggers
-            if len(logdirs) != R:
-                raise ValueError(f"logdirs must hold one directory per run ({R}), got {len(logdirs)}")
             self.loggers = RunLoggers(logdirs, pb)
 
     # ---- the loop ------------------------------------------------------------------------------
@@ -284,7 +171,9 @@ class Trainer:
 
         ``callback(trainer)`` is called after every step (e.g. a progress bar or a checkpoint).
         """
-        steps = self.config.steps if steps is None else int(steps)
+        steps = self.config.steps if steps is None else integer("steps", steps, 0, MAX_STEPS)
+        if steps > self.t:
+            check_record_memory(steps, self.R, self.problem.nx, self.problem.nu, len(STEP_RECORDS))
         while self.t < steps:
             self.step()
             if callback is not None:
@@ -501,7 +390,7 @@ class Trainer:
         try:
             # the environments first: a plant that refuses its state leaves the trainer as it was
             # (the plant batch's view of the states is the checkpoint's own state tensor)
-            self.plants.set_state(sd["envs"], sd["state"].numpy())
+            self.plants.set_state(sd["envs"], sd["state"].numpy(), t=sd["t"])
             for g, st in zip(self.explore_rngs, sd["explore_rng"]):
                 g.bit_generator.state = st
             self.fault_rng.bit_generator.state = sd["fault_rng"]
