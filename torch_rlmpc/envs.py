@@ -36,6 +36,7 @@ is already a float64 array of shape ``(nx,)`` takes no conversion at all.
 """
 from __future__ import annotations
 
+import math
 from typing import List, Optional, Sequence, Tuple
 
 import gymnasium
@@ -230,8 +231,11 @@ class PlantBatch:
                 X2[i] = _obs(i, f"step {t}", obs, self.nx)
                 cost[i] = _cost(i, t, reward, info)
                 term[i] = _terminated(i, t, terminated)
-        if idx.size:
-            # one vectorised check: a non-finite state or cost is an error unless that step ended the run
+        # one vectorised check: a non-finite state or cost is an error unless that step ended the run
+        # (the sum of the live runs' values is finite when they all are: the detailed check runs only
+        # when it is not)
+        if idx.size and not math.isfinite(X2.sum() + cost.sum() if idx.size == self.num_plants
+                                          else X2[idx].sum() + cost[idx].sum()):
             bad = ~(np.isfinite(X2[idx]).all(1) & np.isfinite(cost[idx])) & ~term[idx]
             if bad.any():
                 k = int(idx[np.flatnonzero(bad)[0]])
