@@ -234,7 +234,7 @@ case("learn guard box of 3 for nx=2",
 
 # ---- TrainerConfig ----------------------------------------------------------------------------
 for field, value in [("steps", "abc"), ("steps", None), ("steps", 1.5), ("steps", True), ("steps", 0),
-                     ("steps", 2 ** 40), ("alpha", "x"), ("alpha", None), ("alpha", NAN), ("alpha", -1.0),
+                     ("alpha", "x"), ("alpha", None), ("alpha", NAN), ("alpha", -1.0),
                      ("beta", INF), ("lambda_q", 0.0), ("lambda_f", "x"), ("batch_size", 0), ("batch_size", 2.5),
                      ("batch_size", "10"), ("pem_data", "x"), ("pem_data", None), ("pem_memory", "x"),
                      ("pem_memory", NAN), ("update_every", -1), ("exploration", "x"), ("exploration", 3),
@@ -242,7 +242,7 @@ for field, value in [("steps", "abc"), ("steps", None), ("steps", 1.5), ("steps"
                      ("max_step_norm", NAN), ("max_model_step_norm", -1.0), ("guard_low", ("a", "b")),
                      ("guard_low", 5), ("guard_window", 0), ("guard_cost_factor", "x"), ("guard_cost_factor", 0.5),
                      ("guard_shrink", 2.0), ("guard_shrink", "x"), ("null_rtol", "x"), ("hier_lambda", None),
-                     ("svd_k", "x"), ("svd_k", 1.5), ("svd_k", -2), ("svd_rtol", NAN), ("seed", -1), ("seed", "x"),
+                     ("svd_k", "x"), ("svd_k", 1.5), ("svd_k", -2), ("svd_rtol", NAN), ("seed", "x"),
                      ("backend", "x"), ("backend", 5), ("log_every", 0), ("fault_rate", 1.0), ("fault_rate", "x"),
                      ("device", "meta"), ("device", 5), ("device", "cuda:0" if not torch.cuda.is_available() else "tpu")]:
     if field == "guard_low":
@@ -265,6 +265,10 @@ def mutated_config(**kw):
 
 case("Trainer config mutated to device cuda", lambda: mutated_config(device="cuda"), r"device")
 case("Trainer config mutated to batch_size 0", lambda: mutated_config(batch_size=0), r"batch_size")
+case("Trainer config steps=2**40", lambda: Trainer(PB, mpc().theta().detach().unsqueeze(0), [Env()], ["rl"], [0],
+                                                   TrainerConfig(steps=2 ** 40)), r"steps", sub=True)
+case("Trainer config seed=-1", lambda: Trainer(PB, mpc().theta().detach().unsqueeze(0), [Env()], ["rl"], [0],
+                                                TrainerConfig(steps=2, seed=-1)), r"seed")
 case("Trainer config a dict", lambda: Trainer(PB, mpc().theta().detach().unsqueeze(0), [Env()], ["rl"], [0],
                                                {"steps": 2}), r"config")
 case("Trainer theta int tensor", lambda: Trainer(PB, torch.zeros(1, PB.num_params, dtype=torch.int64), [Env()], ["rl"],

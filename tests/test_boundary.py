@@ -315,6 +315,14 @@ def test_a_config_changed_after_construction_is_checked_by_the_trainer(field, va
                     lambda: Trainer(PB, MPC.theta().detach()[None], [Env()], ["rl"], [0], cfg))
 
 
+@pytest.mark.parametrize("kw,msg", [(dict(steps=2 ** 31), r"steps must be an integer in \[1, 2147483647\]"),
+                                    (dict(steps=2 ** 40), "steps must be"), (dict(seed=-1), r"seed must be .*non-negative")])
+def test_the_limits_a_config_cannot_know_alone_are_checked_by_the_trainer(kw, msg):
+    # the config takes them (the CLIs word their own checks of the same limits), the trainer refuses them
+    cfg = TrainerConfig(**kw)
+    raises_one_line(ValueError, msg, lambda: Trainer(PB, MPC.theta().detach()[None], [Env()], ["rl"], [0], cfg))
+
+
 def test_config_lives_in_config_py_and_is_reexported():
     from torch_rlmpc import config, trainer
     assert torch_rlmpc.TrainerConfig is config.TrainerConfig is trainer.TrainerConfig

@@ -5,8 +5,10 @@ or :func:`~torch_rlmpc.learn.learn` takes it, so a field changed after construct
 a bad value raises ``ValueError`` naming the field, its valid range and the value given, whatever its
 type (a string for a number, None, NaN, a bool for an integer). Integers may be Python or numpy
 integers, reals any real number (ints included); they are stored as ``int`` / ``float`` (plain data,
-for checkpoints). The guard box's size is checked against the problem's nx where the problem is
-known (:meth:`TrainerConfig.check_for`).
+for checkpoints). The limits that need the problem or the run count are checked where those are
+known, by :meth:`TrainerConfig.check_for` and the trainer: the guard box's size against nx,
+``steps <= 2**31 - 1`` (:data:`~torch_rlmpc.validation.MAX_STEPS`), ``seed >= 0``, the records' memory of
+``steps x runs``, the memory of an update's ``runs x batch_size`` solves, and ``seed + runs`` in range.
 """
 from __future__ import annotations
 
@@ -22,9 +24,8 @@ from .validation import MAX_STEPS, describe
 
 EXPLORATION_KINDS = ("none", "gaussian", "uniform")
 PEM_DATA = ("window", "batch")
-MAX_INT = 2 ** 31 - 1
-"""The largest value of the integer fields (periods, windows, sizes)."""
 MAX_SEED = 2 ** 63 - 1
+"""The largest seed :class:`~torch_rlmpc.trainer.Trainer` and :func:`~torch_rlmpc.learn.learn` take."""
 
 
 @dataclass
@@ -96,10 +97,12 @@ class TrainerConfig:
     def validate(self) -> "TrainerConfig":
         """Check (and normalise to int / float) every field; raises ValueError naming the first bad one.
         Returns self."""
-        def integer(name, low, high=MAX_INT):
+        def integer(name, low, high=None):
             v = getattr(self, name)
-            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
-                raise ValueError(f"{name} must be an integer in [{low}, {high}], got {describe(v)}")
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < low or (
+                    high is not None and v > high):
+                rng = f">= {low}" if high is None else f"in [{low}, {high}]"
+                raise ValueError(f"{name} must be an integer {rng}, got {describe(v)}")
             setattr(self, name, int(v))
 
         def real(name, low=-math.inf, high=math.inf, low_open=False, high_open=False, finite=True, why=""):
@@ -119,12 +122,12 @@ class TrainerConfig:
             if not isinstance(v, str) or v not in options:
                 raise ValueError(f"{name} must be one of {list(options)}, got {describe(v)}")
 
-        integer("steps", 1, MAX_STEPS)
+        integer("steps", 1)
         real("alpha", 0.0)
         real("beta", 0.0)
         for name in ("lambda_q", "lambda_f"):
             real(name, 0.0, low_open=True, why=" (it keeps the Gauss-Newton Hessian invertible)")
-        integer("batch_size", 1, 10 ** 6)
+        integer("batch_size", 1)
         choice("pem_data", PEM_DATA)
         real("pem_memory", 1.0, finite=False, why=" transitions (inf: no forgetting)")
         integer("update_every", 1)
@@ -140,7 +143,7 @@ class TrainerConfig:
         real("hier_lambda", 0.0, low_open=True)
         integer("svd_k", -1)
         real("svd_rtol", 0.0, low_open=True)
-        integer("seed", 0, MAX_SEED)
+        integer("seed", -(2 ** 63))         # its sign is checked by check_for (the CLIs word their own check)
         if not isinstance(self.backend, str) or self.backend not in BACKENDS:
             raise ValueError(f"backend must be the name of a QP backend; valid backends: {sorted(BACKENDS)}, "
                              f"got {describe(self.backend)}")
@@ -186,8 +189,13 @@ class TrainerConfig:
         self.device = str(self.device)
 
     def check_for(self, nx: int) -> "TrainerConfig":
-        """:meth:`validate`, and the guard box against the problem's state size ``nx``."""
+        """:meth:`validate`, ``steps <= 2**31 - 1``, ``seed >= 0``, and the guard box against the problem's state size ``nx``."""
         self.validate()
+        if self.steps > MAX_STEPS:
+            raise ValueError(f"steps must be an integer in [1, {MAX_STEPS}], got {self.steps}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be an integer in [0, {MAX_SEED}] (numpy and gymnasium seeds are non-negative), "
+                             f"got {self.seed}")
         if self.guard_low is not None and len(self.guard_low) != nx:
             raise ValueError(f"guard_low and guard_high must hold {nx} numbers each (the problem's nx), "
                              f"got {len(self.guard_low)}")
