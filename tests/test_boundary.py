@@ -386,6 +386,14 @@ def test_complex_bool_and_integer_tensors_are_refused_everywhere(entry, kind):
                     lambda: ENTRY[entry](make(SHAPE[entry])))
 
 
+@pytest.mark.parametrize("value", [None, "ab", [["a", "b"], ["c", "d"]], [[1.0], [1.0, 2.0]], {"a": 1}],
+                         ids=["None", "str", "strings", "ragged", "dict"])
+@pytest.mark.parametrize("field", ["state_cost", "x_lower"])
+def test_problem_fields_that_are_not_numbers_are_a_valueerror_naming_them(field, value):
+    raises_one_line(ValueError, rf"^{field} must be an array of real numbers",
+                    lambda: dataclasses.replace(PB, **{field: value}))
+
+
 @pytest.mark.parametrize("entry", ["state_cost", "input_cost", "A", "b", "state", "x"])
 def test_integer_lists_and_arrays_convert_to_float64(entry):
     value = np.ones(SHAPE[entry], dtype=np.int64) if entry != "A" else np.array([[1, 1], [0, 1]])

@@ -39,9 +39,9 @@ def _array(name: str, value, shape: Tuple[int, ...]) -> np.ndarray:
     try:
         arr = real_array(name, value, f"an array of real numbers of shape {shape}")
     except TypeError as exc:
-        if value is None or "complex" in str(exc) or "boolean" in str(exc) or "floating-point" in str(exc):
-            raise
-        raise ValueError(f"{name} must be an array of numbers of shape {shape}, got {type(value).__name__}") from None
+        if "complex" in str(exc) or "boolean" in str(exc) or "floating-point" in str(exc):
+            raise                       # the number rule's TypeErrors; anything else is a bad value
+        raise ValueError(f"{name} must be an array of real numbers of shape {shape}, got {type(value).__name__}") from None
     if arr.shape != shape:
         if arr.size == int(np.prod(shape)) and arr.ndim <= 1 and len(shape) == 1:
             arr = arr.reshape(shape)
