@@ -12,7 +12,9 @@ learn, the env boundary) and is classified:
 - ``hang``: a case run in a subprocess (memory capped at 4 GiB) that did not end within its timeout;
 - ``works`` / ``broken``: a valid borderline input (expected to work) that worked / raised.
 
-Prints the counts, and with ``-v`` every case's class and message. Total runtime: about a minute.
+Prints the counts, and with ``-v`` every case's class and message. Total runtime: about a minute
+(the subprocess cases use fork and RLIMIT_AS: Linux). To probe another checkout, copy this file
+into its tests/ folder and run it there (it imports the torch_rlmpc beside it).
 """
 from __future__ import annotations
 

@@ -99,6 +99,13 @@ class Trainer:
         logdirs: one TensorBoard directory per run, or None for no logging.
         true_model: ``(A, B, b)`` to measure the parameter error against, or None.
         backend: a configured backend overriding ``config.backend`` (e.g. an MPC's own), or None.
+
+    Every argument is checked before any env is reset (TypeError / ValueError naming it); the config
+    is validated again (:meth:`TrainerConfig.check_for`: a field changed after construction, the
+    guard box against nx, ``steps <= 2**31 - 1``, ``seed >= 0``), and the records' memory of
+    ``steps x R`` and an update's ``R x batch_size`` solve are estimated and refused past what the
+    machine holds (:mod:`torch_rlmpc.validation`). The envs' output is checked on every reset and
+    step (:mod:`torch_rlmpc.envs`).
     """
 
     def __init__(self, problem: LinearMPCProblem, theta: Tensor, envs, strategies: Sequence[str],
