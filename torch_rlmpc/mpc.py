@@ -197,7 +197,7 @@ class ParametricMPC(nn.Module):
                              f"build the module with that problem first")
         self.backend = get_backend(state["backend"])
         self.differentiate = state.get("differentiate", self.differentiate)
-        self.on_failure = state.get("on_failure", getattr(self, "on_failure", "flag"))
+        self.on_failure = state.get("on_failure", self.on_failure)
 
     # ---- parameters -------------------------------------------------------------------------
     @property
@@ -300,7 +300,7 @@ class ParametricMPC(nn.Module):
 
     def _report(self, status: Tensor, reason: Optional[Tensor], residual: Optional[Tensor]) -> None:
         """Act on samples that are not OK as ``on_failure`` says."""
-        mode = getattr(self, "on_failure", "flag")
+        mode = self.on_failure
         if mode == "flag" or bool((status == int(SolveStatus.OK)).all()):
             return
         msg, idx = describe_failures(status, reason, residual)

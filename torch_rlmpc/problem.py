@@ -31,8 +31,6 @@ from .validation import MAX_HORIZON, MAX_SOLVE_BYTES, real_array, solve_bytes
 
 PARAM_NAMES = ("V0", "f", "S", "A", "B", "b", "x_lb", "x_ub")
 """The learned parameters, in the order of the flat vector theta."""
-MODEL_NAMES = ("A", "B", "b")
-"""The parameters of the model ``f_theta(x, u) = A x + B u + b`` (a contiguous block of theta)."""
 
 
 def _array(name: str, value, shape: Tuple[int, ...]) -> np.ndarray:
