@@ -382,6 +382,8 @@ def check_json_path(path: str) -> None:
     benchmark runs); raises ValueError."""
     import tempfile
     from experiments.common import os_error_text
+    if not path.strip():
+        raise ValueError(f"--json {path!r} names no file; give a file name (or leave --json out)")
     if os.path.isdir(path):
         raise ValueError(f"--json {path!r} is a folder; give a file name")
     folder = os.path.dirname(os.path.abspath(path))
@@ -414,9 +416,9 @@ def main(argv=None) -> int:
     try:
         backends = parse_names(args.backends, list(BACKENDS), "backends")
         check_device(args.device)
-        if args.json:
+        if args.json is not None:
             check_json_path(args.json)
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         fail(name, str(exc))
     try:
         return _run(args, backends)
@@ -516,7 +518,7 @@ def _run(args, backends) -> int:
           f"peer's {PEER_MS} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
           f"{us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); load average at the end "
           f"{load1}")
-    if args.json:
+    if args.json is not None:
         headline = per_run_workers if per_run_workers is not None else rb["ms_per_run_step"]
         payload = {"policy_ms_batch1": p1["library_ms"], "policy_ms_batch1_torch_path": p1["torch_path_ms"],
                    "policy_daqp_ms_batch1": p1["daqp_ms"], "policy_ratio_vs_daqp_batch1": p1["ratio_vs_daqp"],

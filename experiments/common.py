@@ -39,6 +39,22 @@ class CliError(ValueError):
     """A bad command-line value (the message is the whole error line)."""
 
 
+class StudyError(RuntimeError):
+    """A study that cannot go on, with a one-line reason (e.g. a worker's OSError)."""
+
+
+EXPECTED_ERRORS = (OSError, ValueError, TypeError, StudyError, KeyboardInterrupt)
+"""What a study CLI's main reports as one line (anything else is a bug and keeps its traceback)."""
+
+
+def default_workers() -> int:
+    """The number of cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
 # ---- the parser ---------------------------------------------------------------------------------
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Adds "(default: ...)" to a help line only when the line does not say its default already."""
@@ -289,6 +305,101 @@ def fill_guard_box(args: argparse.Namespace, safety_box) -> None:
         args.guard_high = list(safety_box[1])
 
 
+X0_LIMIT_FACTOR = 100.0
+"""--x0 may lie at most this many times the largest finite corner of the case's safety box from 0 in
+each state (paper: |x_i| <= 170). A start far beyond it is no experiment: from 1e6 or 1e200 the
+costs overflow to inf and NaN and the solves fail; a start just outside the box (e.g. 100 100, a run
+lost at once) is still one."""
+
+
+def check_x0(x0, nx: int, safety_box, problem: str) -> None:
+    """--x0: ``nx`` finite numbers of a sane magnitude for the case (see :data:`X0_LIMIT_FACTOR`)."""
+    shown = " ".join(str(v) for v in x0)
+    if len(x0) != nx or not all(math.isfinite(v) for v in x0):
+        raise ValueError(f"--x0 must be {nx} finite numbers for --problem {problem}, got {shown}")
+    corners = [abs(v) for c in (safety_box or ()) for v in c if math.isfinite(v)]
+    limit = X0_LIMIT_FACTOR * (max(corners) if corners else 1.0)
+    if any(abs(v) > limit for v in x0):
+        raise ValueError(f"--x0 {shown} is far outside what --problem {problem} handles: each entry must lie "
+                         f"within +-{limit:g} ({X0_LIMIT_FACTOR:g} x the largest corner of its safety box)")
+
+
+_NULL_STRATEGIES = ("nullspace", "hierarchical")
+
+
+def unused_options(given: Iterable[str], config: TrainerConfig, strategies: Sequence[str]) -> List[tuple]:
+    """The options among ``given`` (argparse destinations) that the study would not use, as
+    ``(dest, reason)``: the CLIs refuse them (as --ray-address without --engine ray), so that no
+    flag is silently ignored."""
+    given = set(given)
+    out = []
+
+    def flag(dest):
+        v = getattr(config, dest)
+        return f"--{dest.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+    if "exploration_scale" in given and config.exploration == "none":
+        out.append(("exploration_scale", f"{flag('exploration_scale')} is unused with --exploration none "
+                                         f"(drop it, or choose --exploration gaussian or uniform)"))
+    if "exploration" in given and config.exploration != "none" and config.exploration_scale == 0:
+        out.append(("exploration", f"{flag('exploration')} adds no noise with --exploration-scale 0 "
+                                   f"(give --exploration-scale > 0)"))
+    for dest in ("svd_k", "svd_rtol"):
+        if dest in given and "svd" not in strategies:
+            out.append((dest, f"{flag(dest)} is used only by the svd strategy, which --strategies "
+                              f"{','.join(strategies)} does not run (drop it, or add svd)"))
+    if "svd_rtol" in given and "svd" in strategies and config.svd_k >= 0:
+        out.append(("svd_rtol", f"{flag('svd_rtol')} is unused when --svd-k is given (svd_k >= 0 keeps "
+                                f"that many directions; drop one of them)"))
+    if "null_rtol" in given and not set(_NULL_STRATEGIES) & set(strategies):
+        out.append(("null_rtol", f"{flag('null_rtol')} is used only by the nullspace and hierarchical "
+                                 f"strategies, which --strategies {','.join(strategies)} does not run (drop it)"))
+    if "hier_lambda" in given and "hierarchical" not in strategies:
+        out.append(("hier_lambda", f"{flag('hier_lambda')} is used only by the hierarchical strategy, which "
+                                   f"--strategies {','.join(strategies)} does not run (drop it)"))
+    if "pem_memory" in given and config.pem_data == "batch":
+        out.append(("pem_memory", f"{flag('pem_memory')} is unused with --pem-data batch (it sets the "
+                                  f"window's memory; drop it)"))
+    return out
+
+
+def check_unused_options(given: Iterable[str], config: TrainerConfig, strategies: Sequence[str]) -> None:
+    """Raise ValueError (one line, the first) for an option the study would not use."""
+    found = unused_options(given, config, strategies)
+    if found:
+        raise ValueError(found[0][1])
+
+
+def check_study_plan(case, config: TrainerConfig, strategies: Sequence[str], scenarios: Sequence[str],
+                     x0) -> None:
+    """What the library checks only once a study runs, checked now (ValueError, one line), so that no
+    file is written for a study that would stop: each strategy's options on a QP of the case's size
+    (e.g. --svd-k beyond the parameter count), and a trainer of one run per scenario and strategy
+    (no logging) built as the shards build theirs. Leaves torch's random state as it was."""
+    import torch
+    from torch_rlmpc.combine import STRATEGIES as FNS
+    from torch_rlmpc.trainer import Trainer
+    rng = torch.get_rng_state()
+    try:
+        p, m = case.problem.num_params, max(1, config.batch_size)
+        g = torch.Generator().manual_seed(0)
+        J_Q, delta = torch.randn(1, m, p, generator=g, dtype=torch.float64), torch.randn(1, m, dtype=torch.float64)
+        J_f, e = torch.randn(1, m, p, generator=g, dtype=torch.float64), torch.randn(1, m, dtype=torch.float64)
+        for name in strategies:
+            try:
+                FNS[name](J_Q, delta, J_f, e, alpha=config.alpha, beta=config.beta, lambda_q=config.lambda_q,
+                          lambda_f=config.lambda_f, **config.strategy_options())
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"--strategies {name} on --problem {case.name} ({p} parameters): {exc}") from None
+        runs = [(sc, st) for sc in scenarios for st in strategies]
+        theta = torch.stack([case.initial_theta(sc) for sc, _ in runs])
+        tr = Trainer(case.problem, theta, [case.make_env(tuple(x0)) for _ in runs], [st for _, st in runs],
+                     list(range(len(runs))), config, true_model=case.true_model,
+                     backend=case.backend if config.backend == "active" else None)
+        tr.close()
+    finally:
+        torch.set_rng_state(rng)
+
+
 # ---- errors ---------------------------------------------------------------------------------------
 def fail(prog: str, message: str) -> None:
     """One line on stderr, exit status 2, no traceback."""
@@ -335,55 +446,83 @@ def sigterm_as_interrupt() -> None:
 
 
 # ---- output folders -------------------------------------------------------------------------------
-def _owned_entries(folder: str, kind: str) -> Optional[List[str]]:
-    """The entries of an existing study folder, or None if something in it was not written by a study."""
+_KNOWN_NAMES = {"compare": {"summary.csv", "summary.md", "convergence.md", "claims.md", "history.npz", "figures",
+                             "checkpoints", MARKER, "nominal", "poor"},
+                "sensitivity": {"sensitivity.csv", "figures", MARKER}}
+"""The names each kind of study writes at the top of its folder (for folders from before the marker)."""
+
+
+def folder_kind(folder: str) -> Optional[str]:
+    """The kind of study (``compare``, ``sensitivity``) that wrote ``folder``: its marker's ``kind``,
+    or for a folder from before the marker the kind whose names it holds; None when something in it
+    was not written by a study."""
     entries = os.listdir(folder)
     marker = os.path.join(folder, MARKER)
     if os.path.isfile(marker):
         try:
             with open(marker) as fh:
                 info = json.load(fh)
-            if isinstance(info, dict) and info.get("written_by") == "torch_rlmpc experiments":
-                return entries
         except (OSError, ValueError):
-            pass
-    # a folder from before the marker: only the names a study writes
-    known = {"summary.csv", "summary.md", "convergence.md", "history.npz", "figures", "checkpoints",
-             "sensitivity.csv", MARKER, "nominal", "poor"}
-    if all(e in known or e.startswith(".tmp-") for e in entries) and (
-            {"summary.csv", "history.npz", "checkpoints", "sensitivity.csv"} & set(entries)):
-        return entries
+            info = None
+        if isinstance(info, dict) and info.get("written_by") == "torch_rlmpc experiments":
+            if isinstance(info.get("kind"), str):
+                return info["kind"]
+            return "sensitivity" if "sensitivity.csv" in entries else "compare"
+    names = {e for e in entries if not e.startswith(".tmp-")}
+    if "sensitivity.csv" in names and names <= _KNOWN_NAMES["sensitivity"]:
+        return "sensitivity"
+    if {"summary.csv", "history.npz", "checkpoints"} & names and names <= _KNOWN_NAMES["compare"]:
+        return "compare"
     return None
+
+
+def out_or_default(prog: str, out: Optional[str], kind: str) -> str:
+    """--out as given (an empty or blank one is refused), or runs/<kind>-<timestamp>."""
+    import time
+    if out is None:
+        return os.path.join("runs", f"{kind}-" + time.strftime("%Y%m%d-%H%M%S"))
+    if not out.strip():
+        fail(prog, f"--out {out!r} names no folder; give a folder (or leave --out out for runs/{kind}-<timestamp>)")
+    return out
+
+
+def check_out(prog: str, out: str, overwrite: bool, kind: str, keep: Sequence[str] = ()) -> None:
+    """Every check of --out that :func:`prepare_out` makes, and none of its writes: a folder (or a
+    path that can become one), empty, or with ``overwrite`` a folder of the same kind of study that
+    holds none of ``keep``. A failure is one line (``fail``)."""
+    check_out_path(prog, out)
+    if not (os.path.isdir(out) and os.listdir(out)):
+        return
+    if not overwrite:
+        fail(prog, f"--out {out!r} exists and is not empty; pass --overwrite (it deletes the old study's "
+                   f"files) or choose another folder")
+    real = os.path.realpath(out)
+    for k in keep:
+        rk = os.path.realpath(k)
+        if rk == real or rk.startswith(real + os.sep):
+            fail(prog, f"--overwrite would delete {k!r}, which this command reads; choose another --out")
+    found = folder_kind(out)
+    if found is None:
+        fail(prog, f"--out {out!r} holds files that no study wrote (no {MARKER}); --overwrite deletes only "
+                   f"a study's folder: choose another folder")
+    if found != kind:
+        fail(prog, f"--out {out!r} holds a {found} study ({MARKER}); --overwrite replaces only a {kind} "
+                   f"study's folder: choose another folder")
 
 
 def prepare_out(prog: str, out: str, overwrite: bool, kind: str, argv: Optional[Sequence[str]],
                 keep: Sequence[str] = ()) -> None:
     """Make ``out`` ready for a new study, after every other check has passed.
 
-    A missing folder is created; an empty one is used; a non-empty one needs ``overwrite`` and must
-    be a study folder (its marker, or only the names a study writes), whose entries are then removed
-    (so a folder never mixes two studies); ``keep`` are paths that must survive (e.g. the checkpoint
-    being resumed): overwriting a folder that holds one is refused. A probe file checks that the
-    folder is writable. Any failure is one line (``fail``) naming the path and the cause. Writes the
-    marker file.
+    The checks are :func:`check_out`'s (an existing non-empty folder needs ``overwrite`` and must be a
+    folder of the same ``kind`` of study, holding none of ``keep``); its entries are then removed (so a
+    folder never mixes two studies). A probe file checks that the folder is writable. Any failure is
+    one line (``fail``) naming the path and the cause. Writes the marker file.
     """
-    if os.path.lexists(out) and not os.path.isdir(out):
-        fail(prog, f"--out {out!r} exists and is not a folder")
-    if os.path.isdir(out) and os.listdir(out):
-        if not overwrite:
-            fail(prog, f"--out {out!r} exists and is not empty; pass --overwrite (it deletes the old study's "
-                       f"files) or choose another folder")
-        real = os.path.realpath(out)
-        for k in keep:
-            rk = os.path.realpath(k)
-            if rk == real or rk.startswith(real + os.sep):
-                fail(prog, f"--overwrite would delete {k!r}, which this command reads; choose another --out")
-        entries = _owned_entries(out, kind)
-        if entries is None:
-            fail(prog, f"--out {out!r} holds files that no study wrote (no {MARKER}); --overwrite deletes only "
-                       f"a study's folder: choose another folder")
+    check_out(prog, out, overwrite, kind, keep)
+    if os.path.isdir(out):
         try:
-            for e in entries:
+            for e in os.listdir(out):
                 p = os.path.join(out, e)
                 if os.path.isdir(p) and not os.path.islink(p):
                     shutil.rmtree(p)

@@ -22,12 +22,12 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from experiments.figures import lost_steps
-from experiments.common import (MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Parser, add_config_arguments,
-                                atomic_write, atomic_write_text, check_guard_box, check_out_path, check_study_size,
-                                config_from_args, explicit_dests, fail, fill_guard_box, float_value, fmt,
-                                int_value, mean_ci95, os_error_text, parse_names, prepare_out, quiet_thread_errors,
-                                remove_temp_files,
-                                sigterm_as_interrupt)
+from experiments.common import (EXPECTED_ERRORS, MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Parser, StudyError,
+                                add_config_arguments, atomic_write, atomic_write_text, check_guard_box, check_out,
+                                check_study_plan, check_study_size, check_unused_options, check_x0,
+                                config_from_args, default_workers, explicit_dests, fail, fill_guard_box,
+                                float_value, fmt, int_value, mean_ci95, os_error_text, out_or_default, parse_names,
+                                prepare_out, quiet_thread_errors, remove_temp_files, sigterm_as_interrupt)
 
 PROG = "python -m experiments.compare"
 DEFAULT_STEPS = 5000
@@ -41,18 +41,6 @@ MANIFEST = "manifest.json"
 RESUME_MAY_CHANGE = ("steps", "log_every", "checkpoint_every", "out", "overwrite", "no_progress", "resume", "engine",
                      "ray_address")
 """The flags that may be given with --resume (the rest of the study comes from the checkpoint)."""
-
-
-class StudyError(RuntimeError):
-    """A study that cannot go on, with a one-line reason (e.g. a worker's OSError)."""
-
-
-def default_workers() -> int:
-    """The number of cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return max(1, os.cpu_count() or 1)
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
@@ -351,8 +339,10 @@ def _resume_plan(args, given: set, ckpts: list):
 
 def parse(argv: Optional[Sequence[str]], prog: str = PROG):
     """Parse and validate everything before any work or any file; on a bad argument print one line and
-    exit 2. Returns ``(args, config, strategies, scenarios, out)``; ``args.checkpoint`` holds the
-    loaded checkpoints of --resume (one per shard), else None; ``args.study_engine`` the checked engine."""
+    exit 2. Writes nothing: :func:`main` prepares --out (``prepare_out``) once the engine has started.
+    Returns ``(args, config, strategies, scenarios, out)``; ``args.checkpoint`` holds the loaded
+    checkpoints of --resume (one per shard), else None; ``args.study_engine`` the checked engine;
+    ``args.notes`` the lines to print once the study starts; ``args.keep`` what --overwrite must keep."""
     name = prog.split()[-1]
     parser = build_parser(prog)
     args = parser.parse_args(argv)
@@ -384,36 +374,42 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
             if args.seeds < 1 or args.seeds > MAX_INT:
                 raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
             case = get_case(args.problem)
-            if args.x0 is not None and (len(args.x0) != case.problem.nx or not all(np.isfinite(args.x0))):
-                raise ValueError(f"--x0 must be {case.problem.nx} finite numbers for --problem {args.problem}, "
-                                 f"got {' '.join(str(v) for v in args.x0)}")
+            safety_box = getattr(case.make_env(case.x0).unwrapped, "safety_box", None)
+            if args.x0 is not None:
+                check_x0(args.x0, case.problem.nx, safety_box, args.problem)
             args.x0 = tuple(args.x0) if args.x0 is not None else case.x0
             check_guard_box(args.guard_low, args.guard_high, case.problem.nx)
-            fill_guard_box(args, getattr(case.make_env(args.x0).unwrapped, "safety_box", None))
+            fill_guard_box(args, safety_box)
             config = config_from_args(args)
+            check_unused_options(given, config, strategies)
             runs = len(scenarios) * len(strategies) * args.seeds
             check_study_size(config, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,
                              case.problem.rows(False).m)
-    except ValueError as exc:
+            check_study_plan(case, config, strategies, scenarios, args.x0)
+    except (ValueError, TypeError) as exc:
         fail(name, str(exc))
-    out = args.out or os.path.join("runs", "compare-" + time.strftime("%Y%m%d-%H%M%S"))
-    check_out_path(name, out)
-    prepare_out(name, out, args.overwrite, "compare", argv, keep=[args.resume] if args.resume else [])
-    for note in notes:
-        sys.stderr.write(f"{name}: {note}\n")
+    out = out_or_default(name, args.out, "compare")
+    args.keep = [args.resume] if args.resume else []
+    check_out(name, out, args.overwrite, "compare", args.keep)
+    args.notes = notes
     return args, config, strategies, scenarios, out
 
 
 def summary_rows(runs, history, divergence_cost: float = math.inf) -> List[dict]:
     """One row per run (the columns of summary.csv). ``diverged`` (0/1): the last 100 steps' mean
     cost is at least ``divergence_cost`` (the case study's) or more than twice the first 100 steps';
-    ``above_start`` (0/1): it is above the first 100 steps' (torch_rlmpc.history.divergence)."""
+    ``above_start`` (0/1): it is above the first 100 steps' (torch_rlmpc.history.divergence). A run
+    that is not lost and has a NaN or infinite stage cost in its last 100 steps counts as diverged."""
     from torch_rlmpc.history import divergence, moving_average
     ma_cost = moving_average(history.stage_cost)
     div, above = divergence(history.stage_cost, divergence_cost)
     ma_td = moving_average(np.abs(history.td_abs))
+    lost = lost_steps(history)
     rows = []
     for i, r in enumerate(runs):
+        # a run not lost with a cost in its last 100 steps that is not a finite number (an overflow, a
+        # NaN state: the moving average skips them) has diverged; never neither lost nor diverged
+        nan_cost = lost[i] < 0 and not np.isfinite(history.stage_cost[i, -100:]).all()
         rows.append({
             "scenario": r.scenario, "strategy": r.strategy, "seed": r.seed,
             "final_cost_ma100": ma_cost[i, -1], "final_param_error": history.param_error[i, -1],
@@ -423,8 +419,8 @@ def summary_rows(runs, history, divergence_cost: float = math.inf) -> List[dict]
             "initial_cost_ma100": ma_cost[i, min(99, ma_cost.shape[1] - 1)],
             "initial_param_error": history.param_error[i, 0],
             "max_abs_state": float(np.abs(history.states[i]).max()),
-            "lost_at_step": int(lost_steps(history)[i]),
-            "diverged": int(div[i]), "above_start": int(above[i]),
+            "lost_at_step": int(lost[i]),
+            "diverged": int(bool(div[i]) or nan_cost), "above_start": int(above[i]),
         })
     return rows
 
@@ -839,11 +835,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         fail(name, "interrupted")
     try:
-        with args.study_engine as engine:
+        with args.study_engine as engine:     # started (a Ray cluster reached) before any file is written
+            prepare_out(name, out, args.overwrite, "compare", argv, keep=args.keep)
+            for note in args.notes:
+                sys.stderr.write(f"{name}: {note}\n")
             rows, _, wall = run_study(config, strategies, scenarios, args.seeds, out, progress=not args.no_progress,
                                       checkpoint_every=args.checkpoint_every, checkpoint=args.checkpoint,
                                       workers=args.workers, problem=args.problem, x0=args.x0, engine=engine)
-    except (OSError, ValueError, StudyError, KeyboardInterrupt) as exc:
+    except EXPECTED_ERRORS as exc:
         report_failure(name, out, exc)
     sys.stderr.write(f"wrote {out} ({len(rows)} runs, {wall:.1f} s of learning)\n")
     return 0

@@ -20,7 +20,7 @@ import tempfile
 import time
 from typing import Callable, Dict, List, Optional
 
-from experiments.common import os_error_text, quiet_thread_errors, remove_temp_files
+from experiments.common import StudyError, default_workers, os_error_text, quiet_thread_errors, remove_temp_files
 
 RAY_INSTALL = 'pip install -e ".[ray]"'
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -117,14 +117,12 @@ class RayEngine(Engine):
             _check_reachable(self.address, *hostport)
 
     def __enter__(self):
-        from experiments.compare import StudyError
         ray = _import_ray()
         if ray.is_initialized():
             return self
         kwargs = dict(include_dashboard=False, log_to_driver=True, logging_level="warning")
         try:
             if self.address is None:
-                from experiments.compare import default_workers
                 ray.init(address="local", _node_ip_address="127.0.0.1",
                          num_cpus=self.num_cpus or default_workers(), **kwargs)
             else:
@@ -142,7 +140,7 @@ class RayEngine(Engine):
         return False
 
     def train(self, shards, shard_args, t_start, bar, out, checkpoint_every):
-        from experiments.compare import StudyError, _checkpoint_path, write_manifest
+        from experiments.compare import _checkpoint_path, write_manifest
         ray = _import_ray()
         progress = ray.remote(num_cpus=0)(_Progress).remote(shards, t_start)
         task = ray.remote(num_cpus=1, max_retries=0, runtime_env={"env_vars": ONE_THREAD_ENV})(_ray_shard)

@@ -16,16 +16,16 @@ import dataclasses
 import itertools
 import os
 import sys
-import time
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from experiments.common import (MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Parser, add_config_arguments,
-                                atomic_write_text, check_guard_box, check_out_path, check_study_size,
-                                config_from_args, fail, field_kind, fill_guard_box, fmt, int_value, parse_names, prepare_out,
-                                sigterm_as_interrupt)
-from experiments.compare import CSV_COLUMNS, StudyError, report_failure, run_study
+from experiments.common import (EXPECTED_ERRORS, MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Parser,
+                                add_config_arguments, atomic_write_text, check_guard_box, check_out,
+                                check_study_plan, check_study_size, config_from_args, default_workers,
+                                explicit_dests, fail, field_kind, fill_guard_box, fmt, int_value, out_or_default,
+                                parse_names, prepare_out, sigterm_as_interrupt, unused_options)
+from experiments.compare import CSV_COLUMNS, report_failure, run_study
 
 PROG = "python -m experiments.sensitivity"
 NAME = "experiments.sensitivity"
@@ -80,7 +80,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="write into an existing sensitivity folder: its old files are deleted first")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from experiments.compare import default_workers
     p.add_argument("--workers", type=int_value, default=default_workers(),
                    help="processes that share the runs of each setting (default: the usable cores)")
     from experiments.engines import add_engine_arguments
@@ -133,7 +132,9 @@ def csv_lines(names: List[str], rows: List[dict]) -> str:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     sigterm_as_interrupt()
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    given = explicit_dests(parser, argv)
     try:
         from experiments.cases import get_case
         grid = parse_grid(args.grid or ["batch_size=1,5,20,50", "lambda_q=1,100"])
@@ -154,29 +155,42 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         runs = len(scenarios) * len(strategies) * args.seeds
         check_study_size(base, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,
                          case.problem.rows(False).m)
-        configs = []
-        for st in settings:
-            try:
-                cfg = dataclasses.replace(base, **st)
-                check_study_size(cfg, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,
-                                 case.problem.rows(False).m)
-            except ValueError as exc:
-                label = ",".join(f"{k}={v}" for k, v in st.items())
-                raise ValueError(f"--grid setting {label}: {exc}") from None
-            configs.append(cfg)
-    except ValueError as exc:
+        configs = [_setting_config(base, st, given, strategies, scenarios, runs, args.workers, case)
+                   for st in settings]
+    except (ValueError, TypeError) as exc:
         fail(NAME, str(exc))
-    out = args.out or os.path.join("runs", "sensitivity-" + time.strftime("%Y%m%d-%H%M%S"))
-    check_out_path(NAME, out)
-    prepare_out(NAME, out, args.overwrite, "sensitivity", argv)
+    out = out_or_default(NAME, args.out, "sensitivity")
+    check_out(NAME, out, args.overwrite, "sensitivity")
     all_rows = []
     try:
-        with engine:   # one connection (or local Ray instance) for every setting
+        with engine:   # one connection (or local Ray instance) for every setting, before any file
+            prepare_out(NAME, out, args.overwrite, "sensitivity", argv)
             _run_settings(engine, args, out, names, settings, configs, scenarios, strategies, all_rows)
-    except (OSError, ValueError, StudyError, KeyboardInterrupt) as exc:
+    except EXPECTED_ERRORS as exc:
         report_failure(NAME, out, exc)
     sys.stderr.write(f"wrote {out} ({len(all_rows)} rows)\n")
     return 0
+
+
+def _setting_config(base, setting: dict, given: set, strategies, scenarios, runs: int, workers: int, case):
+    """The config of one grid setting, checked as compare checks its study (its values, its size, an
+    option it would not use, what the library checks only once it runs); the ValueError names the
+    setting unless the option at fault is a flag outside the grid."""
+    label = ",".join(f"{k}={v}" for k, v in setting.items())
+    try:
+        cfg = dataclasses.replace(base, **setting)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"--grid setting {label}: {exc}") from None
+    found = unused_options(given | set(setting), cfg, strategies)
+    if found:
+        dest, reason = found[0]
+        raise ValueError((f"--grid setting {label}: " if dest in setting else "") + reason)
+    try:
+        check_study_size(cfg, runs, min(workers, runs), case.problem.nx, case.problem.nu, case.problem.rows(False).m)
+        check_study_plan(case, cfg, strategies, scenarios, case.x0)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"--grid setting {label}: {exc}") from None
+    return cfg
 
 
 def _run_settings(engine, args, out, names, settings, configs, scenarios, strategies, all_rows) -> None:
