@@ -15,17 +15,32 @@ one process (the machine's load moves absolute times); the main process uses one
 """
 from __future__ import annotations
 
-import argparse
 import json
+import multiprocessing as mp
 import os
 import platform
 import statistics
-import sys
+import tempfile
 import time
 from typing import Dict, List, Optional
 
 import numpy as np
 import torch
+
+from experiments.cases import RunSpec, get_case
+from experiments.compare import DEFAULT_SEEDS, DEFAULT_STEPS
+from experiments.study.checks import check_device
+from experiments.study.cli import (VALID_STRATEGIES, Parser, default_workers, fail, os_error_text, parse_names,
+                                   sigterm_as_interrupt)
+from experiments.study.outdir import atomic_write_text
+from experiments.study.runner import run_study
+from experiments.study.shards import shard_bounds
+from torch_rlmpc import ParametricMPC, small
+from torch_rlmpc.backends import BACKENDS, solve
+from torch_rlmpc.combine import STRATEGIES
+from torch_rlmpc.envs import PlantBatch
+from torch_rlmpc.qp import build_qp
+from torch_rlmpc.trainer import Trainer, TrainerConfig
 
 FULL_STUDY_RUN_STEPS = 2 * 7 * 10 * 5000
 
@@ -49,7 +64,6 @@ def _problems(n: int, seed: int = 0):
 
 
 def backend_rows(batches: List[int], backends: List[str], reps: int, device: str) -> List[Dict]:
-    from torch_rlmpc import ParametricMPC
     rows = []
     for backend in backends:
         mpc = ParametricMPC(backend=backend).to(device)
@@ -84,8 +98,6 @@ def _daqp_loop(qp) -> float:
 
 def daqp_reference(n: int, reps: int) -> float:
     """Microseconds per QP of DAQP's C solver called once per QP on the backend table's QPs."""
-    from torch_rlmpc import ParametricMPC
-    from torch_rlmpc.qp import build_qp
     mpc = ParametricMPC()
     s, _ = _problems(n)
     qp = build_qp(mpc.theta().detach().expand(n, -1), s, None, mpc.problem)
@@ -94,16 +106,12 @@ def daqp_reference(n: int, reps: int) -> float:
 
 
 def _study_runs(runs_count: int):
-    from torch_rlmpc.combine import STRATEGIES
-    from experiments.cases import RunSpec
     names = list(STRATEGIES)
     return [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(runs_count)]
 
 
 def _study_trainer(runs, config):
     """A trainer of the paper's study for the given RunSpecs (as experiments.compare builds it)."""
-    from torch_rlmpc.trainer import Trainer
-    from experiments.cases import get_case
     case = get_case("paper")
     theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
     return Trainer(case.problem, theta, [case.make_env(case.x0) for _ in runs], [r.strategy for r in runs],
@@ -113,9 +121,6 @@ def _study_trainer(runs, config):
 def study_qp_rows(runs_count: int, warm_steps: int, reps: int, device: str, with_ipm: bool = True) -> List[Dict]:
     """Solvers side by side on the study's own QPs: the problems of one step of R runs after
     ``warm_steps`` steps of learning (R policy solves, R x batch Q(s, a) and V(s') solves)."""
-    from torch_rlmpc.qp import build_qp
-    from torch_rlmpc.backends import solve
-    from torch_rlmpc.trainer import TrainerConfig
     tr = _study_trainer(_study_runs(runs_count), TrainerConfig(steps=10_000, device=device))
     tr.run(warm_steps)
     rows = []
@@ -149,7 +154,6 @@ def learning_step(runs_count: int, steps: int, device: str, backend: str, thread
     ``indices``: time these runs of the study's list (a worker's shard); ``threads``: torch threads
     (0 keeps the default).
     """
-    from torch_rlmpc.trainer import TrainerConfig
     if threads:
         torch.set_num_threads(threads)
     cfg = TrainerConfig(steps=10_000, device=device, backend=backend)
@@ -171,9 +175,7 @@ def _shard_step(args):
 def learning_step_workers(runs_count: int, workers: int, steps: int, device: str, backend: str) -> float:
     """Like :func:`learning_step`, with the runs split over ``workers`` processes run at the same
     time (one torch thread each), as ``experiments.compare --workers`` does: wall per step / runs."""
-    import multiprocessing as mp
-    from experiments.compare import _shard_bounds
-    bounds = _shard_bounds(runs_count, workers)
+    bounds = shard_bounds(runs_count, workers)
     jobs = [(idx, steps, device, backend, 1) for idx in bounds]
     with mp.get_context("spawn").Pool(len(jobs)) as pool:
         per_run = pool.map(_shard_step, jobs)
@@ -183,13 +185,9 @@ def learning_step_workers(runs_count: int, workers: int, steps: int, device: str
 
 def full_study_seconds(device: str) -> float:
     """Wall seconds of the full default study (experiments.compare on its defaults, into a temp folder)."""
-    import tempfile
-    from experiments.compare import DEFAULT_SEEDS, DEFAULT_STEPS, default_workers, run_study
-    from experiments.common import VALID_SCENARIOS, VALID_STRATEGIES
-    from torch_rlmpc.trainer import TrainerConfig
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        run_study(TrainerConfig(steps=DEFAULT_STEPS, device=device), list(VALID_STRATEGIES), list(VALID_SCENARIOS),
+        run_study(TrainerConfig(steps=DEFAULT_STEPS, device=device), list(VALID_STRATEGIES), list(get_case("paper").scenarios),
                   DEFAULT_SEEDS, out, progress=False, workers=default_workers())
         return time.perf_counter() - t0
 
@@ -204,16 +202,13 @@ class torch_path_only:
     """Within the block every solve takes the batched torch path (the small-batch path is off)."""
 
     def __enter__(self):
-        from torch_rlmpc import small
         self._saved, small.SMALL_BATCH_MAX = small.SMALL_BATCH_MAX, 0
 
     def __exit__(self, *exc):
-        from torch_rlmpc import small
         small.SMALL_BATCH_MAX = self._saved
 
 
 def _case_mpc(case):
-    from torch_rlmpc import ParametricMPC
     kw = {} if case.backend is None else {"backend": case.backend}
     return ParametricMPC(case.problem, **case.scenarios["nominal"], **kw)
 
@@ -221,7 +216,6 @@ def _case_mpc(case):
 def trajectories(case, batch: int, steps: int, device: str = "cpu"):
     """States ``(steps, batch, nx)`` of ``batch`` closed loops of the case's plant under its nominal
     MPC (plant seeds 0..batch-1), no learning."""
-    from torch_rlmpc.envs import PlantBatch
     mpc = _case_mpc(case).to(device)
     plants = PlantBatch([case.make_env(case.x0) for _ in range(batch)], case.problem.nx, case.problem.nu)
     x = plants.reset(list(range(batch)))
@@ -248,7 +242,6 @@ def _closed_loop_ms(mpc, states) -> float:
 
 
 def _dense_qps(mpc, states):
-    from torch_rlmpc.qp import build_qp
     th = mpc.theta().detach()
     qps = []
     for s in states:
@@ -320,8 +313,6 @@ def policy_rows(case, batches: List[int], steps: int, reps: int, cvx_batches=(1,
 
 def case_runs(case, R: int):
     """R runs of a case's study: scenarios x strategies x seeds in the study's order (R = 1: nominal, svd)."""
-    from torch_rlmpc.combine import STRATEGIES
-    from experiments.cases import RunSpec
     if R == 1:
         return [RunSpec("nominal", "svd", 0)]
     names = list(STRATEGIES)
@@ -329,7 +320,6 @@ def case_runs(case, R: int):
 
 
 def case_trainer(case, runs, config):
-    from torch_rlmpc.trainer import Trainer
     theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
     return Trainer(case.problem, theta, [case.make_env(case.x0) for _ in runs], [r.strategy for r in runs],
                    [r.seed for r in runs], config, true_model=case.true_model, backend=case.backend)
@@ -338,7 +328,6 @@ def case_trainer(case, runs, config):
 def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int) -> List[Dict]:
     """Milliseconds per run-step of learning (wall per step / R) after ``warm`` steps, per R; for
     R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks)."""
-    from torch_rlmpc.trainer import TrainerConfig
     cfg = TrainerConfig(steps=10 ** 6)
     k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
     rows = []
@@ -380,8 +369,6 @@ def load_average() -> str:
 def check_json_path(path: str) -> None:
     """--json must name a file in an existing, writable folder (checked with a probe file, before the
     benchmark runs); raises ValueError."""
-    import tempfile
-    from experiments.common import os_error_text
     if not path.strip():
         raise ValueError(f"--json {path!r} names no file; give a file name (or leave --json out)")
     if os.path.isdir(path):
@@ -398,7 +385,6 @@ def check_json_path(path: str) -> None:
 
 
 def main(argv=None) -> int:
-    from experiments.common import Parser, check_device, fail, os_error_text, parse_names, sigterm_as_interrupt
     name = "experiments.benchmark"
     sigterm_as_interrupt()
     p = Parser(prog="python -m experiments.benchmark", description=__doc__.split("\n")[0])
@@ -412,7 +398,6 @@ def main(argv=None) -> int:
     p.add_argument("--full-study", action="store_true",
                    help="also run the full default study once and report its measured wall time (~4 min)")
     args = p.parse_args(argv)
-    from torch_rlmpc.backends import BACKENDS
     try:
         backends = parse_names(args.backends, list(BACKENDS), "backends")
         check_device(args.device)
@@ -433,8 +418,6 @@ def _fmt(v, spec=".3f"):
 
 
 def _run(args, backends) -> int:
-    from experiments.cases import get_case
-    from experiments.common import atomic_write_text
     torch.set_num_threads(1)          # small LAPACK calls under load: a second thread makes them very slow
     smoke, quick = args.smoke, args.quick or args.smoke
     batches = [1, 256] if quick else [1, 16, 256, 1024]
@@ -483,7 +466,6 @@ def _run(args, backends) -> int:
     for r in rows:
         print(f"| {r['backend']} | {r['batch']} | {r['fwd_ms']:.2f} | {r['fwd_jac_ms']:.2f} | {r['us_per_qp']:.1f} | {r['ok_fraction']:.3f} |")
     print(f"| DAQP C solver looped (reference, no polish) | {ref_n} | {ref * ref_n / 1e3:.2f} | - | {ref:.1f} | - |")
-    from torch_rlmpc.trainer import TrainerConfig
     study_backend = TrainerConfig().backend
     R_best = 14 if smoke else 140
     qrows = study_qp_rows(R_best, 20 if quick else 100, reps, args.device, with_ipm=not quick)
@@ -497,7 +479,6 @@ def _run(args, backends) -> int:
     tot = qrows[-1]
     us_warm = tot["active_warm_ms"] / tot["n"] * 1e3
     us_daqp = tot["daqp_loop_ms"] / tot["n"] * 1e3
-    from experiments.compare import default_workers
     workers = default_workers()
     per_run_workers = None
     if not quick and workers > 1:

@@ -8,7 +8,8 @@ from typing import Callable, Dict, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from torch_rlmpc import LinearMPCProblem, ParametricMPC
+from torch_rlmpc import ActiveSetBackend, LinearMPCProblem, ParametricMPC, paper
+from torch_rlmpc import pointmass as pm
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,6 @@ class RunSpec:
 
 
 def _paper() -> CaseStudy:
-    from torch_rlmpc import paper
     return CaseStudy("paper", paper.PROBLEM, paper.SCENARIOS, lambda x0: paper.PaperPlant(x0), paper.true_model(),
                      paper.DEFAULT_X0, ("x_1", "x_2"),
                      "the paper's 2-state, 1-input system (N = 10)",
@@ -49,8 +49,6 @@ def _paper() -> CaseStudy:
 
 
 def _pointmass() -> CaseStudy:
-    from torch_rlmpc import ActiveSetBackend
-    from torch_rlmpc import pointmass as pm
     # 40 free inputs: more batched active-set iterations are cheaper than handing the stragglers to
     # DAQP one QP at a time (measured on the study's QPs: update solves 131 ms with 20 iterations vs
     # 342 ms with 3 at R x B = 200; the paper's 10-input QPs are fastest with 3)

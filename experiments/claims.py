@@ -13,15 +13,18 @@ stable. Lost runs are left out of both groups of their seed.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
+import warnings
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from experiments.common import HelpFormatter, atomic_write_text, fail, mean_ci95
+from experiments.study.cli import HelpFormatter, Parser, fail
+from experiments.study.outdir import atomic_write_text
+from experiments.study.stats import mean_ci95
+from torch_rlmpc.history import History, moving_average
 
 PROG = "python -m experiments.claims"
 T_EARLY = 500
@@ -75,8 +78,6 @@ def paper_claims() -> List[Claim]:
 def run_metrics(runs: Sequence[Tuple[str, str, int]], history) -> Dict[str, np.ndarray]:
     """Per run ``(R,)``: final 100-step mean cost, final parameter error, and the 100-step means of the
     cost and of |TD| ending at step ``T_EARLY``; with the starts (``*_start``) and NaN for lost runs."""
-    from torch_rlmpc.history import moving_average
-    import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         ma_cost = moving_average(history.stage_cost)
@@ -172,7 +173,6 @@ def markdown(rows: List[dict]) -> str:
 
 def read_study(folder: str):
     """The runs ``[(scenario, strategy, seed)]`` and History of a finished study's ``history.npz``."""
-    from torch_rlmpc.history import History
     path = os.path.join(folder, "history.npz")
     if not os.path.isfile(path):
         raise ValueError(f"{folder!r} is not a finished study: it has no history.npz")
@@ -193,7 +193,6 @@ def read_study(folder: str):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    from experiments.common import Parser
     parser = Parser(prog=PROG, description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     parser.add_argument("study", help="a finished study folder of experiments.compare (with history.npz)")
     parser.add_argument("--out", default=None, help="where to write the table (default: <study>/claims.md)")

@@ -1,6 +1,7 @@
 """The paper's six figures from a study's history (matplotlib, Agg backend)."""
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from typing import Dict, List
@@ -12,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from torch_rlmpc.history import moving_average  # noqa: E402
-from experiments.common import atomic_write  # noqa: E402
+from experiments.study.outdir import atomic_write  # noqa: E402
 
 FIG_DPI = 160
 """Dots per inch of the figures: 7.5 inches wide makes 1200 px (TensorBoard shows images as
@@ -80,7 +81,6 @@ def _spans_decades(series: List[np.ndarray]) -> bool:
 
 def _font(fn):
     """Draw the figure of ``fn`` with the FONT sizes."""
-    import functools
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):

@@ -15,14 +15,17 @@ from it at second order).
 """
 from __future__ import annotations
 
-import math
 import sys
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
 
-from experiments.common import Parser, config_from_args, add_config_arguments, fail, parse_names
+from experiments.cases import CASES, get_case
+from experiments.study.cli import Parser, add_config_arguments, config_from_args, fail, parse_names
+from torch_rlmpc import STRATEGIES
+from torch_rlmpc import combine
+from torch_rlmpc.trainer import Trainer
 from torch_rlmpc.trainer import TrainerConfig
 
 PROG = "python -m experiments.pulls"
@@ -45,9 +48,6 @@ def _applied_factor(step: torch.Tensor, scale: torch.Tensor, problem, cfg: Train
 def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int, config: TrainerConfig) -> List[dict]:
     """Run ``strategies x seeds`` runs of one scenario and return one row per strategy: mean pull per
     update of the RL and PEM parts (first and second half of the updates) and the final parameter error."""
-    from torch_rlmpc import combine
-    from torch_rlmpc.trainer import Trainer
-    from experiments.cases import get_case
     case = get_case(case_name)
     runs = [(st, config.seed + k) for st in strategies for k in range(seeds)]
     theta = torch.stack([case.initial_theta(scenario) for _ in runs])
@@ -114,8 +114,6 @@ def markdown(rows: List[dict], scenario: str, seeds: int, steps: int) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    from experiments.cases import CASES
-    from torch_rlmpc import STRATEGIES
     parser = Parser(prog=PROG, description=__doc__.splitlines()[0])
     parser.add_argument("--problem", default="paper", help=f"the case study, of: {','.join(CASES)}")
     parser.add_argument("--scenario", default="nominal", help="the initial model (a scenario of the case study)")
@@ -125,7 +123,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     add_config_arguments(parser, TrainerConfig(steps=2000))
     args = parser.parse_args(argv)
     try:
-        from experiments.cases import get_case
         case = get_case(args.problem)
         if args.scenario not in case.scenarios:
             raise ValueError(f"unknown scenario {args.scenario!r}; valid: {','.join(case.scenarios)}")

@@ -16,16 +16,24 @@ import dataclasses
 import itertools
 import os
 import sys
+import warnings
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from experiments.common import (EXPECTED_ERRORS, MAX_INT, VALID_SCENARIOS, VALID_STRATEGIES, Parser,
-                                add_config_arguments, atomic_write_text, check_guard_box, check_out,
-                                check_study_plan, check_study_size, config_from_args, default_workers,
-                                explicit_dests, fail, field_kind, fill_guard_box, fmt, int_value, out_or_default,
-                                parse_names, prepare_out, sigterm_as_interrupt, unused_options)
-from experiments.compare import CSV_COLUMNS, report_failure, run_study
+from experiments.cases import RunSpec, get_case
+from experiments.figures import COLORS, LABELS, save_figure
+from experiments.study.checks import check_guard_box, check_study_plan, check_study_size, fill_guard_box, unused_options
+from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, VALID_STRATEGIES, Parser, add_config_arguments,
+                                   config_from_args, default_workers, explicit_dests, fail, field_kind, int_value,
+                                   parse_names, sigterm_as_interrupt)
+from experiments.study.engines import add_engine_arguments, engine_from_args
+from experiments.study.outdir import atomic_write_text, check_out, out_or_default, prepare_out
+from experiments.study.report import CSV_COLUMNS, report_failure, run_hparams
+from experiments.study.runner import run_study
+from experiments.study.stats import fmt
+from torch_rlmpc.logger import RunLoggers
+from torch_rlmpc.trainer import TrainerConfig
 
 PROG = "python -m experiments.sensitivity"
 NAME = "experiments.sensitivity"
@@ -35,7 +43,6 @@ NOT_IN_GRID = ("steps", "seed", "guard_low", "guard_high")
 def parse_grid(items: Sequence[str]) -> Dict[str, List]:
     """``NAME=V1,V2,...`` items -> {field: [values]}, each value parsed as its TrainerConfig field
     (booleans as true/false, integers also as 1e3); a name given twice or a value listed twice is refused."""
-    from torch_rlmpc.trainer import TrainerConfig
     kinds = {f.name: field_kind(f) for f in dataclasses.fields(TrainerConfig)}
     valid = [k for k in kinds if k not in NOT_IN_GRID and kinds[k] is not None]
     grid = {}
@@ -69,31 +76,28 @@ def parse_grid(items: Sequence[str]) -> Dict[str, List]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from torch_rlmpc.trainer import TrainerConfig
     p = Parser(prog=PROG, description=__doc__.split("\n")[0])
     p.add_argument("--grid", action="append", default=None,
                    help="NAME=V1,V2,... (repeat once for a 2-D grid); default batch_size=1,5,20,50 and lambda_q=1,100")
     p.add_argument("--seeds", type=int_value, default=1, help="seeds per scenario, strategy and setting")
     p.add_argument("--strategies", default=",".join(VALID_STRATEGIES), help="comma-separated strategies")
-    p.add_argument("--scenarios", default=",".join(VALID_SCENARIOS), help="comma-separated scenarios")
+    p.add_argument("--scenarios", default=None,
+                   help="comma-separated scenarios, of the paper case study's (nominal,poor); default: all of them")
     p.add_argument("--out", default=None, help="output folder (default: runs/sensitivity-<timestamp>)")
     p.add_argument("--overwrite", action="store_true",
                    help="write into an existing sensitivity folder: its old files are deleted first")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int_value, default=default_workers(),
                    help="processes that share the runs of each setting (default: the usable cores)")
-    from experiments.engines import add_engine_arguments
     add_engine_arguments(p)
     add_config_arguments(p, TrainerConfig(steps=1000))
     return p
 
 
 def figure(path: str, rows: List[dict], names: List[str], scenario: str) -> None:
-    import warnings
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from experiments.figures import COLORS, LABELS, save_figure
     settings = list(dict.fromkeys(r["setting"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     positive = {0: False, 1: False}
@@ -136,17 +140,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     given = explicit_dests(parser, argv)
     try:
-        from experiments.cases import get_case
         grid = parse_grid(args.grid or ["batch_size=1,5,20,50", "lambda_q=1,100"])
         strategies = parse_names(args.strategies, VALID_STRATEGIES, "strategies")
-        scenarios = parse_names(args.scenarios, VALID_SCENARIOS, "scenarios")
+        case = get_case("paper")
+        scenarios = parse_names(",".join(case.scenarios) if args.scenarios is None else args.scenarios,
+                                list(case.scenarios), "scenarios")
         if args.seeds < 1 or args.seeds > MAX_INT:
             raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
         if args.workers < 1 or args.workers > MAX_INT:
             raise ValueError(f"--workers must be a positive integer, got {args.workers}")
-        from experiments.engines import engine_from_args
         engine = engine_from_args(args)
-        case = get_case("paper")
         check_guard_box(args.guard_low, args.guard_high, case.problem.nx)
         fill_guard_box(args, getattr(case.make_env(case.x0).unwrapped, "safety_box", None))
         base = config_from_args(args)
@@ -196,9 +199,6 @@ def _setting_config(base, setting: dict, given: set, strategies, scenarios, runs
 def _run_settings(engine, args, out, names, settings, configs, scenarios, strategies, all_rows) -> None:
     """Run the study of every setting (appending its rows to ``all_rows``), then the figures and the
     one TensorBoard hparams experiment of all settings' runs (in the run <out>/figures)."""
-    from experiments.cases import RunSpec
-    from experiments.compare import run_hparams
-    from torch_rlmpc.logger import RunLoggers
     hparams = []
     for setting, cfg in zip(settings, configs):
         label = ",".join(f"{k}={v}" for k, v in setting.items())

@@ -14,7 +14,10 @@ import pytest
 
 from experiments import benchmark, compare, sensitivity
 from experiments.cases import RunSpec
-from experiments.common import MARKER, StudyError, check_out, folder_kind, prepare_out, unused_options
+from experiments.study.checks import unused_options
+from experiments.study.cli import StudyError
+from experiments.study.outdir import MARKER, check_out, folder_kind, prepare_out
+from experiments.study.report import markdown_summary, summary_rows
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--steps", "20", "--seeds", "1", "--strategies", "rl", "--scenarios", "nominal", "--workers", "1",
@@ -87,14 +90,14 @@ def test_a_nan_final_cost_counts_as_diverged_never_neither():
     lost = ok.copy()
     lost[120:] = np.nan               # lost at 120: counted as lost, not also as diverged
     runs = [RunSpec("nominal", "rl", k) for k in range(5)]
-    rows = compare.summary_rows(runs, _history([ok, nan_tail, inf_tail, all_nan, lost], [-1, -1, -1, -1, 120]),
+    rows = summary_rows(runs, _history([ok, nan_tail, inf_tail, all_nan, lost], [-1, -1, -1, -1, 120]),
                                 10.0)
     assert [r["diverged"] for r in rows] == [0, 1, 1, 1, 0]
     assert [r["lost_at_step"] for r in rows] == [-1, -1, -1, -1, 120]
     assert np.isnan(rows[3]["final_cost_ma100"])
     for r in rows:
         assert r["lost_at_step"] >= 0 or r["diverged"] or np.isfinite(r["final_cost_ma100"])
-    md = compare.markdown_summary(rows, "# t")
+    md = markdown_summary(rows, "# t")
     line = next(ln for ln in md.splitlines() if ln.startswith("| rl |"))
     assert line.rstrip(" |").split(" | ")[-3:-1] == ["1", "3"]      # runs lost, diverged
 

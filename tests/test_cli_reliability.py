@@ -277,7 +277,7 @@ def test_1_damaged_or_foreign_checkpoints_are_one_clear_line(batch, name, needle
 
 def test_1_checkpoints_carry_their_format_and_config_and_hold_plain_data(studies):
     from torch_rlmpc.trainer import CHECKPOINT_FORMAT, TrainerConfig, check_checkpoint, load_checkpoint
-    from experiments.compare import STUDY_FORMAT
+    from experiments.study.checkpoints import STUDY_FORMAT
     sd = load_checkpoint(os.path.join(studies["sharded"], "checkpoints", "step10", "trainer-1.pt"))
     assert sd["format"] == CHECKPOINT_FORMAT and sd["t"] == 10
     assert set(sd["config"]) == {f.name for f in dataclasses.fields(TrainerConfig)}
@@ -368,7 +368,7 @@ def test_3_partial_mixed_or_altered_checkpoint_sets_are_refused(batch, key, need
 
 
 def test_3_the_newest_complete_step_is_found_and_incomplete_ones_are_skipped(studies, tmp_path):
-    from experiments.compare import find_step_folder
+    from experiments.study.checkpoints import find_step_folder
     root = tmp_path / "checkpoints"
     shutil.copytree(os.path.join(studies["sharded"], "checkpoints"), root)
     os.unlink(root / "step30" / "manifest.json")
@@ -467,7 +467,7 @@ def test_6_duplicated_grid_values_are_refused_and_booleans_parse_as_booleans(bat
     assert_clear(batch["grid_dup_num"], "lists 0.05 twice")
     assert_clear(batch["grid_twice"], "names alpha twice")
     assert_clear(batch["grid_int"], "invalid integer: '1.5'")
-    from experiments.common import bool_value, field_kind
+    from experiments.study.cli import bool_value, field_kind
 
     @dataclasses.dataclass
     class Flags:
@@ -484,7 +484,8 @@ def test_6_duplicated_grid_values_are_refused_and_booleans_parse_as_booleans(bat
     (["--guard-low=-inf", "-1.1"], (-float("inf"), -1.1)),
 ])
 def test_7_negative_numbers_and_minus_inf_parse(argv, low):
-    from experiments.common import config_from_args, fill_guard_box
+    from experiments.study.checks import fill_guard_box
+    from experiments.study.cli import config_from_args
     from experiments.compare import build_parser
     from torch_rlmpc.paper import SAFETY_BOX
     args = build_parser().parse_args(argv + ["--x0", "-0.5", "0.1", "--seed", "0"])

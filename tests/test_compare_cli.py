@@ -106,7 +106,7 @@ def test_sensitivity_writes_a_row_per_setting_and_run(tmp_path):
 
 def test_shards_cover_the_runs_in_order_and_histories_merge_back():
     from experiments.cases import RunSpec, get_case
-    from experiments.compare import _merge_histories, _shard_bounds
+    from experiments.study.shards import merge_histories, shard_bounds
     from torch_rlmpc.trainer import Trainer, TrainerConfig
     case = get_case("paper")
 
@@ -115,15 +115,15 @@ def test_shards_cover_the_runs_in_order_and_histories_merge_back():
         return Trainer(case.problem, theta, [case.make_env(case.x0) for _ in specs], [r.strategy for r in specs],
                        [r.seed for r in specs], cfg, true_model=case.true_model)
     for n, w in ((140, 2), (5, 2), (3, 8), (1, 1)):
-        b = _shard_bounds(n, w)
+        b = shard_bounds(n, w)
         assert sorted(k for r in b for k in r) == list(range(n)) and len(b) == min(n, w)
         assert max(map(len, b)) - min(map(len, b)) <= 1
     runs = [RunSpec("nominal", "rl", 0), RunSpec("poor", "sum", 1), RunSpec("poor", "svd", 2)]
     cfg = TrainerConfig(steps=12)
     whole = Trainer_(runs, cfg).run(12)
-    bounds = _shard_bounds(3, 2)                          # [[0, 2], [1]]
+    bounds = shard_bounds(3, 2)                          # [[0, 2], [1]]
     parts = [Trainer_([runs[k] for k in idx], cfg).run(12) for idx in bounds]
-    merged = _merge_histories(parts, bounds)
+    merged = merge_histories(parts, bounds)
     np.testing.assert_allclose(merged.states, whole.states, rtol=0, atol=1e-9)
     np.testing.assert_allclose(merged.stage_cost, whole.stage_cost, rtol=0, atol=1e-9)
     assert merged.terminated_at.tolist() == whole.terminated_at.tolist()

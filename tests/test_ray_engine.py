@@ -12,7 +12,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from experiments.compare import load_study_checkpoint, parse, run_study  # noqa: E402
-from experiments.engines import LocalEngine, RayEngine  # noqa: E402
+from experiments.study.engines import LocalEngine, RayEngine  # noqa: E402
 from torch_rlmpc.trainer import TrainerConfig  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,7 +33,7 @@ def _csv(out):
 
 
 def _study(out, engine, **kw):
-    from experiments.common import prepare_out
+    from experiments.study.outdir import prepare_out
     prepare_out("test", out, False, "compare", [])      # the study folder, with its marker, as the CLI makes it
     with engine:
         return run_study(TrainerConfig(steps=20, log_every=5), out=out, engine=engine, **{**STUDY, **kw})
@@ -68,7 +68,7 @@ def test_resume_through_ray_from_a_checkpoint_gives_the_same_summary(studies, tm
     ckpts, _ = load_study_checkpoint(os.path.join(studies["ray"], "checkpoints", "step10"))
     out = str(tmp_path / "resumed")
     cfg = TrainerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpts[0]["config"].items()})
-    from experiments.common import prepare_out
+    from experiments.study.outdir import prepare_out
     prepare_out("test", out, False, "compare", [])
     engine = RayEngine()
     with engine:
@@ -78,7 +78,7 @@ def test_resume_through_ray_from_a_checkpoint_gives_the_same_summary(studies, tm
 
 
 def test_a_task_that_does_not_see_the_study_folder_is_one_line(ray_session, tmp_path, monkeypatch):
-    from experiments import engines
+    from experiments.study import engines
     from experiments.compare import StudyError
     real = engines._ray_shard
     monkeypatch.setattr(engines, "_ray_shard", lambda progress, shard, args, token: real(progress, shard, args, "gone"))

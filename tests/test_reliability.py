@@ -164,7 +164,7 @@ def test_cli_resume_gives_a_byte_identical_summary_and_runs_are_deterministic(tm
 WRITER = r"""
 import sys, itertools
 sys.path.insert(0, {root!r})
-from experiments.common import atomic_write_text
+from experiments.study.outdir import atomic_write_text
 path, n = sys.argv[1], int(sys.argv[2])
 print("ready", flush=True)
 for k in itertools.count():
@@ -173,7 +173,7 @@ for k in itertools.count():
 
 
 def test_atomic_writer_survives_a_kill(tmp_path):
-    from experiments.common import atomic_write_text
+    from experiments.study.outdir import atomic_write_text
     target = str(tmp_path / "summary.csv")
     n = 2_000_000
     atomic_write_text(target, "A" * n)

@@ -1,6 +1,6 @@
 """Where a study's shards are trained: local worker processes, or Ray tasks (one task per shard).
 
-Both engines train the same shards with the same code (``experiments.compare._train_shard``, one
+Both engines train the same shards with the same code (``experiments.study.training.train_shard``, one
 torch thread per shard), so a study's results are the same on either for the same ``--workers``.
 The tasks of the Ray engine write their TensorBoard runs and checkpoints straight into the study's
 folder, which therefore has to be on a filesystem that every node of the cluster sees at the same
@@ -13,20 +13,23 @@ shard has written that step, and every other output once all shards are done.
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import socket
 import tempfile
 import time
+import traceback
 from typing import Callable, Dict, List, Optional
 
-from experiments.common import StudyError, default_workers, os_error_text, quiet_thread_errors, remove_temp_files
+from experiments.study.checkpoints import checkpoint_path, write_manifest
+from experiments.study.cli import StudyError, default_workers, os_error_text, quiet_thread_errors
+from experiments.study.outdir import remove_temp_files
+from experiments.study.shards import ShardJob
+from experiments.study.training import ONE_THREAD_ENV, train_in_workers, train_shard
+
 
 RAY_INSTALL = 'pip install -e ".[ray]"'
-ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-"""The environment of every shard's process on either engine: one BLAS/OpenMP thread, as one torch
-thread. Results depend on it in the last digits (a BLAS reduction over 2 threads rounds differently),
-so both engines pin it."""
+
+
 CONNECT_TIMEOUT_S = 5.0
 """How long the Ray engine waits for a TCP answer from --ray-address before it gives up."""
 
@@ -81,10 +84,9 @@ class Engine:
     def __exit__(self, *exc):
         return False
 
-    def train(self, shards: int, shard_args: Callable[[int], tuple], t_start: int, bar, out: str,
+    def train(self, shards: int, job: Callable[[int], ShardJob], t_start: int, bar, out: str,
               checkpoint_every: int) -> list:
-        """Train every shard; ``shard_args(i)`` are the arguments of ``_train_shard`` after the shard
-        index. Returns the shards' histories in shard order; raises StudyError when a shard fails."""
+        """Train every shard; ``job(i)`` is shard i's :class:`ShardJob` (what ``train_shard`` takes). Returns the shards' histories in shard order; raises StudyError when a shard fails."""
         raise NotImplementedError
 
 
@@ -93,9 +95,8 @@ class LocalEngine(Engine):
     name = "local"
     in_process_single_shard = True
 
-    def train(self, shards, shard_args, t_start, bar, out, checkpoint_every):
-        from experiments.compare import _train_in_workers
-        return _train_in_workers(shards, shard_args, t_start, bar, out, checkpoint_every)
+    def train(self, shards, job, t_start, bar, out, checkpoint_every):
+        return train_in_workers(shards, job, t_start, bar, out, checkpoint_every)
 
 
 class RayEngine(Engine):
@@ -139,15 +140,14 @@ class RayEngine(Engine):
             self._started = False
         return False
 
-    def train(self, shards, shard_args, t_start, bar, out, checkpoint_every):
-        from experiments.compare import _checkpoint_path, write_manifest
+    def train(self, shards, job, t_start, bar, out, checkpoint_every):
         ray = _import_ray()
         progress = ray.remote(num_cpus=0)(_Progress).remote(shards, t_start)
         task = ray.remote(num_cpus=1, max_retries=0, runtime_env={"env_vars": ONE_THREAD_ENV})(_ray_shard)
         # a file the tasks must see: the study folder is shared with their nodes
         fd, token = tempfile.mkstemp(prefix=".tmp-ray-", dir=out)
         os.close(fd)
-        refs = {task.options(name=f"study-shard-{i}").remote(progress, i, shard_args(i), os.path.basename(token)): i
+        refs = {task.options(name=f"study-shard-{i}").remote(progress, i, job(i), os.path.basename(token)): i
                 for i in range(shards)}
         results: Dict[int, object] = {}
         written: Dict[int, set] = {}
@@ -157,7 +157,7 @@ class RayEngine(Engine):
             for i, t in events:
                 written.setdefault(t, set()).add(i)
                 if len(written[t]) == shards:
-                    write_manifest(os.path.dirname(_checkpoint_path(out, t, 0, shards)), t, shards)
+                    write_manifest(os.path.dirname(checkpoint_path(out, t, 0, shards)), t, shards)
                     del written[t]
             bar.update(min(steps) - bar.n)
         try:
@@ -201,14 +201,13 @@ class _Progress:
         return list(self.steps), events
 
 
-def _ray_shard(progress, shard: int, args: tuple, token: str):
-    """A Ray task: train one shard (``_train_shard(shard, *args)``) in the study's folder; returns
+def _ray_shard(progress, shard: int, job: ShardJob, token: str):
+    """A Ray task: train one shard (``train_shard(job)``) in the study's folder; returns
     ``("done", history)`` or ``("error", one_line_or_traceback)``, as the local workers report.
     ``token`` is a file the driver made in the study folder (seen: the folder is shared)."""
-    from experiments.compare import _train_shard
     import ray
     quiet_thread_errors()
-    out = args[7]
+    out = job.out
     if not os.path.isfile(os.path.join(out, token)):
         return ("error", f"the study folder {out!r} is not visible on the Ray node {socket.gethostname()}: "
                          f"--engine ray needs --out on a filesystem that every node sees at the same path")
@@ -220,34 +219,17 @@ def _ray_shard(progress, shard: int, args: tuple, token: str):
             last[0] = now
             progress.step.remote(shard, t)
     try:
-        hist = _train_shard(shard, *args, on_step=on_step,
-                            on_checkpoint=lambda t, path: progress.checkpoint.remote(shard, t))
+        hist = train_shard(job, on_step=on_step, on_checkpoint=lambda t, path: progress.checkpoint.remote(shard, t))
         # a call that waits: the actor has then handled every report of this task (calls from one
         # caller are handled in order), so the driver sees the last checkpoints before the result
-        ray.get(progress.step.remote(shard, args[4].steps))
+        ray.get(progress.step.remote(shard, job.config.steps))
         return ("done", hist)
     except OSError as exc:
         return ("error", os_error_text(exc, out))
     except ValueError as exc:
         return ("error", str(exc))
     except Exception:   # a bug: the driver shows its traceback
-        import traceback
         return ("error", f"study shard {shard} failed:\n" + traceback.format_exc())
-
-
-@contextlib.contextmanager
-def one_thread_env():
-    """``os.environ`` holds ONE_THREAD_ENV inside the block (for the worker processes started there)."""
-    before = {k: os.environ.get(k) for k in ONE_THREAD_ENV}
-    os.environ.update(ONE_THREAD_ENV)
-    try:
-        yield
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _import_ray():
