@@ -49,7 +49,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    help="start state of every run (default: the case study's)")
     p.add_argument("--out", default=None, help="output folder (default: runs/compare-<timestamp>)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into an existing study folder: its old files are deleted first")
+                   help="write into an existing compare study folder: its old files are deleted first (a folder "
+                        "of another kind of study, or of no study, is refused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int_value, default=default_workers(),
                    help="processes that share the runs (one shard of runs each); the default is the number "
