@@ -784,7 +784,14 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
                 return sol.replace(status=zeros, reason=zeros.clone(), exact=exact.clone())
         else:
             fast = torch.zeros(n, dtype=torch.bool, device=dev)
-        residual = torch.where(fast, sol.residual, kkt_residual(qp, u, sigma, lam))
+        if bool(fast.any()):
+            # the scaled check only where the fast path does not decide (a sample's residual is its
+            # own: the same numbers as checking the whole batch, at the cost of the few slow ones)
+            slow = (~fast).nonzero().squeeze(-1)
+            residual = sol.residual.clone()
+            residual[slow] = kkt_residual(qp.select(slow), u[slow], sigma[slow], lam[slow])
+        else:
+            residual = kkt_residual(qp, u, sigma, lam)
         finite = torch.isfinite(residual)
         need = ~(exact & (residual <= accept_tol)) & finite & ~excluded
         if bool(need.any()):
