@@ -38,6 +38,7 @@ def main(argv=None) -> None:
     p.add_argument("--sort", default="tottime", help="cProfile sort key (tottime, cumulative, ncalls)")
     p.add_argument("--count", action="store_true",
                    help="also count per block the QPs of the active-set solves, of their iterations, of DAQP and of the interior point")
+    p.add_argument("--live", action="store_true", help="also print each block's line as soon as it ends")
     p.add_argument("--save", default=None, help="write the History arrays to this .npz")
     p.add_argument("--checkpoint-at", type=int, default=0, help="write the shard's checkpoint at this step into --out")
     p.add_argument("--out", default=None, help="folder of --checkpoint-at (default: a temporary one)")
@@ -75,6 +76,10 @@ def main(argv=None) -> None:
             if counts is not None:
                 tallies.append(dict(counts))
                 counts.clear()
+            if args.live:    # one line per block as it ends (survives a run cut short)
+                wall, cpu = ((marks[-1][i] - marks[-2][i]) / args.block * 1e3 for i in (0, 1))
+                extra = "  ".join(f"{k}={v / args.block:.2f}" for k, v in sorted(tallies[-1].items())) if tallies else ""
+                print(f"{t - args.block:5d}-{t:<5d}  wall {wall:8.2f}  cpu {cpu:8.2f} ms/step  {extra}", flush=True)
     def start_profiles(start):
         for (a, b), pr in profs.items():
             if a == start:
