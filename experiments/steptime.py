@@ -5,11 +5,11 @@
     python -m experiments.steptime --seeds 10 --shards 2 --resume /tmp/st/checkpoints/step2500/trainer.pt
     python -m experiments.steptime --steps 3000 --profile 0:500 --profile 2500:3000
 
-Trains one shard exactly as the study's worker does (``compare._train_shard``: the default config
+Trains one shard exactly as the study's worker does (``experiments.study.training.train_shard``: the default config
 of ``compare``, TensorBoard logs into a temporary folder) on one thread, and prints the ms per step
 of every block of ``--block`` steps. ``--profile a:b`` (repeatable) prints cProfile's top entries of
-steps a..b. ``--save FILE`` writes the History arrays (npz) for byte-identity checks. It also runs
-on older commits whose ``_train_shard`` took ``(shard, shards, runs, config, ...)``.
+steps a..b. ``--save FILE`` writes the History arrays (npz) for byte-identity checks. It also runs on
+older commits (``experiments.compare._train_shard``), to bisect.
 """
 from __future__ import annotations
 
@@ -47,16 +47,23 @@ def main(argv=None) -> None:
 
     import torch
     torch.set_num_threads(1)
-    from experiments import compare
-    from experiments.common import VALID_SCENARIOS, VALID_STRATEGIES
     from torch_rlmpc.trainer import TrainerConfig
+    try:                                  # this layout (experiments/study)
+        from experiments.study import shards as study_shards, training as study_training
+        from experiments.study.cli import VALID_STRATEGIES
+        from experiments.cases import RunSpec, get_case
+        VALID_SCENARIOS = list(get_case("paper").scenarios)
+        api = "study"
+    except ImportError:                   # older commits (experiments/compare._train_shard), to bisect
+        from experiments import compare
+        from experiments.common import VALID_SCENARIOS, VALID_STRATEGIES
+        api = "case" if "case_name" in inspect.signature(compare._train_shard).parameters else "old"
+        if api == "case":
+            from experiments.cases import RunSpec
+        else:
+            from torch_rlmpc.trainer import RunSpec
 
     config = TrainerConfig(steps=args.steps)
-    new_api = "case_name" in inspect.signature(compare._train_shard).parameters
-    if new_api:
-        from experiments.cases import RunSpec
-    else:
-        from torch_rlmpc.trainer import RunSpec
     runs = [RunSpec(sc, st, config.seed + k) for sc in VALID_SCENARIOS for st in VALID_STRATEGIES
             for k in range(args.seeds)][args.shard::args.shards]
     windows = [tuple(int(v) for v in w.split(":")) for w in args.profile]
@@ -95,7 +102,12 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or tmp
         logdirs = [f"{out}/{r.scenario}/{r.strategy}/seed{r.seed}" for r in runs]
-        if new_api:
+        if api == "study":
+            job = study_shards.ShardJob(shard=0, shards=1, case="paper", x0=tuple(get_case("paper").x0), runs=runs,
+                                        config=config, logdirs=logdirs, checkpoint_every=args.checkpoint_at,
+                                        out=out, checkpoint=checkpoint, threads=1)
+            hist = study_training.train_shard(job, on_step=on_step)
+        elif api == "case":
             from experiments.cases import get_case
             case = get_case("paper")
             hist = compare._train_shard(0, 1, "paper", tuple(case.x0), runs, config, logdirs, args.checkpoint_at, out,
