@@ -11,6 +11,8 @@ from .combine import STRATEGIES, get_strategy
 from .history import History, moving_average
 from .trainer import Trainer, TrainerConfig
 from .learn import LearnResult, learn
+from . import paper, pointmass  # the cases: paper registers its preset
+from . import presets
 
 __all__ = [
     "LinearMPCProblem", "PARAM_NAMES", "RowLayout", "MPCQP", "build_qp", "predict", "QPSolution", "SolveStatus",
@@ -19,4 +21,5 @@ __all__ = [
     "get_backend", "solve", "MPCResult", "solve_mpc", "model_jacobian", "value_jacobian", "ParametricMPC",
     "dare_terminal_cost", "project_psd", "gauss_newton_step", "model_residuals", "td_errors", "STRATEGIES",
     "get_strategy", "History", "moving_average", "Trainer", "TrainerConfig", "LearnResult", "learn",
+    "paper", "pointmass", "presets",
 ]

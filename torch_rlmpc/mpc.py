@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from .backends import Backend, get_backend
 from .functional import MPCResult, compute_dtype, solve_mpc
+from . import presets
 from .jacobians import value_jacobian
 from .kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
 from .problem import PARAM_NAMES, LinearMPCProblem
@@ -119,7 +120,7 @@ class ParametricMPC(nn.Module):
     Args:
         problem: a :class:`~torch_rlmpc.problem.LinearMPCProblem`; or None / a scenario name
             (``"nominal"``, ``"poor"``) for the paper's problem with that initial model
-            (:mod:`torch_rlmpc.paper`).
+            (:mod:`torch_rlmpc.paper`, through :mod:`torch_rlmpc.presets`).
         backend: a backend name (a key of :data:`torch_rlmpc.BACKENDS`: ``"active"``, the default,
             ``"ipm"``, ``"qpth"``, ``"daqp"``) or a configured :class:`~torch_rlmpc.backends.Backend`.
         differentiate: ``"polish"`` (an exact re-solve on the active set in torch, any backend) or
@@ -154,10 +155,9 @@ class ParametricMPC(nn.Module):
                  **initial):
         super().__init__()
         if problem is None or isinstance(problem, str):
-            from . import paper
             scenario = problem or "nominal"
-            initial = {**paper.initial_model(scenario), **initial}
-            problem = paper.PROBLEM
+            initial = {**presets.initial_model("paper", scenario), **initial}
+            problem, _ = presets.get("paper")
         if not isinstance(problem, LinearMPCProblem):
             raise TypeError(f"problem must be a LinearMPCProblem or a scenario name, got {type(problem).__name__}")
         self.problem = problem

@@ -22,6 +22,7 @@ from typing import Dict, List, Sequence, Tuple
 import gymnasium
 import numpy as np
 
+from . import presets
 from .problem import LinearMPCProblem
 
 TRUE_A = np.array([[0.9, 0.35], [0.0, 1.1]])
@@ -44,6 +45,8 @@ SCENARIOS: Dict[str, Dict[str, np.ndarray]] = {
     "nominal": {"A": np.array([[1.0, 0.25], [0.0, 1.0]]), "B": np.array([[0.0312], [0.25]])},
     "poor": {"A": np.array([[1.0, 1.0], [0.0, 1.0]]), "B": np.array([[0.0], [1.0]])},
 }
+
+presets.register("paper", PROBLEM, SCENARIOS)
 
 
 def true_model() -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
