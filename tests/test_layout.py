@@ -8,6 +8,7 @@ layered one. ``KNOWN_*`` list today's offenders by module basename (so they matc
 a new offender fails, and so does an entry that no longer offends (delete it when it is fixed).
 """
 from __future__ import annotations
+# relayout: leave (this file names the layered layout; the move script must not rewrite it)
 
 import ast
 import os
