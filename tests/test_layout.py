@@ -162,10 +162,39 @@ def _cycles() -> List[List[str]]:
     return out
 
 
-def _describe(comp: List[str]) -> str:
-    edges = [f"{a} -> {b} ({os.path.relpath(MODULES[a].path, ROOT)}:{GRAPH[a][b]})"
-             for a in comp for b in sorted(GRAPH.get(a, {})) if b in comp]
-    return "; ".join(edges)
+def _cycle_through(start: str, inside: Set[str]) -> List[str]:
+    """A shortest cycle through ``start`` inside a component (BFS), as [start, ..., start]; [] if none."""
+    prev: Dict[str, Optional[str]] = {start: None}
+    frontier = [start]
+    while frontier:
+        nxt = []
+        for v in frontier:
+            for w in sorted(GRAPH.get(v, {})):
+                if w == start:
+                    path = [v]
+                    while prev[path[-1]] is not None:
+                        path.append(prev[path[-1]])
+                    return path[::-1] + [start]
+                if w in inside and w not in prev:
+                    prev[w] = v
+                    nxt.append(w)
+        frontier = nxt
+    return []
+
+
+def _describe(comp: List[str], most: int = 6) -> str:
+    """The component's distinct shortest cycles (one through each module), shortest first."""
+    cycles, seen = [], set()
+    for m in comp:
+        c = _cycle_through(m, set(comp))
+        key = frozenset(zip(c, c[1:]))
+        if c and key not in seen:
+            seen.add(key)
+            cycles.append(c)
+    cycles.sort(key=len)
+    lines = [" -> ".join(f"{a} ({os.path.relpath(MODULES[a].path, ROOT)}:{GRAPH[a][b]})" for a, b in zip(c, c[1:]))
+             + f" -> {c[-1]}" for c in cycles[:most]]
+    return f"{len(comp)} modules in one cycle: " + ", ".join(comp) + "\n  " + "\n  ".join(lines)
 
 
 def _within(name: str, prefix: str) -> bool:
@@ -244,7 +273,7 @@ def test_known_offenders_are_still_offenders():
     """Each KNOWN_* entry must still offend: delete the entries that a fix made stale."""
     cycles = {frozenset(n.rsplit(".", 1)[-1] for n in c) for c in _cycles()}
     breaks = {(a.rsplit(".", 1)[-1], b.rsplit(".", 1)[-1]) for a, b, _ in _layer_breaks()}
-    stale = ([f"KNOWN_CYCLES {sorted(c)}" for c in KNOWN_CYCLES - cycles]
+    stale = ([f"KNOWN_CYCLES {sorted(c)}" for c in KNOWN_CYCLES if not any(c <= big for big in cycles)]
              + [f"KNOWN_LONG_FILES {f}" for f in KNOWN_LONG_FILES - set(_long_files())]
              + [f"KNOWN_LONG_FUNCTIONS {f}" for f in KNOWN_LONG_FUNCTIONS - set(_long_functions())])
     # a layer rule only binds once its folders exist: a KNOWN_LAYER_BREAKS entry is stale only then
