@@ -39,7 +39,7 @@ KNOWN_LAYER_BREAKS: Set[Tuple[str, str]] = {
     ("small", "active_set"),              # the small-batch path reuses active_set.check_warm_start
 }
 KNOWN_LONG_FILES: Set[str] = {"small", "kkt", "trainer"}
-KNOWN_LONG_FUNCTIONS: Set[Tuple[str, str]] = {("ipm", "solve_ipm"), ("trainer", "check_checkpoint")}
+KNOWN_LONG_FUNCTIONS: Set[Tuple[str, str]] = {("trainer", "check_checkpoint")}
 
 
 class Module:
