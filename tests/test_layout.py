@@ -38,8 +38,8 @@ KNOWN_CYCLES: Set[frozenset] = {
 KNOWN_LAYER_BREAKS: Set[Tuple[str, str]] = {
     ("small", "active_set"),              # the small-batch path reuses active_set.check_warm_start
 }
-KNOWN_LONG_FILES: Set[str] = {"small", "kkt", "trainer"}
-KNOWN_LONG_FUNCTIONS: Set[Tuple[str, str]] = {("trainer", "check_checkpoint")}
+KNOWN_LONG_FILES: Set[str] = {"small", "kkt"}
+KNOWN_LONG_FUNCTIONS: Set[Tuple[str, str]] = set()
 
 
 class Module:

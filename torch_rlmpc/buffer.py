@@ -1,10 +1,12 @@
 """The replay buffer of the online loop: the last ``capacity`` transitions of every run."""
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 from torch import Tensor
+
+from .validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
 
 
 class ReplayBuffer:
@@ -52,11 +54,23 @@ class ReplayBuffer:
         return {"s": self.s.clone(), "a": self.a.clone(), "cost": self.cost.clone(), "s2": self.s2.clone(),
                 "active": self.active.clone(), "stored": self.stored}
 
+    @staticmethod
+    def check_state(sd, runs: int, capacity: int, nx: int, nu: int, m: int, t: Optional[int] = None) -> None:
+        """Validate a :meth:`state_dict` of a buffer of these sizes (``t``: the steps done, which bound
+        ``stored``; None: unbounded). Raises ValueError naming the entry (``buffer.s``, ...)."""
+        R, B, f64 = runs, capacity, torch.float64
+        buf = check_entry_dict("buffer", sd)
+        for k, shape, dt in (("s", (R, B, nx), f64), ("a", (R, B, nu), f64), ("cost", (R, B), f64),
+                             ("s2", (R, B, nx), f64), ("active", (R, B, m), torch.bool)):
+            check_entry_tensor(f"buffer.{k}", buf.get(k), shape, dt)
+        check_entry_integer("buffer.stored", buf.get("stored"))
+        if t is not None and buf["stored"] > t:
+            raise entry_error("buffer.stored", f"({buf['stored']}) is more than the steps done ({t})")
+
     def load_state_dict(self, sd: Dict[str, object]) -> None:
+        """Restore a :meth:`state_dict` of a buffer of the same sizes (checked first: :meth:`check_state`)."""
+        R, B, nx = self.s.shape
+        self.check_state(sd, R, B, nx, self.a.shape[-1], self.active.shape[-1])
         for k in ("s", "a", "cost", "s2", "active"):
-            v = sd[k]
-            if not isinstance(v, Tensor) or v.shape != getattr(self, k).shape:
-                raise ValueError(f"checkpoint buffer {k!r} has shape {getattr(v, 'shape', None)}, expected "
-                                 f"{tuple(getattr(self, k).shape)}")
-            setattr(self, k, v.clone())
+            setattr(self, k, sd[k].clone())
         self.stored = int(sd["stored"])

@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .validation import check_entry_dict, check_entry_tensor, entry_error
+
 
 class SafetyGuard:
     """Rollback state of R runs.
@@ -99,14 +101,33 @@ class SafetyGuard:
                   step_scale=self.step_scale.clone())
         return sd
 
+    @staticmethod
+    def check_state(sd, runs: int, num_params: int, window: Optional[int] = None) -> None:
+        """Validate a :meth:`state_dict` of R runs with p parameters (``window``: the cost ring's
+        length, None: any). Raises ValueError naming the entry (``guard.best_cost``, ...)."""
+        R, p, f64 = runs, num_params, torch.float64
+        g = check_entry_dict("guard", sd)
+        for k, dt in (("best_cost", f64), ("window_cost", f64), ("window_ok", torch.bool), ("cost_count", torch.int64),
+                      ("cooldown", torch.int64), ("rollbacks", torch.int64)):
+            check_entry_tensor(f"guard.{k}", g.get(k), (R,), dt)
+        ring = g.get("cost_ring")
+        if (not isinstance(ring, Tensor) or ring.dim() != 2 or ring.shape[0] != R or ring.dtype != f64
+                or (window is not None and ring.shape[1] != window)):
+            raise entry_error("guard.cost_ring", f"must be a float64 tensor of shape ({R}, "
+                                                 f"{'window' if window is None else window})")
+        for k in ("cost_count", "cooldown", "rollbacks"):
+            if bool((g[k] < 0).any()):
+                raise entry_error(f"guard.{k}", "holds negative values")
+        check_entry_tensor("guard.theta_candidate", g.get("theta_candidate"), (R, p), f64, finite=True)
+        check_entry_tensor("guard.theta_best", g.get("theta_best"), (R, p), f64, finite=True)
+        check_entry_tensor("guard.step_scale", g.get("step_scale"), (R,), f64, finite=True)
+        if bool(((g["step_scale"] <= 0) | (g["step_scale"] > 1)).any()):
+            raise entry_error("guard.step_scale", "must lie in (0, 1]")
+
     def load_state_dict(self, sd: Dict[str, object]) -> None:
+        """Restore a :meth:`state_dict` of a guard of the same sizes (checked first: :meth:`check_state`)."""
+        self.check_state(sd, *self.theta_best.shape, window=self.cost_ring.shape[1])
         for k in self._ARRAYS:
-            v = sd[k]
-            if not isinstance(v, Tensor) or tuple(v.shape) != getattr(self, k).shape:
-                raise ValueError(f"checkpoint guard entry {k!r} does not fit this trainer")
-            setattr(self, k, v.numpy().copy())
+            setattr(self, k, sd[k].numpy().copy())
         for k in ("theta_candidate", "theta_best", "step_scale"):
-            v = sd[k]
-            if not isinstance(v, Tensor) or v.shape != getattr(self, k).shape:
-                raise ValueError(f"checkpoint guard entry {k!r} does not fit this trainer")
-            setattr(self, k, v.clone())
+            setattr(self, k, sd[k].clone())

@@ -6,6 +6,9 @@ from typing import Dict, List, Optional
 
 import numpy as np
 import torch
+from torch import Tensor
+
+from .validation import check_entry_tensor, entry_error
 
 STEP_RECORDS = ("stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm")
 
@@ -40,9 +43,15 @@ class History:
 
 
 class Recorder:
-    """Owns the per-step records of a run batch (appended each step) and their checkpoint form."""
+    """Owns the per-step records of a run batch (appended each step) and their checkpoint form.
 
-    def __init__(self, x0: np.ndarray):
+    Args:
+        x0: ``(R, nx)`` the initial states; nu: the input size (checks a checkpoint's actions; None:
+            taken from the checkpoint).
+    """
+
+    def __init__(self, x0: np.ndarray, nu: Optional[int] = None):
+        self.nu = nu
         self.records: Dict[str, List[np.ndarray]] = {k: [] for k in STEP_RECORDS + ("actions",)}
         self.states: List[np.ndarray] = [np.array(x0, dtype=np.float64)]
 
@@ -64,7 +73,31 @@ class Recorder:
         out["states"] = torch.from_numpy(np.stack(self.states))
         return out
 
+    @staticmethod
+    def check_state(sd, runs: int, nx: int, nu: int, t: Optional[int] = None) -> None:
+        """Validate a :meth:`state_dict` of R runs over ``t`` steps (None: as many as its states say):
+        each record ``(t, R)`` float64 (None when t is 0), ``actions (t, R, nu)``, ``states (t+1, R, nx)``.
+        Raises ValueError naming the entry (``records``, ``records.stage_cost``, ...)."""
+        R, f64 = runs, torch.float64
+        if not isinstance(sd, dict) or set(sd) != set(STEP_RECORDS) | {"actions", "states"}:
+            raise entry_error("records", f"must hold the records {list(STEP_RECORDS) + ['actions', 'states']}")
+        if t is None:
+            states = sd["states"]
+            t = states.shape[0] - 1 if isinstance(states, Tensor) and states.dim() > 0 else 0
+        for k in STEP_RECORDS + ("actions",):
+            if sd[k] is None and t == 0:
+                continue
+            check_entry_tensor(f"records.{k}", sd[k], (t, R, nu) if k == "actions" else (t, R), f64)
+        check_entry_tensor("records.states", sd["states"], (t + 1, R, nx), f64)
+
     def load_state_dict(self, sd: Dict[str, object]) -> None:
+        """Restore a :meth:`state_dict` of the same runs (checked first: :meth:`check_state`)."""
+        R, nx = self.states[0].shape
+        nu = self.nu
+        if nu is None:
+            actions = sd.get("actions") if isinstance(sd, dict) else None
+            nu = actions.shape[-1] if isinstance(actions, Tensor) and actions.dim() == 3 else 0
+        self.check_state(sd, R, nx, nu)
         for k in self.records:
             v = sd.get(k)
             self.records[k] = [] if v is None else [row.numpy().copy() for row in v]

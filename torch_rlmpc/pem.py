@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from .problem import LinearMPCProblem
+from .validation import check_entry_dict, check_entry_tensor
 
 
 def model_index(problem: LinearMPCProblem) -> Tensor:
@@ -97,12 +98,17 @@ class PEMWindow:
     def state_dict(self) -> Dict[str, Tensor]:
         return {"G": self.G.clone(), "Y": self.Y.clone()}
 
+    @staticmethod
+    def check_state(sd, runs: int, nx: int, nu: int) -> None:
+        """Validate a :meth:`state_dict` of R runs' windows: finite float64 ``G (R, d, d)`` and
+        ``Y (R, d, nx)``, ``d = nx + nu + 1``. Raises ValueError naming the entry (``pem.G``, ``pem.Y``)."""
+        pem = check_entry_dict("pem", sd)
+        d = nx + nu + 1
+        check_entry_tensor("pem.G", pem.get("G"), (runs, d, d), torch.float64, finite=True)
+        check_entry_tensor("pem.Y", pem.get("Y"), (runs, d, nx), torch.float64, finite=True)
+
     def load_state_dict(self, sd: Dict[str, object]) -> None:
+        """Restore a :meth:`state_dict` of a window of the same sizes (checked first: :meth:`check_state`)."""
+        self.check_state(sd, self.G.shape[0], self.problem.nx, self.problem.nu)
         for k in ("G", "Y"):
-            v = sd[k]
-            if not isinstance(v, Tensor) or v.shape != getattr(self, k).shape or v.dtype != getattr(self, k).dtype:
-                raise ValueError(f"checkpoint PEM window entry {k!r} has shape {tuple(getattr(v, 'shape', ()))}, "
-                                 f"expected {tuple(getattr(self, k).shape)}")
-            if not bool(torch.isfinite(v).all()):
-                raise ValueError(f"checkpoint PEM window entry {k!r} is not finite")
-            setattr(self, k, v.clone())
+            setattr(self, k, sd[k].clone())

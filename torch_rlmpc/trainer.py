@@ -21,9 +21,9 @@ Per step t, for every run:
 """
 from __future__ import annotations
 
+import io
 import math
 import os
-import warnings
 from dataclasses import asdict
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -34,6 +34,8 @@ from torch import Tensor
 from .atomic import atomic_write
 from .backends import get_backend
 from .buffer import ReplayBuffer
+# check_checkpoint and load_checkpoint are re-exported: they lived here
+from .checkpoint import CHECKPOINT_FORMAT, check_checkpoint, check_plain, load_checkpoint  # noqa: F401
 from .config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
 from .combine import STRATEGIES, get_strategy
 from .envs import PlantBatch
@@ -50,8 +52,6 @@ from .problem import LinearMPCProblem
 from .steps import gauss_newton_step, model_residuals, td_errors
 from .validation import (MAX_STEPS, check_record_memory, check_solve_memory, check_true_model, describe, integer,
                          real_tensor)
-
-CHECKPOINT_FORMAT = 3
 
 
 def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
@@ -166,7 +166,7 @@ class Trainer:
         self.terminated_at = np.full(R, -1, dtype=np.int64)
         self.groups = {name: torch.tensor([r for r in range(R) if strategies[r] == name])
                        for name in STRATEGIES if name in strategies}
-        self.recorder = Recorder(self.state.numpy())
+        self.recorder = Recorder(self.state.numpy(), pb.nu)
         self.loggers = None
         if logdirs is not None:
             from .logger import RunLoggers
@@ -427,13 +427,12 @@ class Trainer:
         ``extra`` holds plain data only (dicts, lists, tuples, str, numbers, bools, None, tensors)
         and must not replace the trainer's own entries.
         """
-        import io
         sd = self.state_dict()
         extra = dict(extra or {})
         clash = sorted(set(extra) & set(sd))
         if clash:
             raise ValueError(f"extra must not replace the checkpoint's own entries {clash}")
-        _check_plain(extra, "extra")
+        check_plain(extra, "extra")
         buf = io.BytesIO()
         torch.save({**sd, **extra}, buf)
         atomic_write(path, lambda fh: fh.write(buf.getbuffer()))
@@ -443,211 +442,3 @@ class Trainer:
         if self.loggers is not None:
             self.loggers.close()
 
-
-def _check_plain(obj, where: str, depth: int = 0) -> None:
-    """Raise TypeError unless ``obj`` is plain data that ``torch.load(weights_only=True)`` reads back."""
-    if depth > 50:
-        raise TypeError(f"{where} is nested too deeply")
-    if obj is None or isinstance(obj, (bool, int, float, str, Tensor)):
-        return
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if not isinstance(k, (str, int)):
-                raise TypeError(f"{where} has a key of type {type(k).__name__} (str or int only)")
-            _check_plain(v, f"{where}[{k!r}]", depth + 1)
-        return
-    if isinstance(obj, (list, tuple)):
-        for k, v in enumerate(obj):
-            _check_plain(v, f"{where}[{k}]", depth + 1)
-        return
-    raise TypeError(f"{where} is a {type(obj).__name__}: a checkpoint holds plain data only "
-                    f"(dict, list, tuple, str, numbers, bool, None, tensors)")
-
-
-_CHECKPOINT_KEYS = ("format", "t", "problem", "strategies", "seeds", "config", "theta", "state", "plan", "envs",
-                    "explore_rng", "fault_rng", "torch_rng", "buffer", "pem", "last_active", "counters", "alive", "guard",
-                    "records")
-
-
-def check_checkpoint(sd) -> None:
-    """Validate a trainer checkpoint's structure (what :meth:`Trainer.state_dict` writes): its format
-    version, every entry, each tensor's dtype and shape (from the problem, the run count and the
-    config it carries), finite parameters, counters in range, records of ``t`` steps.
-
-    Raises ValueError naming the first entry that is wrong; returns None for a sound checkpoint.
-    """
-    from .history import STEP_RECORDS
-    if not isinstance(sd, dict):
-        raise ValueError(f"holds a {type(sd).__name__}, not a trainer checkpoint (a dict)")
-    if "format" not in sd:
-        raise ValueError(f"has no 'format' entry: not a trainer checkpoint (entries: {sorted(map(str, sd))[:8]})")
-    if type(sd["format"]) is not int or sd["format"] != CHECKPOINT_FORMAT:
-        shown = sd["format"] if type(sd["format"]) in (int, str) else type(sd["format"]).__name__
-        raise ValueError(f"is of format {shown!r}, not this library's trainer checkpoint format {CHECKPOINT_FORMAT}")
-    missing = [k for k in _CHECKPOINT_KEYS if k not in sd]
-    if missing:
-        raise ValueError(f"lacks the entries {missing}")
-
-    def bad(entry, why):
-        return ValueError(f"entry {entry!r} {why}")
-
-    def tensor(entry, value, shape, dtype, finite=False):
-        if not isinstance(value, Tensor):
-            raise bad(entry, f"must be a tensor, got {type(value).__name__}")
-        if value.dtype != dtype or tuple(value.shape) != tuple(shape):
-            raise bad(entry, f"must be a {dtype} tensor of shape {tuple(shape)}, got {value.dtype} {tuple(value.shape)}")
-        if value.layout != torch.strided or value.device.type != "cpu":
-            raise bad(entry, "must be a dense CPU tensor")
-        if finite and not bool(torch.isfinite(value).all()):
-            raise bad(entry, "holds NaN or infinite values")
-
-    def integer(entry, value, low=0):
-        if type(value) is not int or value < low:
-            raise bad(entry, f"must be an integer >= {low}, got {value!r}")
-
-    def rng_state(entry, value):
-        if not (isinstance(value, dict) and isinstance(value.get("bit_generator"), str)
-                and isinstance(value.get("state"), dict)):
-            raise bad(entry, "must be a numpy bit_generator.state dict")
-
-    t = sd["t"]
-    integer("t", t)
-    try:
-        problem = LinearMPCProblem.from_dict(sd["problem"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise bad("problem", f"is not a LinearMPCProblem: {exc}") from None
-    strategies, seeds = sd["strategies"], sd["seeds"]
-    if not isinstance(strategies, list) or not strategies or not all(isinstance(s, str) and s in STRATEGIES
-                                                                       for s in strategies):
-        raise bad("strategies", f"must be a non-empty list of strategy names ({', '.join(STRATEGIES)})")
-    R = len(strategies)
-    if not isinstance(seeds, list) or len(seeds) != R or not all(type(s) is int and s >= 0 for s in seeds):
-        raise bad("seeds", f"must be a list of {R} non-negative integers (one per run)")
-    cfg = sd["config"]
-    from dataclasses import fields
-    names = {f.name for f in fields(TrainerConfig)}
-    if not isinstance(cfg, dict) or set(cfg) != names:
-        got = sorted(cfg) if isinstance(cfg, dict) else type(cfg).__name__
-        raise bad("config", f"must hold the TrainerConfig fields, got {got}")
-    try:
-        config = TrainerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    except (TypeError, ValueError) as exc:
-        raise bad("config", f"is not a valid TrainerConfig: {exc}") from None
-    pb, B = problem, config.batch_size
-    nx, nu, N, p, m = pb.nx, pb.nu, pb.horizon, pb.num_params, pb.rows(False).m
-    f64 = torch.float64
-    tensor("theta", sd["theta"], (R, p), f64, finite=True)
-    tensor("state", sd["state"], (R, nx), f64)
-    tensor("plan", sd["plan"], (R, N, nu), f64)
-    tensor("last_active", sd["last_active"], (R, m), torch.bool)
-    if not isinstance(sd["envs"], list) or len(sd["envs"]) != R or not all(isinstance(e, dict) for e in sd["envs"]):
-        raise bad("envs", f"must be a list of {R} dicts (each plant's get_state())")
-    if not isinstance(sd["explore_rng"], list) or len(sd["explore_rng"]) != R:
-        raise bad("explore_rng", f"must be a list of {R} generator states")
-    for k, st in enumerate(sd["explore_rng"]):
-        rng_state(f"explore_rng[{k}]", st)
-    rng_state("fault_rng", sd["fault_rng"])
-    tensor("torch_rng", sd["torch_rng"], tuple(torch.get_rng_state().shape), torch.uint8)
-    buf = sd["buffer"]
-    if not isinstance(buf, dict):
-        raise bad("buffer", "must be a dict")
-    for k, shape, dt in (("s", (R, B, nx), f64), ("a", (R, B, nu), f64), ("cost", (R, B), f64),
-                         ("s2", (R, B, nx), f64), ("active", (R, B, m), torch.bool)):
-        tensor(f"buffer.{k}", buf.get(k), shape, dt)
-    integer("buffer.stored", buf.get("stored"))
-    pem = sd["pem"]
-    if not isinstance(pem, dict):
-        raise bad("pem", "must be a dict")
-    d = nx + nu + 1
-    tensor("pem.G", pem.get("G"), (R, d, d), f64, finite=True)
-    tensor("pem.Y", pem.get("Y"), (R, d, nx), f64, finite=True)
-    if buf["stored"] > t:
-        raise bad("buffer.stored", f"({buf['stored']}) is more than the steps done ({t})")
-    c = sd["counters"]
-    if not isinstance(c, dict):
-        raise bad("counters", "must be a dict")
-    for k, low in (("solver_failures", 0), ("rejected_steps", 0), ("terminated_at", -1)):
-        tensor(f"counters.{k}", c.get(k), (R,), torch.int64)
-        if bool((c[k] < low).any()) or bool((c[k] > max(t, 0) * (2 if k == "solver_failures" else 1)).any()):
-            raise bad(f"counters.{k}", f"holds values outside [{low}, {t if k != 'solver_failures' else 2 * t}]")
-    tensor("alive", sd["alive"], (R,), torch.bool)
-    if not torch.equal(sd["alive"], c["terminated_at"] < 0):
-        raise bad("alive", "does not match counters.terminated_at (a run is alive until its plant terminates)")
-    g = sd["guard"]
-    if not isinstance(g, dict):
-        raise bad("guard", "must be a dict")
-    for k, dt in (("best_cost", f64), ("window_cost", f64), ("window_ok", torch.bool), ("cost_count", torch.int64),
-                  ("cooldown", torch.int64), ("rollbacks", torch.int64)):
-        tensor(f"guard.{k}", g.get(k), (R,), dt)
-    ring = g.get("cost_ring")
-    if not isinstance(ring, Tensor) or ring.dim() != 2 or ring.shape[0] != R or ring.dtype != f64:
-        raise bad("guard.cost_ring", f"must be a float64 tensor of shape ({R}, window)")
-    for k in ("cost_count", "cooldown", "rollbacks"):
-        if bool((g[k] < 0).any()):
-            raise bad(f"guard.{k}", "holds negative values")
-    tensor("guard.theta_candidate", g.get("theta_candidate"), (R, p), f64, finite=True)
-    tensor("guard.theta_best", g.get("theta_best"), (R, p), f64, finite=True)
-    tensor("guard.step_scale", g.get("step_scale"), (R,), f64, finite=True)
-    if bool(((g["step_scale"] <= 0) | (g["step_scale"] > 1)).any()):
-        raise bad("guard.step_scale", "must lie in (0, 1]")
-    rec = sd["records"]
-    if not isinstance(rec, dict) or set(rec) != set(STEP_RECORDS) | {"actions", "states"}:
-        raise bad("records", f"must hold the records {list(STEP_RECORDS) + ['actions', 'states']}")
-    for k in STEP_RECORDS + ("actions",):
-        if rec[k] is None and t == 0:
-            continue
-        tensor(f"records.{k}", rec[k], (t, R, nu) if k == "actions" else (t, R), f64)
-    tensor("records.states", rec["states"], (t + 1, R, nx), f64)
-
-
-def _load_error_text(exc: Exception) -> str:
-    """The part of a ``torch.load`` error that says what is wrong with the file (its boilerplate about
-    ``weights_only=False``, which would run the file's code, left out)."""
-    import re
-    text = str(exc)
-    m = re.search(r"unsupported GLOBAL (\S+)", text) or re.search(r"Unsupported global: GLOBAL (\S+)", text)
-    if m:
-        return (f"it holds a pickled reference to {m.group(1)}, which would run code when loaded; "
-                f"refused without running it (a checkpoint holds tensors and plain data only)")
-    keep = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(
-        ("Weights only load failed", "Please file an issue", "Check the documentation", "Re-running"))]
-    detail = " ".join(keep)[:200] or "no detail"
-    detail = detail.replace("WeightsUnpickler error: ", "")
-    return f"damaged, truncated or not a torch file ({type(exc).__name__}: {detail})"
-
-
-def load_checkpoint(path: str) -> Dict[str, object]:
-    """Read a checkpoint written by :meth:`Trainer.save_checkpoint`; never runs code from the file.
-
-    The file is read with ``torch.load(weights_only=True)`` (tensors and plain Python data only: a
-    pickled object that would run code is refused, not run), then validated by
-    :func:`check_checkpoint`. Raises ValueError (one line, naming the path) for a missing, empty,
-    truncated, damaged, foreign or malicious file; a folder means its ``trainer.pt``.
-    """
-    if os.path.isdir(path):
-        path = os.path.join(path, "trainer.pt")
-    if not os.path.isfile(path):
-        raise ValueError(f"no checkpoint at {path!r} (expected a file written by Trainer.save_checkpoint)")
-    try:
-        size = os.path.getsize(path)
-    except OSError as exc:
-        raise ValueError(f"cannot read the checkpoint {path!r}: {exc.strerror or exc}") from None
-    if size == 0:
-        raise ValueError(f"{path!r} is an empty file, not a trainer checkpoint")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            sd = torch.load(path, weights_only=True, map_location="cpu")
-    except OSError as exc:
-        import errno
-        if exc.errno in (errno.EACCES, errno.EPERM, errno.ENOENT, errno.EISDIR, errno.EIO):
-            raise ValueError(f"cannot read the checkpoint {path!r}: {exc.strerror or exc}") from None
-        raise ValueError(f"{path!r} is not a readable trainer checkpoint: damaged, truncated or not a torch file "
-                         f"(the reader: {exc.strerror or exc})") from None
-    except Exception as exc:  # the unpickler's errors vary by damage: all mean "not a checkpoint"
-        raise ValueError(f"{path!r} is not a readable trainer checkpoint: {_load_error_text(exc)}") from None
-    try:
-        check_checkpoint(sd)
-    except ValueError as exc:
-        raise ValueError(f"{path!r} is not a valid trainer checkpoint: it {exc}") from None
-    return sd

@@ -217,3 +217,35 @@ def check_true_model(true_model, nx: int, nu: int) -> Optional[Tensor]:
             raise ValueError(f"true_model's {label} contains NaN or inf")
         parts.append(torch.from_numpy(np.ascontiguousarray(arr).reshape(-1)))
     return torch.cat(parts)
+
+
+# ---- the entries of a checkpoint (each part of the trainer checks its own: see torch_rlmpc.checkpoint) ----
+def entry_error(entry: str, why: str) -> ValueError:
+    """The ValueError for a checkpoint entry that is wrong: ``entry 'buffer.s' must be ...``."""
+    return ValueError(f"entry {entry!r} {why}")
+
+
+def check_entry_tensor(entry: str, value, shape, dtype, finite: bool = False) -> None:
+    """Raise :func:`entry_error` unless ``value`` is a dense CPU tensor of ``dtype`` and ``shape`` (finite if asked)."""
+    if not isinstance(value, Tensor):
+        raise entry_error(entry, f"must be a tensor, got {type(value).__name__}")
+    if value.dtype != dtype or tuple(value.shape) != tuple(shape):
+        raise entry_error(entry, f"must be a {dtype} tensor of shape {tuple(shape)}, got {value.dtype} "
+                                 f"{tuple(value.shape)}")
+    if value.layout != torch.strided or value.device.type != "cpu":
+        raise entry_error(entry, "must be a dense CPU tensor")
+    if finite and not bool(torch.isfinite(value).all()):
+        raise entry_error(entry, "holds NaN or infinite values")
+
+
+def check_entry_integer(entry: str, value, low: int = 0) -> None:
+    """Raise :func:`entry_error` unless ``value`` is an int (not a bool) ``>= low``."""
+    if type(value) is not int or value < low:
+        raise entry_error(entry, f"must be an integer >= {low}, got {value!r}")
+
+
+def check_entry_dict(entry: str, value) -> dict:
+    """``value`` if it is a dict, else raise :func:`entry_error`."""
+    if not isinstance(value, dict):
+        raise entry_error(entry, "must be a dict")
+    return value
