@@ -94,7 +94,7 @@ def main(argv=None) -> None:
 
     checkpoint, start = None, 0
     if args.resume:
-        from torch_rlmpc.trainer import load_checkpoint
+        from torch_rlmpc.checkpoint import load_checkpoint
         checkpoint = load_checkpoint(args.resume)
         start = int(checkpoint["t"])
     start_profiles(start)

@@ -13,7 +13,7 @@ from torch_rlmpc.history import divergence
 from torch_rlmpc.jacobians import model_jacobian
 from torch_rlmpc.pem import PEMWindow
 from torch_rlmpc.steps import gauss_newton_step
-from torch_rlmpc.trainer import check_checkpoint
+from torch_rlmpc.checkpoint import check_checkpoint
 
 
 def _problem(nx, nu):
