@@ -854,8 +854,9 @@ def polish(qp: MPCQP, sol: QPSolution, tol: Optional[float] = None, accept_tol: 
     :func:`certify` found for it (constant rows sitting on their bound in the half mode of
     :func:`normalise`, so that the derivative there is the mean of the one-sided ones, as
     :func:`canonical_duals` makes it for the Lagrangian route; where that system does not reproduce
-    the point, on certify's own one-sided system); the values stay certify's point and the derivative
-    is the re-solve's, the implicit-function derivative of the QP's solution map. Every other
+    the point, on certify's own one-sided system); this reproduces the point to rounding (where that
+    rounding alone crosses ``accept_tol``, certify's point is kept with the re-solve's derivative) and
+    its derivative is the implicit-function derivative of the QP's solution map. Every other
     sample keeps its point without a gradient path (its gradients are exactly zero, never NaN), and
     the status is not changed: the same inputs give the same status with and without autograd. A
     solution that was not certified yet (``sol.exact`` None) is certified first. ``tol`` is unused
@@ -869,7 +870,8 @@ def polish(qp: MPCQP, sol: QPSolution, tol: Optional[float] = None, accept_tol: 
         mask = normalise(qp, base, half_constant=True)
     gated = _gated(qp, ok)
     u, sigma, lam, solved, well = _solve(gated, mask, half=True)
-    good = ok & solved & well & (kkt_residual(qp, u.detach(), sigma.detach(), lam.detach()) <= RESOLVE_TOL)
+    residual = kkt_residual(qp, u.detach(), sigma.detach(), lam.detach())
+    good = ok & solved & well & (residual <= RESOLVE_TOL)
     retry = ok & ~good
     if bool(retry.any()):
         # the half mode's system (a constant row on its bound) can sit on the other side of the
@@ -879,18 +881,22 @@ def polish(qp: MPCQP, sol: QPSolution, tol: Optional[float] = None, accept_tol: 
         with torch.no_grad():
             one_sided = normalise(qp, base)
         u2, sigma2, lam2, solved2, well2 = _solve(gated, one_sided)
-        fix = retry & solved2 & well2 & (kkt_residual(qp, u2.detach(), sigma2.detach(), lam2.detach()) <= RESOLVE_TOL)
+        res2 = kkt_residual(qp, u2.detach(), sigma2.detach(), lam2.detach())
+        fix = retry & solved2 & well2 & (res2 <= RESOLVE_TOL)
         f = fix.unsqueeze(-1)
         u, sigma, lam = torch.where(f, u2, u), torch.where(f, sigma2, sigma), torch.where(f, lam2, lam)
+        residual = torch.where(fix, res2, residual)
         good = good | fix
+    # the re-solved point where it passes accept_tol (it is then at least as exact); where only the
+    # rounding of one more solve on an ill-conditioned system pushed it past accept_tol, certify's
+    # point with the re-solve's derivative: the status is decided once, with and without autograd
+    passes = good & (residual <= accept_tol)
+    kept = (good & ~passes).unsqueeze(-1)
     k = good.unsqueeze(-1)
-    # the values are certify's point, the derivative the re-solve's: the two differ by the rounding of
-    # one more solve on the same system (on an ill-conditioned QP that alone can push a re-solved point
-    # past accept_tol), so the point, its residual and its status are the same with and without autograd
-    u = torch.where(k, sol.u.detach() + (u - u.detach()), sol.u.detach())
-    sigma = torch.where(k, sol.sigma.detach() + (sigma - sigma.detach()), sol.sigma.detach())
+    u = torch.where(kept, sol.u.detach() + (u - u.detach()), torch.where(k, u, sol.u.detach()))
+    sigma = torch.where(kept, sol.sigma.detach() + (sigma - sigma.detach()), torch.where(k, sigma, sol.sigma.detach()))
     lam = torch.where(k, lam, sol.lam).detach().clamp(min=0.0)
-    residual = sol.residual
+    residual = torch.where(passes, residual, sol.residual)
     lost = ok & ~good          # no well-posed system reproduces the point: its derivative is not known
     status = torch.where(lost, torch.full_like(sol.status, int(SolveStatus.INACCURATE)), sol.status)
     reason = torch.where(lost, torch.full_like(sol.reason, int(FailureReason.DEGENERATE)), sol.reason)
