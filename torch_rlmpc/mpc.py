@@ -215,7 +215,7 @@ class ParametricMPC(nn.Module):
         cache keyed on identity, storage or version counter, which writes through ``.data`` and
         ``torch.no_grad()`` edits do not all bump. It costs one concatenation of the parameters.
         """
-        return self.problem.flatten({name: getattr(self, name) for name in PARAM_NAMES})
+        return self.problem.flatten(self._parameters)      # the registered parameters (functional_call swaps them here)
 
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:

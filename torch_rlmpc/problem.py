@@ -273,10 +273,12 @@ class LinearMPCProblem:
 
     def flatten(self, params: Mapping[str, Tensor]) -> Tensor:
         """theta ``(*batch, p)`` from named parameters ``name -> (*batch, *shape)``."""
+        if "param_ndims" not in self._cache:       # (name, len(shape)) in theta's order
+            self._cache["param_ndims"] = tuple((name, len(shape)) for name, shape in self.param_shapes.items())
         parts = []
-        for name, shape in self.param_shapes.items():
+        for name, nd in self._cache["param_ndims"]:
             t = params[name]
-            parts.append(t.reshape(*t.shape[: t.dim() - len(shape)], -1))
+            parts.append(t.reshape(-1) if t.dim() == nd else t.reshape(*t.shape[: t.dim() - nd], -1))
         return torch.cat(parts, dim=-1)
 
     def unflatten(self, theta: Tensor) -> Dict[str, Tensor]:
