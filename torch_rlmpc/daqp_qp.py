@@ -14,6 +14,7 @@ from torch import Tensor
 
 from .kkt import active_mask
 from .qp import MPCQP
+from .tolerances import DAQP_INF
 
 
 def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
@@ -21,7 +22,7 @@ def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
     import daqp
     Hd, qd, Gd, hd = (t.detach().cpu().numpy() for t in qp.dense())
     n, m_valid = hd.shape
-    lower = np.full(m_valid, -1e30)
+    lower = np.full(m_valid, -DAQP_INF)
     lam = np.zeros((n, m_valid))
     z = np.zeros((n, qp.nz))
     found = np.zeros(n, dtype=bool)

@@ -7,7 +7,6 @@ and the results returned in float32 (autograd flows through both casts). half / 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Optional, Tuple, Union
 
 import torch
@@ -15,14 +14,14 @@ from torch import Tensor
 
 from . import small
 from .backends import Backend, get_backend, solve
-from .kkt import FailureReason, QPSolution, SolveStatus, active_mask, describe_failures
+from .kkt import FailureReason, QPSolution, SolveStatus
 from .problem import LinearMPCProblem
 from .qp import MPCQP, build_qp
+from .result import MPCResult
+from .tolerances import S_PSD_TOL
 
 COMPUTE_DTYPE = torch.float64
 """The dtype every QP is built and solved in."""
-S_PSD_TOL = 1e-10
-"""S counts as positive semidefinite when ``S_sym + S_PSD_TOL max(1, |S|_max) I`` has a Cholesky factor."""
 
 
 def compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -34,61 +33,6 @@ def compute_dtype(dtype: torch.dtype) -> torch.dtype:
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
     return COMPUTE_DTYPE
-
-
-@dataclass
-class MPCResult:
-    """What one batched MPC solve returns.
-
-    Attributes:
-        value: ``(B,)`` V(s), or Q(s, a) when an action was imposed (NaN for FAILED samples).
-        action: ``(B, nu)`` the first input u_0 (pi(s) for V; the imposed a for Q; NaN for FAILED).
-        states: ``(B, N+1, nx)`` predicted states x_0..x_N.
-        inputs: ``(B, N, nu)`` predicted inputs u_0..u_{N-1}.
-        slacks: ``(B, N, nx)`` slacks sigma_0..sigma_{N-1} (0 for coordinates without a finite bound).
-        status: ``(B,)`` int64 per-sample :class:`~torch_rlmpc.kkt.SolveStatus` (0 = OK).
-        residual: ``(B,)`` scaled KKT residual of each sample.
-        qp: the QP that was solved (structured form, float64).
-        solution: the backend's raw solution (primal, duals; float64).
-        reason: ``(B,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` of each sample (0 for OK).
-        active_cache: ``(B, m)`` bool, :attr:`active` when the solver already has it (else computed on demand).
-
-    Under autograd only OK samples carry gradients: the outputs of the others are constants (their
-    gradients are exactly zero, so masking them out of a loss is safe), and FAILED ones are NaN.
-    """
-
-    value: Tensor
-    action: Tensor
-    states: Tensor
-    inputs: Tensor
-    slacks: Tensor
-    status: Tensor
-    residual: Tensor
-    qp: MPCQP = field(repr=False)
-    solution: QPSolution = field(repr=False)
-    reason: Optional[Tensor] = None
-    active_cache: Optional[Tensor] = field(default=None, repr=False)
-
-    @property
-    def ok(self) -> Tensor:
-        """``(B,)`` bool, True where the solve is certified (see :class:`~torch_rlmpc.kkt.SolveStatus`)."""
-        return self.status == int(SolveStatus.OK)
-
-    @property
-    def active(self) -> Tensor:
-        """``(B, m)`` bool, the active set of the solution in the row order of
-        :class:`~torch_rlmpc.problem.RowLayout`: a warm start for the next solve of the same kind."""
-        if self.active_cache is not None:
-            return self.active_cache
-        sol = self.solution
-        with torch.no_grad():
-            return active_mask(self.qp, sol.u.detach(), sol.sigma.detach(), sol.lam.detach())
-
-    def failures(self) -> str:
-        """A message naming the samples that are not OK and why (empty when all are OK)."""
-        if bool(self.ok.all()):
-            return ""
-        return describe_failures(self.status, self.reason, self.residual)[0]
 
 
 def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem,
@@ -197,9 +141,7 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
     needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
                                                or (action is not None and action.requires_grad))
     be = get_backend(backend)
-    if small_batch is not False and not needs_grad and (
-            small.eligible(theta.shape[0], theta.device, be, needs_grad, problem) or
-            (small_batch and getattr(be, "small_batch", False) and theta.device.type == "cpu")):
+    if small.routes_small(theta.shape[0], theta.device, be, problem, needs_grad, small_batch):
         compute_dtype(theta.dtype)
         res = small.solve_small(theta, state, action, problem, be, warm_start)
         if res is not None:

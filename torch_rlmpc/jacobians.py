@@ -47,8 +47,7 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
     if method not in JACOBIAN_METHODS:
         raise ValueError(f"unknown Jacobian method {method!r}; valid methods: {list(JACOBIAN_METHODS)}")
     be = get_backend(backend)
-    if method == "lagrangian" and small_batch is not False and theta.device.type == "cpu" and (
-            small.eligible(theta.shape[0], theta.device, be, False, problem) or (small_batch and be.small_batch)):
+    if method == "lagrangian" and small.routes_small(theta.shape[0], theta.device, be, problem, False, small_batch):
         compute_dtype(theta.dtype)
         out = small.value_jacobian_small(theta, state, action, problem, be, warm_start)
         if out is not None:

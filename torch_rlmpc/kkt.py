@@ -54,14 +54,11 @@ import torch
 from torch import Tensor
 
 from .qp import MPCQP
+from .tolerances import BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, SCHUR_REG
 
 EXCLUDED = (1, 2, 3)
 """The :class:`FailureReason` values (S_NOT_PSD, HESSIAN_NOT_PD, NOT_FINITE) whose QPs are not solved."""
 
-RANK_TOL = 1e-12
-"""Inverse condition number (estimated, :func:`_well_conditioned`) of the Hessian or of the Schur
-complement of the equality rows below which a reduced KKT system counts as singular: its active set
-is degenerate, or the QP too ill-conditioned for its derivative to mean anything."""
 
 
 class SolveStatus(IntEnum):
@@ -298,7 +295,7 @@ def active_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
     return act & qp.valid if not qp.all_valid else act
 
 
-def _on_bound(qp: MPCQP, tol: float = 1e-9) -> Tuple[Tensor, Tensor]:
+def _on_bound(qp: MPCQP, tol: float = BOUND_TOL) -> Tuple[Tensor, Tensor]:
     """Constant state rows sitting on their upper / lower bound (``|h| <= tol``): ``(n, m2)`` bools."""
     const = qp.constant_rows()
     on_up = const & (qp.hu.detach().abs() <= tol)
@@ -339,7 +336,7 @@ def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_cons
     input (by ``score`` when given), constant rows decided by the data, and the nonnegativity row
     active unless the row is in penalty mode.
 
-    With ``half_constant``, a constant row sitting on its bound (``|h| <= 1e-9``, see
+    With ``half_constant``, a constant row sitting on its bound (``|h| <= BOUND_TOL``, see
     :func:`canonical_duals`) gets both its bound row and its nonnegativity row: the *half* mode of
     :func:`solve_on_active_set`, whose derivative is the mean of the two one-sided derivatives.
     """
@@ -417,16 +414,16 @@ def _compact(E: Tensor) -> Tuple[Tensor, Tensor, int]:
     return order, valid, kmax
 
 
-_PROBES: Dict[Tuple[int, torch.dtype, str], Tensor] = {}
+PROBES: Dict[Tuple[int, torch.dtype, str], Tensor] = {}
 
 
-def _probe(k: int, dtype: torch.dtype, device) -> Tensor:
+def probe(k: int, dtype: torch.dtype, device) -> Tensor:
     """A fixed generic unit vector of length k (no symmetry a null vector could be orthogonal to)."""
     key = (k, dtype, str(device))
-    if key not in _PROBES:
+    if key not in PROBES:
         v = torch.frac(torch.arange(1, k + 1, dtype=torch.float64) * 0.6180339887498949 + 0.1) - 0.5
-        _PROBES[key] = (v / v.norm().clamp(min=1e-300)).to(dtype=dtype, device=device)
-    return _PROBES[key]
+        PROBES[key] = (v / v.norm().clamp(min=1e-300)).to(dtype=dtype, device=device)
+    return PROBES[key]
 
 
 def _well_conditioned(Lf: Tensor, A: Tensor, valid: Optional[Tensor] = None) -> Tensor:
@@ -445,7 +442,7 @@ def _well_conditioned(Lf: Tensor, A: Tensor, valid: Optional[Tensor] = None) -> 
         if k == 0 or n == 0:
             return torch.ones(n, dtype=torch.bool, device=A.device)
         dia = A.detach().diagonal(dim1=-2, dim2=-1)
-        x = _probe(k, A.dtype, A.device)
+        x = probe(k, A.dtype, A.device)
         if valid is not None:
             x, dia = x * valid, dia * valid
         y = torch.linalg.solve_triangular(Lf.detach(), x.unsqueeze(-1).expand(n, k, 1), upper=False)
@@ -509,7 +506,7 @@ def _solve(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = True):
             # solve gives a point whose huge multipliers send the offending rows to penalty mode at
             # the next update; such a point never passes the KKT check unless it is a solution
             scale = S.detach().diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp(min=1.0)
-            reg = (1e-10 * scale * bad.to(dt)).view(-1, 1, 1) * torch.diag_embed(valid)
+            reg = (SCHUR_REG * scale * bad.to(dt)).view(-1, 1, 1) * torch.diag_embed(valid)
             Ls, info_s = torch.linalg.cholesky_ex(S + reg)
         muc = torch.cholesky_solve(rhs.unsqueeze(-1), Ls)                             # (n, kmax, 1)
         u = torch.linalg.solve_triangular(L.transpose(-1, -2), z0 - Z @ muc, upper=True).squeeze(-1)
@@ -693,10 +690,6 @@ def _data_finite(qp: MPCQP) -> Tensor:
             & torch.isfinite(qp.hl).all(-1) & torch.isfinite(qp.const))
 
 
-LOOSE_RANK_TOL = 1e-9
-"""The dependency tolerance of the crossover for a point whose own active set gives no passing exact
-solution: rows that are numerically dependent at this level (an interior point's active set on a
-plan that rides a bound for many steps) make the exact solve meaningless."""
 
 
 def _exact_near(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, accept_tol: float, max_iter: int = 3):
@@ -778,7 +771,7 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
             # fast path: an exact active-set solution has complementarity to rounding by construction,
             # and its largest absolute violation bounds every other term of the scaled check (whose
             # denominators are at least 1): no need to compute the latter
-            fast = exact & (pre == 0) & (sol.bound <= 0.5 * accept_tol)
+            fast = exact & (pre == 0) & (sol.bound <= FAST_ACCEPT * accept_tol)
             if bool(fast.all()):
                 zeros = torch.zeros(n, dtype=torch.int64, device=dev)
                 return sol.replace(status=zeros, reason=zeros.clone(), exact=exact.clone())
@@ -869,7 +862,7 @@ def polish(qp: MPCQP, sol: QPSolution, tol: Optional[float] = None, accept_tol: 
     return sol.replace(u=u, sigma=sigma, lam=lam, residual=residual, status=status, reason=reason)
 
 
-def canonical_duals(qp: MPCQP, sol: QPSolution, tol: float = 1e-9) -> QPSolution:
+def canonical_duals(qp: MPCQP, sol: QPSolution, tol: float = BOUND_TOL) -> QPSolution:
     """Fix the one free choice among optimal duals: constant state rows that sit on their bound.
 
     A state row whose T row is zero (x_0 = s, and x_1 in Q(s, a)) is a constant. When it sits on its

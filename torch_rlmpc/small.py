@@ -36,9 +36,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .kkt import RANK_TOL, QPSolution, _probe, consistent_parts
+from .kkt import QPSolution, consistent_parts, probe
 from .problem import LinearMPCProblem
 from .qp import MPCQP
+from .result import LazyResult
+from .tolerances import BOUND_TOL, DAQP_INF, FAST_ACCEPT, RANK_TOL, S_PSD_TOL, SCHUR_REG
 
 SMALL_BATCH_MAX = 32
 """Largest batch solved on this path (0 turns the path off)."""
@@ -47,9 +49,6 @@ SMALL_WORK_MAX = 480
 torch path along closed-loop trajectories (one thread, README's speed section): the paper's QPs
 (10 inputs) are faster here up to batch 64 (0.4x the torch path's time), the point mass's
 (40 inputs) up to about 16 (0.5x at 8, 1.05x at 16, 1.5x at 32)."""
-S_PSD_TOL = 1e-10          # as functional.S_PSD_TOL (not imported: functional imports this module)
-BOUND_TOL = 1e-9           # as kkt._on_bound's tolerance (canonical duals)
-INF = 1e30                 # DAQP's infinity
 
 
 class _Decline(Exception):
@@ -62,6 +61,18 @@ def eligible(n: int, device, backend, needs_grad: bool, problem: Optional[Linear
     work = n * (problem.horizon * problem.nu if problem is not None else 1)
     return (not needs_grad and 1 <= n <= SMALL_BATCH_MAX and work <= SMALL_WORK_MAX
             and getattr(backend, "small_batch", False) and torch.device(device).type == "cpu")
+
+
+def routes_small(n: int, device, backend, problem: LinearMPCProblem, needs_grad: bool,
+                 small_batch: Optional[bool]) -> bool:
+    """The one dispatch rule (solve_mpc, value_jacobian): whether a batch goes to this path.
+    ``small_batch`` False forces the torch path; True this path wherever it is allowed (a CPU batch,
+    a backend that declares ``small_batch``, no autograd); None: :func:`eligible` decides."""
+    if small_batch is False or needs_grad:
+        return False
+    if eligible(n, device, backend, False, problem):
+        return True
+    return bool(small_batch) and getattr(backend, "small_batch", False) and torch.device(device).type == "cpu"
 
 
 @dataclass
@@ -338,7 +349,7 @@ _PROBES = {}
 
 def _probe_np(k: int) -> np.ndarray:
     if k not in _PROBES:
-        _PROBES[k] = _probe(k, torch.float64, "cpu").numpy().copy()
+        _PROBES[k] = probe(k, torch.float64, "cpu").numpy().copy()
     return _PROBES[k]
 
 
@@ -430,7 +441,7 @@ def solve_on(qp: _QP, mask: np.ndarray):
                 except np.linalg.LinAlgError:
                     bad[i] = True
             scale = np.maximum(np.abs(np.diagonal(Sm, axis1=-2, axis2=-1)).max(-1), 1.0)
-            Sm = Sm + ((1e-10 * scale * bad)[:, None] * valid)[:, :, None] * np.eye(kmax)
+            Sm = Sm + ((SCHUR_REG * scale * bad)[:, None] * valid)[:, :, None] * np.eye(kmax)
             Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
         muc = Z[..., 0]
         well = (_well(Sm, Z[..., 1], p, valid) | (valid[:, 0] == 0)) & ~bad
@@ -640,7 +651,7 @@ def _daqp_dense(qp: _QP, i: int):
     Hd[n_u:, n_u:] = k.rho * np.eye(m2)
     T, eye = qp.T[pi], np.eye(m2)
     Ad = np.ascontiguousarray(np.concatenate([np.concatenate([T, -eye], 1)[vu], np.concatenate([-T, -eye], 1)[vl]], 0))
-    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -INF)])
+    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
     out = (Hd, Ad, lower)
     if qp.param is not None:
         qp.param.daqp = out
@@ -657,7 +668,7 @@ def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
     nvu = int(vu.sum())
     mask = np.zeros((n, k.m), dtype=bool)
     found = np.zeros(n, dtype=bool)
-    inf_s = np.full(m2, INF)
+    inf_s = np.full(m2, DAQP_INF)
     for i in range(n):
         Hd, Ad, lower = _daqp_dense(qp, i)
         upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
@@ -741,7 +752,7 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
             raise _Decline
         out_u[idx], out_s[idx], out_l[idx], out_m[idx], out_r[idx], out_b[idx], out_sl[idx] = \
             u, s, lam, guess, res, num, slack
-    if not (out_b <= 0.5 * accept_tol).all():
+    if not (out_b <= FAST_ACCEPT * accept_tol).all():
         raise _Decline              # the scaled check decides this one (torch path)
     return out_u, out_s, out_l, out_m, out_r, out_b, iters, out_sl
 
@@ -791,7 +802,7 @@ def _one_daqp(qp: _QP) -> Optional[np.ndarray]:
     m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
     vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
     Hd, Ad, lower = _daqp_dense(qp, 0)
-    upper = np.concatenate([k.ub, np.full(m2, INF), qp.hu[0][vu], qp.hl[0][vl]])
+    upper = np.concatenate([k.ub, np.full(m2, DAQP_INF), qp.hu[0][vu], qp.hl[0][vl]])
     qd = np.concatenate([qp.q[0], k.w])
     x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
     if exitflag < 1 or x is None:
@@ -848,7 +859,7 @@ def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float
             break
         score = lam - c * slack
         mask = _normalise(qp, (score > 0)[None], score[None])[0]
-    if not num <= 0.5 * accept_tol:
+    if not num <= FAST_ACCEPT * accept_tol:
         raise _Decline
     return (u[None], sigma[None], lam[None], mask[None], np.array([res]), np.array([num]), it, slack[None])
 
@@ -895,7 +906,7 @@ def _theta_tensors(qp: _QP, n: int):
 
 def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound, iters, fallback: bool,
             dtype: torch.dtype, slack: Optional[np.ndarray] = None):
-    """The :class:`~torch_rlmpc.functional.MPCResult` of certified solutions (every sample OK).
+    """The :class:`~torch_rlmpc.result.LazyResult` of certified solutions (every sample OK).
 
     Value, action, inputs, status, residual, reason and the active set are made at once; the
     predicted states, slacks, the QP and the raw solution when first read (the same tensors the
@@ -914,13 +925,13 @@ def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound,
     if dtype != torch.float64:
         inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
     zeros_i = torch.zeros(n, dtype=torch.int64)
-    return _result_class()(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
-                       reason=zeros_i, active_cache=_t(active),
-                       lazy=(qp, u, sigma, lam, mask, residual, bound, iters, fallback, dtype))
+    return LazyResult(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
+                      reason=zeros_i, active_cache=_t(active), make=_lazy_parts,
+                      args=(qp, u, sigma, lam, mask, residual, bound, iters, fallback, dtype))
 
 
 def _lazy_parts(qp: _QP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):
-    """``(states, slacks, MPCQP, QPSolution)`` of a :class:`SmallResult`."""
+    """``(states, slacks, MPCQP, QPSolution)`` of a :class:`~torch_rlmpc.result.LazyResult`."""
     k = qp.k
     n = qp.n
     K = k.N + 1
@@ -945,50 +956,6 @@ def _lazy_parts(qp: _QP, u, sigma, lam, mask, residual, bound, iters, fallback, 
     if dtype != torch.float64:
         states_t, slacks_t = states_t.to(dtype), slacks_t.to(dtype)
     return states_t, slacks_t, tq, sol
-
-
-def _make_result_class():
-    from .functional import MPCResult
-
-    class SmallResult(MPCResult):
-        """An :class:`~torch_rlmpc.functional.MPCResult` whose ``states``, ``slacks``, ``qp`` and
-        ``solution`` are made when first read (a controller in the loop reads only the action)."""
-
-        def __init__(self, *, value, action, inputs, status, residual, reason, active_cache, lazy):
-            d = self.__dict__
-            d.update(value=value, action=action, inputs=inputs, status=status, residual=residual, reason=reason,
-                     active_cache=active_cache, _lazy=lazy)
-
-        def _fill(self):
-            d = self.__dict__
-            if "_lazy" in d:
-                d["states"], d["slacks"], d["qp"], d["solution"] = _lazy_parts(*d.pop("_lazy"))
-
-        def __getattr__(self, name):          # only called for attributes not set yet
-            if name in ("states", "slacks", "qp", "solution") and "_lazy" in self.__dict__:
-                self._fill()
-                return self.__dict__[name]
-            raise AttributeError(name)
-
-        def __reduce__(self):
-            self._fill()
-            from .functional import MPCResult as Base
-            return (_rebuild, (Base, {f: getattr(self, f) for f in Base.__dataclass_fields__}))
-
-    return SmallResult
-
-
-def _rebuild(cls, kwargs):
-    return cls(**kwargs)
-
-
-_RESULT_CLASS = []
-
-
-def _result_class():
-    if not _RESULT_CLASS:
-        _RESULT_CLASS.append(_make_result_class())
-    return _RESULT_CLASS[0]
 
 
 def _np(t: Tensor) -> np.ndarray:
