@@ -130,7 +130,7 @@ def test_case1_degenerate_active_set_gradient_matches_finite_differences(state):
     if state == [-1.5, -1.5]:                     # the construction is degenerate indeed
         qp = build_qp(th.unsqueeze(0), s, None, PROBLEM)
         raw = get_backend("ipm")._solve(qp)
-        sy = kkt._system(qp, kkt.normalise(qp, kkt.active_mask(qp, raw.u, raw.sigma, raw.lam)))
+        sy = kkt.system(qp, kkt.normalise(qp, kkt.active_mask(qp, raw.u, raw.sigma, raw.lam)))
         assert int(sy.E.sum()) > qp.nu and bool((raw.u.abs() > 1 - 1e-9).all())
     t = th.clone().requires_grad_(True)
     res = mpc(s, theta=t)

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from .daqp_qp import daqp_active_sets
 from .ipm import solve_ipm
-from .kkt import QPSolution, SolveStatus, _relative_parts, _solve, normalise, pdas_mask, relative_residual, status_of
+from .kkt import QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual, solve_reduced, status_of
 from .qp import MPCQP
 
 
@@ -80,8 +80,8 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         iters = 0
         for it in range(int(max_iter)):
             iters = it + 1
-            uu, ss, ll, ok, fac = _solve(sub, mask, check=False)
-            res, num, slack = _relative_parts(sub, uu, ss, ll)
+            uu, ss, ll, ok, fac = solve_reduced(sub, mask, check=False)
+            res, num, slack = relative_parts(sub, uu, ss, ll)
             passed = ok & (res <= tol)
             if bool(passed.any()):
                 j = idx[passed]
@@ -103,7 +103,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             guess, found = daqp_active_sets(sub)
             if bool(found.any()):
                 guess = normalise(sub, guess)
-                uu, ss, ll, ok, fac = _solve(sub, guess, check=False)
+                uu, ss, ll, ok, fac = solve_reduced(sub, guess, check=False)
                 res, num = relative_residual(sub, uu, ss, ll, with_bound=True)
                 passed = found & ok & (res <= tol)
                 k = j[passed]

@@ -35,8 +35,8 @@ from torch import Tensor
 from .active_set import check_warm_start, solve_active
 from .daqp_qp import daqp_active_sets
 from .ipm import solve_ipm
-from .kkt import (EXCLUDED, QPSolution, SolveStatus, _solve, active_mask, canonical_duals, certify, hessian_reason, normalise,
-                  polish, relative_residual, status_of)
+from .kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify, hessian_reason, normalise,
+                  polish, relative_residual, solve_reduced, status_of)
 from .qp import MPCQP
 
 
@@ -203,7 +203,7 @@ class DAQPBackend(Backend):
         with torch.no_grad():
             mask, found = daqp_active_sets(qp)
             mask = normalise(qp, mask)
-            u, sigma, lam, ok, well = _solve(qp, mask)
+            u, sigma, lam, ok, well = solve_reduced(qp, mask)
             residual = relative_residual(qp, u, sigma, lam)
             return QPSolution(u=u, sigma=sigma, lam=lam, residual=residual, iterations=0,
                               status=status_of(residual, self.accept_tol, ~(found & ok)), mask=mask,
@@ -257,7 +257,7 @@ class QpthBackend(Backend):
         with torch.no_grad():
             u0, s0 = raw.u.detach(), raw.sigma.detach()
             mask = normalise(qp, active_mask(qp, u0, s0, raw.lam))
-            u, sigma, lam, ok, well = _solve(qp, mask)
+            u, sigma, lam, ok, well = solve_reduced(qp, mask)
             res = relative_residual(qp, u, sigma, lam)
             keep = ok & torch.isfinite(res) & (res <= torch.clamp(raw.residual, min=self.tol))
             k = keep.unsqueeze(-1)

@@ -312,7 +312,7 @@ def build_shared(p: _Param, state: np.ndarray, action: Optional[np.ndarray]) -> 
 # ---- checks before solving ----------------------------------------------------------------------
 
 def _well(M: np.ndarray, Minv_p: np.ndarray, p: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
-    """:func:`torch_rlmpc.kkt._well_conditioned`'s estimate ``max diag(M) p' M^-1 p <= |p|^2 / RANK_TOL``."""
+    """:func:`torch_rlmpc.reduced.well_conditioned`'s estimate ``max diag(M) p' M^-1 p <= |p|^2 / RANK_TOL``."""
     dia = np.abs(np.diagonal(M, axis1=-2, axis2=-1))
     if valid is not None:
         dia = dia * valid
@@ -353,7 +353,7 @@ def _probe_np(k: int) -> np.ndarray:
     return _PROBES[k]
 
 
-# ---- the reduced KKT system on an active set (kkt._system / kkt._solve in numpy) ---------------
+# ---- the reduced KKT system on an active set (reduced.system / reduced.solve_reduced in numpy) ---------------
 
 def _split(k: _Consts, v: np.ndarray):
     m2, n_u = k.m2, k.n_u
@@ -389,7 +389,7 @@ def solve_on(qp: _QP, mask: np.ndarray):
     """The exact solution on the active sets ``mask (n, m)``: ``(u, sigma, lam, well (n,) bool)``.
 
     ``well``: the Schur complement of the equality rows is well conditioned (the estimate of
-    :meth:`torch_rlmpc.kkt._Factors.well`); where it is not, the point is meaningless."""
+    :meth:`torch_rlmpc.reduced.Factors.well`); where it is not, the point is meaningless."""
     if qp.n == 1 and qp.param is not None:
         out = _solve_cached(qp, mask)
         if out is not None:
@@ -432,7 +432,7 @@ def solve_on(qp: _QP, mask: np.ndarray):
         try:
             Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))         # (n, kmax, 2)
         except np.linalg.LinAlgError:
-            # dependent equality rows (too many bounds held at once): regularised as kkt._solve does
+            # dependent equality rows (too many bounds held at once): regularised as reduced.solve_reduced does
             # (huge multipliers send the offending rows to penalty mode at the next update); never well
             for i in range(n):
                 try:
@@ -603,7 +603,7 @@ def _amax(v: np.ndarray) -> np.ndarray:
 
 
 def relative_parts(qp: _QP, u, sigma, lam):
-    """:func:`torch_rlmpc.kkt._relative_parts`: ``(res (n,), numerator (n,), slack (n, m))``."""
+    """:func:`torch_rlmpc.residuals.relative_parts`: ``(res (n,), numerator (n,), slack (n, m))``."""
     k = qp.k
     m2, n_u = k.m2, k.n_u
     lam_v = lam if k.all_valid else np.where(k.valid, lam, 0.0)

@@ -1,0 +1,90 @@
+"""Active sets (masks over the rows of :class:`~torch_rlmpc.problem.RowLayout`): the active set of a
+point, the rule that makes a mask consistent, and the primal-dual active-set update.
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from .qp import MPCQP
+from .tolerances import BOUND_TOL
+
+
+def split_mask(qp: MPCQP, v: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    L = qp.layout
+    return v[:, L.up], v[:, L.lo], v[:, L.nn], v[:, L.bu], v[:, L.bl]
+
+
+def active_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
+    """The active set of a primal-dual point: rows whose dual exceeds their slack, ``(n, m)`` bool."""
+    slack = qp.h() - qp.G_times(u, sigma)
+    act = lam > slack
+    return act & qp.valid if not qp.all_valid else act
+
+
+def on_bound(qp: MPCQP, tol: float = BOUND_TOL) -> Tuple[Tensor, Tensor]:
+    """Constant state rows sitting on their upper / lower bound (``|h| <= tol``): ``(n, m2)`` bools."""
+    const = qp.constant_rows()
+    on_up = const & (qp.hu.detach().abs() <= tol)
+    on_lo = const & (qp.hl.detach().abs() <= tol) & ~on_up
+    if not qp.all_valid:
+        on_up = on_up & qp.has_up
+        on_lo = on_lo & qp.has_lo
+    return on_up, on_lo
+
+
+def consistent_parts(parts, score_parts, has, const, cup, clo, where):
+    """The rule of :func:`normalise` on a mask's five parts ``(up, lo, nn, bu, bl)``, for torch
+    tensors and numpy arrays alike (``where`` is ``torch.where`` or ``np.where``): absent rows
+    dropped (``has = (has_up, has_lo)``, or None when every row is present), at most one of up/lo and
+    of bu/bl (by ``score_parts`` when given, else up and bu win), constant rows decided by the signs
+    ``cup = hu < 0``, ``clo = hl < 0``. Returns the five parts."""
+    up, lo, nn, bu, bl = parts
+    if has is not None:
+        up, lo = up & has[0], lo & has[1]
+        cup, clo = cup & has[0], clo & has[1]
+    if score_parts is not None:
+        su, sl, _, sbu, sbl = score_parts
+        both = up & lo
+        up, lo = up & ~(both & (sl > su)), lo & ~(both & (sl <= su))
+        bboth = bu & bl
+        bu, bl = bu & ~(bboth & (sbl > sbu)), bl & ~(bboth & (sbl <= sbu))
+    else:
+        lo = lo & ~up
+        bl = bl & ~bu
+    up = where(const, cup, up)
+    lo = where(const, clo & ~cup, lo)
+    nn = where(const, ~(cup | clo), nn)
+    return up, lo, nn, bu, bl
+
+
+def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_constant: bool = False) -> Tensor:
+    """Make a mask consistent: no absent row, at most one of up/lo per state row and of bu/bl per
+    input (by ``score`` when given), constant rows decided by the data, and the nonnegativity row
+    active unless the row is in penalty mode.
+
+    With ``half_constant``, a constant row sitting on its bound (``|h| <= BOUND_TOL``, see
+    :func:`canonical_duals`) gets both its bound row and its nonnegativity row: the *half* mode of
+    :func:`solve_on_active_set`, whose derivative is the mean of the two one-sided derivatives.
+    """
+    has = None if qp.all_valid else (qp.has_up, qp.has_lo)
+    up, lo, nn, bu, bl = consistent_parts(split_mask(qp, mask), None if score is None else split_mask(qp, score), has,
+                                          qp.constant_rows(), qp.hu < 0, qp.hl < 0, torch.where)
+    if half_constant:
+        on_up, on_lo = on_bound(qp)
+        up = torch.where(on_up, torch.ones_like(up), torch.where(on_lo, torch.zeros_like(up), up))
+        lo = torch.where(on_lo, torch.ones_like(lo), torch.where(on_up, torch.zeros_like(lo), lo))
+        nn = nn | on_up | on_lo
+    # a free row (neither bound active) has sigma = 0: its nonnegativity row is active
+    nn = nn | ~(up | lo)
+    return torch.cat([up, lo, nn, bu, bl], dim=-1)
+
+
+def pdas_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, c: float, slack: Optional[Tensor] = None) -> Tensor:
+    """The next active set of the primal-dual active-set rule ``lam + c (G z - h) > 0``, normalised.
+
+    ``slack``: ``h - G z`` if already known (from :func:`relative_parts`; the same numbers)."""
+    score = lam + c * (qp.G_times(u, sigma) - qp.h()) if slack is None else lam - c * slack
+    return normalise(qp, score > 0, score)
