@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .problem import LinearMPCProblem, RowLayout
+from .xp import TORCH
 
 
 @dataclass
@@ -101,23 +102,15 @@ class MPCQP:
 
     def h(self) -> Tensor:
         """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""
-        n = self.n
-        zeros = self.hu.new_zeros(n, self.m2)
-        return torch.cat([self.hu, self.hl, zeros, self.ub.expand(n, -1), -self.lb.expand(n, -1)], dim=-1)
+        return rows_rhs(TORCH, self.hu, self.hl, self.ub, self.lb)
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
         """``G z`` for ``z = [u, sigma]``: ``(n, m)`` (absent rows included, as if they existed)."""
-        Tu = (self.T @ u.unsqueeze(-1)).squeeze(-1)
-        return torch.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], dim=-1)
+        return rows_times(TORCH, self.T, u, sigma)
 
     def GT_times(self, lam: Tensor) -> Tuple[Tensor, Tensor]:
         """``G' lam`` split into its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
-        m2, nu = self.m2, self.nu
-        lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
-        lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
-        gu = ((lup - llo).unsqueeze(-2) @ self.T).squeeze(-2) + lbu - lbl
-        gs = -lup - llo - lnn
-        return gu, gs
+        return rows_transpose_times(self.T, lam, self.m2, self.nu)
 
     def objective(self, u: Tensor, sigma: Tensor) -> Tensor:
         """The QP objective (ridge and constant included) at ``(u, sigma)``: ``(n,)``."""
@@ -155,23 +148,8 @@ class MPCQP:
         back). Returns ``Hd (n, nz, nz)``, ``qd (n, nz)``, ``Gd (n, m_valid, nz)``, ``hd (n, m_valid)``
         (the constant is left out; add ``const``).
         """
-        n, nu, m2 = self.n, self.nu, self.m2
-        dt, dev = self.H.dtype, self.H.device
-        Hd = torch.zeros(n, nu + m2, nu + m2, dtype=dt, device=dev)
-        Hd[:, :nu, :nu] = self.H
-        Hd[:, nu:, nu:] = self.rho * torch.eye(m2, dtype=dt, device=dev)
+        Hd, Gd = dense_form(TORCH, self.H, self.T, self.rho)
         qd = torch.cat([self.q, self.w], dim=-1)
-        I_s = torch.eye(m2, dtype=dt, device=dev).expand(n, m2, m2)
-        I_u = torch.eye(nu, dtype=dt, device=dev).expand(n, nu, nu)
-        Z_su = torch.zeros(n, m2, nu, dtype=dt, device=dev)
-        Z_us = torch.zeros(n, nu, m2, dtype=dt, device=dev)
-        Gd = torch.cat([
-            torch.cat([self.T, -I_s], -1),
-            torch.cat([-self.T, -I_s], -1),
-            torch.cat([Z_su, -I_s], -1),
-            torch.cat([I_u, Z_us], -1),
-            torch.cat([-I_u, Z_us], -1),
-        ], dim=1)
         hd = self.h()
         if not self.all_valid:
             Gd, hd = Gd[:, self.valid], hd[:, self.valid]
@@ -205,6 +183,45 @@ class MPCQP:
         out = sigma.new_zeros(n, s.shape[1], nx)
         out[:, :, list(self.bounded)] = s
         return out
+
+
+# ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.xp.TORCH or NP) ----
+
+def rows_rhs(xp, hu, hl, ub, lb):
+    """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders)."""
+    n = hu.shape[0]
+    return xp.cat([hu, hl, xp.zeros_like(hu), xp.broadcast_to(ub, (n,) + tuple(ub.shape)),
+                   -xp.broadcast_to(lb, (n,) + tuple(lb.shape))], -1)
+
+
+def rows_times(xp, T, u, sigma):
+    """``G z (n, m)`` for ``z = [u, sigma]`` (absent rows included, as if they existed)."""
+    Tu = (T @ u[..., None])[..., 0]
+    return xp.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], -1)
+
+
+def rows_transpose_times(T, lam, m2: int, nu: int):
+    """``G' lam`` as its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
+    lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
+    lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
+    gu = ((lup - llo)[:, None, :] @ T)[:, 0] + lbu - lbl
+    gs = -lup - llo - lnn
+    return gu, gs
+
+
+def dense_form(xp, H, T, rho: float):
+    """``Hd (n, nz, nz)`` and ``Gd (n, m, nz)`` of ``z = [u, sigma]`` (every row, absent ones included;
+    n is T's leading dimension)."""
+    n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
+    Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
+    Hd[:, :nu, :nu] = H
+    Hd[:, nu:, nu:] = rho * xp.eye(m2, H)
+    I_s = xp.broadcast_to(xp.eye(m2, H), (n, m2, m2))
+    I_u = xp.broadcast_to(xp.eye(nu, H), (n, nu, nu))
+    Z_su, Z_us = xp.zeros((n, m2, nu), H), xp.zeros((n, nu, m2), H)
+    Gd = xp.cat([xp.cat([T, -I_s], -1), xp.cat([-T, -I_s], -1), xp.cat([Z_su, -I_s], -1),
+                 xp.cat([I_u, Z_us], -1), xp.cat([-I_u, Z_us], -1)], 1)
+    return Hd, Gd
 
 
 def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:

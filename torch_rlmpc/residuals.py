@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from .qp import MPCQP
+from .xp import TORCH
 
 
 def mask_rows(qp: MPCQP, v: Tensor, fill: float = 0.0) -> Tensor:
@@ -39,27 +40,39 @@ def relative_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, with_bou
     return (res, num) if with_bound else res
 
 
-def relative_parts(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-    """:func:`relative_residual`, its numerator, and the slacks ``h - G z`` (0 on absent rows)."""
-    with torch.no_grad():
-        lam_v = mask_rows(qp, lam)
-        gu, gs = qp.GT_times(lam_v)
-        r_u = (qp.H @ u.unsqueeze(-1)).squeeze(-1) + qp.q + gu
-        r_s = qp.rho * sigma + qp.w + gs
-        stat = torch.maximum(amax(r_u.abs()), amax(r_s.abs()))
-        h = qp.h()
-        slack = mask_rows(qp, h - qp.G_times(u, sigma))
-        prim = amax((-slack).clamp(min=0))
-        dual = amax((-lam_v).clamp(min=0))
-        comp = (lam_v * slack).sum(-1).abs()
-        absent = amax((lam - lam_v).abs()) if not qp.all_valid else torch.zeros_like(prim)
-        scale = 1.0 + torch.maximum(amax(qp.q.abs()), amax(qp.w.abs())) + amax(h.abs()) + amax(lam_v.abs())
-        num = torch.stack([stat, prim, dual, comp, absent], dim=-1).amax(-1)
-        res = num / scale
-        # a non-finite entry of the point makes res NaN or inf (it reaches H u, rho sigma or G' lam)
-        bad = ~torch.isfinite(res)
-        inf = torch.full_like(res, float("inf"))
-        return torch.where(bad, inf, res), torch.where(bad, inf, num), slack
+def relative_parts(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor, Tensor]:
+    """:func:`relative_residual`, its numerator, and the slacks ``h - G z`` (0 on absent rows).
+
+    Written once for both paths: ``xp`` is :data:`~torch_rlmpc.xp.TORCH` (an :class:`MPCQP`, no
+    autograd) or :data:`~torch_rlmpc.xp.NP` (the small path's numpy QP, the same fields)."""
+    if xp is TORCH:
+        with torch.no_grad():
+            return _relative_parts(qp, u, sigma, lam, xp)
+    return _relative_parts(qp, u, sigma, lam, xp)
+
+
+def _relative_parts(qp, u, sigma, lam, xp):
+    all_valid = qp.all_valid
+    lam_v = lam if all_valid else xp.where(qp.valid, lam, 0.0)
+    gu, gs = qp.GT_times(lam_v)
+    r_u = (qp.H @ u[..., None])[..., 0] + qp.q + gu
+    r_s = qp.rho * sigma + qp.w + gs
+    amax, maximum = xp.amax, xp.maximum
+    h = qp.h()
+    slack = h - qp.G_times(u, sigma)
+    if not all_valid:
+        slack = xp.where(qp.valid, slack, 0.0)
+    num = maximum(maximum(maximum(amax(abs(r_u)), amax(abs(r_s))), amax(xp.clamp_min(-slack, 0.0))),
+                  maximum(amax(xp.clamp_min(-lam_v, 0.0)), abs((lam_v * slack).sum(-1))))
+    if not all_valid:
+        num = maximum(num, amax(abs(lam - lam_v)))
+    scale = 1.0 + maximum(amax(abs(qp.q)), amax(abs(qp.w))) + amax(abs(h)) + amax(abs(lam_v))
+    res = num / scale
+    # a non-finite entry of the point makes res NaN or inf (it reaches H u, rho sigma or G' lam)
+    bad = ~xp.isfinite(res)
+    if xp is TORCH or bad.any():          # (no host sync on the torch path)
+        res, num = xp.where(bad, float("inf"), res), xp.where(bad, float("inf"), num)
+    return res, num, slack
 
 
 def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:

@@ -38,8 +38,10 @@ from torch import Tensor
 
 from .kkt import QPSolution, consistent_parts, probe
 from .problem import LinearMPCProblem
-from .qp import MPCQP
+from .qp import MPCQP, dense_form, rows_rhs, rows_times, rows_transpose_times
 from .result import LazyResult
+from .residuals import relative_parts
+from .xp import NP
 from .tolerances import BOUND_TOL, DAQP_INF, FAST_ACCEPT, RANK_TOL, S_PSD_TOL, SCHUR_REG
 
 SMALL_BATCH_MAX = 32
@@ -134,8 +136,9 @@ def _consts(pb: LinearMPCProblem, fixed: bool) -> _Consts:
                 ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
                 valid=np.array(layout.valid),
                 wmax=float(np.abs(w).max()) if w.size else 0.0,
-                hconst=np.concatenate([np.zeros(layout.m2), np.tile(np.array(pb.u_upper), steps),
-                                       -np.tile(np.array(pb.u_lower), steps)]),
+                hconst=rows_rhs(NP, np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
+                                np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
+                                np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
                 all_valid=all(layout.valid), m2=layout.m2, m=layout.m,
                 rho=float(pb.slack_ridge), slices=dict(pb.param_slices), layout=layout,
                 tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
@@ -168,6 +171,26 @@ class _QP:
     @property
     def n(self) -> int:
         return self.q.shape[0]
+
+    # the fields and row products of :class:`~torch_rlmpc.qp.MPCQP` that the shared formulas read
+    w = property(lambda self: self.k.w)
+    rho = property(lambda self: self.k.rho)
+    ub = property(lambda self: self.k.ub)
+    lb = property(lambda self: self.k.lb)
+    valid = property(lambda self: self.k.valid)
+    all_valid = property(lambda self: self.k.all_valid)
+    m2 = property(lambda self: self.k.m2)
+    nu = property(lambda self: self.k.n_u)
+    layout = property(lambda self: self.k.layout)
+
+    def h(self) -> np.ndarray:
+        return rows_rhs(NP, self.hu, self.hl, self.k.ub, self.k.lb)
+
+    def G_times(self, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        return rows_times(NP, self.T, u, sigma)
+
+    def GT_times(self, lam: np.ndarray):
+        return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
 
 
 def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> _QP:
@@ -588,45 +611,6 @@ def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
-def _h(qp: _QP) -> np.ndarray:
-    """The right-hand sides of all rows ``(n, m)`` (0 on absent rows)."""
-    return np.concatenate([qp.hu, qp.hl, np.broadcast_to(qp.k.hconst, (qp.n, qp.k.hconst.shape[0]))], axis=-1)
-
-
-def _Gz(qp: _QP, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    Tu = np.matmul(qp.T, u[..., None])[..., 0]
-    return np.concatenate([Tu - sigma, -Tu - sigma, -sigma, u, -u], axis=-1)
-
-
-def _amax(v: np.ndarray) -> np.ndarray:
-    return v.max(-1) if v.shape[-1] else np.zeros(v.shape[0])
-
-
-def relative_parts(qp: _QP, u, sigma, lam):
-    """:func:`torch_rlmpc.residuals.relative_parts`: ``(res (n,), numerator (n,), slack (n, m))``."""
-    k = qp.k
-    m2, n_u = k.m2, k.n_u
-    lam_v = lam if k.all_valid else np.where(k.valid, lam, 0.0)
-    lup, llo, lnn = lam_v[:, :m2], lam_v[:, m2:2 * m2], lam_v[:, 2 * m2:3 * m2]
-    gu = np.matmul((lup - llo)[:, None, :], qp.T)[:, 0] + lam_v[:, 3 * m2:3 * m2 + n_u] - lam_v[:, 3 * m2 + n_u:]
-    r_u = np.matmul(qp.H, u[..., None])[..., 0] + qp.q + gu
-    r_s = k.rho * sigma + k.w - lup - llo - lnn
-    h = _h(qp)
-    slack = h - _Gz(qp, u, sigma)
-    if not k.all_valid:
-        slack = np.where(k.valid, slack, 0.0)
-    num = np.maximum.reduce([_amax(np.abs(r_u)), _amax(np.abs(r_s)), np.maximum(-slack.min(-1), 0.0),
-                             np.maximum(-lam_v.min(-1), 0.0), np.abs((lam_v * slack).sum(-1))])
-    if not k.all_valid:
-        num = np.maximum(num, _amax(np.abs(lam - lam_v)))
-    scale = 1.0 + np.maximum(_amax(np.abs(qp.q)), k.wmax) + np.abs(h).max(-1) + np.abs(lam_v).max(-1)
-    res = num / scale
-    bad = ~np.isfinite(res)
-    if bad.any():
-        res, num = np.where(bad, np.inf, res), np.where(bad, np.inf, num)
-    return res, num, slack
-
-
 def _select(qp: _QP, j: np.ndarray) -> _QP:
     shared = qp.H.shape[0] == 1 and qp.n != 1
     pj = slice(None) if shared else j
@@ -636,21 +620,20 @@ def _select(qp: _QP, j: np.ndarray) -> _QP:
 
 
 def _daqp_dense(qp: _QP, i: int):
-    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's :class:`_Param`).
+    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's :class:`_Param`):
+    :func:`~torch_rlmpc.qp.dense_form`'s Hessian and state rows.
 
     The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
     general rows (absent ones left out)."""
     if qp.param is not None and qp.param.daqp is not None:
         return qp.param.daqp
     k = qp.k
-    m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
+    m2 = k.m2
     vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
     pi = 0 if qp.H.shape[0] == 1 else i
-    Hd = np.zeros((nz, nz))
-    Hd[:n_u, :n_u] = qp.H[pi]
-    Hd[n_u:, n_u:] = k.rho * np.eye(m2)
-    T, eye = qp.T[pi], np.eye(m2)
-    Ad = np.ascontiguousarray(np.concatenate([np.concatenate([T, -eye], 1)[vu], np.concatenate([-T, -eye], 1)[vl]], 0))
+    Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
+    Hd, Gd = Hd[0], Gd[0]
+    Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
     lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
     out = (Hd, Ad, lower)
     if qp.param is not None:
@@ -723,7 +706,7 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
     for it in range(max(tries, 1)):
         iters = it + 1
         u, s, lam, well = solve_on(sub, mask)
-        res, num, slack = relative_parts(sub, u, s, lam)
+        res, num, slack = relative_parts(sub, u, s, lam, NP)
         passed = well & (res <= tol)
         if passed.any():
             j = idx[passed]
@@ -747,7 +730,7 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
             raise _Decline
         guess = normalise(sub, guess)
         u, s, lam, well = solve_on(sub, guess)
-        res, num, slack = relative_parts(sub, u, s, lam)
+        res, num, slack = relative_parts(sub, u, s, lam, NP)
         if not (well & (res <= tol)).all():
             raise _Decline
         out_u[idx], out_s[idx], out_l[idx], out_m[idx], out_r[idx], out_b[idx], out_sl[idx] = \
@@ -761,31 +744,28 @@ def _dense(p: _Param):
     """``(Hd (nz, nz), Gd (m, nz))``: the theta's QP in dense form (absent rows zero), cached."""
     if p.dense is None:
         qp = p.qp0
-        k = qp.k
-        m2, n_u = k.m2, k.n_u
-        Hd = np.zeros((n_u + m2, n_u + m2))
-        Hd[:n_u, :n_u] = qp.H[0]
-        Hd[n_u:, n_u:] = k.rho * np.eye(m2)
-        T, I_s, I_u = qp.T[0], np.eye(m2), np.eye(n_u)
-        Z_su, Z_us = np.zeros((m2, n_u)), np.zeros((n_u, m2))
-        Gd = np.block([[T, -I_s], [-T, -I_s], [Z_su, -I_s], [I_u, Z_us], [-I_u, Z_us]])
-        Gd[~k.valid] = 0.0
-        p.dense = (Hd, np.ascontiguousarray(Gd))
+        Hd, Gd = dense_form(NP, qp.H, qp.T, qp.k.rho)
+        Gd = Gd[0]
+        Gd[~qp.k.valid] = 0.0
+        p.dense = (Hd[0], np.ascontiguousarray(Gd))
     return p.dense
 
 
 def _one_residual(qp: _QP, u, sigma, lam):
-    """:func:`relative_parts` of one QP of a cached theta (1-D arrays, the dense form):
-    ``(res, numerator, slack (m,))`` as floats and an array."""
+    """:func:`torch_rlmpc.residuals.relative_parts` of one QP of a cached theta, on 1-D arrays and the
+    dense form (the same terms; 68 vs 160 us per call measured on a loaded machine, the single QP's
+    hot loop): ``(res, numerator, slack (m,))`` as floats and an array."""
     k = qp.k
     Hd, Gd = _dense(qp.param)
     z = np.concatenate([u, sigma])
     qd = np.concatenate([qp.q[0], k.w])
     r = Hd @ z + qd + lam @ Gd
-    h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])
+    h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])      # qp.h()[0], in one call
     slack = h - Gd @ z
     num = max(float(np.abs(r).max()) if r.size else 0.0, -float(slack.min()), -float(lam.min()),
               abs(float(lam @ slack)), 0.0)
+    if not k.all_valid:                     # a dual on an absent row (Gd's zero rows) is an error
+        num = max(num, float(np.abs(lam[~k.valid]).max()))
     scale = 1.0 + max(float(np.abs(qd).max()) if qd.size else 0.0, 0.0) + float(np.abs(h).max()) \
         + float(np.abs(lam).max())
     res = num / scale
@@ -915,7 +895,7 @@ def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound,
     n = qp.n
     lam = canonical_duals(qp, lam)
     if slack is None:
-        slack = _h(qp) - _Gz(qp, u, sigma)
+        slack = qp.h() - qp.G_times(u, sigma)
     active = (lam > slack) & k.valid if not k.all_valid else lam > slack
     quad = 0.5 * np.matmul(u[:, None, :], np.matmul(qp.H, u[..., None]))[:, 0, 0]
     value = quad + (qp.q * u).sum(-1) + (k.w * sigma).sum(-1) + 0.5 * k.rho * (sigma * sigma).sum(-1) + qp.const

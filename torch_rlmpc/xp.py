@@ -1,0 +1,134 @@
+"""Array-namespace adapters: the few operations whose spelling differs between numpy and torch.
+
+A formula shared by the torch path and the small (numpy) path is written once over an ``xp``
+argument, :data:`NP` or :data:`TORCH`; everything that is spelled alike (``@``, ``+``, ``abs``,
+indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written directly. On numpy the
+adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
+calls (differentiable where the formula is).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class _Numpy:
+    """The numpy spelling."""
+
+    name = "numpy"
+    where = staticmethod(np.where)
+    maximum = staticmethod(np.maximum)
+    minimum = staticmethod(np.minimum)
+    isfinite = staticmethod(np.isfinite)
+    tile = staticmethod(np.tile)
+    broadcast_to = staticmethod(np.broadcast_to)
+    zeros_like = staticmethod(np.zeros_like)
+
+    @staticmethod
+    def cat(arrays, axis=-1):
+        return np.concatenate(arrays, axis=axis)
+
+    @staticmethod
+    def amax(v):
+        """Max over the last axis, 0 for an empty one."""
+        return v.max(-1) if v.shape[-1] else np.zeros(v.shape[:-1], dtype=v.dtype)
+
+    @staticmethod
+    def clamp_min(v, lo):
+        return np.maximum(v, lo)
+
+    @staticmethod
+    def floats(b, like):
+        """A bool array as ``like``'s float dtype."""
+        return b.astype(like.dtype)
+
+    @staticmethod
+    def eye(k, like):
+        return np.eye(k, dtype=like.dtype)
+
+    @staticmethod
+    def stable_desc_order(E):
+        """Column indices sorting each row of E descending, ties in their order."""
+        return np.argsort(-E, axis=-1, kind="stable")
+
+    @staticmethod
+    def take_cols(a, idx):
+        """``a[i, idx[i]]`` along axis 1 (trailing axes kept)."""
+        return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
+
+    @staticmethod
+    def put_cols(shape_like, idx, vals):
+        """Zeros like ``shape_like`` with ``vals`` at ``[i, idx[i]]``."""
+        out = np.zeros_like(shape_like)
+        np.put_along_axis(out, idx, vals, axis=1)
+        return out
+
+    @staticmethod
+    def arange(k, like):
+        return np.arange(k)
+
+    @staticmethod
+    def zeros(shape, like):
+        return np.zeros(shape, dtype=like.dtype)
+
+
+class _Torch:
+    """The torch spelling."""
+
+    name = "torch"
+    where = staticmethod(torch.where)
+    maximum = staticmethod(torch.maximum)
+    minimum = staticmethod(torch.minimum)
+    isfinite = staticmethod(torch.isfinite)
+    tile = staticmethod(torch.tile)
+    broadcast_to = staticmethod(torch.broadcast_to)
+    zeros_like = staticmethod(torch.zeros_like)
+
+    @staticmethod
+    def cat(tensors, axis=-1):
+        return torch.cat(tensors, dim=axis)
+
+    @staticmethod
+    def amax(v):
+        """Max over the last axis, 0 for an empty one."""
+        return v.amax(-1) if v.shape[-1] else v.new_zeros(v.shape[:-1])
+
+    @staticmethod
+    def clamp_min(v, lo):
+        return v.clamp(min=lo)
+
+    @staticmethod
+    def floats(b, like):
+        return b.to(like.dtype)
+
+    @staticmethod
+    def eye(k, like):
+        return torch.eye(k, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def stable_desc_order(E):
+        return torch.sort(E, dim=-1, descending=True, stable=True).indices
+
+    @staticmethod
+    def take_cols(a, idx):
+        if a.dim() == 2:
+            return torch.gather(a, 1, idx)
+        return torch.gather(a, 1, idx.reshape(idx.shape + (1,) * (a.dim() - 2)).expand(-1, -1, *a.shape[2:]))
+
+    @staticmethod
+    def put_cols(shape_like, idx, vals):
+        return torch.zeros_like(shape_like).scatter(1, idx, vals)
+
+    @staticmethod
+    def arange(k, like):
+        return torch.arange(k, device=like.device)
+
+    @staticmethod
+    def zeros(shape, like):
+        return torch.zeros(shape, dtype=like.dtype, device=like.device)
+
+
+NP = _Numpy()
+"""numpy."""
+TORCH = _Torch()
+"""torch."""
