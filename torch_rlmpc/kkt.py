@@ -33,7 +33,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .masks import active_mask, consistent_parts, normalise, on_bound, pdas_mask, split_mask  # noqa: F401
+from .masks import active_mask, active_rows, canonical_lam, consistent_parts, normalise, on_bound, pdas_mask, split_mask  # noqa: F401
 from .qp import MPCQP
 from .reduced import (Factors, System, probe, reduce_active_set, solve_on_active_set, solve_reduced,  # noqa: F401
                       system, well_conditioned)
@@ -266,14 +266,5 @@ def canonical_duals(qp: MPCQP, sol: QPSolution, tol: float = BOUND_TOL) -> QPSol
     returns the mean of the two one-sided derivatives: the total is split equally, which is where an
     interior point's central path converges. Values and primal solutions are unchanged.
     """
-    m2 = qp.m2
-    on_up, on_lo = on_bound(qp, tol)
-    if not bool((on_up | on_lo).any()):
-        return sol
-    lam = sol.lam.clone()
-    lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
-    half = 0.5 * (lup + llo + lnn)
-    lup.copy_(torch.where(on_up, half, lup))
-    llo.copy_(torch.where(on_lo, half, llo))
-    lnn.copy_(torch.where(on_up | on_lo, half, lnn))
-    return sol.replace(lam=lam)
+    lam = canonical_lam(qp, sol.lam, tol)          # differentiable (a native backward flows through it)
+    return sol if lam is sol.lam else sol.replace(lam=lam)

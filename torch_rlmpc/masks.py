@@ -10,6 +10,7 @@ from torch import Tensor
 
 from .qp import MPCQP
 from .tolerances import BOUND_TOL
+from .xp import TORCH
 
 
 def split_mask(qp: MPCQP, v: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -17,22 +18,42 @@ def split_mask(qp: MPCQP, v: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Te
     return v[:, L.up], v[:, L.lo], v[:, L.nn], v[:, L.bu], v[:, L.bl]
 
 
-def active_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
-    """The active set of a primal-dual point: rows whose dual exceeds their slack, ``(n, m)`` bool."""
-    slack = qp.h() - qp.G_times(u, sigma)
+def active_rows(qp: MPCQP, lam: Tensor, slack: Tensor) -> Tensor:
+    """Rows whose dual exceeds their slack ``h - G z`` (present rows only): ``(n, m)`` bool."""
     act = lam > slack
     return act & qp.valid if not qp.all_valid else act
 
 
+def active_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
+    """The active set of a primal-dual point: rows whose dual exceeds their slack, ``(n, m)`` bool."""
+    return active_rows(qp, lam, qp.h() - qp.G_times(u, sigma))
+
+
 def on_bound(qp: MPCQP, tol: float = BOUND_TOL) -> Tuple[Tensor, Tensor]:
-    """Constant state rows sitting on their upper / lower bound (``|h| <= tol``): ``(n, m2)`` bools."""
+    """Constant state rows sitting on their upper / lower bound (``|h| <= tol``): ``(n, m2)`` bools
+    (torch or numpy, as the QP's arrays)."""
     const = qp.constant_rows()
-    on_up = const & (qp.hu.detach().abs() <= tol)
-    on_lo = const & (qp.hl.detach().abs() <= tol) & ~on_up
+    on_up = const & (abs(qp.hu) <= tol)
+    on_lo = const & (abs(qp.hl) <= tol) & ~on_up
     if not qp.all_valid:
         on_up = on_up & qp.has_up
         on_lo = on_lo & qp.has_lo
     return on_up, on_lo
+
+
+def canonical_lam(qp: MPCQP, lam: Tensor, tol: float = BOUND_TOL, xp=TORCH) -> Tensor:
+    """The duals of :func:`torch_rlmpc.kkt.canonical_duals`: a constant row on its bound gets half the
+    total of its bound row, the other bound row and its nonnegativity row on each (``lam`` itself
+    when no row is on its bound)."""
+    on_up, on_lo = on_bound(qp, tol)
+    either = on_up | on_lo
+    if not bool(either.any()):
+        return lam
+    m2 = qp.m2
+    lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
+    half = 0.5 * (lup + llo + lnn)
+    return xp.cat([xp.where(on_up, half, lup), xp.where(on_lo, half, llo), xp.where(either, half, lnn),
+                   lam[:, 3 * m2:]], -1)
 
 
 def consistent_parts(parts, score_parts, has, const, cup, clo, where):
@@ -60,10 +81,11 @@ def consistent_parts(parts, score_parts, has, const, cup, clo, where):
     return up, lo, nn, bu, bl
 
 
-def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_constant: bool = False) -> Tensor:
+def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_constant: bool = False,
+              xp=TORCH) -> Tensor:
     """Make a mask consistent: no absent row, at most one of up/lo per state row and of bu/bl per
     input (by ``score`` when given), constant rows decided by the data, and the nonnegativity row
-    active unless the row is in penalty mode.
+    active unless the row is in penalty mode. ``xp``: torch or numpy (:mod:`torch_rlmpc.xp`).
 
     With ``half_constant``, a constant row sitting on its bound (``|h| <= BOUND_TOL``, see
     :func:`canonical_duals`) gets both its bound row and its nonnegativity row: the *half* mode of
@@ -71,20 +93,20 @@ def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_cons
     """
     has = None if qp.all_valid else (qp.has_up, qp.has_lo)
     up, lo, nn, bu, bl = consistent_parts(split_mask(qp, mask), None if score is None else split_mask(qp, score), has,
-                                          qp.constant_rows(), qp.hu < 0, qp.hl < 0, torch.where)
+                                          qp.constant_rows(), qp.hu < 0, qp.hl < 0, xp.where)
     if half_constant:
         on_up, on_lo = on_bound(qp)
-        up = torch.where(on_up, torch.ones_like(up), torch.where(on_lo, torch.zeros_like(up), up))
-        lo = torch.where(on_lo, torch.ones_like(lo), torch.where(on_up, torch.zeros_like(lo), lo))
+        up, lo = on_up | (up & ~on_lo), on_lo | (lo & ~on_up)       # (on_up and on_lo are disjoint)
         nn = nn | on_up | on_lo
     # a free row (neither bound active) has sigma = 0: its nonnegativity row is active
     nn = nn | ~(up | lo)
-    return torch.cat([up, lo, nn, bu, bl], dim=-1)
+    return xp.cat([up, lo, nn, bu, bl], -1)
 
 
-def pdas_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, c: float, slack: Optional[Tensor] = None) -> Tensor:
+def pdas_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, c: float, slack: Optional[Tensor] = None,
+              xp=TORCH) -> Tensor:
     """The next active set of the primal-dual active-set rule ``lam + c (G z - h) > 0``, normalised.
 
     ``slack``: ``h - G z`` if already known (from :func:`relative_parts`; the same numbers)."""
     score = lam + c * (qp.G_times(u, sigma) - qp.h()) if slack is None else lam - c * slack
-    return normalise(qp, score > 0, score)
+    return normalise(qp, score > 0, score, xp=xp)

@@ -36,7 +36,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .kkt import QPSolution, consistent_parts, probe
+from . import masks
+from .kkt import QPSolution, probe
+from .masks import active_rows, canonical_lam, pdas_mask
 from .problem import LinearMPCProblem
 from .qp import MPCQP, dense_form, rows_rhs, rows_times, rows_transpose_times
 from .result import LazyResult
@@ -182,6 +184,11 @@ class _QP:
     m2 = property(lambda self: self.k.m2)
     nu = property(lambda self: self.k.n_u)
     layout = property(lambda self: self.k.layout)
+    has_up = property(lambda self: self.k.valid[:self.k.m2])
+    has_lo = property(lambda self: self.k.valid[self.k.m2:2 * self.k.m2])
+
+    def constant_rows(self) -> np.ndarray:
+        return self.const_rows
 
     def h(self) -> np.ndarray:
         return rows_rhs(NP, self.hu, self.hl, self.k.ub, self.k.lb)
@@ -391,21 +398,12 @@ def normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> 
         key = mask.tobytes() + (qp.hu[0][cr] < 0).tobytes() + (qp.hl[0][cr] < 0).tobytes()
         out = qp.param.norm.get(key)
         if out is None:
-            out = _normalise(qp, mask, None)
+            out = masks.normalise(qp, mask, xp=NP)
             if len(qp.param.norm) >= MASK_CACHE:
                 qp.param.norm.pop(next(iter(qp.param.norm)))
             qp.param.norm[key] = out
         return out
-    return _normalise(qp, mask, score)
-
-
-def _normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray]) -> np.ndarray:
-    k = qp.k
-    has = None if k.all_valid else (k.valid[:k.m2], k.valid[k.m2:2 * k.m2])
-    up, lo, nn, bu, bl = consistent_parts(_split(k, mask), None if score is None else _split(k, score), has,
-                                          qp.const_rows, qp.hu < 0, qp.hl < 0, np.where)
-    nn = nn | ~(up | lo)
-    return np.concatenate([up, lo, nn, bu, bl], axis=-1)
+    return masks.normalise(qp, mask, score, xp=NP)
 
 
 def solve_on(qp: _QP, mask: np.ndarray):
@@ -671,7 +669,7 @@ def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
         Tu = qp.T[0 if qp.T.shape[0] == 1 else i] @ z_u
         h = np.concatenate([qp.hu[i], qp.hl[i], k.hconst])
         slack = h - np.concatenate([Tu - z_s, -Tu - z_s, -z_s, z_u, -z_u])
-        mask[i] = (full > slack) & k.valid
+        mask[i] = active_rows(qp, full, slack)
         found[i] = True
     return mask, found
 
@@ -720,8 +718,7 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
             sub, u, s, lam, slack, idx = _select(sub, go), u[go], s[go], lam[go], slack[go], idx[go]
             mask = mask[go]
         if it + 1 < tries:
-            score = lam - c * slack
-            mask = normalise(sub, score > 0, score)
+            mask = pdas_mask(sub, u, s, lam, c, slack, xp=NP)
     if not done.all():
         if not use_daqp:
             raise _Decline
@@ -832,39 +829,24 @@ def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float
             guess = _one_daqp(qp)
             if guess is None:
                 raise _Decline
-            mask = _normalise(qp, guess[None], None)[0]
+            mask = masks.normalise(qp, guess[None], xp=NP)[0]
             u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
             if not (well and res <= tol):
                 raise _Decline
             break
-        score = lam - c * slack
-        mask = _normalise(qp, (score > 0)[None], score[None])[0]
+        mask = pdas_mask(qp, u[None], sigma[None], lam[None], c, slack[None], xp=NP)[0]
     if not num <= FAST_ACCEPT * accept_tol:
         raise _Decline
     return (u[None], sigma[None], lam[None], mask[None], np.array([res]), np.array([num]), it, slack[None])
 
 
 def canonical_duals(qp: _QP, lam: np.ndarray) -> np.ndarray:
-    """:func:`torch_rlmpc.kkt.canonical_duals`: the duals of a constant row on its bound split equally."""
-    k = qp.k
-    m2 = k.m2
+    """:func:`torch_rlmpc.kkt.canonical_duals` (:func:`~torch_rlmpc.masks.canonical_lam`) in numpy."""
     if qp.n == 1 and qp.param is not None:
-        cr = qp.param.cr
+        cr = qp.param.cr                   # one QP of a cached theta: its constant rows are known
         if not (np.abs(qp.hu[0, cr]) <= BOUND_TOL).any() and not (np.abs(qp.hl[0, cr]) <= BOUND_TOL).any():
             return lam
-    on_up = qp.const_rows & (np.abs(qp.hu) <= BOUND_TOL)
-    on_lo = qp.const_rows & (np.abs(qp.hl) <= BOUND_TOL) & ~on_up
-    if not k.all_valid:
-        on_up, on_lo = on_up & k.valid[:m2], on_lo & k.valid[m2:2 * m2]
-    if not (on_up | on_lo).any():
-        return lam
-    lam = lam.copy()
-    lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
-    half = 0.5 * (lup + llo + lnn)
-    lup[:] = np.where(on_up, half, lup)
-    llo[:] = np.where(on_lo, half, llo)
-    lnn[:] = np.where(on_up | on_lo, half, lnn)
-    return lam
+    return canonical_lam(qp, lam, BOUND_TOL, NP)
 
 
 # ---- the result ----------------------------------------------------------------------------------
@@ -896,7 +878,7 @@ def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound,
     lam = canonical_duals(qp, lam)
     if slack is None:
         slack = qp.h() - qp.G_times(u, sigma)
-    active = (lam > slack) & k.valid if not k.all_valid else lam > slack
+    active = active_rows(qp, lam, slack)
     quad = 0.5 * np.matmul(u[:, None, :], np.matmul(qp.H, u[..., None]))[:, 0, 0]
     value = quad + (qp.q * u).sum(-1) + (k.w * sigma).sum(-1) + 0.5 * k.rho * (sigma * sigma).sum(-1) + qp.const
     uu = u if qp.action is None else np.concatenate([qp.action, u], axis=-1)
