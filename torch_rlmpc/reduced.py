@@ -34,11 +34,13 @@ from .masks import split_mask
 from .qp import MPCQP
 from .residuals import amax
 from .tolerances import RANK_TOL, SCHUR_REG
+from .xp import TORCH
 
 
 @dataclass
 class System:
-    """The reduced KKT system of a batch of QPs on their active sets (see the module docstring)."""
+    """The reduced KKT system of a batch of QPs on their active sets (see the module docstring):
+    torch tensors or numpy arrays, as the QP's (:func:`system_parts`)."""
 
     up: Tensor
     lo: Tensor
@@ -52,49 +54,96 @@ class System:
     d: Tensor          # (n, m2 + n_u)
     E: Tensor          # (n, m2 + n_u) 1.0 on the equality rows
     Hp: Tensor         # (n, n_u, n_u) the Hessian with the penalty rows' ridge terms
-    L: Tensor          # Cholesky factor of Hp
-    info: Tensor
-    z0: Tensor         # L^-1 (-qv)
+    qv: Tensor         # (n, n_u) the linear term with the penalty rows' terms
+    L: Optional[Tensor] = None      # Cholesky factor of Hp (torch path: :func:`system`)
+    info: Optional[Tensor] = None
+    z0: Optional[Tensor] = None     # L^-1 (-qv)
 
 
-def system(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
+def system_parts(qp: MPCQP, mask: Tensor, half: bool = False, xp=TORCH) -> System:
+    """The reduced system of ``mask`` before any factorisation, for torch (an :class:`MPCQP`) or
+    numpy (the small path's QP: the same field names); differentiable on torch."""
     up, lo, nn, bu, bl = split_mask(qp, mask)
-    dt = qp.H.dtype
+    H = qp.H
+    fl = xp.floats
     side = up | lo
-    sgn = 1.0 - 2.0 * lo.to(dt)                                        # +1 upper, -1 lower
+    sgn = 1.0 - 2.0 * fl(lo, H)                                        # +1 upper, -1 lower
     eq = side & nn
     if half:
         hc = eq & qp.constant_rows()
         eq = eq & ~hc
-        pen = (side & ~nn).to(dt) + 0.5 * hc.to(dt)
+        pen = fl(side & ~nn, H) + 0.5 * fl(hc, H)
     else:
-        pen = (side & ~nn).to(dt)
-    eqs = eq.to(dt)
-    bnd = (bu | bl).to(dt)
-    bsgn = 1.0 - 2.0 * bl.to(dt)
-    r = sgn.unsqueeze(-1) * qp.T                                       # (n, m2, n_u)
-    hr = torch.where(lo, qp.hl, qp.hu)                                 # (n, m2)
+        pen = fl(side & ~nn, H)
+    eqs = fl(eq, H)
+    bsgn = 1.0 - 2.0 * fl(bl, H)
+    T = qp.T
+    r = sgn[..., None] * T                                             # (n, m2, n_u)
+    hr = xp.where(lo, qp.hl, qp.hu)                                    # (n, m2)
     rho, w = qp.rho, qp.w
-    Hp = qp.H + rho * (qp.T.transpose(-1, -2) @ (pen.unsqueeze(-1) * qp.T))
-    qv = qp.q + ((pen * (w - rho * hr)).unsqueeze(-2) @ r).squeeze(-2)
-    nu = qp.nu
-    eye = torch.eye(nu, dtype=dt, device=qp.H.device)
-    C = torch.cat([r, bsgn.unsqueeze(-1) * eye], dim=1)                # (n, m2 + n_u, n_u)
-    d = torch.cat([hr, torch.where(bl, -qp.lb.expand_as(bl), qp.ub.expand_as(bl))], dim=-1)   # (n, m2 + n_u)
-    E = torch.cat([eqs, bnd], dim=-1)                                  # (n, m2 + n_u)
-    L, info = torch.linalg.cholesky_ex(Hp)
-    z0 = torch.linalg.solve_triangular(L, -qv.unsqueeze(-1), upper=False)      # L^-1 (-qv)
-    return System(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, hr=hr, C=C, d=d, E=E, Hp=Hp, L=L, info=info,
-                   z0=z0)
+    Hp = H + rho * (T.swapaxes(-1, -2) @ (pen[..., None] * T))
+    qv = qp.q + ((pen * (w - rho * hr))[:, None, :] @ r)[:, 0]
+    C = xp.cat([r, bsgn[..., None] * xp.eye(qp.nu, H)], 1)            # (n, m2 + n_u, n_u)
+    d = xp.cat([hr, xp.where(bl, -qp.lb, qp.ub)], -1)                  # (n, m2 + n_u)
+    E = xp.cat([eqs, fl(bu | bl, H)], -1)                              # (n, m2 + n_u)
+    return System(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, hr=hr, C=C, d=d, E=E, Hp=Hp, qv=qv)
 
 
-def compact(E: Tensor) -> Tuple[Tensor, Tensor, int]:
+def system(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
+    """:func:`system_parts` with the Cholesky factor of ``Hp`` (torch)."""
+    sy = system_parts(qp, mask, half)
+    sy.L, sy.info = torch.linalg.cholesky_ex(sy.Hp)
+    sy.z0 = torch.linalg.solve_triangular(sy.L, -sy.qv.unsqueeze(-1), upper=False)      # L^-1 (-qv)
+    return sy
+
+
+def compact(E: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor, int]:
     """The first kmax columns of a stable sort hold each sample's equality rows: ``(order, valid, kmax)``."""
     counts = E.sum(-1)
     kmax = int(counts.max()) if E.shape[0] > 0 else 0
-    order = torch.sort(E, dim=-1, descending=True, stable=True).indices[:, :kmax]      # (n, kmax)
-    valid = (torch.arange(kmax, device=E.device).unsqueeze(0) < counts.unsqueeze(-1)).to(E.dtype)
+    order = xp.stable_desc_order(E)[:, :kmax]                          # (n, kmax)
+    valid = xp.floats(xp.arange(kmax, E)[None, :] < counts[:, None], E)
     return order, valid, kmax
+
+
+def compacted(sy: System, order: Tensor, valid: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor]:
+    """The equality rows and right-hand sides in compact order, padding rows zero: ``(Cc, dc)``."""
+    return xp.take_cols(sy.C, order) * valid[..., None], xp.take_cols(sy.d, order) * valid
+
+
+def schur_ridge(S: Tensor, bad: Tensor, valid: Tensor, xp=TORCH) -> Tensor:
+    """``(n, kmax)`` the diagonal added to a singular Schur complement (``bad`` samples): dependent or
+    inconsistent equality rows (too many bounds held at once) get a regularised solve whose huge
+    multipliers send the offending rows to penalty mode at the next update; such a point never
+    passes the KKT check unless it is a solution."""
+    scale = xp.clamp_min(xp.amax(abs(S.diagonal(0, -2, -1))), 1.0)
+    return (SCHUR_REG * scale * xp.floats(bad, S))[:, None] * valid
+
+
+def assemble(qp: MPCQP, sy: System, u: Tensor, mu: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor]:
+    """The slacks and duals ``(sigma (n, m2), lam (n, m))`` of the solution ``u`` and the equality
+    rows' multipliers ``mu (n, m2 + n_u)`` (zero off the equality rows) of a reduced system."""
+    sigma = sy.pen * ((sy.r @ u[..., None])[..., 0] - sy.hr)
+    return sigma, duals(qp, sy, sigma, mu, xp)
+
+
+def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor, xp=TORCH) -> Tensor:
+    """``lam (n, m)`` of a reduced system's slacks and multipliers: an equality row's bound row carries
+    its multiplier and its nonnegativity row ``w - mu``; a penalty row's bound row ``w + rho sigma``;
+    a free row's nonnegativity row ``w``; a held input bound its multiplier."""
+    m2 = qp.m2
+    pen, eqs, w = sy.pen, sy.eqs, qp.w
+    mu_s, mu_b = mu[:, :m2], mu[:, m2:]
+    lam_side = eqs * mu_s + pen * (w + qp.rho * sigma)
+    fl = xp.floats
+    return xp.cat([lam_side * fl(sy.up, sigma), lam_side * fl(sy.lo, sigma), (1.0 - pen) * (w - eqs * mu_s),
+                   mu_b * fl(sy.bu, sigma), mu_b * fl(sy.bl, sigma)], -1)
+
+
+def condition_ok(dia: Tensor, quad: Tensor, pp=1.0, xp=TORCH) -> Tensor:
+    """The condition estimate of :func:`well_conditioned`: ``max |diag(A)| p' A^-1 p <= |p|^2 / RANK_TOL``
+    (``dia (n, k)`` the diagonal, ``quad (n,)`` the quadratic form, ``pp`` the probe's squared norm)."""
+    return xp.amax(abs(dia)) * quad <= pp / RANK_TOL
 
 
 PROBES: Dict[Tuple[int, torch.dtype, str], Tensor] = {}
@@ -107,6 +156,16 @@ def probe(k: int, dtype: torch.dtype, device) -> Tensor:
         v = torch.frac(torch.arange(1, k + 1, dtype=torch.float64) * 0.6180339887498949 + 0.1) - 0.5
         PROBES[key] = (v / v.norm().clamp(min=1e-300)).to(dtype=dtype, device=device)
     return PROBES[key]
+
+
+_PROBES_NP: Dict[int, "object"] = {}
+
+
+def probe_np(k: int):
+    """:func:`probe` as a float64 numpy array (the small path's)."""
+    if k not in _PROBES_NP:
+        _PROBES_NP[k] = probe(k, torch.float64, "cpu").numpy().copy()
+    return _PROBES_NP[k]
 
 
 def well_conditioned(Lf: Tensor, A: Tensor, valid: Optional[Tensor] = None) -> Tensor:
@@ -129,11 +188,11 @@ def well_conditioned(Lf: Tensor, A: Tensor, valid: Optional[Tensor] = None) -> T
         if valid is not None:
             x, dia = x * valid, dia * valid
         y = torch.linalg.solve_triangular(Lf.detach(), x.unsqueeze(-1).expand(n, k, 1), upper=False)
-        est = dia.abs().amax(-1) * (y * y).sum((-2, -1))
+        quad = (y * y).sum((-2, -1))
         if valid is None:
-            return est <= 1.0 / RANK_TOL
+            return condition_ok(dia, quad)
         # the probe restricted to the valid rows is not a unit vector: its squared norm scales the bound
-        return (est <= (x * x).sum(-1) / RANK_TOL) | (valid[:, 0] == 0)
+        return condition_ok(dia, quad, (x * x).sum(-1)) | (valid[:, 0] == 0)
 
 
 class Factors:
@@ -163,9 +222,7 @@ def solve_reduced(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = Tru
     Returns ``(u, sigma, lam, ok, well (n,) bool)``; with ``check=False`` the last item is the
     :class:`Factors`, whose ``well()`` computes it when needed."""
     sy = system(qp, mask, half)
-    dt = qp.H.dtype
-    L, info, z0, C, d, E = sy.L, sy.info, sy.z0, sy.C, sy.d, sy.E
-    nu = qp.nu
+    L, info, z0, E = sy.L, sy.info, sy.z0, sy.E
     # compact the equality rows: the first kmax columns of a stable sort hold each sample's active
     # rows (padding rows are masked out), so the Schur complement is (kmax x kmax), not (m2 + n_u)^2
     order, valid, kmax = compact(E)
@@ -176,8 +233,7 @@ def solve_reduced(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = Tru
         mu = torch.zeros_like(E)
         ok_s = torch.ones_like(info, dtype=torch.bool)
     else:
-        Cc = torch.gather(C, 1, order.unsqueeze(-1).expand(-1, -1, nu)) * valid.unsqueeze(-1)
-        dc = torch.gather(d, 1, order) * valid
+        Cc, dc = compacted(sy, order, valid)
         Z = torch.linalg.solve_triangular(L, Cc.transpose(-1, -2), upper=False)        # (n, n_u, kmax)
         S = Z.transpose(-1, -2) @ Z + torch.diag_embed(1.0 - valid)
         rhs = valid * ((Z.transpose(-1, -2) @ z0).squeeze(-1) - dc)
@@ -185,25 +241,12 @@ def solve_reduced(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = Tru
         bad = info_s != 0
         base = base & ~bad
         if bool(bad.any()):
-            # dependent or inconsistent equality rows (too many bounds held at once): a regularised
-            # solve gives a point whose huge multipliers send the offending rows to penalty mode at
-            # the next update; such a point never passes the KKT check unless it is a solution
-            scale = S.detach().diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp(min=1.0)
-            reg = (SCHUR_REG * scale * bad.to(dt)).view(-1, 1, 1) * torch.diag_embed(valid)
-            Ls, info_s = torch.linalg.cholesky_ex(S + reg)
+            Ls, info_s = torch.linalg.cholesky_ex(S + torch.diag_embed(schur_ridge(S.detach(), bad, valid)))
         muc = torch.cholesky_solve(rhs.unsqueeze(-1), Ls)                             # (n, kmax, 1)
         u = torch.linalg.solve_triangular(L.transpose(-1, -2), z0 - Z @ muc, upper=True).squeeze(-1)
         mu = torch.zeros_like(E).scatter(1, order, muc.squeeze(-1) * valid)
         ok_s = info_s == 0
-    m2 = qp.m2
-    pen, eqs, r, hr, w, rho = sy.pen, sy.eqs, sy.r, sy.hr, qp.w, qp.rho
-    mu_s, mu_b = mu[:, :m2], mu[:, m2:]
-    sigma = pen * ((r @ u.unsqueeze(-1)).squeeze(-1) - hr)
-    lam_side = eqs * mu_s + pen * (w + rho * sigma)
-    lam_up = lam_side * sy.up.to(dt)
-    lam_lo = lam_side * sy.lo.to(dt)
-    lam_nn = (1.0 - pen) * (w - eqs * mu_s)
-    lam = torch.cat([lam_up, lam_lo, lam_nn, mu_b * sy.bu.to(dt), mu_b * sy.bl.to(dt)], dim=-1)
+    sigma, lam = assemble(qp, sy, u, mu)
     ok = (info == 0) & ok_s
     fac = Factors(Ls, S, valid, base & ok)
     return u, sigma, lam, ok, (fac.well() if check else fac)

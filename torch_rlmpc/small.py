@@ -37,8 +37,9 @@ import torch
 from torch import Tensor
 
 from . import masks
-from .kkt import QPSolution, probe
+from .kkt import QPSolution
 from .masks import active_rows, canonical_lam, pdas_mask
+from .reduced import assemble, compact, duals, compacted, condition_ok, probe_np, schur_ridge, system_parts
 from .problem import LinearMPCProblem
 from .qp import MPCQP, dense_form, rows_rhs, rows_times, rows_transpose_times
 from .result import LazyResult
@@ -341,15 +342,6 @@ def build_shared(p: _Param, state: np.ndarray, action: Optional[np.ndarray]) -> 
 
 # ---- checks before solving ----------------------------------------------------------------------
 
-def _well(M: np.ndarray, Minv_p: np.ndarray, p: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
-    """:func:`torch_rlmpc.reduced.well_conditioned`'s estimate ``max diag(M) p' M^-1 p <= |p|^2 / RANK_TOL``."""
-    dia = np.abs(np.diagonal(M, axis1=-2, axis2=-1))
-    if valid is not None:
-        dia = dia * valid
-    est = dia.max(-1) * (p * Minv_p).sum(-1)
-    return est <= (p * p).sum(-1) / RANK_TOL
-
-
 def check_data(qp: _QP) -> None:
     """Raise :class:`_Decline` unless every QP is finite and convex with a well-conditioned Hessian
     and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
@@ -368,27 +360,13 @@ def check_data(qp: _QP) -> None:
         raise _Decline from None
     n_u = k.n_u
     if n_u:
-        p = _probe_np(n_u)
+        p = probe_np(n_u)
         y = np.linalg.solve(qp.H, np.broadcast_to(p, qp.H.shape[:-1])[..., None])[..., 0]
-        if not _well(qp.H, y, p).all():
+        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1), xp=NP).all():
             raise _Decline
 
 
-_PROBES = {}
-
-
-def _probe_np(k: int) -> np.ndarray:
-    if k not in _PROBES:
-        _PROBES[k] = probe(k, torch.float64, "cpu").numpy().copy()
-    return _PROBES[k]
-
-
 # ---- the reduced KKT system on an active set (reduced.system / reduced.solve_reduced in numpy) ---------------
-
-def _split(k: _Consts, v: np.ndarray):
-    m2, n_u = k.m2, k.n_u
-    return v[:, :m2], v[:, m2:2 * m2], v[:, 2 * m2:3 * m2], v[:, 3 * m2:3 * m2 + n_u], v[:, 3 * m2 + n_u:]
-
 
 def normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> np.ndarray:
     """:func:`torch_rlmpc.kkt.normalise` (without the half mode): ``(n, m)`` bool."""
@@ -409,71 +387,49 @@ def normalise(qp: _QP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> 
 def solve_on(qp: _QP, mask: np.ndarray):
     """The exact solution on the active sets ``mask (n, m)``: ``(u, sigma, lam, well (n,) bool)``.
 
-    ``well``: the Schur complement of the equality rows is well conditioned (the estimate of
-    :meth:`torch_rlmpc.reduced.Factors.well`); where it is not, the point is meaningless."""
+    The reduced system of :mod:`torch_rlmpc.reduced` (:func:`~torch_rlmpc.reduced.system_parts`,
+    :func:`~torch_rlmpc.reduced.compact`, :func:`~torch_rlmpc.reduced.assemble`, the same ridge and
+    condition estimate), factorised by numpy's batched LU solves. ``well``: the Schur complement of
+    the equality rows is well conditioned; where it is not, the point is meaningless."""
     if qp.n == 1 and qp.param is not None:
         out = _solve_cached(qp, mask)
         if out is not None:
             return out
-    k = qp.k
-    n, m2, n_u, rho = qp.n, k.m2, k.n_u, k.rho
-    up, lo, nn, bu, bl = _split(k, mask)
-    side = up | lo
-    pen = (side & ~nn).astype(np.float64)
-    eqs = (side & nn).astype(np.float64)
-    sgn = 1.0 - 2.0 * lo
-    T = qp.T
-    r = sgn[..., None] * T                                               # (n, m2, n_u)
-    hr = np.where(lo, qp.hl, qp.hu)
-    Hp = qp.H + rho * (T.transpose(0, 2, 1) @ (pen[..., None] * T))      # (n, n_u, n_u)
-    qv = qp.q + np.matmul((pen * (k.w - rho * hr))[:, None, :], r)[:, 0]
-    E = np.concatenate([eqs, (bu | bl).astype(np.float64)], axis=-1)     # (n, m2 + n_u)
-    counts = E.sum(-1).astype(np.int64)
-    kmax = int(counts.max()) if n else 0
+    n = qp.n
+    sy = system_parts(qp, mask, xp=NP)
+    Hp, qv = sy.Hp, sy.qv
+    order, valid, kmax = compact(sy.E, NP)
     if kmax == 0:
         u = np.linalg.solve(Hp, -qv[..., None])[..., 0]
-        mu = np.zeros_like(E)
+        mu = np.zeros_like(sy.E)
         well = np.ones(n, dtype=bool)
     else:
-        bsgn = 1.0 - 2.0 * bl
-        C = np.concatenate([r, bsgn[..., None] * np.eye(n_u)], axis=1)   # (n, m2 + n_u, n_u)
-        d = np.concatenate([hr, np.where(bl, -k.lb, k.ub)], axis=-1)
-        order = np.argsort(-E, axis=-1, kind="stable")[:, :kmax]
-        valid = (np.arange(kmax)[None, :] < counts[:, None]).astype(np.float64)
-        Cc = np.take_along_axis(C, order[..., None], axis=1) * valid[..., None]      # (n, kmax, n_u)
-        dc = np.take_along_axis(d, order, axis=1) * valid
+        Cc, dc = compacted(sy, order, valid, NP)                         # (n, kmax, n_u), (n, kmax)
         Y = np.linalg.solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
         y0, W = Y[..., :1], Y[..., 1:]                                   # Hp^-1 (-qv), Hp^-1 Cc'
         Sm = Cc @ W
         ii = np.arange(kmax)
         Sm[:, ii, ii] += 1.0 - valid
         rhs = valid * (Cc @ y0)[..., 0] - dc
-        p = _probe_np(kmax) * valid
+        p = probe_np(kmax) * valid
         bad = np.zeros(n, dtype=bool)
         try:
             Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))         # (n, kmax, 2)
         except np.linalg.LinAlgError:
-            # dependent equality rows (too many bounds held at once): regularised as reduced.solve_reduced does
-            # (huge multipliers send the offending rows to penalty mode at the next update); never well
             for i in range(n):
                 try:
                     np.linalg.cholesky(Sm[i])
                     np.linalg.solve(Sm[i], rhs[i])
                 except np.linalg.LinAlgError:
                     bad[i] = True
-            scale = np.maximum(np.abs(np.diagonal(Sm, axis1=-2, axis2=-1)).max(-1), 1.0)
-            Sm = Sm + ((SCHUR_REG * scale * bad)[:, None] * valid)[:, :, None] * np.eye(kmax)
+            Sm[:, ii, ii] += schur_ridge(Sm, bad, valid, NP)
             Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
         muc = Z[..., 0]
-        well = (_well(Sm, Z[..., 1], p, valid) | (valid[:, 0] == 0)) & ~bad
+        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, (p * Z[..., 1]).sum(-1), (p * p).sum(-1), NP)
+                | (valid[:, 0] == 0)) & ~bad
         u = (y0 - W @ muc[..., None])[..., 0]
-        mu = np.zeros_like(E)
-        np.put_along_axis(mu, order, muc * valid, axis=1)
-    mu_s, mu_b = mu[:, :m2], mu[:, m2:]
-    sigma = pen * (np.matmul(r, u[..., None])[..., 0] - hr)
-    lam_side = eqs * mu_s + pen * (k.w + rho * sigma)
-    lam = np.concatenate([lam_side * up, lam_side * lo, (1.0 - pen) * (k.w - eqs * mu_s), mu_b * bu, mu_b * bl],
-                         axis=-1)
+        mu = NP.put_cols(sy.E, order, muc * valid)
+    sigma, lam = assemble(qp, sy, u, mu, NP)
     return u, sigma, lam, well & np.isfinite(u).all(-1)
 
 
@@ -520,18 +476,13 @@ def _operator(p: "_Param", mask: np.ndarray) -> Optional[_Operator]:
     from scipy.linalg import lapack
     qp = p.qp0
     k = qp.k
-    m2, n_u, rho = k.m2, k.n_u, k.rho
-    up, lo, nn, bu, bl = mask[:m2], mask[m2:2 * m2], mask[2 * m2:3 * m2], mask[3 * m2:3 * m2 + n_u], mask[3 * m2 + n_u:]
-    side = up | lo
-    pen = (side & ~nn).astype(np.float64)
-    eqs = (side & nn).astype(np.float64)
-    T = qp.T[0]
-    r = (1.0 - 2.0 * lo)[:, None] * T
-    Hp = qp.H[0] + rho * (T.T @ (pen[:, None] * T))
-    s_idx = np.flatnonzero(eqs)
-    b_idx = np.flatnonzero(bu | bl)
-    C = np.concatenate([r[s_idx], (1.0 - 2.0 * bl[b_idx])[:, None] * np.eye(n_u)[b_idx]], 0)
-    LH, info = lapack.dpotrf(Hp, lower=1, clean=1)
+    m2, n_u = k.m2, k.n_u
+    sy = system_parts(qp, mask[None], xp=NP)
+    up, lo, bu, bl, pen, eqs, r = sy.up[0], sy.lo[0], sy.bu[0], sy.bl[0], sy.pen[0], sy.eqs[0], sy.r[0]
+    e_idx = np.flatnonzero(sy.E[0])                     # the equality rows (state rows, then input bounds)
+    s_idx, b_idx = e_idx[e_idx < m2], e_idx[e_idx >= m2] - m2
+    C, bval = sy.C[0][e_idx], sy.d[0][m2 + b_idx]
+    LH, info = lapack.dpotrf(sy.Hp[0], lower=1, clean=1)
     op = None
     if info == 0:
         W, _ = lapack.dpotrs(LH, C.T.copy(), lower=1) if C.shape[0] else (np.zeros((n_u, 0)), 0)
@@ -540,21 +491,18 @@ def _operator(p: "_Param", mask: np.ndarray) -> Optional[_Operator]:
             Sm = C @ W
             LS, info_s = lapack.dpotrf(Sm, lower=1, clean=1)
             if info_s == 0:
-                pr = _probe_np(C.shape[0])
+                pr = probe_np(C.shape[0])
                 y, _ = lapack.dpotrs(LS, pr, lower=1)
-                well = bool(_well(Sm[None], y[None], pr[None])[0])
+                well = bool(condition_ok(np.diagonal(Sm)[None], np.array([pr @ y]), pr @ pr, NP)[0])
             else:
                 LS = None
         if LS is not None or not C.shape[0]:
+            # reduced.duals in index form: its constant part (sigma = 0, mu = 0) and where mu and
+            # the penalty rows' slacks enter
+            lam0 = duals(qp, sy, np.zeros((1, m2)), np.zeros((1, m2 + n_u)), NP)[0]
             p_idx = np.flatnonzero(pen)
             lo_i = lo.astype(np.int64)
-            bval = np.where(bl, -k.lb, k.ub)[b_idx]
-            lam0 = np.zeros(k.m)
-            free = ~side
-            lam0[2 * m2:3 * m2][free] = k.w[free]
-            lam0[2 * m2 + s_idx] = k.w[s_idx]
             pos_pen = p_idx + m2 * lo_i[p_idx]
-            lam0[pos_pen] = k.w[p_idx]
             op = _Operator(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, rp=(r * pen[:, None]).T, LH=LH,
                            s_idx=s_idx, b_idx=b_idx, C=C, bval=bval, W=W, LS=LS, well=well,
                            p_idx=p_idx, p_pos=p_idx + m2 * lo_i[p_idx], pos_pen=pos_pen,
