@@ -224,6 +224,56 @@ def dense_form(xp, H, T, rho: float):
     return Hd, Gd
 
 
+# ---- the condensed QP's data from the trajectory maps, written once for torch and numpy ---------
+
+def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: int):
+    """``H (n1, n_u, n_u)``, ``q (n, n_u)``, ``const (n,)`` of the discounted quadratic cost of
+    ``x = c + Tfull u`` (``Tfull (n1, N+1, nx, n_u)``, ``c (n, N+1, nx)``; ``n1`` is 1 or n), with
+    ``S (n1, nx, nx)``, ``fx (n1, nx)``, ``fu (n1, nu)``, ``V0 (n1,)``, ``action (n, nu)`` or None,
+    ``Rk (1, n_u, n_u)`` the inputs' cost ``kron(diag(2 gamma^i), R)`` (None without free inputs),
+    ``disc = gamma^i (N+1,)``; torch tensors (differentiable) or numpy arrays alike."""
+    n1, N, nx, n_u = Tfull.shape[0], c.shape[1] - 1, c.shape[-1], Tfull.shape[-1]
+    S_sym = 0.5 * (S + S.swapaxes(-1, -2))
+    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
+    # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
+    Ts, cs = Tfull[:, :N], c[:, :N]
+    Xt = Ts.reshape(n1, N * nx, n_u).swapaxes(-1, -2)
+    QT = (Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)            # (n1, N, nx, n_u): W_i T_i
+    Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
+    wd = (2.0 * disc[:N]).reshape(1, N, 1)
+    TN, cN = Tfull[:, N], c[:, N]
+    TNt = TN.swapaxes(-1, -2)
+    Sc = (S_sym @ cN[..., None])[..., 0]                             # (n, nx)
+    H = Xt @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TNt @ (S_sym @ TN)
+    if Rk is not None:
+        H = H + Rk
+    H = 0.5 * (H + H.swapaxes(-1, -2))
+    g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                  # (n1, N, nx)
+    q = ((Xt @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
+         + (2.0 * disc[N]) * (TNt @ Sc[..., None])[..., 0]
+         + (disc[offset:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(fu.shape[0], n_u))
+    const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + V0
+    if action is not None:
+        const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
+    return H, q, const
+
+
+def state_rows(xp, Tfull, c, x_up, x_lo, bidx, finite=None):
+    """The bounded state rows ``x_{i,k}, i < N``: ``T (n1, N nb, n_u)``, ``hu``, ``hl (n, N nb)`` from
+    the offset bounds ``x_up``, ``x_lo (n1, nb)``; ``finite = (fin_u, fin_l)`` ``(nb,)`` bools when
+    some bound is infinite (its rows' right-hand sides become 0 placeholders), else None."""
+    N = c.shape[1] - 1
+    nb, n_u = len(bidx), Tfull.shape[-1]
+    c_rows = c[:, :N][:, :, bidx].reshape(c.shape[0], N * nb)
+    T_rows = Tfull[:, :N][:, :, bidx].reshape(Tfull.shape[0], N * nb, n_u)
+    hu = xp.tile(x_up, (1, N)) - c_rows
+    hl = c_rows - xp.tile(x_lo, (1, N))
+    if finite is not None:
+        hu = xp.where(xp.tile(finite[0], (N,)), hu, 0.0)
+        hl = xp.where(xp.tile(finite[1], (N,)), hl, 0.0)
+    return T_rows, hu, hl
+
+
 def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
     """Build the condensed QP for a batch of (theta, state[, action]) triples.
 
@@ -268,29 +318,8 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     disc = gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
     Qc = pb.tensor("state_cost", dt, dev)
     Rc = pb.tensor("input_cost", dt, dev)
-    S_sym = 0.5 * (S + S.transpose(-1, -2))
-    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
-    # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
-    Ts, cs = Tfull[:, :N], c[:, :N]
-    X = Ts.reshape(n, N * nx, n_u)
-    QT = (Qc @ Ts) * (2.0 * disc[:N]).view(1, N, 1, 1)               # (n, N, nx, n_u): W_i T_i
-    Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
-    wd = (2.0 * disc[:N]).view(1, N, 1)
-    TN, cN = Tfull[:, N], c[:, N]
-    ST = S_sym @ TN                                                  # (n, nx, n_u)
-    Sc = (S_sym @ cN.unsqueeze(-1)).squeeze(-1)                      # (n, nx)
-    H = X.transpose(-1, -2) @ QT.reshape(n, N * nx, n_u) + (2.0 * disc[N]) * TN.transpose(-1, -2) @ ST
-    u_disc = disc[offset:N]                                          # (steps,)
-    if steps:
-        H = H + torch.kron(torch.diag(2.0 * u_disc), Rc).unsqueeze(0)
-    H = 0.5 * (H + H.transpose(-1, -2))
-    g = disc[:N].view(1, N, 1) * fx.unsqueeze(1)                     # (n, N, nx)
-    q = ((X.transpose(-1, -2) @ (wd * Qcs + g).reshape(n, N * nx, 1)).squeeze(-1)
-         + (2.0 * disc[N]) * (TN.transpose(-1, -2) @ Sc.unsqueeze(-1)).squeeze(-1)
-         + (u_disc.view(1, steps, 1) * fu.unsqueeze(1)).reshape(n, n_u))
-    const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + P["V0"][:, 0]
-    if fixed:
-        const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
+    Rk = torch.kron(torch.diag(2.0 * disc[offset:N]), Rc).unsqueeze(0) if steps else None
+    H, q, const = condensed_costs(Tfull, c, S, fx, fu, P["V0"][:, 0], action, Qc, Rc, Rk, disc, offset)
 
     layout = pb.rows(fixed)
     bidx = list(pb.bounded)
@@ -301,13 +330,8 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
     x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + P["x_ub"][:, bidx]      # (n, nb)
     x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + P["x_lb"][:, bidx]
-    c_rows = cs[:, :, bidx].reshape(n, N * nb)
-    T_rows = Ts[:, :, bidx].reshape(n, N * nb, n_u)
-    hu = x_up.repeat(1, N) - c_rows
-    hl = c_rows - x_lo.repeat(1, N)
-    if not (bool(fin_u.all()) and bool(fin_l.all())):
-        hu = torch.where(fin_u.repeat(N), hu, torch.zeros_like(hu))
-        hl = torch.where(fin_l.repeat(N), hl, torch.zeros_like(hl))
+    finite = None if (bool(fin_u.all()) and bool(fin_l.all())) else (fin_u, fin_l)
+    T_rows, hu, hl = state_rows(TORCH, Tfull, c, x_up, x_lo, bidx, finite)
     ub = pb.tensor("u_upper", dt, dev).repeat(steps)
     lb = pb.tensor("u_lower", dt, dev).repeat(steps)
     return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,

@@ -41,7 +41,7 @@ from .kkt import QPSolution
 from .masks import active_rows, canonical_lam, pdas_mask
 from .reduced import assemble, compact, duals, compacted, condition_ok, probe_np, schur_ridge, system_parts
 from .problem import LinearMPCProblem
-from .qp import MPCQP, dense_form, rows_rhs, rows_times, rows_transpose_times
+from .qp import MPCQP, condensed_costs, dense_form, rows_rhs, state_rows, rows_times, rows_transpose_times
 from .result import LazyResult
 from .residuals import relative_parts
 from .xp import NP
@@ -98,8 +98,8 @@ class _Consts:
     w: np.ndarray           # (m2,)
     xu_f: np.ndarray        # (nb,) finite upper bounds (0 where infinite)
     xl_f: np.ndarray
-    fin_u: np.ndarray       # (m2,) bool
-    fin_l: np.ndarray
+    finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
+    all_finite: bool
     ub: np.ndarray          # (n_u,)
     lb: np.ndarray
     valid: np.ndarray       # (m,) bool
@@ -135,7 +135,7 @@ def _consts(pb: LinearMPCProblem, fixed: bool) -> _Consts:
                 Qc=np.array(pb.state_cost, dtype=np.float64), Rc=Rc,
                 Rk=np.kron(np.diag(2.0 * disc[offset:N]), Rc) if steps else np.zeros((0, 0)),
                 bidx=bidx, w=w, xu_f=np.where(np.isfinite(xu), xu, 0.0), xl_f=np.where(np.isfinite(xl), xl, 0.0),
-                fin_u=np.tile(np.isfinite(xu), N), fin_l=np.tile(np.isfinite(xl), N),
+                finite=(np.isfinite(xu), np.isfinite(xl)), all_finite=bool(np.isfinite(xu).all() and np.isfinite(xl).all()),
                 ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
                 valid=np.array(layout.valid),
                 wmax=float(np.abs(w).max()) if w.size else 0.0,
@@ -203,7 +203,9 @@ class _QP:
 
 def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> _QP:
     """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
-    and ``action (n, nu)`` or None: :func:`torch_rlmpc.qp.build_qp`'s arithmetic in numpy."""
+    and ``action (n, nu)`` or None. The trajectory maps by powers of A (one batched product per
+    step, not :func:`torch_rlmpc.qp.build_qp`'s differentiable recursion), then the same
+    :func:`~torch_rlmpc.qp.condensed_costs` and :func:`~torch_rlmpc.qp.state_rows`."""
     k = _consts(pb, action is not None)
     N, nx, nu, n_u, off = k.N, k.nx, k.nu, k.n_u, k.offset
     n1, n = theta.shape[0], state.shape[0]
@@ -226,39 +228,12 @@ def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb
     c = np.matmul(P, state[:, None, :, None])[..., 0] + cb                          # (n, N+1, nx)
     if action is not None:
         c[:, 1:] += np.matmul(AB[:, :N], action[:, None, :, None])[..., 0]
-    disc = k.disc
-    Ts, cs = Tfull[:, :N], c[:, :N]
-    X = Ts.reshape(n1, N * nx, n_u)
-    Xt = X.transpose(0, 2, 1)
-    QT = (k.Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)
-    Qcs = cs @ k.Qc
-    S_sym = 0.5 * (S + S.transpose(0, 2, 1))
-    TN, cN = Tfull[:, N], c[:, N]
-    TNt = TN.transpose(0, 2, 1)
-    H = Xt @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * (TNt @ (S_sym @ TN))
-    if k.steps:
-        H = H + k.Rk
-    H = 0.5 * (H + H.transpose(0, 2, 1))
-    Sc = np.matmul(cN[:, None, :], S_sym.transpose(0, 2, 1))[:, 0]            # (n, nx)
-    g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                               # (n1, N, nx)
-    wd = (2.0 * disc[:N]).reshape(1, N, 1)
-    q = (np.matmul(Xt, (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
-         + (2.0 * disc[N]) * np.matmul(TNt, Sc[..., None])[..., 0]
-         + (disc[off:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(-1, n_u))
-    const = ((disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2))
-             + theta[:, sl["V0"]][:, 0])
-    if action is not None:
-        const = const + ((action @ k.Rc) * action).sum(-1) + (fu * action).sum(-1)
-    bidx, nb = k.bidx, len(k.bidx)
+    H, q, const = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
+                                  k.Rk[None] if k.steps else None, k.disc, off)
+    bidx = k.bidx
     x_up = k.xu_f + theta[:, sl["x_ub"]][:, bidx]
     x_lo = k.xl_f + theta[:, sl["x_lb"]][:, bidx]
-    c_rows = cs[:, :, bidx].reshape(n, N * nb)
-    T = Ts[:, :, bidx].reshape(n1, N * nb, n_u)
-    hu = np.tile(x_up, (1, N)) - c_rows
-    hl = c_rows - np.tile(x_lo, (1, N))
-    if not k.all_valid:
-        hu = np.where(k.fin_u, hu, 0.0)
-        hl = np.where(k.fin_l, hl, 0.0)
+    T, hu, hl = state_rows(NP, Tfull, c, x_up, x_lo, bidx, None if k.all_finite else k.finite)
     return _QP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
                const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
 
