@@ -114,9 +114,7 @@ class MPCQP:
 
     def objective(self, u: Tensor, sigma: Tensor) -> Tensor:
         """The QP objective (ridge and constant included) at ``(u, sigma)``: ``(n,)``."""
-        quad = 0.5 * (u.unsqueeze(-2) @ self.H @ u.unsqueeze(-1)).view(-1)
-        return (quad + (self.q * u).sum(-1) + (self.w * sigma).sum(-1)
-                + 0.5 * self.rho * (sigma * sigma).sum(-1) + self.const)
+        return objective_of(self.H, self.q, self.w, self.rho, self.const, u, sigma)
 
     def lagrangian(self, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
         """``L = objective + lam' (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
@@ -165,24 +163,47 @@ class MPCQP:
 
     def trajectory(self, u: Tensor) -> Tensor:
         """Predicted states ``x_0..x_N`` for free inputs ``u (n, n_u)``: ``(n, N+1, nx)``."""
-        n, K, nx, n_u = self.Tfull.shape
-        return self.c + (self.Tfull.reshape(n, K * nx, n_u) @ u.unsqueeze(-1)).reshape(n, K, nx)
+        return trajectory_of(self.c, self.Tfull, u)
 
     def inputs(self, u: Tensor) -> Tensor:
         """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, nu)``."""
-        if self.fixed_action is not None:
-            u = torch.cat([self.fixed_action, u], dim=-1)
-        return u.reshape(u.shape[0], -1, self.nu_step)
+        return inputs_of(TORCH, u, self.fixed_action, self.nu_step)
 
     def slacks(self, sigma: Tensor, nx: int) -> Tensor:
         """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
-        n, nb = sigma.shape[0], len(self.bounded)
-        s = sigma.reshape(n, -1, nb) if nb else sigma.new_zeros(n, self.c.shape[1] - 1, 0)
-        if nb == nx:
-            return s
-        out = sigma.new_zeros(n, s.shape[1], nx)
-        out[:, :, list(self.bounded)] = s
-        return out
+        return slacks_of(TORCH, sigma, self.bounded, self.c.shape[1] - 1, nx)
+
+
+# ---- the solution's parts (objective, trajectories), written once for torch and numpy -----------
+
+def objective_of(H, q, w, rho: float, const, u, sigma):
+    """``1/2 u' H u + q' u + w' sigma + rho/2 ||sigma||^2 + const``: ``(n,)``."""
+    quad = 0.5 * (u[:, None, :] @ H @ u[..., None]).reshape(-1)
+    return quad + (q * u).sum(-1) + (w * sigma).sum(-1) + 0.5 * rho * (sigma * sigma).sum(-1) + const
+
+
+def trajectory_of(c, Tfull, u):
+    """Predicted states ``c + Tfull u``: ``(n, N+1, nx)`` (Tfull's leading dimension 1 or n)."""
+    n1, K, nx, n_u = Tfull.shape
+    return c + (Tfull.reshape(n1, K * nx, n_u) @ u[..., None]).reshape(u.shape[0], K, nx)
+
+
+def inputs_of(xp, u, action, nu: int):
+    """All inputs ``(n, N, nu)``: the imposed first one (``action``, or None) and the free ones."""
+    if action is not None:
+        u = xp.cat([action, u], -1)
+    return u.reshape(u.shape[0], -1, nu)
+
+
+def slacks_of(xp, sigma, bounded, N: int, nx: int):
+    """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
+    n, nb = sigma.shape[0], len(bounded)
+    if nb == nx:
+        return sigma.reshape(n, N, nb)
+    out = xp.zeros((n, N, nx), sigma)
+    if nb:
+        out[:, :, list(bounded)] = sigma.reshape(n, N, nb)
+    return out
 
 
 # ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.xp.TORCH or NP) ----
@@ -231,48 +252,50 @@ def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: i
     ``x = c + Tfull u`` (``Tfull (n1, N+1, nx, n_u)``, ``c (n, N+1, nx)``; ``n1`` is 1 or n), with
     ``S (n1, nx, nx)``, ``fx (n1, nx)``, ``fu (n1, nu)``, ``V0 (n1,)``, ``action (n, nu)`` or None,
     ``Rk (1, n_u, n_u)`` the inputs' cost ``kron(diag(2 gamma^i), R)`` (None without free inputs),
-    ``disc = gamma^i (N+1,)``; torch tensors (differentiable) or numpy arrays alike."""
+    ``disc = gamma^i (N+1,)``; torch tensors (differentiable) or numpy arrays alike. Also returns
+    the first N steps ``(Ts, cs)`` for :func:`state_rows` (the same slices: torch's autograd graph,
+    and so its gradients to the last bit, are those of the original single-function build)."""
     n1, N, nx, n_u = Tfull.shape[0], c.shape[1] - 1, c.shape[-1], Tfull.shape[-1]
     S_sym = 0.5 * (S + S.swapaxes(-1, -2))
     # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
     # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
     Ts, cs = Tfull[:, :N], c[:, :N]
-    Xt = Ts.reshape(n1, N * nx, n_u).swapaxes(-1, -2)
+    X = Ts.reshape(n1, N * nx, n_u)
     QT = (Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)            # (n1, N, nx, n_u): W_i T_i
     Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
     wd = (2.0 * disc[:N]).reshape(1, N, 1)
     TN, cN = Tfull[:, N], c[:, N]
-    TNt = TN.swapaxes(-1, -2)
+    ST = S_sym @ TN                                                  # (n1, nx, n_u)
     Sc = (S_sym @ cN[..., None])[..., 0]                             # (n, nx)
-    H = Xt @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TNt @ (S_sym @ TN)
+    H = X.swapaxes(-1, -2) @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TN.swapaxes(-1, -2) @ ST
     if Rk is not None:
         H = H + Rk
     H = 0.5 * (H + H.swapaxes(-1, -2))
     g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                  # (n1, N, nx)
-    q = ((Xt @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
-         + (2.0 * disc[N]) * (TNt @ Sc[..., None])[..., 0]
+    q = ((X.swapaxes(-1, -2) @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
+         + (2.0 * disc[N]) * (TN.swapaxes(-1, -2) @ Sc[..., None])[..., 0]
          + (disc[offset:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(fu.shape[0], n_u))
     const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + V0
     if action is not None:
         const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
-    return H, q, const
+    return H, q, const, Ts, cs
 
 
-def state_rows(xp, Tfull, c, x_up, x_lo, bidx, finite=None):
-    """The bounded state rows ``x_{i,k}, i < N``: ``T (n1, N nb, n_u)``, ``hu``, ``hl (n, N nb)`` from
+def state_rows(xp, Ts, cs, x_up, x_lo, bidx, finite=None):
+    """The bounded state rows ``x_{i,k}, i < N`` from the first N steps of the trajectory maps
+    (``Ts (n1, N, nx, n_u)``, ``cs (n, N, nx)``): ``T (n1, N nb, n_u)``, ``hu``, ``hl (n, N nb)`` from
     the offset bounds ``x_up``, ``x_lo (n1, nb)``; ``finite = (fin_u, fin_l)`` ``(nb,)`` bools when
     some bound is infinite (its rows' right-hand sides become 0 placeholders), else None."""
-    N = c.shape[1] - 1
-    nb, n_u = len(bidx), Tfull.shape[-1]
-    c_rows = c[:, :N][:, :, bidx].reshape(c.shape[0], N * nb)
-    T_rows = Tfull[:, :N][:, :, bidx].reshape(Tfull.shape[0], N * nb, n_u)
+    N = cs.shape[1]
+    nb, n_u = len(bidx), Ts.shape[-1]
+    c_rows = cs[:, :, bidx].reshape(cs.shape[0], N * nb)
+    T_rows = Ts[:, :, bidx].reshape(Ts.shape[0], N * nb, n_u)
     hu = xp.tile(x_up, (1, N)) - c_rows
     hl = c_rows - xp.tile(x_lo, (1, N))
     if finite is not None:
         hu = xp.where(xp.tile(finite[0], (N,)), hu, 0.0)
         hl = xp.where(xp.tile(finite[1], (N,)), hl, 0.0)
     return T_rows, hu, hl
-
 
 def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
     """Build the condensed QP for a batch of (theta, state[, action]) triples.
@@ -319,7 +342,7 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     Qc = pb.tensor("state_cost", dt, dev)
     Rc = pb.tensor("input_cost", dt, dev)
     Rk = torch.kron(torch.diag(2.0 * disc[offset:N]), Rc).unsqueeze(0) if steps else None
-    H, q, const = condensed_costs(Tfull, c, S, fx, fu, P["V0"][:, 0], action, Qc, Rc, Rk, disc, offset)
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, P["V0"][:, 0], action, Qc, Rc, Rk, disc, offset)
 
     layout = pb.rows(fixed)
     bidx = list(pb.bounded)
@@ -331,7 +354,7 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + P["x_ub"][:, bidx]      # (n, nb)
     x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + P["x_lb"][:, bidx]
     finite = None if (bool(fin_u.all()) and bool(fin_l.all())) else (fin_u, fin_l)
-    T_rows, hu, hl = state_rows(TORCH, Tfull, c, x_up, x_lo, bidx, finite)
+    T_rows, hu, hl = state_rows(TORCH, Ts, cs, x_up, x_lo, bidx, finite)
     ub = pb.tensor("u_upper", dt, dev).repeat(steps)
     lb = pb.tensor("u_lower", dt, dev).repeat(steps)
     return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,

@@ -41,7 +41,8 @@ from .kkt import QPSolution
 from .masks import active_rows, canonical_lam, pdas_mask
 from .reduced import assemble, compact, duals, compacted, condition_ok, probe_np, schur_ridge, system_parts
 from .problem import LinearMPCProblem
-from .qp import MPCQP, condensed_costs, dense_form, rows_rhs, state_rows, rows_times, rows_transpose_times
+from .qp import (MPCQP, condensed_costs, dense_form, inputs_of, objective_of, rows_rhs, rows_times,
+                 rows_transpose_times, slacks_of, state_rows, trajectory_of)
 from .result import LazyResult
 from .residuals import relative_parts
 from .xp import NP
@@ -228,12 +229,12 @@ def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb
     c = np.matmul(P, state[:, None, :, None])[..., 0] + cb                          # (n, N+1, nx)
     if action is not None:
         c[:, 1:] += np.matmul(AB[:, :N], action[:, None, :, None])[..., 0]
-    H, q, const = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
                                   k.Rk[None] if k.steps else None, k.disc, off)
     bidx = k.bidx
     x_up = k.xu_f + theta[:, sl["x_ub"]][:, bidx]
     x_lo = k.xl_f + theta[:, sl["x_lb"]][:, bidx]
-    T, hu, hl = state_rows(NP, Tfull, c, x_up, x_lo, bidx, None if k.all_finite else k.finite)
+    T, hu, hl = state_rows(NP, Ts, cs, x_up, x_lo, bidx, None if k.all_finite else k.finite)
     return _QP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
                const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
 
@@ -802,10 +803,8 @@ def _result(qp: _QP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound,
     if slack is None:
         slack = qp.h() - qp.G_times(u, sigma)
     active = active_rows(qp, lam, slack)
-    quad = 0.5 * np.matmul(u[:, None, :], np.matmul(qp.H, u[..., None]))[:, 0, 0]
-    value = quad + (qp.q * u).sum(-1) + (k.w * sigma).sum(-1) + 0.5 * k.rho * (sigma * sigma).sum(-1) + qp.const
-    uu = u if qp.action is None else np.concatenate([qp.action, u], axis=-1)
-    inputs = _t(uu.reshape(n, k.N, k.nu))
+    value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
+    inputs = _t(inputs_of(NP, u, qp.action, k.nu))
     value_t, res_t = _t(value), _t(residual)
     if dtype != torch.float64:
         inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
@@ -819,14 +818,8 @@ def _lazy_parts(qp: _QP, u, sigma, lam, mask, residual, bound, iters, fallback, 
     """``(states, slacks, MPCQP, QPSolution)`` of a :class:`~torch_rlmpc.result.LazyResult`."""
     k = qp.k
     n = qp.n
-    K = k.N + 1
-    states = qp.c + np.matmul(qp.Tfull.reshape(-1, K * k.nx, k.n_u), u[..., None]).reshape(n, K, k.nx)
-    nb = len(k.bidx)
-    sl = sigma.reshape(n, k.N, nb)
-    if nb != k.nx:
-        full = np.zeros((n, k.N, k.nx))
-        full[:, :, k.bidx] = sl
-        sl = full
+    states = trajectory_of(qp.c, qp.Tfull, u)
+    sl = slacks_of(NP, sigma, k.bounded, k.N, k.nx)
     H_t, T_t, Tfull_t = _theta_tensors(qp, n)
     w_t, ub_t, lb_t = k.tensors
     tq = MPCQP(H=H_t, q=_t(qp.q), w=w_t.expand(n, -1), rho=k.rho, const=_t(qp.const), T=T_t,
@@ -930,8 +923,8 @@ def lagrangian_jacobian(qp: _QP, u: np.ndarray, lam: np.ndarray) -> np.ndarray:
     S = th[:, sl["S"]].reshape(n, nx, nx)
     fx = th[:, sl["f"]][:, :nx]
     K = N + 1
-    x = qp.c + np.matmul(qp.Tfull.reshape(-1, K * nx, k.n_u), u[..., None]).reshape(n, K, nx)
-    uu = (u if qp.action is None else np.concatenate([qp.action, u], axis=-1)).reshape(n, N, nu)
+    x = trajectory_of(qp.c, qp.Tfull, u)
+    uu = inputs_of(NP, u, qp.action, nu)
     nb, bidx = len(k.bidx), k.bidx
     lup = lam[:, :m2].reshape(n, N, nb)
     llo = lam[:, m2:2 * m2].reshape(n, N, nb)
