@@ -16,9 +16,9 @@ from . import small
 from .backends import Backend, get_backend, solve
 from .kkt import FailureReason, QPSolution, SolveStatus
 from .problem import LinearMPCProblem
-from .qp import MPCQP, build_qp
+from .qp import MPCQP, build_qp, data_finite, s_psd_matrix
 from .result import MPCResult
-from .tolerances import S_PSD_TOL
+from .tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
 
 COMPUTE_DTYPE = torch.float64
 """The dtype every QP is built and solved in."""
@@ -72,20 +72,9 @@ def s_reason(theta: Tensor, problem: LinearMPCProblem) -> Tensor:
         n, nx = theta.shape[0], problem.nx
         th = theta[:1] if (n > 1 and theta.stride(0) == 0) else theta     # one shared parameter set
         S = th.detach()[:, problem.param_slices["S"]].reshape(-1, nx, nx)
-        S2 = S + S.transpose(-1, -2)                                        # 2 S_sym
-        scale = S2.abs().amax((-2, -1)).clamp(min=2.0)
-        eye = torch.eye(nx, dtype=S.dtype, device=S.device)
-        _, info = torch.linalg.cholesky_ex(S2 + (S_PSD_TOL * scale).view(-1, 1, 1) * eye)
+        _, info = torch.linalg.cholesky_ex(s_psd_matrix(S))
         r = (info != 0).to(torch.int64) * int(FailureReason.S_NOT_PSD)
         return r.expand(n) if r.shape[0] != n else r
-
-
-def _qp_finite(qp: MPCQP) -> Tensor:
-    with torch.no_grad():
-        return (torch.isfinite(qp.H).flatten(1).all(-1) & torch.isfinite(qp.q).all(-1)
-                & torch.isfinite(qp.T).flatten(1).all(-1) & torch.isfinite(qp.hu).all(-1)
-                & torch.isfinite(qp.hl).all(-1) & torch.isfinite(qp.const)
-                & torch.isfinite(qp.c).flatten(1).all(-1) & torch.isfinite(qp.Tfull).flatten(1).all(-1))
 
 
 def build_checked(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
@@ -104,7 +93,8 @@ def build_checked(theta: Tensor, state: Tensor, action: Optional[Tensor], proble
     reason = s_reason(theta, problem)
     if not needs_grad:
         return qp, reason, theta, state, action          # the backends' checks flag overflowed data
-    finite = _qp_finite(qp)
+    with torch.no_grad():
+        finite = data_finite(qp, trajectory=True)
     if not bool(finite.all()):
         reason = torch.where(finite, reason, torch.full_like(reason, int(FailureReason.NOT_FINITE)))
         if True:

@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from .masks import active_mask, active_rows, canonical_lam, consistent_parts, normalise, on_bound, pdas_mask, split_mask  # noqa: F401
-from .qp import MPCQP
+from .qp import MPCQP, data_finite
 from .reduced import (Factors, System, probe, reduce_active_set, solve_on_active_set, solve_reduced,  # noqa: F401
                       system, well_conditioned)
 from .residuals import amax, kkt_residual, mask_rows, relative_parts, relative_residual  # noqa: F401
@@ -75,14 +75,7 @@ def hessian_reason(qp: MPCQP) -> Tensor:
             return torch.zeros(qp.n, dtype=torch.int64, device=qp.H.device)
         reason = torch.where(bad, torch.full_like(info, int(R.ILL_CONDITIONED)), torch.zeros_like(info))
         reason = torch.where(info != 0, torch.full_like(info, int(R.HESSIAN_NOT_PD)), reason).to(torch.int64)
-        return torch.where(_data_finite(qp), reason, torch.full_like(reason, int(R.NOT_FINITE)))
-
-
-def _data_finite(qp: MPCQP) -> Tensor:
-    """``(n,)`` bool: every tensor of the QP is finite."""
-    return (torch.isfinite(qp.H).flatten(1).all(-1) & torch.isfinite(qp.q).all(-1)
-            & torch.isfinite(qp.T).flatten(1).all(-1) & torch.isfinite(qp.hu).all(-1)
-            & torch.isfinite(qp.hl).all(-1) & torch.isfinite(qp.const))
+        return torch.where(data_finite(qp), reason, torch.full_like(reason, int(R.NOT_FINITE)))
 
 
 def _exact_near(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, accept_tol: float, max_iter: int = 3):
@@ -199,7 +192,7 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
         rs = torch.where(was_failed & ~passing, torch.full_like(rs, int(R.SOLVER_FAILED)), rs)
         rs = torch.where(~finite, torch.full_like(rs, int(R.SOLVER_FAILED)), rs)
         if not bool(finite.all()):
-            rs = torch.where(~finite & ~_data_finite(qp), torch.full_like(rs, int(R.NOT_FINITE)), rs)
+            rs = torch.where(~finite & ~data_finite(qp), torch.full_like(rs, int(R.NOT_FINITE)), rs)
         rs = torch.where(excluded | (capped & ~failed), pre.to(torch.int64), rs)
         rs = torch.where(ok, torch.zeros_like(rs), rs)
         status = torch.where(ok, torch.full_like(rs, int(SolveStatus.OK)),

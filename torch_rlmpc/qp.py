@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .problem import LinearMPCProblem, RowLayout
+from .tolerances import S_PSD_TOL
 from .xp import TORCH
 
 
@@ -243,6 +244,26 @@ def dense_form(xp, H, T, rho: float):
     Gd = xp.cat([xp.cat([T, -I_s], -1), xp.cat([-T, -I_s], -1), xp.cat([Z_su, -I_s], -1),
                  xp.cat([I_u, Z_us], -1), xp.cat([-I_u, Z_us], -1)], 1)
     return Hd, Gd
+
+
+# ---- the data checks before a solve, written once for torch and numpy ----------------------------
+
+def data_finite(qp, xp=TORCH, trajectory: bool = False):
+    """``(n,)`` bool: the QP's data (H, q, T, hu, hl, const; with ``trajectory`` also c, Tfull) are finite."""
+    def flat(a):
+        return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
+    ok = flat(qp.H) & flat(qp.q) & flat(qp.T) & flat(qp.hu) & flat(qp.hl) & xp.isfinite(qp.const)
+    if trajectory:
+        ok = ok & flat(qp.c) & flat(qp.Tfull)
+    return ok
+
+
+def s_psd_matrix(S, xp=TORCH):
+    """``2 S_sym + S_PSD_TOL max(2, |2 S_sym|_max) I`` for ``S (n, nx, nx)``: S counts as positive
+    semidefinite where this has a Cholesky factor."""
+    S2 = S + S.swapaxes(-1, -2)                                      # 2 S_sym
+    scale = xp.clamp_min(xp.amax(abs(S2).reshape(S2.shape[0], -1)), 2.0)
+    return S2 + (S_PSD_TOL * scale)[:, None, None] * xp.eye(S.shape[-1], S)
 
 
 # ---- the condensed QP's data from the trajectory maps, written once for torch and numpy ---------

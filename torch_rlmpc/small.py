@@ -41,12 +41,12 @@ from .kkt import QPSolution
 from .masks import active_rows, canonical_lam, pdas_mask
 from .reduced import assemble, compact, duals, compacted, condition_ok, probe_np, schur_ridge, system_parts
 from .problem import LinearMPCProblem
-from .qp import (MPCQP, condensed_costs, dense_form, inputs_of, objective_of, rows_rhs, rows_times,
-                 rows_transpose_times, slacks_of, state_rows, trajectory_of)
+from .qp import (MPCQP, condensed_costs, data_finite, dense_form, inputs_of, objective_of, rows_rhs, rows_times,
+                 rows_transpose_times, s_psd_matrix, slacks_of, state_rows, trajectory_of)
 from .result import LazyResult
 from .residuals import relative_parts
 from .xp import NP
-from .tolerances import BOUND_TOL, DAQP_INF, FAST_ACCEPT, RANK_TOL, S_PSD_TOL, SCHUR_REG
+from .tolerances import BOUND_TOL, DAQP_INF, FAST_ACCEPT
 
 SMALL_BATCH_MAX = 32
 """Largest batch solved on this path (0 turns the path off)."""
@@ -322,15 +322,10 @@ def check_data(qp: _QP) -> None:
     """Raise :class:`_Decline` unless every QP is finite and convex with a well-conditioned Hessian
     and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
     k = qp.k
-    if not (np.isfinite(qp.H).all() and np.isfinite(qp.q).all() and np.isfinite(qp.hu).all()
-            and np.isfinite(qp.hl).all() and np.isfinite(qp.const).all() and np.isfinite(qp.T).all()):
+    if not data_finite(qp, NP).all():
         raise _Decline
-    nx = k.nx
-    S = qp.theta[:, k.slices["S"]].reshape(-1, nx, nx)
-    S2 = S + S.transpose(0, 2, 1)
-    scale = np.maximum(np.abs(S2).max((-2, -1)), 2.0)
     try:
-        np.linalg.cholesky(S2 + (S_PSD_TOL * scale)[:, None, None] * np.eye(nx))
+        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx), NP))
         np.linalg.cholesky(qp.H)
     except np.linalg.LinAlgError:
         raise _Decline from None
@@ -565,7 +560,8 @@ def _daqp_dense(qp: _QP, i: int):
 
 def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
     """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
-    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``."""
+    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``. The rows whose dual
+    exceeds their slack (:func:`~torch_rlmpc.masks.active_rows`, as the torch path reads DAQP's point)."""
     import daqp
     k = qp.k
     n, m2, n_u, nz = qp.n, k.m2, k.n_u, k.n_u + k.m2
@@ -695,31 +691,6 @@ def _one_residual(qp: _QP, u, sigma, lam):
     return res, num, slack
 
 
-def _one_daqp(qp: _QP) -> Optional[np.ndarray]:
-    """DAQP's active set of one QP of a cached theta (cold, as :func:`_daqp_masks`): its working set
-    (the rows with non-zero multipliers), or None where DAQP finds no solution."""
-    import daqp
-    k = qp.k
-    m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
-    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-    Hd, Ad, lower = _daqp_dense(qp, 0)
-    upper = np.concatenate([k.ub, np.full(m2, DAQP_INF), qp.hu[0][vu], qp.hl[0][vl]])
-    qd = np.concatenate([qp.q[0], k.w])
-    x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
-    if exitflag < 1 or x is None:
-        return None
-    lam = np.asarray(info["lam"])
-    mask = np.zeros(k.m, dtype=bool)
-    rows = lam[nz:] > 0
-    nvu = int(vu.sum())
-    mask[:m2][vu] = rows[:nvu]
-    mask[m2:2 * m2][vl] = rows[nvu:]
-    mask[2 * m2:3 * m2] = lam[n_u:nz] < 0
-    mask[3 * m2:3 * m2 + n_u] = lam[:n_u] > 0
-    mask[3 * m2 + n_u:] = lam[:n_u] < 0
-    return mask
-
-
 def _one_try(qp: _QP, mask: np.ndarray):
     """The exact solve of one QP on ``mask (m,)`` and its residual:
     ``(u, sigma, lam, well, res, num, slack)`` (1-D arrays and floats)."""
@@ -750,10 +721,10 @@ def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float
         if it >= max(tries, 1):
             if not use_daqp:
                 raise _Decline
-            guess = _one_daqp(qp)
-            if guess is None:
+            guess, found = _daqp_masks(qp)
+            if not found[0]:
                 raise _Decline
-            mask = masks.normalise(qp, guess[None], xp=NP)[0]
+            mask = masks.normalise(qp, guess, xp=NP)[0]
             u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
             if not (well and res <= tol):
                 raise _Decline
