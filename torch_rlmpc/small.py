@@ -564,9 +564,9 @@ def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
     exceeds their slack (:func:`~torch_rlmpc.masks.active_rows`, as the torch path reads DAQP's point)."""
     import daqp
     k = qp.k
-    n, m2, n_u, nz = qp.n, k.m2, k.n_u, k.n_u + k.m2
+    n, m2 = qp.n, k.m2
     vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-    nvu = int(vu.sum())
+    src, sgn = _daqp_rows(k)
     mask = np.zeros((n, k.m), dtype=bool)
     found = np.zeros(n, dtype=bool)
     inf_s = np.full(m2, DAQP_INF)
@@ -577,21 +577,30 @@ def _daqp_masks(qp: _QP) -> Tuple[np.ndarray, np.ndarray]:
         x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
         if exitflag < 1 or x is None:
             continue
-        lam = np.asarray(info["lam"])
-        z_u, z_s = x[:n_u], x[n_u:]
-        full = np.zeros(k.m)
-        rows = np.maximum(lam[nz:], 0.0)
-        full[:m2][vu] = rows[:nvu]
-        full[m2:2 * m2][vl] = rows[nvu:]
-        full[2 * m2:3 * m2] = np.maximum(-lam[n_u:nz], 0.0)
-        full[3 * m2:3 * m2 + n_u] = np.maximum(lam[:n_u], 0.0)
-        full[3 * m2 + n_u:] = np.maximum(-lam[:n_u], 0.0)
-        Tu = qp.T[0 if qp.T.shape[0] == 1 else i] @ z_u
-        h = np.concatenate([qp.hu[i], qp.hl[i], k.hconst])
-        slack = h - np.concatenate([Tu - z_s, -Tu - z_s, -z_s, z_u, -z_u])
+        full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
+        z_u, z_s = x[None, :k.n_u], x[None, k.n_u:]
+        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], z_u, z_s)[0]
         mask[i] = active_rows(qp, full, slack)
         found[i] = True
     return mask, found
+
+
+def _daqp_rows(k: _Consts) -> Tuple[np.ndarray, np.ndarray]:
+    """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
+    present state rows) and its sign: ``(src (m,), sign (m,))``; absent rows read a zero sign."""
+    out = k.__dict__.get("_daqp_rows")
+    if out is None:
+        m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
+        vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+        nvu = int(vu.sum())
+        src, sgn = np.zeros(k.m, dtype=np.int64), np.zeros(k.m)
+        src[:m2][vu], sgn[:m2][vu] = nz + np.arange(nvu), 1.0
+        src[m2:2 * m2][vl], sgn[m2:2 * m2][vl] = nz + nvu + np.arange(int(vl.sum())), 1.0
+        src[2 * m2:3 * m2], sgn[2 * m2:3 * m2] = n_u + np.arange(m2), -1.0
+        src[3 * m2:3 * m2 + n_u], sgn[3 * m2:3 * m2 + n_u] = np.arange(n_u), 1.0
+        src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
+        out = k.__dict__["_daqp_rows"] = (src, sgn)
+    return out
 
 
 SMALL_TRIES = 1
@@ -604,42 +613,36 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
     """Certified exact solutions of every QP of the batch, or :class:`_Decline`.
 
     Tries the warm start (or the unconstrained solution), then DAQP's active set (without DAQP: up
-    to ``max_iter`` primal-dual active-set updates).
+    to ``max_iter`` primal-dual active-set updates). One QP of a cached theta takes the same steps on
+    the factorisations cached per active set (:func:`solve_on`) and the dense residual.
     Returns ``(u, sigma, lam, mask, residual, bound, iterations, slack)``."""
-    k = qp.k
     n = qp.n
-    mask = normalise(qp, np.zeros((n, k.m), dtype=bool) if warm is None else warm)
-    out_u = np.zeros((n, k.n_u))
-    out_s = np.zeros((n, k.m2))
-    out_l = np.zeros((n, k.m))
-    out_m = np.zeros((n, k.m), dtype=bool)
-    out_r = np.full(n, np.inf)
-    out_b = np.full(n, np.inf)
-    out_sl = np.zeros((n, k.m))
-    done = np.zeros(n, dtype=bool)
-    idx = np.arange(n)
+    mask = normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm is None else warm)
+    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
+    idx = None
     sub = qp
     iters = 0
-    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
+    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
+    # solves seen before, was measured 9% faster in learning and removed for this reason)
     for it in range(max(tries, 1)):
         iters = it + 1
         u, s, lam, well = solve_on(sub, mask)
-        res, num, slack = relative_parts(sub, u, s, lam, NP)
+        res, num, slack = _residual(sub, u, s, lam)
         passed = well & (res <= tol)
-        if passed.any():
-            j = idx[passed]
-            out_u[j], out_s[j], out_l[j], out_m[j], out_r[j], out_b[j], out_sl[j] = \
-                u[passed], s[passed], lam[passed], mask[passed], res[passed], num[passed], slack[passed]
-            done[j] = True
-        go = ~passed
-        if not go.any():
+        if passed.all():
+            pieces.append((idx, (u, s, lam, mask, res, num, slack)))
+            sub = None
             break
-        if not go.all():
-            sub, u, s, lam, slack, idx = _select(sub, go), u[go], s[go], lam[go], slack[go], idx[go]
-            mask = mask[go]
+        if passed.any():
+            go = ~passed
+            at = np.arange(n) if idx is None else idx
+            pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
+            sub, u, s, lam, slack, idx, mask = _select(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
         if it + 1 < tries:
             mask = pdas_mask(sub, u, s, lam, c, slack, xp=NP)
-    if not done.all():
+    if sub is not None:
         if not use_daqp:
             raise _Decline
         guess, found = _daqp_masks(sub)
@@ -647,14 +650,29 @@ def solve_qp(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float,
             raise _Decline
         guess = normalise(sub, guess)
         u, s, lam, well = solve_on(sub, guess)
-        res, num, slack = relative_parts(sub, u, s, lam, NP)
+        res, num, slack = _residual(sub, u, s, lam)
         if not (well & (res <= tol)).all():
             raise _Decline
-        out_u[idx], out_s[idx], out_l[idx], out_m[idx], out_r[idx], out_b[idx], out_sl[idx] = \
-            u, s, lam, guess, res, num, slack
-    if not (out_b <= FAST_ACCEPT * accept_tol).all():
+        pieces.append((idx, (u, s, lam, guess, res, num, slack)))
+    if len(pieces) == 1 and pieces[0][0] is None:
+        out = pieces[0][1]          # one piece covering the batch in order (always for one QP)
+    else:
+        out = [np.empty((n,) + p.shape[1:], dtype=p.dtype) for p in pieces[0][1]]
+        for at, parts in pieces:
+            for o, p in zip(out, parts):
+                o[at] = p
+    u, s, lam, mask, res, num, slack = out
+    if not (num <= FAST_ACCEPT * accept_tol).all():
         raise _Decline              # the scaled check decides this one (torch path)
-    return out_u, out_s, out_l, out_m, out_r, out_b, iters, out_sl
+    return u, s, lam, mask, res, num, iters, slack
+
+
+def _residual(qp: _QP, u, s, lam):
+    """:func:`torch_rlmpc.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`)."""
+    if qp.n == 1 and qp.param is not None:
+        res, num, slack = _one_residual(qp, u[0], s[0], lam[0])
+        return np.array([res]), np.array([num]), slack[None]
+    return relative_parts(qp, u, s, lam, NP)
 
 
 def _dense(p: _Param):
@@ -689,50 +707,6 @@ def _one_residual(qp: _QP, u, sigma, lam):
     if not np.isfinite(res):
         return float("inf"), float("inf"), slack
     return res, num, slack
-
-
-def _one_try(qp: _QP, mask: np.ndarray):
-    """The exact solve of one QP on ``mask (m,)`` and its residual:
-    ``(u, sigma, lam, well, res, num, slack)`` (1-D arrays and floats)."""
-    out = _solve_cached(qp, mask[None])
-    if out is None:                         # a singular system: the regularised batched solve
-        out = solve_on(_QP(**{**qp.__dict__, "param": None}), mask[None])
-    u, sigma, lam, well = (v[0] for v in out)
-    res, num, slack = _one_residual(qp, u, sigma, lam)
-    return u, sigma, lam, bool(well), res, num, slack
-
-
-def solve_one(qp: _QP, warm: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int, c: float,
-              use_daqp: bool):
-    """:func:`solve_qp` for one QP of a cached theta (``qp.n == 1``, ``qp.param`` set), with 1-D
-    arrays and the factorisations of the active sets met before (cached per theta)."""
-    k = qp.k
-    mask = normalise(qp, np.zeros((1, k.m), dtype=bool) if warm is None else warm)[0]
-    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
-    it = 0
-    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
-    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
-    # solves seen before, was measured 9% faster in learning and removed for this reason)
-    while True:
-        it += 1
-        u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
-        if well and res <= tol:
-            break
-        if it >= max(tries, 1):
-            if not use_daqp:
-                raise _Decline
-            guess, found = _daqp_masks(qp)
-            if not found[0]:
-                raise _Decline
-            mask = masks.normalise(qp, guess, xp=NP)[0]
-            u, sigma, lam, well, res, num, slack = _one_try(qp, mask)
-            if not (well and res <= tol):
-                raise _Decline
-            break
-        mask = pdas_mask(qp, u[None], sigma[None], lam[None], c, slack[None], xp=NP)[0]
-    if not num <= FAST_ACCEPT * accept_tol:
-        raise _Decline
-    return (u[None], sigma[None], lam[None], mask[None], np.array([res]), np.array([num]), it, slack[None])
 
 
 def canonical_duals(qp: _QP, lam: np.ndarray) -> np.ndarray:
@@ -853,8 +827,7 @@ def _solve_np(theta, state, action, problem, backend, warm_start):
         qp = build(th, s, a, problem)
         check_data(qp)
     warm = _warm(warm_start, qp.n, qp.k.m, backend)
-    solver = solve_one if (qp.n == 1 and qp.param is not None) else solve_qp
-    out = solver(qp, warm, backend.tol, backend.accept_tol, getattr(backend, "max_iter", 0),
+    out = solve_qp(qp, warm, backend.tol, backend.accept_tol, getattr(backend, "max_iter", 0),
                    getattr(backend, "c", 1.0), getattr(backend, "use_daqp", True))
     return qp, out
 
