@@ -1,0 +1,295 @@
+"""The small path's QPs: :mod:`torch_rlmpc.qp`'s condensed QP built in numpy, and a shared theta's cache.
+
+:class:`SmallQP` carries :class:`~torch_rlmpc.qp.MPCQP`'s field names, so the formulas written once
+over an array namespace (:mod:`torch_rlmpc.xp`) read it as they read the torch QP.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .problem import LinearMPCProblem
+from .qp import (condensed_costs, data_finite, dense_form, rows_rhs, rows_times, rows_transpose_times, s_psd_matrix,
+                 state_rows)
+from .reduced import condition_ok, probe_np
+from .xp import NP
+
+
+class Decline(Exception):
+    """This batch is not for the small path (the torch path solves it)."""
+
+
+@dataclass
+class Consts:
+    """The problem's fixed data of one QP kind (V or Q) as numpy arrays, cached on the problem."""
+
+    N: int
+    nx: int
+    nu: int
+    steps: int
+    n_u: int
+    offset: int
+    disc: np.ndarray        # (N+1,)
+    Qc: np.ndarray          # (nx, nx)
+    Rc: np.ndarray          # (nu, nu)
+    Rk: np.ndarray          # (n_u, n_u) kron(diag(2 gamma^i), R) of the free inputs
+    bidx: np.ndarray        # (nb,)
+    w: np.ndarray           # (m2,)
+    xu_f: np.ndarray        # (nb,) finite upper bounds (0 where infinite)
+    xl_f: np.ndarray
+    finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
+    all_finite: bool
+    ub: np.ndarray          # (n_u,)
+    lb: np.ndarray
+    valid: np.ndarray       # (m,) bool
+    hconst: np.ndarray      # (m2 + 2 n_u,) the right-hand sides of the nn, bu and bl rows
+    wmax: float             # max |w| (0 without slacks)
+    all_valid: bool
+    m2: int
+    m: int
+    rho: float
+    slices: dict
+    tidx: np.ndarray        # (N+1, steps): which power A^k B is block (i, j) of T (N: zero)
+    layout: object          # the RowLayout
+    bounded: tuple
+    tensors: tuple          # w, ub, lb as tensors
+
+
+def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
+    key = ("small", fixed)
+    c = pb._cache.get(key)
+    if c is not None:
+        return c
+    N, nx, nu = pb.horizon, pb.nx, pb.nu
+    steps = N - 1 if fixed else N
+    disc = pb.gamma ** np.arange(N + 1, dtype=np.float64)
+    offset = 1 if fixed else 0
+    Rc = np.array(pb.input_cost, dtype=np.float64)
+    bidx = np.array(pb.bounded, dtype=np.int64)
+    nb = len(bidx)
+    w = (disc[:N, None] * np.array(pb.slack_weight)[bidx][None, :]).reshape(N * nb)
+    xl, xu = np.array(pb.x_lower)[bidx], np.array(pb.x_upper)[bidx]
+    layout = pb.rows(fixed)
+    c = Consts(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, disc=disc,
+                Qc=np.array(pb.state_cost, dtype=np.float64), Rc=Rc,
+                Rk=np.kron(np.diag(2.0 * disc[offset:N]), Rc) if steps else np.zeros((0, 0)),
+                bidx=bidx, w=w, xu_f=np.where(np.isfinite(xu), xu, 0.0), xl_f=np.where(np.isfinite(xl), xl, 0.0),
+                finite=(np.isfinite(xu), np.isfinite(xl)), all_finite=bool(np.isfinite(xu).all() and np.isfinite(xl).all()),
+                ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
+                valid=np.array(layout.valid),
+                wmax=float(np.abs(w).max()) if w.size else 0.0,
+                hconst=rows_rhs(NP, np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
+                                np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
+                                np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
+                all_valid=all(layout.valid), m2=layout.m2, m=layout.m,
+                rho=float(pb.slack_ridge), slices=dict(pb.param_slices), layout=layout,
+                tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
+                               for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
+                tensors=(torch.from_numpy(w.copy()), torch.from_numpy(np.tile(np.array(pb.u_upper), steps)),
+                         torch.from_numpy(np.tile(np.array(pb.u_lower), steps))))
+    pb._cache[key] = c
+    return c
+
+
+@dataclass
+class SmallQP:
+    """The condensed QP in numpy (:class:`torch_rlmpc.qp.MPCQP`'s fields). Arrays of the parameters
+    alone (``H``, ``T``, ``Tfull``) have a leading dimension of 1 when the batch shares one theta."""
+
+    H: np.ndarray           # (n1, n_u, n_u)
+    q: np.ndarray           # (n, n_u)
+    const: np.ndarray       # (n,)
+    T: np.ndarray           # (n1, m2, n_u)
+    hu: np.ndarray          # (n, m2)
+    hl: np.ndarray          # (n, m2)
+    c: np.ndarray           # (n, N+1, nx)
+    Tfull: np.ndarray       # (n1, N+1, nx, n_u)
+    const_rows: np.ndarray  # (n1, m2) bool: rows that do not depend on u
+    k: Consts
+    theta: np.ndarray       # (n1, p)
+    action: Optional[np.ndarray]
+    param: Optional["Param"] = None   # the shared theta's cache, when built from it
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[0]
+
+    # the fields and row products of :class:`~torch_rlmpc.qp.MPCQP` that the shared formulas read
+    w = property(lambda self: self.k.w)
+    rho = property(lambda self: self.k.rho)
+    ub = property(lambda self: self.k.ub)
+    lb = property(lambda self: self.k.lb)
+    valid = property(lambda self: self.k.valid)
+    all_valid = property(lambda self: self.k.all_valid)
+    m2 = property(lambda self: self.k.m2)
+    nu = property(lambda self: self.k.n_u)
+    layout = property(lambda self: self.k.layout)
+    has_up = property(lambda self: self.k.valid[:self.k.m2])
+    has_lo = property(lambda self: self.k.valid[self.k.m2:2 * self.k.m2])
+
+    def constant_rows(self) -> np.ndarray:
+        return self.const_rows
+
+    def h(self) -> np.ndarray:
+        return rows_rhs(NP, self.hu, self.hl, self.k.ub, self.k.lb)
+
+    def G_times(self, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        return rows_times(NP, self.T, u, sigma)
+
+    def GT_times(self, lam: np.ndarray):
+        return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
+
+
+def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> SmallQP:
+    """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
+    and ``action (n, nu)`` or None. The trajectory maps by powers of A (one batched product per
+    step, not :func:`torch_rlmpc.qp.build_qp`'s differentiable recursion), then the same
+    :func:`~torch_rlmpc.qp.condensed_costs` and :func:`~torch_rlmpc.qp.state_rows`."""
+    k = consts(pb, action is not None)
+    N, nx, nu, n_u, off = k.N, k.nx, k.nu, k.n_u, k.offset
+    n1, n = theta.shape[0], state.shape[0]
+    sl = k.slices
+    A = theta[:, sl["A"]].reshape(n1, nx, nx)
+    Bm = theta[:, sl["B"]].reshape(n1, nx, nu)
+    bvec = theta[:, sl["b"]]
+    S = theta[:, sl["S"]].reshape(n1, nx, nx)
+    f = theta[:, sl["f"]]
+    fx, fu = f[:, :nx], f[:, nx:]
+    # powers P_i = A^i; x_i = P_i s + sum_{j<i} P_j b + sum_{t<i} P_{i-1-t} B u_t
+    P = np.empty((n1, N + 1, nx, nx))
+    P[:, 0] = np.eye(nx)
+    for i in range(N):
+        P[:, i + 1] = A @ P[:, i]
+    AB = np.concatenate([P[:, :N] @ Bm[:, None], np.zeros((n1, 1, nx, nu))], axis=1)     # (n1, N+1, nx, nu)
+    Tfull = AB[:, k.tidx].transpose(0, 1, 3, 2, 4).reshape(n1, N + 1, nx, n_u)
+    Pb = np.matmul(P[:, :N], bvec[:, None, :, None])[..., 0]                          # (n1, N, nx)
+    cb = np.concatenate([np.zeros((n1, 1, nx)), np.cumsum(Pb, axis=1)], axis=1)
+    c = np.matmul(P, state[:, None, :, None])[..., 0] + cb                          # (n, N+1, nx)
+    if action is not None:
+        c[:, 1:] += np.matmul(AB[:, :N], action[:, None, :, None])[..., 0]
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
+                                  k.Rk[None] if k.steps else None, k.disc, off)
+    bidx = k.bidx
+    x_up = k.xu_f + theta[:, sl["x_ub"]][:, bidx]
+    x_lo = k.xl_f + theta[:, sl["x_lb"]][:, bidx]
+    T, hu, hl = state_rows(NP, Ts, cs, x_up, x_lo, bidx, None if k.all_finite else k.finite)
+    return SmallQP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
+               const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
+
+
+PARAM_CACHE = 8
+"""Parameter sets whose QP data are kept per problem and QP kind (the policy and update solves of a run share one)."""
+
+
+MASK_CACHE = 512
+"""Active sets whose factorised reduced KKT system is kept per parameter set."""
+
+
+@dataclass
+class Param:
+    """The QP data of one theta that do not depend on the state (and action), and affine maps
+    ``e -> data`` for those that do (``e = s`` for V, ``e = [s; a]`` for Q): the QP data are affine
+    in ``e`` and the constant quadratic, so ``c = c0 + e Ce`` etc. hold exactly (to rounding)."""
+
+    qp0: SmallQP                # the QP at e = 0 (H, T, Tfull, const_rows with a leading 1)
+    Ce: np.ndarray          # (ne, (N+1) nx)
+    Qe: np.ndarray          # (ne, n_u)
+    Hue: np.ndarray         # (ne, m2)
+    Hle: np.ndarray         # (ne, m2)
+    Kq: np.ndarray          # (ne, ne)
+    kl: np.ndarray          # (ne,)
+    declined: bool          # the data checks failed (the torch path owns this theta)
+    ops: dict               # active set (bytes) -> _Operator
+    daqp: Optional[tuple] = None   # DAQP's form of the theta part (see _daqp_dense)
+    tensors: Optional[tuple] = None   # H, T, Tfull as tensors (see _theta_tensors)
+    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs
+    dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
+    cr: Optional[np.ndarray] = None   # indices of the constant state rows
+
+
+def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param:
+    store = pb._cache.setdefault(("small-param", fixed), {})
+    key = theta1.tobytes()
+    hit = store.get(key)
+    if hit is not None:
+        return hit
+    k = consts(pb, fixed)
+    nx, nu = k.nx, k.nu
+    ne = nx + (nu if fixed else 0)
+    E = np.concatenate([np.zeros((1, ne)), np.eye(ne)], 0)
+    qb = build(theta1, E[:, :nx], E[:, nx:] if fixed else None, pb)
+    flat_c = qb.c.reshape(ne + 1, -1)
+    qp0 = SmallQP(H=qb.H, q=qb.q[:1], const=qb.const[:1], T=qb.T, hu=qb.hu[:1], hl=qb.hl[:1], c=qb.c[:1],
+              Tfull=qb.Tfull, const_rows=qb.const_rows, k=k, theta=theta1, action=None if not fixed else qb.action[:1])
+    # the constant's quadratic part from the state map: x_i = c0_i + e Ce_i
+    N = k.N
+    Ce = (flat_c[1:] - flat_c[:1])                                      # (ne, (N+1) nx)
+    Ci = Ce.reshape(ne, N + 1, nx).transpose(1, 0, 2)                   # (N+1, ne, nx)
+    S = theta1[0, k.slices["S"]].reshape(nx, nx)
+    S_sym = 0.5 * (S + S.T)
+    Kq = np.einsum("i,iak,kl,ibl->ab", k.disc[:N], Ci[:N], k.Qc, Ci[:N]) + k.disc[N] * Ci[N] @ S_sym @ Ci[N].T
+    if fixed:
+        Kq[nx:, nx:] += k.Rc
+    c1 = qb.const[1:] - qb.const[0]                                     # const(e_j) - k0 = kl_j + K_jj
+    p = Param(cr=np.flatnonzero(qb.const_rows[0]), qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
+               Kq=Kq, kl=c1 - np.diagonal(Kq), declined=False, ops={})
+    try:
+        check_data(qp0)
+    except Decline:
+        p.declined = True
+    if len(store) >= PARAM_CACHE:
+        store.pop(next(iter(store)))
+    store[key] = p
+    return p
+
+
+def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> SmallQP:
+    """The QPs of a batch sharing the theta of ``p``: ``state (n, nx)``, ``action (n, nu)`` or None."""
+    q0 = p.qp0
+    e = state if action is None else np.concatenate([state, action], -1)
+    n = e.shape[0]
+    const = q0.const + e @ p.kl + ((e @ p.Kq) * e).sum(-1)
+    return SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
+               c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
+               const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
+
+
+def check_data(qp: SmallQP) -> None:
+    """Raise :class:`Decline` unless every QP is finite and convex with a well-conditioned Hessian
+    and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
+    k = qp.k
+    if not data_finite(qp, NP).all():
+        raise Decline
+    try:
+        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx), NP))
+        np.linalg.cholesky(qp.H)
+    except np.linalg.LinAlgError:
+        raise Decline from None
+    n_u = k.n_u
+    if n_u:
+        p = probe_np(n_u)
+        y = np.linalg.solve(qp.H, np.broadcast_to(p, qp.H.shape[:-1])[..., None])[..., 0]
+        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1), xp=NP).all():
+            raise Decline
+
+
+def select_qp(qp: SmallQP, j: np.ndarray) -> SmallQP:
+    shared = qp.H.shape[0] == 1 and qp.n != 1
+    pj = slice(None) if shared else j
+    return SmallQP(H=qp.H[pj], q=qp.q[j], const=qp.const[j], T=qp.T[pj], hu=qp.hu[j], hl=qp.hl[j], c=qp.c[j],
+               Tfull=qp.Tfull[pj], const_rows=qp.const_rows[pj], k=qp.k, theta=qp.theta[pj],
+               action=None if qp.action is None else qp.action[j], param=qp.param)
+
+
+def dense_of(p: Param):
+    """``(Hd (nz, nz), Gd (m, nz))``: the theta's QP in dense form (absent rows zero), cached."""
+    if p.dense is None:
+        qp = p.qp0
+        Hd, Gd = dense_form(NP, qp.H, qp.T, qp.k.rho)
+        Gd = Gd[0]
+        Gd[~qp.k.valid] = 0.0
+        p.dense = (Hd[0], np.ascontiguousarray(Gd))
+    return p.dense

@@ -1,0 +1,369 @@
+"""The small path's solves: exact solves on active sets (the reduced system of :mod:`torch_rlmpc.reduced`,
+factorised by numpy and LAPACK), DAQP's active sets, and the loop that certifies a batch or declines it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+
+from . import masks
+from .masks import active_rows, pdas_mask
+from .reduced import assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge, system_parts
+from .qp import dense_form, rows_times
+from .residuals import relative_parts
+from .small_qp import MASK_CACHE, Consts, Decline, Param, SmallQP, dense_of, select_qp
+from .tolerances import DAQP_INF, FAST_ACCEPT
+from .xp import NP
+
+
+def normalise(qp: SmallQP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> np.ndarray:
+    """:func:`torch_rlmpc.kkt.normalise` (without the half mode): ``(n, m)`` bool."""
+    if score is None and qp.n == 1 and qp.param is not None:
+        # a warm start of one QP: the result depends on the mask and the signs of the constant rows only
+        cr = qp.const_rows[0]
+        key = mask.tobytes() + (qp.hu[0][cr] < 0).tobytes() + (qp.hl[0][cr] < 0).tobytes()
+        out = qp.param.norm.get(key)
+        if out is None:
+            out = masks.normalise(qp, mask, xp=NP)
+            if len(qp.param.norm) >= MASK_CACHE:
+                qp.param.norm.pop(next(iter(qp.param.norm)))
+            qp.param.norm[key] = out
+        return out
+    return masks.normalise(qp, mask, score, xp=NP)
+
+
+def solve_on(qp: SmallQP, mask: np.ndarray):
+    """The exact solution on the active sets ``mask (n, m)``: ``(u, sigma, lam, well (n,) bool)``.
+
+    The reduced system of :mod:`torch_rlmpc.reduced` (:func:`~torch_rlmpc.reduced.system_parts`,
+    :func:`~torch_rlmpc.reduced.compact`, :func:`~torch_rlmpc.reduced.assemble`, the same ridge and
+    condition estimate), factorised by numpy's batched LU solves. ``well``: the Schur complement of
+    the equality rows is well conditioned; where it is not, the point is meaningless."""
+    if qp.n == 1 and qp.param is not None:
+        out = _solve_cached(qp, mask)
+        if out is not None:
+            return out
+    n = qp.n
+    sy = system_parts(qp, mask, xp=NP)
+    Hp, qv = sy.Hp, sy.qv
+    order, valid, kmax = compact(sy.E, NP)
+    if kmax == 0:
+        u = np.linalg.solve(Hp, -qv[..., None])[..., 0]
+        mu = np.zeros_like(sy.E)
+        well = np.ones(n, dtype=bool)
+    else:
+        Cc, dc = compacted(sy, order, valid, NP)                         # (n, kmax, n_u), (n, kmax)
+        Y = np.linalg.solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
+        y0, W = Y[..., :1], Y[..., 1:]                                   # Hp^-1 (-qv), Hp^-1 Cc'
+        Sm = Cc @ W
+        ii = np.arange(kmax)
+        Sm[:, ii, ii] += 1.0 - valid
+        rhs = valid * (Cc @ y0)[..., 0] - dc
+        p = probe_np(kmax) * valid
+        bad = np.zeros(n, dtype=bool)
+        try:
+            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))         # (n, kmax, 2)
+        except np.linalg.LinAlgError:
+            for i in range(n):
+                try:
+                    np.linalg.cholesky(Sm[i])
+                    np.linalg.solve(Sm[i], rhs[i])
+                except np.linalg.LinAlgError:
+                    bad[i] = True
+            Sm[:, ii, ii] += schur_ridge(Sm, bad, valid, NP)
+            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
+        muc = Z[..., 0]
+        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, (p * Z[..., 1]).sum(-1), (p * p).sum(-1), NP)
+                | (valid[:, 0] == 0)) & ~bad
+        u = (y0 - W @ muc[..., None])[..., 0]
+        mu = NP.put_cols(sy.E, order, muc * valid)
+    sigma, lam = assemble(qp, sy, u, mu, NP)
+    return u, sigma, lam, well & np.isfinite(u).all(-1)
+
+
+@dataclass
+class _Operator:
+    """The reduced KKT system of one active set of one theta, factorised (see :func:`solve_on`)."""
+
+    up: np.ndarray          # (m2,) bool, and lo, bu, bl likewise
+    lo: np.ndarray
+    bu: np.ndarray
+    bl: np.ndarray
+    pen: np.ndarray         # (m2,) float
+    eqs: np.ndarray         # (m2,) float
+    r: np.ndarray           # (m2, n_u) signed T rows
+    rp: np.ndarray          # (n_u, m2) r' diag(pen)
+    LH: np.ndarray          # Cholesky factor of Hp
+    s_idx: np.ndarray       # equality-mode state rows
+    b_idx: np.ndarray       # held input bounds
+    C: np.ndarray           # (k, n_u) the equality rows
+    bval: np.ndarray        # (len(b_idx),) their bound values
+    W: np.ndarray           # (n_u, k) Hp^-1 C'
+    LS: Optional[np.ndarray]  # Cholesky factor of the Schur complement C Hp^-1 C'
+    well: bool
+    p_idx: np.ndarray       # penalty-mode state rows, and where their data and duals sit:
+    p_pos: np.ndarray       # ... their right-hand side in [hu; hl]
+    pos_pen: np.ndarray     # ... their dual in lam
+    rpp: np.ndarray         # (n_u, len(p_idx)) their signed T rows, transposed
+    w_p: np.ndarray         # their weights
+    s_pos: np.ndarray       # the equality rows' right-hand side in [hu; hl]
+    pos_side: np.ndarray    # ... their dual in lam (up or lo block)
+    pos_nn: np.ndarray      # ... their nonnegativity row in lam
+    pos_b: np.ndarray       # the held input bounds' duals in lam
+    d0: np.ndarray          # (k,) the equality rows' right-hand sides with the state rows' left 0
+    lam0: np.ndarray        # (m,) the duals' constant part (w on free rows' nn, on equality rows' nn, on penalty rows)
+
+
+def _operator(p: "Param", mask: np.ndarray) -> Optional[_Operator]:
+    """The factorised system of active set ``mask (m,)`` for the theta of ``p`` (cached); None where a
+    factorisation fails (a degenerate set: the vectorised :func:`solve_on` regularises it)."""
+    key = mask.tobytes()
+    op = p.ops.get(key, False)
+    if op is not False:
+        return op
+    from scipy.linalg import lapack
+    qp = p.qp0
+    k = qp.k
+    m2, n_u = k.m2, k.n_u
+    sy = system_parts(qp, mask[None], xp=NP)
+    up, lo, bu, bl, pen, eqs, r = sy.up[0], sy.lo[0], sy.bu[0], sy.bl[0], sy.pen[0], sy.eqs[0], sy.r[0]
+    e_idx = np.flatnonzero(sy.E[0])                     # the equality rows (state rows, then input bounds)
+    s_idx, b_idx = e_idx[e_idx < m2], e_idx[e_idx >= m2] - m2
+    C, bval = sy.C[0][e_idx], sy.d[0][m2 + b_idx]
+    LH, info = lapack.dpotrf(sy.Hp[0], lower=1, clean=1)
+    op = None
+    if info == 0:
+        W, _ = lapack.dpotrs(LH, C.T.copy(), lower=1) if C.shape[0] else (np.zeros((n_u, 0)), 0)
+        LS, well = None, True
+        if C.shape[0]:
+            Sm = C @ W
+            LS, info_s = lapack.dpotrf(Sm, lower=1, clean=1)
+            if info_s == 0:
+                pr = probe_np(C.shape[0])
+                y, _ = lapack.dpotrs(LS, pr, lower=1)
+                well = bool(condition_ok(np.diagonal(Sm)[None], np.array([pr @ y]), pr @ pr, NP)[0])
+            else:
+                LS = None
+        if LS is not None or not C.shape[0]:
+            # reduced.duals in index form: its constant part (sigma = 0, mu = 0) and where mu and
+            # the penalty rows' slacks enter
+            lam0 = duals(qp, sy, np.zeros((1, m2)), np.zeros((1, m2 + n_u)), NP)[0]
+            p_idx = np.flatnonzero(pen)
+            lo_i = lo.astype(np.int64)
+            pos_pen = p_idx + m2 * lo_i[p_idx]
+            op = _Operator(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, rp=(r * pen[:, None]).T, LH=LH,
+                           s_idx=s_idx, b_idx=b_idx, C=C, bval=bval, W=W, LS=LS, well=well,
+                           p_idx=p_idx, p_pos=p_idx + m2 * lo_i[p_idx], pos_pen=pos_pen,
+                           rpp=np.ascontiguousarray(r[p_idx].T), w_p=k.w[p_idx],
+                           s_pos=s_idx + m2 * lo_i[s_idx], pos_side=s_idx + m2 * lo_i[s_idx], pos_nn=2 * m2 + s_idx,
+                           pos_b=np.where(bl[b_idx], 3 * m2 + n_u + b_idx, 3 * m2 + b_idx),
+                           d0=np.concatenate([np.zeros(len(s_idx)), bval]), lam0=lam0)
+    if len(p.ops) >= MASK_CACHE:
+        p.ops.pop(next(iter(p.ops)))
+    p.ops[key] = op
+    return op
+
+
+def _solve_cached(qp: SmallQP, mask: np.ndarray):
+    """:func:`solve_on` for one QP of a cached theta, by its cached factorisation; None if there is none."""
+    op = _operator(qp.param, mask[0])
+    if op is None:
+        return None
+    k = qp.k
+    h_ul = np.concatenate([qp.hu[0], qp.hl[0]])
+    q = qp.q[0]
+    if op.p_idx.size:
+        hr_p = h_ul[op.p_pos]
+        q = q + op.rpp @ (op.w_p - k.rho * hr_p)
+    y0 = _potrs(op.LH, -q)
+    ns = op.s_idx.size
+    if op.LS is not None:
+        d = op.d0.copy()
+        d[:ns] = h_ul[op.s_pos]
+        mu_c = _potrs(op.LS, op.C @ y0 - d)
+        u = y0 - op.W @ mu_c
+    else:
+        mu_c = op.d0
+        u = y0
+    lam = op.lam0.copy()
+    sigma = np.zeros(k.m2)
+    if ns:
+        lam[op.pos_side] = mu_c[:ns]
+        lam[op.pos_nn] -= mu_c[:ns]
+    if op.b_idx.size:
+        lam[op.pos_b] = mu_c[ns:]
+    if op.p_idx.size:
+        sp = op.r[op.p_idx] @ u - hr_p
+        sigma[op.p_idx] = sp
+        lam[op.pos_pen] += k.rho * sp
+    return u[None], sigma[None], lam[None], np.array([op.well and bool(np.isfinite(u).all())])
+
+
+def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.linalg import lapack
+    x, _ = lapack.dpotrs(L, b, lower=1)
+    return x
+
+
+def _daqp_dense(qp: SmallQP, i: int):
+    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's :class:`Param`):
+    :func:`~torch_rlmpc.qp.dense_form`'s Hessian and state rows.
+
+    The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
+    general rows (absent ones left out)."""
+    if qp.param is not None and qp.param.daqp is not None:
+        return qp.param.daqp
+    k = qp.k
+    m2 = k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    pi = 0 if qp.H.shape[0] == 1 else i
+    Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
+    Hd, Gd = Hd[0], Gd[0]
+    Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
+    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
+    out = (Hd, Ad, lower)
+    if qp.param is not None:
+        qp.param.daqp = out
+    return out
+
+
+def _daqp_masks(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
+    """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
+    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``. The rows whose dual
+    exceeds their slack (:func:`~torch_rlmpc.masks.active_rows`, as the torch path reads DAQP's point)."""
+    import daqp
+    k = qp.k
+    n, m2 = qp.n, k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    src, sgn = _daqp_rows(k)
+    mask = np.zeros((n, k.m), dtype=bool)
+    found = np.zeros(n, dtype=bool)
+    inf_s = np.full(m2, DAQP_INF)
+    for i in range(n):
+        Hd, Ad, lower = _daqp_dense(qp, i)
+        upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
+        qd = np.concatenate([qp.q[i], k.w])
+        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
+        if exitflag < 1 or x is None:
+            continue
+        full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
+        z_u, z_s = x[None, :k.n_u], x[None, k.n_u:]
+        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], z_u, z_s)[0]
+        mask[i] = active_rows(qp, full, slack)
+        found[i] = True
+    return mask, found
+
+
+def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray]:
+    """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
+    present state rows) and its sign: ``(src (m,), sign (m,))``; absent rows read a zero sign."""
+    out = k.__dict__.get("_daqp_rows")
+    if out is None:
+        m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
+        vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+        nvu = int(vu.sum())
+        src, sgn = np.zeros(k.m, dtype=np.int64), np.zeros(k.m)
+        src[:m2][vu], sgn[:m2][vu] = nz + np.arange(nvu), 1.0
+        src[m2:2 * m2][vl], sgn[m2:2 * m2][vl] = nz + nvu + np.arange(int(vl.sum())), 1.0
+        src[2 * m2:3 * m2], sgn[2 * m2:3 * m2] = n_u + np.arange(m2), -1.0
+        src[3 * m2:3 * m2 + n_u], sgn[3 * m2:3 * m2 + n_u] = np.arange(n_u), 1.0
+        src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
+        out = k.__dict__["_daqp_rows"] = (src, sgn)
+    return out
+
+
+SMALL_TRIES = 1
+"""Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
+goes to DAQP (measured: see the README's speed section)."""
+
+
+def solve_qp(qp: SmallQP, warm: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int, c: float,
+             use_daqp: bool):
+    """Certified exact solutions of every QP of the batch, or :class:`Decline`.
+
+    Tries the warm start (or the unconstrained solution), then DAQP's active set (without DAQP: up
+    to ``max_iter`` primal-dual active-set updates). One QP of a cached theta takes the same steps on
+    the factorisations cached per active set (:func:`solve_on`) and the dense residual.
+    Returns ``(u, sigma, lam, mask, residual, bound, iterations, slack)``."""
+    n = qp.n
+    mask = normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm is None else warm)
+    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
+    idx = None
+    sub = qp
+    iters = 0
+    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
+    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
+    # solves seen before, was measured 9% faster in learning and removed for this reason)
+    for it in range(max(tries, 1)):
+        iters = it + 1
+        u, s, lam, well = solve_on(sub, mask)
+        res, num, slack = _residual(sub, u, s, lam)
+        passed = well & (res <= tol)
+        if passed.all():
+            pieces.append((idx, (u, s, lam, mask, res, num, slack)))
+            sub = None
+            break
+        if passed.any():
+            go = ~passed
+            at = np.arange(n) if idx is None else idx
+            pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
+            sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
+        if it + 1 < tries:
+            mask = pdas_mask(sub, u, s, lam, c, slack, xp=NP)
+    if sub is not None:
+        if not use_daqp:
+            raise Decline
+        guess, found = _daqp_masks(sub)
+        if not found.all():
+            raise Decline
+        guess = normalise(sub, guess)
+        u, s, lam, well = solve_on(sub, guess)
+        res, num, slack = _residual(sub, u, s, lam)
+        if not (well & (res <= tol)).all():
+            raise Decline
+        pieces.append((idx, (u, s, lam, guess, res, num, slack)))
+    if len(pieces) == 1 and pieces[0][0] is None:
+        out = pieces[0][1]          # one piece covering the batch in order (always for one QP)
+    else:
+        out = [np.empty((n,) + p.shape[1:], dtype=p.dtype) for p in pieces[0][1]]
+        for at, parts in pieces:
+            for o, p in zip(out, parts):
+                o[at] = p
+    u, s, lam, mask, res, num, slack = out
+    if not (num <= FAST_ACCEPT * accept_tol).all():
+        raise Decline              # the scaled check decides this one (torch path)
+    return u, s, lam, mask, res, num, iters, slack
+
+
+def _residual(qp: SmallQP, u, s, lam):
+    """:func:`torch_rlmpc.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`)."""
+    if qp.n == 1 and qp.param is not None:
+        res, num, slack = _one_residual(qp, u[0], s[0], lam[0])
+        return np.array([res]), np.array([num]), slack[None]
+    return relative_parts(qp, u, s, lam, NP)
+
+
+def _one_residual(qp: SmallQP, u, sigma, lam):
+    """:func:`torch_rlmpc.residuals.relative_parts` of one QP of a cached theta, on 1-D arrays and the
+    dense form (the same terms; 68 vs 160 us per call measured on a loaded machine, the single QP's
+    hot loop): ``(res, numerator, slack (m,))`` as floats and an array."""
+    k = qp.k
+    Hd, Gd = dense_of(qp.param)
+    z = np.concatenate([u, sigma])
+    qd = np.concatenate([qp.q[0], k.w])
+    r = Hd @ z + qd + lam @ Gd
+    h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])      # qp.h()[0], in one call
+    slack = h - Gd @ z
+    num = max(float(np.abs(r).max()) if r.size else 0.0, -float(slack.min()), -float(lam.min()),
+              abs(float(lam @ slack)), 0.0)
+    if not k.all_valid:                     # a dual on an absent row (Gd's zero rows) is an error
+        num = max(num, float(np.abs(lam[~k.valid]).max()))
+    scale = 1.0 + max(float(np.abs(qd).max()) if qd.size else 0.0, 0.0) + float(np.abs(h).max()) \
+        + float(np.abs(lam).max())
+    res = num / scale
+    if not np.isfinite(res):
+        return float("inf"), float("inf"), slack
+    return res, num, slack
