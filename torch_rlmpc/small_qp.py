@@ -46,7 +46,6 @@ class Consts:
     lb: np.ndarray
     valid: np.ndarray       # (m,) bool
     hconst: np.ndarray      # (m2 + 2 n_u,) the right-hand sides of the nn, bu and bl rows
-    wmax: float             # max |w| (0 without slacks)
     all_valid: bool
     m2: int
     m: int
@@ -80,7 +79,6 @@ def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
                 finite=(np.isfinite(xu), np.isfinite(xl)), all_finite=bool(np.isfinite(xu).all() and np.isfinite(xl).all()),
                 ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
                 valid=np.array(layout.valid),
-                wmax=float(np.abs(w).max()) if w.size else 0.0,
                 hconst=rows_rhs(NP, np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
                                 np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
                                 np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
