@@ -241,6 +241,7 @@ def _daqp_masks(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
     mask = np.zeros((n, k.m), dtype=bool)
     found = np.zeros(n, dtype=bool)
     inf_s = np.full(m2, DAQP_INF)
+    Gd = dense_of(qp.param)[1] if qp.param is not None else None      # G z in one product (absent rows 0)
     for i in range(n):
         Hd, Ad, lower = _daqp_dense(qp, i)
         upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
@@ -249,8 +250,9 @@ def _daqp_masks(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
         if exitflag < 1 or x is None:
             continue
         full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
-        z_u, z_s = x[None, :k.n_u], x[None, k.n_u:]
-        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], z_u, z_s)[0]
+        Gz = Gd @ x if Gd is not None else rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u],
+                                                       x[None, k.n_u:])[0]
+        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - Gz
         mask[i] = active_rows(qp, full, slack)
         found[i] = True
     return mask, found
