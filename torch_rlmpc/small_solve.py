@@ -304,7 +304,7 @@ def solve_qp(qp: SmallQP, warm: Optional[np.ndarray], tol: float, accept_tol: fl
         u, s, lam, well = solve_on(sub, mask)
         res, num, slack = _residual(sub, u, s, lam)
         passed = well & (res <= tol)
-        if passed.all():
+        if _all(passed):
             pieces.append((idx, (u, s, lam, mask, res, num, slack)))
             sub = None
             break
@@ -335,9 +335,14 @@ def solve_qp(qp: SmallQP, warm: Optional[np.ndarray], tol: float, accept_tol: fl
             for o, p in zip(out, parts):
                 o[at] = p
     u, s, lam, mask, res, num, slack = out
-    if not (num <= FAST_ACCEPT * accept_tol).all():
+    if not _all(num <= FAST_ACCEPT * accept_tol):
         raise Decline              # the scaled check decides this one (torch path)
     return u, s, lam, mask, res, num, iters, slack
+
+
+def _all(b: np.ndarray) -> bool:
+    """``b.all()`` for a (n,) bool array, without numpy's reduction machinery for one QP (its hot loop)."""
+    return bool(b[0]) if b.shape[0] == 1 else bool(b.all())
 
 
 def _residual(qp: SmallQP, u, s, lam):
