@@ -214,6 +214,9 @@ def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param
     hit = store.get(key)
     if hit is not None:
         return hit
+    # the cache owns its theta: the caller's array may view a tensor that is edited in place later,
+    # and the entry is found again by value (the key), so it must keep the values it was built from
+    theta1 = np.array(theta1, dtype=np.float64, copy=True)
     k = consts(pb, fixed)
     nx, nu = k.nx, k.nu
     ne = nx + (nu if fixed else 0)
