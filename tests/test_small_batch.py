@@ -75,7 +75,7 @@ def weakly_active(res) -> Tensor:
     weak = (on & (sol.lam.abs() <= 1e-9)).any(-1)
     # a constant state row on its bound (x_1 in Q(s, pi(s))): its bound row and its slack's row
     # coincide, any split of their dual is optimal, and the value has one-sided derivatives there
-    up, lo = kkt._on_bound(res.qp)
+    up, lo = kkt.on_bound(res.qp)
     return weak | (up | lo).any(-1)
 
 

@@ -19,6 +19,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .problem import LinearMPCProblem, RowLayout
+from .tolerances import S_PSD_TOL
+from .xp import TORCH
 
 
 @dataclass
@@ -101,29 +103,19 @@ class MPCQP:
 
     def h(self) -> Tensor:
         """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""
-        n = self.n
-        zeros = self.hu.new_zeros(n, self.m2)
-        return torch.cat([self.hu, self.hl, zeros, self.ub.expand(n, -1), -self.lb.expand(n, -1)], dim=-1)
+        return rows_rhs(TORCH, self.hu, self.hl, self.ub, self.lb)
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
         """``G z`` for ``z = [u, sigma]``: ``(n, m)`` (absent rows included, as if they existed)."""
-        Tu = (self.T @ u.unsqueeze(-1)).squeeze(-1)
-        return torch.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], dim=-1)
+        return rows_times(TORCH, self.T, u, sigma)
 
     def GT_times(self, lam: Tensor) -> Tuple[Tensor, Tensor]:
         """``G' lam`` split into its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
-        m2, nu = self.m2, self.nu
-        lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
-        lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
-        gu = ((lup - llo).unsqueeze(-2) @ self.T).squeeze(-2) + lbu - lbl
-        gs = -lup - llo - lnn
-        return gu, gs
+        return rows_transpose_times(self.T, lam, self.m2, self.nu)
 
     def objective(self, u: Tensor, sigma: Tensor) -> Tensor:
         """The QP objective (ridge and constant included) at ``(u, sigma)``: ``(n,)``."""
-        quad = 0.5 * (u.unsqueeze(-2) @ self.H @ u.unsqueeze(-1)).view(-1)
-        return (quad + (self.q * u).sum(-1) + (self.w * sigma).sum(-1)
-                + 0.5 * self.rho * (sigma * sigma).sum(-1) + self.const)
+        return objective_of(self.H, self.q, self.w, self.rho, self.const, u, sigma)
 
     def lagrangian(self, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
         """``L = objective + lam' (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
@@ -155,23 +147,8 @@ class MPCQP:
         back). Returns ``Hd (n, nz, nz)``, ``qd (n, nz)``, ``Gd (n, m_valid, nz)``, ``hd (n, m_valid)``
         (the constant is left out; add ``const``).
         """
-        n, nu, m2 = self.n, self.nu, self.m2
-        dt, dev = self.H.dtype, self.H.device
-        Hd = torch.zeros(n, nu + m2, nu + m2, dtype=dt, device=dev)
-        Hd[:, :nu, :nu] = self.H
-        Hd[:, nu:, nu:] = self.rho * torch.eye(m2, dtype=dt, device=dev)
+        Hd, Gd = dense_form(TORCH, self.H, self.T, self.rho)
         qd = torch.cat([self.q, self.w], dim=-1)
-        I_s = torch.eye(m2, dtype=dt, device=dev).expand(n, m2, m2)
-        I_u = torch.eye(nu, dtype=dt, device=dev).expand(n, nu, nu)
-        Z_su = torch.zeros(n, m2, nu, dtype=dt, device=dev)
-        Z_us = torch.zeros(n, nu, m2, dtype=dt, device=dev)
-        Gd = torch.cat([
-            torch.cat([self.T, -I_s], -1),
-            torch.cat([-self.T, -I_s], -1),
-            torch.cat([Z_su, -I_s], -1),
-            torch.cat([I_u, Z_us], -1),
-            torch.cat([-I_u, Z_us], -1),
-        ], dim=1)
         hd = self.h()
         if not self.all_valid:
             Gd, hd = Gd[:, self.valid], hd[:, self.valid]
@@ -187,25 +164,159 @@ class MPCQP:
 
     def trajectory(self, u: Tensor) -> Tensor:
         """Predicted states ``x_0..x_N`` for free inputs ``u (n, n_u)``: ``(n, N+1, nx)``."""
-        n, K, nx, n_u = self.Tfull.shape
-        return self.c + (self.Tfull.reshape(n, K * nx, n_u) @ u.unsqueeze(-1)).reshape(n, K, nx)
+        return trajectory_of(self.c, self.Tfull, u)
 
     def inputs(self, u: Tensor) -> Tensor:
         """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, nu)``."""
-        if self.fixed_action is not None:
-            u = torch.cat([self.fixed_action, u], dim=-1)
-        return u.reshape(u.shape[0], -1, self.nu_step)
+        return inputs_of(TORCH, u, self.fixed_action, self.nu_step)
 
     def slacks(self, sigma: Tensor, nx: int) -> Tensor:
         """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
-        n, nb = sigma.shape[0], len(self.bounded)
-        s = sigma.reshape(n, -1, nb) if nb else sigma.new_zeros(n, self.c.shape[1] - 1, 0)
-        if nb == nx:
-            return s
-        out = sigma.new_zeros(n, s.shape[1], nx)
-        out[:, :, list(self.bounded)] = s
-        return out
+        return slacks_of(TORCH, sigma, self.bounded, self.c.shape[1] - 1, nx)
 
+
+# ---- the solution's parts (objective, trajectories), written once for torch and numpy -----------
+
+def objective_of(H, q, w, rho: float, const, u, sigma):
+    """``1/2 u' H u + q' u + w' sigma + rho/2 ||sigma||^2 + const``: ``(n,)``."""
+    quad = 0.5 * (u[:, None, :] @ H @ u[..., None]).reshape(-1)
+    return quad + (q * u).sum(-1) + (w * sigma).sum(-1) + 0.5 * rho * (sigma * sigma).sum(-1) + const
+
+
+def trajectory_of(c, Tfull, u):
+    """Predicted states ``c + Tfull u``: ``(n, N+1, nx)`` (Tfull's leading dimension 1 or n)."""
+    n1, K, nx, n_u = Tfull.shape
+    return c + (Tfull.reshape(n1, K * nx, n_u) @ u[..., None]).reshape(u.shape[0], K, nx)
+
+
+def inputs_of(xp, u, action, nu: int):
+    """All inputs ``(n, N, nu)``: the imposed first one (``action``, or None) and the free ones."""
+    if action is not None:
+        u = xp.cat([action, u], -1)
+    return u.reshape(u.shape[0], -1, nu)
+
+
+def slacks_of(xp, sigma, bounded, N: int, nx: int):
+    """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
+    n, nb = sigma.shape[0], len(bounded)
+    if nb == nx:
+        return sigma.reshape(n, N, nb)
+    out = xp.zeros((n, N, nx), sigma)
+    if nb:
+        out[:, :, list(bounded)] = sigma.reshape(n, N, nb)
+    return out
+
+
+# ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.xp.TORCH or NP) ----
+
+def rows_rhs(xp, hu, hl, ub, lb):
+    """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders)."""
+    n = hu.shape[0]
+    return xp.cat([hu, hl, xp.zeros_like(hu), xp.broadcast_to(ub, (n,) + tuple(ub.shape)),
+                   -xp.broadcast_to(lb, (n,) + tuple(lb.shape))], -1)
+
+
+def rows_times(xp, T, u, sigma):
+    """``G z (n, m)`` for ``z = [u, sigma]`` (absent rows included, as if they existed)."""
+    Tu = (T @ u[..., None])[..., 0]
+    return xp.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], -1)
+
+
+def rows_transpose_times(T, lam, m2: int, nu: int):
+    """``G' lam`` as its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
+    lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
+    lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
+    gu = ((lup - llo)[:, None, :] @ T)[:, 0] + lbu - lbl
+    gs = -lup - llo - lnn
+    return gu, gs
+
+
+def dense_form(xp, H, T, rho: float):
+    """``Hd (n, nz, nz)`` and ``Gd (n, m, nz)`` of ``z = [u, sigma]`` (every row, absent ones included;
+    n is T's leading dimension)."""
+    n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
+    Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
+    Hd[:, :nu, :nu] = H
+    Hd[:, nu:, nu:] = rho * xp.eye(m2, H)
+    I_s = xp.broadcast_to(xp.eye(m2, H), (n, m2, m2))
+    I_u = xp.broadcast_to(xp.eye(nu, H), (n, nu, nu))
+    Z_su, Z_us = xp.zeros((n, m2, nu), H), xp.zeros((n, nu, m2), H)
+    Gd = xp.cat([xp.cat([T, -I_s], -1), xp.cat([-T, -I_s], -1), xp.cat([Z_su, -I_s], -1),
+                 xp.cat([I_u, Z_us], -1), xp.cat([-I_u, Z_us], -1)], 1)
+    return Hd, Gd
+
+
+# ---- the data checks before a solve, written once for torch and numpy ----------------------------
+
+def data_finite(qp, xp=TORCH, trajectory: bool = False):
+    """``(n,)`` bool: the QP's data (H, q, T, hu, hl, const; with ``trajectory`` also c, Tfull) are finite."""
+    def flat(a):
+        return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
+    ok = flat(qp.H) & flat(qp.q) & flat(qp.T) & flat(qp.hu) & flat(qp.hl) & xp.isfinite(qp.const)
+    if trajectory:
+        ok = ok & flat(qp.c) & flat(qp.Tfull)
+    return ok
+
+
+def s_psd_matrix(S, xp=TORCH):
+    """``2 S_sym + S_PSD_TOL max(2, |2 S_sym|_max) I`` for ``S (n, nx, nx)``: S counts as positive
+    semidefinite where this has a Cholesky factor."""
+    S2 = S + S.swapaxes(-1, -2)                                      # 2 S_sym
+    scale = xp.clamp_min(xp.amax(abs(S2).reshape(S2.shape[0], -1)), 2.0)
+    return S2 + (S_PSD_TOL * scale)[:, None, None] * xp.eye(S.shape[-1], S)
+
+
+# ---- the condensed QP's data from the trajectory maps, written once for torch and numpy ---------
+
+def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: int):
+    """``H (n1, n_u, n_u)``, ``q (n, n_u)``, ``const (n,)`` of the discounted quadratic cost of
+    ``x = c + Tfull u`` (``Tfull (n1, N+1, nx, n_u)``, ``c (n, N+1, nx)``; ``n1`` is 1 or n), with
+    ``S (n1, nx, nx)``, ``fx (n1, nx)``, ``fu (n1, nu)``, ``V0 (n1,)``, ``action (n, nu)`` or None,
+    ``Rk (1, n_u, n_u)`` the inputs' cost ``kron(diag(2 gamma^i), R)`` (None without free inputs),
+    ``disc = gamma^i (N+1,)``; torch tensors (differentiable) or numpy arrays alike. Also returns
+    the first N steps ``(Ts, cs)`` for :func:`state_rows` (the same slices: torch's autograd graph,
+    and so its gradients to the last bit, are those of the original single-function build)."""
+    n1, N, nx, n_u = Tfull.shape[0], c.shape[1] - 1, c.shape[-1], Tfull.shape[-1]
+    S_sym = 0.5 * (S + S.swapaxes(-1, -2))
+    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
+    # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
+    Ts, cs = Tfull[:, :N], c[:, :N]
+    X = Ts.reshape(n1, N * nx, n_u)
+    QT = (Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)            # (n1, N, nx, n_u): W_i T_i
+    Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
+    wd = (2.0 * disc[:N]).reshape(1, N, 1)
+    TN, cN = Tfull[:, N], c[:, N]
+    ST = S_sym @ TN                                                  # (n1, nx, n_u)
+    Sc = (S_sym @ cN[..., None])[..., 0]                             # (n, nx)
+    H = X.swapaxes(-1, -2) @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TN.swapaxes(-1, -2) @ ST
+    if Rk is not None:
+        H = H + Rk
+    H = 0.5 * (H + H.swapaxes(-1, -2))
+    g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                  # (n1, N, nx)
+    q = ((X.swapaxes(-1, -2) @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
+         + (2.0 * disc[N]) * (TN.swapaxes(-1, -2) @ Sc[..., None])[..., 0]
+         + (disc[offset:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(fu.shape[0], n_u))
+    const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + V0
+    if action is not None:
+        const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
+    return H, q, const, Ts, cs
+
+
+def state_rows(xp, Ts, cs, x_up, x_lo, bidx, finite=None):
+    """The bounded state rows ``x_{i,k}, i < N`` from the first N steps of the trajectory maps
+    (``Ts (n1, N, nx, n_u)``, ``cs (n, N, nx)``): ``T (n1, N nb, n_u)``, ``hu``, ``hl (n, N nb)`` from
+    the offset bounds ``x_up``, ``x_lo (n1, nb)``; ``finite = (fin_u, fin_l)`` ``(nb,)`` bools when
+    some bound is infinite (its rows' right-hand sides become 0 placeholders), else None."""
+    N = cs.shape[1]
+    nb, n_u = len(bidx), Ts.shape[-1]
+    c_rows = cs[:, :, bidx].reshape(cs.shape[0], N * nb)
+    T_rows = Ts[:, :, bidx].reshape(Ts.shape[0], N * nb, n_u)
+    hu = xp.tile(x_up, (1, N)) - c_rows
+    hl = c_rows - xp.tile(x_lo, (1, N))
+    if finite is not None:
+        hu = xp.where(xp.tile(finite[0], (N,)), hu, 0.0)
+        hl = xp.where(xp.tile(finite[1], (N,)), hl, 0.0)
+    return T_rows, hu, hl
 
 def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
     """Build the condensed QP for a batch of (theta, state[, action]) triples.
@@ -251,29 +362,8 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     disc = gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
     Qc = pb.tensor("state_cost", dt, dev)
     Rc = pb.tensor("input_cost", dt, dev)
-    S_sym = 0.5 * (S + S.transpose(-1, -2))
-    # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
-    # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
-    Ts, cs = Tfull[:, :N], c[:, :N]
-    X = Ts.reshape(n, N * nx, n_u)
-    QT = (Qc @ Ts) * (2.0 * disc[:N]).view(1, N, 1, 1)               # (n, N, nx, n_u): W_i T_i
-    Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
-    wd = (2.0 * disc[:N]).view(1, N, 1)
-    TN, cN = Tfull[:, N], c[:, N]
-    ST = S_sym @ TN                                                  # (n, nx, n_u)
-    Sc = (S_sym @ cN.unsqueeze(-1)).squeeze(-1)                      # (n, nx)
-    H = X.transpose(-1, -2) @ QT.reshape(n, N * nx, n_u) + (2.0 * disc[N]) * TN.transpose(-1, -2) @ ST
-    u_disc = disc[offset:N]                                          # (steps,)
-    if steps:
-        H = H + torch.kron(torch.diag(2.0 * u_disc), Rc).unsqueeze(0)
-    H = 0.5 * (H + H.transpose(-1, -2))
-    g = disc[:N].view(1, N, 1) * fx.unsqueeze(1)                     # (n, N, nx)
-    q = ((X.transpose(-1, -2) @ (wd * Qcs + g).reshape(n, N * nx, 1)).squeeze(-1)
-         + (2.0 * disc[N]) * (TN.transpose(-1, -2) @ Sc.unsqueeze(-1)).squeeze(-1)
-         + (u_disc.view(1, steps, 1) * fu.unsqueeze(1)).reshape(n, n_u))
-    const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + P["V0"][:, 0]
-    if fixed:
-        const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
+    Rk = torch.kron(torch.diag(2.0 * disc[offset:N]), Rc).unsqueeze(0) if steps else None
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, P["V0"][:, 0], action, Qc, Rc, Rk, disc, offset)
 
     layout = pb.rows(fixed)
     bidx = list(pb.bounded)
@@ -284,13 +374,8 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
     x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + P["x_ub"][:, bidx]      # (n, nb)
     x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + P["x_lb"][:, bidx]
-    c_rows = cs[:, :, bidx].reshape(n, N * nb)
-    T_rows = Ts[:, :, bidx].reshape(n, N * nb, n_u)
-    hu = x_up.repeat(1, N) - c_rows
-    hl = c_rows - x_lo.repeat(1, N)
-    if not (bool(fin_u.all()) and bool(fin_l.all())):
-        hu = torch.where(fin_u.repeat(N), hu, torch.zeros_like(hu))
-        hl = torch.where(fin_l.repeat(N), hl, torch.zeros_like(hl))
+    finite = None if (bool(fin_u.all()) and bool(fin_l.all())) else (fin_u, fin_l)
+    T_rows, hu, hl = state_rows(TORCH, Ts, cs, x_up, x_lo, bidx, finite)
     ub = pb.tensor("u_upper", dt, dev).repeat(steps)
     lb = pb.tensor("u_lower", dt, dev).repeat(steps)
     return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,
