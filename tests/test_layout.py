@@ -32,13 +32,9 @@ LAYER_RULES: Dict[str, Tuple[str, ...]] = {
 }
 
 # today's offenders, by module basename; each entry is to be deleted when the offence is gone
-KNOWN_CYCLES: Set[frozenset] = {
-    frozenset({"functional", "small"}),   # small subclasses functional.MPCResult (function-level import)
-}
-KNOWN_LAYER_BREAKS: Set[Tuple[str, str]] = {
-    ("small", "active_set"),              # the small-batch path reuses active_set.check_warm_start
-}
-KNOWN_LONG_FILES: Set[str] = {"small", "kkt"}
+KNOWN_CYCLES: Set[frozenset] = set()
+KNOWN_LAYER_BREAKS: Set[Tuple[str, str]] = set()
+KNOWN_LONG_FILES: Set[str] = set()
 KNOWN_LONG_FUNCTIONS: Set[Tuple[str, str]] = set()
 
 

@@ -79,8 +79,13 @@ def weakly_active(res) -> Tensor:
     return weak | (up | lo).any(-1)
 
 
-def compare(pb, theta, state, action=None, backend="active", warm=None, expect_small=None):
-    """Solve both ways and compare everything; returns ``(torch result, small result or None)``."""
+def compare(pb, theta, state, action=None, backend="active", warm=None, expect_small=None, degenerate=False):
+    """Solve both ways and compare everything; returns ``(torch result, small result or None)``.
+
+    ``degenerate``: the batch is degenerate by construction (Q(s, pi(s))); there one path may flag a
+    sample INACCURATE that the other certifies, provided the certified point is a KKT point (a
+    conservative flag, not a wrong OK: known for the torch path's daqp backend at the paper's
+    nominal s = (-1, 1), a = pi(s), whose DAQP active set leaves a residual of 0.75)."""
     be = get_backend(backend)
     n = state.shape[0]
     T = theta.expand(n, -1) if theta.dim() == 1 else theta
@@ -90,21 +95,28 @@ def compare(pb, theta, state, action=None, backend="active", warm=None, expect_s
         direct = small.solve_small(T, state, action, pb, be, warm)
     if expect_small is not None:
         assert (direct is not None) == expect_small, "the small path declined" if expect_small else "not declined"
-    assert torch.equal(got.status, ref.status)
-    assert torch.equal(got.reason, ref.reason)
+    agree = got.status == ref.status
+    if degenerate:
+        for i in (~agree).nonzero().flatten().tolist():
+            statuses = {int(got.status[i]), int(ref.status[i])}
+            assert statuses == {int(SolveStatus.OK), int(SolveStatus.INACCURATE)}, statuses
+            certified = got if int(got.status[i]) == int(SolveStatus.OK) else ref
+            cs, qi = certified.solution, ref.qp.select(torch.tensor([i]))
+            assert float(kkt.kkt_residual(qi, cs.u[i:i + 1], cs.sigma[i:i + 1], cs.lam[i:i + 1])) <= 1e-6
+    else:
+        assert bool(agree.all()), f"statuses differ: {got.status.tolist()} vs {ref.status.tolist()}"
+    assert torch.equal(got.reason[agree], ref.reason[agree])
     tol = _tolerance(ref.qp)
-    for name in ("value", "action", "states", "inputs", "slacks", "residual"):
-        if name == "residual":
-            continue                        # each path's own stopping measure (both below tol)
-        _close(getattr(got, name), getattr(ref, name), name, tol)
-    ok = ref.ok
+    for name in ("value", "action", "states", "inputs", "slacks"):
+        _close(getattr(got, name)[agree], getattr(ref, name)[agree], name, tol)
+    ok = ref.ok & agree
     _close(got.solution.u[ok], ref.solution.u[ok], "u", tol)
     unique = ok & ~weakly_active(ref) & ~weakly_active(got)
     _close(got.solution.lam[unique], ref.solution.lam[unique], "duals", tol)
     for i in (ok & ~unique).nonzero().flatten().tolist():     # each path's duals are optimal duals
         qi, gs = ref.qp.select(torch.tensor([i])), got.solution
         assert float(kkt.kkt_residual(qi, gs.u[i:i + 1], gs.sigma[i:i + 1], gs.lam[i:i + 1])) <= 1e-6
-    if bool(ok.all()):
+    if bool(ref.ok.all()) and bool(agree.all()):
         sol = ref.solution
         slack = (ref.qp.h() - ref.qp.G_times(sol.u, sol.sigma)).abs()
         tiny = (torch.minimum(sol.lam.abs(), got.solution.lam.abs()) < 1e-9) & (slack < 1e-9)   # weakly active
@@ -314,6 +326,8 @@ _coord = st.one_of(st.floats(-1.6, 1.6, allow_nan=False), st.sampled_from([0.0, 
          warm=False)     # a kink: J_Q differs by 117 between the paths, both between the one-sided derivatives
 @example(kind="paper", noise=0.0, seed=0, states=[(-1.0, 1.75)], mode="q_pi", action=-1.0, backend="active",
          warm=False)
+@example(kind="paper", noise=0.0, seed=0, states=[(-1.0, 1.0)], mode="q_pi", action=-1.0, backend="daqp",
+         warm=False)     # the torch path's daqp backend flags INACCURATE what the small path certifies
 @example(kind="unstable", noise=0.0, seed=0, states=[(0.0, 0.25)], mode="q", action=-1.0, backend="active",
          warm=False)     # cond(H) 5.6e10: the paths agree to what that allows, not to 1e-9
 @settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
@@ -342,8 +356,10 @@ def test_property_small_path_equals_batched_path(kind, noise, seed, states, mode
         with torch.no_grad():
             ws = solve_mpc(th.expand(n, -1), s.flip(0), a if a is None else a.flip(0), pb, backend,
                            small_batch=False).active
-    ref, direct = compare(pb, th, s, a, backend=backend, warm=ws)
-    degenerate = bool(weakly_active(ref).any())
+    ref, direct = compare(pb, th, s, a, backend=backend, warm=ws, degenerate=mode == "q_pi")
+    # Q(s, pi(s)) puts states on their bounds by construction: degenerate active sets (dependent
+    # rows, weakly active ones), which the small path may decline (the torch path then solves them)
+    degenerate = bool(weakly_active(ref).any()) or mode == "q_pi"
     if kind == "paper" and bool(ref.ok.all()) and direct is None and not degenerate:
         pytest.fail("the small path declined a batch of well-posed paper QPs that the torch path solved")
     if bool(ref.ok.all()):

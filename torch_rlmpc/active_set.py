@@ -30,14 +30,7 @@ from .daqp_qp import daqp_active_sets
 from .ipm import solve_ipm
 from .kkt import QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual, solve_reduced, status_of
 from .qp import MPCQP
-
-
-def check_warm_start(qp: MPCQP, warm_start) -> None:
-    """Raise ValueError unless ``warm_start`` is a tensor of shape ``(n, m)``."""
-    n, m = qp.n, qp.m
-    if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
-        shape = tuple(warm_start.shape) if isinstance(warm_start, Tensor) else type(warm_start).__name__
-        raise ValueError(f"warm_start must be a bool tensor of shape ({n}, {m}) (one active set per QP), got {shape}")
+from .validation import check_warm_start
 
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
@@ -64,7 +57,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         if warm_start is None:
             mask = torch.zeros(n, m, dtype=torch.bool, device=dev)
         else:
-            check_warm_start(qp, warm_start)
+            check_warm_start(qp.n, qp.m, warm_start)
             mask = warm_start.to(device=dev, dtype=torch.bool)
         mask = normalise(qp, mask)
         u = torch.zeros(n, nu, dtype=dt, device=dev)

@@ -32,7 +32,8 @@ from typing import ClassVar, Dict, Mapping, Optional, Type, Union
 import torch
 from torch import Tensor
 
-from .active_set import check_warm_start, solve_active
+from .active_set import solve_active
+from .validation import check_warm_start
 from .daqp_qp import daqp_active_sets
 from .ipm import solve_ipm
 from .kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify, hessian_reason, normalise,
@@ -140,7 +141,7 @@ class Backend:
         """
         with torch.no_grad():
             if warm_start is not None and self.warm_start:
-                check_warm_start(qp, warm_start)
+                check_warm_start(qp.n, qp.m, warm_start)
             else:
                 warm_start = None
             pre, j = self._checked(qp, reason)

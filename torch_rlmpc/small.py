@@ -35,7 +35,6 @@ declares ``small_batch`` (``active``, ``daqp``).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -50,6 +49,7 @@ from .result import LazyResult
 from .small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
 from .small_solve import solve_qp
 from .tolerances import BOUND_TOL
+from .validation import check_warm_start
 from .xp import NP
 
 SMALL_BATCH_MAX = 32
@@ -169,18 +169,11 @@ def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
     if warm_start is None or not getattr(backend, "warm_start", False):
         return None
     if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
-        from .active_set import check_warm_start
-        check_warm_start(_Shape(n, m), warm_start)       # raises the usual error
+        check_warm_start(n, m, warm_start)       # raises the usual error
     w = warm_start.detach()
     if w.dtype != torch.bool or w.device.type != "cpu":
         w = w.to(device="cpu", dtype=torch.bool)
     return w.numpy()
-
-
-@dataclass
-class _Shape:
-    n: int
-    m: int
 
 
 def _solve_np(theta, state, action, problem, backend, warm_start):

@@ -249,3 +249,10 @@ def check_entry_dict(entry: str, value) -> dict:
     if not isinstance(value, dict):
         raise entry_error(entry, "must be a dict")
     return value
+
+
+def check_warm_start(n: int, m: int, warm_start) -> None:
+    """Raise ValueError unless ``warm_start`` is a tensor of shape ``(n, m)`` (one active set per QP)."""
+    if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
+        shape = tuple(warm_start.shape) if isinstance(warm_start, Tensor) else type(warm_start).__name__
+        raise ValueError(f"warm_start must be a bool tensor of shape ({n}, {m}) (one active set per QP), got {shape}")
