@@ -35,12 +35,13 @@ from experiments.study.cli import (VALID_STRATEGIES, Parser, default_workers, fa
 from experiments.study.outdir import atomic_write_text
 from experiments.study.runner import run_study
 from experiments.study.shards import shard_bounds
-from torch_rlmpc import ParametricMPC, small
-from torch_rlmpc.backends import BACKENDS, solve
-from torch_rlmpc.combine import STRATEGIES
-from torch_rlmpc.envs import PlantBatch
-from torch_rlmpc.qp import build_qp
-from torch_rlmpc.trainer import Trainer, TrainerConfig
+from torch_rlmpc import ParametricMPC
+from torch_rlmpc.qp import small
+from torch_rlmpc.solvers.registry import BACKENDS, solve
+from torch_rlmpc.learning.combine import STRATEGIES
+from torch_rlmpc.learning.envs import PlantBatch
+from torch_rlmpc.qp.condensed import build_qp
+from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
 
 FULL_STUDY_RUN_STEPS = 2 * 7 * 10 * 5000
 

@@ -8,8 +8,9 @@ from typing import Callable, Dict, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from torch_rlmpc import ActiveSetBackend, LinearMPCProblem, ParametricMPC, paper
-from torch_rlmpc import pointmass as pm
+from torch_rlmpc import ActiveSetBackend, LinearMPCProblem, ParametricMPC
+from torch_rlmpc.cases import paper
+from torch_rlmpc.cases import pointmass as pm
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ import numpy as np
 from experiments.study.cli import HelpFormatter, Parser, fail
 from experiments.study.outdir import atomic_write_text
 from experiments.study.stats import mean_ci95
-from torch_rlmpc.history import History, moving_average
+from torch_rlmpc.learning.history import History, moving_average
 
 PROG = "python -m experiments.claims"
 T_EARLY = 500

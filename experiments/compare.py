@@ -26,7 +26,7 @@ from experiments.study.engines import add_engine_arguments, engine_from_args
 from experiments.study.outdir import check_out, out_or_default, prepare_out
 from experiments.study.report import report_failure
 from experiments.study.runner import run_study
-from torch_rlmpc.trainer import TrainerConfig
+from torch_rlmpc.learning.trainer import TrainerConfig
 
 __all__ = ["StudyError", "build_parser", "main", "parse", "run_study"]
 

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from torch_rlmpc.history import moving_average  # noqa: E402
+from torch_rlmpc.learning.history import moving_average  # noqa: E402
 from experiments.study.outdir import atomic_write  # noqa: E402
 
 FIG_DPI = 160
@@ -151,7 +151,7 @@ def paper_figures(folder: str, runs, history, case) -> Dict[str, str]:
 
     Args:
         runs: the RunSpec of each row of the history.
-        history: the trainer's :class:`~torch_rlmpc.history.History`.
+        history: the trainer's :class:`~torch_rlmpc.learning.history.History`.
         case: the case study (bounds and labels for fig. 1).
     """
     os.makedirs(folder, exist_ok=True)

@@ -24,9 +24,9 @@ import torch
 from experiments.cases import CASES, get_case
 from experiments.study.cli import Parser, add_config_arguments, config_from_args, fail, parse_names
 from torch_rlmpc import STRATEGIES
-from torch_rlmpc import combine
-from torch_rlmpc.trainer import Trainer
-from torch_rlmpc.trainer import TrainerConfig
+from torch_rlmpc.learning import combine
+from torch_rlmpc.learning.trainer import Trainer
+from torch_rlmpc.learning.trainer import TrainerConfig
 
 PROG = "python -m experiments.pulls"
 

@@ -32,8 +32,8 @@ from experiments.study.outdir import atomic_write_text, check_out, out_or_defaul
 from experiments.study.report import CSV_COLUMNS, report_failure, run_hparams
 from experiments.study.runner import run_study
 from experiments.study.stats import fmt
-from torch_rlmpc.logger import RunLoggers
-from torch_rlmpc.trainer import TrainerConfig
+from torch_rlmpc.learning.logger import RunLoggers
+from torch_rlmpc.learning.trainer import TrainerConfig
 
 PROG = "python -m experiments.sensitivity"
 NAME = "experiments.sensitivity"

@@ -47,7 +47,7 @@ def main(argv=None) -> None:
 
     import torch
     torch.set_num_threads(1)
-    from torch_rlmpc.trainer import TrainerConfig
+    from torch_rlmpc.learning.trainer import TrainerConfig
     try:                                  # this layout (experiments/study)
         from experiments.study import shards as study_shards, training as study_training
         from experiments.study.cli import VALID_STRATEGIES
@@ -61,7 +61,7 @@ def main(argv=None) -> None:
         if api == "case":
             from experiments.cases import RunSpec
         else:
-            from torch_rlmpc.trainer import RunSpec
+            from torch_rlmpc.learning.trainer import RunSpec
 
     config = TrainerConfig(steps=args.steps)
     runs = [RunSpec(sc, st, config.seed + k) for sc in VALID_SCENARIOS for st in VALID_STRATEGIES
@@ -94,7 +94,7 @@ def main(argv=None) -> None:
 
     checkpoint, start = None, 0
     if args.resume:
-        from torch_rlmpc.checkpoint import load_checkpoint
+        from torch_rlmpc.learning.checkpoint import load_checkpoint
         checkpoint = load_checkpoint(args.resume)
         start = int(checkpoint["t"])
     start_profiles(start)
@@ -143,7 +143,7 @@ def main(argv=None) -> None:
 def _install_counters():
     """Wrap the active-set backend's parts (where this version has them) to count the QPs each gets."""
     from collections import Counter
-    import torch_rlmpc.active_set as act
+    import torch_rlmpc.solvers.active_set as act
     counts = Counter()
 
     def wrap(mod, name, label, size):
@@ -158,7 +158,7 @@ def _install_counters():
     n_of = lambda a, kw: int(a[0].n) if hasattr(a[0], "n") else 1
     wrap(act, "solve_active", "active", n_of)
     try:
-        import torch_rlmpc.backends as backends
+        import torch_rlmpc.solvers.registry as backends
         wrap(backends, "solve_active", "active", n_of)
     except ImportError:
         pass
@@ -168,7 +168,7 @@ def _install_counters():
     wrap(act, "_daqp_masks", "daqp", n_of)
     wrap(act, "solve_ipm", "ipm", n_of)
     try:
-        import torch_rlmpc.kkt as kkt
+        import torch_rlmpc.qp.kkt as kkt
         wrap(kkt, "_exact_near", "cert_slow", n_of)
     except ImportError:
         pass

@@ -8,8 +8,9 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from torch_rlmpc import ParametricMPC, paper, project_psd  # noqa: E402
-from torch_rlmpc.paper import PaperPlant  # noqa: E402
+from torch_rlmpc import ParametricMPC, project_psd
+from torch_rlmpc.cases import paper  # noqa: E402
+from torch_rlmpc.cases.paper import PaperPlant  # noqa: E402
 
 quadprog = pytest.importorskip("quadprog")
 

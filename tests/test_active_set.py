@@ -6,7 +6,7 @@ import torch
 
 from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
 from torch_rlmpc import ActiveSetBackend, ParametricMPC, SolveStatus, build_qp, solve, solve_mpc
-from torch_rlmpc.kkt import active_mask
+from torch_rlmpc.qp.kkt import active_mask
 
 
 def _qp(n, seed, with_action, scenario="nominal"):
@@ -152,8 +152,8 @@ def test_kink_of_q_at_its_own_policy_gets_the_mean_one_sided_derivative():
 def test_kkt_residual_polish_and_canonical_duals():
     """kkt.py's pieces on their own: the check, the differentiable polish, the canonical dual split."""
     from conftest import exact_qp
-    from torch_rlmpc.ipm import solve_ipm
-    from torch_rlmpc.kkt import QPSolution, canonical_duals, kkt_residual, polish, status_of
+    from torch_rlmpc.solvers.ipm import solve_ipm
+    from torch_rlmpc.qp.kkt import QPSolution, canonical_duals, kkt_residual, polish, status_of
     qp = _qp(32, 26, True)
     Hd, qd, Gd, hd = (t.numpy() for t in qp.dense())
     zs, lams = zip(*(exact_qp(Hd[i], qd[i], Gd[i], hd[i]) for i in range(qp.n)))

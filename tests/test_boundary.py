@@ -16,8 +16,8 @@ from hypothesis import given, settings, strategies as st
 
 import torch_rlmpc
 from torch_rlmpc import LinearMPCProblem, ParametricMPC, Trainer, TrainerConfig, learn, validation
-from torch_rlmpc.config import CONFIG_FIELDS
-from torch_rlmpc.envs import PlantBatch
+from torch_rlmpc.learning.config import CONFIG_FIELDS
+from torch_rlmpc.learning.envs import PlantBatch
 
 NAN, INF = float("nan"), float("inf")
 PB = LinearMPCProblem(nx=2, nu=1, horizon=3, gamma=0.9, state_cost=np.eye(2), input_cost=[[0.1]],
@@ -324,7 +324,7 @@ def test_the_limits_a_config_cannot_know_alone_are_checked_by_the_trainer(kw, ms
 
 
 def test_config_lives_in_config_py_and_is_reexported():
-    from torch_rlmpc import config, trainer
+    from torch_rlmpc.learning import config, trainer
     assert torch_rlmpc.TrainerConfig is config.TrainerConfig is trainer.TrainerConfig
     assert trainer.EXPLORATION_KINDS == config.EXPLORATION_KINDS
 

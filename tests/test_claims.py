@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from experiments import claims
-from torch_rlmpc.history import History
+from torch_rlmpc.learning.history import History
 
 
 def _history(runs, cost_of, T=600):

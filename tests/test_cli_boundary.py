@@ -68,7 +68,7 @@ def test_a_sane_x0_is_taken(tmp_path):
 
 # ---- NaN final costs are counted ------------------------------------------------------------------
 def _history(costs, terminated_at):
-    from torch_rlmpc.history import History
+    from torch_rlmpc.learning.history import History
     costs = np.asarray(costs, dtype=float)
     R, T = costs.shape
     z = np.zeros((R, T))
@@ -257,7 +257,7 @@ def test_unused_rules_cover_the_grid(tmp_path, capsys):
                    capsys)
     assert "--grid setting exploration=gaussian" in line and "adds no noise" in line
     assert not os.path.exists(str(tmp_path / "o"))
-    from torch_rlmpc.trainer import TrainerConfig
+    from torch_rlmpc.learning.trainer import TrainerConfig
     assert unused_options({"exploration_scale"}, TrainerConfig(exploration="uniform", exploration_scale=0.1),
                           ["rl"]) == []
 

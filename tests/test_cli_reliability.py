@@ -276,7 +276,7 @@ def test_1_damaged_or_foreign_checkpoints_are_one_clear_line(batch, name, needle
 
 
 def test_1_checkpoints_carry_their_format_and_config_and_hold_plain_data(studies):
-    from torch_rlmpc.trainer import CHECKPOINT_FORMAT, TrainerConfig, check_checkpoint, load_checkpoint
+    from torch_rlmpc.learning.trainer import CHECKPOINT_FORMAT, TrainerConfig, check_checkpoint, load_checkpoint
     from experiments.study.checkpoints import STUDY_FORMAT
     sd = load_checkpoint(os.path.join(studies["sharded"], "checkpoints", "step10", "trainer-1.pt"))
     assert sd["format"] == CHECKPOINT_FORMAT and sd["t"] == 10
@@ -487,7 +487,7 @@ def test_7_negative_numbers_and_minus_inf_parse(argv, low):
     from experiments.study.checks import fill_guard_box
     from experiments.study.cli import config_from_args
     from experiments.compare import build_parser
-    from torch_rlmpc.paper import SAFETY_BOX
+    from torch_rlmpc.cases.paper import SAFETY_BOX
     args = build_parser().parse_args(argv + ["--x0", "-0.5", "0.1", "--seed", "0"])
     fill_guard_box(args, SAFETY_BOX)               # the other corner: the plant's own box
     cfg = config_from_args(args)

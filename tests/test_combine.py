@@ -4,9 +4,9 @@ import torch
 
 from conftest import PROBLEM, scenario_theta
 from torch_rlmpc import model_jacobian
-from torch_rlmpc.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
-                                 _parallel_projector)
-from torch_rlmpc.steps import gauss_newton_step, model_residuals
+from torch_rlmpc.learning.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
+                                          _parallel_projector)
+from torch_rlmpc.learning.steps import gauss_newton_step, model_residuals
 
 P = PROBLEM.num_params     # 20
 MODEL = PROBLEM.model_slice  # the (A, B, b) block of theta: entries 8..15

@@ -107,7 +107,7 @@ def test_sensitivity_writes_a_row_per_setting_and_run(tmp_path):
 def test_shards_cover_the_runs_in_order_and_histories_merge_back():
     from experiments.cases import RunSpec, get_case
     from experiments.study.shards import merge_histories, shard_bounds
-    from torch_rlmpc.trainer import Trainer, TrainerConfig
+    from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
     case = get_case("paper")
 
     def Trainer_(specs, cfg):

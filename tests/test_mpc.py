@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
-from torch_rlmpc import (PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus, paper, project_psd,
-                         solve_mpc)
+from torch_rlmpc import PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus, project_psd, solve_mpc
+from torch_rlmpc.cases import paper
 
 P = PROBLEM.num_params
 

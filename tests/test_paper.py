@@ -1,4 +1,4 @@
-"""The paper's case study (torch_rlmpc.paper): the real process as a gymnasium environment, its
+"""The paper's case study (torch_rlmpc.cases.paper): the real process as a gymnasium environment, its
 dynamics, stage cost, disturbance statistics and seeding, the batched step, and the preset's data."""
 import io
 import math
@@ -10,9 +10,9 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from conftest import PROBLEM
-from torch_rlmpc import paper
-from torch_rlmpc.envs import PlantBatch
-from torch_rlmpc.paper import ESCAPE_LIMIT, SAFETY_BOX, TRUE_A, TRUE_B, PaperPlant
+from torch_rlmpc.cases import paper
+from torch_rlmpc.learning.envs import PlantBatch
+from torch_rlmpc.cases.paper import ESCAPE_LIMIT, SAFETY_BOX, TRUE_A, TRUE_B, PaperPlant
 
 A, B, b = paper.true_model()
 

@@ -1,4 +1,4 @@
-"""The PEM data window (torch_rlmpc/pem.py) against the stacked least-squares problem it compresses,
+"""The PEM data window (torch_rlmpc/learning/pem.py) against the stacked least-squares problem it compresses,
 and the divergence rule of the study's summaries."""
 import math
 
@@ -9,11 +9,11 @@ from hypothesis import given, settings, strategies as st
 
 from conftest import examples, make_trainer
 from torch_rlmpc import LinearMPCProblem, TrainerConfig
-from torch_rlmpc.history import divergence
+from torch_rlmpc.learning.history import divergence
 from torch_rlmpc.jacobians import model_jacobian
-from torch_rlmpc.pem import PEMWindow
-from torch_rlmpc.steps import gauss_newton_step
-from torch_rlmpc.checkpoint import check_checkpoint
+from torch_rlmpc.learning.pem import PEMWindow
+from torch_rlmpc.learning.steps import gauss_newton_step
+from torch_rlmpc.learning.checkpoint import check_checkpoint
 
 
 def _problem(nx, nu):

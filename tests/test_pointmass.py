@@ -11,8 +11,8 @@ import scipy.linalg
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from torch_rlmpc import pointmass as pm
-from torch_rlmpc.pointmass import PointMassEnv
+from torch_rlmpc.cases import pointmass as pm
+from torch_rlmpc.cases.pointmass import PointMassEnv
 
 DT, M, C, K = 0.1, 1.0, 0.1, pm.VORTEX_STRENGTH
 J = np.array([[0.0, -1.0], [1.0, 0.0]])

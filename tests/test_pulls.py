@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from experiments import pulls
-from torch_rlmpc import TrainerConfig, combine
+from torch_rlmpc import TrainerConfig
+from torch_rlmpc.learning import combine
 
 
 def test_pulls_split_the_applied_step_and_restore_the_registry(capsys):
@@ -22,7 +23,7 @@ def test_pulls_split_the_applied_step_and_restore_the_registry(capsys):
 
 def test_the_applied_factor_is_the_trainer_s_trust_region():
     from conftest import PROBLEM
-    from torch_rlmpc.trainer import apply_update
+    from torch_rlmpc.learning.trainer import apply_update
     cfg = TrainerConfig()
     g = torch.Generator().manual_seed(1)
     step = torch.randn(3, PROBLEM.num_params, generator=g, dtype=torch.float64)

@@ -13,7 +13,7 @@ ray = pytest.importorskip("ray")
 
 from experiments.compare import load_study_checkpoint, parse, run_study  # noqa: E402
 from experiments.study.engines import LocalEngine, RayEngine  # noqa: E402
-from torch_rlmpc.trainer import TrainerConfig  # noqa: E402
+from torch_rlmpc.learning.trainer import TrainerConfig  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STUDY = dict(strategies=["rl", "svd"], scenarios=["nominal", "poor"], seeds=2, workers=2, progress=False)

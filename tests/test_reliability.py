@@ -14,8 +14,8 @@ import torch
 
 from conftest import PROBLEM, make_trainer
 from torch_rlmpc import TrainerConfig, project_psd
-from torch_rlmpc.checkpoint import load_checkpoint
-from torch_rlmpc.trainer import Trainer, apply_update
+from torch_rlmpc.learning.checkpoint import load_checkpoint
+from torch_rlmpc.learning.trainer import Trainer, apply_update
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 P = PROBLEM.num_params

@@ -1,4 +1,4 @@
-"""The small-batch path (torch_rlmpc/small.py, numpy + DAQP) against the batched torch path, its oracle.
+"""The small-batch path (torch_rlmpc/qp/small.py, numpy + DAQP) against the batched torch path, its oracle.
 
 Every comparison solves the same QPs both ways (``small_batch=True`` / ``False``) and asks for the
 same values, actions, trajectories, slacks, duals, statuses and reasons (1e-9 on the problem's
@@ -21,8 +21,9 @@ from hypothesis import strategies as st
 
 from conftest import PROBLEM, examples, perturbed_theta, random_states, scenario_theta
 from test_layer_trust import _theta
-from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend, kkt, small
-from torch_rlmpc import pointmass as pm
+from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend
+from torch_rlmpc.qp import kkt, small
+from torch_rlmpc.cases import pointmass as pm
 from torch_rlmpc.functional import solve_mpc
 from torch_rlmpc.jacobians import value_jacobian
 
@@ -190,7 +191,7 @@ def test_warm_starts_any_guess_gives_the_same_solution():
 def test_a_closed_loop_trajectory_warm_started_matches_step_by_step():
     """The controller in the loop: one state at a time, warm-started from the previous solve (the
     cached factorisations of the active sets met before are reused along the way)."""
-    from torch_rlmpc.paper import PaperPlant
+    from torch_rlmpc.cases.paper import PaperPlant
     mpc = ParametricMPC("poor")
     th = mpc.theta().detach()
     env = PaperPlant()
@@ -401,5 +402,5 @@ def test_model_jacobian_written_out_equals_autograd(name, pb, theta):
     u = torch.randn(n, pb.nu, generator=g, dtype=torch.float64)
     f, J = model_jacobian(th, x, u, pb)
     assert torch.equal(J, model_jacobian_autograd(th, x, u, pb))
-    from torch_rlmpc.qp import predict
+    from torch_rlmpc.qp.condensed import predict
     assert torch.equal(f, predict(th, x, u, pb))

@@ -57,7 +57,7 @@ def test_every_tag_the_readme_promises_is_in_every_run(runs):
 
 
 def test_parameters_are_named_by_entry_without_the_lower_triangle_of_S(runs):
-    from torch_rlmpc.paper import PROBLEM
+    from torch_rlmpc.cases.paper import PROBLEM
     labels = PROBLEM.param_labels()
     for acc in runs.values():
         params = {t[len("params/"):] for t in acc.Tags()["scalars"] if t.startswith("params/")}

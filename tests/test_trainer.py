@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from conftest import PROBLEM, make_trainer, scenario_theta
-from torch_rlmpc import ParametricMPC, Trainer, TrainerConfig, learn, moving_average, paper
-from torch_rlmpc.paper import SAFETY_BOX, PaperPlant
+from torch_rlmpc import ParametricMPC, Trainer, TrainerConfig, learn, moving_average
+from torch_rlmpc.cases import paper
+from torch_rlmpc.cases.paper import SAFETY_BOX, PaperPlant
 
 
 def test_batched_runs_equal_separate_runs():
@@ -147,7 +148,7 @@ def _trainer_with(**changes):
 
 
 def _pointmass_env():
-    from torch_rlmpc.pointmass import PointMassEnv
+    from torch_rlmpc.cases.pointmass import PointMassEnv
     return PointMassEnv()
 
 

@@ -12,13 +12,13 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from . import small
-from .backends import Backend, get_backend, solve
-from .kkt import FailureReason, QPSolution, SolveStatus
-from .problem import LinearMPCProblem
-from .qp import MPCQP, build_qp, data_finite, s_psd_matrix
-from .result import MPCResult
-from .tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
+from torch_rlmpc.qp import small
+from torch_rlmpc.solvers.registry import Backend, get_backend, solve
+from torch_rlmpc.qp.kkt import FailureReason, QPSolution, SolveStatus
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.qp.condensed import MPCQP, build_qp, data_finite, s_psd_matrix
+from torch_rlmpc.result import MPCResult
+from torch_rlmpc.qp.tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
 
 COMPUTE_DTYPE = torch.float64
 """The dtype every QP is built and solved in."""
@@ -66,7 +66,7 @@ def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem,
 
 
 def s_reason(theta: Tensor, problem: LinearMPCProblem) -> Tensor:
-    """``(n,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason`: S_NOT_PSD where the symmetric part of S
+    """``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason`: S_NOT_PSD where the symmetric part of S
     has an eigenvalue below ``-S_PSD_TOL max(1, |S|_max)`` (the MPC is then not convex), else NONE."""
     with torch.no_grad():
         n, nx = theta.shape[0], problem.nx
@@ -120,7 +120,7 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
         small_batch: None (default) picks the path: a small CPU batch that needs no autograd, on a
             backend that declares ``small_batch``, is solved in numpy and DAQP
-            (:mod:`torch_rlmpc.small`; the same results), the rest in batched torch; False forces
+            (:mod:`torch_rlmpc.qp.small`; the same results), the rest in batched torch; False forces
             the torch path, True the small path wherever it is allowed (still no autograd).
     Returns:
         :class:`MPCResult` (in theta's dtype), differentiable (through the solution of its OK samples)

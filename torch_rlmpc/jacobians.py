@@ -17,12 +17,12 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from . import small
-from .backends import Backend, get_backend, solve
-from .functional import COMPUTE_DTYPE, build_checked, compute_dtype, mpc_result, solve_mpc
-from .kkt import SolveStatus
-from .problem import LinearMPCProblem
-from .qp import predict
+from torch_rlmpc.qp import small
+from torch_rlmpc.solvers.registry import Backend, get_backend, solve
+from torch_rlmpc.functional import COMPUTE_DTYPE, build_checked, compute_dtype, mpc_result, solve_mpc
+from torch_rlmpc.qp.kkt import SolveStatus
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.qp.condensed import predict
 
 JACOBIAN_METHODS = ("lagrangian", "autograd")
 
@@ -38,7 +38,7 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
         state: ``(n, nx)``; action: ``(n, nu)`` or None.
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
         small_batch: as in :func:`~torch_rlmpc.functional.solve_mpc`: None picks the path (a small
-            CPU batch with the ``"lagrangian"`` method goes to :mod:`torch_rlmpc.small`, whose J_Q
+            CPU batch with the ``"lagrangian"`` method goes to :mod:`torch_rlmpc.qp.small`, whose J_Q
             is the same sensitivity by the costates of the uncondensed problem), False forces torch.
     Returns:
         ``(values (n,), J (n, p), result)``; values and J are detached, in theta's dtype. Rows of

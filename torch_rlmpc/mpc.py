@@ -15,14 +15,14 @@ import scipy.linalg
 import torch
 from torch import Tensor, nn
 
-from .backends import Backend, get_backend
-from .functional import MPCResult, compute_dtype, solve_mpc
-from . import presets
-from .jacobians import value_jacobian
-from .kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
-from .problem import PARAM_NAMES, LinearMPCProblem
-from .qp import predict as _predict
-from .validation import check_device, check_solve_memory, real_tensor
+from torch_rlmpc.solvers.registry import Backend, get_backend
+from torch_rlmpc.functional import MPCResult, compute_dtype, solve_mpc
+from torch_rlmpc import presets
+from torch_rlmpc.jacobians import value_jacobian
+from torch_rlmpc.qp.kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
+from torch_rlmpc.problem import PARAM_NAMES, LinearMPCProblem
+from torch_rlmpc.qp.condensed import predict as _predict
+from torch_rlmpc.validation import check_device, check_solve_memory, real_tensor
 
 
 DARE_RESIDUAL_TOL = 1e-8
@@ -75,7 +75,7 @@ def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
 
 
 def _as_tensor(name: str, x, expected: str) -> Tensor:
-    """``x`` as a real tensor on a supported device under the number rule of :mod:`.validation`
+    """``x`` as a real tensor on a supported device under the number rule of :mod:`torch_rlmpc.validation`
     (arrays and lists of integers or floats converted as float64; a tensor must be floating point;
     complex and bool refused); TypeError / ValueError naming ``name`` and ``expected``."""
     return real_tensor(name, x, expected)
@@ -120,9 +120,9 @@ class ParametricMPC(nn.Module):
     Args:
         problem: a :class:`~torch_rlmpc.problem.LinearMPCProblem`; or None / a scenario name
             (``"nominal"``, ``"poor"``) for the paper's problem with that initial model
-            (:mod:`torch_rlmpc.paper`, through :mod:`torch_rlmpc.presets`).
+            (:mod:`torch_rlmpc.cases.paper`, through :mod:`torch_rlmpc.presets`).
         backend: a backend name (a key of :data:`torch_rlmpc.BACKENDS`: ``"active"``, the default,
-            ``"ipm"``, ``"qpth"``, ``"daqp"``) or a configured :class:`~torch_rlmpc.backends.Backend`.
+            ``"ipm"``, ``"qpth"``, ``"daqp"``) or a configured :class:`~torch_rlmpc.solvers.registry.Backend`.
         differentiate: ``"polish"`` (an exact re-solve on the active set in torch, any backend) or
             ``"native"`` (the backend's own backward; qpth), used when autograd needs the solution.
         dtype: of the parameters, inputs and results: ``torch.float64`` (default) or ``torch.float32``.
@@ -134,8 +134,8 @@ class ParametricMPC(nn.Module):
             rounding of the inputs (tests/test_layer_trust.py). float16 / bfloat16 are refused (TypeError).
         on_failure: what a solve with samples that are not OK does: ``"flag"`` (default: only the
             result's ``status`` / ``reason`` say it; FAILED samples' results are NaN), ``"warn"``
-            (also a :class:`~torch_rlmpc.kkt.MPCSolveWarning` naming the samples and the reason) or
-            ``"raise"`` (a :class:`~torch_rlmpc.kkt.MPCSolveError` naming them instead of a result).
+            (also a :class:`~torch_rlmpc.qp.kkt.MPCSolveWarning` naming the samples and the reason) or
+            ``"raise"`` (a :class:`~torch_rlmpc.qp.kkt.MPCSolveError` naming them instead of a result).
         **initial: initial parameters by name (arrays, lists or tensors of the shapes above). S
             defaults to the DARE solution for (A, B, Q, R), the others to zeros.
 
@@ -145,7 +145,7 @@ class ParametricMPC(nn.Module):
 
     Trust: a sample is OK only when its point is the exact solution on a well-posed active set and
     passes a scaled KKT check (hard input bounds absolutely); under autograd only OK samples carry
-    gradients, the others' are exactly zero (see :class:`~torch_rlmpc.kkt.SolveStatus`).
+    gradients, the others' are exactly zero (see :class:`~torch_rlmpc.qp.kkt.SolveStatus`).
     The problem and the backend travel with ``state_dict`` (as extra state) and with pickle; loading
     a state_dict of another problem raises ValueError.
     """

@@ -1,6 +1,6 @@
 """Named presets: a problem and its initial-model scenarios, registered by the case modules.
 
-A case module (:mod:`torch_rlmpc.paper`) calls :func:`register` when it is imported, and the
+A case module (:mod:`torch_rlmpc.cases.paper`) calls :func:`register` when it is imported, and the
 package's ``__init__`` imports the cases, so the registry is filled once ``torch_rlmpc`` is imported.
 The layer (:class:`~torch_rlmpc.mpc.ParametricMPC`) looks a preset up by name here instead of
 importing a case module (which would be an upward arrow in the layering).

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .validation import MAX_HORIZON, MAX_SOLVE_BYTES, real_array, solve_bytes
+from torch_rlmpc.validation import MAX_HORIZON, MAX_SOLVE_BYTES, real_array, solve_bytes
 
 PARAM_NAMES = ("V0", "f", "S", "A", "B", "b", "x_lb", "x_ub")
 """The learned parameters, in the order of the flat vector theta."""

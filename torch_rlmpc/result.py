@@ -1,6 +1,6 @@
 """What a solve returns: :class:`MPCResult`, and :class:`LazyResult`, the small path's form of it.
 
-Its own module so that both paths (:mod:`torch_rlmpc.functional` and :mod:`torch_rlmpc.small`)
+Its own module so that both paths (:mod:`torch_rlmpc.functional` and :mod:`torch_rlmpc.qp.small`)
 import it without importing each other.
 """
 from __future__ import annotations
@@ -11,8 +11,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .kkt import QPSolution, SolveStatus, active_mask, describe_failures
-from .qp import MPCQP
+from torch_rlmpc.qp.kkt import QPSolution, SolveStatus, active_mask, describe_failures
+from torch_rlmpc.qp.condensed import MPCQP
 
 
 @dataclass
@@ -25,11 +25,11 @@ class MPCResult:
         states: ``(B, N+1, nx)`` predicted states x_0..x_N.
         inputs: ``(B, N, nu)`` predicted inputs u_0..u_{N-1}.
         slacks: ``(B, N, nx)`` slacks sigma_0..sigma_{N-1} (0 for coordinates without a finite bound).
-        status: ``(B,)`` int64 per-sample :class:`~torch_rlmpc.kkt.SolveStatus` (0 = OK).
+        status: ``(B,)`` int64 per-sample :class:`~torch_rlmpc.qp.kkt.SolveStatus` (0 = OK).
         residual: ``(B,)`` scaled KKT residual of each sample.
         qp: the QP that was solved (structured form, float64).
         solution: the backend's raw solution (primal, duals; float64).
-        reason: ``(B,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` of each sample (0 for OK).
+        reason: ``(B,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason` of each sample (0 for OK).
         active_cache: ``(B, m)`` bool, :attr:`active` when the solver already has it (else computed on demand).
 
     Under autograd only OK samples carry gradients: the outputs of the others are constants (their
@@ -50,7 +50,7 @@ class MPCResult:
 
     @property
     def ok(self) -> Tensor:
-        """``(B,)`` bool, True where the solve is certified (see :class:`~torch_rlmpc.kkt.SolveStatus`)."""
+        """``(B,)`` bool, True where the solve is certified (see :class:`~torch_rlmpc.qp.kkt.SolveStatus`)."""
         return self.status == int(SolveStatus.OK)
 
     @property

@@ -128,7 +128,7 @@ def solve_bytes(problem, n: int, fixed_action: bool = False) -> int:
     """Estimated peak memory (bytes) of one batched solve of ``n`` problems.
 
     Per problem, in float64: the condensed prediction ``Tfull (N+1, nx, n_u)`` and the state rows
-    ``T (N nb, n_u)`` of :func:`~torch_rlmpc.qp.build_qp`, the Hessian ``(n_u, n_u)``, and a dense
+    ``T (N nb, n_u)`` of :func:`~torch_rlmpc.qp.condensed.build_qp`, the Hessian ``(n_u, n_u)``, and a dense
     KKT / Schur-complement block of the ``n_u + N nb`` variables (the active-set and interior-point
     solvers factor one), times 2 for the temporaries of the solve. ``n_u = N nu`` (``(N-1) nu`` for
     Q(s, a)). An estimate to the factor of 2, meant to refuse absurd sizes, not to budget tight ones.
@@ -164,7 +164,7 @@ def machine_memory() -> Optional[int]:
 def record_bytes(steps: int, runs: int, nx: int, nu: int, n_records: int) -> int:
     """Estimated memory (bytes) of a trainer's records: per step and run ``n_records`` floats, the
     action and the state (float64), plus about 112 bytes of numpy overhead per array per step; times 2
-    for the stacked :class:`~torch_rlmpc.history.History` made at the end."""
+    for the stacked :class:`~torch_rlmpc.learning.history.History` made at the end."""
     per_step = 8 * runs * (n_records + nu + nx) + 112 * (n_records + 2)
     return 2 * int(steps) * per_step
 
@@ -219,7 +219,7 @@ def check_true_model(true_model, nx: int, nu: int) -> Optional[Tensor]:
     return torch.cat(parts)
 
 
-# ---- the entries of a checkpoint (each part of the trainer checks its own: see torch_rlmpc.checkpoint) ----
+# ---- the entries of a checkpoint (each part of the trainer checks its own: see torch_rlmpc.learning.checkpoint) ----
 def entry_error(entry: str, why: str) -> ValueError:
     """The ValueError for a checkpoint entry that is wrong: ``entry 'buffer.s' must be ...``."""
     return ValueError(f"entry {entry!r} {why}")

@@ -15,9 +15,9 @@ from experiments.cases import get_case
 from experiments.study.cli import VALID_STRATEGIES, parse_names
 from experiments.study.outdir import atomic_write_text
 from experiments.study.shards import shard_bounds
-from torch_rlmpc.checkpoint import load_checkpoint
+from torch_rlmpc.learning.checkpoint import load_checkpoint
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.trainer import Trainer, TrainerConfig
+from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
 
 
 STUDY_FORMAT = 1

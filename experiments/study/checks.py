@@ -11,8 +11,8 @@ from typing import Iterable, List, Optional, Sequence
 import torch
 
 from experiments.study.cli import MAX_INT
-from torch_rlmpc.combine import STRATEGIES as STRATEGY_FNS
-from torch_rlmpc.trainer import Trainer, TrainerConfig
+from torch_rlmpc.learning.combine import STRATEGIES as STRATEGY_FNS
+from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
 
 
 def _memory_bytes() -> Optional[int]:

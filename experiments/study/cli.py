@@ -15,8 +15,8 @@ import sys
 import threading
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
-from torch_rlmpc.combine import STRATEGIES
-from torch_rlmpc.trainer import TrainerConfig
+from torch_rlmpc.learning.combine import STRATEGIES
+from torch_rlmpc.learning.trainer import TrainerConfig
 
 
 # argparse takes "-inf" or "-1e3" after a flag for an option unless it looks like a negative number

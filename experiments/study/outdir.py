@@ -11,7 +11,7 @@ import time
 from typing import Optional, Sequence
 
 from experiments.study.cli import fail, os_error_text
-from torch_rlmpc.atomic import atomic_write
+from torch_rlmpc.learning.atomic import atomic_write
 
 
 # the marker every study folder holds: what wrote it (so that --overwrite knows what it may delete)

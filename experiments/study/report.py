@@ -17,8 +17,8 @@ from experiments.study.checkpoints import newest_complete_checkpoint
 from experiments.study.cli import VALID_STRATEGIES, StudyError, fail, os_error_text
 from experiments.study.outdir import atomic_write, atomic_write_text
 from experiments.study.stats import fmt, mean_ci95
-from torch_rlmpc.history import divergence, moving_average
-from torch_rlmpc.logger import RunLoggers
+from torch_rlmpc.learning.history import divergence, moving_average
+from torch_rlmpc.learning.logger import RunLoggers
 
 
 CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "final_td_ma100",
@@ -29,7 +29,7 @@ CSV_COLUMNS = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_
 def summary_rows(runs, history, divergence_cost: float = math.inf) -> List[dict]:
     """One row per run (the columns of summary.csv). ``diverged`` (0/1): the last 100 steps' mean
     cost is at least ``divergence_cost`` (the case study's) or more than twice the first 100 steps';
-    ``above_start`` (0/1): it is above the first 100 steps' (torch_rlmpc.history.divergence). A run
+    ``above_start`` (0/1): it is above the first 100 steps' (torch_rlmpc.learning.history.divergence). A run
     that is not lost and has a NaN or infinite stage cost in its last 100 steps counts as diverged."""
     ma_cost = moving_average(history.stage_cost)
     div, above = divergence(history.stage_cost, divergence_cost)

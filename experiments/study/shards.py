@@ -8,8 +8,8 @@ from typing import List, Optional, Tuple
 import numpy as np
 
 from experiments.cases import RunSpec
-from torch_rlmpc.history import History
-from torch_rlmpc.trainer import TrainerConfig
+from torch_rlmpc.learning.history import History
+from torch_rlmpc.learning.trainer import TrainerConfig
 
 
 @dataclass(frozen=True)

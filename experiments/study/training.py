@@ -22,7 +22,7 @@ from experiments.study.cli import StudyError, os_error_text, quiet_thread_errors
 from experiments.study.outdir import remove_temp_files
 from experiments.study.report import run_hparams, summary_rows
 from experiments.study.shards import ShardJob
-from torch_rlmpc.trainer import Trainer
+from torch_rlmpc.learning.trainer import Trainer
 
 
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

@@ -1,6 +1,6 @@
 """What a solve's per-sample outcome can be: statuses, reasons, their messages, and the solution record.
 
-See :func:`torch_rlmpc.kkt.certify` for what each status means.
+See :func:`torch_rlmpc.qp.kkt.certify` for what each status means.
 """
 from __future__ import annotations
 

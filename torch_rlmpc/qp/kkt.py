@@ -1,6 +1,6 @@
 """The KKT conditions of the structured MPC QP: the check, the active set, and the one exact solve on it.
 
-Everything here is a pure function of an :class:`~torch_rlmpc.qp.MPCQP` and a primal-dual point:
+Everything here is a pure function of an :class:`~torch_rlmpc.qp.condensed.MPCQP` and a primal-dual point:
 
 - :func:`kkt_residual` checks a point on the problem's own scale (it decides statuses);
   :func:`relative_residual` is the solvers' cheaper, scale-free stopping measure.
@@ -21,8 +21,8 @@ only for OK samples (the others get exactly zero gradients: :func:`polish`). A Q
 (or whose data are not finite) is FAILED before any solver sees it (:func:`hessian_reason`); the
 reasons of every status other than OK are :class:`FailureReason` values.
 
-The pieces live one concept per module (:mod:`~torch_rlmpc.status`, :mod:`~torch_rlmpc.residuals`,
-:mod:`~torch_rlmpc.masks`, :mod:`~torch_rlmpc.reduced`); this module certifies and polishes with
+The pieces live one concept per module (:mod:`~torch_rlmpc.qp.status`, :mod:`~torch_rlmpc.qp.residuals`,
+:mod:`~torch_rlmpc.qp.masks`, :mod:`~torch_rlmpc.qp.reduced`); this module certifies and polishes with
 them and re-exports their public names.
 """
 from __future__ import annotations
@@ -33,14 +33,15 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .masks import active_mask, active_rows, canonical_lam, consistent_parts, normalise, on_bound, pdas_mask, split_mask  # noqa: F401
-from .qp import MPCQP, data_finite
-from .reduced import (Factors, System, probe, reduce_active_set, solve_on_active_set, solve_reduced,  # noqa: F401
-                      system, well_conditioned)
-from .residuals import amax, kkt_residual, mask_rows, relative_parts, relative_residual  # noqa: F401
-from .status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolveError, MPCSolveWarning, QPSolution,  # noqa: F401
-                     SolveStatus, describe_failures, status_of)
-from .tolerances import BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL  # noqa: F401
+from torch_rlmpc.qp.masks import (active_mask, active_rows, canonical_lam, consistent_parts, normalise, on_bound,
+                                  pdas_mask, split_mask)  # noqa: F401
+from torch_rlmpc.qp.condensed import MPCQP, data_finite
+from torch_rlmpc.qp.reduced import (Factors, System, probe, reduce_active_set, solve_on_active_set, solve_reduced,
+                                    system, well_conditioned)
+from torch_rlmpc.qp.residuals import amax, kkt_residual, mask_rows, relative_parts, relative_residual  # noqa: F401
+from torch_rlmpc.qp.status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolveError, MPCSolveWarning, QPSolution,
+                                   SolveStatus, describe_failures, status_of)
+from torch_rlmpc.qp.tolerances import BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL  # noqa: F401
 
 
 def refine(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, residual: Tensor, with_mask: bool = False):

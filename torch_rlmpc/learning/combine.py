@@ -6,7 +6,7 @@ Every strategy has the same signature::
 
 with ``J_Q (..., B, p)``, ``delta (..., B)``, ``J_f (..., M, p)``, ``e (..., M)`` and the total
 parameter step ``(..., p)`` returned (leading dimensions are runs). ``dQ`` and ``df`` are the
-regularised Gauss-Newton steps of :mod:`torch_rlmpc.steps`.
+regularised Gauss-Newton steps of :mod:`torch_rlmpc.learning.steps`.
 
 Options (all strategies accept and ignore the ones they do not use):
 
@@ -42,7 +42,7 @@ from typing import Callable, Dict, Optional
 import torch
 from torch import Tensor
 
-from .steps import gauss_newton_step
+from torch_rlmpc.learning.steps import gauss_newton_step
 
 DEFAULT_OPTIONS = {"null_rtol": 1e-6, "svd_k": None, "svd_rtol": 1e-2, "hier_lambda": None}
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .kkt import QPSolution, refine as refine_on_active_set, relative_residual, status_of
-from .qp import MPCQP
+from torch_rlmpc.qp.kkt import QPSolution, refine as refine_on_active_set, relative_residual, status_of
+from torch_rlmpc.qp.condensed import MPCQP
 
 
 def _max_step(v: Tensor, dv: Tensor) -> Tensor:
@@ -136,7 +136,7 @@ def solve_ipm(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter:
 
     Args:
         qp: n QPs.
-        tol: stopping tolerance (relative KKT residual, as in :func:`~torch_rlmpc.kkt.kkt_residual`).
+        tol: stopping tolerance (relative KKT residual, as in :func:`~torch_rlmpc.qp.kkt.kkt_residual`).
         accept_tol: relative KKT residual above which a solution is flagged INACCURATE.
         max_iter: iterations at most.
         refine: re-solve exactly on the detected active set where that lowers the KKT residual

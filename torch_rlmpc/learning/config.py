@@ -1,7 +1,7 @@
 """TrainerConfig: the hyperparameters of the online loop, and their validation.
 
-Every field is checked when a config is made (and again when a :class:`~torch_rlmpc.trainer.Trainer`
-or :func:`~torch_rlmpc.learn.learn` takes it, so a field changed after construction is caught too):
+Every field is checked when a config is made (and again when a :class:`~torch_rlmpc.learning.trainer.Trainer`
+or :func:`~torch_rlmpc.learning.learn.learn` takes it, so a field changed after construction is caught too):
 a bad value raises ``ValueError`` naming the field, its valid range and the value given, whatever its
 type (a string for a number, None, NaN, a bool for an integer). Integers may be Python or numpy
 integers, reals any real number (ints included); they are stored as ``int`` / ``float`` (plain data,
@@ -19,13 +19,13 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from .backends import BACKENDS
-from .validation import MAX_STEPS, describe
+from torch_rlmpc.solvers.registry import BACKENDS
+from torch_rlmpc.validation import MAX_STEPS, describe
 
 EXPLORATION_KINDS = ("none", "gaussian", "uniform")
 PEM_DATA = ("window", "batch")
 MAX_SEED = 2 ** 63 - 1
-"""The largest seed :class:`~torch_rlmpc.trainer.Trainer` and :func:`~torch_rlmpc.learn.learn` take."""
+"""The largest seed :class:`~torch_rlmpc.learning.trainer.Trainer` and :func:`~torch_rlmpc.learning.learn.learn` take."""
 
 
 @dataclass

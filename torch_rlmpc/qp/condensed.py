@@ -18,9 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .problem import LinearMPCProblem, RowLayout
-from .tolerances import S_PSD_TOL
-from .xp import TORCH
+from torch_rlmpc.problem import LinearMPCProblem, RowLayout
+from torch_rlmpc.qp.tolerances import S_PSD_TOL
+from torch_rlmpc.qp.xp import TORCH
 
 
 @dataclass
@@ -207,7 +207,7 @@ def slacks_of(xp, sigma, bounded, N: int, nx: int):
     return out
 
 
-# ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.xp.TORCH or NP) ----
+# ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.qp.xp.TORCH or NP) ----
 
 def rows_rhs(xp, hu, hl, ub, lb):
     """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders)."""

@@ -27,8 +27,8 @@ from typing import Dict, Tuple
 import torch
 from torch import Tensor
 
-from .problem import LinearMPCProblem
-from .validation import check_entry_dict, check_entry_tensor
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.validation import check_entry_dict, check_entry_tensor
 
 
 def model_index(problem: LinearMPCProblem) -> Tensor:

@@ -8,12 +8,12 @@ Per step t, for every run:
 
 1. ``a_t = clip(pi_theta(s_t) + exploration noise)``; if the policy solve failed, the last good plan
    shifted by one step is applied instead (and the failure is counted).
-2. The environment returns ``s_{t+1}`` and the stage cost; the transition is stored (:mod:`.buffer`).
-3. The safety guard may roll theta back (:mod:`.guard`).
+2. The environment returns ``s_{t+1}`` and the stage cost; the transition is stored (:mod:`torch_rlmpc.learning.buffer`).
+3. The safety guard may roll theta back (:mod:`torch_rlmpc.learning.guard`).
 4. Every ``update_every`` steps, once ``batch_size`` transitions are stored, on the last
    ``batch_size`` transitions: ``delta = cost + gamma V(s') - Q(s, a)`` (target held fixed), ``J_Q`` by
    the Lagrangian sensitivity; the model residuals ``e = s' - f_theta(s, a)`` and ``J_f`` of every
-   transition so far, exponentially forgotten (:mod:`.pem`; ``pem_data="batch"``: of the RL batch
+   transition so far, exponentially forgotten (:mod:`torch_rlmpc.learning.pem`; ``pem_data="batch"``: of the RL batch
    only, the paper's setting); the run's strategy
    gives the step, which is capped in norm, applied, and S projected onto the PSD cone. A run whose
    Q or V solve was not OK, or whose step is not finite, skips that update (counted).
@@ -31,27 +31,28 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .atomic import atomic_write
-from .backends import get_backend
-from .buffer import ReplayBuffer
+from torch_rlmpc.learning.atomic import atomic_write
+from torch_rlmpc.solvers.registry import get_backend
+from torch_rlmpc.learning.buffer import ReplayBuffer
 # check_checkpoint and load_checkpoint are re-exported: they lived here
-from .checkpoint import CHECKPOINT_FORMAT, check_checkpoint, check_plain, load_checkpoint  # noqa: F401
-from .config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
-from .combine import STRATEGIES, get_strategy
-from .envs import PlantBatch
-from .functional import solve_mpc
-from .guard import SafetyGuard
-from .config import MAX_SEED
-from .history import STEP_RECORDS, History, Recorder
-from .jacobians import model_jacobian, value_jacobian
-from .kkt import SolveStatus
-from .mpc import project_psd
-from .pem import PEMWindow
-from .qp import predict
-from .problem import LinearMPCProblem
-from .steps import gauss_newton_step, model_residuals, td_errors
-from .validation import (MAX_STEPS, check_record_memory, check_solve_memory, check_true_model, describe, integer,
-                         real_tensor)
+from torch_rlmpc.learning.checkpoint import CHECKPOINT_FORMAT, check_checkpoint, check_plain, load_checkpoint  # noqa: F401
+from torch_rlmpc.learning.config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
+from torch_rlmpc.learning.combine import STRATEGIES, get_strategy
+from torch_rlmpc.learning.envs import PlantBatch
+from torch_rlmpc.functional import solve_mpc
+from torch_rlmpc.learning.guard import SafetyGuard
+from torch_rlmpc.learning.config import MAX_SEED
+from torch_rlmpc.learning.history import STEP_RECORDS, History, Recorder
+from torch_rlmpc.jacobians import model_jacobian, value_jacobian
+from torch_rlmpc.qp.kkt import SolveStatus
+from torch_rlmpc.mpc import project_psd
+from torch_rlmpc.learning.pem import PEMWindow
+from torch_rlmpc.qp.condensed import predict
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.learning.steps import gauss_newton_step, model_residuals, td_errors
+from torch_rlmpc.validation import (MAX_STEPS, check_record_memory, check_solve_memory, check_true_model, describe,
+                                    integer, real_tensor)
+from torch_rlmpc.learning.logger import RunLoggers
 
 
 def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
@@ -92,7 +93,7 @@ class Trainer:
     Args:
         problem: the MPC's fixed data.
         theta: ``(R, p)`` initial parameters, one row per run.
-        envs: one ``gymnasium.Env`` per run (a list, or a SyncVectorEnv); see :mod:`torch_rlmpc.envs`.
+        envs: one ``gymnasium.Env`` per run (a list, or a SyncVectorEnv); see :mod:`torch_rlmpc.learning.envs`.
         strategies: one strategy name per run (keys of :data:`torch_rlmpc.STRATEGIES`).
         seeds: one seed per run (its env's reset seed and its exploration noise).
         config: the hyperparameters.
@@ -105,7 +106,7 @@ class Trainer:
     guard box against nx, ``steps <= 2**31 - 1``, ``seed >= 0``), and the records' memory of
     ``steps x R`` and an update's ``R x batch_size`` solve are estimated and refused past what the
     machine holds (:mod:`torch_rlmpc.validation`). The envs' output is checked on every reset and
-    step (:mod:`torch_rlmpc.envs`).
+    step (:mod:`torch_rlmpc.learning.envs`).
     """
 
     def __init__(self, problem: LinearMPCProblem, theta: Tensor, envs, strategies: Sequence[str],
@@ -169,7 +170,6 @@ class Trainer:
         self.recorder = Recorder(self.state.numpy(), pb.nu)
         self.loggers = None
         if logdirs is not None:
-            from .logger import RunLoggers
             self.loggers = RunLoggers(logdirs, pb)
 
     # ---- the loop ------------------------------------------------------------------------------

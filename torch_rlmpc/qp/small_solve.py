@@ -1,4 +1,4 @@
-"""The small path's solves: exact solves on active sets (the reduced system of :mod:`torch_rlmpc.reduced`,
+"""The small path's solves: exact solves on active sets (the reduced system of :mod:`torch_rlmpc.qp.reduced`,
 factorised by numpy and LAPACK), DAQP's active sets, and the loop that certifies a batch or declines it.
 """
 from __future__ import annotations
@@ -8,18 +8,19 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from . import masks
-from .masks import active_rows, pdas_mask
-from .reduced import assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge, system_parts
-from .qp import dense_form, rows_times
-from .residuals import relative_parts
-from .small_qp import MASK_CACHE, Consts, Decline, Param, SmallQP, dense_of, select_qp
-from .tolerances import DAQP_INF, FAST_ACCEPT
-from .xp import NP
+from torch_rlmpc.qp import masks
+from torch_rlmpc.qp.masks import active_rows, pdas_mask
+from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
+                                    system_parts)
+from torch_rlmpc.qp.condensed import dense_form, rows_times
+from torch_rlmpc.qp.residuals import relative_parts
+from torch_rlmpc.qp.small_qp import MASK_CACHE, Consts, Decline, Param, SmallQP, dense_of, select_qp
+from torch_rlmpc.qp.tolerances import DAQP_INF, FAST_ACCEPT
+from torch_rlmpc.qp.xp import NP
 
 
 def normalise(qp: SmallQP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> np.ndarray:
-    """:func:`torch_rlmpc.kkt.normalise` (without the half mode): ``(n, m)`` bool."""
+    """:func:`torch_rlmpc.qp.kkt.normalise` (without the half mode): ``(n, m)`` bool."""
     if score is None and qp.n == 1 and qp.param is not None:
         # a warm start of one QP: the result depends on the mask and the signs of the constant rows only
         cr = qp.const_rows[0]
@@ -37,8 +38,8 @@ def normalise(qp: SmallQP, mask: np.ndarray, score: Optional[np.ndarray] = None)
 def solve_on(qp: SmallQP, mask: np.ndarray):
     """The exact solution on the active sets ``mask (n, m)``: ``(u, sigma, lam, well (n,) bool)``.
 
-    The reduced system of :mod:`torch_rlmpc.reduced` (:func:`~torch_rlmpc.reduced.system_parts`,
-    :func:`~torch_rlmpc.reduced.compact`, :func:`~torch_rlmpc.reduced.assemble`, the same ridge and
+    The reduced system of :mod:`torch_rlmpc.qp.reduced` (:func:`~torch_rlmpc.qp.reduced.system_parts`,
+    :func:`~torch_rlmpc.qp.reduced.compact`, :func:`~torch_rlmpc.qp.reduced.assemble`, the same ridge and
     condition estimate), factorised by numpy's batched LU solves. ``well``: the Schur complement of
     the equality rows is well conditioned; where it is not, the point is meaningless."""
     if qp.n == 1 and qp.param is not None:
@@ -209,7 +210,7 @@ def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _daqp_dense(qp: SmallQP, i: int):
     """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's :class:`Param`):
-    :func:`~torch_rlmpc.qp.dense_form`'s Hessian and state rows.
+    :func:`~torch_rlmpc.qp.condensed.dense_form`'s Hessian and state rows.
 
     The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
     general rows (absent ones left out)."""
@@ -232,7 +233,7 @@ def _daqp_dense(qp: SmallQP, i: int):
 def _daqp_masks(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
     """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
     was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``. The rows whose dual
-    exceeds their slack (:func:`~torch_rlmpc.masks.active_rows`, as the torch path reads DAQP's point)."""
+    exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's point)."""
     import daqp
     k = qp.k
     n, m2 = qp.n, k.m2
@@ -346,7 +347,7 @@ def _all(b: np.ndarray) -> bool:
 
 
 def _residual(qp: SmallQP, u, s, lam):
-    """:func:`torch_rlmpc.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`)."""
+    """:func:`torch_rlmpc.qp.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`)."""
     if qp.n == 1 and qp.param is not None:
         res, num, slack = _one_residual(qp, u[0], s[0], lam[0])
         return np.array([res]), np.array([num]), slack[None]
@@ -354,7 +355,7 @@ def _residual(qp: SmallQP, u, s, lam):
 
 
 def _one_residual(qp: SmallQP, u, sigma, lam):
-    """:func:`torch_rlmpc.residuals.relative_parts` of one QP of a cached theta, on 1-D arrays and the
+    """:func:`torch_rlmpc.qp.residuals.relative_parts` of one QP of a cached theta, on 1-D arrays and the
     dense form (the same terms; 68 vs 160 us per call measured on a loaded machine, the single QP's
     hot loop): ``(res, numerator, slack (m,))`` as floats and an array."""
     k = qp.k

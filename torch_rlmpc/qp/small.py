@@ -2,15 +2,15 @@
 
 At batch 1 the torch path costs torch's per-operation overhead (some hundred small tensor
 operations), not arithmetic: a 10-input QP needs a 10 x 10 factorisation and a few matrix products.
-Here the condensed QP (:func:`torch_rlmpc.qp.build_qp`'s arithmetic) is built in numpy, solved
-exactly on the warm-start active set (the reduced KKT system of :mod:`torch_rlmpc.reduced`, the same
+Here the condensed QP (:func:`torch_rlmpc.qp.condensed.build_qp`'s arithmetic) is built in numpy, solved
+exactly on the warm-start active set (the reduced KKT system of :mod:`torch_rlmpc.qp.reduced`, the same
 equations); what does not pass gets DAQP's active set and the same exact solve (without DAQP: up to
 the backend's ``max_iter`` updates by the primal-dual active-set rule).
 
-The path only returns results it can certify the way :func:`torch_rlmpc.kkt.certify` does on its
+The path only returns results it can certify the way :func:`torch_rlmpc.qp.kkt.certify` does on its
 fast path: every sample the exact solution on a well-posed active set (the same condition estimate
 of the Schur complement), with a relative KKT residual at most the backend's ``tol`` and a largest
-absolute violation at most ``FAST_ACCEPT * accept_tol`` (:mod:`torch_rlmpc.tolerances`), a Hessian
+absolute violation at most ``FAST_ACCEPT * accept_tol`` (:mod:`torch_rlmpc.qp.tolerances`), a Hessian
 that factors with an estimated condition number at most 1 / RANK_TOL and a PSD S. Anything else (a degenerate or ill-conditioned set, a
 non-convex or non-finite QP, a straggler DAQP does not settle) returns None and the caller solves the
 whole batch on the torch path, which owns every other status. Values, actions, duals and statuses
@@ -23,11 +23,11 @@ equals it for any primal-dual point (the costates zero the state derivative of t
 Lagrangian, which is the condensed one where the dynamics hold), so it equals the torch route's
 autograd of the condensed Lagrangian to rounding.
 
-Modules: :mod:`torch_rlmpc.small_qp` builds the numpy QPs (and caches a shared theta's),
-:mod:`torch_rlmpc.small_solve` solves and certifies them; this module decides the path, converts
+Modules: :mod:`torch_rlmpc.qp.small_qp` builds the numpy QPs (and caches a shared theta's),
+:mod:`torch_rlmpc.qp.small_solve` solves and certifies them; this module decides the path, converts
 the inputs and returns the result. The arithmetic they share with the torch path (the condensed
 build, the reduced KKT system, the residuals, the mask rule, the canonical duals, the data checks,
-every tolerance) is written once over an array namespace (:mod:`torch_rlmpc.xp`).
+every tolerance) is written once over an array namespace (:mod:`torch_rlmpc.qp.xp`).
 
 When it is used (:func:`eligible`): no autograd needed, a CPU batch of at most
 :data:`SMALL_BATCH_MAX` problems and :data:`SMALL_WORK_MAX` free inputs in all, a backend that
@@ -41,16 +41,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .kkt import QPSolution
-from .masks import active_rows, canonical_lam
-from .problem import LinearMPCProblem
-from .qp import MPCQP, inputs_of, objective_of, slacks_of, trajectory_of
-from .result import LazyResult
-from .small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
-from .small_solve import solve_qp
-from .tolerances import BOUND_TOL
-from .validation import check_warm_start
-from .xp import NP
+from torch_rlmpc.qp.kkt import QPSolution
+from torch_rlmpc.qp.masks import active_rows, canonical_lam
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.qp.condensed import MPCQP, inputs_of, objective_of, slacks_of, trajectory_of
+from torch_rlmpc.result import LazyResult
+from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
+from torch_rlmpc.qp.small_solve import solve_qp
+from torch_rlmpc.qp.tolerances import BOUND_TOL
+from torch_rlmpc.validation import check_warm_start
+from torch_rlmpc.qp.xp import NP
 
 SMALL_BATCH_MAX = 32
 """Largest batch solved on this path (0 turns the path off)."""
@@ -82,7 +82,7 @@ def routes_small(n: int, device, backend, problem: LinearMPCProblem, needs_grad:
 
 
 def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
-    """:func:`torch_rlmpc.kkt.canonical_duals` (:func:`~torch_rlmpc.masks.canonical_lam`) in numpy."""
+    """:func:`torch_rlmpc.qp.kkt.canonical_duals` (:func:`~torch_rlmpc.qp.masks.canonical_lam`) in numpy."""
     if qp.n == 1 and qp.param is not None:
         cr = qp.param.cr                   # one QP of a cached theta: its constant rows are known
         if not (np.abs(qp.hu[0, cr]) <= BOUND_TOL).any() and not (np.abs(qp.hl[0, cr]) <= BOUND_TOL).any():

@@ -22,8 +22,8 @@ from typing import Dict, List, Sequence, Tuple
 import gymnasium
 import numpy as np
 
-from . import presets
-from .problem import LinearMPCProblem
+from torch_rlmpc import presets
+from torch_rlmpc.problem import LinearMPCProblem
 
 TRUE_A = np.array([[0.9, 0.35], [0.0, 1.1]])
 TRUE_B = np.array([[0.0813], [0.2]])

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .validation import check_entry_dict, check_entry_tensor, entry_error
+from torch_rlmpc.validation import check_entry_dict, check_entry_tensor, entry_error
 
 
 class SafetyGuard:

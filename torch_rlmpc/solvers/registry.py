@@ -5,22 +5,22 @@ A backend is a dataclass that owns its settings and declares what it can do:
 - ``warm_start``: it uses an active-set guess (``solve(qp, warm_start=mask)``); the others ignore it;
 - ``native_backward``: it has its own backward (``ParametricMPC(differentiate="native")``);
 - ``small_batch``: a small batch that needs no autograd may be solved on the numpy/DAQP path
-  instead (:mod:`torch_rlmpc.small`: the same active-set method and exact solve, the same results).
+  instead (:mod:`torch_rlmpc.qp.small`: the same active-set method and exact solve, the same results).
 
 Every backend's ``solve`` checks the QPs' convexity first (a Hessian that is not positive definite
-is FAILED, not solved), solves the whole batch and certifies it (:func:`torch_rlmpc.kkt.certify`):
+is FAILED, not solved), solves the whole batch and certifies it (:func:`torch_rlmpc.qp.kkt.certify`):
 a sample is OK only as the exact solution on a well-posed active set that passes the scaled KKT
-check. When autograd needs the solution, :func:`solve` polishes it (:func:`torch_rlmpc.kkt.polish`:
+check. When autograd needs the solution, :func:`solve` polishes it (:func:`torch_rlmpc.qp.kkt.polish`:
 the same system, differentiated), which makes every backend differentiable the same way and leaves
 the status as it was.
 
 Registered (:data:`BACKENDS`, by name; :func:`get_backend` builds one with its settings):
 
 - ``"active"`` (the default): exact solves on a warm-startable guessed active set, then DAQP's
-  active set, then the interior point (:mod:`torch_rlmpc.active_set`).
-- ``"ipm"``: a batched structured Mehrotra interior point in torch (:mod:`torch_rlmpc.ipm`).
+  active set, then the interior point (:mod:`torch_rlmpc.solvers.active_set`).
+- ``"ipm"``: a batched structured Mehrotra interior point in torch (:mod:`torch_rlmpc.solvers.ipm`).
 - ``"qpth"``: qpth's batched PDIPM on the dense form (the differentiable layer of the OptNet paper).
-- ``"daqp"``: DAQP's C solver looped over the batch (:mod:`torch_rlmpc.daqp_qp`).
+- ``"daqp"``: DAQP's C solver looped over the batch (:mod:`torch_rlmpc.solvers.daqp_backend`).
 """
 from __future__ import annotations
 
@@ -32,13 +32,13 @@ from typing import ClassVar, Dict, Mapping, Optional, Type, Union
 import torch
 from torch import Tensor
 
-from .active_set import solve_active
-from .validation import check_warm_start
-from .daqp_qp import daqp_active_sets
-from .ipm import solve_ipm
-from .kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify, hessian_reason, normalise,
-                  polish, relative_residual, solve_reduced, status_of)
-from .qp import MPCQP
+from torch_rlmpc.solvers.active_set import solve_active
+from torch_rlmpc.validation import check_warm_start
+from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
+from torch_rlmpc.solvers.ipm import solve_ipm
+from torch_rlmpc.qp.kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify,
+                                hessian_reason, normalise, polish, relative_residual, solve_reduced, status_of)
+from torch_rlmpc.qp.condensed import MPCQP
 
 
 class _KeepGrad(torch.autograd.Function):
@@ -93,7 +93,7 @@ class Backend:
     :meth:`solve` checks the QPs first (a Hessian that is not positive definite, data that are not
     finite: FAILED with that reason, not solved; an ill-conditioned Hessian: solved, at best
     INACCURATE), solves the rest (``_solve``, each backend's own) and
-    certifies the result (:func:`torch_rlmpc.kkt.certify`: OK only for the exact solution on a
+    certifies the result (:func:`torch_rlmpc.qp.kkt.certify`: OK only for the exact solution on a
     well-posed active set passing the KKT check at ``accept_tol``).
     """
 
@@ -136,7 +136,7 @@ class Backend:
 
         Args:
             qp: the QPs; warm_start: ``(n, m)`` bool active-set guess (warm-startable backends only).
-            reason: ``(n,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` already known for some
+            reason: ``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason` already known for some
                 samples (e.g. S not PSD): those are FAILED with it and not solved.
         """
         with torch.no_grad():
@@ -160,7 +160,7 @@ class Backend:
 
 @dataclass
 class ActiveSetBackend(Backend):
-    """Exact solves on a warm-startable guessed active set (:func:`torch_rlmpc.active_set.solve_active`)."""
+    """Exact solves on a warm-startable guessed active set (:func:`torch_rlmpc.solvers.active_set.solve_active`)."""
 
     max_iter: int = 3
     """Active-set iterations before a sample is handed to DAQP and then to the interior point."""
@@ -182,7 +182,7 @@ class ActiveSetBackend(Backend):
 
 @dataclass
 class IPMBackend(Backend):
-    """The batched structured interior point (:func:`torch_rlmpc.ipm.solve_ipm`)."""
+    """The batched structured interior point (:func:`torch_rlmpc.solvers.ipm.solve_ipm`)."""
 
     max_iter: int = 60
     """Maximum interior point iterations."""
@@ -328,14 +328,14 @@ def solve(qp: MPCQP, backend: Union[str, Backend] = "active", differentiable: bo
         qp: the batch of QPs.
         backend: a :class:`Backend` or a name in :data:`BACKENDS`.
         differentiable: make ``u`` and ``sigma`` of the OK samples differentiable with respect to
-            ``qp``'s tensors (through :func:`~torch_rlmpc.kkt.polish`, or the backend's own backward
+            ``qp``'s tensors (through :func:`~torch_rlmpc.qp.kkt.polish`, or the backend's own backward
             when ``native_grad``); the other samples carry no gradient (exactly zero, never NaN).
         native_grad: use the backend's own backward (needs ``backend.native_backward``).
         warm_start: ``(n, m)`` bool guess of the active set, used by backends with ``warm_start``.
-        reason: ``(n,)`` int64 :class:`~torch_rlmpc.kkt.FailureReason` known before the solve (e.g.
+        reason: ``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason` known before the solve (e.g.
             S not PSD, from :func:`~torch_rlmpc.functional.solve_mpc`): FAILED, not solved.
     Returns:
-        :class:`~torch_rlmpc.kkt.QPSolution` with ``status`` and ``reason``; the status does not
+        :class:`~torch_rlmpc.qp.kkt.QPSolution` with ``status`` and ``reason``; the status does not
         depend on ``differentiable``.
     """
     be = get_backend(backend)

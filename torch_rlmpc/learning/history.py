@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .validation import check_entry_tensor, entry_error
+from torch_rlmpc.validation import check_entry_tensor, entry_error
 
 STEP_RECORDS = ("stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm")
 

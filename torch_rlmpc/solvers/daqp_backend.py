@@ -1,7 +1,7 @@
 """DAQP (a compiled dual active-set solver made for embedded MPC) on the dense form, one QP at a time.
 
 Only the active set is taken from DAQP: its solutions are accurate to about 1e-8, and the exact
-solve on its active set (:func:`torch_rlmpc.kkt.solve_on_active_set`) gives values and duals to
+solve on its active set (:func:`torch_rlmpc.qp.kkt.solve_on_active_set`) gives values and duals to
 rounding. Used by the ``"daqp"`` backend and by the ``"active"`` backend for its stragglers.
 """
 from __future__ import annotations
@@ -12,9 +12,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .kkt import active_mask
-from .qp import MPCQP
-from .tolerances import DAQP_INF
+from torch_rlmpc.qp.kkt import active_mask
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.tolerances import DAQP_INF
 
 
 def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:

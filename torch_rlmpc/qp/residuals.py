@@ -10,8 +10,8 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-from .qp import MPCQP
-from .xp import TORCH
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.xp import TORCH
 
 
 def mask_rows(qp: MPCQP, v: Tensor, fill: float = 0.0) -> Tensor:
@@ -43,8 +43,8 @@ def relative_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, with_bou
 def relative_parts(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor, Tensor]:
     """:func:`relative_residual`, its numerator, and the slacks ``h - G z`` (0 on absent rows).
 
-    Written once for both paths: ``xp`` is :data:`~torch_rlmpc.xp.TORCH` (an :class:`MPCQP`, no
-    autograd) or :data:`~torch_rlmpc.xp.NP` (the small path's numpy QP, the same fields)."""
+    Written once for both paths: ``xp`` is :data:`~torch_rlmpc.qp.xp.TORCH` (an :class:`MPCQP`, no
+    autograd) or :data:`~torch_rlmpc.qp.xp.NP` (the small path's numpy QP, the same fields)."""
     if xp is TORCH:
         with torch.no_grad():
             return _relative_parts(qp, u, sigma, lam, xp)

@@ -1,7 +1,7 @@
 """A batched, warm-startable primal-dual active-set method for the structured MPC QP (no autograd).
 
 Backend ``"active"``. Each iteration solves the QP *exactly* on a guessed active set
-(:func:`torch_rlmpc.kkt.solve_on_active_set`), then checks the full KKT conditions of the original
+(:func:`torch_rlmpc.qp.kkt.solve_on_active_set`), then checks the full KKT conditions of the original
 QP; a sample whose check passes is finished, with the exact solution (to rounding). Otherwise its
 active set is updated by the primal-dual active-set rule (Hintermueller, Ito and Kunisch, SIAM J.
 Optim. 13(3), 2002)::
@@ -11,7 +11,7 @@ Optim. 13(3), 2002)::
 and it is solved again. Samples that have not passed after ``max_iter`` iterations (the rule can
 cycle on ill-conditioned problems) get DAQP's active set (its C solver, one QP at a time), then the
 same exact solve and check; what still fails goes to the interior point
-(:func:`torch_rlmpc.ipm.solve_ipm`). So it is as robust as the interior point and never returns an
+(:func:`torch_rlmpc.solvers.ipm.solve_ipm`). So it is as robust as the interior point and never returns an
 unverified point.
 
 Why it is fast in the learning loop: the active set barely changes from one solve to the next (the
@@ -26,11 +26,12 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .daqp_qp import daqp_active_sets
-from .ipm import solve_ipm
-from .kkt import QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual, solve_reduced, status_of
-from .qp import MPCQP
-from .validation import check_warm_start
+from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
+from torch_rlmpc.solvers.ipm import solve_ipm
+from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
+                                solve_reduced, status_of)
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.validation import check_warm_start
 
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
@@ -48,7 +49,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         warm_start: optional ``(n, m)`` bool guess of the active set (e.g. ``MPCResult.active`` of
             a previous solve); None starts from the unconstrained solution.
     Returns:
-        :class:`~torch_rlmpc.kkt.QPSolution` whose ``fallback (n,)`` marks the samples solved by the
+        :class:`~torch_rlmpc.qp.kkt.QPSolution` whose ``fallback (n,)`` marks the samples solved by the
         interior point.
     """
     with torch.no_grad():

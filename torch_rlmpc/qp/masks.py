@@ -7,9 +7,9 @@ from typing import Optional, Tuple
 
 from torch import Tensor
 
-from .qp import MPCQP
-from .tolerances import BOUND_TOL
-from .xp import TORCH
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.tolerances import BOUND_TOL
+from torch_rlmpc.qp.xp import TORCH
 
 
 def split_mask(qp: MPCQP, v: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -41,7 +41,7 @@ def on_bound(qp: MPCQP, tol: float = BOUND_TOL) -> Tuple[Tensor, Tensor]:
 
 
 def canonical_lam(qp: MPCQP, lam: Tensor, tol: float = BOUND_TOL, xp=TORCH) -> Tensor:
-    """The duals of :func:`torch_rlmpc.kkt.canonical_duals`: a constant row on its bound gets half the
+    """The duals of :func:`torch_rlmpc.qp.kkt.canonical_duals`: a constant row on its bound gets half the
     total of its bound row, the other bound row and its nonnegativity row on each (``lam`` itself
     when no row is on its bound)."""
     on_up, on_lo = on_bound(qp, tol)
@@ -84,7 +84,7 @@ def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_cons
               xp=TORCH) -> Tensor:
     """Make a mask consistent: no absent row, at most one of up/lo per state row and of bu/bl per
     input (by ``score`` when given), constant rows decided by the data, and the nonnegativity row
-    active unless the row is in penalty mode. ``xp``: torch or numpy (:mod:`torch_rlmpc.xp`).
+    active unless the row is in penalty mode. ``xp``: torch or numpy (:mod:`torch_rlmpc.qp.xp`).
 
     With ``half_constant``, a constant row sitting on its bound (``|h| <= BOUND_TOL``, see
     :func:`canonical_duals`) gets both its bound row and its nonnegativity row: the *half* mode of

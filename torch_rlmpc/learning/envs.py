@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .validation import check_box, describe, refuse_kind
+from torch_rlmpc.validation import check_box, describe, refuse_kind
 
 
 def _as_env_list(envs) -> List[gymnasium.Env]:

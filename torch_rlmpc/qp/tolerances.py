@@ -4,12 +4,12 @@ A status must not depend on which path solved a QP, so neither path restates a n
 """
 
 RANK_TOL = 1e-12
-"""Inverse condition number (estimated, :func:`torch_rlmpc.reduced.well_conditioned`) of the Hessian
+"""Inverse condition number (estimated, :func:`torch_rlmpc.qp.reduced.well_conditioned`) of the Hessian
 or of the Schur complement of the equality rows below which a reduced KKT system counts as singular:
 its active set is degenerate, or the QP too ill-conditioned for its derivative to mean anything."""
 
 RESOLVE_TOL = 10.0 * 2.0 ** -52 / RANK_TOL
-"""Largest scaled KKT residual of a re-solve (in :func:`torch_rlmpc.kkt.polish`) on a system that
+"""Largest scaled KKT residual of a re-solve (in :func:`torch_rlmpc.qp.kkt.polish`) on a system that
 passed the conditioning gates: an exact solve with condition number kappa <= 1 / RANK_TOL rounds to
 about kappa eps (eps = 2^-52, float64); a larger residual means the system is not the certified one."""
 

@@ -6,7 +6,7 @@ from typing import Dict, Optional
 import torch
 from torch import Tensor
 
-from .validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
+from torch_rlmpc.validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
 
 
 class ReplayBuffer:

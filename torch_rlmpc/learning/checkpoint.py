@@ -1,13 +1,13 @@
-"""The trainer checkpoint format: what :meth:`~torch_rlmpc.trainer.Trainer.state_dict` writes, checked
+"""The trainer checkpoint format: what :meth:`~torch_rlmpc.learning.trainer.Trainer.state_dict` writes, checked
 and read back without running code from the file.
 
 A checkpoint is a dict of plain data and tensors (``torch.load(weights_only=True)`` reads it). This
 module checks its top-level entries (format, step count, problem, runs, config, parameters, states,
 environment and RNG states, counters) and composes the parts, each of which checks its own entry:
-:meth:`ReplayBuffer.check_state <torch_rlmpc.buffer.ReplayBuffer.check_state>` (``buffer``),
-:meth:`PEMWindow.check_state <torch_rlmpc.pem.PEMWindow.check_state>` (``pem``),
-:meth:`SafetyGuard.check_state <torch_rlmpc.guard.SafetyGuard.check_state>` (``guard``) and
-:meth:`Recorder.check_state <torch_rlmpc.history.Recorder.check_state>` (``records``).
+:meth:`ReplayBuffer.check_state <torch_rlmpc.learning.buffer.ReplayBuffer.check_state>` (``buffer``),
+:meth:`PEMWindow.check_state <torch_rlmpc.learning.pem.PEMWindow.check_state>` (``pem``),
+:meth:`SafetyGuard.check_state <torch_rlmpc.learning.guard.SafetyGuard.check_state>` (``guard``) and
+:meth:`Recorder.check_state <torch_rlmpc.learning.history.Recorder.check_state>` (``records``).
 """
 from __future__ import annotations
 
@@ -21,14 +21,14 @@ from typing import Dict, Tuple
 import torch
 from torch import Tensor
 
-from .buffer import ReplayBuffer
-from .combine import STRATEGIES
-from .config import TrainerConfig
-from .guard import SafetyGuard
-from .history import Recorder
-from .pem import PEMWindow
-from .problem import LinearMPCProblem
-from .validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
+from torch_rlmpc.learning.buffer import ReplayBuffer
+from torch_rlmpc.learning.combine import STRATEGIES
+from torch_rlmpc.learning.config import TrainerConfig
+from torch_rlmpc.learning.guard import SafetyGuard
+from torch_rlmpc.learning.history import Recorder
+from torch_rlmpc.learning.pem import PEMWindow
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
 
 CHECKPOINT_FORMAT = 3
 

@@ -30,11 +30,11 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .masks import split_mask
-from .qp import MPCQP
-from .residuals import amax
-from .tolerances import RANK_TOL, SCHUR_REG
-from .xp import TORCH
+from torch_rlmpc.qp.masks import split_mask
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.residuals import amax
+from torch_rlmpc.qp.tolerances import RANK_TOL, SCHUR_REG
+from torch_rlmpc.qp.xp import TORCH
 
 
 @dataclass

@@ -1,7 +1,7 @@
-"""The small path's QPs: :mod:`torch_rlmpc.qp`'s condensed QP built in numpy, and a shared theta's cache.
+"""The small path's QPs: :mod:`torch_rlmpc.qp.condensed`'s condensed QP built in numpy, and a shared theta's cache.
 
-:class:`SmallQP` carries :class:`~torch_rlmpc.qp.MPCQP`'s field names, so the formulas written once
-over an array namespace (:mod:`torch_rlmpc.xp`) read it as they read the torch QP.
+:class:`SmallQP` carries :class:`~torch_rlmpc.qp.condensed.MPCQP`'s field names, so the formulas written once
+over an array namespace (:mod:`torch_rlmpc.qp.xp`) read it as they read the torch QP.
 """
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .problem import LinearMPCProblem
-from .qp import (condensed_costs, data_finite, dense_form, rows_rhs, rows_times, rows_transpose_times, s_psd_matrix,
-                 state_rows)
-from .reduced import condition_ok, probe_np
-from .xp import NP
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.qp.condensed import (condensed_costs, data_finite, dense_form, rows_rhs, rows_times,
+                                      rows_transpose_times, s_psd_matrix, state_rows)
+from torch_rlmpc.qp.reduced import condition_ok, probe_np
+from torch_rlmpc.qp.xp import NP
 
 
 class Decline(Exception):
@@ -94,7 +94,7 @@ def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
 
 @dataclass
 class SmallQP:
-    """The condensed QP in numpy (:class:`torch_rlmpc.qp.MPCQP`'s fields). Arrays of the parameters
+    """The condensed QP in numpy (:class:`torch_rlmpc.qp.condensed.MPCQP`'s fields). Arrays of the parameters
     alone (``H``, ``T``, ``Tfull``) have a leading dimension of 1 when the batch shares one theta."""
 
     H: np.ndarray           # (n1, n_u, n_u)
@@ -115,7 +115,7 @@ class SmallQP:
     def n(self) -> int:
         return self.q.shape[0]
 
-    # the fields and row products of :class:`~torch_rlmpc.qp.MPCQP` that the shared formulas read
+    # the fields and row products of :class:`~torch_rlmpc.qp.condensed.MPCQP` that the shared formulas read
     w = property(lambda self: self.k.w)
     rho = property(lambda self: self.k.rho)
     ub = property(lambda self: self.k.ub)
@@ -144,8 +144,8 @@ class SmallQP:
 def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> SmallQP:
     """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
     and ``action (n, nu)`` or None. The trajectory maps by powers of A (one batched product per
-    step, not :func:`torch_rlmpc.qp.build_qp`'s differentiable recursion), then the same
-    :func:`~torch_rlmpc.qp.condensed_costs` and :func:`~torch_rlmpc.qp.state_rows`."""
+    step, not :func:`torch_rlmpc.qp.condensed.build_qp`'s differentiable recursion), then the same
+    :func:`~torch_rlmpc.qp.condensed.condensed_costs` and :func:`~torch_rlmpc.qp.condensed.state_rows`."""
     k = consts(pb, action is not None)
     N, nx, nu, n_u, off = k.N, k.nx, k.nu, k.n_u, k.offset
     n1, n = theta.shape[0], state.shape[0]

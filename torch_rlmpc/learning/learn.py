@@ -9,13 +9,13 @@ from typing import List, Optional, Sequence, Union
 
 import torch
 
-from .combine import STRATEGIES
-from .config import MAX_SEED
-from .envs import _as_env_list
-from .history import History
-from .mpc import ParametricMPC
-from .trainer import Trainer, TrainerConfig
-from .validation import MAX_STEPS, check_device, check_true_model, describe, integer
+from torch_rlmpc.learning.combine import STRATEGIES
+from torch_rlmpc.learning.config import MAX_SEED
+from torch_rlmpc.learning.envs import _as_env_list
+from torch_rlmpc.learning.history import History
+from torch_rlmpc.mpc import ParametricMPC
+from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
+from torch_rlmpc.validation import MAX_STEPS, check_device, check_true_model, describe, integer
 
 
 @dataclass
@@ -25,7 +25,7 @@ class LearnResult:
     Attributes:
         mpcs: the trained :class:`~torch_rlmpc.mpc.ParametricMPC`, one per run (copies of the given one).
         history: the per-step records, arrays ``(R, T)`` (``stage_cost``, ``td_abs``, ``param_error``,
-            ...; see :class:`~torch_rlmpc.history.History`).
+            ...; see :class:`~torch_rlmpc.learning.history.History`).
     """
 
     mpcs: List[ParametricMPC]
@@ -41,7 +41,7 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
         envs: one ``gymnasium.Env`` (one run), a list or other iterable of them (one run each, distinct
             objects) or a ``SyncVectorEnv``, with Box spaces of the problem's sizes; the stage cost is
             ``info["stage_cost"]`` if the env gives it, else ``-reward``. Their output is checked on
-            every reset and step (:mod:`torch_rlmpc.envs`): a NaN or infinite observation or cost
+            every reset and step (:mod:`torch_rlmpc.learning.envs`): a NaN or infinite observation or cost
             (except on the step that terminates the env) raises ValueError naming the env, the step
             and the value.
         strategy: how RL and SYSID steps combine: a key of :data:`torch_rlmpc.STRATEGIES` (``"rl"``,
@@ -51,7 +51,7 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
             records of ``steps x runs`` would not fit in half the machine's memory.
         seed: a non-negative integer; run r resets its env with ``seed + r`` (and draws its
             exploration noise from it).
-        config: the other hyperparameters (:class:`~torch_rlmpc.trainer.TrainerConfig`); its
+        config: the other hyperparameters (:class:`~torch_rlmpc.learning.trainer.TrainerConfig`); its
             ``steps`` and ``seed`` are replaced by the arguments.
         logdir: TensorBoard folder (``<logdir>/run<r>`` per run), or None.
         true_model: ``(A, B, b)`` of the plant, to record the parameter error; or None.

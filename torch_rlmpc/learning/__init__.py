@@ -1,0 +1,1 @@
+"""The learning layer: Q-learning with system identification (trainer, config, steps, logging)."""
