@@ -8,7 +8,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from torch_rlmpc import ParametricMPC, project_psd
+from torch_rlmpc import ParametricMPC
+from torch_rlmpc.mpc import project_psd
 from torch_rlmpc.cases import paper  # noqa: E402
 from torch_rlmpc.cases.paper import PaperPlant  # noqa: E402
 

@@ -5,7 +5,10 @@ import pytest
 import torch
 
 from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
-from torch_rlmpc import ActiveSetBackend, ParametricMPC, SolveStatus, build_qp, solve, solve_mpc
+from torch_rlmpc import ActiveSetBackend, ParametricMPC, SolveStatus
+from torch_rlmpc.qp.condensed import build_qp
+from torch_rlmpc.solvers.registry import solve
+from torch_rlmpc.functional import solve_mpc
 from torch_rlmpc.qp.kkt import active_mask
 
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from conftest import PROBLEM, scenario_theta
-from torch_rlmpc import model_jacobian
+from torch_rlmpc.functional import model_jacobian
 from torch_rlmpc.learning.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
                                           _parallel_projector)
 from torch_rlmpc.learning.steps import gauss_newton_step, model_residuals

@@ -19,11 +19,11 @@ from hypothesis import strategies as st
 
 from conftest import PROBLEM, examples, random_actions, random_states
 from oracle_cvxpy import MPCSpec, solve_oracle
-from torch_rlmpc import (FailureReason, LinearMPCProblem, MPCSolveError, MPCSolveWarning, ParametricMPC, QpthBackend,
-                         SolveStatus, build_qp, get_backend)
+from torch_rlmpc import FailureReason, LinearMPCProblem, MPCSolveError, MPCSolveWarning, ParametricMPC, QpthBackend, SolveStatus, get_backend
+from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.qp import kkt
 from torch_rlmpc.cases import paper
-from torch_rlmpc.functional import solve_mpc
+from torch_rlmpc.solve import solve_mpc
 from torch_rlmpc.jacobians import value_jacobian
 
 BACKENDS = ("active", "ipm", "qpth", "daqp")

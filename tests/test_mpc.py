@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
-from torch_rlmpc import PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus, project_psd, solve_mpc
+from torch_rlmpc import PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus
+from torch_rlmpc.mpc import project_psd
+from torch_rlmpc.functional import solve_mpc
 from torch_rlmpc.cases import paper
 
 P = PROBLEM.num_params

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from conftest import PROBLEM, make_trainer
-from torch_rlmpc import TrainerConfig, project_psd
+from torch_rlmpc import TrainerConfig
+from torch_rlmpc.mpc import project_psd
 from torch_rlmpc.learning.checkpoint import load_checkpoint
 from torch_rlmpc.learning.trainer import Trainer, apply_update
 

@@ -24,7 +24,7 @@ from test_layer_trust import _theta
 from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend
 from torch_rlmpc.qp import kkt, small
 from torch_rlmpc.cases import pointmass as pm
-from torch_rlmpc.functional import solve_mpc
+from torch_rlmpc.solve import solve_mpc
 from torch_rlmpc.jacobians import value_jacobian
 
 TOL = 1e-9

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from conftest import PROBLEM, make_trainer, scenario_theta
-from torch_rlmpc import ParametricMPC, Trainer, TrainerConfig, learn, moving_average
+from torch_rlmpc import ParametricMPC, Trainer, TrainerConfig, learn
+from torch_rlmpc.learning.history import moving_average
 from torch_rlmpc.cases import paper
 from torch_rlmpc.cases.paper import SAFETY_BOX, PaperPlant
 

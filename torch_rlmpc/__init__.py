@@ -1,26 +1,28 @@
-"""torch_rlmpc: learning model predictive controllers from data (Q-learning + online system identification)."""
-from torch_rlmpc.problem import LinearMPCProblem, PARAM_NAMES, RowLayout
-from torch_rlmpc.qp.condensed import MPCQP, build_qp, predict
-from torch_rlmpc.qp.kkt import FailureReason, MPCSolveError, MPCSolveWarning, QPSolution, SolveStatus, kkt_residual
-from torch_rlmpc.solvers.registry import (BACKENDS, Backend, ActiveSetBackend, IPMBackend, QpthBackend, DAQPBackend,
-                                          get_backend, solve)
-from torch_rlmpc.functional import MPCResult, solve_mpc
-from torch_rlmpc.jacobians import model_jacobian, value_jacobian
-from torch_rlmpc.mpc import ParametricMPC, dare_terminal_cost, project_psd
-from torch_rlmpc.learning.steps import gauss_newton_step, model_residuals, td_errors
+"""torch_rlmpc: learning model predictive controllers from data (Q-learning + online system identification).
+
+The public surface is what a user's code needs: the problem and the MPC module, its result, statuses
+and errors, the backend registry, the learning (``learn``, ``Trainer``, ``TrainerConfig``,
+``History``, the strategies) and the presets. The functional layer (``solve_mpc``, ``value_jacobian``,
+``model_jacobian``, ``predict``) is :mod:`torch_rlmpc.functional`; everything else is internal to its
+layer (``qp``, ``solvers``, ``learning``, ``cases``).
+"""
+from torch_rlmpc.problem import PARAM_NAMES, LinearMPCProblem
+from torch_rlmpc.qp.status import FailureReason, MPCSolveError, MPCSolveWarning, SolveStatus
+from torch_rlmpc.solvers.registry import (BACKENDS, ActiveSetBackend, Backend, DAQPBackend, IPMBackend, QpthBackend,
+                                          get_backend)
+from torch_rlmpc.result import MPCResult
+from torch_rlmpc.mpc import ParametricMPC
 from torch_rlmpc.learning.combine import STRATEGIES, get_strategy
-from torch_rlmpc.learning.history import History, moving_average
-from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
+from torch_rlmpc.learning.history import History
+from torch_rlmpc.learning.config import TrainerConfig
+from torch_rlmpc.learning.trainer import Trainer
 from torch_rlmpc.learning.learn import LearnResult, learn
-from torch_rlmpc.cases import paper, pointmass  # the cases: paper registers its preset
-from torch_rlmpc import presets
+from torch_rlmpc.cases import paper, pointmass      # the cases: importing them registers their presets
+from torch_rlmpc import presets                     # after the cases, so that the registry is filled
 
 __all__ = [
-    "LinearMPCProblem", "PARAM_NAMES", "RowLayout", "MPCQP", "build_qp", "predict", "QPSolution", "SolveStatus",
-    "FailureReason", "MPCSolveError", "MPCSolveWarning",
-    "kkt_residual", "BACKENDS", "Backend", "ActiveSetBackend", "IPMBackend", "QpthBackend", "DAQPBackend",
-    "get_backend", "solve", "MPCResult", "solve_mpc", "model_jacobian", "value_jacobian", "ParametricMPC",
-    "dare_terminal_cost", "project_psd", "gauss_newton_step", "model_residuals", "td_errors", "STRATEGIES",
-    "get_strategy", "History", "moving_average", "Trainer", "TrainerConfig", "LearnResult", "learn",
-    "paper", "pointmass", "presets",
+    "LinearMPCProblem", "PARAM_NAMES", "ParametricMPC", "MPCResult", "SolveStatus", "FailureReason",
+    "MPCSolveError", "MPCSolveWarning", "BACKENDS", "Backend", "get_backend", "ActiveSetBackend",
+    "IPMBackend", "QpthBackend", "DAQPBackend", "learn", "LearnResult", "Trainer", "TrainerConfig", "History",
+    "STRATEGIES", "get_strategy", "paper", "pointmass", "presets",
 ]

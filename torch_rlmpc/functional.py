@@ -1,142 +1,16 @@
-"""The MPC as pure functions: build the QP, solve it, assemble the result (no module state).
+"""The functional layer: the MPC as pure functions of ``theta (B, p)``, states and actions.
 
-Precision: the QP is always built and solved in float64. The condensed QPs are too ill-conditioned
-for float32 arithmetic (powers of A, slack weights 1e2 against a slack ridge 1e-6: the exact active-set
-solves need ~1e-12 accuracy to certify a solution), so float32 inputs are promoted, solved in float64,
-and the results returned in float32 (autograd flows through both casts). half / bfloat16 are refused.
+    from torch_rlmpc.functional import solve_mpc, value_jacobian, model_jacobian, predict
+
+``solve_mpc(theta, state, action, problem, backend)`` solves a batch (one parameter set per sample)
+and returns an :class:`MPCResult`; ``value_jacobian`` gives V or Q with its Jacobian J_Q in theta;
+``model_jacobian`` the model's prediction with J_f; ``predict`` the prediction alone. The module
+:class:`~torch_rlmpc.ParametricMPC` is a thin ``nn.Module`` over these. Nothing in the library
+imports this module: it only gathers the functions from where they are defined.
 """
-from __future__ import annotations
-
-from typing import Optional, Tuple, Union
-
-import torch
-from torch import Tensor
-
-from torch_rlmpc.qp import small
-from torch_rlmpc.solvers.registry import Backend, get_backend, solve
-from torch_rlmpc.qp.kkt import FailureReason, QPSolution, SolveStatus
-from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import MPCQP, build_qp, data_finite, s_psd_matrix
+from torch_rlmpc.jacobians import model_jacobian, value_jacobian
+from torch_rlmpc.qp.condensed import predict
 from torch_rlmpc.result import MPCResult
-from torch_rlmpc.qp.tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
+from torch_rlmpc.solve import solve_mpc
 
-COMPUTE_DTYPE = torch.float64
-"""The dtype every QP is built and solved in."""
-
-
-def compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    """Check a user dtype: float64 or float32 (promoted to float64 for the solve); raises TypeError else."""
-    if dtype in (torch.float16, torch.bfloat16):
-        raise TypeError(f"dtype {dtype} is not supported: the MPC's QPs need float64 accuracy (half precision "
-                        f"cannot even represent the slack ridge 1e-6 next to the slack weights); use torch.float64, "
-                        f"or torch.float32 (solved in float64 internally)")
-    if dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
-    return COMPUTE_DTYPE
-
-
-def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem,
-               dtype: Optional[torch.dtype] = None) -> MPCResult:
-    """Assemble an :class:`MPCResult` (value, first action, trajectories, status) from a QP and its solution.
-
-    FAILED samples get NaN results; under autograd the samples that are not OK are detached (built
-    from finite placeholders first, so that no NaN reaches a backward). ``dtype``: of the results.
-    """
-    status = sol.status
-    failed = status == int(SolveStatus.FAILED)
-    any_failed = bool(failed.any())
-    u, sigma = sol.u, sol.sigma
-    if any_failed:
-        u = torch.where(failed.unsqueeze(-1), torch.zeros_like(u), u)
-        sigma = torch.where(failed.unsqueeze(-1), torch.zeros_like(sigma), sigma)
-    outs = [qp.objective(u, sigma), qp.inputs(u), qp.trajectory(u), qp.slacks(sigma, problem.nx)]
-    if torch.is_grad_enabled() and any(o.requires_grad for o in outs):
-        ok = status == int(SolveStatus.OK)
-        if not bool(ok.all()):
-            outs = [torch.where(ok.view(-1, *([1] * (o.dim() - 1))), o, o.detach()) for o in outs]
-    if any_failed:
-        outs = [torch.where(failed.view(-1, *([1] * (o.dim() - 1))), torch.full_like(o, float("nan")), o)
-                for o in outs]
-    if dtype is not None and dtype != outs[0].dtype:
-        outs = [o.to(dtype) for o in outs]
-    value, inputs, states, slacks = outs
-    residual = sol.residual if dtype is None else sol.residual.to(dtype)
-    return MPCResult(value=value, action=inputs[:, 0, :], states=states, inputs=inputs, slacks=slacks,
-                     status=status, residual=residual, qp=qp, solution=sol, reason=sol.reason)
-
-
-def s_reason(theta: Tensor, problem: LinearMPCProblem) -> Tensor:
-    """``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason`: S_NOT_PSD where the symmetric part of S
-    has an eigenvalue below ``-S_PSD_TOL max(1, |S|_max)`` (the MPC is then not convex), else NONE."""
-    with torch.no_grad():
-        n, nx = theta.shape[0], problem.nx
-        th = theta[:1] if (n > 1 and theta.stride(0) == 0) else theta     # one shared parameter set
-        S = th.detach()[:, problem.param_slices["S"]].reshape(-1, nx, nx)
-        _, info = torch.linalg.cholesky_ex(s_psd_matrix(S))
-        r = (info != 0).to(torch.int64) * int(FailureReason.S_NOT_PSD)
-        return r.expand(n) if r.shape[0] != n else r
-
-
-def build_checked(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
-                  needs_grad: bool) -> Tuple[MPCQP, Tensor, Tensor, Tensor, Optional[Tensor]]:
-    """Build the QPs (float64) and the reasons known before solving them.
-
-    Returns ``(qp, reason (n,), theta, state, action)`` (the float64 inputs the QP was built from).
-    With ``needs_grad``, samples whose QP data overflow are rebuilt from zeros (and FAILED with
-    NOT_FINITE): a backward through an overflowed build would turn their zero gradients into NaN.
-    """
-    compute_dtype(theta.dtype)
-    cd = COMPUTE_DTYPE
-    theta, state = theta.to(cd), state.to(cd)
-    action = None if action is None else action.to(cd)
-    qp = build_qp(theta, state, action, problem)
-    reason = s_reason(theta, problem)
-    if not needs_grad:
-        return qp, reason, theta, state, action          # the backends' checks flag overflowed data
-    with torch.no_grad():
-        finite = data_finite(qp, trajectory=True)
-    if not bool(finite.all()):
-        reason = torch.where(finite, reason, torch.full_like(reason, int(FailureReason.NOT_FINITE)))
-        if True:
-            b = ~finite.unsqueeze(-1)
-            theta = torch.where(b, torch.zeros_like(theta), theta)
-            state = torch.where(b, torch.zeros_like(state), state)
-            action = None if action is None else torch.where(b, torch.zeros_like(action), action)
-            qp = build_qp(theta, state, action, problem)
-    return qp, reason, theta, state, action
-
-
-def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
-              backend: Union[str, Backend] = "active", differentiate: str = "polish",
-              warm_start: Optional[Tensor] = None, small_batch: Optional[bool] = None) -> MPCResult:
-    """Solve a batch of MPCs (no input validation: see :class:`~torch_rlmpc.mpc.ParametricMPC`).
-
-    Args:
-        theta: ``(n, p)`` one parameter set per problem (float64, or float32: see the module docstring).
-        state: ``(n, nx)``; action: ``(n, nu)`` or None (then V(s)).
-        backend: a backend or its name.
-        differentiate: ``"polish"`` or ``"native"`` (the backend's own backward), used when autograd
-            needs the solution.
-        warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
-        small_batch: None (default) picks the path: a small CPU batch that needs no autograd, on a
-            backend that declares ``small_batch``, is solved in numpy and DAQP
-            (:mod:`torch_rlmpc.qp.small`; the same results), the rest in batched torch; False forces
-            the torch path, True the small path wherever it is allowed (still no autograd).
-    Returns:
-        :class:`MPCResult` (in theta's dtype), differentiable (through the solution of its OK samples)
-        when autograd is enabled and an input requires grad. A non-PSD S or a Hessian that is not
-        positive definite is FAILED (reason S_NOT_PSD / HESSIAN_NOT_PD) without being solved.
-    """
-    out_dtype = theta.dtype
-    needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
-                                               or (action is not None and action.requires_grad))
-    be = get_backend(backend)
-    if small.routes_small(theta.shape[0], theta.device, be, problem, needs_grad, small_batch):
-        compute_dtype(theta.dtype)
-        res = small.solve_small(theta, state, action, problem, be, warm_start)
-        if res is not None:
-            return res
-    qp, reason, _, _, _ = build_checked(theta, state, action, problem, needs_grad)
-    sol = solve(qp, be, differentiable=needs_grad, native_grad=(differentiate == "native"),
-                warm_start=warm_start, reason=reason)
-    return mpc_result(qp, sol, problem, None if out_dtype == COMPUTE_DTYPE else out_dtype)
+__all__ = ["solve_mpc", "value_jacobian", "model_jacobian", "predict", "MPCResult"]

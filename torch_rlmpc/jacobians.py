@@ -19,7 +19,7 @@ from torch import Tensor
 
 from torch_rlmpc.qp import small
 from torch_rlmpc.solvers.registry import Backend, get_backend, solve
-from torch_rlmpc.functional import COMPUTE_DTYPE, build_checked, compute_dtype, mpc_result, solve_mpc
+from torch_rlmpc.solve import COMPUTE_DTYPE, build_checked, compute_dtype, mpc_result, solve_mpc
 from torch_rlmpc.qp.kkt import SolveStatus
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import predict
@@ -37,7 +37,7 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
         theta: ``(n, p)``, one parameter set per sample (not modified; float64 or float32).
         state: ``(n, nx)``; action: ``(n, nu)`` or None.
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
-        small_batch: as in :func:`~torch_rlmpc.functional.solve_mpc`: None picks the path (a small
+        small_batch: as in :func:`~torch_rlmpc.solve.solve_mpc`: None picks the path (a small
             CPU batch with the ``"lagrangian"`` method goes to :mod:`torch_rlmpc.qp.small`, whose J_Q
             is the same sensitivity by the costates of the uncondensed problem), False forces torch.
     Returns:

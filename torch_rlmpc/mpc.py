@@ -1,8 +1,8 @@
 """ParametricMPC: a linear MPC as an nn.Module giving V(s), Q(s, a), pi(s), predictions and Jacobians.
 
-A thin module over the pure functions of :mod:`torch_rlmpc.functional`: it holds the problem, the
+A thin module over the pure functions of :mod:`torch_rlmpc.solve`: it holds the problem, the
 backend and the named parameters, validates inputs, and returns an
-:class:`~torch_rlmpc.functional.MPCResult`.
+:class:`~torch_rlmpc.solve.MPCResult`.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from torch_rlmpc.solvers.registry import Backend, get_backend
-from torch_rlmpc.functional import MPCResult, compute_dtype, solve_mpc
+from torch_rlmpc.solve import MPCResult, compute_dtype, solve_mpc
 from torch_rlmpc import presets
 from torch_rlmpc.jacobians import value_jacobian
 from torch_rlmpc.qp.kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
@@ -288,7 +288,7 @@ class ParametricMPC(nn.Module):
                 nearby problems of the same kind; warm-startable backends start from them (a wrong
                 guess costs time, never accuracy), the others ignore them.
         Returns:
-            :class:`~torch_rlmpc.functional.MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` pi(s) for V.
+            :class:`~torch_rlmpc.solve.MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` pi(s) for V.
         """
         state, action = self._inputs(state, action)
         n = state.shape[0]

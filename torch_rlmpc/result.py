@@ -1,6 +1,6 @@
 """What a solve returns: :class:`MPCResult`, and :class:`LazyResult`, the small path's form of it.
 
-Its own module so that both paths (:mod:`torch_rlmpc.functional` and :mod:`torch_rlmpc.qp.small`)
+Its own module so that both paths (:mod:`torch_rlmpc.solve` and :mod:`torch_rlmpc.qp.small`)
 import it without importing each other.
 """
 from __future__ import annotations

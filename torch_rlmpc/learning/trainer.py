@@ -39,7 +39,7 @@ from torch_rlmpc.learning.checkpoint import CHECKPOINT_FORMAT, check_checkpoint,
 from torch_rlmpc.learning.config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
 from torch_rlmpc.learning.combine import STRATEGIES, get_strategy
 from torch_rlmpc.learning.envs import PlantBatch
-from torch_rlmpc.functional import solve_mpc
+from torch_rlmpc.solve import solve_mpc
 from torch_rlmpc.learning.guard import SafetyGuard
 from torch_rlmpc.learning.config import MAX_SEED
 from torch_rlmpc.learning.history import STEP_RECORDS, History, Recorder

@@ -197,12 +197,12 @@ def _solve_np(theta, state, action, problem, backend, warm_start):
 
 def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
                 warm_start: Optional[Tensor] = None):
-    """The small-batch path of :func:`torch_rlmpc.functional.solve_mpc` (same arguments, no autograd).
+    """The small-batch path of :func:`torch_rlmpc.solve.solve_mpc` (same arguments, no autograd).
 
     Args:
         theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
     Returns:
-        :class:`~torch_rlmpc.functional.MPCResult` (every sample OK, float64 tensors, or theta's
+        :class:`~torch_rlmpc.solve.MPCResult` (every sample OK, float64 tensors, or theta's
         dtype), or None when the batch needs the torch path (see the module docstring).
     """
     try:

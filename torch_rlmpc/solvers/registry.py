@@ -333,7 +333,7 @@ def solve(qp: MPCQP, backend: Union[str, Backend] = "active", differentiable: bo
         native_grad: use the backend's own backward (needs ``backend.native_backward``).
         warm_start: ``(n, m)`` bool guess of the active set, used by backends with ``warm_start``.
         reason: ``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason` known before the solve (e.g.
-            S not PSD, from :func:`~torch_rlmpc.functional.solve_mpc`): FAILED, not solved.
+            S not PSD, from :func:`~torch_rlmpc.solve.solve_mpc`): FAILED, not solved.
     Returns:
         :class:`~torch_rlmpc.qp.kkt.QPSolution` with ``status`` and ``reason``; the status does not
         depend on ``differentiable``.
