@@ -17,7 +17,7 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import PROBLEM, examples, random_actions, random_states
+from conftest import PROBLEM, TIER, examples, random_actions, random_states
 from oracle_cvxpy import MPCSpec, solve_oracle
 from torch_rlmpc import FailureReason, LinearMPCProblem, MPCSolveError, MPCSolveWarning, ParametricMPC, QpthBackend, SolveStatus, get_backend
 from torch_rlmpc.qp.condensed import build_qp
@@ -503,4 +503,5 @@ def test_property_summary():
     # at least a third of the certified samples have finite differences accurate enough to check
     # their gradients (the others are too ill-conditioned for 1e-5: their KKT and status are checked)
     ok = STATS["ok_checked"] + STATS["ok_unchecked"]
-    assert STATS["ok_checked"] >= ok // 3 and STATS["ok_checked"] > 0 and STATS["flagged"] > 0
+    # and the draws reach the flagged cases (the quick tier's few draws may not)
+    assert STATS["ok_checked"] >= ok // 3 and STATS["ok_checked"] > 0 and (STATS["flagged"] > 0 or TIER["quick"])
