@@ -329,7 +329,7 @@ def case_trainer(case, runs, config):
 def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int) -> List[Dict]:
     """Milliseconds per run-step of learning (wall per step / R) after ``warm`` steps, per R; for
     R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks)."""
-    cfg = TrainerConfig(steps=10 ** 6)
+    cfg = TrainerConfig(steps=10_000)         # an upper bound of the steps run here (the records are sized by it)
     k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
     rows = []
     for R in Rs:
