@@ -8,14 +8,14 @@
 Trains one shard exactly as the study's worker does (``experiments.study.training.train_shard``: the default config
 of ``compare``, TensorBoard logs into a temporary folder) on one thread, and prints the ms per step
 of every block of ``--block`` steps. ``--profile a:b`` (repeatable) prints cProfile's top entries of
-steps a..b. ``--save FILE`` writes the History arrays (npz) for byte-identity checks. It also runs on
-older commits (``experiments.compare._train_shard``), to bisect.
+steps a..b. ``--save FILE`` writes the History arrays (npz) for byte-identity checks. To time commits
+before ``experiments/study`` (e.g. to bisect), use this script as committed in e15cf9d, which
+calls their ``experiments.compare._train_shard``.
 """
 from __future__ import annotations
 
 import argparse
 import cProfile
-import inspect
 import io
 import pstats
 import sys
@@ -47,21 +47,11 @@ def main(argv=None) -> None:
 
     import torch
     torch.set_num_threads(1)
-    from torch_rlmpc.learning.trainer import TrainerConfig
-    try:                                  # this layout (experiments/study)
-        from experiments.study import shards as study_shards, training as study_training
-        from experiments.study.cli import VALID_STRATEGIES
-        from experiments.cases import RunSpec, get_case
-        VALID_SCENARIOS = list(get_case("paper").scenarios)
-        api = "study"
-    except ImportError:                   # older commits (experiments/compare._train_shard), to bisect
-        from experiments import compare
-        from experiments.common import VALID_SCENARIOS, VALID_STRATEGIES
-        api = "case" if "case_name" in inspect.signature(compare._train_shard).parameters else "old"
-        if api == "case":
-            from experiments.cases import RunSpec
-        else:
-            from torch_rlmpc.learning.trainer import RunSpec
+    from experiments.cases import RunSpec, get_case
+    from experiments.study import shards as study_shards, training as study_training
+    from experiments.study.cli import VALID_STRATEGIES
+    from torch_rlmpc import TrainerConfig
+    VALID_SCENARIOS = list(get_case("paper").scenarios)
 
     config = TrainerConfig(steps=args.steps)
     runs = [RunSpec(sc, st, config.seed + k) for sc in VALID_SCENARIOS for st in VALID_STRATEGIES
@@ -102,20 +92,10 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or tmp
         logdirs = [f"{out}/{r.scenario}/{r.strategy}/seed{r.seed}" for r in runs]
-        if api == "study":
-            job = study_shards.ShardJob(shard=0, shards=1, case="paper", x0=tuple(get_case("paper").x0), runs=runs,
-                                        config=config, logdirs=logdirs, checkpoint_every=args.checkpoint_at,
-                                        out=out, checkpoint=checkpoint, threads=1)
-            hist = study_training.train_shard(job, on_step=on_step)
-        elif api == "case":
-            from experiments.cases import get_case
-            case = get_case("paper")
-            hist = compare._train_shard(0, 1, "paper", tuple(case.x0), runs, config, logdirs, args.checkpoint_at, out,
-                                        checkpoint, 1,
-                                        on_step=on_step)
-        else:
-            hist = compare._train_shard(0, 1, runs, config, logdirs, args.checkpoint_at, out, checkpoint, 1,
-                                        on_step=on_step)
+        job = study_shards.ShardJob(shard=0, shards=1, case="paper", x0=tuple(get_case("paper").x0), runs=runs,
+                                    config=config, logdirs=logdirs, checkpoint_every=args.checkpoint_at,
+                                    out=out, checkpoint=checkpoint, threads=1)
+        hist = study_training.train_shard(job, on_step=on_step)
     print(f"{len(runs)} runs, steps {start}-{args.steps}, one thread")
     print("wall: elapsed time; cpu: this process's CPU time (what a shared machine's load does not add)")
     print("steps        wall ms/step  vs first   cpu ms/step  vs first")
