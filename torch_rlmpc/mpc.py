@@ -6,7 +6,6 @@ backend and the named parameters, validates inputs, and returns an
 """
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Dict, Optional, Union
 
@@ -74,13 +73,6 @@ def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
     return (evecs * evals.unsqueeze(-2)) @ evecs.transpose(-1, -2)
 
 
-def _as_tensor(name: str, x, expected: str) -> Tensor:
-    """``x`` as a real tensor on a supported device under the number rule of :mod:`torch_rlmpc.validation`
-    (arrays and lists of integers or floats converted as float64; a tensor must be floating point;
-    complex and bool refused); TypeError / ValueError naming ``name`` and ``expected``."""
-    return real_tensor(name, x, expected)
-
-
 def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
     if not bool(torch.isfinite(x.detach()).all()):
         raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
@@ -88,7 +80,7 @@ def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
 
 
 def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
-    x = _as_tensor(name, x, f"an array of numbers of shape {shape}")
+    x = real_tensor(name, x, f"an array of numbers of shape {shape}")
     if tuple(x.shape) != tuple(shape):
         if x.numel() == int(np.prod(shape)) and x.dim() <= 1 and len(shape) == 1:
             x = x.reshape(shape)
@@ -98,9 +90,7 @@ def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
 
 
 def _check_batch(name: str, x, width: int, dtype, device) -> Tensor:
-    x = _as_tensor(name, x, f"a tensor of shape (B, {width})")
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    x = real_tensor(name, x, f"a tensor of shape (B, {width})")      # floating point by the number rule
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:
         raise ValueError(f"{name} must have shape (B, {width}) with B >= 1, got {tuple(x.shape)}")
     return _finite(name, x, dtype, device)

@@ -168,8 +168,7 @@ def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor]):
 def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
     if warm_start is None or not getattr(backend, "warm_start", False):
         return None
-    if not isinstance(warm_start, Tensor) or tuple(warm_start.shape) != (n, m):
-        check_warm_start(n, m, warm_start)       # raises the usual error
+    check_warm_start(n, m, warm_start)
     w = warm_start.detach()
     if w.dtype != torch.bool or w.device.type != "cpu":
         w = w.to(device="cpu", dtype=torch.bool)
