@@ -30,7 +30,7 @@ from torch_rlmpc.learning.pem import PEMWindow
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
 
-CHECKPOINT_FORMAT = 3
+CHECKPOINT_FORMAT = 4
 
 CHECKPOINT_KEYS = ("format", "t", "problem", "strategies", "seeds", "config", "theta", "state", "plan", "envs",
                    "explore_rng", "fault_rng", "torch_rng", "buffer", "pem", "last_active", "counters", "alive", "guard",
@@ -103,7 +103,7 @@ def _check_rng_state(entry: str, value) -> None:
 
 def _check_counters(sd, R: int, t: int) -> None:
     c = check_entry_dict("counters", sd["counters"])
-    for k, low in (("solver_failures", 0), ("rejected_steps", 0), ("terminated_at", -1)):
+    for k, low in (("solver_failures", 0), ("rejected_steps", 0), ("box_fallbacks", 0), ("terminated_at", -1)):
         check_entry_tensor(f"counters.{k}", c.get(k), (R,), torch.int64)
         if bool((c[k] < low).any()) or bool((c[k] > max(t, 0) * (2 if k == "solver_failures" else 1)).any()):
             raise entry_error(f"counters.{k}", f"holds values outside [{low}, {t if k != 'solver_failures' else 2 * t}]")

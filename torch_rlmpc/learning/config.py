@@ -19,10 +19,15 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 import torch
 
+from torch_rlmpc.learning.bounds import normalise_bounds
 from torch_rlmpc.solvers.registry import BACKENDS
 from torch_rlmpc.validation import MAX_STEPS, describe
 
 EXPLORATION_KINDS = ("none", "gaussian", "uniform")
+SAFEGUARDS = ("consistent", "none")
+"""The step safeguards: ``consistent`` (a model step may not make the model inconsistent with the data,
+:mod:`torch_rlmpc.learning.consistency`) and ``none`` (the strategies' steps as the paper prints them,
+with only the trust regions and the rollback guard)."""
 PEM_DATA = ("window", "batch")
 MAX_SEED = 2 ** 63 - 1
 """The largest seed :class:`~torch_rlmpc.learning.trainer.Trainer` and :func:`~torch_rlmpc.learning.learn.learn` take."""
@@ -59,6 +64,15 @@ class TrainerConfig:
     """Trust region: a total parameter step longer than this is scaled down to it (inf disables)."""
     max_model_step_norm: float = 0.05
     """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
+    safeguard: str = "consistent"
+    """Step safeguard: consistent (the model part of every step is shortened so that the model stays
+    consistent with the PEM window's data; see consistency.py) or none (the paper's steps as printed)."""
+    consistency_tol: float = 1.0
+    """Safeguard consistent: a step may raise the window's PEM loss to at most (1 + consistency_tol)
+    times the least-squares fit's (a model above that may only move towards it)."""
+    bounds: Optional[Dict[str, Tuple[Optional[float], Optional[float]]]] = None
+    """Parameter bounds by name or entry, e.g. {"B": (0.0, None)}: every strategy's step is the bounded
+    step (a box QP in the Gauss-Newton metric; see boxqp.py); None: no bounds."""
     guard_low: Optional[Tuple[float, ...]] = None
     """Safety rollback: lower corner of the safety box of the state (None: the envs' safety_box, if any)."""
     guard_high: Optional[Tuple[float, ...]] = None
@@ -135,6 +149,9 @@ class TrainerConfig:
         real("exploration_scale", 0.0)
         for name in ("max_step_norm", "max_model_step_norm"):
             real(name, 0.0, low_open=True, finite=False, why=" (inf disables the cap)")
+        choice("safeguard", SAFEGUARDS)
+        real("consistency_tol", 0.0)
+        self.bounds = normalise_bounds(self.bounds) or None
         self._validate_guard_box()
         integer("guard_window", 1)
         real("guard_cost_factor", 1.0, low_open=True, finite=False, why=" (inf disables it)")

@@ -10,7 +10,8 @@ from torch import Tensor
 
 from torch_rlmpc.validation import check_entry_tensor, entry_error
 
-STEP_RECORDS = ("stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm")
+STEP_RECORDS = ("stage_cost", "td_abs", "param_error", "model_residual", "dq_norm", "df_norm", "step_norm",
+                "model_fraction")
 
 
 @dataclass
@@ -23,7 +24,8 @@ class History:
     ``df_norm``, ``step_norm (R, T)``, ``states (R, T+1, nx)``, ``actions (R, T, nu)``,
     ``solver_failures (R,)``, ``rejected_steps (R,)``, ``rollbacks (R,)`` (safety rollbacks),
     ``terminated_at (R,)`` (the step at which the run's env terminated, -1 if never; later costs are
-    NaN and the state stays put), ``theta (R, p)`` (final).
+    NaN and the state stays put), ``theta (R, p)`` (final), ``model_fraction (R, T)`` (the fraction of
+    its model part an applied step kept under the data-consistency safeguard; NaN without one).
     """
 
     stage_cost: np.ndarray
@@ -40,6 +42,7 @@ class History:
     theta: np.ndarray
     rollbacks: np.ndarray
     terminated_at: np.ndarray
+    model_fraction: Optional[np.ndarray] = None
 
 
 class Recorder:

@@ -17,7 +17,9 @@ gives a square-root form with exactly the same normal equations: with ``G = C C^
 (``C = U diag(sqrt(l))`` from the eigendecomposition), for each output i the rows
 ``J_i = C^T`` (placed in the columns of W_i's entries of theta) and ``e_i = C^+ g_i - C^T W_i^T``,
 so that ``J^T J = blockdiag(G)`` and ``J^T e = g_i - G W_i^T`` (= ``sum_k w_k z_k (s'_k - W z_k)_i``,
-since g_i lies in range(G)). M = nx d rows, whatever the memory.
+since g_i lies in range(G)). M = nx d rows, whatever the memory. ``||e||^2`` is the excess
+``phi(W) - phi*`` over the least-squares fit, whose own loss ``phi* = sum_k w_k ||s'_k||^2 - sum_i g_i' G^+ g_i``
+(:meth:`PEMWindow.fit_loss`) needs one more statistic, the forgotten output energy ``Syy (R,)``.
 """
 from __future__ import annotations
 
@@ -63,6 +65,7 @@ class PEMWindow:
         d = problem.nx + problem.nu + 1
         self.G = torch.zeros(runs, d, d, dtype=dtype)
         self.Y = torch.zeros(runs, d, problem.nx, dtype=dtype)
+        self.Syy = torch.zeros(runs, dtype=dtype)
         self.index = model_index(problem)
 
     def add(self, s: Tensor, a: Tensor, s2: Tensor, live: Tensor) -> None:
@@ -72,9 +75,26 @@ class PEMWindow:
         lam = self.forgetting
         G = lam * self.G + z.unsqueeze(-1) * z.unsqueeze(-2)
         Y = lam * self.Y + z.unsqueeze(-1) * s2.unsqueeze(-2)
-        ok = live & torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
+        Syy = lam * self.Syy + (s2 * s2).sum(-1)
+        ok = (live & torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
+              & torch.isfinite(Syy))
         self.G = torch.where(ok[:, None, None], G, self.G)
         self.Y = torch.where(ok[:, None, None], Y, self.Y)
+        self.Syy = torch.where(ok, Syy, self.Syy)
+
+    def _root(self, rtol: float):
+        """``U (R, d, d)`` and ``sqrt(l) (R, d)`` of ``G = U diag(l) U^T``, and ``C^+ Y (R, d, nx)``
+        (eigenvalues below ``rtol`` times the largest dropped: no data in that direction)."""
+        lam, U = torch.linalg.eigh(self.G)                                   # (R, d), (R, d, d)
+        keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
+        root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
+        inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
+        return U, root, inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y
+
+    def fit_loss(self, rtol: float = 1e-12) -> Tensor:
+        """``(R,)`` the window's PEM loss at its least-squares fit, ``phi* = Syy - ||C^+ Y||_F^2`` (>= 0)."""
+        data = self._root(rtol)[2]
+        return (self.Syy - data.pow(2).flatten(1).sum(-1)).clamp(min=0.0)
 
     def compressed(self, theta: Tensor, rtol: float = 1e-12) -> Tuple[Tensor, Tensor]:
         """The square-root PEM problem at ``theta (R, p)``: ``(J_f (R, nx d, p), e (R, nx d))`` with
@@ -82,13 +102,9 @@ class PEMWindow:
         Eigenvalues of G below ``rtol`` times the largest are dropped (no data in that direction)."""
         R, p = theta.shape
         nx, d = self.index.shape
-        lam, U = torch.linalg.eigh(self.G)                                   # (R, d), (R, d, d)
-        keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
-        root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
-        inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
+        U, root, data = self._root(rtol)
         Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                         # C^T = diag(sqrt l) U^T
         W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
-        data = inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y: (R, d, nx)
         e = (data - Ct @ W.transpose(-1, -2)).transpose(-1, -2).reshape(R, nx * d)
         J = torch.zeros(R, nx, d, p, dtype=theta.dtype)
         for i in range(nx):
@@ -96,19 +112,21 @@ class PEMWindow:
         return J.reshape(R, nx * d, p), e
 
     def state_dict(self) -> Dict[str, Tensor]:
-        return {"G": self.G.clone(), "Y": self.Y.clone()}
+        return {"G": self.G.clone(), "Y": self.Y.clone(), "Syy": self.Syy.clone()}
 
     @staticmethod
     def check_state(sd, runs: int, nx: int, nu: int) -> None:
         """Validate a :meth:`state_dict` of R runs' windows: finite float64 ``G (R, d, d)`` and
-        ``Y (R, d, nx)``, ``d = nx + nu + 1``. Raises ValueError naming the entry (``pem.G``, ``pem.Y``)."""
+        ``Y (R, d, nx)``, ``d = nx + nu + 1``, and ``Syy (R,)``. Raises ValueError naming the entry
+        (``pem.G``, ``pem.Y``, ``pem.Syy``)."""
         pem = check_entry_dict("pem", sd)
         d = nx + nu + 1
         check_entry_tensor("pem.G", pem.get("G"), (runs, d, d), torch.float64, finite=True)
         check_entry_tensor("pem.Y", pem.get("Y"), (runs, d, nx), torch.float64, finite=True)
+        check_entry_tensor("pem.Syy", pem.get("Syy"), (runs,), torch.float64, finite=True)
 
     def load_state_dict(self, sd: Dict[str, object]) -> None:
         """Restore a :meth:`state_dict` of a window of the same sizes (checked first: :meth:`check_state`)."""
         self.check_state(sd, self.G.shape[0], self.problem.nx, self.problem.nu)
-        for k in ("G", "Y"):
+        for k in ("G", "Y", "Syy"):
             setattr(self, k, sd[k].clone())

@@ -33,7 +33,10 @@ from torch import Tensor
 
 from torch_rlmpc.learning.atomic import atomic_write
 from torch_rlmpc.solvers.registry import get_backend
+from torch_rlmpc.learning.bounds import bound_vectors, check_inside
+from torch_rlmpc.learning.boxqp import box_qp, step_metric
 from torch_rlmpc.learning.buffer import ReplayBuffer
+from torch_rlmpc.learning.consistency import consistent_fraction
 # check_checkpoint and load_checkpoint are re-exported: they lived here
 from torch_rlmpc.learning.checkpoint import CHECKPOINT_FORMAT, check_checkpoint, check_plain, load_checkpoint  # noqa: F401
 from torch_rlmpc.learning.config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
@@ -55,20 +58,16 @@ from torch_rlmpc.validation import (MAX_STEPS, check_record_memory, check_solve_
 from torch_rlmpc.learning.logger import RunLoggers
 
 
-def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
-                 max_step_norm: float = math.inf, max_model_step_norm: float = math.inf):
-    """The guarded parameter update of every run.
-
-    The model part (A, B, b) of a step is capped to norm ``max_model_step_norm``, then the whole step
-    to ``max_step_norm`` (trust regions); it is applied and S is projected onto the symmetric PSD
-    cone. Runs with ``ok`` False, or whose step or result is not finite, keep theta.
+def cap_step(step: Tensor, problem: LinearMPCProblem, max_step_norm: float = math.inf,
+             max_model_step_norm: float = math.inf) -> Tuple[Tensor, Tensor]:
+    """The trust regions of a step: its model part (A, B, b) capped to norm ``max_model_step_norm``,
+    then the whole step to ``max_step_norm``; a non-finite step becomes zero.
 
     Args:
-        theta: ``(R, p)``; step: ``(R, p)``; ok: ``(R,)`` bool.
+        step: ``(R, p)``.
     Returns:
-        ``(new_theta (R, p), accepted (R,) bool)``.
+        ``(capped (R, p), finite (R,) bool)``.
     """
-    R, nx = theta.shape[0], problem.nx
     ms = problem.model_slice
     finite_step = torch.isfinite(step).all(-1)
     step = torch.where(finite_step[:, None], step, torch.zeros_like(step)).clone()
@@ -77,14 +76,42 @@ def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProb
     step[:, ms] = step[:, ms] * mscale[:, None]
     norm = torch.linalg.norm(step, dim=-1)
     scale = torch.clamp(max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
-    new = theta + step * scale[:, None]
+    return step * scale[:, None], finite_step
+
+
+def apply_step(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem):
+    """``theta + step`` with S projected onto the symmetric PSD cone; runs with ``ok`` False, or whose
+    result is not finite, keep theta.
+
+    Args:
+        theta: ``(R, p)``; step: ``(R, p)``; ok: ``(R,)`` bool.
+    Returns:
+        ``(new_theta (R, p), accepted (R,) bool)``.
+    """
+    R, nx = theta.shape[0], problem.nx
+    new = theta + step
     Sl = problem.param_slices["S"]
     S = new[:, Sl].reshape(R, nx, nx)
     finite_S = torch.isfinite(S).flatten(1).all(-1)
     S = torch.where(finite_S[:, None, None], S, torch.zeros_like(S))
     new[:, Sl] = project_psd(S).reshape(R, nx * nx)
-    accepted = ok & finite_step & finite_S & torch.isfinite(new).all(-1)
+    accepted = ok & finite_S & torch.isfinite(new).all(-1)
     return torch.where(accepted[:, None], new, theta), accepted
+
+
+def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
+                 max_step_norm: float = math.inf, max_model_step_norm: float = math.inf):
+    """The guarded parameter update of every run: :func:`cap_step`, then :func:`apply_step`.
+
+    Runs with ``ok`` False, or whose step or result is not finite, keep theta.
+
+    Args:
+        theta: ``(R, p)``; step: ``(R, p)``; ok: ``(R,)`` bool.
+    Returns:
+        ``(new_theta (R, p), accepted (R,) bool)``.
+    """
+    step, finite = cap_step(step, problem, max_step_norm, max_model_step_norm)
+    return apply_step(theta, step, ok & finite, problem)
 
 
 class Trainer:
@@ -127,6 +154,9 @@ class Trainer:
         if not bool(torch.isfinite(theta).all()):
             raise ValueError("theta contains NaN or inf; every initial parameter must be finite")
         R = self.R = theta.shape[0]
+        self.lower, self.upper = bound_vectors(cfg.bounds or {}, pb)
+        self.bounded = bool(torch.isfinite(torch.cat([self.lower, self.upper])).any())
+        check_inside(theta, self.lower, self.upper, pb.param_labels())
         for name, seq in (("strategies", strategies), ("seeds", seeds)):
             if isinstance(seq, (str, bytes)) or not hasattr(seq, "__len__"):
                 raise TypeError(f"{name} must be a list of one entry per run ({R}), got {describe(seq)}")
@@ -163,6 +193,7 @@ class Trainer:
         self.t = 0
         self.solver_failures = np.zeros(R, dtype=np.int64)
         self.rejected_steps = np.zeros(R, dtype=np.int64)
+        self.box_fallbacks = np.zeros(R, dtype=np.int64)      # bounded steps that fell back to the clamp
         self.alive = np.ones(R, dtype=bool)
         self.terminated_at = np.full(R, -1, dtype=np.int64)
         self.groups = {name: torch.tensor([r for r in range(R) if strategies[r] == name])
@@ -229,7 +260,7 @@ class Trainer:
 
     def counters(self) -> Dict[str, np.ndarray]:
         return {"solver_failures": self.solver_failures, "rejected_steps": self.rejected_steps,
-                "rollbacks": self.guard.rollbacks}
+                "rollbacks": self.guard.rollbacks, "box_fallbacks": self.box_fallbacks}
 
     # ---- acting ----------------------------------------------------------------------------------
     @torch.no_grad()
@@ -278,7 +309,8 @@ class Trainer:
     # ---- learning --------------------------------------------------------------------------------
     def _no_update(self) -> Dict[str, np.ndarray]:
         nan = np.full(self.R, np.nan)
-        return {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(self.R)}
+        return {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(self.R),
+                "model_fraction": nan}
 
     @torch.no_grad()
     def update(self) -> Dict[str, np.ndarray]:
@@ -327,7 +359,8 @@ class Trainer:
         frozen = torch.from_numpy(self.guard.frozen)
         step = step * self.guard.step_scale[:, None]
         old = self.theta.cpu()
-        new, good = apply_update(old, step, okt & ~frozen, pb, cfg.max_step_norm, cfg.max_model_step_norm)
+        step, finite, fraction = self._safe_step(old, step, J_Q, J_f, e, okt & ~frozen)
+        new, good = apply_step(old, step, okt & ~frozen & finite, pb)
         self.solver_failures += (~ok & self.alive).astype(np.int64)
         self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
         self.theta = new.to(self.device)
@@ -338,7 +371,33 @@ class Trainer:
         return {"td_abs": torch.where(okt, delta[:, self.buffer.newest].abs(), nan).numpy(),
                 "model_residual": e_batch.pow(2).mean(1).sqrt().numpy(),
                 "dq_norm": torch.linalg.norm(dq, dim=-1).numpy(), "df_norm": torch.linalg.norm(df, dim=-1).numpy(),
-                "step_norm": torch.where(good, torch.linalg.norm(new - old, dim=-1), torch.zeros(R, dtype=torch.float64)).numpy()}
+                "step_norm": torch.where(good, torch.linalg.norm(new - old, dim=-1), torch.zeros(R, dtype=torch.float64)).numpy(),
+                "model_fraction": torch.where(good, fraction, nan).numpy()}
+
+    def _safe_step(self, theta: Tensor, step: Tensor, J_Q: Tensor, J_f: Tensor, e: Tensor, applied: Tensor):
+        """The strategies' steps ``(R, p)`` made safe: the bounded step (if bounds are set), the trust
+        regions, and the data-consistency fraction of the model part (safeguard ``consistent``).
+
+        ``applied (R,)``: the runs whose step will be applied (the others' bounded steps are not counted).
+        Returns ``(step (R, p), finite (R,) bool, model_fraction (R,))``.
+        """
+        cfg, pb = self.config, self.problem
+        finite = torch.isfinite(step).all(-1)
+        step = torch.where(finite[:, None], step, torch.zeros_like(step))
+        if self.bounded:
+            M = step_metric(J_Q, J_f, cfg.alpha, cfg.beta, cfg.lambda_q, cfg.lambda_f)
+            step, settled = box_qp(step, M, self.lower - theta, self.upper - theta)
+            self.box_fallbacks += (~settled & applied & finite).numpy().astype(np.int64)
+        step, _ = cap_step(step, pb, cfg.max_step_norm, cfg.max_model_step_norm)
+        fraction = torch.ones(self.R, dtype=torch.float64)
+        if cfg.safeguard == "consistent":
+            Jw, ew = (J_f, e) if cfg.pem_data == "window" else self.pem.compressed(theta)
+            ms = pb.model_slice
+            model = torch.zeros_like(step)
+            model[:, ms] = step[:, ms]
+            fraction = consistent_fraction(Jw, ew, model, self.pem.fit_loss(), cfg.consistency_tol)
+            step[:, ms] = step[:, ms] * fraction[:, None]
+        return step, finite, fraction
 
     # ---- results and checkpoints -----------------------------------------------------------------
     def history(self) -> History:
@@ -350,7 +409,7 @@ class Trainer:
             states=np.stack(rec.states, axis=1), actions=rec.stack("actions", R),
             solver_failures=self.solver_failures.copy(), rejected_steps=self.rejected_steps.copy(),
             theta=self.theta.cpu().numpy().copy(), rollbacks=self.guard.rollbacks.copy(),
-            terminated_at=self.terminated_at.copy())
+            terminated_at=self.terminated_at.copy(), model_fraction=rec.stack("model_fraction", R))
 
     def hparams(self) -> List[Dict[str, object]]:
         """One hyperparameter dict per run (the config plus the run's strategy and seed)."""
@@ -371,6 +430,7 @@ class Trainer:
             "buffer": self.buffer.state_dict(), "pem": self.pem.state_dict(), "last_active": self.last_active.clone(),
             "counters": {k: torch.from_numpy(v.copy()) for k, v in (("solver_failures", self.solver_failures),
                                                                     ("rejected_steps", self.rejected_steps),
+                                                                    ("box_fallbacks", self.box_fallbacks),
                                                                     ("terminated_at", self.terminated_at))},
             "alive": torch.from_numpy(self.alive.copy()), "guard": self.guard.state_dict(),
             "records": self.recorder.state_dict(),
@@ -413,6 +473,7 @@ class Trainer:
         c = sd["counters"]
         self.solver_failures = c["solver_failures"].numpy().copy()
         self.rejected_steps = c["rejected_steps"].numpy().copy()
+        self.box_fallbacks = c["box_fallbacks"].numpy().copy()
         self.terminated_at = c["terminated_at"].numpy().copy()
         self.alive = sd["alive"].numpy().copy()
         self.guard.load_state_dict(guard)
