@@ -27,6 +27,7 @@ class CaseStudy:
     description: str
     backend: Optional[object] = None   # the default backend's settings for this case (None: the library's)
     divergence_cost: float = math.inf  # a run whose last 100 steps cost at least this on average has diverged
+    bounds: Optional[Dict[str, Tuple[Optional[float], Optional[float]]]] = None   # the study's default --bounds
 
     def initial_theta(self, scenario: str) -> torch.Tensor:
         """The flat initial parameters ``(p,)`` of a scenario (S from the DARE, as ParametricMPC does)."""

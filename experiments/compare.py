@@ -109,7 +109,7 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
             args.x0 = tuple(args.x0) if args.x0 is not None else case.x0
             check_guard_box(args.guard_low, args.guard_high, case.problem.nx)
             fill_guard_box(args, safety_box)
-            config = config_from_args(args)
+            config = config_from_args(args, case=case)
             check_unused_options(given, config, strategies)
             runs = len(scenarios) * len(strategies) * args.seeds
             check_study_size(config, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,

@@ -129,7 +129,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         strategies = parse_names(args.strategies, list(STRATEGIES), "strategies")
         if args.seeds < 1:
             raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
-        config = config_from_args(args)
+        config = config_from_args(args, case=case)
     except ValueError as exc:
         fail(PROG, str(exc))
     torch.set_num_threads(1)

@@ -152,7 +152,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         engine = engine_from_args(args)
         check_guard_box(args.guard_low, args.guard_high, case.problem.nx)
         fill_guard_box(args, getattr(case.make_env(case.x0).unwrapped, "safety_box", None))
-        base = config_from_args(args)
+        base = config_from_args(args, case=case)
         names = list(grid)
         settings = [dict(zip(names, combo)) for combo in itertools.product(*grid.values())]
         runs = len(scenarios) * len(strategies) * args.seeds

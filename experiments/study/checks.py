@@ -145,6 +145,9 @@ def unused_options(given: Iterable[str], config: TrainerConfig, strategies: Sequ
     if "hier_lambda" in given and "hierarchical" not in strategies:
         out.append(("hier_lambda", f"{flag('hier_lambda')} is used only by the hierarchical strategy, which "
                                    f"--strategies {','.join(strategies)} does not run (drop it)"))
+    if "consistency_tol" in given and config.safeguard == "none":
+        out.append(("consistency_tol", f"{flag('consistency_tol')} is unused with --safeguard none (it sets the "
+                                       f"data-consistency safeguard's tolerance; drop it)"))
     if "pem_memory" in given and config.pem_data == "batch":
         out.append(("pem_memory", f"{flag('pem_memory')} is unused with --pem-data batch (it sets the "
                                   f"window's memory; drop it)"))

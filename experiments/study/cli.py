@@ -29,7 +29,7 @@ MAX_INT = 2 ** 31 - 1
 
 
 # fields with their own flags or not exposed as plain numbers
-_SPECIAL: set = set()
+_SPECIAL: set = {"bounds"}
 
 
 _SINGULAR = {"strategies": "strategy", "scenarios": "scenario", "backends": "backend"}
@@ -175,9 +175,41 @@ def field_help(cls) -> Dict[str, str]:
     return out
 
 
+BOUND_ITEM = re.compile(r"^\s*([A-Za-z_][A-Za-z_0-9]*(?:\[\d+(?:,\d+)?\])?)\s*(>=|<=)\s*(\S+)\s*$")
+
+
+def bounds_value(text: str) -> dict:
+    """``--bounds``: comma-separated ``NAME>=LOW`` / ``NAME<=HIGH`` items (a parameter or one entry,
+    ``B>=0,b[0]<=0``), or ``none`` for no bounds: a TrainerConfig ``bounds`` dict."""
+    s = str(text).strip()
+    if s.lower() == "none":
+        return {}
+    out: dict = {}
+    for item in re.split(r",(?![^\[]*\])", s):
+        m = BOUND_ITEM.match(item)
+        if not m:
+            raise argparse.ArgumentTypeError(f"invalid bound {item.strip()!r} in {text!r} (use NAME>=LOW or NAME<=HIGH, "
+                                             f"e.g. B>=0 or B[1,0]<=2, comma-separated, or none)")
+        try:
+            v = float(m.group(3))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid number {m.group(3)!r} in the bound {item.strip()!r}") from None
+        lo, hi = out.get(m.group(1), (None, None))
+        out[m.group(1)] = (v, hi) if m.group(2) == ">=" else (lo, v)
+    return out
+
+
+bounds_value.__name__ = "bounds"
+
+
 def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfig, skip: Iterable[str] = ()) -> None:
     """One ``--flag`` per TrainerConfig field, with its help line and default."""
     helps = field_help(TrainerConfig)
+    if "bounds" not in skip:
+        parser.add_argument("--bounds", type=bounds_value, default=None, metavar="SPEC",
+                            help="parameter bounds, comma-separated NAME>=LOW / NAME<=HIGH items (a parameter "
+                                 "or one entry: B>=0, B[1,0]<=2), respected by every strategy's step (a box QP "
+                                 "in the Gauss-Newton metric); none: no bounds (default: the case study's own)")
     skip = set(skip) | _SPECIAL
     parser._negative_number_matcher = NEGATIVE_NUMBER
     for f in dataclasses.fields(TrainerConfig):
@@ -203,8 +235,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfi
                             help=f"{text} (default: {default})")
 
 
-def config_from_args(args: argparse.Namespace, **overrides) -> TrainerConfig:
+def config_from_args(args: argparse.Namespace, case=None, **overrides) -> TrainerConfig:
+    """The TrainerConfig of the parsed flags; ``--bounds`` not given: the case study's own bounds."""
     kwargs = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainerConfig) if hasattr(args, f.name)}
+    if kwargs.get("bounds", 0) is None and case is not None:
+        kwargs["bounds"] = case.bounds
     for f in dataclasses.fields(TrainerConfig):
         if isinstance(kwargs.get(f.name), list):
             kwargs[f.name] = tuple(kwargs[f.name])
