@@ -27,6 +27,8 @@ DESCRIPTIONS = {
     "fig4_td_error_nominal": "fig. 4: 100-step moving average of |TD error| per strategy, nominal initial model",
     "fig5_stage_cost_poor": "fig. 5: 100-step moving average of the stage cost per strategy, poor initial model",
     "fig6_param_error_poor": "fig. 6: parameter error ||[A,B,b] - true|| per strategy, poor initial model",
+    "performance_profiles": "performance profiles: the fraction of runs whose final cost (ma100) is at most x, per "
+                            "strategy and scenario (a lost run is never below x)",
 }
 """What each figure of :func:`paper_figures` shows (its TensorBoard description)."""
 COLORS = {"rl": "black", "sum": "tab:orange", "hierarchical": "tab:purple", "parallel": "tab:blue",

@@ -12,10 +12,12 @@ from typing import List
 import numpy as np
 
 from experiments.claims import evaluate as evaluate_claims, markdown as claims_markdown
-from experiments.figures import DESCRIPTIONS as FIGURE_DESCRIPTIONS, lost_steps, paper_figures, read_png
+from experiments.figures import COLORS, DESCRIPTIONS as FIGURE_DESCRIPTIONS, LABELS, lost_steps, paper_figures, read_png
 from experiments.study.checkpoints import newest_complete_checkpoint
 from experiments.study.cli import VALID_STRATEGIES, StudyError, fail, os_error_text
 from experiments.study.outdir import atomic_write, atomic_write_text
+from experiments.study.aggregate import write_aggregate_runs
+from experiments.study.robust import profile_figure, robust_table
 from experiments.study.stats import fmt, mean_ci95
 from torch_rlmpc.learning.history import divergence, moving_average
 from torch_rlmpc.learning.logger import RunLoggers
@@ -142,6 +144,7 @@ def write_results(out, runs, history, case, config, scenarios, strategies, seeds
     header = (f"# Study summary: {case.description}\n\n{len(runs)} runs ({', '.join(scenarios)} x "
               f"{', '.join(strategies)} x {seeds} seeds), {config.steps} steps each. {extra_header}")
     atomic_write_text(os.path.join(out, "summary.md"), markdown_summary(rows, header))
+    atomic_write_text(os.path.join(out, "robust.md"), robust_table(rows, strategies))
     atomic_write_text(os.path.join(out, "convergence.md"), convergence_table(runs, history))
     if case.name == "paper":      # the paper's section-4 claims, with 95% CIs over the seeds
         atomic_write_text(os.path.join(out, "claims.md"), claims_markdown(evaluate_claims(
@@ -150,6 +153,9 @@ def write_results(out, runs, history, case, config, scenarios, strategies, seeds
     arrays["runs"] = np.array([f"{r.scenario},{r.strategy},{r.seed}" for r in runs])
     atomic_write(os.path.join(out, "history.npz"), lambda fh: np.savez_compressed(fh, **arrays))
     figs = paper_figures(os.path.join(out, "figures"), runs, history, case)
+    figs["performance_profiles"] = profile_figure(os.path.join(out, "figures", "performance_profiles.png"), rows,
+                                                  strategies, COLORS, LABELS)
+    write_aggregate_runs(out, runs, history, config.log_every)
     fig_logger = RunLoggers([os.path.join(out, "figures")])
     try:
         for name, path in figs.items():

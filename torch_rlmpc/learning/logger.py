@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from typing import Dict, Iterable, List, Mapping
+from typing import Dict, Iterable, List, Mapping, Optional
 
 import numpy as np
 
@@ -25,9 +25,11 @@ DESCRIPTIONS = {
     "steps/dq_norm": "norm of the RL Gauss-Newton step dQ (computed for every strategy, applied as each strategy says)",
     "steps/df_norm": "norm of the PEM Gauss-Newton step df (computed for every strategy; the rl strategy never applies it)",
     "steps/step_norm": "norm of the parameter step actually applied (after the trust regions; 0 without an update)",
+    "steps/model_fraction": "fraction of the model part of the step that the data-consistency safeguard kept (1: all)",
     "counters/solver_failures": "solves that were not OK so far (their update was skipped)",
     "counters/rejected_steps": "updates rejected so far (non-finite step or result)",
     "counters/rollbacks": "safety rollbacks so far (state left the safety box, or the cost blew up)",
+    "counters/box_fallbacks": "bounded steps whose box QP did not settle and took the clamp to the bounds instead",
     "hparams/final_cost_ma100": "the run's mean stage cost over its last 100 steps (a metric column of the HPARAMS tab)",
     "hparams/final_param_error": "the run's parameter error at its last step (a metric column of the HPARAMS tab)",
     "hparams/final_td_ma100": "the run's mean |TD error| over its last 100 steps (a metric column of the HPARAMS tab)",
@@ -45,9 +47,10 @@ class RunLoggers:
     Args:
         logdirs: one directory per run (created if missing).
         problem: the MPC problem (for the parameter names), or None.
+        descriptions: descriptions of tags of the caller's own (tag -> text), beside :data:`DESCRIPTIONS`.
     """
 
-    def __init__(self, logdirs: Iterable[str], problem=None):
+    def __init__(self, logdirs: Iterable[str], problem=None, descriptions: Optional[Mapping[str, str]] = None):
         from torch.utils.tensorboard import SummaryWriter  # lazy: tensorboard is slow to import
         self.logdirs: List[str] = [str(d) for d in logdirs]
         self.param_tags = []
@@ -56,6 +59,7 @@ class RunLoggers:
             self.param_tags = [(j, f"params/{lab}") for j, lab in enumerate(labels)
                                if not (lab.startswith("S[") and int(lab[2:-1].split(",")[0]) > int(lab[2:-1].split(",")[1]))]
         self._described = set()
+        self.descriptions = {**DESCRIPTIONS, **dict(descriptions or {})}
         self.writers = []
         for d in self.logdirs:
             os.makedirs(d, exist_ok=True)
@@ -82,14 +86,14 @@ class RunLoggers:
                     self._described.add((r, t))
                     v.metadata.CopyFrom(SummaryMetadata(
                         plugin_data=SummaryMetadata.PluginData(plugin_name="scalars"),
-                        summary_description=DESCRIPTIONS.get(t, _param_description(t))))
+                        summary_description=self.descriptions.get(t, _param_description(t))))
                 vals.append(v)
             w._get_file_writer().add_summary(Summary(value=vals), int(step))
 
     def log(self, step: int, recorder, counters: Mapping[str, np.ndarray], theta: np.ndarray) -> None:
         """The trainer's scalars at ``step``: the newest records, 100-step averages, counters, parameters."""
         last = {k: recorder.last(k)[:, 0] for k in ("stage_cost", "model_residual", "param_error",
-                                                     "dq_norm", "df_norm", "step_norm")}
+                                                     "dq_norm", "df_norm", "step_norm", "model_fraction")}
         cost100, td100 = recorder.last("stage_cost", 100), recorder.last("td_abs", 100)
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # all-NaN windows (lost runs, no update yet)
@@ -98,6 +102,7 @@ class RunLoggers:
                 "charts/param_error": last["param_error"],
                 "losses/td_abs_ma100": np.nanmean(td100, 1), "losses/model_residual": last["model_residual"],
                 "steps/dq_norm": last["dq_norm"], "steps/df_norm": last["df_norm"], "steps/step_norm": last["step_norm"],
+                "steps/model_fraction": last["model_fraction"],
             }
         for k, v in counters.items():
             vals[f"counters/{k}"] = np.asarray(v, dtype=np.float64)
@@ -169,6 +174,11 @@ class RunLoggers:
         summary = image_summary(tag, image_hwc, dataformats="HWC")
         summary.value[0].metadata.summary_description = description
         self.writers[run]._get_file_writer().add_summary(summary, int(step))
+
+    def custom_scalars(self, layout: Mapping[str, Mapping[str, list]], run: int = 0) -> None:
+        """A Custom Scalars layout (``{category: {chart: ["Margin", [value, low, high]] or ["Multiline",
+        [tags]]}}``, as ``SummaryWriter.add_custom_scalars``) written into one run's event file."""
+        self.writers[run].add_custom_scalars(dict(layout))
 
     def flush(self) -> None:
         for w in self.writers:
