@@ -25,24 +25,21 @@ from experiments.cases import CASES, get_case
 from experiments.study.cli import Parser, add_config_arguments, config_from_args, fail, parse_names
 from torch_rlmpc import STRATEGIES
 from torch_rlmpc.learning import combine
-from torch_rlmpc.learning.trainer import Trainer
+from torch_rlmpc.learning.trainer import Trainer, cap_step
 from torch_rlmpc.learning.trainer import TrainerConfig
 
 PROG = "python -m experiments.pulls"
 
 
 def _applied_factor(step: torch.Tensor, scale: torch.Tensor, problem, cfg: TrainerConfig) -> torch.Tensor:
-    """``(R,)`` the factor the trainer applies to the model entries of ``step (R, p)`` (guard scale, then
-    the model trust region, then the whole-step trust region; see trainer.apply_update)."""
+    """``(R,)`` the factor the trainer's trust regions apply to the model entries of ``step (R, p)``
+    (guard scale, then :func:`~torch_rlmpc.learning.trainer.cap_step`; the data-consistency fraction
+    and the bounds, which act after or before them, are not included)."""
     step = step * scale[:, None]
     ms = problem.model_slice
-    mnorm = torch.linalg.norm(step[:, ms], dim=-1)
-    mscale = torch.clamp(cfg.max_model_step_norm / torch.where(mnorm > 0, mnorm, torch.ones_like(mnorm)), max=1.0)
-    capped = step.clone()
-    capped[:, ms] = capped[:, ms] * mscale[:, None]
-    norm = torch.linalg.norm(capped, dim=-1)
-    tscale = torch.clamp(cfg.max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
-    return scale * mscale * tscale
+    capped, _ = cap_step(step, problem, cfg.max_step_norm, cfg.max_model_step_norm)
+    raw, kept = torch.linalg.norm(step[:, ms], dim=-1), torch.linalg.norm(capped[:, ms], dim=-1)
+    return scale * torch.where(raw > 0, kept / torch.where(raw > 0, raw, torch.ones_like(raw)), torch.ones_like(raw))
 
 
 def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int, config: TrainerConfig) -> List[dict]:
