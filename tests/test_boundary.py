@@ -439,8 +439,8 @@ def test_a_horizon_whose_one_qp_is_too_big_is_refused_before_allocating():
 
 
 def test_a_batch_over_the_memory_bound_is_refused_before_solving(monkeypatch):
-    one = validation.solve_bytes(PB, 1)
-    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", 50 * one)
+    # the default backend holds a chunk of the batch in dense form (all 50 of these tiny QPs)
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 50, dense=50))
     assert MPC.policy(S1.expand(50, -1)).shape == (50, 1)
     for call in (lambda s: MPC.policy(s), lambda s: MPC.jacobian(s)):
         raises_one_line(ValueError, r"the solve of 51 problem\(s\) with horizon 3 .* over the limit",

@@ -247,7 +247,7 @@ class ParametricMPC(nn.Module):
             a = action.detach()
             if bool(((a < lo - 1e-12) | (a > hi + 1e-12)).any()):
                 raise ValueError(f"action must lie within the hard input bounds [{list(pb.u_lower)}, {list(pb.u_upper)}]")
-        check_solve_memory(pb, state.shape[0])
+        check_solve_memory(pb, state.shape[0], dense=self.backend.dense_qps(pb, state.shape[0]))
         return state, action
 
     def _warm(self, warm_start, n: int, fixed_action: bool):

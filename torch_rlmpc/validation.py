@@ -124,32 +124,63 @@ def integer(name: str, x, low: int, high: int, error=ValueError) -> int:
 
 
 # ---- memory ---------------------------------------------------------------------------------------
-def solve_bytes(problem, n: int, fixed_action: bool = False) -> int:
-    """Estimated peak memory (bytes) of one batched solve of ``n`` problems.
+DENSE_CHUNK_BYTES = 64 << 20
+"""Where a solver reads the dense form one QP at a time (DAQP), the QPs are put in dense form in
+chunks of at most this many bytes (at least one QP per chunk): see :func:`dense_chunk`."""
+
+
+def dense_qp_bytes(nz: int, m: int) -> int:
+    """Bytes of the dense form of one QP of ``nz`` variables and ``m`` rows
+    (:func:`~torch_rlmpc.qp.condensed.dense_form`): ``Hd (nz, nz)`` and ``Gd (m, nz)`` in float64."""
+    return 8 * int(nz) * (int(nz) + int(m))
+
+
+def dense_bytes(problem, fixed_action: bool = False) -> int:
+    """:func:`dense_qp_bytes` of one QP of ``problem``: ``nz = n_u + N nb`` and ``m`` the rows of
+    :meth:`~torch_rlmpc.problem.LinearMPCProblem.rows` (absent rows included). It is dense in the
+    ``N nb`` slacks (``3 N nb`` rows by ``N nb`` columns): the largest allocation of any path that takes it."""
+    rows = problem.rows(fixed_action)
+    return dense_qp_bytes(rows.n_u + rows.m2, rows.m)
+
+
+def dense_chunk(n: int, per_qp: int) -> int:
+    """How many of ``n`` QPs of ``per_qp`` dense bytes each a solver that reads the dense form one QP
+    at a time puts in dense form at once: as many as fit :data:`DENSE_CHUNK_BYTES`, at least 1, at most ``n``."""
+    return max(1, min(int(n), DENSE_CHUNK_BYTES // max(1, int(per_qp))))
+
+
+def solve_bytes(problem, n: int, fixed_action: bool = False, dense: int = 0) -> int:
+    """Estimated peak memory (bytes) of one batched solve of ``n`` problems, ``dense`` of them held
+    in dense form at once.
 
     Per problem, in float64: the condensed prediction ``Tfull (N+1, nx, n_u)`` and the state rows
     ``T (N nb, n_u)`` of :func:`~torch_rlmpc.qp.condensed.build_qp`, the Hessian ``(n_u, n_u)``, and a dense
     KKT / Schur-complement block of the ``n_u + N nb`` variables (the active-set and interior-point
-    solvers factor one), times 2 for the temporaries of the solve. ``n_u = N nu`` (``(N-1) nu`` for
-    Q(s, a)). An estimate to the factor of 2, meant to refuse absurd sizes, not to budget tight ones.
+    solvers factor one); plus :func:`dense_bytes` for each QP in dense form (the backends that read
+    it: DAQP, qpth, and the small path's residual; ``Backend.dense_qps`` says how many); all times 2
+    for the temporaries of the solve. ``n_u = N nu`` (``(N-1) nu`` for Q(s, a)). An estimate to the
+    factor of 2, meant to refuse absurd sizes, not to budget tight ones.
     """
     N, nx, nu, nb = problem.horizon, problem.nx, problem.nu, problem.nb
     n_u = (N - 1 if fixed_action else N) * nu
     m2 = N * nb
     per = (N + 1) * nx * n_u + m2 * n_u + n_u * n_u + (n_u + m2) ** 2
-    return 2 * 8 * int(n) * per
+    return 2 * (8 * int(n) * per + int(dense) * dense_bytes(problem, fixed_action))
 
 
 def _gib(b: float) -> str:
     return f"{b / 2 ** 30:.3g} GiB"
 
 
-def check_solve_memory(problem, n: int, what: str = "the solve") -> None:
-    """ValueError when :func:`solve_bytes` of ``n`` problems exceeds :data:`MAX_SOLVE_BYTES`."""
-    need = solve_bytes(problem, n)
+def check_solve_memory(problem, n: int, what: str = "the solve", dense: Optional[int] = None) -> None:
+    """ValueError when :func:`solve_bytes` of ``n`` problems, ``dense`` of them in dense form at once
+    (None: the default backend's :func:`dense_chunk`), exceeds :data:`MAX_SOLVE_BYTES`."""
+    dense = dense_chunk(n, dense_bytes(problem)) if dense is None else dense
+    need = solve_bytes(problem, n, dense=dense)
     if need > MAX_SOLVE_BYTES:
+        form = f", {_gib(2 * dense * dense_bytes(problem))} of it for the dense form of {dense} QP(s)" if dense else ""
         raise ValueError(f"{what} of {n} problem(s) with horizon {problem.horizon} (nx={problem.nx}, nu={problem.nu}) "
-                         f"would need about {_gib(need)} of memory, over the limit of {_gib(MAX_SOLVE_BYTES)} "
+                         f"would need about {_gib(need)} of memory{form}, over the limit of {_gib(MAX_SOLVE_BYTES)} "
                          f"(torch_rlmpc.validation.MAX_SOLVE_BYTES): use a smaller batch or horizon")
 
 

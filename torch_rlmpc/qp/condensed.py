@@ -233,16 +233,22 @@ def rows_transpose_times(T, lam, m2: int, nu: int):
 
 def dense_form(xp, H, T, rho: float):
     """``Hd (n, nz, nz)`` and ``Gd (n, m, nz)`` of ``z = [u, sigma]`` (every row, absent ones included;
-    n is T's leading dimension)."""
+    n is T's leading dimension).
+
+    Both are filled in place (no block temporaries): the dense form is the largest allocation of
+    the paths that take it, and :func:`torch_rlmpc.validation.dense_qp_bytes` counts exactly these two."""
     n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
     Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
     Hd[:, :nu, :nu] = H
-    Hd[:, nu:, nu:] = rho * xp.eye(m2, H)
-    I_s = xp.broadcast_to(xp.eye(m2, H), (n, m2, m2))
-    I_u = xp.broadcast_to(xp.eye(nu, H), (n, nu, nu))
-    Z_su, Z_us = xp.zeros((n, m2, nu), H), xp.zeros((n, nu, m2), H)
-    Gd = xp.cat([xp.cat([T, -I_s], -1), xp.cat([-T, -I_s], -1), xp.cat([Z_su, -I_s], -1),
-                 xp.cat([I_u, Z_us], -1), xp.cat([-I_u, Z_us], -1)], 1)
+    i_s, i_u = xp.arange(m2, H), xp.arange(nu, H)
+    Hd[:, nu + i_s, nu + i_s] = rho
+    Gd = xp.zeros((n, 3 * m2 + 2 * nu, nu + m2), H)
+    Gd[:, :m2, :nu] = T                                      # up:  T u - sigma
+    Gd[:, m2:2 * m2, :nu] = -T                               # lo: -T u - sigma
+    for block in range(3):                                   # ... and nn: -sigma
+        Gd[:, block * m2 + i_s, nu + i_s] = -1.0
+    Gd[:, 3 * m2 + i_u, i_u] = 1.0                           # bu:  u
+    Gd[:, 3 * m2 + nu + i_u, i_u] = -1.0                     # bl: -u
     return Hd, Gd
 
 

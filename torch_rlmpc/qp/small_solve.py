@@ -219,9 +219,12 @@ def _daqp_dense(qp: SmallQP, i: int):
     k = qp.k
     m2 = k.m2
     vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-    pi = 0 if qp.H.shape[0] == 1 else i
-    Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
-    Hd, Gd = Hd[0], Gd[0]
+    if qp.param is not None:
+        Hd, Gd = dense_of(qp.param)         # the cached dense form (its zeroed absent rows are not taken)
+    else:
+        pi = 0 if qp.H.shape[0] == 1 else i
+        Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
+        Hd, Gd = Hd[0], Gd[0]
     Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
     lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
     out = (Hd, Ad, lower)

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.solvers.active_set import solve_active
-from torch_rlmpc.validation import check_warm_start
+from torch_rlmpc.validation import check_warm_start, dense_bytes, dense_chunk
 from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify,
@@ -118,6 +118,12 @@ class Backend:
             elif isinstance(f.default, float) and not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"{type(self).__name__}.{f.name} must be a number > 0, got {v!r}")
 
+    def dense_qps(self, problem, n: int) -> int:
+        """How many of a batch of ``n`` QPs this backend holds in dense form at once
+        (:func:`~torch_rlmpc.qp.condensed.dense_form`, counted by :func:`~torch_rlmpc.validation.solve_bytes`):
+        none for the structured solvers."""
+        return 0
+
     def _solve(self, qp: MPCQP, warm_start: Optional[Tensor] = None) -> QPSolution:
         raise NotImplementedError
 
@@ -175,6 +181,11 @@ class ActiveSetBackend(Backend):
     warm_start: ClassVar[bool] = True
     small_batch: ClassVar[bool] = True
 
+    def dense_qps(self, problem, n: int) -> int:
+        """The small path's dense form (its residual of one theta, DAQP's form) and DAQP's stragglers
+        on the torch path, in chunks of :func:`~torch_rlmpc.validation.dense_chunk`."""
+        return dense_chunk(n, dense_bytes(problem))
+
     def _solve(self, qp, warm_start=None):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
                             warm_start)
@@ -200,6 +211,10 @@ class DAQPBackend(Backend):
     name: ClassVar[str] = "daqp"
     small_batch: ClassVar[bool] = True
 
+    def dense_qps(self, problem, n: int) -> int:
+        """DAQP reads one QP at a time: the batch's dense form in chunks (:func:`~torch_rlmpc.validation.dense_chunk`)."""
+        return dense_chunk(n, dense_bytes(problem))
+
     def _solve(self, qp, warm_start=None):
         with torch.no_grad():
             mask, found = daqp_active_sets(qp)
@@ -222,6 +237,10 @@ class QpthBackend(Backend):
 
     name: ClassVar[str] = "qpth"
     native_backward: ClassVar[bool] = True
+
+    def dense_qps(self, problem, n: int) -> int:
+        """qpth's batched interior point takes the whole batch's dense form."""
+        return int(n)
 
     def _qpth(self, qp, keep: Optional[Tensor] = None) -> QPSolution:
         """qpth's own point; with ``keep`` (a bool tensor, filled in before the backward) differentiable

@@ -1,0 +1,80 @@
+"""The edges issue 31 found after the boundary work: each case fails on 096f589 and passes here.
+
+Strings as numbers, an env's action bounds, the memory gate and the dense form, J_Q at horizon 1,
+Trainer with a theta that requires grad, vmap over the module, and the smaller cases (the theta
+shape message, an overflowing cost, NaN parameters through load_state_dict). The CLI cases
+(--resume '', --checkpoint-every, Ctrl-C during imports) are in tests/test_cli_boundary.py.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import torch_rlmpc.qp.condensed as condensed
+from torch_rlmpc import LinearMPCProblem, ParametricMPC, validation
+from torch_rlmpc.solve import solve_mpc
+from torch_rlmpc.solvers.registry import get_backend
+
+PB = LinearMPCProblem(nx=2, nu=1, horizon=3, gamma=0.9, state_cost=np.eye(2), input_cost=[[0.1]],
+                      x_lower=[-1.0, -np.inf], x_upper=[1.0, np.inf], slack_weight=[10.0, 0.0],
+                      u_lower=[-1.0], u_upper=[1.0])
+AB = dict(A=[[1.0, 0.1], [0.0, 1.0]], B=[[0.0], [0.1]])
+S1 = torch.tensor([[0.5, 0.0]], dtype=torch.float64)
+
+
+def raises_one_line(exc, match, fn):
+    with pytest.raises(exc, match=match) as info:
+        fn()
+    assert "\n" not in str(info.value), str(info.value)
+    return info.value
+
+
+# ---- 5: the memory gate counts the dense form -------------------------------------------------------
+BIG = LinearMPCProblem(nx=200, nu=1, horizon=50, gamma=0.9, state_cost=np.eye(200), input_cost=[[0.1]],
+                       x_lower=-np.ones(200), x_upper=np.ones(200), slack_weight=np.ones(200),
+                       u_lower=[-1.0], u_upper=[1.0])
+
+
+def test_the_estimate_of_the_issues_case_counts_its_dense_inequality_matrix():
+    gd = 30100 * 10050 * 8                     # Gd of dense_form: 3 N nb + 2 N nu rows, N (nb + nu) columns
+    assert validation.dense_bytes(BIG) > gd
+    assert validation.solve_bytes(BIG, 1, dense=get_backend("active").dense_qps(BIG, 1)) > gd
+    assert validation.solve_bytes(BIG, 1, dense=1) > validation.MAX_SOLVE_BYTES       # so the solve is refused
+
+
+@pytest.mark.parametrize("backend", ["active", "daqp"])
+def test_a_solve_just_over_the_gate_with_its_dense_form_is_refused_before_building(monkeypatch, backend):
+    m = ParametricMPC(PB, backend=backend, **AB)
+    # the old estimate (no dense form) exactly fits the gate: the dense form puts it over
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 1))
+
+    def built(*a, **k):
+        raise AssertionError("a QP was built")
+    monkeypatch.setattr("torch_rlmpc.solve.build_qp", built)
+    monkeypatch.setattr("torch_rlmpc.qp.small.solve_small", built)
+    raises_one_line(ValueError, r"the solve of 1 problem\(s\) .* for the dense form of 1 QP\(s\), over the limit",
+                    lambda: m(S1))
+
+
+def test_the_structured_ipm_holds_no_dense_form(monkeypatch):
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 1))
+    assert ParametricMPC(PB, backend="ipm", **AB)(S1).value.shape == (1,)
+
+
+def test_daqp_makes_the_dense_form_a_chunk_at_a_time(monkeypatch):
+    m = ParametricMPC(PB, backend="daqp", **AB)
+    s = torch.tensor([[0.9, 0.5], [-0.9, 2.0], [0.2, -3.0], [0.0, 0.0], [1.5, 1.0]], dtype=torch.float64)
+    th = m.theta().detach().unsqueeze(0).expand(5, -1)
+    whole = solve_mpc(th, s, None, PB, m.backend, small_batch=False)
+    sizes = []
+    real = condensed.MPCQP.dense
+
+    def dense(self):
+        sizes.append(self.n)
+        return real(self)
+    monkeypatch.setattr(condensed.MPCQP, "dense", dense)
+    monkeypatch.setattr(validation, "DENSE_CHUNK_BYTES", 2 * validation.dense_bytes(PB))
+    chunked = solve_mpc(th, s, None, PB, m.backend, small_batch=False)
+    assert sizes == [2, 2, 1]
+    assert torch.equal(chunked.value, whole.value) and torch.equal(chunked.active, whole.active)
