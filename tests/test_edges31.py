@@ -78,3 +78,27 @@ def test_daqp_makes_the_dense_form_a_chunk_at_a_time(monkeypatch):
     chunked = solve_mpc(th, s, None, PB, m.backend, small_batch=False)
     assert sizes == [2, 2, 1]
     assert torch.equal(chunked.value, whole.value) and torch.equal(chunked.active, whole.active)
+
+
+# ---- 2: strings are not numbers; an overflowing cost -----------------------------------------------
+@pytest.mark.parametrize("field,value,rng", [("gamma", "0.9", r"\(0, 1\]"), ("gamma", b"0.9", r"\(0, 1\]"),
+                                             ("gamma", np.str_("1"), r"\(0, 1\]"), ("gamma", [0.9], r"\(0, 1\]"),
+                                             ("slack_ridge", "1e-6", "> 0"), ("slack_ridge", np.array("1e-6"), "> 0")])
+def test_a_string_is_not_a_number_for_gamma_and_slack_ridge(field, value, rng):
+    raises_one_line(ValueError, rf"{field} must be a (finite )?number (in )?{rng}, got",
+                    lambda: dataclasses.replace(PB, **{field: value}))
+
+
+@pytest.mark.parametrize("value", [np.float32(0.5), np.float64(0.5), 1, np.int64(1), torch.tensor(0.5),
+                                   np.array(0.5)])
+def test_real_scalars_of_other_types_are_numbers(value):
+    pb = dataclasses.replace(PB, gamma=value, slack_ridge=value)
+    assert type(pb.gamma) is float and pb.gamma == float(value) and pb.slack_ridge == float(value)
+
+
+@pytest.mark.parametrize("field", ["state_cost", "input_cost"])
+def test_a_cost_that_overflows_when_squared_is_refused_as_such(field):
+    eye = np.eye(2 if field == "state_cost" else 1)
+    raises_one_line(ValueError, rf"{field} has entries up to 1e\+300, over 1.34e\+154 .* overflow",
+                    lambda: dataclasses.replace(PB, **{field: 1e300 * eye}))
+    assert dataclasses.replace(PB, **{field: 1e150 * eye})       # large but squarable: accepted

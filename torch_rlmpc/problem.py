@@ -27,7 +27,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torch_rlmpc.validation import MAX_HORIZON, MAX_SOLVE_BYTES, real_array, solve_bytes
+from torch_rlmpc.validation import MAX_HORIZON, MAX_SOLVE_BYTES, describe, real_array, real_number, solve_bytes
+
+MAX_COST = math.sqrt(np.finfo(np.float64).max)
+"""The largest magnitude of an entry of ``state_cost`` / ``input_cost`` (about 1.34e154): past it a
+cost's square (a TD error's, in learning) overflows float64."""
 
 PARAM_NAMES = ("V0", "f", "S", "A", "B", "b", "x_lb", "x_ub")
 """The learned parameters, in the order of the flat vector theta."""
@@ -56,6 +60,15 @@ def _int(name: str, value, low: int = 1, high: Optional[int] = None) -> int:
         rng = f">= {low}" if high is None else f"in [{low}, {high}]"
         raise ValueError(f"{name} must be an integer {rng}, got {value!r}")
     return int(value)
+
+
+def _number(name: str, value, expected: str) -> float:
+    """A real scalar field under the number rule (a string such as ``'0.9'`` is not a number): ValueError,
+    like the problem's other fields, naming the field and what it must be."""
+    try:
+        return real_number(name, value, expected)
+    except TypeError:
+        raise ValueError(f"{name} must be {expected}, got {describe(value)}") from None
 
 
 def _tuple(arr: np.ndarray):
@@ -146,12 +159,7 @@ class LinearMPCProblem:
     def __post_init__(self):
         nx, nu = _int("nx", self.nx), _int("nu", self.nu)
         N = _int("horizon", self.horizon, 1, MAX_HORIZON)
-        try:
-            if isinstance(self.gamma, (complex, np.complexfloating, bool, np.bool_)):
-                raise TypeError
-            gamma = float(self.gamma)
-        except (TypeError, ValueError):
-            raise ValueError(f"gamma must be a number in (0, 1], got {self.gamma!r}") from None
+        gamma = _number("gamma", self.gamma, "a number in (0, 1]")
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must lie in (0, 1], got {self.gamma!r}")
         Q = _array("state_cost", self.state_cost, (nx, nx))
@@ -160,6 +168,10 @@ class LinearMPCProblem:
             if not np.isfinite(M).all():
                 raise ValueError(f"{name} must be finite")
             scale = max(1.0, float(np.abs(M).max()))
+            if scale > MAX_COST:
+                raise ValueError(f"{name} has entries up to {scale:.3g}, over {MAX_COST:.3g} (the square root of the "
+                                 f"largest float64): its costs overflow to inf when squared (a TD error's square in "
+                                 f"learning); rescale the costs")
             if np.abs(M - M.T).max() > 1e-10 * scale:
                 raise ValueError(f"{name} must be symmetric, got asymmetry {np.abs(M - M.T).max():.3g}")
             ev = float(np.linalg.eigvalsh(0.5 * (M + M.T)).min())
@@ -183,10 +195,7 @@ class LinearMPCProblem:
             raise ValueError(f"u_lower and u_upper must be finite (hard input bounds), got {ul} and {uu}")
         if (ul >= uu).any():
             raise ValueError(f"u_lower must be below u_upper, got {ul} and {uu}")
-        try:
-            ridge = float(self.slack_ridge)
-        except (TypeError, ValueError):
-            raise ValueError(f"slack_ridge must be a number > 0, got {self.slack_ridge!r}") from None
+        ridge = _number("slack_ridge", self.slack_ridge, "a finite number > 0")
         if not (math.isfinite(ridge) and ridge > 0):
             raise ValueError(f"slack_ridge must be a finite number > 0 (the QP needs a positive definite Hessian), "
                              f"got {self.slack_ridge!r}")
