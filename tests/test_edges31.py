@@ -6,6 +6,7 @@ shape message, an overflowing cost, NaN parameters through load_state_dict). The
 (--resume '', --checkpoint-every, Ctrl-C during imports) are in tests/test_cli_boundary.py.
 """
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -102,3 +103,30 @@ def test_a_cost_that_overflows_when_squared_is_refused_as_such(field):
     raises_one_line(ValueError, rf"{field} has entries up to 1e\+300, over 1.34e\+154 .* overflow",
                     lambda: dataclasses.replace(PB, **{field: 1e300 * eye}))
     assert dataclasses.replace(PB, **{field: 1e150 * eye})       # large but squarable: accepted
+
+
+# ---- smaller: the theta shape message, NaN through load_state_dict --------------------------------
+@pytest.mark.parametrize("shape,batch", [((7,), 1), ((1, 7), 1), ((3, 20), 1), ((7,), 2), ((3, 20), 2)])
+def test_a_wrong_theta_shape_shows_the_shape_given_and_each_valid_shape_once(shape, batch):
+    m = ParametricMPC(PB, **AB)
+    p = PB.num_params
+    valid = rf"\({p},\) or \(1, {p}\)" if batch == 1 else rf"\({p},\), \(1, {p}\) or \({batch}, {p}\)"
+    raises_one_line(ValueError, rf"^theta must have shape {valid}, got {re.escape(str(shape))}$",
+                    lambda: m(S1.expand(batch, -1), theta=torch.zeros(shape, dtype=torch.float64)))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_load_state_dict_refuses_non_finite_parameters_as_set_theta_does(bad):
+    src, dst = ParametricMPC(PB, **AB), ParametricMPC(PB, **AB)
+    sd = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in src.state_dict().items()}
+    sd["A"][0, 1] = bad
+    before = dst.theta().detach().clone()
+    raises_one_line(ValueError, r"the state_dict's parameter 'A' contains NaN or inf", lambda: dst.load_state_dict(sd))
+    assert torch.equal(dst.theta().detach(), before)                   # nothing was copied
+    outer = torch.nn.Sequential(dst)                                   # as a submodule (a prefixed key)
+    raises_one_line(ValueError, r"parameter 'A'",
+                    lambda: outer.load_state_dict({f"0.{k}": v for k, v in sd.items()}))
+    with pytest.raises(ValueError, match="theta contains NaN or inf"):
+        dst.set_theta(dst.problem.flatten(dict(dst.named_parameters())).detach() * bad)
+    sd["A"][0, 1] = 0.1
+    dst.load_state_dict(sd)                                            # a finite one loads

@@ -189,6 +189,17 @@ class ParametricMPC(nn.Module):
         self.differentiate = state.get("differentiate", self.differentiate)
         self.on_failure = state.get("on_failure", self.on_failure)
 
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        # the parameters set_theta would refuse are refused here too, before any is copied
+        for name in PARAM_NAMES:
+            value = state_dict.get(prefix + name)
+            if isinstance(value, Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise ValueError(f"the state_dict's parameter {name!r} contains NaN or inf; every parameter "
+                                 f"must be finite")
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+
     # ---- parameters -------------------------------------------------------------------------
     @property
     def dtype(self) -> torch.dtype:
@@ -226,10 +237,12 @@ class ParametricMPC(nn.Module):
         if not isinstance(theta, Tensor):
             raise TypeError(f"theta must be a tensor of shape (p,) or (B, p) with p={p}")
         theta = real_tensor("theta", theta, f"a float tensor of shape ({p},) or (B, {p})")
+        given = tuple(theta.shape)
         if theta.dim() == 1:
             theta = theta.unsqueeze(0)
         if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] not in (1, batch):
-            raise ValueError(f"theta must have shape ({p},), (1, {p}) or ({batch}, {p}), got {tuple(theta.shape)}")
+            shapes = f"({p},) or (1, {p})" if batch == 1 else f"({p},), (1, {p}) or ({batch}, {p})"
+            raise ValueError(f"theta must have shape {shapes}, got {given}")
         if not bool(torch.isfinite(theta.detach()).all()):
             raise ValueError("theta contains NaN or inf; every parameter must be finite")
         return theta.to(dtype=self.dtype, device=self.device).expand(batch, p)
