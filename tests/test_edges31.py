@@ -130,3 +130,27 @@ def test_load_state_dict_refuses_non_finite_parameters_as_set_theta_does(bad):
         dst.set_theta(dst.problem.flatten(dict(dst.named_parameters())).detach() * bad)
     sd["A"][0, 1] = 0.1
     dst.load_state_dict(sd)                                            # a finite one loads
+
+
+# ---- 6: J_Q at horizon 1 (no free input left) on the small path ------------------------------------
+@pytest.mark.parametrize("states", [[[0.5, 0.0]], [[1.5, -0.3]], [[0.5, 0.0], [1.5, -0.3], [-2.0, 1.0]]],
+                         ids=["one", "one-violating", "three"])
+def test_j_q_at_horizon_1_on_the_small_path_matches_autograd_and_finite_differences(monkeypatch, states):
+    import torch_rlmpc.qp.small as small
+    m = ParametricMPC(dataclasses.replace(PB, horizon=1), f=[0.1, -0.2, 0.3], b=[0.01, -0.02], **AB)
+    s = torch.tensor(states, dtype=torch.float64)
+    a = torch.linspace(-0.7, 0.9, s.shape[0], dtype=torch.float64)[:, None]
+    calls = []
+    real = small.value_jacobian_small
+    monkeypatch.setattr(small, "value_jacobian_small", lambda *x, **k: calls.append(1) or real(*x, **k))
+    q, J, res = m.jacobian(s, a)
+    assert calls and bool((res.status == 0).all())                 # the small path, every sample OK
+    q_ag, J_ag, _ = m.jacobian(s, a, method="autograd")
+    torch.testing.assert_close(q, q_ag, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(J, J_ag, rtol=1e-9, atol=1e-10)
+    th, eps = m.theta().detach(), 1e-6
+    for k in range(th.numel()):
+        d = torch.zeros_like(th)
+        d[k] = eps
+        fd = (m.q_value(s, a, theta=th + d) - m.q_value(s, a, theta=th - d)) / (2 * eps)
+        torch.testing.assert_close(J[:, k], fd, rtol=1e-5, atol=1e-6)

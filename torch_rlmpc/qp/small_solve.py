@@ -203,6 +203,8 @@ def _solve_cached(qp: SmallQP, mask: np.ndarray):
 
 
 def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if b.shape[0] == 0:
+        return b.copy()             # no free inputs (Q(s, a) at horizon 1): the reduced system is empty
     from scipy.linalg import lapack
     x, _ = lapack.dpotrs(L, b, lower=1)
     return x
