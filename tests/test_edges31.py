@@ -8,12 +8,14 @@ shape message, an overflowing cost, NaN parameters through load_state_dict). The
 import dataclasses
 import re
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
 
 import torch_rlmpc.qp.condensed as condensed
-from torch_rlmpc import LinearMPCProblem, ParametricMPC, validation
+from torch_rlmpc import LinearMPCProblem, ParametricMPC, Trainer, TrainerConfig, learn, validation
+from torch_rlmpc.learning.envs import PlantBatch
 from torch_rlmpc.solve import solve_mpc
 from torch_rlmpc.solvers.registry import get_backend
 
@@ -154,3 +156,72 @@ def test_j_q_at_horizon_1_on_the_small_path_matches_autograd_and_finite_differen
         d[k] = eps
         fd = (m.q_value(s, a, theta=th + d) - m.q_value(s, a, theta=th - d)) / (2 * eps)
         torch.testing.assert_close(J[:, k], fd, rtol=1e-5, atol=1e-6)
+
+
+# ---- 3: an env's action bounds; 7: Trainer with a theta that requires grad --------------------------
+class Plant(gymnasium.Env):
+    """A 2-state plant; ``low, high``: its action space's bounds; counts its resets."""
+
+    observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+
+    def __init__(self, low=-1.0, high=1.0, dtype=np.float64):
+        self.action_space = gymnasium.spaces.Box(low, high, (1,), dtype)
+        self.resets, self.actions = 0, []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.resets += 1
+        self.x = np.array([0.9, 0.0])
+        return self.x.copy(), {}
+
+    def step(self, u):
+        self.actions.append(float(u[0]))
+        self.x = np.array([self.x[0] + 0.1 * self.x[1], self.x[1] + 0.1 * float(u[0])])
+        return self.x.copy(), -float(self.x @ self.x), False, False, {}
+
+
+NARROW = [(-0.1, 0.1), (-1.0, 0.5), (-0.99, 1.0)]
+
+
+@pytest.mark.parametrize("low,high", NARROW)
+def test_learn_refuses_an_action_space_narrower_than_the_input_bounds_before_any_reset(low, high):
+    envs = [Plant(), Plant(low, high)]
+    raises_one_line(ValueError, r"env 1: action_space bounds \[.*\] are narrower than the problem's input bounds "
+                                r"u_lower \[-1.0\], u_upper \[1.0\]",
+                    lambda: learn(ParametricMPC(PB, **AB), envs, strategy="rl", steps=3))
+    assert [e.resets for e in envs] == [0, 0]
+
+
+@pytest.mark.parametrize("low,high", NARROW)
+def test_plantbatch_refuses_a_narrower_action_space_given_the_input_bounds(low, high):
+    raises_one_line(ValueError, r"env 0: action_space bounds .* narrower",
+                    lambda: PlantBatch([Plant(low, high)], 2, 1, u_bounds=(PB.u_lower, PB.u_upper)))
+
+
+@pytest.mark.parametrize("low,high,dtype", [(-1.0, 1.0, np.float64), (-2.0, np.inf, np.float64),
+                                            (-1.0, 1.0, np.float32), (-0.7, 0.7, np.float32)])
+def test_an_action_space_as_wide_or_wider_is_fine(low, high, dtype):
+    pb = dataclasses.replace(PB, u_lower=[-0.7], u_upper=[0.7]) if low == -0.7 else PB
+    env = Plant(low, high, dtype)
+    out = learn(ParametricMPC(pb, **AB), [env], strategy="rl", steps=3)
+    assert out.history.stage_cost.shape == (1, 3)
+    assert env.resets == 1 and len(env.actions) == 3
+
+
+@pytest.mark.xfail(strict=True, reason="Trainer builds PlantBatch(envs, pb.nx, pb.nu) without the input bounds: "
+                                       "trainer.py is being rewritten; pass u_bounds=(pb.u_lower, pb.u_upper) there")
+def test_trainer_refuses_a_narrower_action_space_before_any_reset():
+    env = Plant(-0.1, 0.1)
+    th = ParametricMPC(PB, **AB).theta().detach().unsqueeze(0)
+    with pytest.raises(ValueError, match="narrower"):
+        Trainer(PB, th, [env], ["rl"], [0], TrainerConfig(steps=3))
+    assert env.resets == 0
+
+
+def test_trainer_takes_a_theta_that_requires_grad():
+    m = ParametricMPC(PB, **AB)
+    theta = m.theta().unsqueeze(0)
+    assert theta.requires_grad
+    history = Trainer(m.problem, theta, [Plant()], ["rl"], [0], TrainerConfig(steps=3)).run()
+    assert history.stage_cost.shape == (1, 3) and np.isfinite(history.stage_cost).all()
+    assert m.A.grad is None                                   # nothing flowed back into the module

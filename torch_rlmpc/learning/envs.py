@@ -27,6 +27,9 @@ the value:
   that ends once its state overflows) a non-finite observation or cost is accepted: the run ends
   there and is never solved at that state;
 - ``terminated`` must be a bool (or a 0-d / one-element boolean or integer array);
+- an env's ``action_space`` must contain the problem's input bounds (the MPC's actions lie anywhere
+  in ``[u_lower, u_upper]``): a narrower space is refused when the runs are set up, before any
+  reset (ValueError naming the env and both bounds; :func:`check_action_spaces`);
 - every run needs its own env object (the same object twice would interleave two runs on one plant:
   ValueError naming the indices), and an env's ``safety_box`` attribute, where it has one, must be
   ``(low, high)`` of ``nx`` numbers each (``+-inf`` allowed, NaN not, ``low < high``).
@@ -136,15 +139,35 @@ def _nonfinite_error(k: int, t: Optional[int], what: str, value) -> ValueError:
                       f"infinite state or cost (end the episode with terminated=True instead)")
 
 
+def check_action_spaces(envs: Sequence[gymnasium.Env], u_lower: Sequence[float], u_upper: Sequence[float]) -> None:
+    """ValueError naming the first env whose ``action_space`` (a Box) is narrower than the problem's
+    input bounds ``[u_lower, u_upper]``: the MPC's actions lie anywhere in those bounds, so they could
+    leave the space. A space as wide or wider is fine; the bounds are compared in the space's
+    floating-point dtype (a float32 Box's 0.7 is the problem's 0.7)."""
+    lo64, hi64 = np.asarray(u_lower, dtype=np.float64), np.asarray(u_upper, dtype=np.float64)
+    for k, env in enumerate(envs):
+        act = env.action_space
+        if not isinstance(act, gymnasium.spaces.Box) or act.shape != lo64.shape:
+            continue                        # the shape check names these
+        dt = act.dtype if np.issubdtype(act.dtype, np.floating) else np.float64
+        if (np.asarray(act.low, dt) > lo64.astype(dt)).any() or (np.asarray(act.high, dt) < hi64.astype(dt)).any():
+            raise ValueError(f"env {k}: action_space bounds [{act.low.tolist()}, {act.high.tolist()}] are narrower than "
+                             f"the problem's input bounds u_lower {lo64.tolist()}, u_upper {hi64.tolist()}: the MPC's "
+                             f"actions could leave the space; give the env an action_space containing the input "
+                             f"bounds (or narrow the problem's u_lower / u_upper)")
+
+
 class PlantBatch:
     """R environments advanced together (one per learning run).
 
     Args:
         envs: a ``gymnasium.Env``, a list of them, or a ``SyncVectorEnv``.
         nx, nu: the MPC's state and input sizes; each env's Box spaces must match them.
+        u_bounds: ``(u_lower, u_upper)``, the problem's input bounds: an env whose action space is
+            narrower is refused (:func:`check_action_spaces`); None skips that check.
     """
 
-    def __init__(self, envs, nx: int, nu: int):
+    def __init__(self, envs, nx: int, nu: int, u_bounds: Optional[Tuple[Sequence[float], Sequence[float]]] = None):
         self.envs = _as_env_list(envs)
         for k, env in enumerate(self.envs):
             obs, act = env.observation_space, env.action_space
@@ -152,6 +175,8 @@ class PlantBatch:
                 raise ValueError(f"env {k}: observation_space must be a Box of shape ({nx},) (the problem's nx), got {obs}")
             if not (isinstance(act, gymnasium.spaces.Box) and act.shape == (nu,)):
                 raise ValueError(f"env {k}: action_space must be a Box of shape ({nu},) (the problem's nu), got {act}")
+        if u_bounds is not None:
+            check_action_spaces(self.envs, *u_bounds)
         self.nx, self.nu = nx, nu
         self._boxes = []
         for k, env in enumerate(self.envs):

@@ -11,7 +11,7 @@ import torch
 
 from torch_rlmpc.learning.combine import STRATEGIES
 from torch_rlmpc.learning.config import MAX_SEED
-from torch_rlmpc.learning.envs import _as_env_list
+from torch_rlmpc.learning.envs import _as_env_list, check_action_spaces
 from torch_rlmpc.learning.history import History
 from torch_rlmpc.mpc import ParametricMPC
 from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
@@ -39,7 +39,8 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
     Args:
         mpc: the initial MPC (not modified); every run starts from a copy of its parameters.
         envs: one ``gymnasium.Env`` (one run), a list or other iterable of them (one run each, distinct
-            objects) or a ``SyncVectorEnv``, with Box spaces of the problem's sizes; the stage cost is
+            objects) or a ``SyncVectorEnv``, with Box spaces of the problem's sizes (the action space
+            containing the problem's input bounds, ValueError otherwise); the stage cost is
             ``info["stage_cost"]`` if the env gives it, else ``-reward``. Their output is checked on
             every reset and step (:mod:`torch_rlmpc.learning.envs`): a NaN or infinite observation or cost
             (except on the step that terminates the env) raises ValueError naming the env, the step
@@ -87,6 +88,7 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
     if logdir is not None and not isinstance(logdir, (str, os.PathLike)):
         raise TypeError(f"logdir must be a folder (str or path) or None, got {describe(logdir)}")
     check_true_model(true_model, mpc.problem.nx, mpc.problem.nu)
+    check_action_spaces(env_list, mpc.problem.u_lower, mpc.problem.u_upper)
     check_device("mpc's parameter A", mpc.A)
     cfg = dataclasses.replace(config or TrainerConfig(steps=steps), steps=steps, seed=seed)
     theta = mpc.theta().detach().to(torch.float64).cpu().unsqueeze(0).expand(R, -1).clone()

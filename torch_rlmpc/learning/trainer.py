@@ -121,7 +121,7 @@ class Trainer:
         cfg, pb = self.config, problem
         self.device = torch.device(cfg.device)
         self.backend = get_backend(cfg.backend if backend is None else backend)
-        theta = real_tensor("theta", theta, f"a float tensor of shape (R, {pb.num_params})").to(torch.float64)
+        theta = real_tensor("theta", theta, f"a float tensor of shape (R, {pb.num_params})").detach().to(torch.float64)
         if theta.dim() != 2 or theta.shape[1] != pb.num_params or theta.shape[0] < 1:
             raise ValueError(f"theta must have shape (R, {pb.num_params}) with R >= 1, got {tuple(theta.shape)}")
         if not bool(torch.isfinite(theta).all()):
