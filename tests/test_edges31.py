@@ -225,3 +225,48 @@ def test_trainer_takes_a_theta_that_requires_grad():
     history = Trainer(m.problem, theta, [Plant()], ["rl"], [0], TrainerConfig(steps=3)).run()
     assert history.stage_cost.shape == (1, 3) and np.isfinite(history.stage_cost).all()
     assert m.A.grad is None                                   # nothing flowed back into the module
+
+
+# ---- 8: torch.func.vmap over the module -------------------------------------------------------------
+VS = torch.tensor([[0.5, 0.2], [-0.3, 1.0], [0.9, -0.4]], dtype=torch.float64)
+VU = torch.tensor([[0.1], [-0.5], [0.7]], dtype=torch.float64)
+
+
+def test_the_modules_predict_is_vmap_able():
+    m = ParametricMPC(PB, b=[0.01, -0.02], **AB)
+    out = torch.func.vmap(lambda x, u: m.predict(x[None], u[None])[0])(VS, VU)
+    torch.testing.assert_close(out, m.predict(VS, VU), rtol=0, atol=0)
+    J = torch.func.vmap(torch.func.jacrev(lambda x, u: m.predict(x[None], u[None])[0]))(VS, VU)
+    torch.testing.assert_close(J, m.A.detach().expand(3, 2, 2), rtol=0, atol=0)
+    thetas = m.theta().detach() + 0.01 * torch.arange(3, dtype=torch.float64)[:, None]
+    out = torch.func.vmap(lambda th: m.predict(VS[:1], VU[:1], theta=th)[0])(thetas)
+    torch.testing.assert_close(out, torch.stack([m.predict(VS[:1], VU[:1], theta=t)[0] for t in thetas]))
+
+
+def test_predict_outside_vmap_still_refuses_non_finite_inputs():
+    m = ParametricMPC(PB, **AB)
+    bad = VS.clone()
+    bad[1, 0] = float("nan")
+    raises_one_line(ValueError, "x contains NaN or inf", lambda: m.predict(bad, VU))
+    raises_one_line(ValueError, "theta contains NaN or inf",
+                    lambda: m.predict(VS, VU, theta=m.theta().detach() * float("nan")))
+
+
+@pytest.mark.parametrize("call", [
+    lambda m: torch.func.vmap(lambda x: m(x[None]).value[0])(VS),
+    lambda m: torch.func.vmap(lambda x, u: m.q_value(x[None], u[None])[0])(VS, VU),
+    lambda m: torch.func.vmap(lambda x: m.policy(x[None])[0])(VS),
+    lambda m: torch.func.vmap(lambda x, u: m.jacobian(x[None], u[None])[1][0])(VS, VU),
+    lambda m: torch.func.vmap(lambda th: m(VS[:1], theta=th).value[0])(m.theta().detach().expand(3, -1)),
+], ids=["forward", "q_value", "policy", "jacobian", "theta"])
+def test_a_solve_under_vmap_is_one_clear_error(call):
+    raises_one_line(RuntimeError, r"cannot run under torch.func.vmap: its active-set solver branches on the data",
+                    lambda: call(ParametricMPC(PB, **AB)))
+
+
+def test_grad_and_jacrev_of_a_solve_still_work():
+    m = ParametricMPC(PB, **AB)
+    x = VS[:1].clone().requires_grad_()
+    m(x).value.sum().backward()
+    for transform in (torch.func.grad, torch.func.jacrev):
+        torch.testing.assert_close(transform(lambda s: m(s[None]).value[0])(VS[0]), x.grad[0])

@@ -73,8 +73,28 @@ def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
     return (evecs * evals.unsqueeze(-2)) @ evecs.transpose(-1, -2)
 
 
+def _vmapped(x) -> bool:
+    """Whether ``x`` is (or wraps) a ``torch.func.vmap`` batched tensor: its values are not known at
+    this level, so no data-dependent check or branch can run on it."""
+    f = torch._C._functorch
+    if f.maybe_current_level() is None:          # no functorch transform active: one cheap call
+        return False
+    while isinstance(x, Tensor) and f.is_functorch_wrapped_tensor(x):
+        if f.is_batchedtensor(x):
+            return True
+        x = f.get_unwrapped(x)
+    return False
+
+
+VMAP_MESSAGE = ("the MPC's solve (forward, value, q_value, policy, jacobian) cannot run under torch.func.vmap: its "
+                "active-set solver branches on the data (which constraints are active, whether a solution is "
+                "certified); it is batched already, so call it on a (B, nx) batch instead (predict is vmap-able)")
+"""Why a solve under ``torch.func.vmap`` is refused (see the README's section on the layer)."""
+
+
 def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
-    if not bool(torch.isfinite(x.detach()).all()):
+    # under vmap the values are unknown here (predict is vmap-able; the solves refuse vmap first)
+    if not _vmapped(x) and not bool(torch.isfinite(x.detach()).all()):
         raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
     return x.to(dtype=dtype, device=device)
 
@@ -243,12 +263,15 @@ class ParametricMPC(nn.Module):
         if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] not in (1, batch):
             shapes = f"({p},) or (1, {p})" if batch == 1 else f"({p},), (1, {p}) or ({batch}, {p})"
             raise ValueError(f"theta must have shape {shapes}, got {given}")
-        if not bool(torch.isfinite(theta.detach()).all()):
+        if not _vmapped(theta) and not bool(torch.isfinite(theta.detach()).all()):     # (predict under vmap)
             raise ValueError("theta contains NaN or inf; every parameter must be finite")
         return theta.to(dtype=self.dtype, device=self.device).expand(batch, p)
 
-    def _inputs(self, state, action):
+    def _inputs(self, state, action, theta=None):
         pb = self.problem
+        if torch._C._functorch.maybe_current_level() is not None and any(
+                _vmapped(v) for v in (state, action, theta, *self._parameters.values())):
+            raise RuntimeError(VMAP_MESSAGE)
         check_device("the module's parameter A", self.A)
         state = _check_batch("state", state, pb.nx, self.dtype, self.device)
         if action is not None:
@@ -293,7 +316,7 @@ class ParametricMPC(nn.Module):
         Returns:
             :class:`~torch_rlmpc.solve.MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` pi(s) for V.
         """
-        state, action = self._inputs(state, action)
+        state, action = self._inputs(state, action, theta)
         n = state.shape[0]
         warm_start = self._warm(warm_start, n, action is not None)
         th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
@@ -352,7 +375,7 @@ class ParametricMPC(nn.Module):
         Returns:
             ``(values (B,), J (B, p), result)``; rows of samples that are not OK are NaN in J.
         """
-        state, action = self._inputs(state, action)
+        state, action = self._inputs(state, action, theta)
         n = state.shape[0]
         warm_start = self._warm(warm_start, n, action is not None)
         th = self.theta().detach().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
