@@ -11,18 +11,23 @@ The study's machinery (checkpoints, shards, engines, summaries) is in experiment
 """
 from __future__ import annotations
 
+if __name__ == "__main__":     # Ctrl-C during the imports below (seconds): one line, no traceback
+    from experiments.study.interrupts import interrupts_quietly
+    interrupts_quietly("experiments.compare")
+
 import argparse
 import sys
 from typing import Optional, Sequence
 
 from experiments.cases import CASES, get_case
 from experiments.study.checkpoints import checkpoint_trial, load_study_checkpoint, resume_plan
-from experiments.study.checks import (check_guard_box, check_study_plan, check_study_size, check_unused_options,
-                                      check_x0, fill_guard_box)
+from experiments.study.checks import (check_checkpoint_every, check_guard_box, check_study_plan, check_study_size,
+                                      check_unused_options, check_x0, fill_guard_box)
 from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, VALID_STRATEGIES, Parser, StudyError,
                                    add_config_arguments, config_from_args, default_workers, explicit_dests, fail,
                                    float_value, int_value, parse_names, sigterm_as_interrupt)
 from experiments.study.engines import add_engine_arguments, engine_from_args
+from experiments.study.interrupts import interrupts_as_keyboard_interrupt
 from experiments.study.outdir import check_out, out_or_default, prepare_out
 from experiments.study.report import report_failure
 from experiments.study.runner import run_study
@@ -83,9 +88,12 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
             raise ValueError(f"--workers must be a positive integer, got {args.workers}")
         if args.checkpoint_every < 0 or args.checkpoint_every > MAX_INT:
             raise ValueError(f"--checkpoint-every must be >= 0 (0: never), got {args.checkpoint_every}")
+        if args.resume is not None and not args.resume.strip():
+            raise ValueError(f"--resume {args.resume!r} names no checkpoint; give a step folder, a checkpoints "
+                             f"folder or a study folder (or leave --resume out for a fresh study)")
         args.study_engine = engine_from_args(args)
         args.checkpoint = None
-        if args.resume:
+        if args.resume is not None:
             ckpts, note = load_study_checkpoint(args.resume)
             notes += [note] if note else []
             config, strategies, scenarios, seeds, more = resume_plan(args, given, ckpts)
@@ -115,6 +123,7 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
             check_study_size(config, runs, min(args.workers, runs), case.problem.nx, case.problem.nu,
                              case.problem.rows(False).m)
             check_study_plan(case, config, strategies, scenarios, args.x0)
+        check_checkpoint_every(args.checkpoint_every, config.steps)
     except (ValueError, TypeError) as exc:
         fail(name, str(exc))
     out = out_or_default(name, args.out, "compare")
@@ -126,6 +135,7 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     name = PROG.split()[-1]
+    interrupts_as_keyboard_interrupt()      # Ctrl-C from here on: KeyboardInterrupt, reported in one line
     sigterm_as_interrupt()
     try:
         args, config, strategies, scenarios, out = parse(argv)

@@ -11,6 +11,10 @@ parameter error against the setting, one line per strategy).
 """
 from __future__ import annotations
 
+if __name__ == "__main__":     # Ctrl-C during the imports below (seconds): one line, no traceback
+    from experiments.study.interrupts import interrupts_quietly
+    interrupts_quietly("experiments.sensitivity")
+
 import argparse
 import dataclasses
 import itertools
@@ -28,6 +32,7 @@ from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, VALID_STRATEGIES, P
                                    config_from_args, default_workers, explicit_dests, fail, field_kind, int_value,
                                    parse_names, sigterm_as_interrupt)
 from experiments.study.engines import add_engine_arguments, engine_from_args
+from experiments.study.interrupts import interrupts_as_keyboard_interrupt
 from experiments.study.outdir import atomic_write_text, check_out, out_or_default, prepare_out
 from experiments.study.report import CSV_COLUMNS, report_failure, run_hparams
 from experiments.study.runner import run_study
@@ -135,6 +140,7 @@ def csv_lines(names: List[str], rows: List[dict]) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    interrupts_as_keyboard_interrupt()      # Ctrl-C from here on: KeyboardInterrupt, reported in one line
     sigterm_as_interrupt()
     parser = build_parser()
     args = parser.parse_args(argv)

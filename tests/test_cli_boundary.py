@@ -296,3 +296,41 @@ def test_ray_auto_without_a_cluster_is_one_line_and_writes_nothing(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert len(lines) == 1 and "could not start or connect to the Ray cluster at 'auto'" in lines[0], r.stderr
     assert not os.path.exists(out)
+
+
+# ---- issue 31: --resume '', --checkpoint-every past the last step, Ctrl-C during the imports --------
+@pytest.mark.parametrize("resume", ["", "  "])
+def test_an_empty_resume_is_refused_not_a_fresh_study(resume, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    line = refused(compare.main, [*TINY, "--resume", resume, "--out", "o"], capsys)
+    assert "error: --resume" in line and "names no checkpoint" in line
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("every", ["21", "100"])
+def test_checkpoint_every_past_the_last_step_is_refused(every, tmp_path, capsys):
+    out = str(tmp_path / "o")
+    line = refused(compare.parse, [*TINY, "--checkpoint-every", every, "--out", out], capsys)
+    assert f"--checkpoint-every {every} is past the study's last step (--steps 20)" in line
+    assert not os.path.exists(out)
+
+
+@pytest.mark.parametrize("every", ["0", "20", "7"])
+def test_checkpoint_every_up_to_the_last_step_or_never_is_taken(every, tmp_path):
+    args = compare.parse([*TINY, "--checkpoint-every", every, "--out", str(tmp_path / "o")])[0]
+    assert args.checkpoint_every == int(every)
+
+
+@pytest.mark.parametrize("module,extra", [("compare", []), ("sensitivity", ["--grid", "batch_size=5"])])
+def test_ctrl_c_during_the_imports_is_one_line_without_a_traceback(module, extra, tmp_path):
+    import signal
+    import time
+    out = str(tmp_path / "o")
+    proc = subprocess.Popen([sys.executable, "-m", f"experiments.{module}", *extra, *TINY, "--out", out], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)                                 # its imports take some seconds (torch, the library)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines() == [f"experiments.{module}: error: interrupted"], err
+    assert not os.path.exists(out)

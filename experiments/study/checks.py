@@ -158,6 +158,14 @@ def check_unused_options(given: Iterable[str], config: TrainerConfig, strategies
         raise ValueError(found[0][1])
 
 
+def check_checkpoint_every(every: int, steps: int) -> None:
+    """--checkpoint-every K past the study's last step would write no checkpoint: refused (ValueError),
+    as the options a study would not use are (K = 0 means never and is fine)."""
+    if every > steps:
+        raise ValueError(f"--checkpoint-every {every} is past the study's last step (--steps {steps}): no "
+                         f"checkpoint would be written; give at most {steps} (or 0: never)")
+
+
 def check_study_plan(case, config: TrainerConfig, strategies: Sequence[str], scenarios: Sequence[str],
                      x0) -> None:
     """What the library checks only once a study runs, checked now (ValueError, one line), so that no
