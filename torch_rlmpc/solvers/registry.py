@@ -5,7 +5,9 @@ A backend is a dataclass that owns its settings and declares what it can do:
 - ``warm_start``: it uses an active-set guess (``solve(qp, warm_start=mask)``); the others ignore it;
 - ``native_backward``: it has its own backward (``ParametricMPC(differentiate="native")``);
 - ``small_batch``: a small batch that needs no autograd may be solved on the numpy/DAQP path
-  instead (:mod:`torch_rlmpc.qp.small`: the same active-set method and exact solve, the same results).
+  instead (:mod:`torch_rlmpc.qp.small`: the same active-set method and exact solve, the same results);
+- ``dense_qps(problem, n)``: how many QPs of a batch it holds in dense form at once (the memory
+  gate, :func:`torch_rlmpc.validation.check_solve_memory`, counts them).
 
 Every backend's ``solve`` checks the QPs' convexity first (a Hessian that is not positive definite
 is FAILED, not solved), solves the whole batch and certifies it (:func:`torch_rlmpc.qp.kkt.certify`):
