@@ -239,16 +239,15 @@ def dense_form(xp, H, T, rho: float):
     the paths that take it, and :func:`torch_rlmpc.validation.dense_qp_bytes` counts exactly these two."""
     n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
     Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
+    xp.fill_diagonal(Hd[:, nu:, nu:], rho)
     Hd[:, :nu, :nu] = H
-    i_s, i_u = xp.arange(m2, H), xp.arange(nu, H)
-    Hd[:, nu + i_s, nu + i_s] = rho
     Gd = xp.zeros((n, 3 * m2 + 2 * nu, nu + m2), H)
-    Gd[:, :m2, :nu] = T                                      # up:  T u - sigma
-    Gd[:, m2:2 * m2, :nu] = -T                               # lo: -T u - sigma
-    for block in range(3):                                   # ... and nn: -sigma
-        Gd[:, block * m2 + i_s, nu + i_s] = -1.0
-    Gd[:, 3 * m2 + i_u, i_u] = 1.0                           # bu:  u
-    Gd[:, 3 * m2 + nu + i_u, i_u] = -1.0                     # bl: -u
+    for block in range(3):                                   # up, lo, nn: -sigma
+        xp.fill_diagonal(Gd[:, block * m2:(block + 1) * m2, nu:], -1.0)
+    xp.fill_diagonal(Gd[:, 3 * m2:3 * m2 + nu, :nu], 1.0)    # bu:  u
+    xp.fill_diagonal(Gd[:, 3 * m2 + nu:, :nu], -1.0)         # bl: -u
+    Gd[:, :m2, :nu] = T                                      # up:  T u
+    Gd[:, m2:2 * m2, :nu] = -T                               # lo: -T u
     return Hd, Gd
 
 

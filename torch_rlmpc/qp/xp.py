@@ -71,6 +71,11 @@ class _Numpy:
     def zeros(shape, like):
         return np.zeros(shape, dtype=like.dtype)
 
+    @staticmethod
+    def fill_diagonal(block, value):
+        """Set the diagonal of every matrix of the view ``block (..., k, k)`` to ``value``, in place."""
+        np.einsum("...ii->...i", block)[...] = value
+
 
 class _Torch:
     """The torch spelling."""
@@ -126,6 +131,10 @@ class _Torch:
     @staticmethod
     def zeros(shape, like):
         return torch.zeros(shape, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def fill_diagonal(block, value):
+        block.diagonal(dim1=-2, dim2=-1).fill_(value)
 
 
 NP = _Numpy()
