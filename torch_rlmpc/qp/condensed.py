@@ -233,16 +233,21 @@ def rows_transpose_times(T, lam, m2: int, nu: int):
 
 def dense_form(xp, H, T, rho: float):
     """``Hd (n, nz, nz)`` and ``Gd (n, m, nz)`` of ``z = [u, sigma]`` (every row, absent ones included;
-    n is T's leading dimension)."""
+    n is T's leading dimension).
+
+    Both are filled in place (no block temporaries): the dense form is the largest allocation of
+    the paths that take it, and :func:`torch_rlmpc.validation.dense_qp_bytes` counts exactly these two."""
     n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
     Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
+    xp.fill_diagonal(Hd[:, nu:, nu:], rho)
     Hd[:, :nu, :nu] = H
-    Hd[:, nu:, nu:] = rho * xp.eye(m2, H)
-    I_s = xp.broadcast_to(xp.eye(m2, H), (n, m2, m2))
-    I_u = xp.broadcast_to(xp.eye(nu, H), (n, nu, nu))
-    Z_su, Z_us = xp.zeros((n, m2, nu), H), xp.zeros((n, nu, m2), H)
-    Gd = xp.cat([xp.cat([T, -I_s], -1), xp.cat([-T, -I_s], -1), xp.cat([Z_su, -I_s], -1),
-                 xp.cat([I_u, Z_us], -1), xp.cat([-I_u, Z_us], -1)], 1)
+    Gd = xp.zeros((n, 3 * m2 + 2 * nu, nu + m2), H)
+    for block in range(3):                                   # up, lo, nn: -sigma
+        xp.fill_diagonal(Gd[:, block * m2:(block + 1) * m2, nu:], -1.0)
+    xp.fill_diagonal(Gd[:, 3 * m2:3 * m2 + nu, :nu], 1.0)    # bu:  u
+    xp.fill_diagonal(Gd[:, 3 * m2 + nu:, :nu], -1.0)         # bl: -u
+    Gd[:, :m2, :nu] = T                                      # up:  T u
+    Gd[:, m2:2 * m2, :nu] = -T                               # lo: -T u
     return Hd, Gd
 
 
