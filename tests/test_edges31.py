@@ -208,8 +208,6 @@ def test_an_action_space_as_wide_or_wider_is_fine(low, high, dtype):
     assert env.resets == 1 and len(env.actions) == 3
 
 
-@pytest.mark.xfail(strict=True, reason="Trainer builds PlantBatch(envs, pb.nx, pb.nu) without the input bounds: "
-                                       "trainer.py is being rewritten; pass u_bounds=(pb.u_lower, pb.u_upper) there")
 def test_trainer_refuses_a_narrower_action_space_before_any_reset():
     env = Plant(-0.1, 0.1)
     th = ParametricMPC(PB, **AB).theta().detach().unsqueeze(0)

@@ -176,7 +176,7 @@ class Trainer:
             raise ValueError(f"logdirs must hold one directory per run ({R}), got {len(logdirs)}")
         check_record_memory(cfg.steps, R, pb.nx, pb.nu, len(STEP_RECORDS))
         check_solve_memory(pb, R * cfg.batch_size, "an update's Q(s, a) solve")
-        self.plants = PlantBatch(envs, pb.nx, pb.nu)
+        self.plants = PlantBatch(envs, pb.nx, pb.nu, u_bounds=(pb.u_lower, pb.u_upper))
         if self.plants.num_plants != R:
             raise ValueError(f"envs must hold one environment per run ({R}), got {self.plants.num_plants}")
         self.theta = theta.clone().to(self.device)
