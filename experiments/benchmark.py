@@ -30,7 +30,7 @@ import torch
 from experiments.cases import RunSpec, get_case
 from experiments.compare import DEFAULT_SEEDS, DEFAULT_STEPS
 from experiments.study.checks import check_device
-from experiments.study.cli import (VALID_STRATEGIES, Parser, default_workers, fail, os_error_text, parse_names,
+from experiments.study.cli import (Parser, default_workers, fail, os_error_text, parse_names,
                                    sigterm_as_interrupt)
 from experiments.study.outdir import atomic_write_text
 from experiments.study.runner import run_study
@@ -38,7 +38,7 @@ from experiments.study.shards import shard_bounds
 from torch_rlmpc import ParametricMPC
 from torch_rlmpc.qp import small
 from torch_rlmpc.solvers.registry import BACKENDS, solve
-from torch_rlmpc.learning.combine import STRATEGIES
+from torch_rlmpc.learning.combine import BUILTIN_STRATEGIES, STRATEGIES
 from torch_rlmpc.learning.envs import PlantBatch
 from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
@@ -107,7 +107,7 @@ def daqp_reference(n: int, reps: int) -> float:
 
 
 def _study_runs(runs_count: int):
-    names = list(STRATEGIES)
+    names = list(BUILTIN_STRATEGIES)
     return [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(runs_count)]
 
 
@@ -188,7 +188,7 @@ def full_study_seconds(device: str) -> float:
     """Wall seconds of the full default study (experiments.compare on its defaults, into a temp folder)."""
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        run_study(TrainerConfig(steps=DEFAULT_STEPS, device=device), list(VALID_STRATEGIES), list(get_case("paper").scenarios),
+        run_study(TrainerConfig(steps=DEFAULT_STEPS, device=device), list(BUILTIN_STRATEGIES), list(get_case("paper").scenarios),
                   DEFAULT_SEEDS, out, progress=False, workers=default_workers())
         return time.perf_counter() - t0
 
@@ -316,7 +316,7 @@ def case_runs(case, R: int):
     """R runs of a case's study: scenarios x strategies x seeds in the study's order (R = 1: nominal, svd)."""
     if R == 1:
         return [RunSpec("nominal", "svd", 0)]
-    names = list(STRATEGIES)
+    names = list(BUILTIN_STRATEGIES)
     return [RunSpec(("nominal", "poor")[k % 2], names[(k // 2) % len(names)], k // 14) for k in range(R)]
 
 

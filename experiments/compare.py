@@ -19,13 +19,14 @@ from experiments.cases import CASES, get_case
 from experiments.study.checkpoints import checkpoint_trial, load_study_checkpoint, resume_plan
 from experiments.study.checks import (check_guard_box, check_study_plan, check_study_size, check_unused_options,
                                       check_x0, fill_guard_box)
-from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, VALID_STRATEGIES, Parser, StudyError,
+from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, Parser, StudyError, valid_strategies,
                                    add_config_arguments, config_from_args, default_workers, explicit_dests, fail,
                                    float_value, int_value, parse_names, sigterm_as_interrupt)
 from experiments.study.engines import add_engine_arguments, engine_from_args
 from experiments.study.outdir import check_out, out_or_default, prepare_out
 from experiments.study.report import report_failure
 from experiments.study.runner import run_study
+from torch_rlmpc.learning.combine import BUILTIN_STRATEGIES
 from torch_rlmpc.learning.trainer import TrainerConfig
 
 __all__ = ["StudyError", "build_parser", "main", "parse", "run_study"]
@@ -39,8 +40,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     defaults = TrainerConfig(steps=DEFAULT_STEPS)
     p = Parser(prog=prog, description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int_value, default=DEFAULT_SEEDS, help="number of seeds per scenario and strategy")
-    p.add_argument("--strategies", default=",".join(VALID_STRATEGIES),
-                   help=f"comma-separated strategies, of: {','.join(VALID_STRATEGIES)}")
+    p.add_argument("--strategies", default=",".join(BUILTIN_STRATEGIES),
+                   help=f"comma-separated strategies, of: {','.join(valid_strategies())}")
     p.add_argument("--scenarios", default=None,
                    help="comma-separated initial-model scenarios, of the case study's own (paper and pointmass: "
                         "nominal,poor); default: all of them")
@@ -97,7 +98,7 @@ def parse(argv: Optional[Sequence[str]], prog: str = PROG):
             checkpoint_trial(ckpts)
             args.checkpoint = ckpts
         else:
-            strategies = parse_names(args.strategies, VALID_STRATEGIES, "strategies")
+            strategies = parse_names(args.strategies, valid_strategies(), "strategies")
             case = get_case(args.problem)
             scenarios = parse_names(",".join(case.scenarios) if args.scenarios is None else args.scenarios,
                                     list(case.scenarios), "scenarios")

@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from torch_rlmpc.learning.combine import STRATEGIES  # noqa: E402
 from torch_rlmpc.learning.history import moving_average  # noqa: E402
 from experiments.study.outdir import atomic_write  # noqa: E402
 
@@ -31,9 +32,34 @@ DESCRIPTIONS = {
 """What each figure of :func:`paper_figures` shows (its TensorBoard description)."""
 COLORS = {"rl": "black", "sum": "tab:orange", "hierarchical": "tab:purple", "parallel": "tab:blue",
           "orthogonal": "tab:red", "nullspace": "tab:green", "svd": "tab:brown"}
+"""The built-in strategies' colours (:func:`strategy_color` gives every registered strategy one)."""
 LABELS = {"rl": "baseline (RL only)", "sum": "weighted sum", "hierarchical": "hierarchical",
           "parallel": "parallel projection", "orthogonal": "orthogonal projection",
           "nullspace": "nullspace projection", "svd": "singular value projection"}
+"""The built-in strategies' legend labels (:func:`strategy_label`: any other strategy is labelled by its name)."""
+EXTRA_COLORS = ("tab:pink", "tab:olive", "tab:cyan", "tab:gray", "gold", "navy", "teal", "maroon")
+"""Colours of strategies registered beyond the built-in ones, by their order of registration."""
+
+
+def strategy_order(names) -> list:
+    """``names`` in the registry's order (strategies that are not registered last, as given)."""
+    names = list(dict.fromkeys(names))
+    order = list(STRATEGIES)
+    return sorted(names, key=lambda n: (order.index(n) if n in order else len(order), names.index(n)))
+
+
+def strategy_color(strategy: str) -> str:
+    """A strategy's line colour: the built-in ones' fixed colours, then :data:`EXTRA_COLORS` in turn."""
+    if strategy in COLORS:
+        return COLORS[strategy]
+    extra = [n for n in STRATEGIES if n not in COLORS]
+    k = extra.index(strategy) if strategy in extra else len(extra)
+    return EXTRA_COLORS[k % len(EXTRA_COLORS)]
+
+
+def strategy_label(strategy: str) -> str:
+    """A strategy's legend label."""
+    return LABELS.get(strategy, strategy)
 
 
 def lost_steps(history) -> np.ndarray:
@@ -44,22 +70,22 @@ def lost_steps(history) -> np.ndarray:
 def _band(ax, series: np.ndarray, strategy: str, lost: int = 0, log: bool = False):
     """Mean over seeds (rows) with a 95% t-interval band; ``lost`` runs were left out (said in the legend)."""
     from scipy import stats
-    label = LABELS.get(strategy, strategy) + (f" ({lost} lost run{'s' if lost > 1 else ''} left out)" if lost else "")
+    label = strategy_label(strategy) + (f" ({lost} lost run{'s' if lost > 1 else ''} left out)" if lost else "")
     if series.shape[0] == 0:
-        ax.plot([], [], color=COLORS.get(strategy), label=label)
+        ax.plot([], [], color=strategy_color(strategy), label=label)
         return
     t = np.arange(1, series.shape[1] + 1)
     with np.errstate(invalid="ignore", over="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)   # columns without any finite value
         mean = np.nanmean(series, axis=0)
-        ax.plot(t, mean, color=COLORS.get(strategy), label=label, lw=1.4)
+        ax.plot(t, mean, color=strategy_color(strategy), label=label, lw=1.4)
         k = series.shape[0]
         if k > 1:
             half = stats.t.ppf(0.975, k - 1) * np.nanstd(series, axis=0, ddof=1) / np.sqrt(k)
             lo = mean - half
             if log:  # a band below zero has no place on a log axis: clip it at a fraction of the mean
                 lo = np.maximum(lo, 0.2 * mean)
-            ax.fill_between(t, lo, mean + half, color=COLORS.get(strategy), alpha=0.15, lw=0)
+            ax.fill_between(t, lo, mean + half, color=strategy_color(strategy), alpha=0.15, lw=0)
 
 
 def save_figure(fig, path: str) -> str:
@@ -167,7 +193,7 @@ def paper_figures(folder: str, runs, history, case) -> Dict[str, str]:
     def curves(scenario, data):
         """Rows of each strategy, lost runs left out (they stop where they were lost)."""
         res, lost = {}, {}
-        for strategy in COLORS:
+        for strategy in strategy_order(r.strategy for r in runs):
             idx = rows(scenario, strategy)
             if idx:
                 keep = [i for i in idx if not lost_run[i]]

@@ -15,6 +15,7 @@ from it at second order).
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from typing import Dict, List, Optional, Sequence
 
@@ -62,7 +63,7 @@ def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int
     def wrap(name):
         def fn(J_Q, delta, J_f, e, **kw):
             step = originals[name](J_Q, delta, J_f, e, **kw)
-            rl = combine.rl(J_Q, delta, J_f, e, **kw)
+            rl = combine.rl(J_Q, delta, J_f, e, **{k: kw[k] for k in combine.STEP_ARGUMENTS})
             idx = trainer.groups[name]
             th = trainer.theta.cpu()[idx]
             c = _applied_factor(step, trainer.guard.step_scale[idx], pb, config)
@@ -80,7 +81,7 @@ def measure(case_name: str, scenario: str, strategies: Sequence[str], seeds: int
         return fn
     try:
         for name in originals:
-            combine.STRATEGIES[name] = wrap(name)
+            combine.STRATEGIES[name] = dataclasses.replace(originals[name], fn=wrap(name))
         history = trainer.run()
     finally:
         combine.STRATEGIES.update(originals)

@@ -22,9 +22,9 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from experiments.cases import RunSpec, get_case
-from experiments.figures import COLORS, LABELS, save_figure
+from experiments.figures import save_figure, strategy_color, strategy_label, strategy_order
 from experiments.study.checks import check_guard_box, check_study_plan, check_study_size, fill_guard_box, unused_options
-from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, VALID_STRATEGIES, Parser, add_config_arguments,
+from experiments.study.cli import (EXPECTED_ERRORS, MAX_INT, Parser, add_config_arguments, valid_strategies,
                                    config_from_args, default_workers, explicit_dests, fail, field_kind, int_value,
                                    parse_names, sigterm_as_interrupt)
 from experiments.study.engines import add_engine_arguments, engine_from_args
@@ -33,6 +33,7 @@ from experiments.study.report import CSV_COLUMNS, report_failure, run_hparams
 from experiments.study.runner import run_study
 from experiments.study.stats import fmt
 from torch_rlmpc.learning.logger import RunLoggers
+from torch_rlmpc.learning.combine import BUILTIN_STRATEGIES
 from torch_rlmpc.learning.trainer import TrainerConfig
 
 PROG = "python -m experiments.sensitivity"
@@ -80,7 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", action="append", default=None,
                    help="NAME=V1,V2,... (repeat once for a 2-D grid); default batch_size=1,5,20,50 and lambda_q=1,100")
     p.add_argument("--seeds", type=int_value, default=1, help="seeds per scenario, strategy and setting")
-    p.add_argument("--strategies", default=",".join(VALID_STRATEGIES), help="comma-separated strategies")
+    p.add_argument("--strategies", default=",".join(BUILTIN_STRATEGIES),
+                   help=f"comma-separated strategies, of: {','.join(valid_strategies())}")
     p.add_argument("--scenarios", default=None,
                    help="comma-separated scenarios, of the paper case study's (nominal,poor); default: all of them")
     p.add_argument("--out", default=None, help="output folder (default: runs/sensitivity-<timestamp>)")
@@ -101,7 +103,7 @@ def figure(path: str, rows: List[dict], names: List[str], scenario: str) -> None
     settings = list(dict.fromkeys(r["setting"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     positive = {0: False, 1: False}
-    for strategy in COLORS:
+    for strategy in strategy_order(r["strategy"] for r in rows):
         sel = [r for r in rows if r["strategy"] == strategy and r["scenario"] == scenario]
         if not sel:
             continue
@@ -110,7 +112,7 @@ def figure(path: str, rows: List[dict], names: List[str], scenario: str) -> None
                 warnings.simplefilter("ignore", RuntimeWarning)   # a setting whose runs were all lost
                 ys = [np.nanmean([float(r[key]) for r in sel if r["setting"] == s]) for s in settings]
             positive[j] |= any(np.isfinite(y) and y > 0 for y in ys)
-            ax.plot(range(len(settings)), ys, marker="o", color=COLORS[strategy], label=LABELS[strategy])
+            ax.plot(range(len(settings)), ys, marker="o", color=strategy_color(strategy), label=strategy_label(strategy))
     for j, (ax, label) in enumerate(zip(axes, ("final 100-step average stage cost", "final parameter error"))):
         ax.set_xticks(range(len(settings)))
         ax.set_xticklabels(settings, rotation=30, ha="right", fontsize=8)
@@ -141,7 +143,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     given = explicit_dests(parser, argv)
     try:
         grid = parse_grid(args.grid or ["batch_size=1,5,20,50", "lambda_q=1,100"])
-        strategies = parse_names(args.strategies, VALID_STRATEGIES, "strategies")
+        strategies = parse_names(args.strategies, valid_strategies(), "strategies")
         case = get_case("paper")
         scenarios = parse_names(",".join(case.scenarios) if args.scenarios is None else args.scenarios,
                                 list(case.scenarios), "scenarios")

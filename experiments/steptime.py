@@ -49,12 +49,12 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     from experiments.cases import RunSpec, get_case
     from experiments.study import shards as study_shards, training as study_training
-    from experiments.study.cli import VALID_STRATEGIES
+    from torch_rlmpc.learning.combine import BUILTIN_STRATEGIES
     from torch_rlmpc import TrainerConfig
     VALID_SCENARIOS = list(get_case("paper").scenarios)
 
     config = TrainerConfig(steps=args.steps)
-    runs = [RunSpec(sc, st, config.seed + k) for sc in VALID_SCENARIOS for st in VALID_STRATEGIES
+    runs = [RunSpec(sc, st, config.seed + k) for sc in VALID_SCENARIOS for st in BUILTIN_STRATEGIES
             for k in range(args.seeds)][args.shard::args.shards]
     windows = [tuple(int(v) for v in w.split(":")) for w in args.profile]
     profs = {w: cProfile.Profile() for w in windows}

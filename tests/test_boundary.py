@@ -273,7 +273,8 @@ def test_the_records_memory_is_estimated_before_running(monkeypatch):
 
 
 # ---- TrainerConfig ------------------------------------------------------------------------------
-NUMERIC = [f for f in CONFIG_FIELDS if f not in ("pem_data", "exploration", "backend", "device", "guard_low", "guard_high")]
+NUMERIC = [f for f in CONFIG_FIELDS if f not in ("pem_data", "exploration", "backend", "device", "guard_low", "guard_high",
+                                                "extra_options")]
 
 
 @pytest.mark.parametrize("field", NUMERIC)

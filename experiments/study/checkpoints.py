@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from experiments.cases import get_case
-from experiments.study.cli import VALID_STRATEGIES, parse_names
+from experiments.study.cli import parse_names, valid_strategies
 from experiments.study.outdir import atomic_write_text
 from experiments.study.shards import shard_bounds
 from torch_rlmpc.learning.checkpoint import load_checkpoint
@@ -246,7 +246,7 @@ def resume_plan(args, given: set, ckpts: list):
     for dest in sorted(given - set(RESUME_MAY_CHANGE)):
         mine = getattr(args, dest)
         if dest == "strategies":
-            same, theirs = set(parse_names(mine, VALID_STRATEGIES, "strategies")) == set(strategies), ",".join(strategies)
+            same, theirs = set(parse_names(mine, valid_strategies(), "strategies")) == set(strategies), ",".join(strategies)
         elif dest == "scenarios":
             same, theirs = set(parse_names(mine, list(get_case(st["case"]).scenarios), "scenarios")) == set(scenarios), ",".join(scenarios)
         elif dest == "seeds":

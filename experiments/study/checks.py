@@ -11,7 +11,7 @@ from typing import Iterable, List, Optional, Sequence
 import torch
 
 from experiments.study.cli import MAX_INT
-from torch_rlmpc.learning.combine import STRATEGIES as STRATEGY_FNS
+from torch_rlmpc.learning.combine import STRATEGIES as STRATEGY_FNS, strategies_with_option
 from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
 
 
@@ -113,9 +113,6 @@ def check_x0(x0, nx: int, safety_box, problem: str) -> None:
                          f"within +-{limit:g} ({X0_LIMIT_FACTOR:g} x the largest corner of its safety box)")
 
 
-_NULL_STRATEGIES = ("nullspace", "hierarchical")
-
-
 def unused_options(given: Iterable[str], config: TrainerConfig, strategies: Sequence[str]) -> List[tuple]:
     """The options among ``given`` (argparse destinations) that the study would not use, as
     ``(dest, reason)``: the CLIs refuse them (as --ray-address without --engine ray), so that no
@@ -132,19 +129,16 @@ def unused_options(given: Iterable[str], config: TrainerConfig, strategies: Sequ
     if "exploration" in given and config.exploration != "none" and config.exploration_scale == 0:
         out.append(("exploration", f"{flag('exploration')} adds no noise with --exploration-scale 0 "
                                    f"(give --exploration-scale > 0)"))
-    for dest in ("svd_k", "svd_rtol"):
-        if dest in given and "svd" not in strategies:
-            out.append((dest, f"{flag(dest)} is used only by the svd strategy, which --strategies "
-                              f"{','.join(strategies)} does not run (drop it, or add svd)"))
+    for dest in sorted(set(given) & set(config.strategy_options())):
+        users = strategies_with_option(dest)       # the registered strategies that declare it
+        if not set(users) & set(strategies):
+            which = (f"the {users[0]} strategy, which" if len(users) == 1 else
+                     f"the {', '.join(users[:-1])} and {users[-1]} strategies, which")
+            out.append((dest, f"{flag(dest)} is used only by {which} --strategies {','.join(strategies)} "
+                              f"does not run (drop it{f', or add {users[0]}' if len(users) == 1 else ''})"))
     if "svd_rtol" in given and "svd" in strategies and config.svd_k >= 0:
         out.append(("svd_rtol", f"{flag('svd_rtol')} is unused when --svd-k is given (svd_k >= 0 keeps "
                                 f"that many directions; drop one of them)"))
-    if "null_rtol" in given and not set(_NULL_STRATEGIES) & set(strategies):
-        out.append(("null_rtol", f"{flag('null_rtol')} is used only by the nullspace and hierarchical "
-                                 f"strategies, which --strategies {','.join(strategies)} does not run (drop it)"))
-    if "hier_lambda" in given and "hierarchical" not in strategies:
-        out.append(("hier_lambda", f"{flag('hier_lambda')} is used only by the hierarchical strategy, which "
-                                   f"--strategies {','.join(strategies)} does not run (drop it)"))
     if "pem_memory" in given and config.pem_data == "batch":
         out.append(("pem_memory", f"{flag('pem_memory')} is unused with --pem-data batch (it sets the "
                                   f"window's memory; drop it)"))

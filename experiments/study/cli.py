@@ -16,6 +16,7 @@ import threading
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 from torch_rlmpc.learning.combine import STRATEGIES
+from torch_rlmpc.solvers.registry import BACKENDS
 from torch_rlmpc.learning.trainer import TrainerConfig
 
 
@@ -28,14 +29,22 @@ NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+|inf|infinity)([eE][-+]?\d+)?$"
 MAX_INT = 2 ** 31 - 1
 
 
-# fields with their own flags or not exposed as plain numbers
-_SPECIAL: set = set()
+# fields with their own flags or not exposed as plain numbers (extra_options: the options of strategies
+# registered in a script, which the script sets in its TrainerConfig)
+_SPECIAL: set = {"extra_options"}
 
 
 _SINGULAR = {"strategies": "strategy", "scenarios": "scenario", "backends": "backend"}
 
 
-VALID_STRATEGIES = list(STRATEGIES)
+def valid_strategies() -> List[str]:
+    """The registered strategies' names, now (a script may have registered its own)."""
+    return list(STRATEGIES)
+
+
+def valid_backends() -> List[str]:
+    """The registered QP backends' names, now."""
+    return list(BACKENDS)
 
 
 class CliError(ValueError):

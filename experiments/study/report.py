@@ -14,7 +14,7 @@ import numpy as np
 from experiments.claims import evaluate as evaluate_claims, markdown as claims_markdown
 from experiments.figures import DESCRIPTIONS as FIGURE_DESCRIPTIONS, lost_steps, paper_figures, read_png
 from experiments.study.checkpoints import newest_complete_checkpoint
-from experiments.study.cli import VALID_STRATEGIES, StudyError, fail, os_error_text
+from experiments.study.cli import StudyError, valid_strategies, fail, os_error_text
 from experiments.study.outdir import atomic_write, atomic_write_text
 from experiments.study.stats import fmt, mean_ci95
 from torch_rlmpc.learning.history import divergence, moving_average
@@ -80,7 +80,8 @@ def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
             + f" | param error t={T} | \\|TD\\| ma100 t={times[0]} | lost |")
     out = ["Medians over the runs that were not lost:", "", head, "|---|---|" + "---|" * (len(times) + 3)]
     seen = list(dict.fromkeys((r.scenario, r.strategy) for r in runs))
-    for sc, st in sorted(seen, key=lambda k: (k[0] != "nominal", k[0], VALID_STRATEGIES.index(k[1]))):
+    order = valid_strategies()
+    for sc, st in sorted(seen, key=lambda k: (k[0] != "nominal", k[0], order.index(k[1]))):
         idx = [i for i, r in enumerate(runs) if r.scenario == sc and r.strategy == st]
         keep = [i for i in idx if not lost[i]]
         med = (lambda a: float(np.nanmedian(a)) if len(keep) else float("nan"))
@@ -105,7 +106,7 @@ def markdown_summary(rows: List[dict], header: str) -> str:
                 "| strategy | seeds | " + " | ".join(m[1] + " (mean ± 95% CI)" for m in metrics)
                 + " | median cost | runs lost | diverged | above start |",
                 "|---|---|" + "---|" * (len(metrics) + 4)]
-        strategies = [s for s in VALID_STRATEGIES if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
+        strategies = [s for s in valid_strategies() if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
         for st in strategies:
             sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
             kept = [r for r in sel if int(r["lost_at_step"]) < 0]

@@ -12,7 +12,7 @@ from experiments.study.checkpoints import write_manifest
 from experiments.study.cli import quiet_thread_errors
 from experiments.study.engines import LocalEngine
 from experiments.study.report import write_results
-from experiments.study.shards import ShardJob, merge_histories, shard_bounds
+from experiments.study.shards import ShardJob, extensions, merge_histories, shard_bounds
 from experiments.study.training import train_shard
 
 
@@ -65,7 +65,8 @@ def run_study(config, strategies, scenarios, seeds, out, progress=True, extra_he
         b = bounds[i]
         return ShardJob(shard=i, shards=shards, case=problem, x0=x0, runs=[runs[k] for k in b], config=config,
                         logdirs=[logdirs[k] for k in b], checkpoint_every=checkpoint_every, out=out,
-                        checkpoint=None if checkpoint is None else checkpoint[i], threads=1 if shards > 1 else 0)
+                        checkpoint=None if checkpoint is None else checkpoint[i], threads=1 if shards > 1 else 0,
+                        extensions=extensions([runs[k].strategy for k in b], config.backend))
 
     if engine is None:
         engine = LocalEngine()

@@ -3,12 +3,14 @@ are merged back into the study's order."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from experiments.cases import RunSpec
+from torch_rlmpc.learning.combine import BUILTIN_STRATEGIES, STRATEGIES, Strategy, register_strategy
 from torch_rlmpc.learning.history import History
+from torch_rlmpc.solvers.registry import BACKENDS, BUILTIN_BACKENDS, register_backend
 from torch_rlmpc.learning.trainer import TrainerConfig
 
 
@@ -27,6 +29,25 @@ class ShardJob:
     out: str                         # the study's folder
     checkpoint: Optional[dict] = None  # this shard's loaded checkpoint, to continue from
     threads: int = 0                 # torch threads to set (0: leave as is)
+    extensions: tuple = ()           # the strategies and backend of a script's own that the runs use
+
+
+def extensions(strategies: Sequence[str], backend: str) -> tuple:
+    """The registry entries that runs of ``strategies`` on ``backend`` need beyond the built-in ones (a
+    script's own :class:`~torch_rlmpc.learning.combine.Strategy` objects and backend class). They travel
+    with a :class:`ShardJob` (pickled by reference: a worker process imports the module that defines
+    them) and :func:`register_extensions` registers them where the shard runs."""
+    own = tuple(STRATEGIES[n] for n in dict.fromkeys(strategies) if n not in BUILTIN_STRATEGIES)
+    return own + ((BACKENDS[backend],) if backend not in BUILTIN_BACKENDS else ())
+
+
+def register_extensions(items: tuple) -> None:
+    """Register what :func:`extensions` gave, in this process (again: no change)."""
+    for item in items:
+        if isinstance(item, Strategy):
+            register_strategy(item.name, item.fn, item.options, replace=True)
+        else:
+            register_backend(item, replace=True)
 
 
 def shard_bounds(n_runs: int, workers: int) -> List[List[int]]:

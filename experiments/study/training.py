@@ -21,7 +21,7 @@ from experiments.study.checkpoints import STUDY_FORMAT, checkpoint_path, write_m
 from experiments.study.cli import StudyError, os_error_text, quiet_thread_errors
 from experiments.study.outdir import remove_temp_files
 from experiments.study.report import run_hparams, summary_rows
-from experiments.study.shards import ShardJob
+from experiments.study.shards import ShardJob, register_extensions
 from torch_rlmpc.learning.trainer import Trainer
 
 
@@ -55,6 +55,7 @@ def train_shard(job: ShardJob, on_step=None, on_checkpoint=None):
     shard, shards, runs, config, out = job.shard, job.shards, job.runs, job.config, job.out
     if job.threads:
         torch.set_num_threads(job.threads)
+    register_extensions(job.extensions)
     case = get_case(job.case)
     theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
     trainer = Trainer(case.problem, theta, [case.make_env(job.x0) for _ in runs], [r.strategy for r in runs],

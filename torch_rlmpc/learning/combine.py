@@ -1,6 +1,6 @@
-"""The seven ways of combining the RL and SYSID steps (the paper's section 3), one registry.
+"""The seven ways of combining the RL and SYSID steps (the paper's section 3), and the registry a user adds to.
 
-Every strategy has the same signature::
+Every registered strategy is called the same way::
 
     step = STRATEGIES[name](J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, **options)
 
@@ -8,7 +8,12 @@ with ``J_Q (..., B, p)``, ``delta (..., B)``, ``J_f (..., M, p)``, ``e (..., M)`
 parameter step ``(..., p)`` returned (leading dimensions are runs). ``dQ`` and ``df`` are the
 regularised Gauss-Newton steps of :mod:`torch_rlmpc.learning.steps`.
 
-Options (all strategies accept and ignore the ones they do not use):
+A strategy declares its options when it is registered (:func:`register_strategy`). One
+:class:`~torch_rlmpc.learning.config.TrainerConfig` holds the options of every strategy of a study, so
+a strategy passes over the options that other registered strategies declare; an option that no
+registered strategy declares is a ValueError naming the valid ones.
+
+The built-in strategies' options:
 
 - ``null_rtol`` (default 1e-6): a right singular direction of J_Q is in its numerical null space when
   its singular value is at most ``null_rtol`` times the largest one. Directions beyond the rank of
@@ -37,7 +42,11 @@ the defining equations):
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional
+import inspect
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Mapping, Optional
 
 import torch
 from torch import Tensor
@@ -113,35 +122,35 @@ def _mv(P: Tensor, v: Tensor) -> Tensor:
     return (P @ v.unsqueeze(-1)).squeeze(-1)
 
 
-def rl(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, **options) -> Tensor:
+def rl(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
     """Baseline, RL only: ``alpha dQ``."""
     _check(alpha, beta, lambda_q, lambda_f)
     return alpha * gauss_newton_step(J_Q, delta, lambda_q)
 
 
-def weighted_sum(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, **options) -> Tensor:
+def weighted_sum(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
     """Weighted sum of steps: ``alpha dQ + beta df``."""
     _check(alpha, beta, lambda_q, lambda_f)
     dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
     return alpha * dQ + beta * df
 
 
-def parallel(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, **options) -> Tensor:
+def parallel(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
     """``alpha dQ + beta P df`` with ``P = dQ dQ^T / dQ^T dQ`` (0 when dQ = 0)."""
     _check(alpha, beta, lambda_q, lambda_f)
     dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
     return alpha * dQ + beta * _mv(_parallel_projector(dQ), df)
 
 
-def orthogonal(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, **options) -> Tensor:
+def orthogonal(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
     """``alpha dQ + beta (I - P) df`` with ``P = dQ dQ^T / dQ^T dQ`` (all of df when dQ = 0)."""
     _check(alpha, beta, lambda_q, lambda_f)
     dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
     return alpha * dQ + beta * (df - _mv(_parallel_projector(dQ), df))
 
 
-def nullspace(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rtol=DEFAULT_OPTIONS["null_rtol"],
-              **options) -> Tensor:
+def nullspace(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f,
+              null_rtol=DEFAULT_OPTIONS["null_rtol"]) -> Tensor:
     """``alpha dQ + beta N N^T df``, N an orthonormal basis of the numerical null space of J_Q^T J_Q."""
     _check(alpha, beta, lambda_q, lambda_f)
     dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
@@ -149,7 +158,7 @@ def nullspace(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rtol=
 
 
 def singular_value(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, svd_k=DEFAULT_OPTIONS["svd_k"],
-                   svd_rtol=DEFAULT_OPTIONS["svd_rtol"], **options) -> Tensor:
+                   svd_rtol=DEFAULT_OPTIONS["svd_rtol"]) -> Tensor:
     """``alpha dQ + beta V_k V_k^T df`` on the least sensitive singular directions of J_Q^T J_Q."""
     _check(alpha, beta, lambda_q, lambda_f)
     dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
@@ -157,7 +166,7 @@ def singular_value(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, svd_k
 
 
 def hierarchical(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rtol=DEFAULT_OPTIONS["null_rtol"],
-                 hier_lambda=DEFAULT_OPTIONS["hier_lambda"], **options) -> Tensor:
+                 hier_lambda=DEFAULT_OPTIONS["hier_lambda"]) -> Tensor:
     """Quasi-Newton step on the KKT system of ``min phi s.t. grad psi = 0`` (see the module doc).
 
     ``alpha dQ + beta N (N^T (J_f^T J_f + lambda_f I) N)^-1 N^T (J_f^T e - J_f^T J_f alpha dQ)``.
@@ -189,21 +198,134 @@ def hierarchical(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rt
 
 
 StrategyFn = Callable[..., Tensor]
+"""``fn(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, **its_options) -> step (..., p)``."""
 
-STRATEGIES: Dict[str, StrategyFn] = {
-    "rl": rl,
-    "sum": weighted_sum,
-    "hierarchical": hierarchical,
-    "parallel": parallel,
-    "orthogonal": orthogonal,
-    "nullspace": nullspace,
-    "svd": singular_value,
-}
+STEP_ARGUMENTS = ("alpha", "beta", "lambda_q", "lambda_f")
+"""The keyword arguments every strategy takes (the step lengths and the regularisers)."""
+
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_-]*$")
+_PLAIN = (type(None), bool, int, float, str)
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """A registered strategy: its name, its function and its options (name -> default value).
+
+    Calling it checks the step arguments and the options (see the module doc), fills in the
+    defaults of its own options, and calls ``fn`` with those only.
+    """
+
+    name: str
+    fn: StrategyFn
+    options: Mapping[str, object] = field(default_factory=dict)
+
+    def __call__(self, J_Q: Tensor, delta: Tensor, J_f: Tensor, e: Tensor, *, alpha, beta, lambda_q, lambda_f,
+                 **options) -> Tensor:
+        _check(alpha, beta, lambda_q, lambda_f)
+        check_options(options, self.name)
+        own = {k: options.get(k, default) for k, default in self.options.items()}
+        return self.fn(J_Q, delta, J_f, e, alpha=alpha, beta=beta, lambda_q=lambda_q, lambda_f=lambda_f, **own)
+
+
+STRATEGIES: Dict[str, Strategy] = {}
+"""The registered strategies by name, in registration order (the built-in seven first)."""
+
+
+def declared_options() -> Dict[str, object]:
+    """Every option that a registered strategy declares, with its default (the first declaration's)."""
+    out: Dict[str, object] = {}
+    for st in STRATEGIES.values():
+        for k, v in getattr(st, "options", {}).items():
+            out.setdefault(k, v)
+    return out
+
+
+def check_options(options: Mapping[str, object], strategy: Optional[str] = None) -> None:
+    """Raise ValueError for an option that no registered strategy declares, naming the valid ones."""
+    known = declared_options()
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        own = f"strategy {strategy!r} takes {sorted(STRATEGIES[strategy].options) if strategy in STRATEGIES else []}; "
+        raise ValueError(f"unknown strategy option {unknown[0]!r}; {own if strategy else ''}"
+                         f"the registered strategies' options: {sorted(known)}")
+
+
+def register_strategy(name: str, fn: StrategyFn, options: Optional[Mapping[str, object]] = None, *,
+                      replace: bool = False) -> Strategy:
+    """Register ``fn`` as the strategy ``name``, usable by :func:`~torch_rlmpc.learn`, the
+    :class:`~torch_rlmpc.Trainer` and the studies; returns the :class:`Strategy`.
+
+    Args:
+        name: letters, digits, ``_`` and ``-``, starting with a letter (it is a command-line value).
+        fn: ``fn(J_Q (..., B, p), delta (..., B), J_f (..., M, p), e (..., M), *, alpha, beta,
+            lambda_q, lambda_f, **its_options)`` returning the parameter step ``(..., p)``.
+        options: the strategy's own options, name -> default (None, bool, int, float or str: plain
+            data, for checkpoints); their values come from
+            :attr:`~torch_rlmpc.TrainerConfig.extra_options` or, for the built-in options, the
+            config's fields of the same names.
+        replace: allow replacing a strategy registered before (not a built-in one).
+
+    Raises ValueError naming what is wrong: a bad or taken name, a function that does not take the
+    arguments above, an option that is not an identifier, clashes with a step argument or has a
+    default that is not plain data.
+    """
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ValueError(f"a strategy name must be letters, digits, '_' or '-', starting with a letter, got {name!r}")
+    options = dict(options or {})
+    same = name in STRATEGIES and STRATEGIES[name].fn is fn and dict(STRATEGIES[name].options) == options
+    if same:               # registered again as it is (e.g. a module imported a second time)
+        return STRATEGIES[name]
+    if name in BUILTIN_STRATEGIES or (name in STRATEGIES and not replace):
+        what = "a built-in strategy" if name in BUILTIN_STRATEGIES else "registered already (replace=True replaces it)"
+        raise ValueError(f"strategy {name!r} is {what}; registered strategies: {list(STRATEGIES)}")
+    if not callable(fn):
+        raise ValueError(f"strategy {name!r}: fn must be callable, got {type(fn).__name__}")
+    for k, v in options.items():
+        if not isinstance(k, str) or not k.isidentifier() or k in STEP_ARGUMENTS:
+            raise ValueError(f"strategy {name!r}: an option name must be an identifier other than "
+                             f"{', '.join(STEP_ARGUMENTS)}, got {k!r}")
+        if not isinstance(v, _PLAIN) or (isinstance(v, float) and math.isnan(v)):
+            raise ValueError(f"strategy {name!r}: the default of option {k!r} must be None, a bool, int, float "
+                             f"(not NaN) or str, got {v!r}")
+    try:
+        inspect.signature(fn).bind(None, None, None, None, **dict.fromkeys(STEP_ARGUMENTS), **options)
+    except TypeError as exc:
+        raise ValueError(f"strategy {name!r}: fn must take (J_Q, delta, J_f, e, *, "
+                         f"{', '.join(STEP_ARGUMENTS + tuple(options))}): {exc}") from None
+    except ValueError:      # no signature to inspect (some builtins): trust it
+        pass
+    STRATEGIES[name] = Strategy(name, fn, options)
+    return STRATEGIES[name]
+
+
+def unregister_strategy(name: str) -> None:
+    """Remove a strategy registered by :func:`register_strategy` (the built-in ones stay)."""
+    if name in BUILTIN_STRATEGIES:
+        raise ValueError(f"strategy {name!r} is built in and cannot be removed")
+    if name not in STRATEGIES:
+        raise ValueError(f"unknown strategy {name!r}; registered strategies: {list(STRATEGIES)}")
+    del STRATEGIES[name]
+
+
+def strategies_with_option(option: str):
+    """The names of the registered strategies that declare ``option``, in registration order."""
+    return [n for n, st in STRATEGIES.items() if option in getattr(st, "options", {})]
 
 
 def get_strategy(name: str) -> StrategyFn:
-    """The strategy function ``name``; raises ValueError listing the valid names."""
+    """The registered strategy ``name``; raises ValueError listing the valid names."""
     try:
         return STRATEGIES[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown strategy {name!r}; valid strategies: {list(STRATEGIES)}") from None
+
+
+_NULL = {"null_rtol": DEFAULT_OPTIONS["null_rtol"]}
+for _name, _fn, _opts in (
+        ("rl", rl, {}), ("sum", weighted_sum, {}),
+        ("hierarchical", hierarchical, {**_NULL, "hier_lambda": DEFAULT_OPTIONS["hier_lambda"]}),
+        ("parallel", parallel, {}), ("orthogonal", orthogonal, {}), ("nullspace", nullspace, _NULL),
+        ("svd", singular_value, {"svd_k": DEFAULT_OPTIONS["svd_k"], "svd_rtol": DEFAULT_OPTIONS["svd_rtol"]})):
+    STRATEGIES[_name] = Strategy(_name, _fn, _opts)
+BUILTIN_STRATEGIES = tuple(STRATEGIES)
+"""The seven strategies of the paper, in its order (they cannot be replaced or removed)."""

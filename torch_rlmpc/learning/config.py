@@ -19,6 +19,7 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 import torch
 
+from torch_rlmpc.learning.combine import check_options
 from torch_rlmpc.solvers.registry import BACKENDS
 from torch_rlmpc.validation import MAX_STEPS, describe
 
@@ -79,6 +80,9 @@ class TrainerConfig:
     """Singular-value strategy: number of smallest singular directions kept (-1: use svd_rtol)."""
     svd_rtol: float = 1e-2
     """Singular-value strategy: keep directions with singular value of J_Q^T J_Q below svd_rtol x the largest."""
+    extra_options: Optional[Dict[str, object]] = None
+    """Values of the options of registered strategies that have no field here, by option name
+    (see torch_rlmpc.register_strategy; None: their declared defaults)."""
     seed: int = 0
     """Base seed: run k of a study uses seed + k for its plant and exploration."""
     backend: str = "active"
@@ -143,6 +147,7 @@ class TrainerConfig:
         real("hier_lambda", 0.0, low_open=True)
         integer("svd_k", -1)
         real("svd_rtol", 0.0, low_open=True)
+        self._validate_extra_options()
         integer("seed", -(2 ** 63))         # its sign is checked by check_for (the CLIs word their own check)
         if not isinstance(self.backend, str) or self.backend not in BACKENDS:
             raise ValueError(f"backend must be the name of a QP backend; valid backends: {sorted(BACKENDS)}, "
@@ -174,6 +179,20 @@ class TrainerConfig:
                              f"(+-inf allowed), got {self.guard_low!r}, {self.guard_high!r}")
         self.guard_low, self.guard_high = lo, hi
 
+    def _validate_extra_options(self) -> None:
+        if self.extra_options is None:
+            return
+        if not isinstance(self.extra_options, dict):
+            raise ValueError(f"extra_options must be a dict of option name -> value, or None, got "
+                             f"{describe(self.extra_options)}")
+        own = sorted(set(self.extra_options) & set(CONFIG_FIELDS))
+        if own:
+            raise ValueError(f"extra_options: {own[0]!r} is a TrainerConfig field; set it there")
+        check_options(self.extra_options)
+        for k, v in self.extra_options.items():
+            if not isinstance(v, (type(None), bool, int, float, str)):
+                raise ValueError(f"extra_options[{k!r}] must be None, a bool, int, float or str, got {describe(v)}")
+
     def _validate_device(self) -> None:
         if not isinstance(self.device, (str, torch.device)):
             raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {describe(self.device)}")
@@ -202,8 +221,9 @@ class TrainerConfig:
         return self
 
     def strategy_options(self) -> Dict[str, object]:
+        """The strategies' options: the fields above, then :attr:`extra_options`."""
         return {"null_rtol": self.null_rtol, "svd_k": None if self.svd_k < 0 else int(self.svd_k),
-                "svd_rtol": self.svd_rtol, "hier_lambda": self.hier_lambda}
+                "svd_rtol": self.svd_rtol, "hier_lambda": self.hier_lambda, **(self.extra_options or {})}
 
 
 CONFIG_FIELDS = tuple(f.name for f in _fields(TrainerConfig))

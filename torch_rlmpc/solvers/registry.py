@@ -14,7 +14,8 @@ check. When autograd needs the solution, :func:`solve` polishes it (:func:`torch
 the same system, differentiated), which makes every backend differentiable the same way and leaves
 the status as it was.
 
-Registered (:data:`BACKENDS`, by name; :func:`get_backend` builds one with its settings):
+Registered (:data:`BACKENDS`, by name; :func:`get_backend` builds one with its settings;
+:func:`register_backend` adds one of your own):
 
 - ``"active"`` (the default): exact solves on a warm-startable guessed active set, then DAQP's
   active set, then the interior point (:mod:`torch_rlmpc.solvers.active_set`).
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 from dataclasses import asdict, dataclass, fields
 from typing import ClassVar, Dict, Mapping, Optional, Type, Union
 
@@ -296,7 +298,64 @@ class QpthBackend(Backend):
         return out if j is None else _scatter(qp, j, out, pre)
 
 
-BACKENDS: Dict[str, Type[Backend]] = {b.name: b for b in (ActiveSetBackend, IPMBackend, QpthBackend, DAQPBackend)}
+BACKENDS: Dict[str, Type[Backend]] = {}
+"""The registered backend classes by name, in registration order (the built-in four first)."""
+
+
+def register_backend(cls: Type[Backend], *, replace: bool = False) -> Type[Backend]:
+    """Register a :class:`Backend` subclass under its ``name``, so that ``ParametricMPC(backend=name)``,
+    :func:`get_backend`, ``TrainerConfig(backend=name)`` and the studies' ``--backend`` take it.
+    Returns ``cls`` (so it works as a class decorator).
+
+    ``cls`` must be a dataclass subclass of :class:`Backend` that defines ``_solve(qp, warm_start)``
+    (returning a :class:`~torch_rlmpc.qp.kkt.QPSolution`; :meth:`Backend.solve` certifies it), a
+    ``name`` of letters, digits, ``_`` or ``-`` starting with a letter, bool ``warm_start``,
+    ``native_backward`` and ``small_batch`` flags, and settings whose defaults pass its own checks
+    (``cls()`` is built once). ``small_batch`` is for backends whose solutions the numpy/DAQP path
+    of :mod:`torch_rlmpc.qp.small` reproduces (it solves in place of the backend); a backend of
+    one's own leaves it False. ``native_backward`` needs ``solve(..., native_grad=True)``.
+    ``replace`` allows replacing a backend registered before (not a built-in one).
+    Raises ValueError naming what is wrong.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Backend)) or cls is Backend:
+        raise ValueError(f"a backend must be a subclass of torch_rlmpc.Backend, got {cls!r}")
+    if "__dataclass_fields__" not in cls.__dict__:
+        raise ValueError(f"backend {cls.__name__} must be a dataclass (decorate it with @dataclass: its "
+                         f"settings are its fields)")
+    name = cls.__dict__.get("name")
+    if not isinstance(name, str) or not re.match(r"^[A-Za-z][A-Za-z0-9_-]*$", name):
+        raise ValueError(f"backend {cls.__name__} must set its own name (letters, digits, '_' or '-', starting "
+                         f"with a letter), got {name!r}")
+    if name in BUILTIN_BACKENDS or (name in BACKENDS and BACKENDS[name] is not cls and not replace):
+        what = "a built-in backend" if name in BUILTIN_BACKENDS else "registered already (replace=True replaces it)"
+        raise ValueError(f"backend name {name!r} is {what}; registered backends: {list(BACKENDS)}")
+    if cls._solve is Backend._solve:
+        raise ValueError(f"backend {cls.__name__} must define _solve(qp, warm_start)")
+    for flag in ("warm_start", "native_backward", "small_batch"):
+        if not isinstance(getattr(cls, flag), bool):
+            raise ValueError(f"backend {cls.__name__}.{flag} must be a bool, got {getattr(cls, flag)!r}")
+    try:
+        cls()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"backend {cls.__name__}() with its default settings fails: {exc}") from None
+    BACKENDS[name] = cls
+    return cls
+
+
+def unregister_backend(name: str) -> None:
+    """Remove a backend registered by :func:`register_backend` (the built-in ones stay)."""
+    if name in BUILTIN_BACKENDS:
+        raise ValueError(f"backend {name!r} is built in and cannot be removed")
+    if name not in BACKENDS:
+        raise ValueError(f"unknown QP backend {name!r}; registered backends: {list(BACKENDS)}")
+    del BACKENDS[name]
+
+
+BUILTIN_BACKENDS: tuple = ()
+for _cls in (ActiveSetBackend, IPMBackend, QpthBackend, DAQPBackend):
+    register_backend(_cls)
+BUILTIN_BACKENDS = tuple(BACKENDS)
+"""The four backends of the library (they cannot be replaced or removed)."""
 
 
 def get_backend(spec: Union[str, Backend, Mapping[str, object]] = "active", **settings) -> Backend:
