@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
+from .helpers import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
 from torch_rlmpc import ActiveSetBackend, ParametricMPC, SolveStatus
 from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.solvers.registry import solve
@@ -154,7 +154,7 @@ def test_kink_of_q_at_its_own_policy_gets_the_mean_one_sided_derivative():
 
 def test_kkt_residual_polish_and_canonical_duals():
     """kkt.py's pieces on their own: the check, the differentiable polish, the canonical dual split."""
-    from conftest import exact_qp
+    from .helpers import exact_qp
     from torch_rlmpc.solvers.ipm import solve_ipm
     from torch_rlmpc.qp.kkt import QPSolution, canonical_duals, kkt_residual, polish, status_of
     qp = _qp(32, 26, True)

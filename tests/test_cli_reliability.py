@@ -252,6 +252,7 @@ def assert_clear(r, *needles):
 
 
 # ---- 1. checkpoints that never run code, validated on load --------------------------------------------
+@pytest.mark.slow
 def test_1_malicious_checkpoint_is_refused_and_its_payload_never_runs(batch, crafted):
     marker = crafted["marker"]
     assert_clear(batch["evil_format"], "would run code", "open")
@@ -271,10 +272,12 @@ def test_1_malicious_checkpoint_is_refused_and_its_payload_never_runs(batch, cra
     ("no_study", "no complete 'study' entry"), ("bad_config", "alpha must be a finite number"),
     ("bad_env", "does not load"), ("nowhere", "no checkpoint at"),
 ])
+@pytest.mark.slow
 def test_1_damaged_or_foreign_checkpoints_are_one_clear_line(batch, name, needle):
     assert_clear(batch[name], needle)
 
 
+@pytest.mark.slow
 def test_1_checkpoints_carry_their_format_and_config_and_hold_plain_data(studies):
     from torch_rlmpc.learning.trainer import CHECKPOINT_FORMAT, TrainerConfig, check_checkpoint, load_checkpoint
     from experiments.study.checkpoints import STUDY_FORMAT
@@ -287,7 +290,7 @@ def test_1_checkpoints_carry_their_format_and_config_and_hold_plain_data(studies
     bad = dict(sd, counters=dict(sd["counters"], rejected_steps=-sd["counters"]["rejected_steps"] - 1))
     with pytest.raises(ValueError, match="rejected_steps"):
         check_checkpoint(bad)
-    from conftest import make_trainer
+    from .helpers import make_trainer
     tr = make_trainer([("nominal", "rl", 0)], TrainerConfig(steps=3))
     with pytest.raises(TypeError, match="plain data"):
         tr.save_checkpoint(os.path.join(studies["sharded"], "x.pt"), extra={"obj": object()})
@@ -303,6 +306,7 @@ def _rows(folder):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_2_a_study_whose_every_run_is_lost_still_writes_its_summaries(batch):
     for key in ("all_lost", "faults"):
         r = batch[key]
@@ -339,6 +343,7 @@ def _limited(max_bytes):
 
 @pytest.mark.skipif(not hasattr(signal, "SIGXFSZ"), reason="needs RLIMIT_FSIZE")
 @pytest.mark.parametrize("limit,where", [(10_000, "trainer.pt"), (30_000, ".png")])
+@pytest.mark.slow
 def test_2_and_5_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temp_file(tmp_path, limit, where):
     out = str(tmp_path / "out")
     proc = cli("compare", *TINY, "--checkpoint-every", "5", "--out", out, preexec_fn=_limited(limit))
@@ -354,6 +359,7 @@ def test_2_and_5_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temp_file
     ("proc", "cannot write /proc/no"), ("out_file", "is not a folder"), ("out_under_file", "is a file"),
     ("s_out_file", "is not a folder"), ("s_proc", "cannot write /proc/no"),
 ])
+@pytest.mark.slow
 def test_2_unwritable_outputs_are_one_line_naming_the_path(batch, key, needle):
     assert_clear(batch[key], needle)
 
@@ -363,10 +369,12 @@ def test_2_unwritable_outputs_are_one_line_naming_the_path(batch, key, needle):
     ("partial", "incomplete checkpoint"), ("mixed", "is at step 10, its manifest says 5"),
     ("altered", "SHA-256 differs"),
 ])
+@pytest.mark.slow
 def test_3_partial_mixed_or_altered_checkpoint_sets_are_refused(batch, key, needle):
     assert_clear(batch[key], needle)
 
 
+@pytest.mark.slow
 def test_3_the_newest_complete_step_is_found_and_incomplete_ones_are_skipped(studies, tmp_path):
     from experiments.study.checkpoints import find_step_folder
     root = tmp_path / "checkpoints"
@@ -397,6 +405,7 @@ def _alive(pid):
 
 @pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"),
                     reason="needs Linux /proc children lists")
+@pytest.mark.slow
 def test_3_workers_exit_when_the_parent_is_killed_and_the_resume_is_byte_identical(studies, tmp_path):
     out = str(tmp_path / "killed")
     proc = popen("compare", *[a if a != "30" else "3000" for a in SHARDED], "--out", out)
@@ -420,6 +429,7 @@ def test_3_workers_exit_when_the_parent_is_killed_and_the_resume_is_byte_identic
 
 
 # ---- 4. honest resume ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_4_resume_refuses_flags_that_conflict_with_its_checkpoint(batch):
     assert_clear(batch["conflict"], "--alpha 0.01 (checkpoint: 0.05)", "--strategies rl,svd (checkpoint: rl)")
     assert_clear(batch["conflict_workers"], "--workers 1 (checkpoint: 2")
@@ -428,6 +438,7 @@ def test_4_resume_refuses_flags_that_conflict_with_its_checkpoint(batch):
     assert_clear(batch["into_itself"], "--overwrite would delete")
 
 
+@pytest.mark.slow
 def test_4_resume_without_steps_runs_to_the_checkpoints_own_steps_and_says_so(batch, studies):
     r = batch["no_steps"]
     assert r["code"] == 0, r["stderr"]
@@ -445,12 +456,14 @@ def test_4_resume_without_steps_runs_to_the_checkpoints_own_steps_and_says_so(ba
     ("b_device", "--device must be cpu or cuda"), ("b_json", "does not exist"),
     ("b_backends", "--backends must name at least one backend"), ("b_json_dir", "is a folder"),
 ])
+@pytest.mark.slow
 def test_5_values_that_crashed_are_one_line_before_any_work(batch, key, needle):
     assert_clear(batch[key], needle)
     assert batch[key]["stdout"] == ""          # the benchmark printed no table: it did no work
 
 
 # ---- 6. no silently wrong results ----------------------------------------------------------------------
+@pytest.mark.slow
 def test_6_overwrite_removes_the_old_study_and_refuses_a_folder_no_study_wrote(batch):
     r = batch["overwrite"]
     assert r["code"] == 0, r["stderr"]
@@ -462,6 +475,7 @@ def test_6_overwrite_removes_the_old_study_and_refuses_a_folder_no_study_wrote(b
     assert open(os.path.join(batch["_paths"]["nonstudy"], "precious.txt")).read() == "keep me\n"
 
 
+@pytest.mark.slow
 def test_6_duplicated_grid_values_are_refused_and_booleans_parse_as_booleans(batch):
     assert_clear(batch["grid_dup"], "lists 0.05 twice")
     assert_clear(batch["grid_dup_num"], "lists 0.05 twice")
@@ -495,6 +509,7 @@ def test_7_negative_numbers_and_minus_inf_parse(argv, low):
 
 
 # ---- 8. smaller ----------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_8_smaller_items(batch):
     assert_clear(batch["strategie"], "unknown strategy 'strategie'")
     assert "strategie " not in batch["strategie"]["stderr"].replace("'strategie'", "")

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from conftest import PROBLEM, scenario_theta
+from .helpers import PROBLEM, scenario_theta
 from torch_rlmpc.functional import model_jacobian
 from torch_rlmpc.learning.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
                                           _parallel_projector)

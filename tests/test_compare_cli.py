@@ -25,6 +25,7 @@ def tiny_study(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_summary_csv_has_every_run_with_finite_numbers(tiny_study):
     with open(os.path.join(tiny_study, "summary.csv")) as fh:
         rows = list(csv.DictReader(fh))
@@ -40,6 +41,7 @@ def test_summary_csv_has_every_run_with_finite_numbers(tiny_study):
     assert "nominal" in md and "nullspace" in md
 
 
+@pytest.mark.slow
 def test_figures_and_event_files_exist(tiny_study):
     figs = sorted(os.listdir(os.path.join(tiny_study, "figures")))
     for k in range(1, 7):
@@ -51,6 +53,7 @@ def test_figures_and_event_files_exist(tiny_study):
     assert any(f.startswith("events.out.tfevents") for f in figs)
 
 
+@pytest.mark.slow
 def test_existing_out_is_not_overwritten(tiny_study):
     before = open(os.path.join(tiny_study, "summary.csv")).read()
     proc = run_cli("--steps", "5", "--out", tiny_study, "--no-progress")
@@ -90,6 +93,7 @@ def test_help_lists_every_hyperparameter():
         assert flag in proc.stdout, flag
 
 
+@pytest.mark.slow
 def test_sensitivity_writes_a_row_per_setting_and_run(tmp_path):
     out = str(tmp_path / "sens")
     proc = run_cli("--grid", "batch_size=3,6", "--steps", "12", "--strategies", "rl,svd", "--scenarios", "poor",
@@ -129,6 +133,7 @@ def test_shards_cover_the_runs_in_order_and_histories_merge_back():
     assert merged.terminated_at.tolist() == whole.terminated_at.tolist()
 
 
+@pytest.mark.slow
 def test_benchmark_quick_writes_the_headline_json(tmp_path):
     import json
     path = str(tmp_path / "bench.json")
@@ -146,6 +151,7 @@ def test_benchmark_quick_writes_the_headline_json(tmp_path):
     assert bad.returncode == 2 and "unknown backend 'nope'" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.slow
 def test_pointmass_study_runs_from_the_cli(tmp_path):
     out = str(tmp_path / "pm")
     proc = run_cli("--problem", "pointmass", "--steps", "25", "--seeds", "1", "--strategies", "rl,svd",

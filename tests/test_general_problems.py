@@ -15,15 +15,13 @@ saturate) and every backend:
 - the problem's parameter layout, the shapes of every result field, the zero slacks of unbounded
   coordinates, and the ValueError for a state of the wrong width.
 
-``python tests/test_general_problems.py`` prints the table of the largest errors per size and backend.
+``python -m tests.test_general_problems`` prints the table of the largest errors per size and backend.
 Test ids carry the size (``1x1x3``, ``3x1x8``, ``4x2x20``, ``6x3x30``): deselect the largest with
 ``-k "not 6x3x30"``.
 """
 from __future__ import annotations
 
 import functools
-import os
-import sys
 import time
 from dataclasses import dataclass
 from typing import Dict, List
@@ -33,8 +31,7 @@ import pytest
 import scipy.linalg
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from oracle_cvxpy import MPCSpec, OracleSolution, solve_oracle  # noqa: E402
+from .oracle_cvxpy import MPCSpec, OracleSolution, solve_oracle
 
 BACKENDS = ("active", "ipm", "qpth", "daqp")
 EXACT_BACKENDS = ("active", "daqp")   # active-set backends: exact solutions, finite differences of their values are clean

@@ -17,8 +17,8 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import PROBLEM, TIER, examples, random_actions, random_states
-from oracle_cvxpy import MPCSpec, solve_oracle
+from .helpers import PROBLEM, TIER, examples, random_actions, random_states
+from .oracle_cvxpy import MPCSpec, solve_oracle
 from torch_rlmpc import FailureReason, LinearMPCProblem, MPCSolveError, MPCSolveWarning, ParametricMPC, QpthBackend, SolveStatus, get_backend
 from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.qp import kkt

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
+from .helpers import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
 from torch_rlmpc import PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus
 from torch_rlmpc.mpc import project_psd
 from torch_rlmpc.functional import solve_mpc

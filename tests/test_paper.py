@@ -9,7 +9,7 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from conftest import PROBLEM
+from .helpers import PROBLEM
 from torch_rlmpc.cases import paper
 from torch_rlmpc.learning.envs import PlantBatch
 from torch_rlmpc.cases.paper import ESCAPE_LIMIT, SAFETY_BOX, TRUE_A, TRUE_B, PaperPlant

@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import examples, make_trainer
+from .helpers import examples, make_trainer
 from torch_rlmpc import LinearMPCProblem, TrainerConfig
 from torch_rlmpc.learning.history import divergence
 from torch_rlmpc.jacobians import model_jacobian

@@ -22,7 +22,7 @@ def test_pulls_split_the_applied_step_and_restore_the_registry(capsys):
 
 
 def test_the_applied_factor_is_the_trainer_s_trust_region():
-    from conftest import PROBLEM
+    from .helpers import PROBLEM
     from torch_rlmpc.learning.trainer import apply_update
     cfg = TrainerConfig()
     g = torch.Generator().manual_seed(1)

@@ -15,6 +15,8 @@ from experiments.compare import load_study_checkpoint, parse, run_study  # noqa:
 from experiments.study.engines import LocalEngine, RayEngine  # noqa: E402
 from torch_rlmpc.learning.trainer import TrainerConfig  # noqa: E402
 
+pytestmark = pytest.mark.slow      # every test here starts Ray
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STUDY = dict(strategies=["rl", "svd"], scenarios=["nominal", "poor"], seeds=2, workers=2, progress=False)
 

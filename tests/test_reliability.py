@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import PROBLEM, make_trainer
+from .helpers import PROBLEM, make_trainer
 from torch_rlmpc import TrainerConfig
 from torch_rlmpc.mpc import project_psd
 from torch_rlmpc.learning.checkpoint import load_checkpoint
@@ -146,6 +146,7 @@ def cli(*args):
                           capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_cli_resume_gives_a_byte_identical_summary_and_runs_are_deterministic(tmp_path):
     common = ["--steps", "30", "--seeds", "1", "--strategies", "rl,orthogonal", "--scenarios", "poor",
               "--batch-size", "5", "--fault-rate", "0.05", "--workers", "2"]
@@ -174,6 +175,7 @@ for k in itertools.count():
 """
 
 
+@pytest.mark.slow
 def test_atomic_writer_survives_a_kill(tmp_path):
     from experiments.study.outdir import atomic_write_text
     target = str(tmp_path / "summary.csv")

@@ -19,8 +19,8 @@ from torch import Tensor
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import PROBLEM, examples, perturbed_theta, random_states, scenario_theta
-from test_layer_trust import _theta
+from .helpers import PROBLEM, examples, perturbed_theta, random_states, scenario_theta
+from .test_layer_trust import _theta
 from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend
 from torch_rlmpc.qp import kkt, small
 from torch_rlmpc.cases import pointmass as pm

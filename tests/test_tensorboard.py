@@ -48,6 +48,7 @@ def _readme_tags():
     return re.findall(r"`((?:charts|counters|losses|params|steps|hparams)/[^`]+)`", para)
 
 
+@pytest.mark.slow
 def test_every_tag_the_readme_promises_is_in_every_run(runs):
     promised = _readme_tags()
     assert len(promised) >= 12, promised          # the paragraph was found and lists the tags
@@ -56,6 +57,7 @@ def test_every_tag_the_readme_promises_is_in_every_run(runs):
         assert set(promised) <= tags, (run, sorted(set(promised) - tags))
 
 
+@pytest.mark.slow
 def test_parameters_are_named_by_entry_without_the_lower_triangle_of_S(runs):
     from torch_rlmpc.cases.paper import PROBLEM
     labels = PROBLEM.param_labels()
@@ -67,6 +69,7 @@ def test_parameters_are_named_by_entry_without_the_lower_triangle_of_S(runs):
         assert {"A[0,1]", "S[0,1]", "b[0]"} <= params
 
 
+@pytest.mark.slow
 def test_every_scalar_is_finite_and_every_tag_has_a_description(runs):
     for run, acc in runs.items():
         for tag in acc.Tags()["scalars"]:
@@ -75,6 +78,7 @@ def test_every_scalar_is_finite_and_every_tag_has_a_description(runs):
             assert acc.SummaryMetadata(tag).summary_description.strip(), (run, tag)
 
 
+@pytest.mark.slow
 def test_finals_are_logged_once_at_the_last_step_with_the_summary_values(study, runs):
     with open(os.path.join(study, "summary.csv")) as fh:
         rows = {(r["scenario"], r["strategy"], int(r["seed"])): r for r in csv.DictReader(fh)}
@@ -86,6 +90,7 @@ def test_finals_are_logged_once_at_the_last_step_with_the_summary_values(study, 
         assert acc.Scalars("charts/stage_cost")[-1].step == STEPS
 
 
+@pytest.mark.slow
 def test_each_session_start_carries_scenario_strategy_and_seed(runs):
     for (sc, st, seed), acc in runs.items():
         content = acc.PluginTagToContent(hp_metadata.PLUGIN_NAME)
@@ -112,6 +117,7 @@ def tensorboard_app(study):
     return Client(app)
 
 
+@pytest.mark.slow
 def test_hparams_tab_lists_scenario_seed_strategy_first_with_discrete_domains(tensorboard_app):
     exp = tensorboard_app.post("/data/plugin/hparams/experiment", json={"experimentName": ""}).get_json()
     infos = exp["hparamInfos"]
@@ -128,6 +134,7 @@ def test_hparams_tab_lists_scenario_seed_strategy_first_with_discrete_domains(te
     assert all(m["displayName"] and m["description"] for m in exp["metricInfos"])
 
 
+@pytest.mark.slow
 def test_hparams_sessions_filter_by_value(tensorboard_app):
     def groups(*cols):
         body = {"experimentName": "", "allowedStatuses": ["STATUS_UNKNOWN", "STATUS_SUCCESS", "STATUS_FAILURE",
@@ -143,6 +150,7 @@ def test_hparams_sessions_filter_by_value(tensorboard_app):
     assert metrics["hparams/final_cost_ma100"]["trainingStep"] == STEPS
 
 
+@pytest.mark.slow
 def test_the_figures_run_holds_the_six_figures_readably_wide_with_descriptions(study):
     acc = _acc(os.path.join(study, "figures"))
     tags = acc.Tags()["images"]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import PROBLEM, make_trainer, scenario_theta
+from .helpers import PROBLEM, make_trainer, scenario_theta
 from torch_rlmpc import ParametricMPC, Trainer, TrainerConfig, learn
 from torch_rlmpc.learning.history import moving_average
 from torch_rlmpc.cases import paper
