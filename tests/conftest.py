@@ -7,6 +7,7 @@ slow"`` leaves it out.
 import torch
 
 from .helpers import TIER
+from . import extension_example  # noqa: F401  (registers a strategy and a backend of a user's own)
 
 # The tests' QPs are tiny (batches of 1-1000 problems of 10-30 variables): one intra-op thread is
 # fastest, and on a loaded machine a second thread makes each small LAPACK call ~1000x slower

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from .helpers import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
-from torch_rlmpc import ActiveSetBackend, ParametricMPC, SolveStatus
+from torch_rlmpc import BACKENDS, ActiveSetBackend, ParametricMPC, SolveStatus
 from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.solvers.registry import solve
 from torch_rlmpc.functional import solve_mpc
@@ -124,15 +124,16 @@ def test_kink_of_q_at_its_own_policy_gets_the_mean_one_sided_derivative():
     s, a = s[:6], a[:6]
     n = s.shape[0]
     out, ok = {}, {}
-    for backend in ("active", "ipm", "qpth", "daqp"):
+    for backend in BACKENDS:            # every registered backend
         v, J, res = ParametricMPC(backend=backend).jacobian(s, a, theta=th)
         out[backend], ok[backend] = J, res.status == SolveStatus.OK
-    for b in ("active", "ipm", "daqp"):
-        assert ok[b].all(), b
+    for b in BACKENDS:
+        if b != "qpth":
+            assert ok[b].all(), b
     # qpth's interior point is inaccurate on these problems (the constant row on its bound
     # duplicates a slack row): those samples must be flagged, the others must agree
     assert ok["qpth"].any()
-    for b in ("ipm", "qpth", "daqp"):
+    for b in BACKENDS:
         d = (out[b] - out["active"]).abs().max(1).values / (1 + out["active"].abs().max(1).values)
         assert d[ok[b]].max() < 1e-8, b
     # oracle: the mean of the one-sided finite differences in the bound offsets x_lb, x_ub

@@ -1,10 +1,12 @@
 """Gauss-Newton steps and the algebra of the seven strategies, by their defining equations."""
+import numpy as np
 import pytest
+import scipy.linalg
 import torch
 
 from .helpers import PROBLEM, scenario_theta
 from torch_rlmpc.functional import model_jacobian
-from torch_rlmpc.learning.combine import (STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
+from torch_rlmpc.learning.combine import (BUILTIN_STRATEGIES, STRATEGIES, get_strategy, nullspace_projector, smallest_singular_projector,
                                           _parallel_projector)
 from torch_rlmpc.learning.steps import gauss_newton_step, model_residuals
 
@@ -67,15 +69,21 @@ def dq_df(J_Q, delta, J_f, e, kw=KW):
     return gauss_newton_step(J_Q, delta, kw["lambda_q"]), gauss_newton_step(J_f, e, kw["lambda_f"])
 
 
-def test_parallel_plus_orthogonal_is_df():
-    prob = random_problem(2)
+@pytest.mark.parametrize("seed", [2, 12, 22])
+def test_parallel_and_orthogonal_parts_are_the_projections_of_df(seed):
+    """Each part against an independent computation of its defining property: the parallel part is
+    the multiple of dQ closest to df (least squares, numpy's lstsq), the orthogonal part is df
+    projected on the orthogonal complement of dQ (an orthonormal basis of it from scipy's null_space)."""
+    prob = random_problem(seed)
     dQ, df = dq_df(*prob)
-    par = STRATEGIES["parallel"](*prob, **KW) - dQ
-    orth = STRATEGIES["orthogonal"](*prob, **KW) - dQ
-    assert torch.allclose(par + orth, df, atol=1e-10)
-    cos = torch.dot(par, dQ) / (par.norm() * dQ.norm())
-    assert torch.allclose(cos.abs(), torch.tensor(1.0, dtype=torch.float64))   # along dQ
-    assert abs(float(torch.dot(orth, dQ))) < 1e-10 * float(orth.norm() * dQ.norm())  # perpendicular
+    par = (STRATEGIES["parallel"](*prob, **KW) - dQ).numpy()
+    orth = (STRATEGIES["orthogonal"](*prob, **KW) - dQ).numpy()
+    q, f = dQ.numpy(), df.numpy()
+    c = np.linalg.lstsq(q[:, None], f, rcond=None)[0]
+    np.testing.assert_allclose(par, c * q, rtol=0, atol=1e-12 * np.abs(f).max())
+    N = scipy.linalg.null_space(q[None, :])             # (p, p - 1), orthonormal, N^T dQ = 0
+    np.testing.assert_allclose(orth, N @ (N.T @ f), rtol=0, atol=1e-12 * np.abs(f).max())
+    assert np.linalg.norm(par) > 1e-3 and np.linalg.norm(orth) > 1e-3   # neither part is trivially 0
 
 
 def test_projections_guard_zero_rl_step():
@@ -138,14 +146,26 @@ def test_hierarchical_satisfies_its_defining_equations():
     assert gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-3
 
 
-def test_strategies_accept_leading_run_dimensions():
+@pytest.mark.parametrize("name", list(STRATEGIES))       # every registered strategy, a user's own included
+def test_strategies_accept_leading_run_dimensions(name):
     prob = random_problem(7, runs=3)
-    for name, fn in STRATEGIES.items():
-        batched = fn(*prob, alpha=0.3, beta=0.7, lambda_q=0.1, lambda_f=0.01)
-        assert batched.shape == (3, P)
-        for r in range(3):
-            single = fn(*(t[r] for t in prob), alpha=0.3, beta=0.7, lambda_q=0.1, lambda_f=0.01)
-            assert torch.allclose(batched[r], single, atol=1e-10), name
+    fn = STRATEGIES[name]
+    batched = fn(*prob, alpha=0.3, beta=0.7, lambda_q=0.1, lambda_f=0.01)
+    assert batched.shape == (3, P) and bool(torch.isfinite(batched).all())
+    for r in range(3):
+        single = fn(*(t[r] for t in prob), alpha=0.3, beta=0.7, lambda_q=0.1, lambda_f=0.01)
+        assert torch.allclose(batched[r], single, atol=1e-10), name
+
+
+@pytest.mark.parametrize("name", list(STRATEGIES))
+def test_every_strategy_steps_along_dq_when_beta_is_0_and_its_options_are_checked(name):
+    """beta = 0 leaves the RL step alone, whatever the strategy; an option no strategy declares is refused."""
+    prob = random_problem(10)
+    kw = dict(alpha=0.3, beta=0.0, lambda_q=0.1, lambda_f=0.01)
+    dQ, _ = dq_df(*prob, kw=kw)
+    assert torch.allclose(STRATEGIES[name](*prob, **kw), 0.3 * dQ, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown strategy option 'svd_kk'.*options"):
+        STRATEGIES[name](*prob, **kw, svd_kk=3)
 
 
 def test_rl_is_alpha_dq_and_sum_is_alpha_dq_plus_beta_df():
@@ -157,7 +177,8 @@ def test_rl_is_alpha_dq_and_sum_is_alpha_dq_plus_beta_df():
 
 
 def test_registry_names_and_errors():
-    assert list(STRATEGIES) == ["rl", "sum", "hierarchical", "parallel", "orthogonal", "nullspace", "svd"]
+    assert BUILTIN_STRATEGIES == ("rl", "sum", "hierarchical", "parallel", "orthogonal", "nullspace", "svd")
+    assert list(STRATEGIES)[:7] == list(BUILTIN_STRATEGIES)     # the built-in ones first, then a user's own
     with pytest.raises(ValueError, match="valid strategies"):
         get_strategy("newton")
     prob = random_problem(9)

@@ -31,18 +31,21 @@ import pytest
 import scipy.linalg
 import torch
 
+from torch_rlmpc import BACKENDS as REGISTERED_BACKENDS
 from .oracle_cvxpy import MPCSpec, OracleSolution, solve_oracle
 
-BACKENDS = ("active", "ipm", "qpth", "daqp")
-EXACT_BACKENDS = ("active", "daqp")   # active-set backends: exact solutions, finite differences of their values are clean
+BACKENDS = tuple(REGISTERED_BACKENDS)  # every registered backend, a user's own included (tests/extension_example.py)
+INTERIOR_POINT = ("ipm", "qpth")     # interior points: a few samples may end INACCURATE, looser tolerances
+EXACT_BACKENDS = tuple(b for b in BACKENDS if b not in INTERIOR_POINT)
+"""Active-set backends (every registered one but the interior points): exact solutions, clean finite differences."""
 JAC_METHODS = ("lagrangian", "autograd")
 
 # Tolerances (relative to 1 + |reference|): the oracle is exact to ~1e-13 and its central differences
 # to ~1e-8, so these measure the backends. The active-set backends are exact (measured ~1e-13); the
 # interior points get the oracle's nominal accuracy (they are accepted at a KKT residual of 1e-6).
-TOL_VALUE = {"active": 1e-9, "daqp": 1e-9, "ipm": 1e-6, "qpth": 1e-6}
-TOL_PRIMAL = {"active": 1e-7, "daqp": 1e-7, "ipm": 1e-5, "qpth": 1e-5}   # actions, states, inputs, slacks
-TOL_JAC = {"active": 1e-6, "daqp": 1e-6, "ipm": 1e-4, "qpth": 1e-4}      # J vs central differences
+TOL_VALUE = {b: 1e-6 if b in INTERIOR_POINT else 1e-9 for b in BACKENDS}
+TOL_PRIMAL = {b: 1e-5 if b in INTERIOR_POINT else 1e-7 for b in BACKENDS}   # actions, states, inputs, slacks
+TOL_JAC = {b: 1e-4 if b in INTERIOR_POINT else 1e-6 for b in BACKENDS}      # J vs central differences
 FD_EPS_ORACLE = 1e-5
 FD_EPS_LIB = 1e-6
 

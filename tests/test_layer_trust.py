@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from .helpers import PROBLEM, TIER, examples, random_actions, random_states
 from .oracle_cvxpy import MPCSpec, solve_oracle
+from torch_rlmpc import BACKENDS as REGISTERED_BACKENDS
 from torch_rlmpc import FailureReason, LinearMPCProblem, MPCSolveError, MPCSolveWarning, ParametricMPC, QpthBackend, SolveStatus, get_backend
 from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.qp import kkt
@@ -26,7 +27,8 @@ from torch_rlmpc.cases import paper
 from torch_rlmpc.solve import solve_mpc
 from torch_rlmpc.jacobians import value_jacobian
 
-BACKENDS = ("active", "ipm", "qpth", "daqp")
+BACKENDS = tuple(REGISTERED_BACKENDS)
+"""Every registered backend (a user's own included: tests/extension_example.py)."""
 P = PROBLEM.num_params
 LABELS = PROBLEM.param_labels()
 ACCEPT = get_backend("active").accept_tol
@@ -260,11 +262,10 @@ def _mixed_theta(mpc, n):
     return base.unsqueeze(0) + delta
 
 
-@pytest.mark.parametrize("backend,differentiate", [("active", "polish"), ("ipm", "polish"), ("daqp", "polish"),
-                                                   ("qpth", "polish"), ("qpth", "native"),
+@pytest.mark.parametrize("backend,differentiate", [*((b, "polish") for b in BACKENDS), ("qpth", "native"),
                                                    (QpthBackend(max_iter=2), "polish"),
                                                    (QpthBackend(max_iter=4), "native")],
-                         ids=["active", "ipm", "daqp", "qpth", "qpth-native", "qpth-2", "qpth-4-native"])
+                         ids=[*BACKENDS, "qpth-native", "qpth-2", "qpth-4-native"])
 def test_case3_masked_failures_give_exactly_zero_gradients(backend, differentiate):
     """A batch mixing failing and healthy samples, the loss masked by ``res.ok``: the gradients of the
     shared parameters are finite and equal those of the healthy samples alone."""

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from .helpers import PROBLEM, exact_values, perturbed_theta, random_actions, random_states, scenario_theta
-from torch_rlmpc import PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus
+from torch_rlmpc import BACKENDS, PARAM_NAMES, ActiveSetBackend, IPMBackend, ParametricMPC, SolveStatus
+from torch_rlmpc.solvers.registry import BUILTIN_BACKENDS
 from torch_rlmpc.mpc import project_psd
 from torch_rlmpc.functional import solve_mpc
 from torch_rlmpc.cases import paper
@@ -19,7 +20,7 @@ def mpc():
     return ParametricMPC()
 
 
-@pytest.mark.parametrize("backend", ["active", "ipm", "qpth", "daqp"])
+@pytest.mark.parametrize("backend", list(BACKENDS))
 @pytest.mark.parametrize("with_action", [False, True])
 def test_values_and_actions_match_exact_solver(backend, with_action):
     n = 64
@@ -97,7 +98,8 @@ def test_value_gradient_in_every_parameter_matches_fd(with_action):
 @pytest.mark.parametrize("backend,method,differentiate", [
     ("active", "lagrangian", "polish"), ("active", "autograd", "polish"),
     ("ipm", "lagrangian", "polish"), ("ipm", "autograd", "polish"),
-    ("qpth", "lagrangian", "polish"), ("qpth", "autograd", "native"), ("daqp", "lagrangian", "polish")])
+    ("qpth", "lagrangian", "polish"), ("qpth", "autograd", "native"), ("daqp", "lagrangian", "polish"),
+    *[(b, "lagrangian", "polish") for b in BACKENDS if b not in BUILTIN_BACKENDS]])     # a user's own
 @pytest.mark.parametrize("with_action", [False, True])
 def test_jacobian_routes_agree_with_fd(backend, method, differentiate, with_action):
     n = 10
@@ -363,11 +365,11 @@ def test_backends_agree_on_values_and_jacobians(with_action):
     s = random_states(n, seed=40)
     a = random_actions(n, seed=40) if with_action else None
     out = {}
-    for backend in ("active", "ipm", "qpth", "daqp"):
+    for backend in BACKENDS:            # every registered backend
         v, J, res = ParametricMPC(backend=backend).jacobian(s, a, theta=th)
         assert (res.status == SolveStatus.OK).all(), backend
         out[backend] = (v, J)
-    for b in ("ipm", "qpth", "daqp"):
+    for b in BACKENDS:
         ref_v, ref_J = out["active"]
         assert ((out[b][0] - ref_v).abs() / (1 + ref_v.abs())).max() < 1e-8, b
         assert ((out[b][1] - ref_J).abs().max(1).values / (1 + ref_J.abs().max(1).values)).max() < 1e-8, b
