@@ -18,6 +18,7 @@ from experiments.study.checks import unused_options
 from experiments.study.cli import StudyError
 from experiments.study.outdir import MARKER, check_out, folder_kind, prepare_out
 from experiments.study.report import markdown_summary, summary_rows
+from torch_rlmpc import STRATEGIES, TrainerConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--steps", "20", "--seeds", "1", "--strategies", "rl", "--scenarios", "nominal", "--workers", "1",
@@ -224,7 +225,7 @@ UNUSED = [
     (["--svd-k", "3"], "only by the svd strategy"),
     (["--svd-rtol", "0.1"], "only by the svd strategy"),
     (["--strategies", "svd", "--svd-k", "3", "--svd-rtol", "0.1"], "unused when --svd-k is given"),
-    (["--null-rtol", "1e-3"], "nullspace and hierarchical"),
+    (["--null-rtol", "1e-3"], "the hierarchical and nullspace strategies"),
     (["--hier-lambda", "2"], "only by the hierarchical strategy"),
     (["--pem-data", "batch", "--pem-memory", "100"], "--pem-data batch"),
 ]
@@ -237,16 +238,23 @@ def test_unused_options_are_refused(argv, needle, tmp_path, capsys):
     assert not os.path.exists(out)
 
 
-@pytest.mark.parametrize("argv", [
-    ["--exploration", "gaussian", "--exploration-scale", "0.1"],
-    ["--strategies", "svd", "--svd-k", "3"],
-    ["--strategies", "svd", "--svd-rtol", "0.1"],
-    ["--strategies", "nullspace", "--null-rtol", "1e-3"],
-    ["--strategies", "hierarchical", "--hier-lambda", "2", "--null-rtol", "1e-4"],
-    ["--pem-data", "window", "--pem-memory", "100"],
+@pytest.mark.parametrize("argv,taken", [
+    (["--exploration", "gaussian", "--exploration-scale", "0.1"], {"exploration": "gaussian", "exploration_scale": 0.1}),
+    (["--strategies", "svd", "--svd-k", "3"], {"svd_k": 3}),
+    (["--strategies", "svd", "--svd-rtol", "0.1"], {"svd_rtol": 0.1}),
+    (["--strategies", "nullspace", "--null-rtol", "1e-3"], {"null_rtol": 1e-3}),
+    (["--strategies", "hierarchical", "--hier-lambda", "2", "--null-rtol", "1e-4"], {"hier_lambda": 2.0, "null_rtol": 1e-4}),
+    (["--pem-data", "window", "--pem-memory", "100"], {"pem_data": "window", "pem_memory": 100.0}),
 ])
-def test_used_options_are_taken(argv, tmp_path):
-    compare.parse([*_with_strategies(argv), "--out", str(tmp_path / "o")])
+def test_used_options_are_taken(argv, taken, tmp_path):
+    """The study's config holds each given value, and a strategy option reaches the strategy that runs."""
+    args, config, strategies, _, _ = compare.parse([*_with_strategies(argv), "--out", str(tmp_path / "o")])
+    assert {k: getattr(config, k) for k in taken} == taken
+    assert {getattr(config, k) for k in taken} != {getattr(TrainerConfig(), k) for k in taken}   # not the defaults
+    for k, v in taken.items():
+        if k in config.strategy_options():           # a strategy option: one of the study's strategies takes it
+            assert any(k in STRATEGIES[st].options for st in strategies), k
+            assert config.strategy_options()[k] == v
 
 
 def test_unused_rules_cover_the_grid(tmp_path, capsys):
@@ -257,7 +265,6 @@ def test_unused_rules_cover_the_grid(tmp_path, capsys):
                    capsys)
     assert "--grid setting exploration=gaussian" in line and "adds no noise" in line
     assert not os.path.exists(str(tmp_path / "o"))
-    from torch_rlmpc.learning.trainer import TrainerConfig
     assert unused_options({"exploration_scale"}, TrainerConfig(exploration="uniform", exploration_scale=0.1),
                           ["rl"]) == []
 

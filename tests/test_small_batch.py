@@ -163,13 +163,16 @@ def test_degenerate_states(backend):
     th = scenario_theta("nominal")
     s = torch.tensor([[0.0, 0.0], [0.0, -0.5], [-0.2, 0.3], [1.0, 1.0], [4.0, -4.0], [-3.0, 3.0],
                       [0.0, 1.1], [1.7, 1.1]], dtype=torch.float64)
-    for i in range(s.shape[0]):
-        compare(PROBLEM, th, s[i:i + 1], backend=backend)
-    compare(PROBLEM, th, s, backend=backend)
+    for i in range(s.shape[0]):          # the numpy path must take each of them (a decline fails the test)
+        compare(PROBLEM, th, s[i:i + 1], backend=backend, expect_small=True)
+    compare(PROBLEM, th, s, backend=backend, expect_small=True)
     with torch.no_grad():
         pi = solve_mpc(th.expand(8, -1), s, None, PROBLEM, backend, small_batch=False)
-    ref, _ = compare(PROBLEM, th, s, pi.action.clamp(-1, 1), backend=backend)
-    compare(PROBLEM, th, s, torch.full((8, 1), 1.0, dtype=torch.float64), backend=backend)   # saturated a
+    compare(PROBLEM, th, s, pi.action.clamp(-1, 1), backend=backend, expect_small=True)
+    for i in range(s.shape[0]):
+        compare(PROBLEM, th, s[i:i + 1], pi.action[i:i + 1].clamp(-1, 1), backend=backend, expect_small=True)
+    compare(PROBLEM, th, s, torch.full((8, 1), 1.0, dtype=torch.float64), backend=backend,   # saturated a
+            expect_small=True)
 
 
 def test_warm_starts_any_guess_gives_the_same_solution():
@@ -290,6 +293,9 @@ def test_jacobian_of_the_kink_and_per_sample_thetas():
     for a in (pi.action, None):
         v0, J0, _ = value_jacobian(th, s, a, PROBLEM, "active", small_batch=False)
         v1, J1, _ = value_jacobian(th, s, a, PROBLEM, "active", small_batch=True)
+        direct = small.value_jacobian_small(th, s, a, PROBLEM, get_backend("active"))
+        assert direct is not None, "the numpy path declined: the test would compare torch with torch"
+        assert torch.equal(direct[1], J1), "value_jacobian(small_batch=True) did not return the numpy path's J_Q"
         _close(J1, J0, "J_Q")
 
 
