@@ -1,6 +1,6 @@
 """A tiny study read back the way TensorBoard reads it: its event files through TensorBoard's own
 loader (EventAccumulator), and its HPARAMS data through the hparams plugin of a TensorBoard app (the
-server's WSGI app, queried in-process, no port): the tags the README promises, names, descriptions,
+server's WSGI app, queried in-process, no port): the tags the documentation promises, names, descriptions,
 finite values, finals at the last step, the hparams experiment and its filters, readable figures."""
 import csv
 import math
@@ -41,8 +41,8 @@ def runs(study):
 
 
 def _readme_tags():
-    """The tags named in the README's TensorBoard paragraph (the one that starts 'Each run is')."""
-    text = open(os.path.join(ROOT, "README.md")).read()
+    """The tags named in the set-up page's TensorBoard paragraph (the one that starts 'Each run is')."""
+    text = open(os.path.join(ROOT, "docs", "setup.md")).read() + "\n\n"
     para = text[text.index("Each run is `runs/compare-"):]
     para = para[:para.index("\n\n")]
     return re.findall(r"`((?:charts|counters|losses|params|steps|hparams)/[^`]+)`", para)

@@ -109,17 +109,20 @@ class LinearMPCProblem:
     """The fixed data of a linear MPC (see the module docstring for the optimisation problem).
 
     Args:
-        nx, nu: state and input dimensions (>= 1).
+        nx: state dimension (>= 1).
+        nu: input dimension (>= 1).
         horizon: N in ``[1, 10000]`` (:data:`~torch_rlmpc.validation.MAX_HORIZON`), and short enough that
             one QP fits :data:`~torch_rlmpc.validation.MAX_SOLVE_BYTES` (4 GiB; the condensed QP's dense
             blocks grow as N^2: about 20 GB for one QP at N = 10^4 and nx = 2, nu = 1).
         gamma: discount factor in (0, 1].
         state_cost: ``(nx, nx)`` symmetric positive semi-definite Q.
         input_cost: ``(nu, nu)`` symmetric positive definite R.
-        x_lower, x_upper: ``(nx,)`` nominal soft state bounds (``-inf`` / ``+inf`` for none).
+        x_lower: ``(nx,)`` nominal soft lower state bounds (``-inf`` for none).
+        x_upper: ``(nx,)`` nominal soft upper state bounds (``+inf`` for none).
         slack_weight: ``(nx,)`` non-negative weights w of the slacks (and of the violation term of the
             stage cost).
-        u_lower, u_upper: ``(nu,)`` finite hard input bounds, ``u_lower < u_upper``.
+        u_lower: ``(nu,)`` finite hard lower input bounds.
+        u_upper: ``(nu,)`` finite hard upper input bounds, ``u_lower < u_upper``.
         slack_ridge: rho > 0, the ridge on the slacks.
 
     Arrays, lists or tensors are accepted; they are stored as tuples (the object is immutable and

@@ -56,7 +56,7 @@ SMALL_BATCH_MAX = 32
 """Largest batch solved on this path (0 turns the path off)."""
 SMALL_WORK_MAX = 480
 """Largest batch x free inputs (n x N nu) solved on this path. Measured crossover with the batched
-torch path along closed-loop trajectories (one thread, README's speed section): the paper's QPs
+torch path along closed-loop trajectories (one thread, docs/speed.md): the paper's QPs
 (10 inputs) are faster here up to batch 64 (0.4x the torch path's time), the point mass's
 (40 inputs) up to about 16 (0.5x at 8, 1.05x at 16, 1.5x at 32)."""
 

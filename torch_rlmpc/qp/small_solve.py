@@ -279,7 +279,7 @@ def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray]:
 
 SMALL_TRIES = 1
 """Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
-goes to DAQP (measured: see the README's speed section)."""
+goes to DAQP (measured: see the docs/speed.md)."""
 
 
 def solve_qp(qp: SmallQP, warm: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int, c: float,

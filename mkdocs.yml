@@ -1,0 +1,64 @@
+site_name: torch_rlmpc
+site_description: Learning model predictive controllers from data, in PyTorch (RL-based MPC + online system identification)
+docs_dir: docs
+site_dir: site
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            docstring_options:
+              warn_missing_types: false     # the types are in the signatures
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            merge_init_into_class: true
+            show_signature_annotations: true
+            separate_signature: true
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+nav:
+  - Home: index.md
+  - Set-up, tests and TensorBoard: setup.md
+  - Using the library: usage.md
+  - Adding a strategy or a backend: extending.md
+  - How it works: how-it-works.md
+  - Hyperparameters: hyperparameters.md
+  - Results:
+      - Results and the paper's claims: study.md
+      - "Default study: summary": results.md
+      - "Default study: convergence": convergence.md
+      - "Default study: claims": claims.md
+      - A second case study (point mass): case-studies.md
+      - "Point mass: summary": pointmass/summary.md
+      - "Point mass: convergence": pointmass/convergence.md
+  - Speed: speed.md
+  - Ray: ray.md
+  - Reliability: reliability.md
+  - Layout: layout.md
+  - Design notes: design.md
+  - API reference:
+      - torch_rlmpc: api/index.md
+      - torch_rlmpc.functional: api/functional.md
+      - Learning (learn, Trainer, TrainerConfig): api/learning.md
+      - Strategies: api/strategies.md
+      - Backends: api/backends.md
