@@ -112,7 +112,8 @@ class ParametricMPC(nn.Module):
             (``"nominal"``, ``"poor"``) for the paper's problem with that initial model
             (:mod:`torch_rlmpc.cases.paper`, through :mod:`torch_rlmpc.presets`).
         backend: a backend name (a key of :data:`torch_rlmpc.BACKENDS`: ``"active"``, the default,
-            ``"ipm"``, ``"qpth"``, ``"daqp"``) or a configured :class:`~torch_rlmpc.solvers.registry.Backend`.
+            ``"ipm"``, ``"qpth"``, ``"daqp"``, or one added by :func:`torch_rlmpc.register_backend`) or a
+            configured :class:`~torch_rlmpc.solvers.registry.Backend`.
         differentiate: ``"polish"`` (an exact re-solve on the active set in torch, any backend) or
             ``"native"`` (the backend's own backward; qpth), used when autograd needs the solution.
         dtype: of the parameters, inputs and results: ``torch.float64`` (default) or ``torch.float32``.

@@ -45,8 +45,8 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
             (except on the step that terminates the env) raises ValueError naming the env, the step
             and the value.
         strategy: how RL and SYSID steps combine: a key of :data:`torch_rlmpc.STRATEGIES` (``"rl"``,
-            ``"sum"``, ``"hierarchical"``, ``"parallel"``, ``"orthogonal"``, ``"nullspace"``, ``"svd"``),
-            or one per run.
+            ``"sum"``, ``"hierarchical"``, ``"parallel"``, ``"orthogonal"``, ``"nullspace"``, ``"svd"``, or
+            one added by :func:`torch_rlmpc.register_strategy`), or one per run.
         steps: closed-loop steps of every run, an integer in ``[1, 2**31 - 1]``; refused when the
             records of ``steps x runs`` would not fit in half the machine's memory.
         seed: a non-negative integer; run r resets its env with ``seed + r`` (and draws its
