@@ -12,9 +12,10 @@ from typing import List
 import numpy as np
 
 from experiments.claims import evaluate as evaluate_claims, markdown as claims_markdown
-from experiments.figures import COLORS, DESCRIPTIONS as FIGURE_DESCRIPTIONS, LABELS, lost_steps, paper_figures, read_png
+from experiments.figures import (DESCRIPTIONS as FIGURE_DESCRIPTIONS, lost_steps, paper_figures, read_png,
+                                 strategy_color, strategy_label)
 from experiments.study.checkpoints import newest_complete_checkpoint
-from experiments.study.cli import VALID_STRATEGIES, StudyError, fail, os_error_text
+from experiments.study.cli import StudyError, valid_strategies, fail, os_error_text
 from experiments.study.outdir import atomic_write, atomic_write_text
 from experiments.study.aggregate import write_aggregate_runs
 from experiments.study.robust import profile_figure, robust_table
@@ -82,7 +83,8 @@ def convergence_table(runs, history, times=(500, 1000, 2500, 5000)) -> str:
             + f" | param error t={T} | \\|TD\\| ma100 t={times[0]} | lost |")
     out = ["Medians over the runs that were not lost:", "", head, "|---|---|" + "---|" * (len(times) + 3)]
     seen = list(dict.fromkeys((r.scenario, r.strategy) for r in runs))
-    for sc, st in sorted(seen, key=lambda k: (k[0] != "nominal", k[0], VALID_STRATEGIES.index(k[1]))):
+    order = valid_strategies()
+    for sc, st in sorted(seen, key=lambda k: (k[0] != "nominal", k[0], order.index(k[1]))):
         idx = [i for i, r in enumerate(runs) if r.scenario == sc and r.strategy == st]
         keep = [i for i in idx if not lost[i]]
         med = (lambda a: float(np.nanmedian(a)) if len(keep) else float("nan"))
@@ -107,7 +109,7 @@ def markdown_summary(rows: List[dict], header: str) -> str:
                 "| strategy | seeds | " + " | ".join(m[1] + " (mean ± 95% CI)" for m in metrics)
                 + " | median cost | runs lost | diverged | above start |",
                 "|---|---|" + "---|" * (len(metrics) + 4)]
-        strategies = [s for s in VALID_STRATEGIES if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
+        strategies = [s for s in valid_strategies() if any(r["strategy"] == s and r["scenario"] == sc for r in rows)]
         for st in strategies:
             sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
             kept = [r for r in sel if int(r["lost_at_step"]) < 0]
@@ -154,7 +156,7 @@ def write_results(out, runs, history, case, config, scenarios, strategies, seeds
     atomic_write(os.path.join(out, "history.npz"), lambda fh: np.savez_compressed(fh, **arrays))
     figs = paper_figures(os.path.join(out, "figures"), runs, history, case)
     figs["performance_profiles"] = profile_figure(os.path.join(out, "figures", "performance_profiles.png"), rows,
-                                                  strategies, COLORS, LABELS)
+                                                  strategies, strategy_color, strategy_label)
     write_aggregate_runs(out, runs, history, config.log_every)
     fig_logger = RunLoggers([os.path.join(out, "figures")])
     try:

@@ -10,7 +10,7 @@ unless more than a quarter of the runs were lost.
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Sequence, Tuple
+from typing import Callable, Dict, List, Sequence, Tuple
 
 import numpy as np
 
@@ -107,8 +107,8 @@ def profile(costs: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return np.searchsorted(c, grid, side="right") / max(1, c.size)
 
 
-def profile_figure(path: str, rows: Sequence[dict], strategies: Sequence[str], colors: Dict[str, str],
-                   labels: Dict[str, str]) -> str:
+def profile_figure(path: str, rows: Sequence[dict], strategies: Sequence[str], color: Callable[[str], str],
+                   label: Callable[[str], str]) -> str:
     """One panel per scenario: the fraction of runs whose final cost is below x, per strategy (log x;
     a lost run is never below any x). Returns the path (a PNG)."""
     import matplotlib.pyplot as plt
@@ -125,8 +125,8 @@ def profile_figure(path: str, rows: Sequence[dict], strategies: Sequence[str], c
             for st in strategies:
                 sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
                 if sel:
-                    ax.step(grid, profile(final_costs(sel), grid), where="post", color=colors.get(st),
-                            label=labels.get(st, st), lw=1.4)
+                    ax.step(grid, profile(final_costs(sel), grid), where="post", color=color(st),
+                            label=label(st), lw=1.4)
             ax.set_xscale("log")
             ax.set_title(f"{sc} initial model")
             ax.set_xlabel("final cost (ma100) x")
