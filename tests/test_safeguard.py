@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import examples
+from .helpers import examples
 from torch_rlmpc import ParametricMPC
 from torch_rlmpc.cases import paper
 from torch_rlmpc.learning.bounds import bound_vectors, check_inside, normalise_bounds
