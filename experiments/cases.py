@@ -47,7 +47,8 @@ def _paper() -> CaseStudy:
     return CaseStudy("paper", paper.PROBLEM, paper.SCENARIOS, lambda x0: paper.PaperPlant(x0), paper.true_model(),
                      paper.DEFAULT_X0, ("x_1", "x_2"),
                      "the paper's 2-state, 1-input system (N = 10)",
-                     divergence_cost=10.0)   # about the cost level of the poor model's first 100 steps
+                     divergence_cost=10.0,   # about the cost level of the poor model's first 100 steps
+                     bounds=paper.PARAM_BOUNDS)
 
 
 def _pointmass() -> CaseStudy:

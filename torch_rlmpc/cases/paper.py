@@ -13,6 +13,9 @@ with slack weight 100, hard input bounds |u| <= 1. Initial models: ``nominal`` `
 B = [0.0312; 0.25]`` and ``poor`` (a double integrator) ``A = [[1, 1], [0, 1]], B = [0; 1]``; b = 0, S
 from the DARE, the other parameters 0. The best affine model is the true (A, B) with ``b = [E e, 0] =
 [-0.05, 0]``. The paper gives no start state; ``x0 = [0, 0.15]`` as in a peer implementation.
+
+:data:`PARAM_BOUNDS` is the sign of the input gain that this plant makes obvious (pushing harder moves
+both states up): the study's default ``--bounds``, and for ``learn`` ``TrainerConfig(bounds=PARAM_BOUNDS)``.
 """
 from __future__ import annotations
 
@@ -30,6 +33,9 @@ TRUE_B = np.array([[0.0813], [0.2]])
 DISTURBANCE_LOW, DISTURBANCE_HIGH = -0.1, 0.0
 TRUE_b = np.array([0.5 * (DISTURBANCE_LOW + DISTURBANCE_HIGH), 0.0])
 DEFAULT_X0 = (0.0, 0.15)
+PARAM_BOUNDS = {"B": (0.0, None)}
+"""Parameter bounds a user of this plant knows: the input gain B is non-negative (the true B is
+[0.0813; 0.2]; both initial models satisfy it, the poor one at its bound)."""
 SAFETY_BOX = ((-math.inf, -1.1), (1.7, 1.1))
 """States beyond which a learning run is rolled back (the measured edge of healthy runs: x_2 is the
 open-loop unstable mode, eigenvalue 1.1, and lost runs drift to x_1 ~ 2 first; x_1 below its bound
