@@ -43,6 +43,7 @@ nav:
   - Adding a strategy or a backend: extending.md
   - How it works: how-it-works.md
   - Hyperparameters: hyperparameters.md
+  - "Safeguards: learning you can leave running": safeguards.md
   - Results:
       - Results and the paper's claims: study.md
       - "Default study: summary": results.md

@@ -256,3 +256,24 @@ def test_safeguard_none_keeps_every_model_step_whole():
     h = _trainer("rl", 60, safeguard="none", update_every=1).run()
     fr = h.model_fraction[np.isfinite(h.model_fraction)]
     assert fr.size and np.all(fr == 1.0)
+
+
+# ---- the rollback target's own cost ------------------------------------------------------------
+
+@pytest.mark.parametrize("measure", [False, True])
+def test_a_rollback_target_gets_a_cost_measured_for_itself(measure):
+    from torch_rlmpc.learning.guard import SafetyGuard
+    theta = torch.zeros(1, 3, dtype=torch.float64)
+    g = SafetyGuard(theta, None, window=10, cost_factor=5.0, shrink=0.5, cost_window=5, measure_target=measure)
+    x, alive = torch.zeros(1, 2, dtype=torch.float64), np.ones(1, dtype=bool)
+    th = theta.clone()
+    for t in range(1, 11):                         # a lucky first window certifies the start at cost 0.1
+        th = g.observe(t, x, torch.tensor([0.1], dtype=torch.float64), alive, th + 1.0)
+    assert g.best_cost[0] == pytest.approx(0.1)
+    for t in range(11, 200):                       # the start's own steady cost is 1.0, learning or not
+        th = g.observe(t, x, torch.tensor([1.0], dtype=torch.float64), alive, th if g.frozen[0] else th + 1.0)
+    if measure:      # one rollback; its frozen half window measures the target at 1.0: no second one
+        assert g.rollbacks[0] == 1 and g.best_cost[0] == pytest.approx(1.0)
+        assert g.step_scale[0] == 0.5
+    else:            # the old reference (0.1) keeps firing: the step halves at every rollback
+        assert g.rollbacks[0] >= 10 and g.step_scale[0] <= 0.5 ** 10

@@ -151,11 +151,29 @@ def test_hparams_sessions_filter_by_value(tensorboard_app):
 
 
 @pytest.mark.slow
-def test_the_figures_run_holds_the_six_figures_readably_wide_with_descriptions(study):
+def test_the_figures_run_holds_the_six_figures_and_the_profiles_readably_wide_with_descriptions(study):
     acc = _acc(os.path.join(study, "figures"))
     tags = acc.Tags()["images"]
-    assert len(tags) == 6 and all(t.startswith("figures/fig") for t in tags)
+    assert len(tags) == 7 and sum(t.startswith("figures/fig") for t in tags) == 6
+    assert "figures/performance_profiles" in tags
     for tag in tags:
         (img,) = acc.Images(tag)
         assert img.width >= 1000 and img.step == STEPS, (tag, img.width)
         assert acc.SummaryMetadata(tag).summary_description.strip(), tag
+
+
+@pytest.mark.slow
+def test_one_aggregate_run_per_scenario_and_strategy_with_its_margin_layout(study):
+    from experiments.study.aggregate import TAGS
+    agg = os.path.join(study, "aggregate")
+    found = sorted(os.path.join(sc, st) for sc in os.listdir(agg) for st in os.listdir(os.path.join(agg, sc)))
+    assert found == sorted({os.path.join(sc, st) for sc, st, _ in RUNS})
+    for cell in found:
+        acc = _acc(os.path.join(agg, cell))
+        assert set(acc.Tags()["scalars"]) == set(TAGS), cell
+        for tag in TAGS:
+            events = acc.Scalars(tag)
+            assert events[-1].step == STEPS and all(math.isfinite(e.value) for e in events), (cell, tag)
+            assert acc.SummaryMetadata(tag).summary_description.strip(), tag
+        mean, lo, hi = (acc.Scalars(f"aggregate/cost_ma100_{k}")[-1].value for k in ("mean", "q10", "q90"))
+        assert lo <= mean <= hi, cell                # the mean of 2 seeds lies between their 10/90% quantiles

@@ -67,7 +67,8 @@ class TrainerConfig:
     """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
     safeguard: str = "consistent"
     """Step safeguard: consistent (the model part of every step is shortened so that the model stays
-    consistent with the PEM window's data; see consistency.py) or none (the paper's steps as printed)."""
+    consistent with the PEM window's data, see consistency.py; and a rollback target's cost is measured
+    for itself, see guard.py) or none (the paper's steps as printed)."""
     consistency_tol: float = 1.0
     """Safeguard consistent: a step may raise the window's PEM loss to at most (1 + consistency_tol)
     times the least-squares fit's (a model above that may only move towards it)."""

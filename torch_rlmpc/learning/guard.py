@@ -5,6 +5,13 @@ that was not cooling down) certifies the theta it had at the window's start; the
 of the cheapest window (lowest mean stage cost) is kept. When the state leaves the box, or the last
 100 steps' mean cost exceeds ``cost_factor`` times that best window's, the run's theta goes back to
 the kept one, its step lengths are multiplied by ``shrink`` and it does not learn for half a window.
+
+With ``measure_target`` (the trainer's ``safeguard="consistent"``), that half window is also the
+rollback target's own evaluation: its theta is frozen then, so the mean cost over it is the cost of
+the target itself, and it replaces the best window's cost as the reference of the cost trigger. A
+window's cost otherwise comes from the thetas learned during it (and the first window's from the
+start's transient), so a target certified by a lucky window could trigger rollback after rollback,
+halving the step each time, until the run stopped learning at a theta that was never cheap.
 """
 from __future__ import annotations
 
@@ -26,10 +33,12 @@ class SafetyGuard:
         box: ``(low (nx,), high (nx,))`` of the safe states, or None for no box.
         window: certification window in steps; cost_factor: the cost trigger (inf disables it);
         shrink: factor on the step lengths at each rollback.
+        measure_target: after a rollback, the cost trigger's reference becomes the rolled-back theta's
+            own mean cost over its frozen half window (see the module doc).
     """
 
     def __init__(self, theta: Tensor, box: Optional[Tuple[Sequence[float], Sequence[float]]], window: int,
-                 cost_factor: float, shrink: float, cost_window: int = 100):
+                 cost_factor: float, shrink: float, cost_window: int = 100, measure_target: bool = False):
         R = theta.shape[0]
         self.low = None if box is None else torch.tensor(box[0], dtype=torch.float64)
         self.high = None if box is None else torch.tensor(box[1], dtype=torch.float64)
@@ -47,6 +56,9 @@ class SafetyGuard:
         self.step_scale = torch.ones(R, dtype=torch.float64)
         self.cooldown = np.zeros(R, dtype=np.int64)
         self.rollbacks = np.zeros(R, dtype=np.int64)
+        self.measure_target = bool(measure_target)
+        self.target_cost = np.zeros(R)           # the frozen target's cost summed over its cooldown
+        self.target_count = np.zeros(R, dtype=np.int64)
 
     @property
     def frozen(self) -> np.ndarray:
@@ -64,6 +76,15 @@ class SafetyGuard:
             over = ~torch.isfinite(x).all(-1).numpy()
         self.window_ok &= ~over
         c = cost.numpy()
+        if self.measure_target:
+            cooling = self.cooldown > 0
+            self.target_cost += np.where(cooling, np.nan_to_num(c, nan=np.inf), 0.0)
+            self.target_count += cooling.astype(np.int64)
+            ends = cooling & (self.cooldown == 1)            # the target's evaluation is complete
+            if ends.any():
+                with np.errstate(invalid="ignore"):
+                    self.best_cost = np.where(ends, self.target_cost / np.maximum(self.target_count, 1), self.best_cost)
+                self.target_cost[ends], self.target_count[ends] = 0.0, 0
         self.cost_ring[:, t % self.cost_ring.shape[1]] = np.nan_to_num(c, nan=0.0)
         self.cost_count += 1
         full = self.cost_count >= self.cost_ring.shape[1]
@@ -93,7 +114,8 @@ class SafetyGuard:
             self.window_ok[:] = True
         return theta
 
-    _ARRAYS = ("best_cost", "window_cost", "window_ok", "cost_ring", "cost_count", "cooldown", "rollbacks")
+    _ARRAYS = ("best_cost", "window_cost", "window_ok", "cost_ring", "cost_count", "cooldown", "rollbacks",
+               "target_cost", "target_count")
 
     def state_dict(self) -> Dict[str, object]:
         sd = {k: torch.from_numpy(getattr(self, k).copy()) for k in self._ARRAYS}
@@ -108,14 +130,15 @@ class SafetyGuard:
         R, p, f64 = runs, num_params, torch.float64
         g = check_entry_dict("guard", sd)
         for k, dt in (("best_cost", f64), ("window_cost", f64), ("window_ok", torch.bool), ("cost_count", torch.int64),
-                      ("cooldown", torch.int64), ("rollbacks", torch.int64)):
+                      ("cooldown", torch.int64), ("rollbacks", torch.int64), ("target_cost", f64),
+                      ("target_count", torch.int64)):
             check_entry_tensor(f"guard.{k}", g.get(k), (R,), dt)
         ring = g.get("cost_ring")
         if (not isinstance(ring, Tensor) or ring.dim() != 2 or ring.shape[0] != R or ring.dtype != f64
                 or (window is not None and ring.shape[1] != window)):
             raise entry_error("guard.cost_ring", f"must be a float64 tensor of shape ({R}, "
                                                  f"{'window' if window is None else window})")
-        for k in ("cost_count", "cooldown", "rollbacks"):
+        for k in ("cost_count", "cooldown", "rollbacks", "target_count"):
             if bool((g[k] < 0).any()):
                 raise entry_error(f"guard.{k}", "holds negative values")
         check_entry_tensor("guard.theta_candidate", g.get("theta_candidate"), (R, p), f64, finite=True)

@@ -189,7 +189,8 @@ class Trainer:
         # warm starts: the policy at s_t starts from the active set of the one at s_{t-1}
         self.last_active = torch.zeros(R, pb.rows(False).m, dtype=torch.bool)
         box = (cfg.guard_low, cfg.guard_high) if cfg.guard_low is not None else self.plants.safety_box
-        self.guard = SafetyGuard(self.theta.cpu(), box, cfg.guard_window, cfg.guard_cost_factor, cfg.guard_shrink)
+        self.guard = SafetyGuard(self.theta.cpu(), box, cfg.guard_window, cfg.guard_cost_factor, cfg.guard_shrink,
+                                 measure_target=cfg.safeguard == "consistent")
         self.t = 0
         self.solver_failures = np.zeros(R, dtype=np.int64)
         self.rejected_steps = np.zeros(R, dtype=np.int64)
