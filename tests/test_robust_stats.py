@@ -112,3 +112,21 @@ def test_aggregate_runs_hold_one_run_per_cell_and_the_margin_layout(tmp_path):
     for series in charts.values():     # each margin chart: mean with its 10% and 90% quantiles
         assert series.value.endswith("_mean") and series.lower.endswith("_q10") and series.upper.endswith("_q90")
         assert {series.value, series.lower, series.upper} <= set(TAGS)
+
+
+def test_versus_puts_two_studies_side_by_side(tmp_path, capsys):
+    from experiments import versus
+    cols = ["scenario", "strategy", "seed", "final_cost_ma100", "final_param_error", "lost_at_step", "diverged"]
+    for name, rows in (("a", [("poor", "rl", 0, 20.0, 1.1, -1, 1), ("poor", "rl", 1, 0.5, 1.0, 300, 0)]),
+                       ("b", [("poor", "rl", 0, 0.2, 0.9, -1, 0), ("poor", "rl", 1, 0.4, 0.7, -1, 0)])):
+        os.makedirs(tmp_path / name)
+        with open(tmp_path / name / "summary.csv", "w") as fh:
+            fh.write(",".join(cols) + "\n" + "\n".join(",".join(map(str, r)) for r in rows) + "\n")
+    assert versus.main([str(tmp_path / "a"), str(tmp_path / "b"), "--labels", "old", "new"]) == 0
+    out = capsys.readouterr().out
+    assert "| poor | rl | old | 2 | 1 | 2 | 20 |" in out          # run 1 lost, run 0 diverged; cost of run 0 only
+    assert "| poor | rl | new | 2 | 0 | 0 | 0.3 ± " in out and "| 0.8 ± " in out
+    assert "old: 1 lost and 2 failing of 2; new: 0 lost and 0 failing of 2" in out
+    with pytest.raises(SystemExit) as exc:
+        versus.main([str(tmp_path / "missing"), str(tmp_path / "b")])
+    assert exc.value.code == 2 and "cannot read" in capsys.readouterr().err
