@@ -49,6 +49,15 @@ nav:
       - "Default study: summary": results.md
       - "Default study: convergence": convergence.md
       - "Default study: claims": claims.md
+      - "Default study: robust statistics": robust.md
+      - "50 seeds: summary": seeds50/results.md
+      - "50 seeds: robust statistics": seeds50/robust.md
+      - "50 seeds: convergence": seeds50/convergence.md
+      - "50 seeds: claims": seeds50/claims.md
+      - "Previous defaults, 10 seeds: summary": paper10/results.md
+      - "Previous defaults, 10 seeds: robust statistics": paper10/robust.md
+      - "Previous defaults, 10 seeds: claims": paper10/claims.md
+      - "Without the sign of B, 10 seeds: summary": nobound10/results.md
       - A second case study (point mass): case-studies.md
       - "Point mass: summary": pointmass/summary.md
       - "Point mass: convergence": pointmass/convergence.md

@@ -8,26 +8,11 @@ from experiments import compare, sensitivity
 from experiments.cases import get_case
 from experiments.study.cli import bounds_value
 
-TINY = ["--steps", "20", "--seeds", "1", "--strategies", "rl", "--scenarios", "nominal", "--workers", "1",
-        "--no-progress"]
-
-
-@pytest.fixture(autouse=True)
-def _keep_pytest_sigterm(monkeypatch):
-    for mod in (compare, sensitivity):
-        monkeypatch.setattr(mod, "sigterm_as_interrupt", lambda: None)
+from .test_cli_boundary import TINY, _keep_pytest_sigterm, refused  # noqa: F401  (the fixture is autouse)
 
 
 def _config(argv, tmp_path):
     return compare.parse([*TINY, *argv, "--out", str(tmp_path / "o")])[1]
-
-
-def refused(fn, argv, capsys):
-    with pytest.raises(SystemExit) as exc:
-        fn(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exc.value.code == 2 and len(err) == 1 and "error:" in err[0], err
-    return err[0]
 
 
 def test_bounds_spec_grammar():

@@ -120,7 +120,7 @@ def profile_figure(path: str, rows: Sequence[dict], strategies: Sequence[str], c
     lo, hi = float(finite.min()) / 1.5, float(finite.max()) * 1.5
     grid = np.geomspace(lo, hi, 400)
     with plt.rc_context(FONT):
-        fig, axes = plt.subplots(1, len(scenarios), figsize=(7.5, 3.6), dpi=FIG_DPI, sharey=True, squeeze=False)
+        fig, axes = plt.subplots(1, len(scenarios), figsize=(7.5, 4.4), dpi=FIG_DPI, sharey=True, squeeze=False)
         for ax, sc in zip(axes[0], scenarios):
             for st in strategies:
                 sel = [r for r in rows if r["scenario"] == sc and r["strategy"] == st]
@@ -132,6 +132,7 @@ def profile_figure(path: str, rows: Sequence[dict], strategies: Sequence[str], c
             ax.set_xlabel("final cost (ma100) x")
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("fraction of runs with cost <= x")
-        axes[0][-1].legend(loc="lower right", fontsize=8)
-        fig.tight_layout()
+        handles, names = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, names, loc="lower center", ncol=4, fontsize=8, frameon=False)
+        fig.tight_layout(rect=(0, 0.14, 1, 1))
         return save_figure(fig, path)

@@ -15,8 +15,11 @@ Per step t, for every run:
    the Lagrangian sensitivity; the model residuals ``e = s' - f_theta(s, a)`` and ``J_f`` of every
    transition so far, exponentially forgotten (:mod:`torch_rlmpc.learning.pem`; ``pem_data="batch"``: of the RL batch
    only, the paper's setting); the run's strategy
-   gives the step, which is capped in norm, applied, and S projected onto the PSD cone. A run whose
-   Q or V solve was not OK, or whose step is not finite, skips that update (counted).
+   gives the step, which is made safe (:meth:`Trainer._safe_step`: the bounded step when parameter
+   bounds are set, :mod:`torch_rlmpc.learning.boxqp`; the trust regions; with ``safeguard="consistent"``
+   its model part shortened to stay consistent with the data, :mod:`torch_rlmpc.learning.consistency`),
+   applied, and S projected onto the PSD cone. A run whose Q or V solve was not OK, or whose step is
+   not finite, skips that update (counted).
 5. Records and TensorBoard scalars.
 """
 from __future__ import annotations
