@@ -6,7 +6,7 @@ import pytest
 
 from experiments import compare, sensitivity
 from experiments.cases import get_case
-from experiments.study.cli import bounds_value
+from experiments.study.cli import bounds_text, bounds_value
 
 from .test_cli_boundary import TINY, _keep_pytest_sigterm, refused  # noqa: F401  (the fixture is autouse)
 
@@ -20,6 +20,9 @@ def test_bounds_spec_grammar():
     assert bounds_value(" B[1,0] <= 2 , B>=0,B<=3, b[0]>=-1e-2") == {"B[1,0]": (None, 2.0), "B": (0.0, 3.0),
                                                                     "b[0]": (-0.01, None)}
     assert bounds_value("none") == {} and bounds_value("NONE") == {}
+    for text in ("B>=0", "B[1,0]<=2,B>=0,B<=3,b[0]>=-0.01", "none"):     # bounds_text writes what bounds_value reads
+        assert bounds_value(bounds_text(bounds_value(text))) == bounds_value(text)
+    assert bounds_text(None) == "none" and bounds_text({"B": (0.0, None)}) == "B>=0"
 
 
 def test_flags_reach_the_config(tmp_path):
@@ -54,3 +57,19 @@ def test_sensitivity_takes_the_same_flags(tmp_path, capsys):
     line = refused(sensitivity.main, ["--grid", "batch_size=5", *TINY, "--bounds", "Z>=0", "--out", str(tmp_path / "o")],
                    capsys)
     assert "'Z', which is no parameter" in line
+
+
+def test_resume_compares_bounds_as_bounds():
+    import argparse
+    from experiments.study.checkpoints import resume_plan
+    from torch_rlmpc import TrainerConfig
+    from dataclasses import asdict
+    ck = {"study": {"runs": [["poor", "rl", 0]], "case": "paper", "x0": [0.0, 0.15]}, "t": 10,
+          "config": asdict(TrainerConfig(steps=20, bounds={"B": (0.0, None)}))}
+    args = argparse.Namespace(bounds={"B": (0.0, None)}, steps=20, log_every=10)
+    assert resume_plan(args, {"bounds"}, [ck])[0].bounds == {"B": (0.0, None)}   # the same: taken
+    args.bounds = {}
+    with pytest.raises(ValueError, match=r"--bounds none \(checkpoint: B>=0\)"):
+        resume_plan(args, {"bounds"}, [ck])
+    ck["config"]["bounds"] = None                                  # --bounds none is the checkpoint's None
+    assert resume_plan(args, {"bounds"}, [ck])[0].bounds is None

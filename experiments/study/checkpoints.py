@@ -12,9 +12,10 @@ import numpy as np
 import torch
 
 from experiments.cases import get_case
-from experiments.study.cli import parse_names, valid_strategies
+from experiments.study.cli import bounds_text, parse_names, valid_strategies
 from experiments.study.outdir import atomic_write_text
 from experiments.study.shards import shard_bounds
+from torch_rlmpc.learning.bounds import normalise_bounds
 from torch_rlmpc.learning.checkpoint import load_checkpoint
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
@@ -257,6 +258,10 @@ def resume_plan(args, given: set, ckpts: list):
             same, theirs = norm(mine) == norm(st["x0"]), " ".join(str(v) for v in st["x0"])
         elif dest == "workers":
             same, theirs = mine == len(ckpts), f"{len(ckpts)} (its shards; results depend on the split)"
+        elif dest == "bounds":        # --bounds none is the checkpoint's None
+            if normalise_bounds(mine) != normalise_bounds(saved.get("bounds")):
+                conflicts.append(f"--bounds {bounds_text(mine)} (checkpoint: {bounds_text(saved.get('bounds'))})")
+            continue
         elif dest in saved:
             same, theirs = norm(mine) == norm(saved[dest]), saved[dest]
         else:

@@ -15,6 +15,7 @@ import sys
 import threading
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
+from torch_rlmpc.learning.bounds import normalise_bounds
 from torch_rlmpc.learning.combine import STRATEGIES
 from torch_rlmpc.solvers.registry import BACKENDS
 from torch_rlmpc.learning.trainer import TrainerConfig
@@ -209,6 +210,14 @@ def bounds_value(text: str) -> dict:
 
 
 bounds_value.__name__ = "bounds"
+
+
+def bounds_text(bounds) -> str:
+    """A bounds dict as ``--bounds`` writes it (``B>=0.0,b[1]<=0.5``; ``none`` for None or empty)."""
+    items = []
+    for key, (lo, hi) in normalise_bounds(bounds).items():
+        items += ([f"{key}>={lo:g}"] if lo is not None else []) + ([f"{key}<={hi:g}"] if hi is not None else [])
+    return ",".join(items) or "none"
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, defaults: TrainerConfig, skip: Iterable[str] = ()) -> None:
