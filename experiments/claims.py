@@ -181,15 +181,17 @@ def read_study(folder: str):
             data = {k: z[k] for k in z.files}
     except Exception as exc:  # a damaged archive raises zipfile, OS or value errors
         raise ValueError(f"{path!r} is not a readable study history ({type(exc).__name__}: {exc})") from None
-    fields = [k for k in History.__dataclass_fields__]
-    missing = [k for k in fields + ["runs"] if k not in data]
+    import dataclasses
+    fields = [f.name for f in dataclasses.fields(History)]
+    required = [f.name for f in dataclasses.fields(History) if f.default is dataclasses.MISSING]
+    missing = [k for k in required + ["runs"] if k not in data]     # an older study lacks the optional ones
     if missing:
         raise ValueError(f"{path!r} lacks the arrays {missing}: not a history written by experiments.compare")
     runs = []
     for text in data["runs"]:
         sc, st, sd = str(text).split(",")
         runs.append((sc, st, int(sd)))
-    return runs, History(**{k: data[k] for k in fields})
+    return runs, History(**{k: data[k] for k in fields if k in data})
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

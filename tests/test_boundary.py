@@ -274,7 +274,7 @@ def test_the_records_memory_is_estimated_before_running(monkeypatch):
 
 # ---- TrainerConfig ------------------------------------------------------------------------------
 NUMERIC = [f for f in CONFIG_FIELDS if f not in ("pem_data", "exploration", "backend", "device", "guard_low", "guard_high",
-                                                "extra_options")]
+                                                "extra_options", "bounds")]
 
 
 @pytest.mark.parametrize("field", NUMERIC)

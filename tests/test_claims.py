@@ -66,7 +66,7 @@ def test_lost_runs_leave_their_seed_out():
 def test_command_line_writes_the_table_and_refuses_a_folder_without_history(tmp_path, capsys):
     runs = _runs(("rl", "svd"), range(4))
     h = _history(runs, lambda sc, st, sd: 1.0 + sd if st == "rl" else 0.5 + sd)
-    arrays = {k: v for k, v in vars(h).items()}
+    arrays = {k: v for k, v in vars(h).items() if v is not None}     # as the study writes it
     arrays["runs"] = np.array([f"{a},{b},{c}" for a, b, c in runs])
     np.savez_compressed(tmp_path / "history.npz", **arrays)
     assert claims.main([str(tmp_path)]) == 0

@@ -95,7 +95,10 @@ def test_the_cli_runs_a_study_on_its_own_local_ray_and_resumes_on_a_running_clus
                                "--no-progress", "--engine", "ray", *args], cwd=ROOT, capture_output=True, text=True,
                               timeout=300)
     out = str(tmp_path / "cli")
-    r = cli("--steps", "10", "--log-every", "5", "--checkpoint-every", "10", "--workers", "2", "--out", out)
+    # --bounds none: the studies fixture runs run_study(TrainerConfig(...)), which has no bounds, where the
+    # CLI takes the paper's own (B >= 0)
+    r = cli("--steps", "10", "--log-every", "5", "--checkpoint-every", "10", "--workers", "2", "--bounds", "none",
+            "--out", out)
     assert r.returncode == 0, r.stderr
     resumed = str(tmp_path / "cli_resumed")
     r = cli("--resume", out, "--steps", "20", "--out", resumed, "--ray-address", ray_session)

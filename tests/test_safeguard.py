@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from .helpers import examples
 from torch_rlmpc import ParametricMPC
@@ -42,8 +42,11 @@ def _oracle(d0, M, lo, hi):
 
 
 @settings(max_examples=examples(40), deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1), p=st.integers(1, 12), R=st.integers(1, 4))
-def test_box_qp_matches_an_exact_qp_solver(seed, p, R):
+@given(seed=st.integers(0, 2 ** 31 - 1), p=st.integers(1, 12), R=st.integers(1, 4),
+       pdas_iter=st.sampled_from([20, 1]))
+@example(seed=2381225, p=7, R=2, pdas_iter=20)      # the primal-dual rule cycles on its second problem
+def test_box_qp_matches_an_exact_qp_solver(seed, p, R, pdas_iter):
+    # pdas_iter 1: most problems leave the primal-dual rule unsettled and the primal active set finishes them
     rng = np.random.default_rng(seed)
     M = _spd(rng, R, p)
     d0 = rng.standard_normal((R, p)) * 2
@@ -51,7 +54,7 @@ def test_box_qp_matches_an_exact_qp_solver(seed, p, R):
     hi = np.where(rng.random((R, p)) < 0.6, rng.random((R, p)), np.inf)
     pinned = rng.random((R, p)) < 0.1          # degenerate: a fixed entry (lo == hi == 0)
     lo[pinned], hi[pinned] = 0.0, 0.0
-    d, solved = box_qp(*(torch.as_tensor(a) for a in (d0, M, lo, hi)))
+    d, solved = box_qp(*(torch.as_tensor(a) for a in (d0, M, lo, hi)), max_iter=pdas_iter)
     assert bool(solved.all())
     for r in range(R):
         ref = _oracle(d0[r], M[r], lo[r], hi[r])

@@ -13,8 +13,12 @@ entry stopped at its bound moves the others the way the Gauss-Newton model of bo
 (a clamp would leave them where the unbounded step put them). For ``M = I`` it is the clamp.
 
 The QP is solved by the primal-dual active-set rule (Hintermueller, Ito and Kunisch, SIAM J. Optim.
-13(3), 2002) on the bounds, a few exact solves of the free block; a run whose active set has not
-settled after ``max_iter`` solves gets the clamp of ``d0`` instead (counted by the caller).
+13(3), 2002) on the bounds, a few exact batched solves of the free block. That rule can cycle when M
+is far from an M-matrix; a run whose active set has not settled after ``max_iter`` solves is finished
+by the primal active-set method (Nocedal and Wright, Numerical Optimization, algorithm 16.3: feasible
+iterates, one bound added or dropped per iteration, finite termination for a positive definite M),
+one run at a time; only if that too does not finish does the run get the clamp of ``d0`` (counted by
+the caller).
 """
 from __future__ import annotations
 
@@ -81,6 +85,45 @@ def box_qp(d0: Tensor, M: Tensor, lo: Tensor, hi: Tensor, max_iter: int = 20, c:
             break
         at_lo = torch.where(done.unsqueeze(-1), at_lo, new_lo)
         at_hi = torch.where(done.unsqueeze(-1), at_hi, new_hi)
+    for k in torch.nonzero(~done).flatten().tolist():    # cycled: the primal active set, this run alone
+        zk, ok = primal_active_set(z0[k], H[k], l[k], u[k])
+        if ok:
+            z[k], done[k] = zk, True
     d[idx] = torch.maximum(torch.minimum(z, u), l)       # rounding only: a settled point is in the box
     solved[idx] = done
     return d, solved
+
+
+def primal_active_set(d0: Tensor, M: Tensor, lo: Tensor, hi: Tensor, max_iter: int = 200) -> Tuple[Tensor, bool]:
+    """``min 1/2 (d - d0)' M (d - d0)`` s.t. ``lo <= d <= hi`` for one problem (``(p,)``, ``(p, p)``) by
+    the primal active-set method from the clamp of ``d0``; returns ``(d (p,), converged)``."""
+    x = torch.maximum(torch.minimum(d0, hi), lo).clone()
+    at_lo, at_hi = x == lo, (x == hi) & (x != lo)
+    scale = 1.0 + float(torch.linalg.norm(M @ d0))
+    for _ in range(max_iter):
+        free = ~(at_lo | at_hi)
+        grad = M @ (x - d0)
+        step = torch.zeros_like(x)
+        if bool(free.any()):
+            f = torch.nonzero(free).flatten()
+            step[f] = torch.linalg.solve(M[f][:, f], -grad[f])
+        if float(torch.linalg.norm(step)) <= 1e-13 * (1.0 + float(torch.linalg.norm(x))):
+            lam = torch.where(at_lo, grad, torch.where(at_hi, -grad, torch.full_like(grad, float("inf"))))
+            j = int(torch.argmin(lam))
+            if float(lam[j]) >= -1e-12 * scale:
+                return x, True                          # KKT: every active bound's multiplier >= 0
+            at_lo[j], at_hi[j] = False, False           # drop the most negative one
+            continue
+        with torch.no_grad():
+            to_lo = torch.where(free & (step < 0) & torch.isfinite(lo), (lo - x) / step, torch.full_like(x, float("inf")))
+            to_hi = torch.where(free & (step > 0) & torch.isfinite(hi), (hi - x) / step, torch.full_like(x, float("inf")))
+        a_lo, j_lo = torch.min(to_lo, 0)
+        a_hi, j_hi = torch.min(to_hi, 0)
+        alpha = min(1.0, float(a_lo), float(a_hi))
+        x = x + alpha * step
+        if alpha < 1.0:                                 # a blocking bound joins the active set
+            if float(a_lo) <= float(a_hi):
+                x[j_lo], at_lo[j_lo] = lo[j_lo], True
+            else:
+                x[j_hi], at_hi[j_hi] = hi[j_hi], True
+    return x, False
