@@ -54,6 +54,9 @@ nav:
       - "50 seeds: robust statistics": seeds50/robust.md
       - "50 seeds: convergence": seeds50/convergence.md
       - "50 seeds: claims": seeds50/claims.md
+      - "Previous defaults, 50 seeds: summary": paper50/results.md
+      - "Previous defaults, 50 seeds: robust statistics": paper50/robust.md
+      - "Previous defaults, 50 seeds: claims": paper50/claims.md
       - "Previous defaults, 10 seeds: summary": paper10/results.md
       - "Previous defaults, 10 seeds: robust statistics": paper10/robust.md
       - "Previous defaults, 10 seeds: claims": paper10/claims.md
