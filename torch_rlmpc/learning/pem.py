@@ -66,6 +66,7 @@ class PEMWindow:
         self.G = torch.zeros(runs, d, d, dtype=dtype)
         self.Y = torch.zeros(runs, d, problem.nx, dtype=dtype)
         self.Syy = torch.zeros(runs, dtype=dtype)
+        self._fit = None           # fit_loss of the current statistics, kept by compressed (one eigh)
         self.index = model_index(problem)
 
     def add(self, s: Tensor, a: Tensor, s2: Tensor, live: Tensor) -> None:
@@ -81,6 +82,7 @@ class PEMWindow:
         self.G = torch.where(ok[:, None, None], G, self.G)
         self.Y = torch.where(ok[:, None, None], Y, self.Y)
         self.Syy = torch.where(ok, Syy, self.Syy)
+        self._fit = None
 
     def _root(self, rtol: float):
         """``U (R, d, d)`` and ``sqrt(l) (R, d)`` of ``G = U diag(l) U^T``, and ``C^+ Y (R, d, nx)``
@@ -93,7 +95,11 @@ class PEMWindow:
 
     def fit_loss(self, rtol: float = 1e-12) -> Tensor:
         """``(R,)`` the window's PEM loss at its least-squares fit, ``phi* = Syy - ||C^+ Y||_F^2`` (>= 0)."""
-        data = self._root(rtol)[2]
+        if self._fit is None or self._fit[0] != rtol:
+            self._fit = (rtol, self._fit_of(self._root(rtol)[2]))
+        return self._fit[1]
+
+    def _fit_of(self, data: Tensor) -> Tensor:
         return (self.Syy - data.pow(2).flatten(1).sum(-1)).clamp(min=0.0)
 
     def compressed(self, theta: Tensor, rtol: float = 1e-12) -> Tuple[Tensor, Tensor]:
@@ -103,6 +109,7 @@ class PEMWindow:
         R, p = theta.shape
         nx, d = self.index.shape
         U, root, data = self._root(rtol)
+        self._fit = (rtol, self._fit_of(data))                                # fit_loss needs no second eigh
         Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                         # C^T = diag(sqrt l) U^T
         W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
         e = (data - Ct @ W.transpose(-1, -2)).transpose(-1, -2).reshape(R, nx * d)
@@ -130,3 +137,4 @@ class PEMWindow:
         self.check_state(sd, self.G.shape[0], self.problem.nx, self.problem.nu)
         for k in ("G", "Y", "Syy"):
             setattr(self, k, sd[k].clone())
+        self._fit = None
