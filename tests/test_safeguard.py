@@ -236,6 +236,64 @@ def test_consistent_fraction_is_the_largest_step_within_the_limit(seed):
             assert phi(theta + min(1.0, s + 1e-3) * d) > limit
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_consistent_fraction_after_a_base_step(seed):
+    # the part taken whole (SYSID's) comes first; the fraction is of the rest, against the definition
+    w, S, U, S2 = _window(seed)
+    rng = np.random.default_rng(seed + 20)
+    theta = ParametricMPC(PB, **paper.SCENARIOS["poor"]).theta().detach()[None]
+    ms, k = PB.model_slice, PB.model_slice.stop - PB.model_slice.start
+    phi_star = float(w.fit_loss()[0])
+    phi = lambda th: _phi(_W(th), S, U, S2, 30.0) - phi_star
+    J, e = w.compressed(theta)
+    towards = (torch.linalg.pinv(J[0]) @ e[0])[None]      # the exact least-squares step: all the way to phi*
+    assert phi(theta + towards) == pytest.approx(0.0, abs=1e-9 * phi(theta))
+    fits = 0
+    for base_scale in (0.0, 0.5, 1.0, -0.5):              # -0.5: the base alone ends above the limit
+        base = towards * base_scale
+        d = torch.zeros_like(theta)
+        d[0, ms] = torch.as_tensor(rng.standard_normal(k)) * 0.5
+        s = float(consistent_fraction(J, e, d, w.fit_loss(), 1.0, base=base)[0])
+        limit = max(phi(theta), phi_star)
+        assert 0.0 <= s <= 1.0
+        if phi(theta + base) <= limit:
+            fits += 1
+            assert phi(theta + base + s * d) <= limit * (1 + 1e-9) + 1e-12
+            if s < 1.0:
+                assert phi(theta + base + min(1.0, s + 1e-3) * d) > limit
+        else:                                             # nothing fits: the most consistent fraction
+            grid = np.linspace(0.0, 1.0, 2001)
+            best = grid[np.argmin([phi(theta + base + g * d) for g in grid])]
+            assert s == pytest.approx(best, abs=1e-3)
+    assert fits == 3
+    # no base is the same as a zero base
+    assert torch.equal(consistent_fraction(J, e, d, w.fit_loss(), 1.0),
+                       consistent_fraction(J, e, d, w.fit_loss(), 1.0, base=torch.zeros_like(d)))
+
+
+def test_only_the_rl_part_of_the_model_step_is_shortened():
+    tr = _trainer("sum", 10, max_step_norm=math.inf, max_model_step_norm=math.inf)
+    ms = PB.model_slice
+    for _ in range(3):
+        tr.step()
+    theta = tr.theta.cpu()
+    J, e = tr.pem.compressed(theta)
+    R, p = theta.shape
+    rng = np.random.default_rng(5)
+    sysid = torch.linalg.pinv(J) @ e.unsqueeze(-1) * 0.3          # (R, p, 1): 0.3 of the way to the fit
+    sysid = sysid.squeeze(-1)
+    rl = torch.as_tensor(rng.standard_normal((R, p))) * 0.5     # cost and model parts
+    step = sysid + rl
+    J_Q = torch.zeros(R, 4, p, dtype=torch.float64)
+    out, finite, s = tr._safe_step(theta, step.clone(), rl, J_Q, J, e, torch.ones(R, dtype=torch.bool))
+    assert bool(finite.all()) and bool((s < 1).all())             # a big random model step is cut
+    expect = step.clone()
+    expect[:, ms] = sysid[:, ms] + s[:, None] * rl[:, ms]          # SYSID's part whole, RL's shortened
+    torch.testing.assert_close(out, expect, rtol=0, atol=1e-14)
+    torch.testing.assert_close(s, consistent_fraction(J, e, torch.where(
+        torch.arange(p) >= ms.start, rl, 0.0) * (torch.arange(p) < ms.stop), tr.pem.fit_loss(), 1.0, base=sysid))
+
+
 def test_the_consistent_safeguard_never_raises_the_excess_past_its_limit():
     tr = _trainer("rl", 150, alpha=1.0, lambda_q=1e-2, update_every=1, max_model_step_norm=math.inf)
     seen = []

@@ -66,12 +66,14 @@ class TrainerConfig:
     max_model_step_norm: float = 0.05
     """Trust region of the model part: the (A, B, b) entries of a step are scaled to at most this norm first."""
     safeguard: str = "consistent"
-    """Step safeguard: consistent (the model part of every step is shortened so that the model stays
-    consistent with the PEM window's data, see consistency.py; and a rollback target's cost is measured
-    for itself, see guard.py) or none (the paper's steps as printed)."""
+    """Step safeguard: consistent (the model part of every step's RL part, alpha dQ, is shortened so
+    that the model stays consistent with the PEM window's data, SYSID's part is taken whole, see
+    consistency.py; and a rollback target's cost is measured for itself, see guard.py) or none (the
+    paper's steps as printed)."""
     consistency_tol: float = 1.0
-    """Safeguard consistent: a step may raise the window's PEM loss to at most (1 + consistency_tol)
-    times the least-squares fit's (a model above that may only move towards it)."""
+    """Safeguard consistent: a step's RL part may raise the window's PEM loss to at most
+    (1 + consistency_tol) times the least-squares fit's (a model above that may not be moved further
+    out by RL)."""
     bounds: Optional[Dict[str, Tuple[Optional[float], Optional[float]]]] = None
     """Parameter bounds by name or entry, e.g. {"B": (0.0, None)}: every strategy's step is the bounded
     step (a box QP in the Gauss-Newton metric; see boxqp.py); None: no bounds."""

@@ -352,6 +352,9 @@ class Trainer:
         okt = torch.from_numpy(ok)
         delta = torch.where(okt[:, None], delta, torch.zeros_like(delta))
         J_Q = torch.where(okt[:, None, None], J_Q, torch.zeros_like(J_Q))
+        # the two Gauss-Newton steps themselves: dq is the RL part of every step (and both are logged)
+        dq = gauss_newton_step(J_Q, delta, cfg.lambda_q)
+        df = gauss_newton_step(J_f, e, cfg.lambda_f)
         step = torch.zeros(R, p, dtype=torch.float64)
         opts = cfg.strategy_options()
         for name, idx in self.groups.items():
@@ -363,14 +366,12 @@ class Trainer:
         frozen = torch.from_numpy(self.guard.frozen)
         step = step * self.guard.step_scale[:, None]
         old = self.theta.cpu()
-        step, finite, fraction = self._safe_step(old, step, J_Q, J_f, e, okt & ~frozen)
+        rl_step = cfg.alpha * dq * self.guard.step_scale[:, None]
+        step, finite, fraction = self._safe_step(old, step, rl_step, J_Q, J_f, e, okt & ~frozen)
         new, good = apply_step(old, step, okt & ~frozen & finite, pb)
         self.solver_failures += (~ok & self.alive).astype(np.int64)
         self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
         self.theta = new.to(self.device)
-        # the two Gauss-Newton steps themselves, for the logs (the strategies combine them)
-        dq = gauss_newton_step(J_Q, delta, cfg.lambda_q)
-        df = gauss_newton_step(J_f, e, cfg.lambda_f)
         nan = torch.full((R,), float("nan"), dtype=torch.float64)
         return {"td_abs": torch.where(okt, delta[:, self.buffer.newest].abs(), nan).numpy(),
                 "model_residual": e_batch.pow(2).mean(1).sqrt().numpy(),
@@ -378,29 +379,34 @@ class Trainer:
                 "step_norm": torch.where(good, torch.linalg.norm(new - old, dim=-1), torch.zeros(R, dtype=torch.float64)).numpy(),
                 "model_fraction": torch.where(good, fraction, nan).numpy()}
 
-    def _safe_step(self, theta: Tensor, step: Tensor, J_Q: Tensor, J_f: Tensor, e: Tensor, applied: Tensor):
-        """The strategies' steps ``(R, p)`` made safe: the bounded step (if bounds are set), the trust
-        regions, and the data-consistency fraction of the model part (safeguard ``consistent``).
+    def _safe_step(self, theta: Tensor, step: Tensor, rl_step: Tensor, J_Q: Tensor, J_f: Tensor, e: Tensor,
+                   applied: Tensor):
+        """The strategies' steps ``(R, p)`` made safe: with ``safeguard="consistent"`` the RL part of the
+        model step shortened to keep the model consistent with the data, then the bounded step (if
+        bounds are set) and the trust regions.
 
-        ``applied (R,)``: the runs whose step will be applied (the others' bounded steps are not counted).
-        Returns ``(step (R, p), finite (R,) bool, model_fraction (R,))``.
+        ``rl_step (R, p)``: the pure-RL part of ``step`` (``alpha dQ``); the rest is SYSID's and is
+        taken whole. ``applied (R,)``: the runs whose step will be applied (the others' bounded steps
+        are not counted). Returns ``(step (R, p), finite (R,) bool, model_fraction (R,))``.
         """
         cfg, pb = self.config, self.problem
         finite = torch.isfinite(step).all(-1)
         step = torch.where(finite[:, None], step, torch.zeros_like(step))
+        fraction = torch.ones(self.R, dtype=torch.float64)
+        if cfg.safeguard == "consistent":
+            Jw, ew = (J_f, e) if cfg.pem_data == "window" else self.pem.compressed(theta)
+            ms = pb.model_slice
+            rl = torch.zeros_like(step)
+            rl[:, ms] = torch.where(finite[:, None], rl_step[:, ms], torch.zeros_like(rl_step[:, ms]))
+            sysid = torch.zeros_like(step)
+            sysid[:, ms] = step[:, ms] - rl[:, ms]
+            fraction = consistent_fraction(Jw, ew, rl, self.pem.fit_loss(), cfg.consistency_tol, base=sysid)
+            step = step - (1.0 - fraction[:, None]) * rl
         if self.bounded:
             M = step_metric(J_Q, J_f, cfg.alpha, cfg.beta, cfg.lambda_q, cfg.lambda_f)
             step, settled = box_qp(step, M, self.lower - theta, self.upper - theta)
             self.box_fallbacks += (~settled & applied & finite).numpy().astype(np.int64)
         step, _ = cap_step(step, pb, cfg.max_step_norm, cfg.max_model_step_norm)
-        fraction = torch.ones(self.R, dtype=torch.float64)
-        if cfg.safeguard == "consistent":
-            Jw, ew = (J_f, e) if cfg.pem_data == "window" else self.pem.compressed(theta)
-            ms = pb.model_slice
-            model = torch.zeros_like(step)
-            model[:, ms] = step[:, ms]
-            fraction = consistent_fraction(Jw, ew, model, self.pem.fit_loss(), cfg.consistency_tol)
-            step[:, ms] = step[:, ms] * fraction[:, None]
         return step, finite, fraction
 
     # ---- results and checkpoints -----------------------------------------------------------------
