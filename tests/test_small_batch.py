@@ -264,6 +264,46 @@ def test_dispatch_rule():
     assert torch.isfinite(mpc.A.grad).all()
 
 
+def test_a_backend_without_a_host_entry_is_solved_by_its_torch_entry():
+    """The small path calls a backend only through its host entry (``solve_host``): a registered
+    backend that declares ``small_batch`` without one, or a subclass of a built-in that brings its
+    own ``_solve`` (the inherited host entry is not its algorithm), is solved by its ``_solve``."""
+    from torch_rlmpc import register_backend, unregister_backend
+    from torch_rlmpc.solvers.registry import ActiveSetBackend, DAQPBackend
+    calls = []
+
+    @dataclasses.dataclass
+    class Own(DAQPBackend):
+        name = "own-small"
+        small_batch = True
+
+        def _solve(self, qp, warm_start=None):
+            calls.append(qp.n)
+            return super()._solve(qp, warm_start)
+
+    @dataclasses.dataclass
+    class Settings(ActiveSetBackend):           # settings only: the host entry stays
+        name = "settings-small"
+        max_iter: int = 5
+
+    register_backend(Own)
+    register_backend(Settings)
+    try:
+        assert Own.solve_host is None and not small.has_host_entry(Own())
+        assert small.has_host_entry(Settings()) and small.has_host_entry(get_backend("daqp"))
+        s = random_states(3, 4)
+        th = scenario_theta("nominal").expand(3, -1)
+        with torch.no_grad():
+            mine = solve_mpc(th, s, None, PROBLEM, "own-small")
+            ref = solve_mpc(th, s, None, PROBLEM, "daqp", small_batch=False)
+            assert calls == [3] and bool(mine.ok.all())
+            _close(mine.value, ref.value, "values")
+            assert small.solve_host(th, s, None, PROBLEM, Settings()) is not None
+    finally:
+        unregister_backend("own-small")
+        unregister_backend("settings-small")
+
+
 @pytest.mark.parametrize("with_action", [False, True])
 @pytest.mark.parametrize("name,pb,theta", CASES, ids=[c[0] for c in CASES])
 def test_jacobian_matches_the_lagrangian_route(name, pb, theta, with_action):

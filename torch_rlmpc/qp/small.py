@@ -46,8 +46,8 @@ from torch_rlmpc.qp.masks import active_rows, canonical_lam
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import MPCQP, inputs_of, objective_of, slacks_of, trajectory_of
 from torch_rlmpc.result import LazyResult
+from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
-from torch_rlmpc.qp.small_solve import solve_qp
 from torch_rlmpc.qp.tolerances import BOUND_TOL
 from torch_rlmpc.validation import check_warm_start
 from torch_rlmpc.qp.xp import NP
@@ -61,24 +61,30 @@ torch path along closed-loop trajectories (one thread, docs/speed.md): the paper
 (40 inputs) up to about 16 (0.5x at 8, 1.05x at 16, 1.5x at 32)."""
 
 
+def has_host_entry(backend) -> bool:
+    """Whether a backend (:class:`~torch_rlmpc.solvers.registry.Backend`) declares ``small_batch`` and
+    has a host entry ``solve_host``; one without is solved by its batched torch entry."""
+    return backend.small_batch and backend.solve_host is not None
+
+
 def eligible(n: int, device, backend, needs_grad: bool, problem: Optional[LinearMPCProblem] = None) -> bool:
     """Whether a batch of ``n`` problems goes to the small path: no autograd needed, CPU, a backend
-    that declares ``small_batch``, ``n <= SMALL_BATCH_MAX`` and ``n N nu <= SMALL_WORK_MAX``."""
+    with a host entry (:func:`has_host_entry`), ``n <= SMALL_BATCH_MAX`` and ``n N nu <= SMALL_WORK_MAX``."""
     work = n * (problem.horizon * problem.nu if problem is not None else 1)
     return (not needs_grad and 1 <= n <= SMALL_BATCH_MAX and work <= SMALL_WORK_MAX
-            and getattr(backend, "small_batch", False) and torch.device(device).type == "cpu")
+            and has_host_entry(backend) and torch.device(device).type == "cpu")
 
 
 def routes_small(n: int, device, backend, problem: LinearMPCProblem, needs_grad: bool,
                  small_batch: Optional[bool]) -> bool:
     """The one dispatch rule (solve_mpc, value_jacobian): whether a batch goes to this path.
     ``small_batch`` False forces the torch path; True this path wherever it is allowed (a CPU batch,
-    a backend that declares ``small_batch``, no autograd); None: :func:`eligible` decides."""
+    a backend with a host entry, no autograd); None: :func:`eligible` decides."""
     if small_batch is False or needs_grad:
         return False
     if eligible(n, device, backend, False, problem):
         return True
-    return bool(small_batch) and getattr(backend, "small_batch", False) and torch.device(device).type == "cpu"
+    return bool(small_batch) and has_host_entry(backend) and torch.device(device).type == "cpu"
 
 
 def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
@@ -105,8 +111,7 @@ def _theta_tensors(qp: SmallQP, n: int):
     return tuple(t.expand(n, *t.shape[1:]) for t in p.tensors)
 
 
-def _result(qp: SmallQP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bound, iters, fallback: bool,
-            dtype: torch.dtype, slack: Optional[np.ndarray] = None):
+def _result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype):
     """The :class:`~torch_rlmpc.result.LazyResult` of certified solutions (every sample OK).
 
     Value, action, inputs, status, residual, reason and the active set are made at once; the
@@ -114,19 +119,18 @@ def _result(qp: SmallQP, pb: LinearMPCProblem, u, sigma, lam, mask, residual, bo
     batched path gives, made only for a caller that reads them)."""
     k = qp.k
     n = qp.n
-    lam = canonical_duals(qp, lam)
-    if slack is None:
-        slack = qp.h() - qp.G_times(u, sigma)
+    u, sigma, slack = sol.u, sol.sigma, sol.slack
+    lam = canonical_duals(qp, sol.lam)
     active = active_rows(qp, lam, slack)
     value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
     inputs = _t(inputs_of(NP, u, qp.action, k.nu))
-    value_t, res_t = _t(value), _t(residual)
+    value_t, res_t = _t(value), _t(sol.residual)
     if dtype != torch.float64:
         inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
     zeros_i = torch.zeros(n, dtype=torch.int64)
     return LazyResult(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
                       reason=zeros_i, active_cache=_t(active), make=_lazy_parts,
-                      args=(qp, u, sigma, lam, mask, residual, bound, iters, fallback, dtype))
+                      args=(qp, u, sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback, dtype))
 
 
 def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):
@@ -166,7 +170,8 @@ def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor]):
 
 
 def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
-    if warm_start is None or not getattr(backend, "warm_start", False):
+    """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None)."""
+    if warm_start is None or not backend.warm_start:
         return None
     check_warm_start(n, m, warm_start)
     w = warm_start.detach()
@@ -175,7 +180,9 @@ def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
     return w.numpy()
 
 
-def _solve_np(theta, state, action, problem, backend, warm_start):
+def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> SmallQP:
+    """The batch's numpy QPs (a shared theta's from its cache); raises :class:`Decline` where the
+    data are not for this path. ``theta (n, p)`` or ``(1, p)``, ``state (n, nx)``, ``action (n, nu)``."""
     th, s, a = _numpy_inputs(theta, state, action)
     if th.shape[0] == 1:
         p = shared_param(th, problem, a is not None)
@@ -188,10 +195,20 @@ def _solve_np(theta, state, action, problem, backend, warm_start):
     else:
         qp = build(th, s, a, problem)
         check_data(qp)
-    warm = _warm(warm_start, qp.n, qp.k.m, backend)
-    out = solve_qp(qp, warm, backend.tol, backend.accept_tol, getattr(backend, "max_iter", 0),
-                   getattr(backend, "c", 1.0), getattr(backend, "use_daqp", True))
-    return qp, out
+    return qp
+
+
+def solve_host(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
+               warm_start: Optional[Tensor] = None):
+    """The batch built on the host and solved by the backend's host entry (``backend.solve_host``):
+    ``(SmallQP, HostSolution)``, or None where the batch is declined (by the build or by the backend).
+    Shapes as in :func:`solve_small`."""
+    try:
+        qp = host_qp(theta, state, action, problem)
+    except Decline:
+        return None
+    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend))
+    return None if sol is None else (qp, sol)
 
 
 def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
@@ -204,11 +221,8 @@ def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem:
         :class:`~torch_rlmpc.solve.MPCResult` (every sample OK, float64 tensors, or theta's
         dtype), or None when the batch needs the torch path (see the module docstring).
     """
-    try:
-        qp, (u, s, lam, mask, res, bound, iters, slack) = _solve_np(theta, state, action, problem, backend, warm_start)
-    except Decline:
-        return None
-    return _result(qp, problem, u, s, lam, mask, res, bound, iters, backend.name == "active", theta.dtype, slack)
+    out = solve_host(theta, state, action, problem, backend, warm_start)
+    return None if out is None else _result(*out, theta.dtype)
 
 
 def lagrangian_jacobian(qp: SmallQP, u: np.ndarray, lam: np.ndarray) -> np.ndarray:
@@ -276,14 +290,14 @@ def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor],
         ``(values (n,), J (n, p), result)`` as the torch route gives them, or None when the batch
         needs the torch path.
     """
-    try:
-        qp, (u, s, lam, mask, res, bound, iters, slack) = _solve_np(theta, state, action, problem, backend, warm_start)
-    except Decline:
+    out = solve_host(theta, state, action, problem, backend, warm_start)
+    if out is None:
         return None
-    result = _result(qp, problem, u, s, lam, mask, res, bound, iters, backend.name == "active", torch.float64, slack)
-    J = torch.from_numpy(lagrangian_jacobian(qp, u, canonical_duals(qp, lam)))
+    qp, sol = out
+    result = _result(qp, sol, torch.float64)
+    J = torch.from_numpy(lagrangian_jacobian(qp, sol.u, canonical_duals(qp, sol.lam)))
     value = result.value
     if theta.dtype != torch.float64:
         value, J = value.to(theta.dtype), J.to(theta.dtype)
-        result = _result(qp, problem, u, s, lam, mask, res, bound, iters, backend.name == "active", theta.dtype, slack)
+        result = _result(qp, sol, theta.dtype)
     return value, J, result

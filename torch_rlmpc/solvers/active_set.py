@@ -18,19 +18,37 @@ Why it is fast in the learning loop: the active set barely changes from one solv
 policy at s_t vs s_{t-1}; Q(s_t, a_t) vs the policy solve that chose a_t), so a warm start from the
 previous active set usually passes the check after one solve instead of ~20 interior point
 iterations. Cold, it starts from the unconstrained solution and typically needs a few iterations.
+
+Two entries, one method: :func:`solve_active` takes a batch of torch QPs
+(:class:`~torch_rlmpc.qp.condensed.MPCQP`), :func:`solve_active_host` the small path's numpy QPs
+(:class:`~torch_rlmpc.qp.small_qp.SmallQP`, :mod:`torch_rlmpc.qp.small`) and either certifies every QP
+of the batch or declines it (None: the torch entry then solves it). They share the active-set rule
+(:func:`~torch_rlmpc.qp.masks.pdas_mask`), the normalisation of a set
+(:func:`~torch_rlmpc.qp.masks.normalise`), the reduced system (:func:`~torch_rlmpc.qp.reduced.system_parts`)
+and the residual (:func:`~torch_rlmpc.qp.residuals.relative_parts`), each written once over an array
+namespace. Not shared yet: the loops' bookkeeping (the torch entry scatters into preallocated
+tensors and hands stragglers on to the interior point; the host entry collects pieces and declines),
+the factorisation (torch's batched solve against numpy's, plus the host's cached Cholesky factors of
+one theta's QP) and the host's one-QP residual on the dense form.
 """
 from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
+from torch_rlmpc.solvers.daqp_backend import daqp_active_sets, daqp_active_sets_host
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
                                 solve_reduced, status_of)
 from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp import small_kkt as host
+from torch_rlmpc.qp.small_kkt import HostSolution
+from torch_rlmpc.qp.small_qp import SmallQP, select_qp
+from torch_rlmpc.qp.tolerances import FAST_ACCEPT
+from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.validation import check_warm_start
 
 
@@ -115,3 +133,75 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         return QPSolution(u=u, sigma=sigma, lam=lam, status=status_of(residual, accept_tol, failed),
                           residual=residual, iterations=iters, fallback=fallback, mask=solved_on, exact=exact,
                           bound=bound)
+
+
+SMALL_TRIES = 1
+"""Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
+goes to DAQP (measured: see the docs/speed.md)."""
+
+
+def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int,
+                      c: float, use_daqp: bool, fallback: bool = True) -> Optional[HostSolution]:
+    """The small-batch host entry: certified exact solutions of every QP of the batch, or None.
+
+    Tries the warm start ``(n, m)`` bool (None: the unconstrained solution), then DAQP's active set
+    (without DAQP: up to ``max_iter`` primal-dual active-set updates). One QP of a cached theta takes
+    the same steps on the factorisations cached per active set
+    (:func:`~torch_rlmpc.qp.small_kkt.solve_on`) and the dense residual. None (the batch declined:
+    the torch entry solves it) where a QP does not pass at ``tol`` or its largest violation exceeds
+    ``FAST_ACCEPT * accept_tol``. ``fallback``: the solution reports a ``fallback (n,)`` mask, as
+    :func:`solve_active`'s does."""
+    n = qp.n
+    mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
+    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
+    idx = None
+    sub = qp
+    iters = 0
+    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
+    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
+    # solves seen before, was measured 9% faster in learning and removed for this reason)
+    for it in range(max(tries, 1)):
+        iters = it + 1
+        u, s, lam, well = host.solve_on(sub, mask)
+        res, num, slack = host.residual(sub, u, s, lam)
+        passed = well & (res <= tol)
+        if host.all_true(passed):
+            pieces.append((idx, (u, s, lam, mask, res, num, slack)))
+            sub = None
+            break
+        if passed.any():
+            go = ~passed
+            at = np.arange(n) if idx is None else idx
+            pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
+            sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
+        if it + 1 < tries:
+            mask = pdas_mask(sub, u, s, lam, c, slack, xp=NP)
+    if sub is not None:
+        if not use_daqp:
+            return None
+        guess, found = daqp_active_sets_host(sub)
+        if not found.all():
+            return None
+        guess = host.normalise(sub, guess)
+        u, s, lam, well = host.solve_on(sub, guess)
+        res, num, slack = host.residual(sub, u, s, lam)
+        if not (well & (res <= tol)).all():
+            return None
+        pieces.append((idx, (u, s, lam, guess, res, num, slack)))
+    u, s, lam, mask, res, num, slack = _gathered(pieces, n)
+    if not host.all_true(num <= FAST_ACCEPT * accept_tol):
+        return None                # the scaled check decides this one (torch path)
+    return HostSolution(u=u, sigma=s, lam=lam, mask=mask, residual=res, bound=num, iterations=iters, slack=slack,
+                        fallback=fallback)
+
+
+def _gathered(pieces, n: int):
+    """The parts of the pieces ``(indices or None, parts)`` placed in batch order: arrays ``(n, ...)``."""
+    if len(pieces) == 1 and pieces[0][0] is None:
+        return pieces[0][1]         # one piece covering the batch in order (always for one QP)
+    out = [np.empty((n,) + p.shape[1:], dtype=p.dtype) for p in pieces[0][1]]
+    for at, parts in pieces:
+        for o, p in zip(out, parts):
+            o[at] = p
+    return out

@@ -2,7 +2,13 @@
 
 Only the active set is taken from DAQP: its solutions are accurate to about 1e-8, and the exact
 solve on its active set (:func:`torch_rlmpc.qp.kkt.solve_on_active_set`) gives values and duals to
-rounding. Used by the ``"daqp"`` backend and by the ``"active"`` backend for its stragglers.
+rounding. Used by the ``"daqp"`` backend and by the ``"active"`` backend for its stragglers, on both
+entries: :func:`daqp_active_sets` for a torch :class:`~torch_rlmpc.qp.condensed.MPCQP` (every row a
+general row of DAQP's), :func:`daqp_active_sets_host` for the small path's numpy
+:class:`~torch_rlmpc.qp.small_qp.SmallQP` (input bounds and slack nonnegativity as DAQP's simple
+bounds, the theta part cached per theta). The two formulations are not one yet: the torch entry's
+dense form holds the bound rows as general rows, and DAQP's active sets (hence the iterates of
+degenerate QPs) differ between them; both end in the same exact solve and the same check.
 """
 from __future__ import annotations
 
@@ -13,7 +19,10 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.qp.kkt import active_mask
-from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.condensed import MPCQP, dense_form, rows_times
+from torch_rlmpc.qp.masks import active_rows
+from torch_rlmpc.qp.small_qp import Consts, SmallQP, dense_of
+from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.qp.tolerances import DAQP_INF
 from torch_rlmpc.validation import dense_chunk, dense_qp_bytes
 
@@ -46,3 +55,76 @@ def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
     uu, ss = qp.split(torch.as_tensor(z, dtype=dt, device=dev))
     mask = active_mask(qp, uu, ss, lam_full)
     return mask, torch.as_tensor(found, device=dev)
+
+
+def _daqp_dense(qp: SmallQP, i: int):
+    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's
+    :class:`~torch_rlmpc.qp.small_qp.Param`):
+    :func:`~torch_rlmpc.qp.condensed.dense_form`'s Hessian and state rows.
+
+    The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
+    general rows (absent ones left out)."""
+    if qp.param is not None and qp.param.daqp is not None:
+        return qp.param.daqp
+    k = qp.k
+    m2 = k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    if qp.param is not None:
+        Hd, Gd = dense_of(qp.param)         # the cached dense form (its zeroed absent rows are not taken)
+    else:
+        pi = 0 if qp.H.shape[0] == 1 else i
+        Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
+        Hd, Gd = Hd[0], Gd[0]
+    Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
+    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
+    out = (Hd, Ad, lower)
+    if qp.param is not None:
+        qp.param.daqp = out
+    return out
+
+
+def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
+    """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
+    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``. The rows whose dual
+    exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's point)."""
+    import daqp
+    k = qp.k
+    n, m2 = qp.n, k.m2
+    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    src, sgn = _daqp_rows(k)
+    mask = np.zeros((n, k.m), dtype=bool)
+    found = np.zeros(n, dtype=bool)
+    inf_s = np.full(m2, DAQP_INF)
+    Gd = dense_of(qp.param)[1] if qp.param is not None else None      # G z in one product (absent rows 0)
+    for i in range(n):
+        Hd, Ad, lower = _daqp_dense(qp, i)
+        upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
+        qd = np.concatenate([qp.q[i], k.w])
+        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
+        if exitflag < 1 or x is None:
+            continue
+        full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
+        Gz = Gd @ x if Gd is not None else rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u],
+                                                       x[None, k.n_u:])[0]
+        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - Gz
+        mask[i] = active_rows(qp, full, slack)
+        found[i] = True
+    return mask, found
+
+
+def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray]:
+    """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
+    present state rows) and its sign: ``(src (m,), sign (m,))``; absent rows read a zero sign."""
+    out = k.__dict__.get("_daqp_rows")
+    if out is None:
+        m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
+        vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+        nvu = int(vu.sum())
+        src, sgn = np.zeros(k.m, dtype=np.int64), np.zeros(k.m)
+        src[:m2][vu], sgn[:m2][vu] = nz + np.arange(nvu), 1.0
+        src[m2:2 * m2][vl], sgn[m2:2 * m2][vl] = nz + nvu + np.arange(int(vl.sum())), 1.0
+        src[2 * m2:3 * m2], sgn[2 * m2:3 * m2] = n_u + np.arange(m2), -1.0
+        src[3 * m2:3 * m2 + n_u], sgn[3 * m2:3 * m2 + n_u] = np.arange(n_u), 1.0
+        src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
+        out = k.__dict__["_daqp_rows"] = (src, sgn)
+    return out

@@ -4,8 +4,11 @@ A backend is a dataclass that owns its settings and declares what it can do:
 
 - ``warm_start``: it uses an active-set guess (``solve(qp, warm_start=mask)``); the others ignore it;
 - ``native_backward``: it has its own backward (``ParametricMPC(differentiate="native")``);
-- ``small_batch``: a small batch that needs no autograd may be solved on the numpy/DAQP path
-  instead (:mod:`torch_rlmpc.qp.small`: the same active-set method and exact solve, the same results);
+- ``small_batch``: a small batch that needs no autograd may be solved on the host path instead
+  (:mod:`torch_rlmpc.qp.small`: numpy and DAQP, the same results), through the backend's host entry
+  ``solve_host(qp, warm_start)`` (a numpy :class:`~torch_rlmpc.qp.small_qp.SmallQP` in, a
+  :class:`~torch_rlmpc.qp.small_kkt.HostSolution` or None out); a backend without one (``solve_host``
+  None, as for any class that defines its own ``_solve`` and no ``solve_host``) is solved by ``solve``;
 - ``dense_qps(problem, n)``: how many QPs of a batch it holds in dense form at once (the memory
   gate, :func:`torch_rlmpc.validation.check_solve_memory`, counts them).
 
@@ -31,18 +34,20 @@ import contextlib
 import io
 import re
 from dataclasses import asdict, dataclass, fields
-from typing import ClassVar, Dict, Mapping, Optional, Type, Union
+from typing import Callable, ClassVar, Dict, Mapping, Optional, Type, Union
 
 import torch
 from torch import Tensor
 
-from torch_rlmpc.solvers.active_set import solve_active
+from torch_rlmpc.solvers.active_set import solve_active, solve_active_host
 from torch_rlmpc.validation import check_warm_start, dense_bytes, dense_chunk
 from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify,
                                 hessian_reason, normalise, polish, relative_residual, solve_reduced, status_of)
 from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.small_kkt import HostSolution
+from torch_rlmpc.qp.small_qp import SmallQP
 
 
 class _KeepGrad(torch.autograd.Function):
@@ -110,6 +115,17 @@ class Backend:
     warm_start: ClassVar[bool] = False
     native_backward: ClassVar[bool] = False
     small_batch: ClassVar[bool] = False
+    solve_host: ClassVar[Optional[Callable]] = None
+    """The small-batch host entry, a method ``solve_host(qp, warm_start=None)``: certified solutions of
+    every QP of a numpy :class:`~torch_rlmpc.qp.small_qp.SmallQP` batch (a
+    :class:`~torch_rlmpc.qp.small_kkt.HostSolution`), or None to leave the batch to :meth:`solve`.
+    None here: no host entry (a class that defines ``_solve`` and not ``solve_host`` gets None too,
+    so that an inherited host entry never stands in for a new algorithm)."""
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "_solve" in cls.__dict__ and "solve_host" not in cls.__dict__:
+            cls.solve_host = None
 
     def __post_init__(self):
         for f in fields(self):
@@ -194,6 +210,11 @@ class ActiveSetBackend(Backend):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
                             warm_start)
 
+    def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
+        """The same method on the host (:func:`~torch_rlmpc.solvers.active_set.solve_active_host`):
+        ``warm_start`` an ``(n, m)`` bool numpy array or None; None where the batch is declined."""
+        return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp)
+
 
 @dataclass
 class IPMBackend(Backend):
@@ -228,6 +249,13 @@ class DAQPBackend(Backend):
             return QPSolution(u=u, sigma=sigma, lam=lam, residual=residual, iterations=0,
                               status=status_of(residual, self.accept_tol, ~(found & ok)), mask=mask,
                               exact=found & ok & well)
+
+    def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
+        """DAQP's active sets on the host (:func:`~torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`),
+        through the active-set method's host loop with no warm start and no active-set update: the
+        unconstrained solution is checked first (it passes where no row is active), DAQP's set solves
+        the rest. None where the batch is declined."""
+        return solve_active_host(qp, None, self.tol, self.accept_tol, 0, 1.0, True, fallback=False)
 
 
 @dataclass
@@ -332,9 +360,9 @@ def register_backend(cls: Type[Backend], *, replace: bool = False) -> Type[Backe
     (returning a :class:`~torch_rlmpc.qp.kkt.QPSolution`; :meth:`Backend.solve` certifies it), a
     ``name`` of letters, digits, ``_`` or ``-`` starting with a letter, bool ``warm_start``,
     ``native_backward`` and ``small_batch`` flags, and settings whose defaults pass its own checks
-    (``cls()`` is built once). ``small_batch`` is for backends whose solutions the numpy/DAQP path
-    of :mod:`torch_rlmpc.qp.small` reproduces (it solves in place of the backend); a backend of
-    one's own leaves it False. ``native_backward`` needs ``solve(..., native_grad=True)``.
+    (``cls()`` is built once). ``small_batch`` lets the host path of :mod:`torch_rlmpc.qp.small`
+    call the backend's host entry ``solve_host`` (see :attr:`Backend.solve_host`) for a small batch
+    without autograd; a backend with ``small_batch`` and no host entry is solved by its ``_solve``. ``native_backward`` needs ``solve(..., native_grad=True)``.
     ``replace`` allows replacing a backend registered before (not a built-in one).
     Raises ValueError naming what is wrong.
     """

@@ -1,22 +1,52 @@
-"""The small path's solves: exact solves on active sets (the reduced system of :mod:`torch_rlmpc.qp.reduced`,
-factorised by numpy and LAPACK), DAQP's active sets, and the loop that certifies a batch or declines it.
+"""The small path's KKT arithmetic on the host: exact solves on active sets (the reduced system of
+:mod:`torch_rlmpc.qp.reduced`, factorised by numpy and LAPACK) and the KKT residual of a point, in numpy.
+
+These are the host forms of :func:`torch_rlmpc.qp.kkt.solve_reduced` and
+:func:`torch_rlmpc.qp.residuals.relative_parts` (the same formulas, written once over an array namespace
+where they can be; the cached factorisations of one theta's QP are the host's own). What iterates
+them is a solver's: the backends' host entries (``solve_host``, :mod:`torch_rlmpc.solvers`) return a
+:class:`HostSolution`.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional
 
 import numpy as np
 
 from torch_rlmpc.qp import masks
-from torch_rlmpc.qp.masks import active_rows, pdas_mask
 from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
                                     system_parts)
-from torch_rlmpc.qp.condensed import dense_form, rows_times
 from torch_rlmpc.qp.residuals import relative_parts
-from torch_rlmpc.qp.small_qp import MASK_CACHE, Consts, Decline, Param, SmallQP, dense_of, select_qp
-from torch_rlmpc.qp.tolerances import DAQP_INF, FAST_ACCEPT
+from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of
 from torch_rlmpc.qp.xp import NP
+
+
+@dataclass
+class HostSolution:
+    """What a backend's small-batch host entry returns: certified exact solutions of every QP of a
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP` batch of n (the host form of
+    :class:`~torch_rlmpc.qp.status.QPSolution`, every sample OK).
+
+    Attributes:
+        u: ``(n, n_u)`` free inputs; sigma: ``(n, m2)`` slacks; lam: ``(n, m)`` duals (not yet canonical).
+        mask: ``(n, m)`` bool, the active set each solution is exact on.
+        residual: ``(n,)`` relative KKT residual; bound: ``(n,)`` its numerator (largest absolute violation).
+        iterations: exact solves of the longest-running sample.
+        slack: ``(n, m)`` ``h - G z`` at the solution.
+        fallback: whether the backend reports a ``fallback (n,)`` mask (all False here), as its torch
+            entry's :class:`~torch_rlmpc.qp.status.QPSolution` does.
+    """
+
+    u: np.ndarray
+    sigma: np.ndarray
+    lam: np.ndarray
+    mask: np.ndarray
+    residual: np.ndarray
+    bound: np.ndarray
+    iterations: int
+    slack: np.ndarray
+    fallback: bool = False
 
 
 def normalise(qp: SmallQP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> np.ndarray:
@@ -210,149 +240,14 @@ def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
-def _daqp_dense(qp: SmallQP, i: int):
-    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's :class:`Param`):
-    :func:`~torch_rlmpc.qp.condensed.dense_form`'s Hessian and state rows.
-
-    The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
-    general rows (absent ones left out)."""
-    if qp.param is not None and qp.param.daqp is not None:
-        return qp.param.daqp
-    k = qp.k
-    m2 = k.m2
-    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-    if qp.param is not None:
-        Hd, Gd = dense_of(qp.param)         # the cached dense form (its zeroed absent rows are not taken)
-    else:
-        pi = 0 if qp.H.shape[0] == 1 else i
-        Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
-        Hd, Gd = Hd[0], Gd[0]
-    Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
-    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
-    out = (Hd, Ad, lower)
-    if qp.param is not None:
-        qp.param.daqp = out
-    return out
-
-
-def _daqp_masks(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
-    """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
-    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``. The rows whose dual
-    exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's point)."""
-    import daqp
-    k = qp.k
-    n, m2 = qp.n, k.m2
-    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-    src, sgn = _daqp_rows(k)
-    mask = np.zeros((n, k.m), dtype=bool)
-    found = np.zeros(n, dtype=bool)
-    inf_s = np.full(m2, DAQP_INF)
-    Gd = dense_of(qp.param)[1] if qp.param is not None else None      # G z in one product (absent rows 0)
-    for i in range(n):
-        Hd, Ad, lower = _daqp_dense(qp, i)
-        upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
-        qd = np.concatenate([qp.q[i], k.w])
-        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
-        if exitflag < 1 or x is None:
-            continue
-        full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
-        Gz = Gd @ x if Gd is not None else rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u],
-                                                       x[None, k.n_u:])[0]
-        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - Gz
-        mask[i] = active_rows(qp, full, slack)
-        found[i] = True
-    return mask, found
-
-
-def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray]:
-    """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
-    present state rows) and its sign: ``(src (m,), sign (m,))``; absent rows read a zero sign."""
-    out = k.__dict__.get("_daqp_rows")
-    if out is None:
-        m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
-        vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-        nvu = int(vu.sum())
-        src, sgn = np.zeros(k.m, dtype=np.int64), np.zeros(k.m)
-        src[:m2][vu], sgn[:m2][vu] = nz + np.arange(nvu), 1.0
-        src[m2:2 * m2][vl], sgn[m2:2 * m2][vl] = nz + nvu + np.arange(int(vl.sum())), 1.0
-        src[2 * m2:3 * m2], sgn[2 * m2:3 * m2] = n_u + np.arange(m2), -1.0
-        src[3 * m2:3 * m2 + n_u], sgn[3 * m2:3 * m2 + n_u] = np.arange(n_u), 1.0
-        src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
-        out = k.__dict__["_daqp_rows"] = (src, sgn)
-    return out
-
-
-SMALL_TRIES = 1
-"""Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
-goes to DAQP (measured: see the docs/speed.md)."""
-
-
-def solve_qp(qp: SmallQP, warm: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int, c: float,
-             use_daqp: bool):
-    """Certified exact solutions of every QP of the batch, or :class:`Decline`.
-
-    Tries the warm start (or the unconstrained solution), then DAQP's active set (without DAQP: up
-    to ``max_iter`` primal-dual active-set updates). One QP of a cached theta takes the same steps on
-    the factorisations cached per active set (:func:`solve_on`) and the dense residual.
-    Returns ``(u, sigma, lam, mask, residual, bound, iterations, slack)``."""
-    n = qp.n
-    mask = normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm is None else warm)
-    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
-    pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
-    idx = None
-    sub = qp
-    iters = 0
-    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
-    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
-    # solves seen before, was measured 9% faster in learning and removed for this reason)
-    for it in range(max(tries, 1)):
-        iters = it + 1
-        u, s, lam, well = solve_on(sub, mask)
-        res, num, slack = _residual(sub, u, s, lam)
-        passed = well & (res <= tol)
-        if _all(passed):
-            pieces.append((idx, (u, s, lam, mask, res, num, slack)))
-            sub = None
-            break
-        if passed.any():
-            go = ~passed
-            at = np.arange(n) if idx is None else idx
-            pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
-            sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
-        if it + 1 < tries:
-            mask = pdas_mask(sub, u, s, lam, c, slack, xp=NP)
-    if sub is not None:
-        if not use_daqp:
-            raise Decline
-        guess, found = _daqp_masks(sub)
-        if not found.all():
-            raise Decline
-        guess = normalise(sub, guess)
-        u, s, lam, well = solve_on(sub, guess)
-        res, num, slack = _residual(sub, u, s, lam)
-        if not (well & (res <= tol)).all():
-            raise Decline
-        pieces.append((idx, (u, s, lam, guess, res, num, slack)))
-    if len(pieces) == 1 and pieces[0][0] is None:
-        out = pieces[0][1]          # one piece covering the batch in order (always for one QP)
-    else:
-        out = [np.empty((n,) + p.shape[1:], dtype=p.dtype) for p in pieces[0][1]]
-        for at, parts in pieces:
-            for o, p in zip(out, parts):
-                o[at] = p
-    u, s, lam, mask, res, num, slack = out
-    if not _all(num <= FAST_ACCEPT * accept_tol):
-        raise Decline              # the scaled check decides this one (torch path)
-    return u, s, lam, mask, res, num, iters, slack
-
-
-def _all(b: np.ndarray) -> bool:
+def all_true(b: np.ndarray) -> bool:
     """``b.all()`` for a (n,) bool array, without numpy's reduction machinery for one QP (its hot loop)."""
     return bool(b[0]) if b.shape[0] == 1 else bool(b.all())
 
 
-def _residual(qp: SmallQP, u, s, lam):
-    """:func:`torch_rlmpc.qp.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`)."""
+def residual(qp: SmallQP, u, s, lam):
+    """:func:`torch_rlmpc.qp.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`):
+    ``(res (n,), numerator (n,), slack (n, m))`` of ``u (n, n_u)``, ``s (n, m2)``, ``lam (n, m)``."""
     if qp.n == 1 and qp.param is not None:
         res, num, slack = _one_residual(qp, u[0], s[0], lam[0])
         return np.array([res]), np.array([num]), slack[None]
