@@ -55,7 +55,7 @@ def test_a_solve_just_over_the_gate_with_its_dense_form_is_refused_before_buildi
     def built(*a, **k):
         raise AssertionError("a QP was built")
     monkeypatch.setattr("torch_rlmpc.solve.build_qp", built)
-    monkeypatch.setattr("torch_rlmpc.qp.small.solve_small", built)
+    monkeypatch.setattr("torch_rlmpc.solve.solve_small", built)
     raises_one_line(ValueError, r"the solve of 1 problem\(s\) .* for the dense form of 1 QP\(s\), over the limit",
                     lambda: m(S1))
 
@@ -138,13 +138,13 @@ def test_load_state_dict_refuses_non_finite_parameters_as_set_theta_does(bad):
 @pytest.mark.parametrize("states", [[[0.5, 0.0]], [[1.5, -0.3]], [[0.5, 0.0], [1.5, -0.3], [-2.0, 1.0]]],
                          ids=["one", "one-violating", "three"])
 def test_j_q_at_horizon_1_on_the_small_path_matches_autograd_and_finite_differences(monkeypatch, states):
-    import torch_rlmpc.qp.small as small
+    import torch_rlmpc.jacobians as jacobians
     m = ParametricMPC(dataclasses.replace(PB, horizon=1), f=[0.1, -0.2, 0.3], b=[0.01, -0.02], **AB)
     s = torch.tensor(states, dtype=torch.float64)
     a = torch.linspace(-0.7, 0.9, s.shape[0], dtype=torch.float64)[:, None]
     calls = []
-    real = small.value_jacobian_small
-    monkeypatch.setattr(small, "value_jacobian_small", lambda *x, **k: calls.append(1) or real(*x, **k))
+    real = jacobians.value_jacobian_small
+    monkeypatch.setattr(jacobians, "value_jacobian_small", lambda *x, **k: calls.append(1) or real(*x, **k))
     q, J, res = m.jacobian(s, a)
     assert calls and bool((res.status == 0).all())                 # the small path, every sample OK
     q_ag, J_ag, _ = m.jacobian(s, a, method="autograd")

@@ -1,8 +1,8 @@
 """The package's shape, read from the source with ``ast`` (nothing is imported): no import cycle
 among the project's modules, no file or function too long, and the layers only import downwards.
 
-Layers (bottom to top): problem -> qp -> solvers -> layer (mpc, functional, jacobians, result) ->
-learning -> cases. The rules are data (``LAYER_RULES``), keyed by folder or module: a module in a
+Layers (bottom to top): problem -> qp -> solvers -> layer (mpc, solve, functional, jacobians, result,
+presets) -> learning -> cases. The rules are data (``LAYER_RULES``), keyed by folder or module: a module in a
 folder that no rule names is unconstrained, so the checks run on the flat layout as well as on the
 layered one. ``KNOWN_*`` list today's offenders by module basename (so they match in either layout):
 a new offender fails, and so does an entry that no longer offends (delete it when it is fixed).
@@ -21,11 +21,15 @@ MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 100
 
 # importer prefix -> forbidden import prefixes (a prefix matches the module itself and what is under it)
+THE_LAYER = tuple(f"torch_rlmpc.{m}" for m in ("mpc", "solve", "functional", "jacobians", "result", "presets"))
+"""The module layer: what the user calls (ParametricMPC, the functional API, the results it returns)."""
+
 LAYER_RULES: Dict[str, Tuple[str, ...]] = {
     "torch_rlmpc": ("experiments",),
-    "torch_rlmpc.qp": ("torch_rlmpc.solvers", "torch_rlmpc.learning", "torch_rlmpc.cases"),
-    "torch_rlmpc.solvers": ("torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.mpc",
-                            "torch_rlmpc.functional", "torch_rlmpc.jacobians"),
+    # qp/ builds the QPs and checks KKT points; solvers/ solves them (reached from qp only through
+    # a backend object handed in, never by an import)
+    "torch_rlmpc.qp": ("torch_rlmpc.solvers", "torch_rlmpc.learning", "torch_rlmpc.cases") + THE_LAYER,
+    "torch_rlmpc.solvers": ("torch_rlmpc.learning", "torch_rlmpc.cases") + THE_LAYER,
     **{f"torch_rlmpc.{m}": ("torch_rlmpc.learning", "torch_rlmpc.cases")
        for m in ("mpc", "functional", "jacobians", "result")},
     "torch_rlmpc.learning": ("torch_rlmpc.cases",),

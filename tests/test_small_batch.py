@@ -24,8 +24,8 @@ from .test_layer_trust import _theta
 from torch_rlmpc import LinearMPCProblem, ParametricMPC, SolveStatus, get_backend
 from torch_rlmpc.qp import kkt, small
 from torch_rlmpc.cases import pointmass as pm
-from torch_rlmpc.solve import solve_mpc
-from torch_rlmpc.jacobians import value_jacobian
+from torch_rlmpc.solve import solve_mpc, solve_small
+from torch_rlmpc.jacobians import value_jacobian, value_jacobian_small
 
 TOL = 1e-9
 POINTMASS = LinearMPCProblem(**pm.problem_kwargs())
@@ -93,7 +93,7 @@ def compare(pb, theta, state, action=None, backend="active", warm=None, expect_s
     with torch.no_grad():
         ref = solve_mpc(T, state, action, pb, be, warm_start=warm, small_batch=False)
         got = solve_mpc(T, state, action, pb, be, warm_start=warm, small_batch=True)
-        direct = small.solve_small(T, state, action, pb, be, warm)
+        direct = solve_small(T, state, action, pb, be, warm)
     if expect_small is not None:
         assert (direct is not None) == expect_small, "the small path declined" if expect_small else "not declined"
     agree = got.status == ref.status
@@ -248,7 +248,7 @@ def test_dispatch_rule():
     autograd, a larger batch, or an ipm/qpth backend: the torch path (same results either way)."""
     mpc = ParametricMPC()
     s = random_states(3, 2)
-    Small = type(small.solve_small(mpc.theta().detach()[None], s[:1], None, PROBLEM, mpc.backend))
+    Small = type(solve_small(mpc.theta().detach()[None], s[:1], None, PROBLEM, mpc.backend))
     with torch.no_grad():
         assert isinstance(mpc(s), Small)
         assert isinstance(ParametricMPC(backend="daqp")(s), Small)
@@ -322,7 +322,7 @@ def test_jacobian_matches_the_lagrangian_route(name, pb, theta, with_action):
     assert torch.equal(r0.status, r1.status)
     _close(v1, v0, "values")
     _close(J1, J0, "J_Q")
-    assert small.value_jacobian_small(T, s, a, pb, get_backend("active")) is not None
+    assert value_jacobian_small(T, s, a, pb, get_backend("active")) is not None
 
 
 def test_jacobian_of_the_kink_and_per_sample_thetas():
@@ -333,7 +333,7 @@ def test_jacobian_of_the_kink_and_per_sample_thetas():
     for a in (pi.action, None):
         v0, J0, _ = value_jacobian(th, s, a, PROBLEM, "active", small_batch=False)
         v1, J1, _ = value_jacobian(th, s, a, PROBLEM, "active", small_batch=True)
-        direct = small.value_jacobian_small(th, s, a, PROBLEM, get_backend("active"))
+        direct = value_jacobian_small(th, s, a, PROBLEM, get_backend("active"))
         assert direct is not None, "the numpy path declined: the test would compare torch with torch"
         assert torch.equal(direct[1], J1), "value_jacobian(small_batch=True) did not return the numpy path's J_Q"
         _close(J1, J0, "J_Q")

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from torch_rlmpc.qp import small
 from torch_rlmpc.solvers.registry import Backend, get_backend, solve
-from torch_rlmpc.solve import COMPUTE_DTYPE, build_checked, compute_dtype, mpc_result, solve_mpc
+from torch_rlmpc.solve import COMPUTE_DTYPE, build_checked, compute_dtype, host_result, mpc_result, solve_mpc
 from torch_rlmpc.qp.kkt import SolveStatus
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import predict
@@ -49,7 +49,7 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
     be = get_backend(backend)
     if method == "lagrangian" and small.routes_small(theta.shape[0], theta.device, be, problem, False, small_batch):
         compute_dtype(theta.dtype)
-        out = small.value_jacobian_small(theta, state, action, problem, be, warm_start)
+        out = value_jacobian_small(theta, state, action, problem, be, warm_start)
         if out is not None:
             return out
     backend = be
@@ -117,3 +117,26 @@ def model_jacobian_autograd(theta: Tensor, x: Tensor, u: Tensor, problem: Linear
     def one(th, xi, ui):
         return predict(th, xi.unsqueeze(0), ui.unsqueeze(0), problem)[0]
     return torch.func.vmap(torch.func.jacrev(one))(theta, x, u)
+
+
+def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
+                         backend, warm_start: Optional[Tensor] = None):
+    """The small-batch path of :func:`torch_rlmpc.jacobians.value_jacobian` (the Lagrangian route).
+
+    Args:
+        theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
+    Returns:
+        ``(values (n,), J (n, p), result)`` as the torch route gives them, or None when the batch
+        needs the torch path.
+    """
+    out = small.solve_host(theta, state, action, problem, backend, warm_start)
+    if out is None:
+        return None
+    qp, sol = out
+    result = host_result(qp, sol, torch.float64)
+    J = torch.from_numpy(small.lagrangian_jacobian(qp, sol.u, small.canonical_duals(qp, sol.lam)))
+    value = result.value
+    if theta.dtype != torch.float64:
+        value, J = value.to(theta.dtype), J.to(theta.dtype)
+        result = host_result(qp, sol, theta.dtype)
+    return value, J, result

@@ -1,7 +1,7 @@
 """What a solve returns: :class:`MPCResult`, and :class:`LazyResult`, the small path's form of it.
 
-Its own module so that both paths (:mod:`torch_rlmpc.solve` and :mod:`torch_rlmpc.qp.small`)
-import it without importing each other.
+Its own module, the layer's data: :func:`torch_rlmpc.solve.mpc_result` assembles the torch path's
+results and :func:`torch_rlmpc.solve.host_result` the small (host) path's.
 """
 from __future__ import annotations
 

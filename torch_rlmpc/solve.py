@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Optional, Tuple, Union
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -16,8 +17,13 @@ from torch_rlmpc.qp import small
 from torch_rlmpc.solvers.registry import Backend, get_backend, solve
 from torch_rlmpc.qp.kkt import FailureReason, QPSolution, SolveStatus
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import MPCQP, build_qp, data_finite, s_psd_matrix
-from torch_rlmpc.result import MPCResult
+from torch_rlmpc.qp.condensed import (MPCQP, build_qp, data_finite, inputs_of, objective_of, s_psd_matrix,
+                                      slacks_of, trajectory_of)
+from torch_rlmpc.qp.masks import active_rows
+from torch_rlmpc.qp.small_kkt import HostSolution
+from torch_rlmpc.qp.small_qp import SmallQP
+from torch_rlmpc.qp.xp import NP
+from torch_rlmpc.result import LazyResult, MPCResult
 from torch_rlmpc.qp.tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
 
 COMPUTE_DTYPE = torch.float64
@@ -63,6 +69,67 @@ def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem,
     residual = sol.residual if dtype is None else sol.residual.to(dtype)
     return MPCResult(value=value, action=inputs[:, 0, :], states=states, inputs=inputs, slacks=slacks,
                      status=status, residual=residual, qp=qp, solution=sol, reason=sol.reason)
+
+
+def _t(a: np.ndarray, n: Optional[int] = None) -> Tensor:
+    """``a (k, ...)`` as a tensor (no copy where contiguous), expanded to batch n where given."""
+    t = torch.from_numpy(np.ascontiguousarray(a))
+    return t.expand(n, *t.shape[1:]) if (n is not None and t.shape[0] != n) else t
+
+
+def _theta_tensors(qp: SmallQP, n: int):
+    """``H, T, Tfull`` as tensors of batch n (a shared theta's made once)."""
+    p = qp.param
+    if p is None:
+        return _t(qp.H, n), _t(qp.T, n), _t(qp.Tfull, n)
+    if p.tensors is None:
+        p.tensors = (_t(qp.H), _t(qp.T), _t(qp.Tfull))
+    return tuple(t.expand(n, *t.shape[1:]) for t in p.tensors)
+
+
+def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype) -> LazyResult:
+    """The :class:`~torch_rlmpc.result.LazyResult` of the host path's certified solutions (every sample
+    OK, batch n = ``qp.n``): :func:`mpc_result` for a :class:`~torch_rlmpc.qp.small_kkt.HostSolution`.
+
+    Value, action, inputs, status, residual, reason and the active set are made at once; the
+    predicted states, slacks, the QP and the raw solution when first read (the same tensors the
+    batched path gives, made only for a caller that reads them)."""
+    k = qp.k
+    n = qp.n
+    u, sigma, slack = sol.u, sol.sigma, sol.slack
+    lam = small.canonical_duals(qp, sol.lam)
+    active = active_rows(qp, lam, slack)
+    value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
+    inputs = _t(inputs_of(NP, u, qp.action, k.nu))
+    value_t, res_t = _t(value), _t(sol.residual)
+    if dtype != torch.float64:
+        inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
+    zeros_i = torch.zeros(n, dtype=torch.int64)
+    return LazyResult(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
+                      reason=zeros_i, active_cache=_t(active), make=_lazy_parts,
+                      args=(qp, u, sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback, dtype))
+
+
+def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):
+    """``(states, slacks, MPCQP, QPSolution)`` of a :class:`~torch_rlmpc.result.LazyResult`."""
+    k = qp.k
+    n = qp.n
+    states = trajectory_of(qp.c, qp.Tfull, u)
+    sl = slacks_of(NP, sigma, k.bounded, k.N, k.nx)
+    H_t, T_t, Tfull_t = _theta_tensors(qp, n)
+    w_t, ub_t, lb_t = k.tensors
+    tq = MPCQP(H=H_t, q=_t(qp.q), w=w_t.expand(n, -1), rho=k.rho, const=_t(qp.const), T=T_t,
+               hu=_t(qp.hu), hl=_t(qp.hl), ub=ub_t, lb=lb_t, layout=k.layout, c=_t(qp.c),
+               Tfull=Tfull_t, bounded=k.bounded, nu_step=k.nu,
+               fixed_action=None if qp.action is None else _t(qp.action))
+    zeros_i = torch.zeros(n, dtype=torch.int64)
+    sol = QPSolution(u=_t(u), sigma=_t(sigma), lam=_t(lam), status=zeros_i, residual=_t(residual),
+                     iterations=iters, fallback=torch.zeros(n, dtype=torch.bool) if fallback else None,
+                     reason=zeros_i.clone(), mask=_t(mask), exact=torch.ones(n, dtype=torch.bool), bound=_t(bound))
+    states_t, slacks_t = _t(states), _t(sl)
+    if dtype != torch.float64:
+        states_t, slacks_t = states_t.to(dtype), slacks_t.to(dtype)
+    return states_t, slacks_t, tq, sol
 
 
 def s_reason(theta: Tensor, problem: LinearMPCProblem) -> Tensor:
@@ -133,10 +200,24 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
     be = get_backend(backend)
     if small.routes_small(theta.shape[0], theta.device, be, problem, needs_grad, small_batch):
         compute_dtype(theta.dtype)
-        res = small.solve_small(theta, state, action, problem, be, warm_start)
+        res = solve_small(theta, state, action, problem, be, warm_start)
         if res is not None:
             return res
     qp, reason, _, _, _ = build_checked(theta, state, action, problem, needs_grad)
     sol = solve(qp, be, differentiable=needs_grad, native_grad=(differentiate == "native"),
                 warm_start=warm_start, reason=reason)
     return mpc_result(qp, sol, problem, None if out_dtype == COMPUTE_DTYPE else out_dtype)
+
+
+def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
+                warm_start: Optional[Tensor] = None):
+    """The small-batch path of :func:`torch_rlmpc.solve.solve_mpc` (same arguments, no autograd).
+
+    Args:
+        theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
+    Returns:
+        :class:`~torch_rlmpc.result.LazyResult` (every sample OK, float64 tensors, or theta's
+        dtype), or None when the batch needs the torch path (see :mod:`torch_rlmpc.qp.small`).
+    """
+    out = small.solve_host(theta, state, action, problem, backend, warm_start)
+    return None if out is None else host_result(*out, theta.dtype)

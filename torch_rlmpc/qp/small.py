@@ -17,35 +17,37 @@ whole batch on the torch path, which owns every other status. Values, actions, d
 are then those of the torch path (the same unique solution of a strictly convex QP with independent
 active rows; tests compare them to 1e-9).
 
-J_Q (:func:`value_jacobian_small`) is the Lagrangian sensitivity of the *uncondensed* problem, with
+J_Q (:func:`lagrangian_jacobian`) is the Lagrangian sensitivity of the *uncondensed* problem, with
 the costates of the dynamics from a backward recursion: ``dL/dtheta`` of the condensed Lagrangian
 equals it for any primal-dual point (the costates zero the state derivative of the uncondensed
 Lagrangian, which is the condensed one where the dynamics hold), so it equals the torch route's
 autograd of the condensed Lagrangian to rounding.
 
 Modules: :mod:`torch_rlmpc.qp.small_qp` builds the numpy QPs (and caches a shared theta's),
-:mod:`torch_rlmpc.qp.small_solve` solves and certifies them; this module decides the path, converts
-the inputs and returns the result. The arithmetic they share with the torch path (the condensed
-build, the reduced KKT system, the residuals, the mask rule, the canonical duals, the data checks,
-every tolerance) is written once over an array namespace (:mod:`torch_rlmpc.qp.xp`).
+:mod:`torch_rlmpc.qp.small_kkt` solves them exactly on an active set and checks them; the backend's
+host entry (``backend.solve_host``: :func:`torch_rlmpc.solvers.active_set.solve_active_host`, DAQP's
+:func:`torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`) iterates those and certifies the batch
+or declines it; this module decides the path, converts the inputs, calls the backend
+(:func:`solve_host`) and gives J_Q; :func:`torch_rlmpc.solve.solve_small` and
+:func:`torch_rlmpc.jacobians.value_jacobian_small` return the results. The arithmetic shared with the
+torch path (the condensed build, the reduced KKT system, the residuals, the mask rule, the canonical
+duals, the data checks, every tolerance) is written once over an array namespace (:mod:`torch_rlmpc.qp.xp`).
 
 When it is used (:func:`eligible`): no autograd needed, a CPU batch of at most
 :data:`SMALL_BATCH_MAX` problems and :data:`SMALL_WORK_MAX` free inputs in all, a backend that
-declares ``small_batch`` (``active``, ``daqp``).
+declares ``small_batch`` and has a host entry (``active``, ``daqp``; :func:`has_host_entry`).
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from torch_rlmpc.qp.kkt import QPSolution
-from torch_rlmpc.qp.masks import active_rows, canonical_lam
+from torch_rlmpc.qp.masks import canonical_lam
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import MPCQP, inputs_of, objective_of, slacks_of, trajectory_of
-from torch_rlmpc.result import LazyResult
+from torch_rlmpc.qp.condensed import inputs_of, trajectory_of
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
@@ -96,65 +98,6 @@ def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
     return canonical_lam(qp, lam, BOUND_TOL, NP)
 
 
-def _t(a: np.ndarray, n: Optional[int] = None) -> Tensor:
-    t = torch.from_numpy(np.ascontiguousarray(a))
-    return t.expand(n, *t.shape[1:]) if (n is not None and t.shape[0] != n) else t
-
-
-def _theta_tensors(qp: SmallQP, n: int):
-    """``H, T, Tfull`` as tensors of batch n (a shared theta's made once)."""
-    p = qp.param
-    if p is None:
-        return _t(qp.H, n), _t(qp.T, n), _t(qp.Tfull, n)
-    if p.tensors is None:
-        p.tensors = (_t(qp.H), _t(qp.T), _t(qp.Tfull))
-    return tuple(t.expand(n, *t.shape[1:]) for t in p.tensors)
-
-
-def _result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype):
-    """The :class:`~torch_rlmpc.result.LazyResult` of certified solutions (every sample OK).
-
-    Value, action, inputs, status, residual, reason and the active set are made at once; the
-    predicted states, slacks, the QP and the raw solution when first read (the same tensors the
-    batched path gives, made only for a caller that reads them)."""
-    k = qp.k
-    n = qp.n
-    u, sigma, slack = sol.u, sol.sigma, sol.slack
-    lam = canonical_duals(qp, sol.lam)
-    active = active_rows(qp, lam, slack)
-    value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
-    inputs = _t(inputs_of(NP, u, qp.action, k.nu))
-    value_t, res_t = _t(value), _t(sol.residual)
-    if dtype != torch.float64:
-        inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
-    zeros_i = torch.zeros(n, dtype=torch.int64)
-    return LazyResult(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
-                      reason=zeros_i, active_cache=_t(active), make=_lazy_parts,
-                      args=(qp, u, sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback, dtype))
-
-
-def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):
-    """``(states, slacks, MPCQP, QPSolution)`` of a :class:`~torch_rlmpc.result.LazyResult`."""
-    k = qp.k
-    n = qp.n
-    states = trajectory_of(qp.c, qp.Tfull, u)
-    sl = slacks_of(NP, sigma, k.bounded, k.N, k.nx)
-    H_t, T_t, Tfull_t = _theta_tensors(qp, n)
-    w_t, ub_t, lb_t = k.tensors
-    tq = MPCQP(H=H_t, q=_t(qp.q), w=w_t.expand(n, -1), rho=k.rho, const=_t(qp.const), T=T_t,
-               hu=_t(qp.hu), hl=_t(qp.hl), ub=ub_t, lb=lb_t, layout=k.layout, c=_t(qp.c),
-               Tfull=Tfull_t, bounded=k.bounded, nu_step=k.nu,
-               fixed_action=None if qp.action is None else _t(qp.action))
-    zeros_i = torch.zeros(n, dtype=torch.int64)
-    sol = QPSolution(u=_t(u), sigma=_t(sigma), lam=_t(lam), status=zeros_i, residual=_t(residual),
-                     iterations=iters, fallback=torch.zeros(n, dtype=torch.bool) if fallback else None,
-                     reason=zeros_i.clone(), mask=_t(mask), exact=torch.ones(n, dtype=torch.bool), bound=_t(bound))
-    states_t, slacks_t = _t(states), _t(sl)
-    if dtype != torch.float64:
-        states_t, slacks_t = states_t.to(dtype), slacks_t.to(dtype)
-    return states_t, slacks_t, tq, sol
-
-
 def _np(t: Tensor) -> np.ndarray:
     t = t.detach()
     if t.dtype != torch.float64:
@@ -199,30 +142,16 @@ def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Lin
 
 
 def solve_host(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
-               warm_start: Optional[Tensor] = None):
+               warm_start: Optional[Tensor] = None) -> Optional[Tuple[SmallQP, HostSolution]]:
     """The batch built on the host and solved by the backend's host entry (``backend.solve_host``):
     ``(SmallQP, HostSolution)``, or None where the batch is declined (by the build or by the backend).
-    Shapes as in :func:`solve_small`."""
+    ``theta (n, p)``, ``state (n, nx)``, ``action (n, nu)`` or None, ``warm_start (n, m)`` bool or None."""
     try:
         qp = host_qp(theta, state, action, problem)
     except Decline:
         return None
     sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend))
     return None if sol is None else (qp, sol)
-
-
-def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
-                warm_start: Optional[Tensor] = None):
-    """The small-batch path of :func:`torch_rlmpc.solve.solve_mpc` (same arguments, no autograd).
-
-    Args:
-        theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
-    Returns:
-        :class:`~torch_rlmpc.solve.MPCResult` (every sample OK, float64 tensors, or theta's
-        dtype), or None when the batch needs the torch path (see the module docstring).
-    """
-    out = solve_host(theta, state, action, problem, backend, warm_start)
-    return None if out is None else _result(*out, theta.dtype)
 
 
 def lagrangian_jacobian(qp: SmallQP, u: np.ndarray, lam: np.ndarray) -> np.ndarray:
@@ -278,26 +207,3 @@ def lagrangian_jacobian(qp: SmallQP, u: np.ndarray, lam: np.ndarray) -> np.ndarr
     J[:, sl["x_ub"]] = xub
     J[:, sl["x_lb"]] = xlb
     return J
-
-
-def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
-                         backend, warm_start: Optional[Tensor] = None):
-    """The small-batch path of :func:`torch_rlmpc.jacobians.value_jacobian` (the Lagrangian route).
-
-    Args:
-        theta: ``(n, p)``; state: ``(n, nx)``; action: ``(n, nu)`` or None; warm_start: ``(n, m)`` bool or None.
-    Returns:
-        ``(values (n,), J (n, p), result)`` as the torch route gives them, or None when the batch
-        needs the torch path.
-    """
-    out = solve_host(theta, state, action, problem, backend, warm_start)
-    if out is None:
-        return None
-    qp, sol = out
-    result = _result(qp, sol, torch.float64)
-    J = torch.from_numpy(lagrangian_jacobian(qp, sol.u, canonical_duals(qp, sol.lam)))
-    value = result.value
-    if theta.dtype != torch.float64:
-        value, J = value.to(theta.dtype), J.to(theta.dtype)
-        result = _result(qp, sol, theta.dtype)
-    return value, J, result
