@@ -5,8 +5,9 @@ Everything here is a pure function of an :class:`~torch_rlmpc.qp.condensed.MPCQP
 - :func:`kkt_residual` checks a point on the problem's own scale (it decides statuses);
   :func:`relative_residual` is the solvers' cheaper, scale-free stopping measure.
 - :func:`solve_on_active_set` solves the QP *exactly* with a given set of rows held active. It is the
-  only KKT solve of the library: the ``"active"`` backend iterates it, :func:`refine` applies it to
-  another backend's point, :func:`certify` decides every backend's final status with it, and
+  only KKT solve of the library: the ``"active"`` backend iterates it, the interior point re-solves
+  its own point with it (:func:`torch_rlmpc.solvers.ipm.refine_on_active_set`), :func:`certify`
+  decides every backend's final status with it, and
   :func:`polish` runs it with autograd on, which makes any backend's solution differentiable (its
   derivative is the implicit-function derivative of the QP's solution).
 - :func:`reduce_active_set` makes a degenerate active set (linearly dependent rows) well-posed.
@@ -42,24 +43,6 @@ from torch_rlmpc.qp.residuals import amax, kkt_residual, mask_rows, relative_par
 from torch_rlmpc.qp.status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolveError, MPCSolveWarning, QPSolution,
                                    SolveStatus, describe_failures, status_of)
 from torch_rlmpc.qp.tolerances import BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL  # noqa: F401
-
-
-def refine(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, residual: Tensor, with_mask: bool = False):
-    """Re-solve exactly on the active set of a primal-dual point; keep it where the KKT residual drops.
-
-    ``residual`` and the result's residual are :func:`relative_residual` values.
-    Returns ``(u, sigma, lam, residual)`` (new tensors, same shapes), and with ``with_mask`` also
-    ``(mask (n, m), exact (n,))``: the active set and where the kept point is its well-posed exact solution.
-    """
-    with torch.no_grad():
-        mask = normalise(qp, active_mask(qp, u, sigma, lam))
-        uu, ss, ll, ok, well = solve_reduced(qp, mask)
-        res = relative_residual(qp, uu, ss, ll)
-        better = ok & (res < residual)
-        b = better.unsqueeze(-1)
-        out = (torch.where(b, uu, u), torch.where(b, ss, sigma), torch.where(b, ll, lam),
-               torch.where(better, res, residual))
-        return out + (mask, better & well) if with_mask else out
 
 
 def hessian_reason(qp: MPCQP) -> Tensor:

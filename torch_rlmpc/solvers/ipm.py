@@ -12,8 +12,28 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torch_rlmpc.qp.kkt import QPSolution, refine as refine_on_active_set, relative_residual, status_of
+from torch_rlmpc.qp.kkt import QPSolution, active_mask, normalise, relative_residual, solve_reduced, status_of
 from torch_rlmpc.qp.condensed import MPCQP
+
+
+def refine_on_active_set(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, residual: Tensor,
+                         with_mask: bool = False):
+    """Re-solve exactly on the active set of a primal-dual point; keep it where the KKT residual drops.
+
+    ``u (n, n_u)``, ``sigma (n, m2)``, ``lam (n, m)``; ``residual (n,)`` and the result's residual are
+    :func:`~torch_rlmpc.qp.kkt.relative_residual` values.
+    Returns ``(u, sigma, lam, residual)`` (new tensors, same shapes), and with ``with_mask`` also
+    ``(mask (n, m), exact (n,))``: the active set and where the kept point is its well-posed exact solution.
+    """
+    with torch.no_grad():
+        mask = normalise(qp, active_mask(qp, u, sigma, lam))
+        uu, ss, ll, ok, well = solve_reduced(qp, mask)
+        res = relative_residual(qp, uu, ss, ll)
+        better = ok & (res < residual)
+        b = better.unsqueeze(-1)
+        out = (torch.where(b, uu, u), torch.where(b, ss, sigma), torch.where(b, ll, lam),
+               torch.where(better, res, residual))
+        return out + (mask, better & well) if with_mask else out
 
 
 def _max_step(v: Tensor, dv: Tensor) -> Tensor:

@@ -362,7 +362,8 @@ def register_backend(cls: Type[Backend], *, replace: bool = False) -> Type[Backe
     ``native_backward`` and ``small_batch`` flags, and settings whose defaults pass its own checks
     (``cls()`` is built once). ``small_batch`` lets the host path of :mod:`torch_rlmpc.qp.small`
     call the backend's host entry ``solve_host`` (see :attr:`Backend.solve_host`) for a small batch
-    without autograd; a backend with ``small_batch`` and no host entry is solved by its ``_solve``. ``native_backward`` needs ``solve(..., native_grad=True)``.
+    without autograd; a backend with ``small_batch`` and no host entry is solved by its ``_solve``.
+    ``native_backward`` needs ``solve(..., native_grad=True)``.
     ``replace`` allows replacing a backend registered before (not a built-in one).
     Raises ValueError naming what is wrong.
     """
