@@ -42,7 +42,8 @@ from torch_rlmpc.qp.reduced import (Factors, System, probe, reduce_active_set, s
 from torch_rlmpc.qp.residuals import amax, kkt_residual, mask_rows, relative_parts, relative_residual  # noqa: F401
 from torch_rlmpc.qp.status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolveError, MPCSolveWarning, QPSolution,
                                    SolveStatus, describe_failures, status_of)
-from torch_rlmpc.qp.tolerances import BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL  # noqa: F401
+from torch_rlmpc.qp.tolerances import (BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL,  # noqa: F401
+                                        fast_accepts)
 
 
 def hessian_reason(qp: MPCQP) -> Tensor:
@@ -141,7 +142,7 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
             # fast path: an exact active-set solution has complementarity to rounding by construction,
             # and its largest absolute violation bounds every other term of the scaled check (whose
             # denominators are at least 1): no need to compute the latter
-            fast = exact & (pre == 0) & (sol.bound <= FAST_ACCEPT * accept_tol)
+            fast = exact & (pre == 0) & fast_accepts(sol.bound, accept_tol)
             if bool(fast.all()):
                 zeros = torch.zeros(n, dtype=torch.int64, device=dev)
                 return sol.replace(status=zeros, reason=zeros.clone(), exact=exact.clone())

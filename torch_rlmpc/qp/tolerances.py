@@ -32,5 +32,12 @@ FAST_ACCEPT = 0.5
 """An exact active-set solution whose largest absolute KKT violation is at most ``FAST_ACCEPT *
 accept_tol`` passes the scaled check without computing it (that violation bounds every term of it)."""
 
+
+def fast_accepts(bound, accept_tol: float):
+    """The test of :data:`FAST_ACCEPT`: ``bound <= FAST_ACCEPT * accept_tol``, ``(n,)`` bool for a largest
+    violation ``bound (n,)`` (a tensor: :func:`torch_rlmpc.qp.kkt.certify`'s fast path; a numpy array:
+    the small path's host entries, which decline what it does not accept)."""
+    return bound <= FAST_ACCEPT * accept_tol
+
 DAQP_INF = 1e30
 """DAQP's infinity (a bound it treats as absent)."""

@@ -47,7 +47,7 @@ from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp import small_kkt as host
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP, select_qp
-from torch_rlmpc.qp.tolerances import FAST_ACCEPT
+from torch_rlmpc.qp.tolerances import fast_accepts
 from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.validation import check_warm_start
 
@@ -149,7 +149,7 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     the same steps on the factorisations cached per active set
     (:func:`~torch_rlmpc.qp.small_kkt.solve_on`) and the dense residual. None (the batch declined:
     the torch entry solves it) where a QP does not pass at ``tol`` or its largest violation exceeds
-    ``FAST_ACCEPT * accept_tol``. ``fallback``: the solution reports a ``fallback (n,)`` mask, as
+    ``FAST_ACCEPT * accept_tol`` (:func:`~torch_rlmpc.qp.tolerances.fast_accepts`). ``fallback``: the solution reports a ``fallback (n,)`` mask, as
     :func:`solve_active`'s does."""
     n = qp.n
     mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
@@ -190,7 +190,7 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
             return None
         pieces.append((idx, (u, s, lam, guess, res, num, slack)))
     u, s, lam, mask, res, num, slack = _gathered(pieces, n)
-    if not host.all_true(num <= FAST_ACCEPT * accept_tol):
+    if not host.all_true(fast_accepts(num, accept_tol)):
         return None                # the scaled check decides this one (torch path)
     return HostSolution(u=u, sigma=s, lam=lam, mask=mask, residual=res, bound=num, iterations=iters, slack=slack,
                         fallback=fallback)
