@@ -111,7 +111,9 @@ def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype) -> LazyResul
 
 
 def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):
-    """``(states, slacks, MPCQP, QPSolution)`` of a :class:`~torch_rlmpc.result.LazyResult`."""
+    """``(states (n, N+1, nx), slacks (n, N, nx), MPCQP, QPSolution)`` of a
+    :class:`~torch_rlmpc.result.LazyResult`, from the host arrays ``u (n, n_u)``, ``sigma (n, m2)``,
+    ``lam (n, m)`` (canonical), ``mask (n, m)``, ``residual (n,)``, ``bound (n,)``."""
     k = qp.k
     n = qp.n
     states = trajectory_of(qp.c, qp.Tfull, u)

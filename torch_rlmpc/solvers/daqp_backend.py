@@ -58,7 +58,8 @@ def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
 
 
 def _daqp_dense(qp: SmallQP, i: int):
-    """DAQP's form of QP ``i``'s theta part: ``(Hd, Ad, lower)`` (cached on a shared theta's
+    """DAQP's form of QP ``i``'s theta part: ``(Hd (nz, nz), Ad (k, nz), lower (nz + k,))``, nz = n_u + m2
+    and k the present state rows (cached on a shared theta's
     :class:`~torch_rlmpc.qp.small_qp.Param`):
     :func:`~torch_rlmpc.qp.condensed.dense_form`'s Hessian and state rows.
 
