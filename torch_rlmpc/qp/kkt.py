@@ -5,8 +5,9 @@ Everything here is a pure function of an :class:`~torch_rlmpc.qp.condensed.MPCQP
 - :func:`kkt_residual` checks a point on the problem's own scale (it decides statuses);
   :func:`relative_residual` is the solvers' cheaper, scale-free stopping measure.
 - :func:`solve_on_active_set` solves the QP *exactly* with a given set of rows held active. It is the
-  only KKT solve of the library: the ``"active"`` backend iterates it, :func:`refine` applies it to
-  another backend's point, :func:`certify` decides every backend's final status with it, and
+  only KKT solve of the library: the ``"active"`` backend iterates it, the interior point re-solves
+  its own point with it (:func:`torch_rlmpc.solvers.ipm.refine_on_active_set`), :func:`certify`
+  decides every backend's final status with it, and
   :func:`polish` runs it with autograd on, which makes any backend's solution differentiable (its
   derivative is the implicit-function derivative of the QP's solution).
 - :func:`reduce_active_set` makes a degenerate active set (linearly dependent rows) well-posed.
@@ -41,25 +42,8 @@ from torch_rlmpc.qp.reduced import (Factors, System, probe, reduce_active_set, s
 from torch_rlmpc.qp.residuals import amax, kkt_residual, mask_rows, relative_parts, relative_residual  # noqa: F401
 from torch_rlmpc.qp.status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolveError, MPCSolveWarning, QPSolution,
                                    SolveStatus, describe_failures, status_of)
-from torch_rlmpc.qp.tolerances import BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL  # noqa: F401
-
-
-def refine(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, residual: Tensor, with_mask: bool = False):
-    """Re-solve exactly on the active set of a primal-dual point; keep it where the KKT residual drops.
-
-    ``residual`` and the result's residual are :func:`relative_residual` values.
-    Returns ``(u, sigma, lam, residual)`` (new tensors, same shapes), and with ``with_mask`` also
-    ``(mask (n, m), exact (n,))``: the active set and where the kept point is its well-posed exact solution.
-    """
-    with torch.no_grad():
-        mask = normalise(qp, active_mask(qp, u, sigma, lam))
-        uu, ss, ll, ok, well = solve_reduced(qp, mask)
-        res = relative_residual(qp, uu, ss, ll)
-        better = ok & (res < residual)
-        b = better.unsqueeze(-1)
-        out = (torch.where(b, uu, u), torch.where(b, ss, sigma), torch.where(b, ll, lam),
-               torch.where(better, res, residual))
-        return out + (mask, better & well) if with_mask else out
+from torch_rlmpc.qp.tolerances import (BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL,  # noqa: F401
+                                        fast_accepts)
 
 
 def hessian_reason(qp: MPCQP) -> Tensor:
@@ -158,7 +142,7 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
             # fast path: an exact active-set solution has complementarity to rounding by construction,
             # and its largest absolute violation bounds every other term of the scaled check (whose
             # denominators are at least 1): no need to compute the latter
-            fast = exact & (pre == 0) & (sol.bound <= FAST_ACCEPT * accept_tol)
+            fast = exact & (pre == 0) & fast_accepts(sol.bound, accept_tol)
             if bool(fast.all()):
                 zeros = torch.zeros(n, dtype=torch.int64, device=dev)
                 return sol.replace(status=zeros, reason=zeros.clone(), exact=exact.clone())
