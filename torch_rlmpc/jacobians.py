@@ -2,11 +2,14 @@
 
 Two routes to J_Q (they agree to solver precision, see the tests):
 
-- ``"lagrangian"``: at a KKT point ``(z*, lam*)`` of the QP, ``dV/dtheta = dL/dtheta (z*, lam*, theta)``
-  with ``L = objective + lam' (G z - h)`` (the envelope / Lagrangian sensitivity theorem). One
-  backward through the QP builder with per-sample parameter copies; nothing goes back through the solver.
+- ``"lagrangian"`` (the default): at a KKT point ``(z*, lam*)`` of the QP, ``dV/dtheta = dL/dtheta
+  (z*, lam*, theta)`` with ``L = objective + lam' (G z - h)`` (the envelope / Lagrangian sensitivity
+  theorem), written out by the costates of the uncondensed problem
+  (:func:`torch_rlmpc.qp.sensitivity.lagrangian_jacobian`, one function for the batched torch path and
+  the small path's numpy arrays); no autograd at all.
 - ``"autograd"``: per-sample parameter copies ``(n, p)``, a differentiable solve, and one backward of
-  ``values.sum()`` (each sample's value depends on its own copy only, so the gradient rows are J_Q).
+  ``values.sum()`` (each sample's value depends on its own copy only, so the gradient rows are J_Q):
+  the independent oracle of the first.
 
 Rows of samples that are not OK are NaN in both routes (their status and reason say why).
 """
@@ -18,11 +21,14 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.qp import small
+from torch_rlmpc.qp.condensed import inputs_of, predict, trajectory_of
+from torch_rlmpc.qp.sensitivity import lagrangian_jacobian
+from torch_rlmpc.qp.small_qp import consts
+from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.solvers.registry import Backend, get_backend, solve
 from torch_rlmpc.solve import COMPUTE_DTYPE, build_checked, compute_dtype, host_result, mpc_result, solve_mpc
 from torch_rlmpc.qp.kkt import SolveStatus
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import predict
 
 JACOBIAN_METHODS = ("lagrangian", "autograd")
 
@@ -52,31 +58,26 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
         out = value_jacobian_small(theta, state, action, problem, be, warm_start)
         if out is not None:
             return out
-    backend = be
     out_dtype = theta.dtype
-    th = theta.detach().to(COMPUTE_DTYPE).clone().requires_grad_(True)
+    th = theta.detach().to(COMPUTE_DTYPE)
     state = state.detach().to(COMPUTE_DTYPE)
     action = None if action is None else action.detach().to(COMPUTE_DTYPE)
-    with torch.enable_grad():
-        if method == "autograd":
-            res = solve_mpc(th, state, action, problem, backend, differentiate, warm_start, small_batch=False)
+    if method == "autograd":
+        th = th.clone().requires_grad_(True)
+        with torch.enable_grad():
+            res = solve_mpc(th, state, action, problem, be, differentiate, warm_start, small_batch=False)
             if res.value.requires_grad:
                 (J,) = torch.autograd.grad(res.value.sum(), th, allow_unused=True)
             else:
                 J = None
-            J = torch.zeros_like(th) if J is None else J
-        else:
-            # one build serves both: the backends read the QP data without autograd, and the
-            # Lagrangian at their primal-dual point is differentiated through the same data
-            qp, reason, th_b, _, _ = build_checked(th, state, action, problem, needs_grad=True)
-            sol = solve(qp, backend, differentiable=False, warm_start=warm_start, reason=reason)
-            with torch.no_grad():
-                res = mpc_result(qp, sol, problem)
-            ok = (sol.status == int(SolveStatus.OK)).unsqueeze(-1)
-            zero = torch.zeros((), dtype=COMPUTE_DTYPE, device=th.device)
-            u, sigma, lam = (torch.where(ok, t.detach(), zero) for t in (sol.u, sol.sigma, sol.lam))
-            L = qp.lagrangian(u, sigma, lam)
-            (J,) = torch.autograd.grad(L.sum(), th)
+        J = torch.zeros_like(th) if J is None else J
+    else:
+        with torch.no_grad():
+            qp, reason, _, _, _ = build_checked(th, state, action, problem, needs_grad=False)
+            sol = solve(qp, be, differentiable=False, warm_start=warm_start, reason=reason)
+            res = mpc_result(qp, sol, problem)
+            J = lagrangian_jacobian(th, qp.trajectory(sol.u), qp.inputs(sol.u), sol.lam,
+                                    consts(problem, action is not None))
     ok = (res.status == int(SolveStatus.OK)).unsqueeze(-1)
     J = torch.where(ok, J.detach(), torch.full_like(J, float("nan")))
     value = res.value.detach()
@@ -134,7 +135,8 @@ def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor],
         return None
     qp, sol = out
     result = host_result(qp, sol, torch.float64)
-    J = torch.from_numpy(small.lagrangian_jacobian(qp, sol.u, small.canonical_duals(qp, sol.lam)))
+    x, inputs = trajectory_of(qp.c, qp.Tfull, sol.u), inputs_of(NP, sol.u, qp.action, qp.k.nu)
+    J = torch.from_numpy(lagrangian_jacobian(qp.theta, x, inputs, small.canonical_duals(qp, sol.lam), qp.k))
     value = result.value
     if theta.dtype != torch.float64:
         value, J = value.to(theta.dtype), J.to(theta.dtype)

@@ -17,18 +17,16 @@ whole batch on the torch path, which owns every other status. Values, actions, d
 are then those of the torch path (the same unique solution of a strictly convex QP with independent
 active rows; tests compare them to 1e-9).
 
-J_Q (:func:`lagrangian_jacobian`) is the Lagrangian sensitivity of the *uncondensed* problem, with
-the costates of the dynamics from a backward recursion: ``dL/dtheta`` of the condensed Lagrangian
-equals it for any primal-dual point (the costates zero the state derivative of the uncondensed
-Lagrangian, which is the condensed one where the dynamics hold), so it equals the torch route's
-autograd of the condensed Lagrangian to rounding.
+J_Q is :func:`torch_rlmpc.qp.sensitivity.lagrangian_jacobian` on the host arrays, the same function
+(the Lagrangian sensitivity by the costates of the uncondensed problem) that the torch route calls
+on tensors.
 
 Modules: :mod:`torch_rlmpc.qp.small_qp` builds the numpy QPs (and caches a shared theta's),
 :mod:`torch_rlmpc.qp.small_kkt` solves them exactly on an active set and checks them; the backend's
 host entry (``backend.solve_host``: :func:`torch_rlmpc.solvers.active_set.solve_active_host`, DAQP's
 :func:`torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`) iterates those and certifies the batch
 or declines it; this module decides the path, converts the inputs, calls the backend
-(:func:`solve_host`) and gives J_Q; :func:`torch_rlmpc.solve.solve_small` and
+(:func:`solve_host`); :func:`torch_rlmpc.solve.solve_small` and
 :func:`torch_rlmpc.jacobians.value_jacobian_small` return the results. The arithmetic shared with the
 torch path (the condensed build, the reduced KKT system, the residuals, the mask rule, the canonical
 duals, the data checks, every tolerance) is written once over an array namespace (:mod:`torch_rlmpc.qp.xp`).
@@ -47,7 +45,6 @@ from torch import Tensor
 
 from torch_rlmpc.qp.masks import canonical_lam
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import inputs_of, trajectory_of
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
@@ -152,58 +149,3 @@ def solve_host(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: 
         return None
     sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend))
     return None if sol is None else (qp, sol)
-
-
-def lagrangian_jacobian(qp: SmallQP, u: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """``dL/dtheta (n, p)`` at ``(u, lam)`` by the costates of the uncondensed problem.
-
-    With x the predicted states and u_i all inputs (u_0 = a for Q), the costates
-    ``p_N = 2 gamma^N S_sym x_N``, ``p_i = 2 gamma^i Q x_i + gamma^i f_x + A' p_{i+1} + (lam_up_i - lam_lo_i)``
-    (1 <= i < N, the state rows' duals placed on their coordinates) zero the state derivative of the
-    uncondensed Lagrangian; then ``dL/dA = sum_i p_{i+1} x_i'``, ``dL/dB = sum_i p_{i+1} u_i'``,
-    ``dL/db = sum_i p_{i+1}``, ``dL/df = sum_i gamma^i [x_i; u_i]``, ``dL/dS = gamma^N x_N x_N'``,
-    ``dL/dV0 = 1``, ``dL/dx_ub = -sum_i lam_up_i``, ``dL/dx_lb = sum_i lam_lo_i``.
-    """
-    k = qp.k
-    n, N, nx, nu, m2 = qp.n, k.N, k.nx, k.nu, k.m2
-    sl = k.slices
-    th = np.broadcast_to(qp.theta, (n, qp.theta.shape[1]))
-    A = th[:, sl["A"]].reshape(n, nx, nx)
-    S = th[:, sl["S"]].reshape(n, nx, nx)
-    fx = th[:, sl["f"]][:, :nx]
-    K = N + 1
-    x = trajectory_of(qp.c, qp.Tfull, u)
-    uu = inputs_of(NP, u, qp.action, nu)
-    nb, bidx = len(k.bidx), k.bidx
-    lup = lam[:, :m2].reshape(n, N, nb)
-    llo = lam[:, m2:2 * m2].reshape(n, N, nb)
-    if not k.all_valid:
-        lup = lup * k.valid[:m2].reshape(N, nb)
-        llo = llo * k.valid[m2:2 * m2].reshape(N, nb)
-    dlam = np.zeros((n, N, nx))
-    dlam[:, :, bidx] = lup - llo
-    disc = k.disc
-    S_sym = 0.5 * (S + S.transpose(0, 2, 1))
-    P = np.empty((n, K, nx))                    # P[:, i] = p_i, i = 1..N
-    P[:, N] = 2.0 * disc[N] * np.matmul(S_sym, x[:, N, :, None])[..., 0]
-    At = A.transpose(0, 2, 1)
-    xQ = x @ k.Qc                               # (n, K, nx)
-    for i in range(N - 1, 0, -1):
-        P[:, i] = (2.0 * disc[i]) * xQ[:, i] + disc[i] * fx + np.matmul(At, P[:, i + 1, :, None])[..., 0] + dlam[:, i]
-    Pn = P[:, 1:]                               # p_{i+1}, i = 0..N-1: (n, N, nx)
-    xs = x[:, :N]
-    J = np.zeros((n, th.shape[1]))
-    J[:, sl["V0"]] = 1.0
-    dn = disc[:N].reshape(1, N, 1)
-    J[:, sl["f"]] = np.concatenate([(dn * xs).sum(1), (dn * uu).sum(1)], axis=-1)
-    J[:, sl["S"]] = (disc[N] * x[:, N, :, None] * x[:, N, None, :]).reshape(n, nx * nx)
-    J[:, sl["A"]] = np.matmul(Pn.transpose(0, 2, 1), xs).reshape(n, nx * nx)
-    J[:, sl["B"]] = np.matmul(Pn.transpose(0, 2, 1), uu).reshape(n, nx * nu)
-    J[:, sl["b"]] = Pn.sum(1)
-    xub = np.zeros((n, nx))
-    xlb = np.zeros((n, nx))
-    xub[:, bidx] = -lup.sum(1)
-    xlb[:, bidx] = llo.sum(1)
-    J[:, sl["x_ub"]] = xub
-    J[:, sl["x_lb"]] = xlb
-    return J

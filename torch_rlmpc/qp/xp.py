@@ -1,7 +1,7 @@
 """Array-namespace adapters: the few operations whose spelling differs between numpy and torch.
 
 A formula shared by the torch path and the small (numpy) path is written once over an ``xp``
-argument, :data:`NP` or :data:`TORCH`; everything that is spelled alike (``@``, ``+``, ``abs``,
+argument, :data:`NP` or :data:`TORCH` (or infers it from its arrays: :func:`namespace_of`); everything that is spelled alike (``@``, ``+``, ``abs``,
 indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written directly. On numpy the
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
 calls (differentiable where the formula is).
@@ -76,6 +76,11 @@ class _Numpy:
         """Set the diagonal of every matrix of the view ``block (..., k, k)`` to ``value``, in place."""
         np.einsum("...ii->...i", block)[...] = value
 
+    @staticmethod
+    def asarray(a, like):
+        """A numpy array ``a`` (fixed data, bool or float) in ``like``'s kind and float dtype (no copy if it is one)."""
+        return np.asarray(a, dtype=like.dtype)
+
 
 class _Torch:
     """The torch spelling."""
@@ -136,8 +141,17 @@ class _Torch:
     def fill_diagonal(block, value):
         block.diagonal(dim1=-2, dim2=-1).fill_(value)
 
+    @staticmethod
+    def asarray(a, like):
+        return torch.as_tensor(a, dtype=like.dtype, device=like.device)
+
 
 NP = _Numpy()
 """numpy."""
 TORCH = _Torch()
 """torch."""
+
+
+def namespace_of(a):
+    """The namespace of an array: :data:`TORCH` for a tensor, :data:`NP` for a numpy array."""
+    return TORCH if isinstance(a, torch.Tensor) else NP
