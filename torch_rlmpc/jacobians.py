@@ -45,7 +45,7 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
         warm_start: ``(n, m)`` bool active-set guess (used by warm-startable backends).
         small_batch: as in :func:`~torch_rlmpc.solve.solve_mpc`: None picks the path (a small
             CPU batch with the ``"lagrangian"`` method goes to :mod:`torch_rlmpc.qp.small`, whose J_Q
-            is the same sensitivity by the costates of the uncondensed problem), False forces torch.
+            is the same function on numpy arrays), False forces torch.
     Returns:
         ``(values (n,), J (n, p), result)``; values and J are detached, in theta's dtype. Rows of
         samples that are not OK are NaN in J (values NaN where FAILED); check ``result.status``.

@@ -369,8 +369,8 @@ class ParametricMPC(nn.Module):
 
         Args:
             state: ``(B, nx)``; action: ``(B, nu)`` or None (then V(s)).
-            method: ``"lagrangian"`` (dL/dtheta at the primal-dual solution, no backward through the
-                solver) or ``"autograd"`` (per-sample parameter copies, one backward through the
+            method: ``"lagrangian"`` (dL/dtheta at the primal-dual solution, written out: no
+                autograd) or ``"autograd"`` (per-sample parameter copies, one backward through the
                 differentiable solution).
             theta: optional ``(p,)`` or ``(B, p)`` parameter override.
         Returns:

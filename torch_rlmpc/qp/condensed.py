@@ -118,7 +118,8 @@ class MPCQP:
         return objective_of(self.H, self.q, self.w, self.rho, self.const, u, sigma)
 
     def lagrangian(self, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
-        """``L = objective + lam' (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta."""
+        """``L = objective + lam' (G z - h)``: ``(n,)``. Its theta-gradient at a KKT point is dV/dtheta;
+        :func:`torch_rlmpc.qp.sensitivity.lagrangian_jacobian` writes it out (autograd of this is its test oracle)."""
         r = self.G_times(u, sigma) - self.h()
         if not self.all_valid:
             r = torch.where(self.valid, r, torch.zeros_like(r))
