@@ -1,8 +1,8 @@
 """The package's shape, read from the source with ``ast`` (nothing is imported): no import cycle
 among the project's modules, no file or function too long, and the layers only import downwards.
 
-Layers (bottom to top): problem -> qp -> solvers -> layer (mpc, functional, jacobians, result) ->
-learning -> cases. The rules are data (``LAYER_RULES``), keyed by folder or module: a module in a
+Layers (bottom to top): problem -> qp -> solvers -> sqp (the optimiser layer) -> layer (mpc,
+nonlinear, functional, jacobians, result) -> learning -> cases. The rules are data (``LAYER_RULES``), keyed by folder or module: a module in a
 folder that no rule names is unconstrained, so the checks run on the flat layout as well as on the
 layered one. ``KNOWN_*`` list today's offenders by module basename (so they match in either layout):
 a new offender fails, and so does an entry that no longer offends (delete it when it is fixed).
@@ -23,11 +23,14 @@ MAX_FUNCTION_LINES = 100
 # importer prefix -> forbidden import prefixes (a prefix matches the module itself and what is under it)
 LAYER_RULES: Dict[str, Tuple[str, ...]] = {
     "torch_rlmpc": ("experiments",),
-    "torch_rlmpc.qp": ("torch_rlmpc.solvers", "torch_rlmpc.learning", "torch_rlmpc.cases"),
+    "torch_rlmpc.qp": ("torch_rlmpc.solvers", "torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.sqp"),
     "torch_rlmpc.solvers": ("torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.mpc",
-                            "torch_rlmpc.functional", "torch_rlmpc.jacobians"),
+                            "torch_rlmpc.functional", "torch_rlmpc.jacobians", "torch_rlmpc.sqp"),
+    # the optimiser layer: above the QP layer and its backends, below the modules that use it
+    "torch_rlmpc.sqp": ("torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.mpc", "torch_rlmpc.nonlinear",
+                        "torch_rlmpc.functional", "torch_rlmpc.jacobians", "torch_rlmpc.solve"),
     **{f"torch_rlmpc.{m}": ("torch_rlmpc.learning", "torch_rlmpc.cases")
-       for m in ("mpc", "functional", "jacobians", "result")},
+       for m in ("mpc", "nonlinear", "functional", "jacobians", "result")},
     "torch_rlmpc.learning": ("torch_rlmpc.cases",),
 }
 

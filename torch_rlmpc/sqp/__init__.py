@@ -1,0 +1,1 @@
+"""The optimiser layer (placeholder docstring)."""

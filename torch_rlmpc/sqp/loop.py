@@ -1,0 +1,199 @@
+"""The SQP loop: linearise, condense, solve the QP with a registered backend, line search, repeat.
+
+One iteration at the iterate ``p = (X, U, sigma)`` (batched, each sample on its own):
+
+1. the model and its Jacobians along ``(X, U)`` (:meth:`~torch_rlmpc.sqp.models.ModelFunction.jacobians`);
+2. the time-varying condensed QP of the linearised model (:func:`~torch_rlmpc.sqp.tvqp.build_tv_qp`):
+   a Gauss-Newton SQP (the QP's Hessian is the cost's: positive definite, no second derivative of
+   the model), solved by any backend through :func:`torch_rlmpc.solvers.registry.solve`, warm
+   started with the previous iteration's active set;
+3. the convergence test (:func:`nlp_residual`): the QP's scaled KKT residual
+   (:func:`~torch_rlmpc.qp.residuals.kkt_residual`) at the iterate itself with the QP's duals, which
+   is the nonlinear problem's KKT residual (the QP's gradient at the iterate is the exact reduced
+   gradient: its maps are the model's first derivatives), together with the relative defects;
+   a sample whose QP solved OK and whose residual is at most ``tol`` stops there, OK;
+4. otherwise a step towards the QP's point that the l1 merit accepts (:mod:`torch_rlmpc.sqp.merit`).
+
+A sample still running after ``max_iter`` iterations is INACCURATE with
+:attr:`~torch_rlmpc.sqp.status.SQPReason.MAX_ITER`; one whose QP FAILED is FAILED with the QP's reason.
+Warm start: ``inputs (n, N, nu)`` (e.g. :func:`shift` of the previous solution) as the first
+iterate's inputs, its states simulated from s; the QP's active set ``warm_start (n, m)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.masks import active_mask
+from torch_rlmpc.qp.residuals import kkt_residual
+from torch_rlmpc.qp.status import FailureReason, QPSolution, SolveStatus
+from torch_rlmpc.solvers.registry import Backend, solve
+from torch_rlmpc.sqp.layout import ThetaLayout
+from torch_rlmpc.sqp.merit import directional, line_search, penalty
+from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor
+from torch_rlmpc.sqp.status import SQPReason
+from torch_rlmpc.sqp.tvqp import build_tv_qp
+
+
+@dataclass
+class SQPSettings:
+    """The SQP's settings."""
+
+    max_iter: int = 50
+    """SQP iterations (QP solves) per solve at most."""
+    tol: float = 1e-10
+    """The nonlinear KKT residual (:func:`nlp_residual`) at which a sample has converged."""
+
+    def __post_init__(self):
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {self.max_iter!r}")
+        if not (isinstance(self.tol, (int, float)) and 0 < self.tol < 1):
+            raise ValueError(f"tol must be a number in (0, 1), got {self.tol!r}")
+
+
+@dataclass
+class SQPOutcome:
+    """What the loop returns (all detached, float64).
+
+    Attributes:
+        point: the final :class:`~torch_rlmpc.sqp.nlp.Iterate`; value: ``(n,)`` J there.
+        lam: ``(n, m)`` the QP's duals there; nu: ``(n, N+1, nx)`` the costates of the dynamics.
+        status, reason: ``(n,)`` int64; residual: ``(n,)`` the nonlinear KKT residual;
+        iterations: ``(n,)`` int64, the QP solves each sample took.
+        qp: the last QP subproblem; solution: its solution with the final point's ``u``, ``sigma``,
+        duals, status, residual and reason in it.
+    """
+
+    point: Iterate
+    value: Tensor
+    lam: Tensor
+    nu: Tensor
+    status: Tensor
+    reason: Tensor
+    residual: Tensor
+    iterations: Tensor
+    qp: MPCQP
+    solution: QPSolution
+
+
+def simulate(layout: ThetaLayout, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
+    """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)``."""
+    xs = [state]
+    for i in range(U.shape[1]):
+        xs.append(layout.model(params, xs[-1].unsqueeze(1), U[:, i:i + 1])[:, 0])
+    return torch.stack(xs, dim=1)
+
+
+def shift(inputs: Tensor) -> Tensor:
+    """A warm start from a previous solution's inputs ``(n, N, nu)``: shifted by one step, the last repeated."""
+    return torch.cat([inputs[:, 1:], inputs[:, -1:]], dim=1)
+
+
+def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor],
+                    inputs: Optional[Tensor]) -> Iterate:
+    """The first iterate: ``inputs`` (or zeros) clipped to the input bounds, with u_0 = a for Q(s, a),
+    the states simulated from s and the smallest feasible slacks."""
+    pb = layout.problem
+    n, dt, dev = state.shape[0], state.dtype, state.device
+    U = state.new_zeros(n, pb.horizon, pb.nu) if inputs is None else inputs.to(dt).clone()
+    U = torch.clamp(U, pb.tensor("u_lower", dt, dev), pb.tensor("u_upper", dt, dev))
+    if action is not None:
+        U[:, 0] = action
+    X = simulate(layout, layout.model_params(theta), state, U)
+    return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
+
+
+def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, defects: Tensor) -> Tensor:
+    """The nonlinear KKT residual ``(n,)``: the maximum of the QP's scaled KKT residual at the iterate
+    with the QP's duals and of the defects ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)``."""
+    fixed = qp.fixed_action is not None
+    kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
+    d = defects.abs().flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
+    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, torch.full_like(d, float("inf"))))
+
+
+def _merit(layout: ThetaLayout, theta: Tensor, mu: Tensor):
+    pb, cp, params = layout.problem, layout.cost(theta), layout.model_params(theta)
+
+    def phi(p: Iterate) -> Tensor:
+        d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
+        return cost(pb, cp, p) + mu * d.abs().flatten(1).sum(-1)
+    return phi
+
+
+def _linearised_qp(layout, theta, state, action, p: Iterate):
+    """The model along ``p`` and the QP of its linearisation: ``(qp, A, defects, finite (n,))``."""
+    pb = layout.problem
+    f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
+    finite = (torch.isfinite(f).flatten(1).all(-1) & torch.isfinite(A).flatten(1).all(-1)
+              & torch.isfinite(B).flatten(1).all(-1))
+    if not bool(finite.all()):
+        k = ~finite
+        f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
+    b = f - (A @ p.X[:, :-1].unsqueeze(-1)).squeeze(-1) - (B @ p.U.unsqueeze(-1)).squeeze(-1)
+    qp = build_tv_qp(A, B, b, layout.cost(theta), state, action, pb)
+    return qp, A, f - p.X[:, 1:], finite
+
+
+def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], backend: Backend,
+              settings: SQPSettings, inputs: Optional[Tensor] = None,
+              warm_start: Optional[Tensor] = None) -> SQPOutcome:
+    """Solve a batch of nonlinear MPCs by SQP (no autograd; see :mod:`torch_rlmpc.sqp.sensitivity`).
+
+    Args:
+        layout: theta's layout (problem and model); theta: ``(n, p)`` float64.
+        state: ``(n, nx)``; action: ``(n, nu)`` for Q(s, a), or None for V(s).
+        backend: the QP backend; settings: :class:`SQPSettings`.
+        inputs: ``(n, N, nu)`` the first iterate's inputs (a warm start), or None (zeros).
+        warm_start: ``(n, m)`` bool, the first QP's active-set guess.
+    """
+    with torch.no_grad():
+        theta, state = theta.detach(), state.detach()
+        action = None if action is None else action.detach()
+        pb, n, dev = layout.problem, state.shape[0], state.device
+        cp = layout.cost(theta)
+        p = initial_iterate(layout, theta, state, action, inputs)
+        done = torch.zeros(n, dtype=torch.bool, device=dev)
+        status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
+        reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
+        iterations = torch.zeros(n, dtype=torch.int64, device=dev)
+        mu = torch.zeros(n, dtype=state.dtype, device=dev)
+        residual = lam = nu = None
+        mask = warm_start
+        for k in range(settings.max_iter):
+            qp, A, defects, finite = _linearised_qp(layout, theta, state, action, p)
+            sol = solve(qp, backend, warm_start=mask)
+            res = nlp_residual(qp, p, sol.lam, defects)
+            nu_p = costates(pb, A, cost_gradient(pb, cp, p)[0], sol.lam)
+            run = ~done
+            upd = run.unsqueeze(-1)
+            lam = sol.lam if lam is None else torch.where(upd, sol.lam, lam)
+            nu = nu_p if nu is None else torch.where(upd.unsqueeze(-1), nu_p, nu)
+            residual = res if residual is None else torch.where(run, res, residual)
+            iterations = torch.where(run, torch.full_like(iterations, k + 1), iterations)
+            failed = run & ((sol.status == int(SolveStatus.FAILED)) | ~finite)
+            conv = run & ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
+            status = torch.where(conv, torch.full_like(status, int(SolveStatus.OK)), status)
+            reason = torch.where(conv, torch.full_like(reason, int(FailureReason.NONE)), reason)
+            status = torch.where(failed, torch.full_like(status, int(SolveStatus.FAILED)), status)
+            why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
+            reason = torch.where(failed, why, reason)
+            done = done | conv | failed
+            if bool(done.all()) or k + 1 == settings.max_iter:
+                break
+            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
+            mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], sol.lam))
+            l1 = defects.abs().flatten(1).sum(-1)
+            slope = directional(cost_gradient(pb, cp, p), p, q, l1, mu)
+            phi0 = cost(pb, cp, p) + mu * l1
+            p, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, ~done)
+            mask = active_mask(qp, sol.u, sol.sigma, sol.lam)
+        fixed = action is not None
+        out_sol = sol.replace(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, reason=reason,
+                              residual=residual)
+        return SQPOutcome(point=p, value=cost(pb, cp, p), lam=lam, nu=nu, status=status, reason=reason,
+                          residual=residual, iterations=iterations, qp=qp, solution=out_sol)

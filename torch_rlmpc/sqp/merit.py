@@ -1,0 +1,68 @@
+"""The globalisation: an l1 merit function on the dynamics defects and a backtracking (Armijo) line search.
+
+``phi(p) = J(p) + mu ||d(p)||_1`` with the defects ``d_i = model(x_i, u_i) - x_{i+1}`` (the state
+rows are linear, so every point between two feasible points is feasible: only the dynamics need a
+penalty). Along the SQP step ``D`` (the QP's point minus the iterate), which satisfies the
+linearised dynamics, the directional derivative is ``J'(p) D - mu ||d(p)||_1``; with ``mu`` above
+the largest costate (``||nu||_inf``, the dual norm of l1: :func:`penalty`) it is negative wherever
+the step is not zero, and the search halves ``alpha`` from 1 until ``phi`` decreases by ``eta alpha``
+times it (per sample, batched).
+"""
+from __future__ import annotations
+
+from typing import Callable, Tuple
+
+import torch
+from torch import Tensor
+
+from torch_rlmpc.sqp.nlp import Iterate
+
+ARMIJO_ETA = 1e-4
+"""The fraction of the predicted decrease a step must achieve."""
+
+MAX_HALVINGS = 30
+"""The line search's trials: alpha = 1, 1/2, ..., 2^-MAX_HALVINGS."""
+
+PENALTY_MARGIN = 1.1
+"""mu is at least this times the largest costate (plus one)."""
+
+
+def penalty(mu: Tensor, nu: Tensor) -> Tensor:
+    """The l1 penalty ``(n,)``: never decreasing, at least ``PENALTY_MARGIN ||nu||_inf + 1``."""
+    need = PENALTY_MARGIN * nu.detach().abs().flatten(1).amax(-1) + 1.0
+    return torch.maximum(mu, need)
+
+
+def directional(grads: Tuple[Tensor, Tensor, Tensor], p: Iterate, q: Iterate, defect_l1: Tensor, mu: Tensor) -> Tensor:
+    """``D phi (n,)`` along ``q - p``: ``J'(p) (q - p) - mu ||d(p)||_1``."""
+    gX, gU, gS = grads
+    dJ = ((q.X - p.X) * gX).flatten(1).sum(-1) + ((q.U - p.U) * gU).flatten(1).sum(-1) + ((q.sigma - p.sigma) * gS).sum(-1)
+    return dJ - mu * defect_l1
+
+
+def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0: Tensor, slope: Tensor,
+                active: Tensor) -> Tuple[Iterate, Tensor, Tensor]:
+    """Backtrack from the full step ``q`` towards ``p`` until ``phi`` decreases enough.
+
+    Args:
+        merit: ``phi(iterate) -> (n,)``; p: the iterate; q: the QP's point; phi0: ``phi(p) (n,)``;
+            slope: the directional derivative ``(n,)``; active: ``(n,)`` bool, the samples that move.
+    Returns:
+        ``(new iterate, alpha (n,), accepted (n,) bool)``: samples that are not active, or whose
+        slope is not negative (a step the merit cannot rank: taken in full), keep ``alpha`` 1 or 0
+        as they are; a sample that no trial satisfies takes the last (smallest) one, not accepted.
+    """
+    n = phi0.shape[0]
+    alpha = torch.ones(n, dtype=phi0.dtype, device=phi0.device)
+    accepted = ~active | ~(slope < 0)
+    trial = p.step(q, alpha)
+    for _ in range(MAX_HALVINGS + 1):
+        if bool(accepted.all()):
+            break
+        phi = merit(trial)
+        ok = torch.isfinite(phi) & (phi <= phi0 + ARMIJO_ETA * alpha * slope)
+        accepted = accepted | ok
+        alpha = torch.where(accepted, alpha, 0.5 * alpha)
+        trial = trial.where(accepted, p.step(q, alpha))
+    alpha = torch.where(active, alpha, torch.zeros_like(alpha))
+    return p.where(~active, trial), alpha, accepted

@@ -1,0 +1,138 @@
+"""The model component: any ``nn.Module`` mapping ``(x (B, nx), u (B, nu)) -> (B, nx)``, as a pure function.
+
+A model owns its parameters (``model.named_parameters()``, in that order); :class:`ModelFunction`
+reads them as one flat vector ``(pm,)`` (or one per sample, ``(n, pm)``) and evaluates the model
+with ``torch.func.functional_call``, so that
+
+- the same module serves a batch whose samples have their own parameters (``torch.func.vmap`` over
+  the samples), and autograd reaches the flat parameters (J_Q, J_f, gradients of a loss);
+- its linearisation along a trajectory (``A_i = df/dx``, ``B_i = df/du`` at every ``(x_i, u_i)``) is
+  one batched ``vmap(jacrev(...))`` (:meth:`ModelFunction.jacobians`): the hook from a model to
+  the QP (:mod:`torch_rlmpc.sqp.tvqp` condenses it).
+
+:class:`LinearModel` is the linear MPC's ``A x + B u + b`` as such a component: with it the SQP
+reproduces the linear MPC (one QP, and a second to confirm it).
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Tuple
+
+import torch
+from torch import Tensor, nn
+
+
+class LinearModel(nn.Module):
+    """``f(x, u) = A x + B u + b`` with parameters ``A (nx, nx)``, ``B (nx, nu)``, ``b (nx,)`` (float64).
+
+    Args:
+        A, B, b: initial values (arrays, lists or tensors of those shapes).
+    """
+
+    def __init__(self, A, B, b):
+        super().__init__()
+        A = torch.as_tensor(A, dtype=torch.float64)
+        B = torch.as_tensor(B, dtype=torch.float64)
+        b = torch.as_tensor(b, dtype=torch.float64).reshape(-1)
+        if A.dim() != 2 or A.shape[0] != A.shape[1] or B.dim() != 2 or B.shape[0] != A.shape[0] or b.shape[0] != A.shape[0]:
+            raise ValueError(f"LinearModel needs A (nx, nx), B (nx, nu), b (nx,), got {tuple(A.shape)}, "
+                             f"{tuple(B.shape)}, {tuple(b.shape)}")
+        self.A, self.B, self.b = nn.Parameter(A.clone()), nn.Parameter(B.clone()), nn.Parameter(b.clone())
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        """``(B, nx)`` from ``x (B, nx)``, ``u (B, nu)``."""
+        return x @ self.A.T + u @ self.B.T + self.b
+
+
+class ModelFunction:
+    """A model as a pure function of its flat parameters.
+
+    Args:
+        model: an ``nn.Module`` whose ``forward(x (B, nx), u (B, nu))`` returns ``(B, nx)``; its
+            parameters are read in ``named_parameters()`` order, its buffers are used as they are.
+        nx, nu: the sizes (checked on one call with zeros: shape, dtype float64, finite).
+    """
+
+    def __init__(self, model: nn.Module, nx: int, nu: int):
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module with forward(x, u), got {type(model).__name__}")
+        self.model, self.nx, self.nu = model, nx, nu
+        named = list(model.named_parameters())
+        self.names: List[str] = [n for n, _ in named]
+        self.shapes: List[Tuple[int, ...]] = [tuple(p.shape) for _, p in named]
+        self.sizes: List[int] = [int(p.numel()) for _, p in named]
+        bad = [n for n, p in named if p.dtype != torch.float64]
+        if bad:
+            raise TypeError(f"the model's parameters must be float64 (call model.double()), got {bad[0]!r} of "
+                            f"dtype {dict(named)[bad[0]].dtype}")
+        with torch.no_grad():
+            y = model(torch.zeros(1, nx, dtype=torch.float64), torch.zeros(1, nu, dtype=torch.float64))
+        if not isinstance(y, Tensor) or tuple(y.shape) != (1, nx) or y.dtype != torch.float64:
+            got = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
+            raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
+                             f"got {got}")
+
+    @property
+    def num_params(self) -> int:
+        """pm, the length of the model's flat parameter vector."""
+        return sum(self.sizes)
+
+    def flat(self) -> Tensor:
+        """The model's own parameters as one vector ``(pm,)``, differentiable in them."""
+        ps = [p.reshape(-1) for p in self.model.parameters()]
+        return torch.cat(ps) if ps else torch.zeros(0, dtype=torch.float64)
+
+    def unflatten(self, flat: Tensor) -> Dict[str, Tensor]:
+        """Named views of a flat ``(pm,)`` vector."""
+        out, start = {}, 0
+        for name, shape, size in zip(self.names, self.shapes, self.sizes):
+            out[name] = flat[start:start + size].reshape(shape)
+            start += size
+        return out
+
+    def _one(self, flat: Tensor, x: Tensor, u: Tensor) -> Tensor:
+        return torch.func.functional_call(self.model, self.unflatten(flat), (x, u))
+
+    @staticmethod
+    def shared(params: Tensor) -> bool:
+        """Whether a ``(n, pm)`` batch of parameters is one set for all samples (a stride-0 expand or n = 1)."""
+        return params.shape[0] == 1 or params.stride(0) == 0
+
+    def __call__(self, params: Tensor, x: Tensor, u: Tensor) -> Tensor:
+        """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own)."""
+        n, K = x.shape[0], x.shape[1]
+        if self.shared(params):
+            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu))
+            return y.reshape(n, K, self.nx)
+        return torch.func.vmap(self._one)(params, x, u)
+
+    def jacobians(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """The model and its linearisation at every point of a trajectory, by ``vmap(jacrev)``.
+
+        Args:
+            params: ``(n, pm)``; x: ``(n, K, nx)``; u: ``(n, K, nu)``.
+        Returns:
+            ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
+        """
+        params, x, u = params.detach(), x.detach(), u.detach()
+        n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
+
+        def point(th, xi, ui):
+            y = self._one(th, xi.unsqueeze(0), ui.unsqueeze(0))[0]
+            return y, y
+        jac = torch.func.jacrev(point, argnums=(1, 2), has_aux=True)
+        if self.shared(params):
+            (A, B), f = torch.func.vmap(jac, in_dims=(None, 0, 0))(params[0], x.reshape(n * K, nx), u.reshape(n * K, nu))
+            return f.reshape(n, K, nx), A.reshape(n, K, nx, nx), B.reshape(n, K, nx, nu)
+        (A, B), f = torch.func.vmap(torch.func.vmap(jac, in_dims=(None, 0, 0)))(params, x, u)
+        return f, A, B
+
+    def parameter_jacobian(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor]:
+        """J_f for system identification: ``f (n, nx)`` and ``df/dparams (n, nx, pm)`` at ``x (n, nx)``,
+        ``u (n, nu)`` with ``params (n, pm)`` (autograd of the model, per sample)."""
+        params, x, u = params.detach(), x.detach(), u.detach()
+
+        def point(th, xi, ui):
+            y = self._one(th, xi.unsqueeze(0), ui.unsqueeze(0))[0]
+            return y, y
+        J, f = torch.func.vmap(torch.func.jacrev(point, has_aux=True))(params.expand(x.shape[0], -1), x, u)
+        return f, J

@@ -1,0 +1,164 @@
+"""The nonlinear program on its uncondensed variables: cost, defects, costates and the Lagrangian.
+
+For one state ``s`` (sums over ``i < N``; ``w_i = gamma^i w`` on the slacks)::
+
+    min_{x,u,sigma}  V0 + sum_i gamma^i (x_i' Q x_i + u_i' R u_i + f' [x_i; u_i]) + gamma^N x_N' S x_N
+                     + sum_i w_i' sigma_i + rho/2 ||sigma||^2
+    s.t.  x_0 = s,  x_{i+1} = model(x_i, u_i),
+          x_lower + x_lb - sigma_i <= x_i <= x_upper + x_ub + sigma_i,  sigma_i >= 0,  u_lower <= u_i <= u_upper
+
+(with ``u_0 = a`` imposed for Q(s, a)): the linear MPC's problem with any model. Its Lagrangian::
+
+    L = J + lam' g(x, sigma) + sum_i nu_{i+1}' (model(x_i, u_i) - x_{i+1}) + nu_0' (s - x_0)
+
+with ``lam`` the QP's duals of the state rows ``g <= 0`` and ``nu`` the costates of the dynamics
+(:func:`costates`: stationarity in ``x``). At a KKT point its gradient in ``(theta, s, a)`` with the
+primal-dual point held fixed is ``dV/d(theta, s, a)`` (:func:`lagrangian`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.sqp.layout import ThetaLayout
+from torch_rlmpc.sqp.tvqp import offset_bounds, stage_weights
+
+
+@dataclass
+class Iterate:
+    """A primal point of the nonlinear program.
+
+    Attributes:
+        X: ``(n, N+1, nx)`` states (``X[:, 0]`` is the state s).
+        U: ``(n, N, nu)`` inputs (``U[:, 0]`` is the imposed action for Q(s, a)).
+        sigma: ``(n, N nb)`` slacks, time-major (the QP's order).
+    """
+
+    X: Tensor
+    U: Tensor
+    sigma: Tensor
+
+    def step(self, other: "Iterate", alpha: Tensor) -> "Iterate":
+        """``self + alpha (other - self)`` per sample, ``alpha (n,)``."""
+        a = alpha.view(-1, 1, 1)
+        return Iterate(X=self.X + a * (other.X - self.X), U=self.U + a * (other.U - self.U),
+                       sigma=self.sigma + alpha.view(-1, 1) * (other.sigma - self.sigma))
+
+    def where(self, keep: Tensor, other: "Iterate") -> "Iterate":
+        """``self`` where ``keep (n,)``, else ``other``."""
+        k3, k2 = keep.view(-1, 1, 1), keep.view(-1, 1)
+        return Iterate(X=torch.where(k3, self.X, other.X), U=torch.where(k3, self.U, other.U),
+                       sigma=torch.where(k2, self.sigma, other.sigma))
+
+    def free_inputs(self, fixed: bool) -> Tensor:
+        """The QP's free inputs ``(n, n_u)`` (without u_0 for Q(s, a))."""
+        U = self.U[:, 1:] if fixed else self.U
+        return U.reshape(U.shape[0], -1)
+
+
+def bounded_states(problem: LinearMPCProblem, X: Tensor) -> Tensor:
+    """The bounded coordinates of ``x_0 .. x_{N-1}``, time-major: ``(n, N nb)``."""
+    N = problem.horizon
+    return X[:, :N][:, :, list(problem.bounded)].reshape(X.shape[0], -1)
+
+
+def rows(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor, sigma: Tensor) -> Tuple[Tensor, Tensor]:
+    """The state rows ``g <= 0``: ``up = x - sigma - x_up``, ``lo = x_lo - x - sigma``, each ``(n, N nb)``
+    (0 on the rows of infinite bounds)."""
+    N = problem.horizon
+    x_up, x_lo, finite = offset_bounds(problem, cost["x_lb"], cost["x_ub"])
+    xb = bounded_states(problem, X)
+    up = xb - sigma - x_up.repeat(1, N)
+    lo = x_lo.repeat(1, N) - xb - sigma
+    if finite is not None:
+        up = torch.where(finite[0].repeat(N), up, torch.zeros_like(up))
+        lo = torch.where(finite[1].repeat(N), lo, torch.zeros_like(lo))
+    return up, lo
+
+
+def slack_floor(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor) -> Tensor:
+    """The smallest feasible slacks of the states ``X``: ``max(0, x - x_up, x_lo - x)`` ``(n, N nb)``."""
+    zero = X.new_zeros(X.shape[0], problem.horizon * problem.nb)
+    up, lo = rows(problem, cost, X, zero)
+    return torch.clamp(torch.maximum(up, lo), min=0.0)
+
+
+def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tensor:
+    """The objective J at the iterate: ``(n,)`` (``cp``: :meth:`ThetaLayout.cost`)."""
+    pb, X, U, sigma = problem, it.X, it.U, it.sigma
+    N, dt, dev = pb.horizon, X.dtype, X.device
+    disc, w = stage_weights(pb, dt, dev)
+    Q, R = pb.tensor("state_cost", dt, dev), pb.tensor("input_cost", dt, dev)
+    Xs = X[:, :N]
+    stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
+        + (U * cp["fu"][:, None]).sum(-1)
+    xN = X[:, N]
+    S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
+    terminal = disc[N] * ((xN.unsqueeze(-2) @ S).squeeze(-2) * xN).sum(-1)
+    slack = (sigma * w).sum(-1) + 0.5 * pb.slack_ridge * (sigma * sigma).sum(-1)
+    return cp["V0"] + (stage * disc[:N]).sum(-1) + terminal + slack
+
+
+def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tuple[Tensor, Tensor, Tensor]:
+    """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate."""
+    pb, X, U = problem, it.X, it.U
+    N, dt, dev = pb.horizon, X.dtype, X.device
+    disc, w = stage_weights(pb, dt, dev)
+    Q, R = pb.tensor("state_cost", dt, dev), pb.tensor("input_cost", dt, dev)
+    S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
+    gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
+    gN = 2.0 * disc[N] * (S @ X[:, N].unsqueeze(-1)).squeeze(-1)
+    gU = disc[:N].view(1, N, 1) * (2.0 * U @ R + cp["fu"][:, None])
+    return torch.cat([gx, gN.unsqueeze(1)], dim=1), gU, w + pb.slack_ridge * it.sigma
+
+
+def row_duals(problem: LinearMPCProblem, lam: Tensor) -> Tuple[Tensor, Tensor]:
+    """The state rows' duals ``(lam_up, lam_lo)`` ``(n, N nb)`` from the QP's duals ``(n, m)``."""
+    m2 = problem.horizon * problem.nb
+    return lam[:, :m2], lam[:, m2:2 * m2]
+
+
+def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> Tensor:
+    """The costates ``nu (n, N+1, nx)`` of the dynamics from stationarity in x:
+    ``nu_N = dJ/dx_N``, ``nu_i = dJ/dx_i + dg/dx_i' lam + A_i' nu_{i+1}``.
+
+    Args:
+        A: ``(n, N, nx, nx)`` the model's ``df/dx`` along the trajectory; gX: ``(n, N+1, nx)`` ``dJ/dX``;
+        lam: ``(n, m)`` the QP's duals.
+    """
+    pb = problem
+    n, N, nb = gX.shape[0], pb.horizon, pb.nb
+    g = gX.clone()
+    if nb:
+        lu, ll = row_duals(pb, lam)
+        g[:, :N, list(pb.bounded)] += (lu - ll).reshape(n, N, nb)
+    nus = [g[:, N]]
+    for i in range(N - 1, -1, -1):
+        nus.append(g[:, i] + (A[:, i].transpose(-1, -2) @ nus[-1].unsqueeze(-1)).squeeze(-1))
+    return torch.stack(nus[::-1], dim=1)
+
+
+def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,
+               lam: Tensor, nu: Tensor) -> Tensor:
+    """The Lagrangian ``(n,)`` at the (detached) primal-dual point ``(it, lam, nu)`` as a function of
+    ``theta (n, p)``, ``state (n, nx)`` and ``action (n, nu)`` (or None): its gradient there is the
+    envelope sensitivity ``dV/d(theta, s, a)`` (J_Q)."""
+    pb, model = layout.problem, layout.model
+    X, U, sigma = it.X.detach(), it.U.detach(), it.sigma.detach()
+    lam, nu = lam.detach(), nu.detach()
+    if action is not None:
+        U = torch.cat([action.unsqueeze(1), U[:, 1:]], dim=1)
+    cp = layout.cost(theta)
+    point = Iterate(X=X, U=U, sigma=sigma)
+    L = cost(pb, cp, point)
+    if pb.nb:
+        up, lo = rows(pb, cp, X, sigma)
+        lu, ll = row_duals(pb, lam)
+        L = L + (lu * up).sum(-1) + (ll * lo).sum(-1)
+    f = model(layout.model_params(theta), X[:, :-1], U)
+    L = L + (nu[:, 1:] * (f - X[:, 1:])).sum((-1, -2)) + (nu[:, 0] * (state - X[:, 0])).sum(-1)
+    return L
