@@ -6,7 +6,7 @@ This module does not import torch_rlmpc (nor torch). For one state ``s`` (sums o
             + gamma^N x_N' S_sym x_N + (slack_ridge / 2) sum_i ||sigma_i||^2
     s.t. x_0 = s,  x_{i+1} = model(x_i, u_i),
          x_lower + x_lb - sigma_i <= x_i <= x_upper + x_ub + sigma_i,  sigma_i >= 0   (finite rows only)
-         u_lower <= u_i <= u_upper,  u_0 = a (for Q(s, a))
+         u_lower <= u_i <= u_upper,  u_0 = a (for Q(s, a), in place of u_0's bounds)
 
 with one slack per stage and bounded coordinate. ``model(x, u)`` is a Python function of CasADi
 column vectors (the same maths as the torch module under test, written again). IPOPT at tol 1e-12.
@@ -52,7 +52,8 @@ def solve_ipopt(spec: Dict, theta: Dict, model: Callable, s: np.ndarray, a: Opti
         x, u = X[:, i], U[:, i]
         J += gamma ** i * (ca.mtimes([x.T, Q, x]) + ca.mtimes([u.T, R, u]) + ca.dot(f[:nx], x) + ca.dot(f[nx:], u))
         opti.subject_to(X[:, i + 1] == model(x, u))
-        opti.subject_to(opti.bounded(np.array(spec["u_lower"]), u, np.array(spec["u_upper"])))
+        if a is None or i > 0:              # an imposed u_0 = a has no bound rows (as in the MPC's Q)
+            opti.subject_to(opti.bounded(np.array(spec["u_lower"]), u, np.array(spec["u_upper"])))
         for j, k in enumerate(bounded):
             sg = Sg[j, i]
             J += gamma ** i * w[k] * sg + 0.5 * spec["slack_ridge"] * sg ** 2

@@ -18,59 +18,12 @@ from torch_rlmpc.solvers.registry import Backend, get_backend
 from torch_rlmpc.solve import MPCResult, compute_dtype, solve_mpc
 from torch_rlmpc import presets
 from torch_rlmpc.jacobians import value_jacobian
+from torch_rlmpc.nonlinear import NonlinearMPC
 from torch_rlmpc.qp.kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
 from torch_rlmpc.problem import PARAM_NAMES, LinearMPCProblem
 from torch_rlmpc.qp.condensed import predict as _predict
 from torch_rlmpc.validation import check_device, check_solve_memory, real_tensor
-
-
-DARE_RESIDUAL_TOL = 1e-8
-"""Largest relative residual of the Riccati equation that :func:`dare_terminal_cost` accepts."""
-
-
-def dare_terminal_cost(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """S, the stabilising solution of the discrete-time algebraic Riccati equation for (A, B, Q, R).
-
-    The solver's answer is checked, not trusted: it must be finite, symmetric positive semi-definite,
-    satisfy the equation to a relative residual of :data:`DARE_RESIDUAL_TOL`, and stabilise the
-    closed loop ``A - B K`` (spectral radius below 1, ``K = (R + B'SB)^-1 B'SA``). Where (A, B) is not
-    stabilisable no such S exists, and whether a LAPACK build returns a number anyway depends on its
-    rounding: the check makes the refusal the same on every machine.
-
-    Args:
-        A: ``(nx, nx)``; B: ``(nx, nu)``; Q: ``(nx, nx)``; R: ``(nu, nu)``.
-    Returns:
-        ``(nx, nx)`` symmetric positive semi-definite S. Raises ValueError when the DARE has no
-        stabilising solution (then pass ``S=`` explicitly).
-    """
-    hint = "pass S= explicitly"
-    try:
-        S = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise ValueError(f"the DARE for the initial (A, B) has no stabilising solution ({exc}); {hint}") from None
-    S = 0.5 * (S + S.T)
-    if not np.isfinite(S).all():
-        raise ValueError(f"the DARE for the initial (A, B) has no stabilising solution (non-finite S); {hint}")
-    G = R + B.T @ S @ B
-    K = np.linalg.solve(G, B.T @ S @ A)
-    rho = float(np.abs(np.linalg.eigvals(A - B @ K)).max()) if A.size else 0.0
-    residual = A.T @ S @ A - S - (A.T @ S @ B) @ K + Q
-    scale = max(1.0, float(np.abs(S).max()), float(np.abs(Q).max()))
-    rel = float(np.abs(residual).max()) / scale
-    min_eig = float(np.linalg.eigvalsh(S).min()) if S.size else 0.0
-    if not (rho < 1.0 and rel <= DARE_RESIDUAL_TOL and min_eig >= -DARE_RESIDUAL_TOL * scale):
-        raise ValueError(f"the DARE for the initial (A, B) has no stabilising solution ((A, B) is not stabilisable: "
-                         f"closed-loop spectral radius {rho:.4g}, Riccati residual {rel:.2g}, smallest eigenvalue "
-                         f"of S {min_eig:.3g}); {hint}")
-    return S
-
-
-def project_psd(S: Tensor, min_eig: float = 0.0) -> Tensor:
-    """Nearest symmetric matrix with eigenvalues >= ``min_eig`` (Frobenius norm): ``(..., nx, nx)``."""
-    sym = 0.5 * (S + S.transpose(-1, -2))
-    evals, evecs = torch.linalg.eigh(sym)
-    evals = evals.clamp(min=min_eig)
-    return (evecs * evals.unsqueeze(-2)) @ evecs.transpose(-1, -2)
+from torch_rlmpc.terminal import DARE_RESIDUAL_TOL, dare_terminal_cost, project_psd  # noqa: F401  (mpc.<name>, as before)
 
 
 def _vmapped(x) -> bool:
@@ -123,6 +76,9 @@ ON_FAILURE = ("flag", "warn", "raise")
 class ParametricMPC(nn.Module):
     """A parametric linear MPC as a differentiable function approximator.
 
+    With ``model=`` (an ``nn.Module`` mapping ``x (B, nx), u (B, nu)`` to ``(B, nx)``) the constructor
+    returns a :class:`~torch_rlmpc.nonlinear.NonlinearMPC` instead (see :meth:`__new__`).
+
     Parameters (``nn.Parameter``, float64 by default), shapes from the problem:
     ``V0 (1,)``, ``f (nx+nu,)``, ``S (nx, nx)``, ``A (nx, nx)``, ``B (nx, nu)``, ``b (nx,)``,
     ``x_lb (nx,)``, ``x_ub (nx,)`` (flat order in ``problem.param_shapes``).
@@ -161,9 +117,16 @@ class ParametricMPC(nn.Module):
     a state_dict of another problem raises ValueError.
     """
 
+    def __new__(cls, *args, model: Optional[nn.Module] = None, **kwargs):
+        """``ParametricMPC(problem, model=module, **initial)`` is a :class:`~torch_rlmpc.nonlinear.NonlinearMPC`
+        (the model's parameters in the place of A, B, b; solved by SQP); without ``model`` this class."""
+        if model is not None:
+            return NonlinearMPC(*args, model=model, **kwargs)
+        return super().__new__(cls)
+
     def __init__(self, problem: Union[LinearMPCProblem, str, None] = None, *, backend: Union[str, Backend] = "active",
                  differentiate: str = "polish", dtype: torch.dtype = torch.float64, on_failure: str = "flag",
-                 **initial):
+                 model: None = None, **initial):
         super().__init__()
         if problem is None or isinstance(problem, str):
             scenario = problem or "nominal"

@@ -23,6 +23,10 @@ ARMIJO_ETA = 1e-4
 MAX_HALVINGS = 30
 """The line search's trials: alpha = 1, 1/2, ..., 2^-MAX_HALVINGS."""
 
+ROUNDING = 100 * torch.finfo(torch.float64).eps
+"""A predicted decrease below ``ROUNDING (1 + |phi|)`` is at the level of phi's rounding: the merit
+cannot rank such a step (near convergence, where the step is ~1e-8), so it is taken in full."""
+
 PENALTY_MARGIN = 1.1
 """mu is at least this times the largest costate (plus one)."""
 
@@ -48,13 +52,13 @@ def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0
         merit: ``phi(iterate) -> (n,)``; p: the iterate; q: the QP's point; phi0: ``phi(p) (n,)``;
             slope: the directional derivative ``(n,)``; active: ``(n,)`` bool, the samples that move.
     Returns:
-        ``(new iterate, alpha (n,), accepted (n,) bool)``: samples that are not active, or whose
-        slope is not negative (a step the merit cannot rank: taken in full), keep ``alpha`` 1 or 0
-        as they are; a sample that no trial satisfies takes the last (smallest) one, not accepted.
+        ``(new iterate, alpha (n,), accepted (n,) bool)``: samples that are not active stay (alpha 0);
+        those whose slope is not below the rounding level of phi (:data:`ROUNDING`: a step the merit
+        cannot rank) take the full step; a sample that no trial satisfies takes the last (smallest) one, not accepted.
     """
     n = phi0.shape[0]
     alpha = torch.ones(n, dtype=phi0.dtype, device=phi0.device)
-    accepted = ~active | ~(slope < 0)
+    accepted = ~active | ~(slope < -ROUNDING * (1.0 + phi0.abs()))
     trial = p.step(q, alpha)
     for _ in range(MAX_HALVINGS + 1):
         if bool(accepted.all()):
