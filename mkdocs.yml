@@ -69,6 +69,7 @@ nav:
   - Reliability: reliability.md
   - Layout: layout.md
   - Design notes: design.md
+  - "Nonlinear models (SQP)": nonlinear.md
   - API reference:
       - torch_rlmpc: api/index.md
       - torch_rlmpc.functional: api/functional.md

@@ -223,3 +223,44 @@ def test_set_theta_round_trip():
     mpc.set_theta(th)
     assert torch.equal(mpc.model.p.detach(), torch.tensor([4.0, 0.4, 1.5], dtype=torch.float64))
     assert (mpc.theta().detach() - th).abs().max() <= 1e-12
+
+
+class Exploding(Pendulum):
+    """The pendulum, NaN wherever the angle exceeds 5 (a model that breaks down off its range)."""
+
+    def forward(self, x, u):
+        y = super().forward(x, u)
+        return torch.where(x[:, :1] > 5.0, torch.full_like(y, float("nan")), y)
+
+
+def test_a_model_returning_nan_fails_its_sample_only():
+    mpc = ParametricMPC(PENDULUM, model=Exploding(), **COST)
+    s = pendulum_states(3, 0)
+    s[1, 0] = 6.0
+    res = mpc(s.requires_grad_(True))
+    assert res.status.tolist() == [0, int(SolveStatus.FAILED), 0]
+    assert int(res.reason[1]) == int(SQPReason.MODEL_NOT_FINITE)
+    assert bool(torch.isnan(res.value[1])) and bool(torch.isfinite(res.value[[0, 2]]).all())
+    res.value[[0, 2]].sum().backward()
+    assert bool(torch.isfinite(s.grad).all()) and bool((s.grad[1] == 0).all())
+    _, J, _ = mpc.jacobian(s.detach())
+    assert bool(torch.isnan(J[1]).all()) and bool(torch.isfinite(J[[0, 2]]).all())
+
+
+def test_the_subproblems_take_any_registered_backend():
+    s = pendulum_states(3, 8)
+    with torch.no_grad():
+        ref = pendulum_mpc()(s)
+        ipm = pendulum_mpc(backend="ipm")(s)
+    assert bool(ipm.ok.all())
+    assert (ipm.value - ref.value).abs().max() <= 1e-8 and (ipm.inputs - ref.inputs).abs().max() <= 1e-6
+
+
+def test_the_docs_example_runs():
+    """docs/nonlinear.md's example, as written."""
+    import os
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "nonlinear.md")
+    code = re.findall(r"```python\n(.*?)```", open(path, encoding="utf-8").read(), re.S)[0]
+    ns = {}
+    exec(compile(code, "docs/nonlinear.md", "exec"), ns)
+    assert bool(ns["res"].ok.all()) and ns["J"].shape == (1, 15)
