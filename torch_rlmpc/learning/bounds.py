@@ -77,7 +77,8 @@ def bound_vectors(bounds: Bounds, problem) -> Tuple[Tensor, Tensor]:
             idx = [index[key]]
         else:
             raise ValueError(f"bounds names {key!r}, which is no parameter or entry of this problem; valid: "
-                             f"{', '.join(n for n in sl if n != 'S')} or an entry such as {labels[sl['B'].start]!r}")
+                             f"{', '.join(n for n in sl if n != 'S')} or an entry such as "
+                             f"{labels[sl['B'].start if 'B' in sl else problem.model_slice.start]!r}")
         if any(sl["S"].start <= i < sl["S"].stop for i in idx):
             raise ValueError(f"bounds[{key!r}]: S cannot be bounded (it is kept symmetric PSD by projection)")
         lower[idx] = -math.inf if lo is None else lo

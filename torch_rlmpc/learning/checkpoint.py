@@ -5,7 +5,9 @@ A checkpoint is a dict of plain data and tensors (``torch.load(weights_only=True
 module checks its top-level entries (format, step count, problem, runs, config, parameters, states,
 environment and RNG states, counters) and composes the parts, each of which checks its own entry:
 :meth:`ReplayBuffer.check_state <torch_rlmpc.learning.buffer.ReplayBuffer.check_state>` (``buffer``),
-:meth:`PEMWindow.check_state <torch_rlmpc.learning.pem.PEMWindow.check_state>` (``pem``),
+:meth:`PEMWindow.check_state <torch_rlmpc.learning.pem.PEMWindow.check_state>` (``pem``; a nonlinear
+run's: :meth:`ModelWindow.check_state <torch_rlmpc.learning.pem_model.ModelWindow.check_state>`, with
+its optional entry ``model``, the model's parameter names and shapes),
 :meth:`SafetyGuard.check_state <torch_rlmpc.learning.guard.SafetyGuard.check_state>` (``guard``) and
 :meth:`Recorder.check_state <torch_rlmpc.learning.history.Recorder.check_state>` (``records``).
 """
@@ -27,6 +29,7 @@ from torch_rlmpc.learning.config import TrainerConfig
 from torch_rlmpc.learning.guard import SafetyGuard
 from torch_rlmpc.learning.history import Recorder
 from torch_rlmpc.learning.pem import PEMWindow
+from torch_rlmpc.learning.pem_model import ModelWindow
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.validation import check_entry_dict, check_entry_integer, check_entry_tensor, entry_error
 
@@ -112,6 +115,27 @@ def _check_counters(sd, R: int, t: int) -> None:
         raise entry_error("alive", "does not match counters.terminated_at (a run is alive until its plant terminates)")
 
 
+def _check_model(sd, pb: LinearMPCProblem) -> int:
+    """The length p of theta: the linear problem's, or (entry ``model``: a NonlinearMPC's run) the
+    cost parameters' plus the model's parameters' (``{"names": [str], "shapes": [[int]]}``)."""
+    if "model" not in sd:
+        return pb.num_params
+    model = check_entry_dict("model", sd["model"])
+    names, shapes = model.get("names"), model.get("shapes")
+    if (set(model) != {"names", "shapes"} or not isinstance(names, list) or not isinstance(shapes, list)
+            or len(names) != len(shapes) or not all(isinstance(n, str) for n in names)
+            or not all(isinstance(sh, list) and all(type(k) is int and k >= 0 for k in sh) for sh in shapes)):
+        raise entry_error("model", "must be {'names': [str], 'shapes': [[int]]}, the model's parameters")
+    pm = 0
+    for sh in shapes:
+        size = 1
+        for k in sh:
+            size *= k
+        pm += size
+    nx, nu = pb.nx, pb.nu
+    return 1 + (nx + nu) + nx * nx + pm + 2 * nx
+
+
 def check_checkpoint(sd) -> None:
     """Validate a trainer checkpoint's structure (what :meth:`Trainer.state_dict` writes): its format
     version, every entry, each tensor's dtype and shape (from the problem, the run count and the
@@ -124,7 +148,7 @@ def check_checkpoint(sd) -> None:
     check_entry_integer("t", t)
     pb, R, config = _check_runs(sd)
     B, f64 = config.batch_size, torch.float64
-    nx, nu, N, p, m = pb.nx, pb.nu, pb.horizon, pb.num_params, pb.rows(False).m
+    nx, nu, N, p, m = pb.nx, pb.nu, pb.horizon, _check_model(sd, pb), pb.rows(False).m
     check_entry_tensor("theta", sd["theta"], (R, p), f64, finite=True)
     check_entry_tensor("state", sd["state"], (R, nx), f64)
     check_entry_tensor("plan", sd["plan"], (R, N, nu), f64)
@@ -138,7 +162,10 @@ def check_checkpoint(sd) -> None:
     _check_rng_state("fault_rng", sd["fault_rng"])
     check_entry_tensor("torch_rng", sd["torch_rng"], tuple(torch.get_rng_state().shape), torch.uint8)
     ReplayBuffer.check_state(sd["buffer"], R, B, nx, nu, m, t=t)
-    PEMWindow.check_state(sd["pem"], R, nx, nu)
+    if "model" in sd:
+        ModelWindow.check_state(sd["pem"], R, nx, nu, config.pem_memory)
+    else:
+        PEMWindow.check_state(sd["pem"], R, nx, nu)
     _check_counters(sd, R, t)
     SafetyGuard.check_state(sd["guard"], R, p)
     Recorder.check_state(sd["records"], R, nx, nu, t=t)

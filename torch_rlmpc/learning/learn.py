@@ -13,9 +13,11 @@ from torch_rlmpc.learning.combine import STRATEGIES
 from torch_rlmpc.learning.config import MAX_SEED
 from torch_rlmpc.learning.envs import _as_env_list, check_action_spaces
 from torch_rlmpc.learning.history import History
+from torch_rlmpc.learning.hook import hook_for
 from torch_rlmpc.mpc import ParametricMPC
+from torch_rlmpc.nonlinear import NonlinearMPC
 from torch_rlmpc.learning.trainer import Trainer, TrainerConfig
-from torch_rlmpc.validation import MAX_STEPS, check_device, check_true_model, describe, integer
+from torch_rlmpc.validation import MAX_STEPS, check_device, describe, integer
 
 
 @dataclass
@@ -23,21 +25,26 @@ class LearnResult:
     """What :func:`learn` returns.
 
     Attributes:
-        mpcs: the trained :class:`~torch_rlmpc.mpc.ParametricMPC`, one per run (copies of the given one).
+        mpcs: the trained MPCs (:class:`~torch_rlmpc.mpc.ParametricMPC` or
+            :class:`~torch_rlmpc.nonlinear.NonlinearMPC`), one per run (copies of the given one, with their
+            models).
         history: the per-step records, arrays ``(R, T)`` (``stage_cost``, ``td_abs``, ``param_error``,
             ...; see :class:`~torch_rlmpc.learning.history.History`).
     """
 
-    mpcs: List[ParametricMPC]
+    mpcs: List[Union[ParametricMPC, NonlinearMPC]]
     history: History
 
 
-def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], steps: int, seed: int = 0,
+def learn(mpc: Union[ParametricMPC, NonlinearMPC], envs, *, strategy: Union[str, Sequence[str]], steps: int, seed: int = 0,
           config: Optional[TrainerConfig] = None, logdir: Optional[str] = None, true_model=None) -> LearnResult:
     """Learn ``mpc`` online on ``envs``: Q-learning (Gauss-Newton) combined with system identification.
 
     Args:
-        mpc: the initial MPC (not modified); every run starts from a copy of its parameters.
+        mpc: the initial MPC (not modified); every run starts from a copy of its parameters. A
+            :class:`~torch_rlmpc.nonlinear.NonlinearMPC` (``ParametricMPC(problem, model=module)``)
+            learns its cost and its model's parameters the same way: SQP solves, J_Q by the
+            Lagrangian, PEM as Gauss-Newton on the model's Jacobian (:mod:`torch_rlmpc.learning.pem_model`).
         envs: one ``gymnasium.Env`` (one run), a list or other iterable of them (one run each, distinct
             objects) or a ``SyncVectorEnv``, with Box spaces of the problem's sizes (the action space
             containing the problem's input bounds, ValueError otherwise); the stage cost is
@@ -55,15 +62,18 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
         config: the other hyperparameters (:class:`~torch_rlmpc.learning.trainer.TrainerConfig`); its
             ``steps`` and ``seed`` are replaced by the arguments.
         logdir: TensorBoard folder (``<logdir>/run<r>`` per run), or None.
-        true_model: ``(A, B, b)`` of the plant, to record the parameter error; or None.
+        true_model: ``(A, B, b)`` of the plant (a linear MPC) or a dict of the model's true parameter
+            values by name (a NonlinearMPC: every name of ``model.named_parameters()``), to record the
+            parameter error; or None (``history.param_error`` is NaN).
     Returns:
         :class:`LearnResult`.
 
     Every argument is checked before any env is reset: a bad one raises TypeError / ValueError
     naming it and what it must be.
     """
-    if not isinstance(mpc, ParametricMPC):
-        raise TypeError(f"mpc must be a ParametricMPC, got {type(mpc).__name__}")
+    if not isinstance(mpc, (ParametricMPC, NonlinearMPC)):
+        raise TypeError(f"mpc must be a ParametricMPC (or a NonlinearMPC: ParametricMPC(problem, model=...)), "
+                        f"got {type(mpc).__name__}")
     if envs is None:
         raise TypeError("envs must be a gymnasium.Env or a list of them (one per run), got None")
     env_list = _as_env_list(envs)
@@ -87,13 +97,17 @@ def learn(mpc: ParametricMPC, envs, *, strategy: Union[str, Sequence[str]], step
         raise TypeError(f"config must be a TrainerConfig or None, got {type(config).__name__}")
     if logdir is not None and not isinstance(logdir, (str, os.PathLike)):
         raise TypeError(f"logdir must be a folder (str or path) or None, got {describe(logdir)}")
-    check_true_model(true_model, mpc.problem.nx, mpc.problem.nu)
+    hook = hook_for(mpc if isinstance(mpc, NonlinearMPC) else mpc.problem)
+    hook.true_params(true_model)
     check_action_spaces(env_list, mpc.problem.u_lower, mpc.problem.u_upper)
-    check_device("mpc's parameter A", mpc.A)
+    if isinstance(mpc, NonlinearMPC):
+        check_device("mpc's parameter S", mpc.S)
+    else:
+        check_device("mpc's parameter A", mpc.A)
     cfg = dataclasses.replace(config or TrainerConfig(steps=steps), steps=steps, seed=seed)
     theta = mpc.theta().detach().to(torch.float64).cpu().unsqueeze(0).expand(R, -1).clone()
     logdirs = None if logdir is None else [os.path.join(logdir, f"run{r}") for r in range(R)]
-    trainer = Trainer(mpc.problem, theta, env_list, strategies, [seed + r for r in range(R)], cfg, logdirs=logdirs,
+    trainer = Trainer(hook, theta, env_list, strategies, [seed + r for r in range(R)], cfg, logdirs=logdirs,
                       true_model=true_model, backend=mpc.backend)
     try:
         history = trainer.run()

@@ -45,29 +45,26 @@ from torch_rlmpc.learning.checkpoint import CHECKPOINT_FORMAT, check_checkpoint,
 from torch_rlmpc.learning.config import EXPLORATION_KINDS, PEM_DATA, TrainerConfig  # noqa: F401  (re-exported: they lived here)
 from torch_rlmpc.learning.combine import STRATEGIES, get_strategy
 from torch_rlmpc.learning.envs import PlantBatch
-from torch_rlmpc.solve import solve_mpc
 from torch_rlmpc.learning.guard import SafetyGuard
 from torch_rlmpc.learning.config import MAX_SEED
 from torch_rlmpc.learning.history import STEP_RECORDS, History, Recorder
-from torch_rlmpc.jacobians import model_jacobian, value_jacobian
 from torch_rlmpc.qp.kkt import SolveStatus
 from torch_rlmpc.mpc import project_psd
-from torch_rlmpc.learning.pem import PEMWindow
-from torch_rlmpc.qp.condensed import predict
+from torch_rlmpc.learning.hook import hook_for
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.learning.steps import gauss_newton_step, model_residuals, td_errors
-from torch_rlmpc.validation import (MAX_STEPS, check_record_memory, check_solve_memory, check_true_model, describe,
-                                    integer, real_tensor)
+from torch_rlmpc.validation import MAX_STEPS, check_record_memory, check_solve_memory, describe, integer, real_tensor
 from torch_rlmpc.learning.logger import RunLoggers
 
 
-def cap_step(step: Tensor, problem: LinearMPCProblem, max_step_norm: float = math.inf,
+def cap_step(step: Tensor, problem, max_step_norm: float = math.inf,
              max_model_step_norm: float = math.inf) -> Tuple[Tensor, Tensor]:
-    """The trust regions of a step: its model part (A, B, b) capped to norm ``max_model_step_norm``,
-    then the whole step to ``max_step_norm``; a non-finite step becomes zero.
+    """The trust regions of a step: its model part (A, B, b, or a model module's parameters) capped to
+    norm ``max_model_step_norm``, then the whole step to ``max_step_norm``; a non-finite step becomes zero.
 
     Args:
-        step: ``(R, p)``.
+        step: ``(R, p)``; problem: a :class:`~torch_rlmpc.problem.LinearMPCProblem` or a hook
+            (:mod:`torch_rlmpc.learning.hook`): what gives ``model_slice``.
     Returns:
         ``(capped (R, p), finite (R,) bool)``.
     """
@@ -82,12 +79,13 @@ def cap_step(step: Tensor, problem: LinearMPCProblem, max_step_norm: float = mat
     return step * scale[:, None], finite_step
 
 
-def apply_step(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem):
+def apply_step(theta: Tensor, step: Tensor, ok: Tensor, problem):
     """``theta + step`` with S projected onto the symmetric PSD cone; runs with ``ok`` False, or whose
     result is not finite, keep theta.
 
     Args:
-        theta: ``(R, p)``; step: ``(R, p)``; ok: ``(R,)`` bool.
+        theta: ``(R, p)``; step: ``(R, p)``; ok: ``(R,)`` bool; problem: a problem or a hook (``nx``,
+            ``param_slices["S"]``).
     Returns:
         ``(new_theta (R, p), accepted (R,) bool)``.
     """
@@ -102,7 +100,7 @@ def apply_step(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProble
     return torch.where(accepted[:, None], new, theta), accepted
 
 
-def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem: LinearMPCProblem,
+def apply_update(theta: Tensor, step: Tensor, ok: Tensor, problem,
                  max_step_norm: float = math.inf, max_model_step_norm: float = math.inf):
     """The guarded parameter update of every run: :func:`cap_step`, then :func:`apply_step`.
 
@@ -121,14 +119,18 @@ class Trainer:
     """R learning runs advanced together.
 
     Args:
-        problem: the MPC's fixed data.
+        problem: the MPC's fixed data (a :class:`~torch_rlmpc.problem.LinearMPCProblem`: the linear
+            model), or a :class:`~torch_rlmpc.nonlinear.NonlinearMPC` (its problem, model and SQP
+            settings; theta in its layout). The trainer reads the model only through the hook of
+            :mod:`torch_rlmpc.learning.hook`.
         theta: ``(R, p)`` initial parameters, one row per run.
         envs: one ``gymnasium.Env`` per run (a list, or a SyncVectorEnv); see :mod:`torch_rlmpc.learning.envs`.
         strategies: one strategy name per run (keys of :data:`torch_rlmpc.STRATEGIES`).
         seeds: one seed per run (its env's reset seed and its exploration noise).
         config: the hyperparameters.
         logdirs: one TensorBoard directory per run, or None for no logging.
-        true_model: ``(A, B, b)`` to measure the parameter error against, or None.
+        true_model: ``(A, B, b)`` (linear), a dict of the model's true parameter values (NonlinearMPC),
+            to measure the parameter error against; or None (param_error NaN).
         backend: a configured backend overriding ``config.backend`` (e.g. an MPC's own), or None.
 
     Every argument is checked before any env is reset (TypeError / ValueError naming it); the config
@@ -139,11 +141,11 @@ class Trainer:
     step (:mod:`torch_rlmpc.learning.envs`).
     """
 
-    def __init__(self, problem: LinearMPCProblem, theta: Tensor, envs, strategies: Sequence[str],
+    def __init__(self, problem, theta: Tensor, envs, strategies: Sequence[str],
                  seeds: Sequence[int], config: Optional[TrainerConfig] = None,
                  logdirs: Optional[Sequence[str]] = None, true_model=None, backend=None):
-        if not isinstance(problem, LinearMPCProblem):
-            raise TypeError(f"problem must be a LinearMPCProblem, got {type(problem).__name__}")
+        self.hook = hook = hook_for(problem)       # TypeError for anything else
+        problem = hook.problem
         if config is not None and not isinstance(config, TrainerConfig):
             raise TypeError(f"config must be a TrainerConfig or None, got {type(config).__name__}")
         # validated again here: a field changed after the config was made is caught too
@@ -151,15 +153,16 @@ class Trainer:
         cfg, pb = self.config, problem
         self.device = torch.device(cfg.device)
         self.backend = get_backend(cfg.backend if backend is None else backend)
-        theta = real_tensor("theta", theta, f"a float tensor of shape (R, {pb.num_params})").detach().to(torch.float64)
-        if theta.dim() != 2 or theta.shape[1] != pb.num_params or theta.shape[0] < 1:
-            raise ValueError(f"theta must have shape (R, {pb.num_params}) with R >= 1, got {tuple(theta.shape)}")
+        p = hook.num_params
+        theta = real_tensor("theta", theta, f"a float tensor of shape (R, {p})").detach().to(torch.float64)
+        if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] < 1:
+            raise ValueError(f"theta must have shape (R, {p}) with R >= 1, got {tuple(theta.shape)}")
         if not bool(torch.isfinite(theta).all()):
             raise ValueError("theta contains NaN or inf; every initial parameter must be finite")
         R = self.R = theta.shape[0]
-        self.lower, self.upper = bound_vectors(cfg.bounds or {}, pb)
+        self.lower, self.upper = bound_vectors(cfg.bounds or {}, hook)
         self.bounded = bool(torch.isfinite(torch.cat([self.lower, self.upper])).any())
-        check_inside(theta, self.lower, self.upper, pb.param_labels())
+        check_inside(theta, self.lower, self.upper, hook.param_labels())
         for name, seq in (("strategies", strategies), ("seeds", seeds)):
             if isinstance(seq, (str, bytes)) or not hasattr(seq, "__len__"):
                 raise TypeError(f"{name} must be a list of one entry per run ({R}), got {describe(seq)}")
@@ -171,7 +174,7 @@ class Trainer:
             get_strategy(s)
         self.seeds = [integer("seeds", s, 0, MAX_SEED) for s in seeds]
         self.strategies = list(strategies)
-        self.true_model = check_true_model(true_model, pb.nx, pb.nu)
+        self.true_model = hook.true_params(true_model)
         if logdirs is not None and (isinstance(logdirs, (str, bytes)) or not hasattr(logdirs, "__len__")
                                     or not all(isinstance(d, (str, os.PathLike)) for d in logdirs)):
             raise TypeError(f"logdirs must be a list of one folder (str or path) per run, got {describe(logdirs)}")
@@ -188,7 +191,7 @@ class Trainer:
         self.fault_rng = np.random.default_rng([cfg.seed, 2])
         self.plan = torch.zeros(R, pb.horizon, pb.nu, dtype=torch.float64)
         self.buffer = ReplayBuffer(R, cfg.batch_size, pb.nx, pb.nu, pb.rows(False).m)
-        self.pem = PEMWindow(R, pb, cfg.pem_memory)
+        self.pem = hook.pem_window(R, cfg.pem_memory)
         # warm starts: the policy at s_t starts from the active set of the one at s_{t-1}
         self.last_active = torch.zeros(R, pb.rows(False).m, dtype=torch.bool)
         box = (cfg.guard_low, cfg.guard_high) if cfg.guard_low is not None else self.plants.safety_box
@@ -205,7 +208,7 @@ class Trainer:
         self.recorder = Recorder(self.state.numpy(), pb.nu)
         self.loggers = None
         if logdirs is not None:
-            self.loggers = RunLoggers(logdirs, pb)
+            self.loggers = RunLoggers(logdirs, hook)
 
     # ---- the loop ------------------------------------------------------------------------------
     def run(self, steps: Optional[int] = None, callback: Optional[Callable[["Trainer"], None]] = None) -> History:
@@ -245,10 +248,11 @@ class Trainer:
         if self.loggers is not None and (self.t % cfg.log_every == 0 or self.t == cfg.steps):
             self.loggers.log(self.t, self.recorder, self.counters(), self.theta.cpu().numpy())
 
-    def _solve(self, theta, state, action=None, warm_start=None):
+    def _solve(self, theta, state, action=None, warm_start=None, inputs=None):
         dev = self.device
-        return solve_mpc(theta.to(dev), state.to(dev), None if action is None else action.to(dev), self.problem,
-                         self.backend, warm_start=None if warm_start is None else warm_start.to(dev))
+        return self.hook.solve(theta.to(dev), state.to(dev), None if action is None else action.to(dev), self.backend,
+                               warm_start=None if warm_start is None else warm_start.to(dev),
+                               inputs=None if inputs is None else inputs.to(dev))
 
     def _faults(self, n: int) -> np.ndarray:
         """Fault drill: which of n solves are declared failed on purpose."""
@@ -257,10 +261,11 @@ class Trainer:
         return self.fault_rng.random(n) < self.config.fault_rate
 
     def param_error(self) -> np.ndarray:
-        """``(R,)`` norm of the model parameters [A, B, b] minus the true ones (NaN without a true model)."""
+        """``(R,)`` norm of the model parameters (A, B, b, or the model module's) minus the true ones
+        (NaN without a true model)."""
         if self.true_model is None:
             return np.full(self.R, np.nan)
-        return torch.linalg.norm(self.theta[:, self.problem.model_slice].cpu() - self.true_model, dim=-1).numpy()
+        return torch.linalg.norm(self.theta[:, self.hook.model_slice].cpu() - self.true_model, dim=-1).numpy()
 
     def counters(self) -> Dict[str, np.ndarray]:
         return {"solver_failures": self.solver_failures, "rejected_steps": self.rejected_steps,
@@ -292,13 +297,15 @@ class Trainer:
         live = torch.from_numpy(self.alive)
         ok = np.zeros(self.R, dtype=bool)
         plan = self.plan.clone()
+        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
         if bool(live.any()):
-            res = self._solve(self.theta[live.to(self.device)], self.state[live], None, self.last_active[live])
+            # the last plan shifted by one step: the SQP's first iterate (one QP needs none)
+            res = self._solve(self.theta[live.to(self.device)], self.state[live], None, self.last_active[live],
+                              inputs=shifted[live] if self.hook.kind == "model" else None)
             self.last_active[live] = res.active.cpu()
             ok[self.alive] = res.ok.cpu().numpy()
             plan[live] = res.inputs.cpu()
         ok &= ~self._faults(self.R)
-        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
         self.plan = torch.where(torch.from_numpy(ok)[:, None, None], plan, shifted)
         u = self.plan[:, 0].clone()
         u[~live] = 0.0
@@ -319,8 +326,8 @@ class Trainer:
     @torch.no_grad()
     def update(self) -> Dict[str, np.ndarray]:
         """One learning update of every run from its last ``batch_size`` transitions."""
-        cfg, R, B, pb = self.config, self.R, self.config.batch_size, self.problem
-        p = pb.num_params
+        cfg, R, B, pb, hook = self.config, self.R, self.config.batch_size, self.problem, self.hook
+        p = hook.num_params
         probs = self._update_problems()
         th, s, a, warm_q = probs["q"]
         _, s2, _, warm_v = probs["v"]
@@ -332,18 +339,18 @@ class Trainer:
         ok_qv = torch.zeros(R * B, dtype=torch.bool)
         if bool(live.any()):
             th_live = th[live.to(th.device)]
-            ql, Jl, res_q = value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device), pb,
-                                           self.backend, warm_start=warm_q[live].to(self.device))
+            ql, Jl, res_q = hook.value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device),
+                                                self.backend, warm_start=warm_q[live].to(self.device))
             res_v = self._solve(th_live, s2[live], None, warm_v[live])
             q[live], J_Q[live], v2[live] = ql.cpu(), Jl.cpu(), res_v.value.cpu()
             ok_qv[live] = (res_q.ok & res_v.ok).cpu()
         q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
         delta = td_errors(self.buffer.cost, v2, q, pb.gamma)                      # (R, B)
         if cfg.pem_data == "batch":       # the paper's setting: PEM on the RL batch
-            f, J_f = model_jacobian(th.cpu(), s, a, pb)
+            f, J_f = hook.model_jacobian(th.cpu(), s, a)
             J_f = J_f.view(R, B * pb.nx, p)
         else:                             # the forgotten window of every transition (pem.py)
-            f = predict(th.cpu(), s, a, pb)
+            f = hook.predict(th.cpu(), s, a)
         e_batch = model_residuals(self.buffer.s2, f.view(R, B, pb.nx))          # (R, nx B)
         # the PEM problem: the batch's own (paper), or the window's square-root form (R, nx d, p), (R, nx d)
         J_f, e = (J_f, e_batch) if cfg.pem_data == "batch" else self.pem.compressed(self.theta.cpu())
@@ -364,7 +371,7 @@ class Trainer:
         step = step * self.guard.step_scale[:, None]
         old = self.theta.cpu()
         step, finite, fraction = self._safe_step(old, step, J_Q, J_f, e, okt & ~frozen)
-        new, good = apply_step(old, step, okt & ~frozen & finite, pb)
+        new, good = apply_step(old, step, okt & ~frozen & finite, hook)
         self.solver_failures += (~ok & self.alive).astype(np.int64)
         self.rejected_steps += (ok & ~frozen.numpy() & ~good.numpy()).astype(np.int64)
         self.theta = new.to(self.device)
@@ -385,18 +392,18 @@ class Trainer:
         ``applied (R,)``: the runs whose step will be applied (the others' bounded steps are not counted).
         Returns ``(step (R, p), finite (R,) bool, model_fraction (R,))``.
         """
-        cfg, pb = self.config, self.problem
+        cfg, hook = self.config, self.hook
         finite = torch.isfinite(step).all(-1)
         step = torch.where(finite[:, None], step, torch.zeros_like(step))
         if self.bounded:
             M = step_metric(J_Q, J_f, cfg.alpha, cfg.beta, cfg.lambda_q, cfg.lambda_f)
             step, settled = box_qp(step, M, self.lower - theta, self.upper - theta)
             self.box_fallbacks += (~settled & applied & finite).numpy().astype(np.int64)
-        step, _ = cap_step(step, pb, cfg.max_step_norm, cfg.max_model_step_norm)
+        step, _ = cap_step(step, hook, cfg.max_step_norm, cfg.max_model_step_norm)
         fraction = torch.ones(self.R, dtype=torch.float64)
         if cfg.safeguard == "consistent":
             Jw, ew = (J_f, e) if cfg.pem_data == "window" else self.pem.compressed(theta)
-            ms = pb.model_slice
+            ms = hook.model_slice
             model = torch.zeros_like(step)
             model[:, ms] = step[:, ms]
             fraction = consistent_fraction(Jw, ew, model, self.pem.fit_loss(), cfg.consistency_tol)
@@ -423,8 +430,10 @@ class Trainer:
     def state_dict(self) -> Dict[str, object]:
         """Everything needed to continue bit for bit, as plain data and tensors (loadable with
         ``torch.load(weights_only=True)``): parameters, env states, buffer, every RNG, counters, guard,
-        records."""
-        return {
+        records; for a NonlinearMPC also ``"model"``, its parameters' names and shapes (the module
+        itself is not saved: the trainer that resumes is made with the same one)."""
+        model = self.hook.describe_model()
+        return {**({} if model is None else {"model": model}),
             "format": CHECKPOINT_FORMAT, "t": self.t, "problem": self.problem.to_dict(),
             "strategies": list(self.strategies), "seeds": list(self.seeds), "config": asdict(self.config),
             "theta": self.theta.cpu().clone(), "state": self.state.clone(), "plan": self.plan.clone(),
@@ -450,6 +459,9 @@ class Trainer:
         check_checkpoint(sd)
         if LinearMPCProblem.from_dict(sd["problem"]) != self.problem:
             raise ValueError("the checkpoint is of another MPC problem than this trainer's")
+        if sd.get("model") != self.hook.describe_model():
+            raise ValueError(f"the checkpoint's model {sd.get('model') or 'A x + B u + b'} differs from this trainer's "
+                             f"{self.hook.describe_model() or 'A x + B u + b'}")
         if list(sd["strategies"]) != self.strategies or [int(s) for s in sd["seeds"]] != self.seeds:
             raise ValueError("the checkpoint's runs (strategies, seeds) differ from this trainer's")
         if sd["config"]["batch_size"] != self.config.batch_size:
