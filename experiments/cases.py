@@ -10,6 +10,7 @@ import torch
 
 from torch_rlmpc import ActiveSetBackend, LinearMPCProblem, ParametricMPC
 from torch_rlmpc.cases import paper
+from torch_rlmpc.cases import pendulum as pend
 from torch_rlmpc.cases import pointmass as pm
 
 
@@ -21,17 +22,27 @@ class CaseStudy:
     problem: LinearMPCProblem
     scenarios: Dict[str, Dict[str, np.ndarray]]   # scenario -> initial parameters by name
     make_env: Callable[[Sequence[float]], object]  # x0 -> a fresh gymnasium.Env
-    true_model: Tuple[np.ndarray, np.ndarray, np.ndarray]
+    true_model: object   # (A, B, b) of a linear case; a nonlinear case's true parameters by name
     x0: Tuple[float, ...]
     state_labels: Tuple[str, ...]
     description: str
     backend: Optional[object] = None   # the default backend's settings for this case (None: the library's)
     divergence_cost: float = math.inf  # a run whose last 100 steps cost at least this on average has diverged
     bounds: Optional[Dict[str, Tuple[Optional[float], Optional[float]]]] = None   # the study's default --bounds
+    make_mpc: Optional[Callable[[str], object]] = None   # a nonlinear case: scenario -> its NonlinearMPC
 
     def initial_theta(self, scenario: str) -> torch.Tensor:
         """The flat initial parameters ``(p,)`` of a scenario (S from the DARE, as ParametricMPC does)."""
+        if self.make_mpc is not None:
+            return self.make_mpc(scenario).theta().detach()
         return ParametricMPC(self.problem, **self.scenarios[scenario]).theta().detach()
+
+    @property
+    def learner(self):
+        """What a :class:`~torch_rlmpc.learning.trainer.Trainer` of this case takes as its problem: the
+        problem (a linear case), or a nonlinear case's MPC (its model and SQP settings; every scenario
+        has the same model class, so the runs differ only in theta)."""
+        return self.problem if self.make_mpc is None else self.make_mpc(next(iter(self.scenarios)))
 
 
 @dataclass(frozen=True)
@@ -62,7 +73,19 @@ def _pointmass() -> CaseStudy:
                      backend=ActiveSetBackend(max_iter=20))
 
 
-CASES: Dict[str, Callable[[], CaseStudy]] = {"paper": _paper, "pointmass": _pointmass}
+def _pendulum_mpc(scenario: str):
+    return ParametricMPC(pend.PROBLEM, model=pend.initial_model(scenario))
+
+
+def _pendulum() -> CaseStudy:
+    scenarios = {name: {"p": np.array(v, dtype=np.float64)} for name, v in pend.SCENARIOS.items()}
+    return CaseStudy("pendulum", pend.PROBLEM, scenarios, lambda x0: pend.PendulumEnv(x0), pend.true_model(),
+                     pend.DEFAULT_X0, (r"\phi", r"\omega"),
+                     "a damped pendulum kept above an angle bound, nonlinear model solved by SQP (N = 10)",
+                     divergence_cost=10.0, make_mpc=_pendulum_mpc)
+
+
+CASES: Dict[str, Callable[[], CaseStudy]] = {"paper": _paper, "pointmass": _pointmass, "pendulum": _pendulum}
 
 
 def get_case(name: str) -> CaseStudy:

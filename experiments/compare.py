@@ -2,6 +2,7 @@
 
     python -m experiments.compare                 # the paper's study on its defaults (see README)
     python -m experiments.compare --problem pointmass   # the point-mass case study
+    python -m experiments.compare --problem pendulum    # the nonlinear case study (a model module, SQP)
     python -m experiments.compare --steps 300 --seeds 1 --strategies rl,nullspace --out runs/try
 
 Writes into --out (default runs/compare-<timestamp>/): TensorBoard runs at
@@ -48,8 +49,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--strategies", default=",".join(BUILTIN_STRATEGIES),
                    help=f"comma-separated strategies, of: {','.join(valid_strategies())}")
     p.add_argument("--scenarios", default=None,
-                   help="comma-separated initial-model scenarios, of the case study's own (paper and pointmass: "
-                        "nominal,poor); default: all of them")
+                   help="comma-separated initial-model scenarios, of the case study's own (paper, pointmass and "
+                        "pendulum: nominal,poor); default: all of them")
     p.add_argument("--problem", default="paper", help=f"the case study, of: {','.join(CASES)}")
     p.add_argument("--x0", type=float_value, nargs="+", default=None, metavar="V",
                    help="start state of every run (default: the case study's)")

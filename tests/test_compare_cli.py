@@ -164,6 +164,21 @@ def test_pointmass_study_runs_from_the_cli(tmp_path):
     assert os.path.isfile(os.path.join(out, "figures", "fig1_baseline.png"))
 
 
+@pytest.mark.slow
+def test_pendulum_study_runs_from_the_cli(tmp_path):
+    """The nonlinear case study (a NonlinearMPC learned by every part of the study's machinery)."""
+    out = str(tmp_path / "pend")
+    proc = run_cli("--problem", "pendulum", "--steps", "25", "--seeds", "1", "--strategies", "rl,svd",
+                   "--batch-size", "5", "--out", out, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    with open(os.path.join(out, "summary.csv")) as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 4 and all(math.isfinite(float(r["final_param_error"])) for r in rows)
+    assert {r["scenario"] for r in rows} == {"nominal", "poor"}
+    assert "pendulum" in open(os.path.join(out, "summary.md")).read()
+    assert os.path.isfile(os.path.join(out, "figures", "fig1_baseline.png"))
+
+
 @pytest.mark.parametrize("args,needle", [
     (["--problem", "moon"], "valid problems"),
     (["--problem", "pointmass", "--x0", "1", "2"], "--x0 must be 4"),

@@ -216,7 +216,7 @@ def checkpoint_trial(ckpts: list) -> None:
             case = get_case(ck["study"]["case"])
             cfg = TrainerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["config"].items()})
             theta = torch.stack([case.initial_theta(r[0]) for r in ck["study"]["runs"]])
-            tr = Trainer(case.problem, theta, [case.make_env(tuple(ck["study"]["x0"])) for _ in ck["strategies"]],
+            tr = Trainer(case.learner, theta, [case.make_env(tuple(ck["study"]["x0"])) for _ in ck["strategies"]],
                          ck["strategies"], ck["seeds"], cfg, true_model=case.true_model,
                          backend=case.backend if cfg.backend == "active" else None)
             try:

@@ -183,7 +183,7 @@ def check_study_plan(case, config: TrainerConfig, strategies: Sequence[str], sce
                 raise ValueError(f"--strategies {name} on --problem {case.name} ({p} parameters): {exc}") from None
         runs = [(sc, st) for sc in scenarios for st in strategies]
         theta = torch.stack([case.initial_theta(sc) for sc, _ in runs])
-        tr = Trainer(case.problem, theta, [case.make_env(tuple(x0)) for _ in runs], [st for _, st in runs],
+        tr = Trainer(case.learner, theta, [case.make_env(tuple(x0)) for _ in runs], [st for _, st in runs],
                      list(range(len(runs))), config, true_model=case.true_model,
                      backend=case.backend if config.backend == "active" else None)
         tr.close()

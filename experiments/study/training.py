@@ -58,7 +58,7 @@ def train_shard(job: ShardJob, on_step=None, on_checkpoint=None):
     register_extensions(job.extensions)
     case = get_case(job.case)
     theta = torch.stack([case.initial_theta(r.scenario) for r in runs])
-    trainer = Trainer(case.problem, theta, [case.make_env(job.x0) for _ in runs], [r.strategy for r in runs],
+    trainer = Trainer(case.learner, theta, [case.make_env(job.x0) for _ in runs], [r.strategy for r in runs],
                       [r.seed for r in runs], config, logdirs=job.logdirs, true_model=case.true_model,
                       backend=case.backend if config.backend == "active" else None)
     try:
