@@ -31,7 +31,7 @@ from torch_rlmpc.nonlinear import NonlinearMPC
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import predict
 from torch_rlmpc.solve import solve_mpc
-from torch_rlmpc.sqp.loop import shift, solve_sqp
+from torch_rlmpc.sqp.loop import solve_sqp
 from torch_rlmpc.sqp.result import sqp_result
 from torch_rlmpc.sqp import sensitivity
 from torch_rlmpc.validation import check_true_model, describe, real_array
@@ -181,5 +181,3 @@ def hook_for(obj):
         return ModelHook(obj)
     raise TypeError(f"problem must be a LinearMPCProblem or a NonlinearMPC, got {type(obj).__name__}")
 
-
-__all__ = ["LinearHook", "ModelHook", "hook_for", "shift"]
