@@ -1,8 +1,8 @@
 """The package's shape, read from the source with ``ast`` (nothing is imported): no import cycle
 among the project's modules, no file or function too long, and the layers only import downwards.
 
-Layers (bottom to top): problem -> qp -> solvers -> layer (mpc, solve, functional, jacobians, result,
-presets) -> learning -> cases. The rules are data (``LAYER_RULES``), keyed by folder or module: a module in a
+Layers (bottom to top): problem -> qp -> solvers -> sqp (the optimiser layer) -> layer (mpc,
+nonlinear, solve, functional, jacobians, result, presets) -> learning -> cases. The rules are data (``LAYER_RULES``), keyed by folder or module: a module in a
 folder that no rule names is unconstrained, so the checks run on the flat layout as well as on the
 layered one. ``KNOWN_*`` list today's offenders by module basename (so they match in either layout):
 a new offender fails, and so does an entry that no longer offends (delete it when it is fixed).
@@ -28,10 +28,16 @@ LAYER_RULES: Dict[str, Tuple[str, ...]] = {
     "torch_rlmpc": ("experiments",),
     # qp/ builds the QPs and checks KKT points; solvers/ solves them (reached from qp only through
     # a backend object handed in, never by an import)
-    "torch_rlmpc.qp": ("torch_rlmpc.solvers", "torch_rlmpc.learning", "torch_rlmpc.cases") + THE_LAYER,
-    "torch_rlmpc.solvers": ("torch_rlmpc.learning", "torch_rlmpc.cases") + THE_LAYER,
+    "torch_rlmpc.qp": ("torch_rlmpc.solvers", "torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.sqp",
+                       "torch_rlmpc.nonlinear") + THE_LAYER,
+    "torch_rlmpc.solvers": ("torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.sqp",
+                            "torch_rlmpc.nonlinear") + THE_LAYER,
+    # the optimiser layer: above the QP layer and its backends, below the modules that use it (its
+    # SQPResult extends the layer's result type, the one module of the layer it may import)
+    "torch_rlmpc.sqp": ("torch_rlmpc.learning", "torch_rlmpc.cases", "torch_rlmpc.nonlinear")
+                       + tuple(m for m in THE_LAYER if m != "torch_rlmpc.result"),
     **{f"torch_rlmpc.{m}": ("torch_rlmpc.learning", "torch_rlmpc.cases")
-       for m in ("mpc", "functional", "jacobians", "result")},
+       for m in ("mpc", "nonlinear", "functional", "jacobians", "result")},
     "torch_rlmpc.learning": ("torch_rlmpc.cases",),
 }
 
