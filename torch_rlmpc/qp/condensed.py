@@ -20,7 +20,7 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem, RowLayout
 from torch_rlmpc.qp.tolerances import S_PSD_TOL
-from torch_rlmpc.qp.xp import TORCH
+from torch_rlmpc.qp.xp import TORCH, namespace_of
 
 
 @dataclass
@@ -324,34 +324,68 @@ def state_rows(xp, Ts, cs, x_up, x_lo, bidx, finite=None):
         hl = xp.where(xp.tile(finite[1], (N,)), hl, 0.0)
     return T_rows, hu, hl
 
-def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
-    """Build the condensed QP for a batch of (theta, state[, action]) triples.
+@dataclass
+class QPConstants:
+    """The problem's fixed data of one QP kind (V or Q) that :func:`condensed_data` reads, as arrays
+    of one namespace (tensors for :func:`build_qp`, numpy for :mod:`torch_rlmpc.qp.small_qp`)."""
 
-    Differentiable in ``theta``, ``state`` and ``action`` through plain torch operations.
+    N: int
+    nx: int
+    nu: int
+    steps: int              # free input steps (N - 1 for Q, N for V)
+    n_u: int
+    offset: int             # 1 for Q (u_0 imposed), 0 for V
+    slices: dict            # theta's parts (:attr:`LinearMPCProblem.param_slices`)
+    disc: object            # (N+1,) gamma^i
+    Qc: object              # (nx, nx)
+    Rc: object              # (nu, nu)
+    Rk: object              # (n_u, n_u) kron(diag(2 gamma^i), R) of the free inputs (unread when steps == 0)
+    bidx: object            # (nb,) the bounded state coordinates (an index of the namespace)
+    xu_f: object            # (nb,) finite upper state bounds (0 where infinite)
+    xl_f: object            # (nb,)
+    finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
+    all_finite: bool
+
+
+def condensed_data(theta, state, action, k: QPConstants, maps):
+    """The condensed QP's arrays, written once for torch and numpy (the namespace is the arrays').
 
     Args:
-        theta: ``(n, p)`` one parameter set per problem (expand a shared one with ``theta.expand(n, -1)``).
-        state: ``(n, nx)`` initial states s.
-        action: ``(n, nu)`` imposed first inputs a for Q(s, a), or None for V(s).
-        problem: the fixed data.
+        theta: ``(n1, p)``, n1 1 (shared by the batch) or n.
+        state: ``(n, nx)``; action: ``(n, nu)`` imposed first inputs, or None for V(s).
+        k: the QP kind's constants in the same namespace.
+        maps: ``maps(A (n1, nx, nx), B (n1, nx, nu), b (n1, nx), state, action, k)`` -> the trajectory maps
+            ``c (n, N+1, nx)``, ``Tfull (n1, N+1, nx, n_u)`` of ``x = c + Tfull u``: :func:`recursion_maps`
+            (differentiable, :func:`build_qp`) or :func:`torch_rlmpc.qp.small_qp.power_maps` (the host path).
     Returns:
-        The structured QP (see :class:`MPCQP`).
+        ``H (n1, n_u, n_u)``, ``q (n, n_u)``, ``const (n,)``, ``T (n1, m2, n_u)``, ``hu``, ``hl (n, m2)``,
+        ``c``, ``Tfull``.
     """
-    n = state.shape[0]
-    pb = problem
-    N, gamma, nx, nu = pb.horizon, pb.gamma, pb.nx, pb.nu
-    dt, dev = theta.dtype, theta.device
-    P = pb.unflatten(theta)
-    A, Bm, bvec, S, f = P["A"], P["B"], P["b"], P["S"], P["f"]
+    nx, nu, sl = k.nx, k.nu, k.slices
+    n1 = theta.shape[0]
+    A = theta[:, sl["A"]].reshape(n1, nx, nx)
+    Bm = theta[:, sl["B"]].reshape(n1, nx, nu)
+    bvec = theta[:, sl["b"]]
+    S = theta[:, sl["S"]].reshape(n1, nx, nx)
+    f = theta[:, sl["f"]]
     fx, fu = f[:, :nx], f[:, nx:]
-    fixed = action is not None
-    steps = N - 1 if fixed else N          # free input steps
-    n_u = steps * nu
-    offset = 1 if fixed else 0
+    c, Tfull = maps(A, Bm, bvec, state, action, k)
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
+                                          k.Rk[None] if k.steps else None, k.disc, k.offset)
+    x_up = k.xu_f + theta[:, sl["x_ub"]][:, k.bidx]                  # (n1, nb)
+    x_lo = k.xl_f + theta[:, sl["x_lb"]][:, k.bidx]
+    T, hu, hl = state_rows(namespace_of(cs), Ts, cs, x_up, x_lo, k.bidx, None if k.all_finite else k.finite)
+    return H, q, const, T, hu, hl, c, Tfull
 
+
+def recursion_maps(A: Tensor, Bm: Tensor, bvec: Tensor, state: Tensor, action: Optional[Tensor], k: QPConstants):
+    """The trajectory maps by the dynamics' recursion ``x_{i+1} = A x_i + B u_i + b``, step by step in
+    torch (differentiable; theta per sample, n1 = n): ``c (n, N+1, nx)``, ``Tfull (n, N+1, nx, n_u)``."""
+    n, nx, nu, n_u, offset = state.shape[0], k.nx, k.nu, k.n_u, k.offset
+    fixed = action is not None
     c_list, T_list = [state], [state.new_zeros(n, nx, n_u)]
     c_i, T_i = state, T_list[0]
-    for i in range(N):
+    for i in range(k.N):
         c_next = (A @ c_i.unsqueeze(-1)).squeeze(-1) + bvec
         T_next = A @ T_i
         if fixed and i == 0:
@@ -362,30 +396,56 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
         c_list.append(c_next)
         T_list.append(T_next)
         c_i, T_i = c_next, T_next
-    c = torch.stack(c_list, dim=1)          # (n, N+1, nx)
-    Tfull = torch.stack(T_list, dim=1)       # (n, N+1, nx, n_u)
+    return torch.stack(c_list, dim=1), torch.stack(T_list, dim=1)
 
-    disc = gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
-    Qc = pb.tensor("state_cost", dt, dev)
+
+def torch_constants(pb: LinearMPCProblem, fixed: bool, dt: torch.dtype, dev) -> QPConstants:
+    """:class:`QPConstants` as tensors of ``dt`` on ``dev``."""
+    N, nx, nu = pb.horizon, pb.nx, pb.nu
+    steps = N - 1 if fixed else N
+    offset = 1 if fixed else 0
+    disc = pb.gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
     Rc = pb.tensor("input_cost", dt, dev)
-    Rk = torch.kron(torch.diag(2.0 * disc[offset:N]), Rc).unsqueeze(0) if steps else None
-    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, P["V0"][:, 0], action, Qc, Rc, Rk, disc, offset)
-
-    layout = pb.rows(fixed)
     bidx = list(pb.bounded)
-    nb = len(bidx)
-    w_b = pb.tensor("slack_weight", dt, dev)[bidx]
-    w = (disc[:N].view(N, 1) * w_b.view(1, nb)).reshape(1, N * nb).expand(n, N * nb)
     xl, xu = pb.tensor("x_lower", dt, dev)[bidx], pb.tensor("x_upper", dt, dev)[bidx]
     fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
-    x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + P["x_ub"][:, bidx]      # (n, nb)
-    x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + P["x_lb"][:, bidx]
-    finite = None if (bool(fin_u.all()) and bool(fin_l.all())) else (fin_u, fin_l)
-    T_rows, hu, hl = state_rows(TORCH, Ts, cs, x_up, x_lo, bidx, finite)
-    ub = pb.tensor("u_upper", dt, dev).repeat(steps)
-    lb = pb.tensor("u_lower", dt, dev).repeat(steps)
+    return QPConstants(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, slices=pb.param_slices,
+                       disc=disc, Qc=pb.tensor("state_cost", dt, dev), Rc=Rc,
+                       Rk=torch.kron(torch.diag(2.0 * disc[offset:N]), Rc) if steps else None, bidx=bidx,
+                       xu_f=torch.where(fin_u, xu, torch.zeros_like(xu)),
+                       xl_f=torch.where(fin_l, xl, torch.zeros_like(xl)), finite=(fin_u, fin_l),
+                       all_finite=bool(fin_u.all()) and bool(fin_l.all()))
+
+
+def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
+    """Build the condensed QP for a batch of (theta, state[, action]) triples.
+
+    Differentiable in ``theta``, ``state`` and ``action`` through plain torch operations
+    (:func:`condensed_data` with :func:`recursion_maps`).
+
+    Args:
+        theta: ``(n, p)`` one parameter set per problem (expand a shared one with ``theta.expand(n, -1)``).
+        state: ``(n, nx)`` initial states s.
+        action: ``(n, nu)`` imposed first inputs a for Q(s, a), or None for V(s).
+        problem: the fixed data.
+    Returns:
+        The structured QP (see :class:`MPCQP`).
+    """
+    pb = problem
+    if theta.shape[-1] != pb.num_params:
+        raise ValueError(f"theta must have last dimension p={pb.num_params}, got shape {tuple(theta.shape)}")
+    n, N, nu = state.shape[0], pb.horizon, pb.nu
+    dt, dev = theta.dtype, theta.device
+    fixed = action is not None
+    k = torch_constants(pb, fixed, dt, dev)
+    H, q, const, T_rows, hu, hl, c, Tfull = condensed_data(theta, state, action, k, recursion_maps)
+    nb = len(k.bidx)
+    w_b = pb.tensor("slack_weight", dt, dev)[k.bidx]
+    w = (k.disc[:N].view(N, 1) * w_b.view(1, nb)).reshape(1, N * nb).expand(n, N * nb)
+    ub = pb.tensor("u_upper", dt, dev).repeat(k.steps)
+    lb = pb.tensor("u_lower", dt, dev).repeat(k.steps)
     return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,
-                 layout=layout, c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=nu,
+                 layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=nu,
                  fixed_action=action if fixed else None)
 
 

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import (condensed_costs, data_finite, dense_form, rows_rhs, rows_times,
-                                      rows_transpose_times, s_psd_matrix, state_rows)
+from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, dense_form, rows_rhs, rows_times,
+                                      rows_transpose_times, s_psd_matrix)
 from torch_rlmpc.qp.reduced import condition_ok, probe_np
 from torch_rlmpc.qp.xp import NP
 
@@ -23,25 +23,11 @@ class Decline(Exception):
 
 
 @dataclass
-class Consts:
-    """The problem's fixed data of one QP kind (V or Q) as numpy arrays, cached on the problem."""
+class Consts(QPConstants):
+    """:class:`~torch_rlmpc.qp.condensed.QPConstants` as numpy arrays, and the host path's own fixed data
+    of the QP kind, cached on the problem."""
 
-    N: int
-    nx: int
-    nu: int
-    steps: int
-    n_u: int
-    offset: int
-    disc: np.ndarray        # (N+1,)
-    Qc: np.ndarray          # (nx, nx)
-    Rc: np.ndarray          # (nu, nu)
-    Rk: np.ndarray          # (n_u, n_u) kron(diag(2 gamma^i), R) of the free inputs
-    bidx: np.ndarray        # (nb,)
     w: np.ndarray           # (m2,)
-    xu_f: np.ndarray        # (nb,) finite upper bounds (0 where infinite)
-    xl_f: np.ndarray
-    finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
-    all_finite: bool
     ub: np.ndarray          # (n_u,)
     lb: np.ndarray
     valid: np.ndarray       # (m,) bool
@@ -50,7 +36,6 @@ class Consts:
     m2: int
     m: int
     rho: float
-    slices: dict
     tidx: np.ndarray        # (N+1, steps): which power A^k B is block (i, j) of T (N: zero)
     layout: object          # the RowLayout
     bounded: tuple
@@ -141,21 +126,13 @@ class SmallQP:
         return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
 
 
-def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> SmallQP:
-    """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
-    and ``action (n, nu)`` or None. The trajectory maps by powers of A (one batched product per
-    step, not :func:`torch_rlmpc.qp.condensed.build_qp`'s differentiable recursion), then the same
-    :func:`~torch_rlmpc.qp.condensed.condensed_costs` and :func:`~torch_rlmpc.qp.condensed.state_rows`."""
-    k = consts(pb, action is not None)
-    N, nx, nu, n_u, off = k.N, k.nx, k.nu, k.n_u, k.offset
-    n1, n = theta.shape[0], state.shape[0]
-    sl = k.slices
-    A = theta[:, sl["A"]].reshape(n1, nx, nx)
-    Bm = theta[:, sl["B"]].reshape(n1, nx, nu)
-    bvec = theta[:, sl["b"]]
-    S = theta[:, sl["S"]].reshape(n1, nx, nx)
-    f = theta[:, sl["f"]]
-    fx, fu = f[:, :nx], f[:, nx:]
+def power_maps(A: np.ndarray, Bm: np.ndarray, bvec: np.ndarray, state: np.ndarray, action: Optional[np.ndarray],
+               k: Consts):
+    """The trajectory maps by powers of A, one batched product per step (not
+    :func:`~torch_rlmpc.qp.condensed.recursion_maps`' recursion): ``c (n, N+1, nx)``, ``Tfull (n1, N+1, nx, n_u)``
+    from ``A (n1, nx, nx)``, ``Bm (n1, nx, nu)``, ``bvec (n1, nx)``."""
+    N, nx, nu, n_u = k.N, k.nx, k.nu, k.n_u
+    n1 = A.shape[0]
     # powers P_i = A^i; x_i = P_i s + sum_{j<i} P_j b + sum_{t<i} P_{i-1-t} B u_t
     P = np.empty((n1, N + 1, nx, nx))
     P[:, 0] = np.eye(nx)
@@ -168,12 +145,16 @@ def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb
     c = np.matmul(P, state[:, None, :, None])[..., 0] + cb                          # (n, N+1, nx)
     if action is not None:
         c[:, 1:] += np.matmul(AB[:, :N], action[:, None, :, None])[..., 0]
-    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
-                                  k.Rk[None] if k.steps else None, k.disc, off)
-    bidx = k.bidx
-    x_up = k.xu_f + theta[:, sl["x_ub"]][:, bidx]
-    x_lo = k.xl_f + theta[:, sl["x_lb"]][:, bidx]
-    T, hu, hl = state_rows(NP, Ts, cs, x_up, x_lo, bidx, None if k.all_finite else k.finite)
+    return c, Tfull
+
+
+def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> SmallQP:
+    """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
+    and ``action (n, nu)`` or None: :func:`~torch_rlmpc.qp.condensed.condensed_data` on the cached
+    :class:`Consts`, with :func:`power_maps`."""
+    k = consts(pb, action is not None)
+    n = state.shape[0]
+    H, q, const, T, hu, hl, c, Tfull = condensed_data(theta, state, action, k, power_maps)
     return SmallQP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
                const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
 
