@@ -24,7 +24,6 @@ from torch_rlmpc.jacobians import value_jacobian
 from torch_rlmpc.qp.condensed import build_qp, inputs_of, trajectory_of
 from torch_rlmpc.qp.sensitivity import lagrangian_jacobian
 from torch_rlmpc.qp.small_qp import build as build_host, consts
-from torch_rlmpc.qp.xp import NP
 
 PROBLEMS = {"paper": PROBLEM, "pointmass": POINTMASS, "cart": CART}
 
@@ -82,7 +81,7 @@ def test_property_costates_equal_autograd_of_the_condensed_lagrangian(name, n, s
     # the same function on the small path's numpy QP
     hq = build_host(th.numpy(), s.numpy(), None if a is None else a.numpy(), pb)
     un = u.numpy()
-    J_n = lagrangian_jacobian(hq.theta, trajectory_of(hq.c, hq.Tfull, un), inputs_of(NP, un, hq.action, pb.nu),
+    J_n = lagrangian_jacobian(hq.theta, trajectory_of(hq.c, hq.Tfull, un), inputs_of(un, hq.action, pb.nu),
                               lam.numpy(), hq.k)
     assert isinstance(J_n, np.ndarray)
     assert _rel(torch.from_numpy(J_n), ref) <= 1e-12

@@ -24,7 +24,6 @@ from torch_rlmpc.qp import small
 from torch_rlmpc.qp.condensed import inputs_of, predict, trajectory_of
 from torch_rlmpc.qp.sensitivity import lagrangian_jacobian
 from torch_rlmpc.qp.small_qp import consts
-from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.solvers.registry import Backend, get_backend, solve
 from torch_rlmpc.solve import COMPUTE_DTYPE, build_checked, compute_dtype, host_result, mpc_result, solve_mpc
 from torch_rlmpc.qp.kkt import SolveStatus
@@ -135,7 +134,7 @@ def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor],
         return None
     qp, sol = out
     result = host_result(qp, sol, torch.float64)
-    x, inputs = trajectory_of(qp.c, qp.Tfull, sol.u), inputs_of(NP, sol.u, qp.action, qp.k.nu)
+    x, inputs = trajectory_of(qp.c, qp.Tfull, sol.u), inputs_of(sol.u, qp.action, qp.k.nu)
     J = torch.from_numpy(lagrangian_jacobian(qp.theta, x, inputs, small.canonical_duals(qp, sol.lam), qp.k))
     value = result.value
     if theta.dtype != torch.float64:

@@ -22,7 +22,6 @@ from torch_rlmpc.qp.condensed import (MPCQP, build_qp, data_finite, inputs_of, o
 from torch_rlmpc.qp.masks import active_rows
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP
-from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.result import LazyResult, MPCResult
 from torch_rlmpc.qp.tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
 
@@ -100,7 +99,7 @@ def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype) -> LazyResul
     lam = small.canonical_duals(qp, sol.lam)
     active = active_rows(qp, lam, slack)
     value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
-    inputs = _t(inputs_of(NP, u, qp.action, k.nu))
+    inputs = _t(inputs_of(u, qp.action, k.nu))
     value_t, res_t = _t(value), _t(sol.residual)
     if dtype != torch.float64:
         inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
@@ -117,7 +116,7 @@ def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallba
     k = qp.k
     n = qp.n
     states = trajectory_of(qp.c, qp.Tfull, u)
-    sl = slacks_of(NP, sigma, k.bounded, k.N, k.nx)
+    sl = slacks_of(sigma, k.bounded, k.N, k.nx)
     H_t, T_t, Tfull_t = _theta_tensors(qp, n)
     w_t, ub_t, lb_t = k.tensors
     tq = MPCQP(H=H_t, q=_t(qp.q), w=w_t.expand(n, -1), rho=k.rho, const=_t(qp.const), T=T_t,

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem, RowLayout
 from torch_rlmpc.qp.tolerances import S_PSD_TOL
-from torch_rlmpc.qp.xp import TORCH, namespace_of
+from torch_rlmpc.qp.xp import namespace_of
 
 
 @dataclass
@@ -103,11 +103,11 @@ class MPCQP:
 
     def h(self) -> Tensor:
         """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""
-        return rows_rhs(TORCH, self.hu, self.hl, self.ub, self.lb)
+        return rows_rhs(self.hu, self.hl, self.ub, self.lb)
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
         """``G z`` for ``z = [u, sigma]``: ``(n, m)`` (absent rows included, as if they existed)."""
-        return rows_times(TORCH, self.T, u, sigma)
+        return rows_times(self.T, u, sigma)
 
     def GT_times(self, lam: Tensor) -> Tuple[Tensor, Tensor]:
         """``G' lam`` split into its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
@@ -148,7 +148,7 @@ class MPCQP:
         back). Returns ``Hd (n, nz, nz)``, ``qd (n, nz)``, ``Gd (n, m_valid, nz)``, ``hd (n, m_valid)``
         (the constant is left out; add ``const``).
         """
-        Hd, Gd = dense_form(TORCH, self.H, self.T, self.rho)
+        Hd, Gd = dense_form(self.H, self.T, self.rho)
         qd = torch.cat([self.q, self.w], dim=-1)
         hd = self.h()
         if not self.all_valid:
@@ -169,11 +169,11 @@ class MPCQP:
 
     def inputs(self, u: Tensor) -> Tensor:
         """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, nu)``."""
-        return inputs_of(TORCH, u, self.fixed_action, self.nu_step)
+        return inputs_of(u, self.fixed_action, self.nu_step)
 
     def slacks(self, sigma: Tensor, nx: int) -> Tensor:
         """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
-        return slacks_of(TORCH, sigma, self.bounded, self.c.shape[1] - 1, nx)
+        return slacks_of(sigma, self.bounded, self.c.shape[1] - 1, nx)
 
 
 # ---- the solution's parts (objective, trajectories), written once for torch and numpy -----------
@@ -190,37 +190,39 @@ def trajectory_of(c, Tfull, u):
     return c + (Tfull.reshape(n1, K * nx, n_u) @ u[..., None]).reshape(u.shape[0], K, nx)
 
 
-def inputs_of(xp, u, action, nu: int):
-    """All inputs ``(n, N, nu)``: the imposed first one (``action``, or None) and the free ones."""
+def inputs_of(u, action, nu: int):
+    """All inputs ``(n, N, nu)``: the imposed first one (``action (n, nu)``, or None) and the free ones ``u (n, n_u)``."""
     if action is not None:
-        u = xp.cat([action, u], -1)
+        u = namespace_of(u).cat([action, u], -1)
     return u.reshape(u.shape[0], -1, nu)
 
 
-def slacks_of(xp, sigma, bounded, N: int, nx: int):
-    """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
+def slacks_of(sigma, bounded, N: int, nx: int):
+    """Slacks per time step and state coordinate ``(n, N, nx)`` of ``sigma (n, N nb)`` (0 where a coordinate has none)."""
     n, nb = sigma.shape[0], len(bounded)
     if nb == nx:
         return sigma.reshape(n, N, nb)
-    out = xp.zeros((n, N, nx), sigma)
+    out = namespace_of(sigma).zeros((n, N, nx), sigma)
     if nb:
         out[:, :, list(bounded)] = sigma.reshape(n, N, nb)
     return out
 
 
-# ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.qp.xp.TORCH or NP) ----
+# ---- the rows G z <= h, written once for torch and numpy (the namespace is the arrays') ----------
 
-def rows_rhs(xp, hu, hl, ub, lb):
-    """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders)."""
-    n = hu.shape[0]
+def rows_rhs(hu, hl, ub, lb):
+    """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders) of
+    ``hu``, ``hl (n, m2)``, ``ub``, ``lb (n_u,)``."""
+    n, xp = hu.shape[0], namespace_of(hu)
     return xp.cat([hu, hl, xp.zeros_like(hu), xp.broadcast_to(ub, (n,) + tuple(ub.shape)),
                    -xp.broadcast_to(lb, (n,) + tuple(lb.shape))], -1)
 
 
-def rows_times(xp, T, u, sigma):
-    """``G z (n, m)`` for ``z = [u, sigma]`` (absent rows included, as if they existed)."""
+def rows_times(T, u, sigma):
+    """``G z (n, m)`` for ``z = [u (n, n_u), sigma (n, m2)]``, ``T (n or 1, m2, n_u)`` (absent rows included,
+    as if they existed)."""
     Tu = (T @ u[..., None])[..., 0]
-    return xp.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], -1)
+    return namespace_of(u).cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], -1)
 
 
 def rows_transpose_times(T, lam, m2: int, nu: int):
@@ -232,13 +234,13 @@ def rows_transpose_times(T, lam, m2: int, nu: int):
     return gu, gs
 
 
-def dense_form(xp, H, T, rho: float):
+def dense_form(H, T, rho: float):
     """``Hd (n, nz, nz)`` and ``Gd (n, m, nz)`` of ``z = [u, sigma]`` (every row, absent ones included;
     n is T's leading dimension).
 
     Both are filled in place (no block temporaries): the dense form is the largest allocation of
     the paths that take it, and :func:`torch_rlmpc.validation.dense_qp_bytes` counts exactly these two."""
-    n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
+    n, m2, nu, xp = T.shape[0], T.shape[1], H.shape[-1], namespace_of(H)
     Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
     xp.fill_diagonal(Hd[:, nu:, nu:], rho)
     Hd[:, :nu, :nu] = H
@@ -254,8 +256,10 @@ def dense_form(xp, H, T, rho: float):
 
 # ---- the data checks before a solve, written once for torch and numpy ----------------------------
 
-def data_finite(qp, xp=TORCH, trajectory: bool = False):
+def data_finite(qp, trajectory: bool = False):
     """``(n,)`` bool: the QP's data (H, q, T, hu, hl, const; with ``trajectory`` also c, Tfull) are finite."""
+    xp = namespace_of(qp.H)
+
     def flat(a):
         return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
     ok = flat(qp.H) & flat(qp.q) & flat(qp.T) & flat(qp.hu) & flat(qp.hl) & xp.isfinite(qp.const)
@@ -264,9 +268,10 @@ def data_finite(qp, xp=TORCH, trajectory: bool = False):
     return ok
 
 
-def s_psd_matrix(S, xp=TORCH):
+def s_psd_matrix(S):
     """``2 S_sym + S_PSD_TOL max(2, |2 S_sym|_max) I`` for ``S (n, nx, nx)``: S counts as positive
     semidefinite where this has a Cholesky factor."""
+    xp = namespace_of(S)
     S2 = S + S.swapaxes(-1, -2)                                      # 2 S_sym
     scale = xp.clamp_min(xp.amax(abs(S2).reshape(S2.shape[0], -1)), 2.0)
     return S2 + (S_PSD_TOL * scale)[:, None, None] * xp.eye(S.shape[-1], S)
@@ -308,12 +313,12 @@ def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: i
     return H, q, const, Ts, cs
 
 
-def state_rows(xp, Ts, cs, x_up, x_lo, bidx, finite=None):
+def state_rows(Ts, cs, x_up, x_lo, bidx, finite=None):
     """The bounded state rows ``x_{i,k}, i < N`` from the first N steps of the trajectory maps
     (``Ts (n1, N, nx, n_u)``, ``cs (n, N, nx)``): ``T (n1, N nb, n_u)``, ``hu``, ``hl (n, N nb)`` from
     the offset bounds ``x_up``, ``x_lo (n1, nb)``; ``finite = (fin_u, fin_l)`` ``(nb,)`` bools when
     some bound is infinite (its rows' right-hand sides become 0 placeholders), else None."""
-    N = cs.shape[1]
+    N, xp = cs.shape[1], namespace_of(cs)
     nb, n_u = len(bidx), Ts.shape[-1]
     c_rows = cs[:, :, bidx].reshape(cs.shape[0], N * nb)
     T_rows = Ts[:, :, bidx].reshape(Ts.shape[0], N * nb, n_u)
@@ -374,7 +379,7 @@ def condensed_data(theta, state, action, k: QPConstants, maps):
                                           k.Rk[None] if k.steps else None, k.disc, k.offset)
     x_up = k.xu_f + theta[:, sl["x_ub"]][:, k.bidx]                  # (n1, nb)
     x_lo = k.xl_f + theta[:, sl["x_lb"]][:, k.bidx]
-    T, hu, hl = state_rows(namespace_of(cs), Ts, cs, x_up, x_lo, k.bidx, None if k.all_finite else k.finite)
+    T, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, None if k.all_finite else k.finite)
     return H, q, const, T, hu, hl, c, Tfull
 
 

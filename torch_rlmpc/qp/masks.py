@@ -9,7 +9,7 @@ from torch import Tensor
 
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.tolerances import BOUND_TOL
-from torch_rlmpc.qp.xp import TORCH
+from torch_rlmpc.qp.xp import namespace_of
 
 
 def split_mask(qp: MPCQP, v: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -40,7 +40,7 @@ def on_bound(qp: MPCQP, tol: float = BOUND_TOL) -> Tuple[Tensor, Tensor]:
     return on_up, on_lo
 
 
-def canonical_lam(qp: MPCQP, lam: Tensor, tol: float = BOUND_TOL, xp=TORCH) -> Tensor:
+def canonical_lam(qp: MPCQP, lam: Tensor, tol: float = BOUND_TOL) -> Tensor:
     """The duals of :func:`torch_rlmpc.qp.kkt.canonical_duals`: a constant row on its bound gets half the
     total of its bound row, the other bound row and its nonnegativity row on each (``lam`` itself
     when no row is on its bound)."""
@@ -51,13 +51,14 @@ def canonical_lam(qp: MPCQP, lam: Tensor, tol: float = BOUND_TOL, xp=TORCH) -> T
     m2 = qp.m2
     lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
     half = 0.5 * (lup + llo + lnn)
+    xp = namespace_of(lam)
     return xp.cat([xp.where(on_up, half, lup), xp.where(on_lo, half, llo), xp.where(either, half, lnn),
                    lam[:, 3 * m2:]], -1)
 
 
-def consistent_parts(parts, score_parts, has, const, cup, clo, where):
+def consistent_parts(parts, score_parts, has, const, cup, clo):
     """The rule of :func:`normalise` on a mask's five parts ``(up, lo, nn, bu, bl)``, for torch
-    tensors and numpy arrays alike (``where`` is ``torch.where`` or ``np.where``): absent rows
+    tensors and numpy arrays alike (the namespace is ``const``'s, ``(n, m2)`` bool): absent rows
     dropped (``has = (has_up, has_lo)``, or None when every row is present), at most one of up/lo and
     of bu/bl (by ``score_parts`` when given, else up and bu win), constant rows decided by the signs
     ``cup = hu < 0``, ``clo = hl < 0``. Returns the five parts."""
@@ -74,17 +75,17 @@ def consistent_parts(parts, score_parts, has, const, cup, clo, where):
     else:
         lo = lo & ~up
         bl = bl & ~bu
+    where = namespace_of(const).where
     up = where(const, cup, up)
     lo = where(const, clo & ~cup, lo)
     nn = where(const, ~(cup | clo), nn)
     return up, lo, nn, bu, bl
 
 
-def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_constant: bool = False,
-              xp=TORCH) -> Tensor:
+def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_constant: bool = False) -> Tensor:
     """Make a mask consistent: no absent row, at most one of up/lo per state row and of bu/bl per
     input (by ``score`` when given), constant rows decided by the data, and the nonnegativity row
-    active unless the row is in penalty mode. ``xp``: torch or numpy (:mod:`torch_rlmpc.qp.xp`).
+    active unless the row is in penalty mode. ``mask``, ``score``: ``(n, m)``; torch or numpy, as the QP's arrays.
 
     With ``half_constant``, a constant row sitting on its bound (``|h| <= BOUND_TOL``, see
     :func:`canonical_duals`) gets both its bound row and its nonnegativity row: the *half* mode of
@@ -92,20 +93,19 @@ def normalise(qp: MPCQP, mask: Tensor, score: Optional[Tensor] = None, half_cons
     """
     has = None if qp.all_valid else (qp.has_up, qp.has_lo)
     up, lo, nn, bu, bl = consistent_parts(split_mask(qp, mask), None if score is None else split_mask(qp, score), has,
-                                          qp.constant_rows(), qp.hu < 0, qp.hl < 0, xp.where)
+                                          qp.constant_rows(), qp.hu < 0, qp.hl < 0)
     if half_constant:
         on_up, on_lo = on_bound(qp)
         up, lo = on_up | (up & ~on_lo), on_lo | (lo & ~on_up)       # (on_up and on_lo are disjoint)
         nn = nn | on_up | on_lo
     # a free row (neither bound active) has sigma = 0: its nonnegativity row is active
     nn = nn | ~(up | lo)
-    return xp.cat([up, lo, nn, bu, bl], -1)
+    return namespace_of(qp.hu).cat([up, lo, nn, bu, bl], -1)
 
 
-def pdas_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, c: float, slack: Optional[Tensor] = None,
-              xp=TORCH) -> Tensor:
+def pdas_mask(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, c: float, slack: Optional[Tensor] = None) -> Tensor:
     """The next active set of the primal-dual active-set rule ``lam + c (G z - h) > 0``, normalised.
 
     ``slack``: ``h - G z`` if already known (from :func:`relative_parts`; the same numbers)."""
     score = lam + c * (qp.G_times(u, sigma) - qp.h()) if slack is None else lam - c * slack
-    return normalise(qp, score > 0, score, xp=xp)
+    return normalise(qp, score > 0, score)

@@ -34,7 +34,7 @@ from torch_rlmpc.qp.masks import split_mask
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.residuals import amax
 from torch_rlmpc.qp.tolerances import RANK_TOL, SCHUR_REG
-from torch_rlmpc.qp.xp import TORCH
+from torch_rlmpc.qp.xp import namespace_of
 
 
 @dataclass
@@ -60,9 +60,10 @@ class System:
     z0: Optional[Tensor] = None     # L^-1 (-qv)
 
 
-def system_parts(qp: MPCQP, mask: Tensor, half: bool = False, xp=TORCH) -> System:
-    """The reduced system of ``mask`` before any factorisation, for torch (an :class:`MPCQP`) or
-    numpy (the small path's QP: the same field names); differentiable on torch."""
+def system_parts(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
+    """The reduced system of ``mask (n, m)`` before any factorisation, for torch (an :class:`MPCQP`) or
+    numpy (the small path's QP: the same field names; the namespace is its arrays'); differentiable on torch."""
+    xp = namespace_of(qp.H)
     up, lo, nn, bu, bl = split_mask(qp, mask)
     H = qp.H
     fl = xp.floats
@@ -97,8 +98,10 @@ def system(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
     return sy
 
 
-def compact(E: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor, int]:
-    """The first kmax columns of a stable sort hold each sample's equality rows: ``(order, valid, kmax)``."""
+def compact(E: Tensor) -> Tuple[Tensor, Tensor, int]:
+    """The first kmax columns of a stable sort of ``E (n, m2 + n_u)`` hold each sample's equality rows:
+    ``(order (n, kmax), valid (n, kmax), kmax)``."""
+    xp = namespace_of(E)
     counts = E.sum(-1)
     kmax = int(counts.max()) if E.shape[0] > 0 else 0
     order = xp.stable_desc_order(E)[:, :kmax]                          # (n, kmax)
@@ -106,28 +109,30 @@ def compact(E: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor, int]:
     return order, valid, kmax
 
 
-def compacted(sy: System, order: Tensor, valid: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor]:
-    """The equality rows and right-hand sides in compact order, padding rows zero: ``(Cc, dc)``."""
+def compacted(sy: System, order: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
+    """The equality rows and right-hand sides in compact order, padding rows zero: ``(Cc (n, kmax, n_u), dc (n, kmax))``."""
+    xp = namespace_of(valid)
     return xp.take_cols(sy.C, order) * valid[..., None], xp.take_cols(sy.d, order) * valid
 
 
-def schur_ridge(S: Tensor, bad: Tensor, valid: Tensor, xp=TORCH) -> Tensor:
+def schur_ridge(S: Tensor, bad: Tensor, valid: Tensor) -> Tensor:
     """``(n, kmax)`` the diagonal added to a singular Schur complement (``bad`` samples): dependent or
     inconsistent equality rows (too many bounds held at once) get a regularised solve whose huge
     multipliers send the offending rows to penalty mode at the next update; such a point never
     passes the KKT check unless it is a solution."""
+    xp = namespace_of(S)
     scale = xp.clamp_min(xp.amax(abs(S.diagonal(0, -2, -1))), 1.0)
     return (SCHUR_REG * scale * xp.floats(bad, S))[:, None] * valid
 
 
-def assemble(qp: MPCQP, sy: System, u: Tensor, mu: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor]:
+def assemble(qp: MPCQP, sy: System, u: Tensor, mu: Tensor) -> Tuple[Tensor, Tensor]:
     """The slacks and duals ``(sigma (n, m2), lam (n, m))`` of the solution ``u`` and the equality
     rows' multipliers ``mu (n, m2 + n_u)`` (zero off the equality rows) of a reduced system."""
     sigma = sy.pen * ((sy.r @ u[..., None])[..., 0] - sy.hr)
-    return sigma, duals(qp, sy, sigma, mu, xp)
+    return sigma, duals(qp, sy, sigma, mu)
 
 
-def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor, xp=TORCH) -> Tensor:
+def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor) -> Tensor:
     """``lam (n, m)`` of a reduced system's slacks and multipliers: an equality row's bound row carries
     its multiplier and its nonnegativity row ``w - mu``; a penalty row's bound row ``w + rho sigma``;
     a free row's nonnegativity row ``w``; a held input bound its multiplier."""
@@ -135,15 +140,16 @@ def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor, xp=TORCH) -> Tensor:
     pen, eqs, w = sy.pen, sy.eqs, qp.w
     mu_s, mu_b = mu[:, :m2], mu[:, m2:]
     lam_side = eqs * mu_s + pen * (w + qp.rho * sigma)
+    xp = namespace_of(sigma)
     fl = xp.floats
     return xp.cat([lam_side * fl(sy.up, sigma), lam_side * fl(sy.lo, sigma), (1.0 - pen) * (w - eqs * mu_s),
                    mu_b * fl(sy.bu, sigma), mu_b * fl(sy.bl, sigma)], -1)
 
 
-def condition_ok(dia: Tensor, quad: Tensor, pp=1.0, xp=TORCH) -> Tensor:
+def condition_ok(dia: Tensor, quad: Tensor, pp=1.0) -> Tensor:
     """The condition estimate of :func:`well_conditioned`: ``max |diag(A)| p' A^-1 p <= |p|^2 / RANK_TOL``
     (``dia (n, k)`` the diagonal, ``quad (n,)`` the quadratic form, ``pp`` the probe's squared norm)."""
-    return xp.amax(abs(dia)) * quad <= pp / RANK_TOL
+    return namespace_of(dia).amax(abs(dia)) * quad <= pp / RANK_TOL
 
 
 PROBES: Dict[Tuple[int, torch.dtype, str], Tensor] = {}

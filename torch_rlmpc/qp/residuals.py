@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.qp.condensed import MPCQP
-from torch_rlmpc.qp.xp import TORCH
+from torch_rlmpc.qp.xp import namespace_of
 
 
 def mask_rows(qp: MPCQP, v: Tensor, fill: float = 0.0) -> Tensor:
@@ -40,15 +40,15 @@ def relative_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, with_bou
     return (res, num) if with_bound else res
 
 
-def relative_parts(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor, xp=TORCH) -> Tuple[Tensor, Tensor, Tensor]:
-    """:func:`relative_residual`, its numerator, and the slacks ``h - G z`` (0 on absent rows).
+def relative_parts(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """:func:`relative_residual` ``(n,)``, its numerator ``(n,)``, and the slacks ``h - G z (n, m)`` (0 on
+    absent rows) of ``u (n, n_u)``, ``sigma (n, m2)``, ``lam (n, m)``.
 
-    Written once for both paths: ``xp`` is :data:`~torch_rlmpc.qp.xp.TORCH` (an :class:`MPCQP`, no
-    autograd) or :data:`~torch_rlmpc.qp.xp.NP` (the small path's numpy QP, the same fields)."""
-    if xp is TORCH:
-        with torch.no_grad():
-            return _relative_parts(qp, u, sigma, lam, xp)
-    return _relative_parts(qp, u, sigma, lam, xp)
+    Written once for both paths, in the namespace of the arrays: an :class:`MPCQP` and tensors (no
+    autograd) or the small path's numpy QP (the same fields) and numpy arrays."""
+    xp = namespace_of(u)
+    with xp.no_grad():
+        return _relative_parts(qp, u, sigma, lam, xp)
 
 
 def _relative_parts(qp, u, sigma, lam, xp):
@@ -70,7 +70,7 @@ def _relative_parts(qp, u, sigma, lam, xp):
     res = num / scale
     # a non-finite entry of the point makes res NaN or inf (it reaches H u, rho sigma or G' lam)
     bad = ~xp.isfinite(res)
-    if xp is TORCH or bad.any():          # (no host sync on the torch path)
+    if xp.branch_free or bad.any():          # (no host sync on the torch path)
         res, num = xp.where(bad, float("inf"), res), xp.where(bad, float("inf"), num)
     return res, num, slack
 

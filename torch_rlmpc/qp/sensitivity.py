@@ -59,7 +59,7 @@ def lagrangian_jacobian(theta, x, inputs, lam, k):
     if not k.all_valid:
         lup = lup * xp.asarray(k.valid[:m2].reshape(N, nb), theta)
         llo = llo * xp.asarray(k.valid[m2:2 * m2].reshape(N, nb), theta)
-    dlam = slacks_of(xp, lup - llo, k.bounded, N, nx)                  # (n, N, nx)
+    dlam = slacks_of(lup - llo, k.bounded, N, nx)                  # (n, N, nx)
     S_sym = 0.5 * (S + S.swapaxes(-1, -2))
     P = xp.zeros((n, N + 1, nx), theta)                                 # P[:, i] = p_i, i = 1..N
     P[:, N] = 2.0 * disc[N] * (S_sym @ x[:, N, :, None])[..., 0]

@@ -49,7 +49,6 @@ from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
 from torch_rlmpc.validation import check_warm_start
-from torch_rlmpc.qp.xp import NP
 
 SMALL_BATCH_MAX = 32
 """Largest batch solved on this path (0 turns the path off)."""
@@ -92,7 +91,7 @@ def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
         cr = qp.param.cr                   # one QP of a cached theta: its constant rows are known
         if not (np.abs(qp.hu[0, cr]) <= BOUND_TOL).any() and not (np.abs(qp.hl[0, cr]) <= BOUND_TOL).any():
             return lam
-    return canonical_lam(qp, lam, BOUND_TOL, NP)
+    return canonical_lam(qp, lam, BOUND_TOL)
 
 
 def _np(t: Tensor) -> np.ndarray:

@@ -57,12 +57,12 @@ def normalise(qp: SmallQP, mask: np.ndarray, score: Optional[np.ndarray] = None)
         key = mask.tobytes() + (qp.hu[0][cr] < 0).tobytes() + (qp.hl[0][cr] < 0).tobytes()
         out = qp.param.norm.get(key)
         if out is None:
-            out = masks.normalise(qp, mask, xp=NP)
+            out = masks.normalise(qp, mask)
             if len(qp.param.norm) >= MASK_CACHE:
                 qp.param.norm.pop(next(iter(qp.param.norm)))
             qp.param.norm[key] = out
         return out
-    return masks.normalise(qp, mask, score, xp=NP)
+    return masks.normalise(qp, mask, score)
 
 
 def solve_on(qp: SmallQP, mask: np.ndarray):
@@ -77,15 +77,15 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
         if out is not None:
             return out
     n = qp.n
-    sy = system_parts(qp, mask, xp=NP)
+    sy = system_parts(qp, mask)
     Hp, qv = sy.Hp, sy.qv
-    order, valid, kmax = compact(sy.E, NP)
+    order, valid, kmax = compact(sy.E)
     if kmax == 0:
         u = np.linalg.solve(Hp, -qv[..., None])[..., 0]
         mu = np.zeros_like(sy.E)
         well = np.ones(n, dtype=bool)
     else:
-        Cc, dc = compacted(sy, order, valid, NP)                         # (n, kmax, n_u), (n, kmax)
+        Cc, dc = compacted(sy, order, valid)                         # (n, kmax, n_u), (n, kmax)
         Y = np.linalg.solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
         y0, W = Y[..., :1], Y[..., 1:]                                   # Hp^-1 (-qv), Hp^-1 Cc'
         Sm = Cc @ W
@@ -103,14 +103,14 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
                     np.linalg.solve(Sm[i], rhs[i])
                 except np.linalg.LinAlgError:
                     bad[i] = True
-            Sm[:, ii, ii] += schur_ridge(Sm, bad, valid, NP)
+            Sm[:, ii, ii] += schur_ridge(Sm, bad, valid)
             Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
         muc = Z[..., 0]
-        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, (p * Z[..., 1]).sum(-1), (p * p).sum(-1), NP)
+        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, (p * Z[..., 1]).sum(-1), (p * p).sum(-1))
                 | (valid[:, 0] == 0)) & ~bad
         u = (y0 - W @ muc[..., None])[..., 0]
         mu = NP.put_cols(sy.E, order, muc * valid)
-    sigma, lam = assemble(qp, sy, u, mu, NP)
+    sigma, lam = assemble(qp, sy, u, mu)
     return u, sigma, lam, well & np.isfinite(u).all(-1)
 
 
@@ -158,7 +158,7 @@ def _operator(p: "Param", mask: np.ndarray) -> Optional[_Operator]:
     qp = p.qp0
     k = qp.k
     m2, n_u = k.m2, k.n_u
-    sy = system_parts(qp, mask[None], xp=NP)
+    sy = system_parts(qp, mask[None])
     up, lo, bu, bl, pen, eqs, r = sy.up[0], sy.lo[0], sy.bu[0], sy.bl[0], sy.pen[0], sy.eqs[0], sy.r[0]
     e_idx = np.flatnonzero(sy.E[0])                     # the equality rows (state rows, then input bounds)
     s_idx, b_idx = e_idx[e_idx < m2], e_idx[e_idx >= m2] - m2
@@ -174,13 +174,13 @@ def _operator(p: "Param", mask: np.ndarray) -> Optional[_Operator]:
             if info_s == 0:
                 pr = probe_np(C.shape[0])
                 y, _ = lapack.dpotrs(LS, pr, lower=1)
-                well = bool(condition_ok(np.diagonal(Sm)[None], np.array([pr @ y]), pr @ pr, NP)[0])
+                well = bool(condition_ok(np.diagonal(Sm)[None], np.array([pr @ y]), pr @ pr)[0])
             else:
                 LS = None
         if LS is not None or not C.shape[0]:
             # reduced.duals in index form: its constant part (sigma = 0, mu = 0) and where mu and
             # the penalty rows' slacks enter
-            lam0 = duals(qp, sy, np.zeros((1, m2)), np.zeros((1, m2 + n_u)), NP)[0]
+            lam0 = duals(qp, sy, np.zeros((1, m2)), np.zeros((1, m2 + n_u)))[0]
             p_idx = np.flatnonzero(pen)
             lo_i = lo.astype(np.int64)
             pos_pen = p_idx + m2 * lo_i[p_idx]
@@ -251,7 +251,7 @@ def residual(qp: SmallQP, u, s, lam):
     if qp.n == 1 and qp.param is not None:
         res, num, slack = _one_residual(qp, u[0], s[0], lam[0])
         return np.array([res]), np.array([num]), slack[None]
-    return relative_parts(qp, u, s, lam, NP)
+    return relative_parts(qp, u, s, lam)
 
 
 def _one_residual(qp: SmallQP, u, sigma, lam):

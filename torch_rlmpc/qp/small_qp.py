@@ -15,7 +15,6 @@ from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, dense_form, rows_rhs, rows_times,
                                       rows_transpose_times, s_psd_matrix)
 from torch_rlmpc.qp.reduced import condition_ok, probe_np
-from torch_rlmpc.qp.xp import NP
 
 
 class Decline(Exception):
@@ -64,7 +63,7 @@ def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
                 finite=(np.isfinite(xu), np.isfinite(xl)), all_finite=bool(np.isfinite(xu).all() and np.isfinite(xl).all()),
                 ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
                 valid=np.array(layout.valid),
-                hconst=rows_rhs(NP, np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
+                hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
                                 np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
                                 np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
                 all_valid=all(layout.valid), m2=layout.m2, m=layout.m,
@@ -117,10 +116,10 @@ class SmallQP:
         return self.const_rows
 
     def h(self) -> np.ndarray:
-        return rows_rhs(NP, self.hu, self.hl, self.k.ub, self.k.lb)
+        return rows_rhs(self.hu, self.hl, self.k.ub, self.k.lb)
 
     def G_times(self, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-        return rows_times(NP, self.T, u, sigma)
+        return rows_times(self.T, u, sigma)
 
     def GT_times(self, lam: np.ndarray):
         return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
@@ -243,10 +242,10 @@ def check_data(qp: SmallQP) -> None:
     """Raise :class:`Decline` unless every QP is finite and convex with a well-conditioned Hessian
     and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
     k = qp.k
-    if not data_finite(qp, NP).all():
+    if not data_finite(qp).all():
         raise Decline
     try:
-        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx), NP))
+        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx)))
         np.linalg.cholesky(qp.H)
     except np.linalg.LinAlgError:
         raise Decline from None
@@ -254,7 +253,7 @@ def check_data(qp: SmallQP) -> None:
     if n_u:
         p = probe_np(n_u)
         y = np.linalg.solve(qp.H, np.broadcast_to(p, qp.H.shape[:-1])[..., None])[..., 0]
-        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1), xp=NP).all():
+        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1)).all():
             raise Decline
 
 
@@ -270,7 +269,7 @@ def dense_of(p: Param):
     """``(Hd (nz, nz), Gd (m, nz))``: the theta's QP in dense form (absent rows zero), cached."""
     if p.dense is None:
         qp = p.qp0
-        Hd, Gd = dense_form(NP, qp.H, qp.T, qp.k.rho)
+        Hd, Gd = dense_form(qp.H, qp.T, qp.k.rho)
         Gd = Gd[0]
         Gd[~qp.k.valid] = 0.0
         p.dense = (Hd[0], np.ascontiguousarray(Gd))

@@ -1,21 +1,29 @@
 """Array-namespace adapters: the few operations whose spelling differs between numpy and torch.
 
-A formula shared by the torch path and the small (numpy) path is written once over an ``xp``
-argument, :data:`NP` or :data:`TORCH` (or infers it from its arrays: :func:`namespace_of`); everything that is spelled alike (``@``, ``+``, ``abs``,
+A formula shared by the torch path and the small (numpy) path is written once and infers its namespace,
+:data:`NP` or :data:`TORCH`, from its arrays (:func:`namespace_of`; no formula takes one as an argument or
+tests which one it has: what differs is an attribute here); everything that is spelled alike (``@``, ``+``, ``abs``,
 indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written directly. On numpy the
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
 calls (differentiable where the formula is).
 """
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
+
+
+_NULL = contextlib.nullcontext()
 
 
 class _Numpy:
     """The numpy spelling."""
 
     name = "numpy"
+    branch_free = False
+    """A data-dependent branch (``if bad.any():``) is cheap here: take it to skip work."""
     where = staticmethod(np.where)
     maximum = staticmethod(np.maximum)
     minimum = staticmethod(np.minimum)
@@ -23,6 +31,11 @@ class _Numpy:
     tile = staticmethod(np.tile)
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
+
+    @staticmethod
+    def no_grad():
+        """A context without autograd (nothing to do on numpy)."""
+        return _NULL
 
     @staticmethod
     def cat(arrays, axis=-1):
@@ -86,6 +99,9 @@ class _Torch:
     """The torch spelling."""
 
     name = "torch"
+    branch_free = True
+    """A data-dependent branch costs a host sync (on a GPU): write the branch-free form."""
+    no_grad = staticmethod(torch.no_grad)
     where = staticmethod(torch.where)
     maximum = staticmethod(torch.maximum)
     minimum = staticmethod(torch.minimum)

@@ -48,7 +48,6 @@ from torch_rlmpc.qp import small_kkt as host
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP, select_qp
 from torch_rlmpc.qp.tolerances import fast_accepts
-from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.validation import check_warm_start
 
 
@@ -176,7 +175,7 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
             pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
             sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
         if it + 1 < tries:
-            mask = pdas_mask(sub, u, s, lam, c, slack, xp=NP)
+            mask = pdas_mask(sub, u, s, lam, c, slack)
     if sub is not None:
         if not use_daqp:
             return None

@@ -22,7 +22,6 @@ from torch_rlmpc.qp.kkt import active_mask
 from torch_rlmpc.qp.condensed import MPCQP, dense_form, rows_times
 from torch_rlmpc.qp.masks import active_rows
 from torch_rlmpc.qp.small_qp import Consts, SmallQP, dense_of
-from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.qp.tolerances import DAQP_INF
 from torch_rlmpc.validation import dense_chunk, dense_qp_bytes
 
@@ -74,7 +73,7 @@ def _daqp_dense(qp: SmallQP, i: int):
         Hd, Gd = dense_of(qp.param)         # the cached dense form (its zeroed absent rows are not taken)
     else:
         pi = 0 if qp.H.shape[0] == 1 else i
-        Hd, Gd = dense_form(NP, qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
+        Hd, Gd = dense_form(qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
         Hd, Gd = Hd[0], Gd[0]
     Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
     lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
@@ -105,7 +104,7 @@ def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
         if exitflag < 1 or x is None:
             continue
         full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
-        Gz = Gd @ x if Gd is not None else rows_times(NP, qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u],
+        Gz = Gd @ x if Gd is not None else rows_times(qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u],
                                                        x[None, k.n_u:])[0]
         slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - Gz
         mask[i] = active_rows(qp, full, slack)

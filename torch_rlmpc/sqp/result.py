@@ -9,7 +9,6 @@ from torch import Tensor
 
 from torch_rlmpc.qp.condensed import slacks_of
 from torch_rlmpc.qp.status import SolveStatus
-from torch_rlmpc.qp.xp import TORCH
 from torch_rlmpc.result import MPCResult
 from torch_rlmpc.sqp.loop import SQPOutcome, shift
 
@@ -41,7 +40,7 @@ def sqp_result(outcome: SQPOutcome, value: Tensor, problem) -> SQPResult:
     FAILED samples' outputs are NaN."""
     p = outcome.point
     failed = outcome.status == int(SolveStatus.FAILED)
-    slacks = slacks_of(TORCH, p.sigma, problem.bounded, problem.horizon, problem.nx)
+    slacks = slacks_of(p.sigma, problem.bounded, problem.horizon, problem.nx)
     outs = [value, p.U, p.X, slacks]
     if bool(failed.any()):
         outs = [torch.where(failed.view(-1, *([1] * (o.dim() - 1))), torch.full_like(o, float("nan")), o)

@@ -19,7 +19,6 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import MPCQP, condensed_costs, state_rows
-from torch_rlmpc.qp.xp import TORCH
 
 
 def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
@@ -98,7 +97,7 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
     H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, Qc, Rc,
                                           Rk, disc, offset)
     x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"])
-    T_rows, hu, hl = state_rows(TORCH, Ts, cs, x_up, x_lo, list(pb.bounded), finite)
+    T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, list(pb.bounded), finite)
     ub = pb.tensor("u_upper", dt, dev).repeat(steps)
     lb = pb.tensor("u_lower", dt, dev).repeat(steps)
     return MPCQP(H=H, q=q, w=w.unsqueeze(0).expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
