@@ -404,21 +404,22 @@ def recursion_maps(A: Tensor, Bm: Tensor, bvec: Tensor, state: Tensor, action: O
     return torch.stack(c_list, dim=1), torch.stack(T_list, dim=1)
 
 
-def torch_constants(pb: LinearMPCProblem, fixed: bool, dt: torch.dtype, dev) -> QPConstants:
-    """:class:`QPConstants` as tensors of ``dt`` on ``dev``."""
+def qp_constants(pb: LinearMPCProblem, fixed: bool, like) -> QPConstants:
+    """:class:`QPConstants` of V(s) (``fixed`` False) or Q(s, a), in the namespace, float dtype and device
+    of the array ``like`` (torch: the problem's cached field tensors)."""
+    xp = namespace_of(like)
     N, nx, nu = pb.horizon, pb.nx, pb.nu
     steps = N - 1 if fixed else N
     offset = 1 if fixed else 0
-    disc = pb.gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
-    Rc = pb.tensor("input_cost", dt, dev)
-    bidx = list(pb.bounded)
-    xl, xu = pb.tensor("x_lower", dt, dev)[bidx], pb.tensor("x_upper", dt, dev)[bidx]
-    fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
-    return QPConstants(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, slices=pb.param_slices,
-                       disc=disc, Qc=pb.tensor("state_cost", dt, dev), Rc=Rc,
-                       Rk=torch.kron(torch.diag(2.0 * disc[offset:N]), Rc) if steps else None, bidx=bidx,
-                       xu_f=torch.where(fin_u, xu, torch.zeros_like(xu)),
-                       xl_f=torch.where(fin_l, xl, torch.zeros_like(xl)), finite=(fin_u, fin_l),
+    disc = xp.powers(pb.gamma, N + 1, like)                         # (N+1,)
+    Rc = xp.field(pb, "input_cost", like)
+    bidx = xp.index(pb.bounded, like)
+    xl, xu = xp.field(pb, "x_lower", like)[bidx], xp.field(pb, "x_upper", like)[bidx]
+    fin_u, fin_l = xp.isfinite(xu), xp.isfinite(xl)
+    return QPConstants(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, slices=dict(pb.param_slices),
+                       disc=disc, Qc=xp.field(pb, "state_cost", like), Rc=Rc,
+                       Rk=xp.kron_diag(2.0 * disc[offset:N], Rc) if steps else xp.zeros((0, 0), like), bidx=bidx,
+                       xu_f=xp.where(fin_u, xu, 0.0), xl_f=xp.where(fin_l, xl, 0.0), finite=(fin_u, fin_l),
                        all_finite=bool(fin_u.all()) and bool(fin_l.all()))
 
 
@@ -442,7 +443,7 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     n, N, nu = state.shape[0], pb.horizon, pb.nu
     dt, dev = theta.dtype, theta.device
     fixed = action is not None
-    k = torch_constants(pb, fixed, dt, dev)
+    k = qp_constants(pb, fixed, theta)
     H, q, const, T_rows, hu, hl, c, Tfull = condensed_data(theta, state, action, k, recursion_maps)
     nb = len(k.bidx)
     w_b = pb.tensor("slack_weight", dt, dev)[k.bidx]

@@ -5,15 +5,15 @@ over an array namespace (:mod:`torch_rlmpc.qp.xp`) read it as they read the torc
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Optional
 
 import numpy as np
 import torch
 
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, dense_form, rows_rhs, rows_times,
-                                      rows_transpose_times, s_psd_matrix)
+from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, dense_form, qp_constants, rows_rhs,
+                                      rows_times, rows_transpose_times, s_psd_matrix)
 from torch_rlmpc.qp.reduced import condition_ok, probe_np
 
 
@@ -42,36 +42,28 @@ class Consts(QPConstants):
 
 
 def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
+    """The QP kind's :class:`Consts` (cached on the problem): :func:`~torch_rlmpc.qp.condensed.qp_constants`
+    in numpy, and the host path's own fields."""
     key = ("small", fixed)
     c = pb._cache.get(key)
     if c is not None:
         return c
-    N, nx, nu = pb.horizon, pb.nx, pb.nu
-    steps = N - 1 if fixed else N
-    disc = pb.gamma ** np.arange(N + 1, dtype=np.float64)
-    offset = 1 if fixed else 0
-    Rc = np.array(pb.input_cost, dtype=np.float64)
-    bidx = np.array(pb.bounded, dtype=np.int64)
+    base = qp_constants(pb, fixed, np.empty(0))
+    N, steps, offset, disc, bidx = base.N, base.steps, base.offset, base.disc, base.bidx
     nb = len(bidx)
     w = (disc[:N, None] * np.array(pb.slack_weight)[bidx][None, :]).reshape(N * nb)
-    xl, xu = np.array(pb.x_lower)[bidx], np.array(pb.x_upper)[bidx]
     layout = pb.rows(fixed)
-    c = Consts(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, disc=disc,
-                Qc=np.array(pb.state_cost, dtype=np.float64), Rc=Rc,
-                Rk=np.kron(np.diag(2.0 * disc[offset:N]), Rc) if steps else np.zeros((0, 0)),
-                bidx=bidx, w=w, xu_f=np.where(np.isfinite(xu), xu, 0.0), xl_f=np.where(np.isfinite(xl), xl, 0.0),
-                finite=(np.isfinite(xu), np.isfinite(xl)), all_finite=bool(np.isfinite(xu).all() and np.isfinite(xl).all()),
-                ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
-                valid=np.array(layout.valid),
-                hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
-                                np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
-                                np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
-                all_valid=all(layout.valid), m2=layout.m2, m=layout.m,
-                rho=float(pb.slack_ridge), slices=dict(pb.param_slices), layout=layout,
-                tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
-                               for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
-                tensors=(torch.from_numpy(w.copy()), torch.from_numpy(np.tile(np.array(pb.u_upper), steps)),
-                         torch.from_numpy(np.tile(np.array(pb.u_lower), steps))))
+    c = Consts(**{f.name: getattr(base, f.name) for f in fields(QPConstants)}, w=w,
+               ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
+               valid=np.array(layout.valid),
+               hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
+                               np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
+                               np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
+               all_valid=all(layout.valid), m2=layout.m2, m=layout.m, rho=float(pb.slack_ridge), layout=layout,
+               tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
+                              for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
+               tensors=(torch.from_numpy(w.copy()), torch.from_numpy(np.tile(np.array(pb.u_upper), steps)),
+                        torch.from_numpy(np.tile(np.array(pb.u_lower), steps))))
     pb._cache[key] = c
     return c
 

@@ -81,6 +81,26 @@ class _Numpy:
         return np.arange(k)
 
     @staticmethod
+    def powers(base, k, like):
+        """``base ** [0, 1, .., k-1]`` in ``like``'s float dtype."""
+        return base ** np.arange(k, dtype=like.dtype)
+
+    @staticmethod
+    def field(problem, name, like):
+        """A problem's field (a number list, infinities kept) as an array of ``like``'s float dtype."""
+        return np.array(getattr(problem, name), dtype=like.dtype)
+
+    @staticmethod
+    def index(seq, like):
+        """Indices ``seq`` (ints) as this namespace indexes with them: an int64 array."""
+        return np.array(seq, dtype=np.int64)
+
+    @staticmethod
+    def kron_diag(d, M):
+        """``kron(diag(d), M)`` of ``d (k,)``, ``M (r, s)``: ``(k r, k s)``."""
+        return np.kron(np.diag(d), M)
+
+    @staticmethod
     def zeros(shape, like):
         return np.zeros(shape, dtype=like.dtype)
 
@@ -148,6 +168,24 @@ class _Torch:
     @staticmethod
     def arange(k, like):
         return torch.arange(k, device=like.device)
+
+    @staticmethod
+    def powers(base, k, like):
+        return base ** torch.arange(k, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def field(problem, name, like):
+        """The problem's cached tensor of the field (read-only by convention)."""
+        return problem.tensor(name, like.dtype, like.device)
+
+    @staticmethod
+    def index(seq, like):
+        """A list (torch indexes with it as with a tensor of it)."""
+        return list(seq)
+
+    @staticmethod
+    def kron_diag(d, M):
+        return torch.kron(torch.diag(d), M)
 
     @staticmethod
     def zeros(shape, like):
