@@ -350,6 +350,9 @@ class QPConstants:
     xl_f: object            # (nb,)
     finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
     all_finite: bool
+    w: object               # (m2,) the slacks' weights gamma^i w_k
+    ub: object              # (n_u,) the free inputs' bounds
+    lb: object
 
 
 def condensed_data(theta, state, action, k: QPConstants, maps):
@@ -416,11 +419,15 @@ def qp_constants(pb: LinearMPCProblem, fixed: bool, like) -> QPConstants:
     bidx = xp.index(pb.bounded, like)
     xl, xu = xp.field(pb, "x_lower", like)[bidx], xp.field(pb, "x_upper", like)[bidx]
     fin_u, fin_l = xp.isfinite(xu), xp.isfinite(xl)
+    nb = len(bidx)
+    w = (disc[:N].reshape(N, 1) * xp.field(pb, "slack_weight", like)[bidx].reshape(1, nb)).reshape(N * nb)
     return QPConstants(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, slices=dict(pb.param_slices),
                        disc=disc, Qc=xp.field(pb, "state_cost", like), Rc=Rc,
                        Rk=xp.kron_diag(2.0 * disc[offset:N], Rc) if steps else xp.zeros((0, 0), like), bidx=bidx,
                        xu_f=xp.where(fin_u, xu, 0.0), xl_f=xp.where(fin_l, xl, 0.0), finite=(fin_u, fin_l),
-                       all_finite=bool(fin_u.all()) and bool(fin_l.all()))
+                       all_finite=bool(fin_u.all()) and bool(fin_l.all()), w=w,
+                       ub=xp.tile(xp.field(pb, "u_upper", like), (steps,)),
+                       lb=xp.tile(xp.field(pb, "u_lower", like), (steps,)))
 
 
 def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
@@ -440,19 +447,12 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     pb = problem
     if theta.shape[-1] != pb.num_params:
         raise ValueError(f"theta must have last dimension p={pb.num_params}, got shape {tuple(theta.shape)}")
-    n, N, nu = state.shape[0], pb.horizon, pb.nu
-    dt, dev = theta.dtype, theta.device
     fixed = action is not None
     k = qp_constants(pb, fixed, theta)
     H, q, const, T_rows, hu, hl, c, Tfull = condensed_data(theta, state, action, k, recursion_maps)
-    nb = len(k.bidx)
-    w_b = pb.tensor("slack_weight", dt, dev)[k.bidx]
-    w = (k.disc[:N].view(N, 1) * w_b.view(1, nb)).reshape(1, N * nb).expand(n, N * nb)
-    ub = pb.tensor("u_upper", dt, dev).repeat(k.steps)
-    lb = pb.tensor("u_lower", dt, dev).repeat(k.steps)
-    return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,
-                 layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=nu,
-                 fixed_action=action if fixed else None)
+    return MPCQP(H=H, q=q, w=k.w.reshape(1, -1).expand(state.shape[0], -1), rho=float(pb.slack_ridge), const=const,
+                 T=T_rows, hu=hu, hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull,
+                 bounded=pb.bounded, nu_step=pb.nu, fixed_action=action)
 
 
 def predict(theta: Tensor, x: Tensor, u: Tensor, problem: LinearMPCProblem) -> Tensor:

@@ -26,9 +26,6 @@ class Consts(QPConstants):
     """:class:`~torch_rlmpc.qp.condensed.QPConstants` as numpy arrays, and the host path's own fixed data
     of the QP kind, cached on the problem."""
 
-    w: np.ndarray           # (m2,)
-    ub: np.ndarray          # (n_u,)
-    lb: np.ndarray
     valid: np.ndarray       # (m,) bool
     hconst: np.ndarray      # (m2 + 2 n_u,) the right-hand sides of the nn, bu and bl rows
     all_valid: bool
@@ -49,21 +46,15 @@ def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
     if c is not None:
         return c
     base = qp_constants(pb, fixed, np.empty(0))
-    N, steps, offset, disc, bidx = base.N, base.steps, base.offset, base.disc, base.bidx
-    nb = len(bidx)
-    w = (disc[:N, None] * np.array(pb.slack_weight)[bidx][None, :]).reshape(N * nb)
+    N, steps, offset = base.N, base.steps, base.offset
     layout = pb.rows(fixed)
-    c = Consts(**{f.name: getattr(base, f.name) for f in fields(QPConstants)}, w=w,
-               ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
-               valid=np.array(layout.valid),
-               hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
-                               np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
-                               np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
+    c = Consts(**{f.name: getattr(base, f.name) for f in fields(QPConstants)}, valid=np.array(layout.valid),
+               hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)), base.ub, base.lb)[0, 2 * layout.m2:],
                all_valid=all(layout.valid), m2=layout.m2, m=layout.m, rho=float(pb.slack_ridge), layout=layout,
                tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
                               for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
-               tensors=(torch.from_numpy(w.copy()), torch.from_numpy(np.tile(np.array(pb.u_upper), steps)),
-                        torch.from_numpy(np.tile(np.array(pb.u_lower), steps))))
+               tensors=(torch.from_numpy(base.w.copy()), torch.from_numpy(base.ub.copy()),
+                        torch.from_numpy(base.lb.copy())))
     pb._cache[key] = c
     return c
 
