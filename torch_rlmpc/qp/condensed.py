@@ -8,6 +8,14 @@ disappear.
 
 The condensed data are not affine in theta (powers of A appear), which is fine: gradients are taken
 by autograd through this builder (per-sample parameter copies), not through a constant Jacobian.
+
+The build is written once, :func:`condensed_data` on :func:`qp_constants`, over the namespace of its
+arrays (torch or numpy, :mod:`torch_rlmpc.qp.xp`). Its two callers differ only in what their paths need
+alone: :func:`build_qp` (torch, differentiable, theta per sample) passes :func:`recursion_maps`, the
+step-by-step recursion whose autograd graph the gradients are those of, and returns an :class:`MPCQP`;
+:func:`torch_rlmpc.qp.small_qp.build` (the host path) passes the batched powers of A and caches the
+constants and a shared theta's parts. The two trajectory maps round differently (``A (A B)`` against
+``(A A) B``), so each path keeps its own to keep its results to the bit.
 """
 from __future__ import annotations
 

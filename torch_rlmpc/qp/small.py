@@ -2,7 +2,7 @@
 
 At batch 1 the torch path costs torch's per-operation overhead (some hundred small tensor
 operations), not arithmetic: a 10-input QP needs a 10 x 10 factorisation and a few matrix products.
-Here the condensed QP (:func:`torch_rlmpc.qp.condensed.build_qp`'s arithmetic) is built in numpy, solved
+Here the condensed QP (:func:`torch_rlmpc.qp.condensed.condensed_data`, as for the torch path) is built in numpy, solved
 exactly on the warm-start active set (the reduced KKT system of :mod:`torch_rlmpc.qp.reduced`, the same
 equations); what does not pass gets DAQP's active set and the same exact solve (without DAQP: up to
 the backend's ``max_iter`` updates by the primal-dual active-set rule).

@@ -1,4 +1,5 @@
-"""The small path's QPs: :mod:`torch_rlmpc.qp.condensed`'s condensed QP built in numpy, and a shared theta's cache.
+"""The small path's QPs: :func:`torch_rlmpc.qp.condensed.condensed_data` in numpy (the cached :class:`Consts`,
+:func:`power_maps`), and a shared theta's cache.
 
 :class:`SmallQP` carries :class:`~torch_rlmpc.qp.condensed.MPCQP`'s field names, so the formulas written once
 over an array namespace (:mod:`torch_rlmpc.qp.xp`) read it as they read the torch QP.
