@@ -8,6 +8,14 @@ disappear.
 
 The condensed data are not affine in theta (powers of A appear), which is fine: gradients are taken
 by autograd through this builder (per-sample parameter copies), not through a constant Jacobian.
+
+The build is written once, :func:`condensed_data` on :func:`qp_constants`, over the namespace of its
+arrays (torch or numpy, :mod:`torch_rlmpc.qp.xp`). Its two callers differ only in what their paths need
+alone: :func:`build_qp` (torch, differentiable, theta per sample) passes :func:`recursion_maps`, the
+step-by-step recursion whose autograd graph the gradients are those of, and returns an :class:`MPCQP`;
+:func:`torch_rlmpc.qp.small_qp.build` (the host path) passes the batched powers of A and caches the
+constants and a shared theta's parts. The two trajectory maps round differently (``A (A B)`` against
+``(A A) B``), so each path keeps its own to keep its results to the bit.
 """
 from __future__ import annotations
 
@@ -20,7 +28,7 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem, RowLayout
 from torch_rlmpc.qp.tolerances import S_PSD_TOL
-from torch_rlmpc.qp.xp import TORCH
+from torch_rlmpc.qp.xp import namespace_of
 
 
 @dataclass
@@ -103,11 +111,11 @@ class MPCQP:
 
     def h(self) -> Tensor:
         """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""
-        return rows_rhs(TORCH, self.hu, self.hl, self.ub, self.lb)
+        return rows_rhs(self.hu, self.hl, self.ub, self.lb)
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
         """``G z`` for ``z = [u, sigma]``: ``(n, m)`` (absent rows included, as if they existed)."""
-        return rows_times(TORCH, self.T, u, sigma)
+        return rows_times(self.T, u, sigma)
 
     def GT_times(self, lam: Tensor) -> Tuple[Tensor, Tensor]:
         """``G' lam`` split into its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
@@ -148,7 +156,7 @@ class MPCQP:
         back). Returns ``Hd (n, nz, nz)``, ``qd (n, nz)``, ``Gd (n, m_valid, nz)``, ``hd (n, m_valid)``
         (the constant is left out; add ``const``).
         """
-        Hd, Gd = dense_form(TORCH, self.H, self.T, self.rho)
+        Hd, Gd = dense_form(self.H, self.T, self.rho)
         qd = torch.cat([self.q, self.w], dim=-1)
         hd = self.h()
         if not self.all_valid:
@@ -169,11 +177,11 @@ class MPCQP:
 
     def inputs(self, u: Tensor) -> Tensor:
         """All inputs ``u_0..u_{N-1}`` (the imposed u_0 included): ``(n, N, nu)``."""
-        return inputs_of(TORCH, u, self.fixed_action, self.nu_step)
+        return inputs_of(u, self.fixed_action, self.nu_step)
 
     def slacks(self, sigma: Tensor, nx: int) -> Tensor:
         """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
-        return slacks_of(TORCH, sigma, self.bounded, self.c.shape[1] - 1, nx)
+        return slacks_of(sigma, self.bounded, self.c.shape[1] - 1, nx)
 
 
 # ---- the solution's parts (objective, trajectories), written once for torch and numpy -----------
@@ -190,37 +198,39 @@ def trajectory_of(c, Tfull, u):
     return c + (Tfull.reshape(n1, K * nx, n_u) @ u[..., None]).reshape(u.shape[0], K, nx)
 
 
-def inputs_of(xp, u, action, nu: int):
-    """All inputs ``(n, N, nu)``: the imposed first one (``action``, or None) and the free ones."""
+def inputs_of(u, action, nu: int):
+    """All inputs ``(n, N, nu)``: the imposed first one (``action (n, nu)``, or None) and the free ones ``u (n, n_u)``."""
     if action is not None:
-        u = xp.cat([action, u], -1)
+        u = namespace_of(u).cat([action, u], -1)
     return u.reshape(u.shape[0], -1, nu)
 
 
-def slacks_of(xp, sigma, bounded, N: int, nx: int):
-    """Slacks per time step and state coordinate ``(n, N, nx)`` (0 where a coordinate has none)."""
+def slacks_of(sigma, bounded, N: int, nx: int):
+    """Slacks per time step and state coordinate ``(n, N, nx)`` of ``sigma (n, N nb)`` (0 where a coordinate has none)."""
     n, nb = sigma.shape[0], len(bounded)
     if nb == nx:
         return sigma.reshape(n, N, nb)
-    out = xp.zeros((n, N, nx), sigma)
+    out = namespace_of(sigma).zeros((n, N, nx), sigma)
     if nb:
         out[:, :, list(bounded)] = sigma.reshape(n, N, nb)
     return out
 
 
-# ---- the rows G z <= h, written once for torch and numpy (``xp``: torch_rlmpc.qp.xp.TORCH or NP) ----
+# ---- the rows G z <= h, written once for torch and numpy (the namespace is the arrays') ----------
 
-def rows_rhs(xp, hu, hl, ub, lb):
-    """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders)."""
-    n = hu.shape[0]
+def rows_rhs(hu, hl, ub, lb):
+    """``h (n, m)``: ``[hu, hl, 0, ub, -lb]`` (0 on absent rows: their hu / hl are 0 placeholders) of
+    ``hu``, ``hl (n, m2)``, ``ub``, ``lb (n_u,)``."""
+    n, xp = hu.shape[0], namespace_of(hu)
     return xp.cat([hu, hl, xp.zeros_like(hu), xp.broadcast_to(ub, (n,) + tuple(ub.shape)),
                    -xp.broadcast_to(lb, (n,) + tuple(lb.shape))], -1)
 
 
-def rows_times(xp, T, u, sigma):
-    """``G z (n, m)`` for ``z = [u, sigma]`` (absent rows included, as if they existed)."""
+def rows_times(T, u, sigma):
+    """``G z (n, m)`` for ``z = [u (n, n_u), sigma (n, m2)]``, ``T (n or 1, m2, n_u)`` (absent rows included,
+    as if they existed)."""
     Tu = (T @ u[..., None])[..., 0]
-    return xp.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], -1)
+    return namespace_of(u).cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], -1)
 
 
 def rows_transpose_times(T, lam, m2: int, nu: int):
@@ -232,13 +242,13 @@ def rows_transpose_times(T, lam, m2: int, nu: int):
     return gu, gs
 
 
-def dense_form(xp, H, T, rho: float):
+def dense_form(H, T, rho: float):
     """``Hd (n, nz, nz)`` and ``Gd (n, m, nz)`` of ``z = [u, sigma]`` (every row, absent ones included;
     n is T's leading dimension).
 
     Both are filled in place (no block temporaries): the dense form is the largest allocation of
     the paths that take it, and :func:`torch_rlmpc.validation.dense_qp_bytes` counts exactly these two."""
-    n, m2, nu = T.shape[0], T.shape[1], H.shape[-1]
+    n, m2, nu, xp = T.shape[0], T.shape[1], H.shape[-1], namespace_of(H)
     Hd = xp.zeros((H.shape[0], nu + m2, nu + m2), H)
     xp.fill_diagonal(Hd[:, nu:, nu:], rho)
     Hd[:, :nu, :nu] = H
@@ -254,8 +264,10 @@ def dense_form(xp, H, T, rho: float):
 
 # ---- the data checks before a solve, written once for torch and numpy ----------------------------
 
-def data_finite(qp, xp=TORCH, trajectory: bool = False):
+def data_finite(qp, trajectory: bool = False):
     """``(n,)`` bool: the QP's data (H, q, T, hu, hl, const; with ``trajectory`` also c, Tfull) are finite."""
+    xp = namespace_of(qp.H)
+
     def flat(a):
         return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
     ok = flat(qp.H) & flat(qp.q) & flat(qp.T) & flat(qp.hu) & flat(qp.hl) & xp.isfinite(qp.const)
@@ -264,9 +276,10 @@ def data_finite(qp, xp=TORCH, trajectory: bool = False):
     return ok
 
 
-def s_psd_matrix(S, xp=TORCH):
+def s_psd_matrix(S):
     """``2 S_sym + S_PSD_TOL max(2, |2 S_sym|_max) I`` for ``S (n, nx, nx)``: S counts as positive
     semidefinite where this has a Cholesky factor."""
+    xp = namespace_of(S)
     S2 = S + S.swapaxes(-1, -2)                                      # 2 S_sym
     scale = xp.clamp_min(xp.amax(abs(S2).reshape(S2.shape[0], -1)), 2.0)
     return S2 + (S_PSD_TOL * scale)[:, None, None] * xp.eye(S.shape[-1], S)
@@ -308,12 +321,12 @@ def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: i
     return H, q, const, Ts, cs
 
 
-def state_rows(xp, Ts, cs, x_up, x_lo, bidx, finite=None):
+def state_rows(Ts, cs, x_up, x_lo, bidx, finite=None):
     """The bounded state rows ``x_{i,k}, i < N`` from the first N steps of the trajectory maps
     (``Ts (n1, N, nx, n_u)``, ``cs (n, N, nx)``): ``T (n1, N nb, n_u)``, ``hu``, ``hl (n, N nb)`` from
     the offset bounds ``x_up``, ``x_lo (n1, nb)``; ``finite = (fin_u, fin_l)`` ``(nb,)`` bools when
     some bound is infinite (its rows' right-hand sides become 0 placeholders), else None."""
-    N = cs.shape[1]
+    N, xp = cs.shape[1], namespace_of(cs)
     nb, n_u = len(bidx), Ts.shape[-1]
     c_rows = cs[:, :, bidx].reshape(cs.shape[0], N * nb)
     T_rows = Ts[:, :, bidx].reshape(Ts.shape[0], N * nb, n_u)
@@ -324,34 +337,71 @@ def state_rows(xp, Ts, cs, x_up, x_lo, bidx, finite=None):
         hl = xp.where(xp.tile(finite[1], (N,)), hl, 0.0)
     return T_rows, hu, hl
 
-def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
-    """Build the condensed QP for a batch of (theta, state[, action]) triples.
+@dataclass
+class QPConstants:
+    """The problem's fixed data of one QP kind (V or Q) that :func:`condensed_data` reads, as arrays
+    of one namespace (tensors for :func:`build_qp`, numpy for :mod:`torch_rlmpc.qp.small_qp`)."""
 
-    Differentiable in ``theta``, ``state`` and ``action`` through plain torch operations.
+    N: int
+    nx: int
+    nu: int
+    steps: int              # free input steps (N - 1 for Q, N for V)
+    n_u: int
+    offset: int             # 1 for Q (u_0 imposed), 0 for V
+    slices: dict            # theta's parts (:attr:`LinearMPCProblem.param_slices`)
+    disc: object            # (N+1,) gamma^i
+    Qc: object              # (nx, nx)
+    Rc: object              # (nu, nu)
+    Rk: object              # (n_u, n_u) kron(diag(2 gamma^i), R) of the free inputs (unread when steps == 0)
+    bidx: object            # (nb,) the bounded state coordinates (an index of the namespace)
+    xu_f: object            # (nb,) finite upper state bounds (0 where infinite)
+    xl_f: object            # (nb,)
+    finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
+    all_finite: bool
+    w: object               # (m2,) the slacks' weights gamma^i w_k
+    ub: object              # (n_u,) the free inputs' bounds
+    lb: object
+
+
+def condensed_data(theta, state, action, k: QPConstants, maps):
+    """The condensed QP's arrays, written once for torch and numpy (the namespace is the arrays').
 
     Args:
-        theta: ``(n, p)`` one parameter set per problem (expand a shared one with ``theta.expand(n, -1)``).
-        state: ``(n, nx)`` initial states s.
-        action: ``(n, nu)`` imposed first inputs a for Q(s, a), or None for V(s).
-        problem: the fixed data.
+        theta: ``(n1, p)``, n1 1 (shared by the batch) or n.
+        state: ``(n, nx)``; action: ``(n, nu)`` imposed first inputs, or None for V(s).
+        k: the QP kind's constants in the same namespace.
+        maps: ``maps(A (n1, nx, nx), B (n1, nx, nu), b (n1, nx), state, action, k)`` -> the trajectory maps
+            ``c (n, N+1, nx)``, ``Tfull (n1, N+1, nx, n_u)`` of ``x = c + Tfull u``: :func:`recursion_maps`
+            (differentiable, :func:`build_qp`) or :func:`torch_rlmpc.qp.small_qp.power_maps` (the host path).
     Returns:
-        The structured QP (see :class:`MPCQP`).
+        ``H (n1, n_u, n_u)``, ``q (n, n_u)``, ``const (n,)``, ``T (n1, m2, n_u)``, ``hu``, ``hl (n, m2)``,
+        ``c``, ``Tfull``.
     """
-    n = state.shape[0]
-    pb = problem
-    N, gamma, nx, nu = pb.horizon, pb.gamma, pb.nx, pb.nu
-    dt, dev = theta.dtype, theta.device
-    P = pb.unflatten(theta)
-    A, Bm, bvec, S, f = P["A"], P["B"], P["b"], P["S"], P["f"]
+    nx, nu, sl = k.nx, k.nu, k.slices
+    n1 = theta.shape[0]
+    A = theta[:, sl["A"]].reshape(n1, nx, nx)
+    Bm = theta[:, sl["B"]].reshape(n1, nx, nu)
+    bvec = theta[:, sl["b"]]
+    S = theta[:, sl["S"]].reshape(n1, nx, nx)
+    f = theta[:, sl["f"]]
     fx, fu = f[:, :nx], f[:, nx:]
-    fixed = action is not None
-    steps = N - 1 if fixed else N          # free input steps
-    n_u = steps * nu
-    offset = 1 if fixed else 0
+    c, Tfull = maps(A, Bm, bvec, state, action, k)
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
+                                          k.Rk[None] if k.steps else None, k.disc, k.offset)
+    x_up = k.xu_f + theta[:, sl["x_ub"]][:, k.bidx]                  # (n1, nb)
+    x_lo = k.xl_f + theta[:, sl["x_lb"]][:, k.bidx]
+    T, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, None if k.all_finite else k.finite)
+    return H, q, const, T, hu, hl, c, Tfull
 
+
+def recursion_maps(A: Tensor, Bm: Tensor, bvec: Tensor, state: Tensor, action: Optional[Tensor], k: QPConstants):
+    """The trajectory maps by the dynamics' recursion ``x_{i+1} = A x_i + B u_i + b``, step by step in
+    torch (differentiable; theta per sample, n1 = n): ``c (n, N+1, nx)``, ``Tfull (n, N+1, nx, n_u)``."""
+    n, nx, nu, n_u, offset = state.shape[0], k.nx, k.nu, k.n_u, k.offset
+    fixed = action is not None
     c_list, T_list = [state], [state.new_zeros(n, nx, n_u)]
     c_i, T_i = state, T_list[0]
-    for i in range(N):
+    for i in range(k.N):
         c_next = (A @ c_i.unsqueeze(-1)).squeeze(-1) + bvec
         T_next = A @ T_i
         if fixed and i == 0:
@@ -362,31 +412,55 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
         c_list.append(c_next)
         T_list.append(T_next)
         c_i, T_i = c_next, T_next
-    c = torch.stack(c_list, dim=1)          # (n, N+1, nx)
-    Tfull = torch.stack(T_list, dim=1)       # (n, N+1, nx, n_u)
+    return torch.stack(c_list, dim=1), torch.stack(T_list, dim=1)
 
-    disc = gamma ** torch.arange(N + 1, dtype=dt, device=dev)       # (N+1,)
-    Qc = pb.tensor("state_cost", dt, dev)
-    Rc = pb.tensor("input_cost", dt, dev)
-    Rk = torch.kron(torch.diag(2.0 * disc[offset:N]), Rc).unsqueeze(0) if steps else None
-    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, P["V0"][:, 0], action, Qc, Rc, Rk, disc, offset)
 
-    layout = pb.rows(fixed)
-    bidx = list(pb.bounded)
+def qp_constants(pb: LinearMPCProblem, fixed: bool, like) -> QPConstants:
+    """:class:`QPConstants` of V(s) (``fixed`` False) or Q(s, a), in the namespace, float dtype and device
+    of the array ``like`` (torch: the problem's cached field tensors)."""
+    xp = namespace_of(like)
+    N, nx, nu = pb.horizon, pb.nx, pb.nu
+    steps = N - 1 if fixed else N
+    offset = 1 if fixed else 0
+    disc = xp.powers(pb.gamma, N + 1, like)                         # (N+1,)
+    Rc = xp.field(pb, "input_cost", like)
+    bidx = xp.index(pb.bounded, like)
+    xl, xu = xp.field(pb, "x_lower", like)[bidx], xp.field(pb, "x_upper", like)[bidx]
+    fin_u, fin_l = xp.isfinite(xu), xp.isfinite(xl)
     nb = len(bidx)
-    w_b = pb.tensor("slack_weight", dt, dev)[bidx]
-    w = (disc[:N].view(N, 1) * w_b.view(1, nb)).reshape(1, N * nb).expand(n, N * nb)
-    xl, xu = pb.tensor("x_lower", dt, dev)[bidx], pb.tensor("x_upper", dt, dev)[bidx]
-    fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
-    x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + P["x_ub"][:, bidx]      # (n, nb)
-    x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + P["x_lb"][:, bidx]
-    finite = None if (bool(fin_u.all()) and bool(fin_l.all())) else (fin_u, fin_l)
-    T_rows, hu, hl = state_rows(TORCH, Ts, cs, x_up, x_lo, bidx, finite)
-    ub = pb.tensor("u_upper", dt, dev).repeat(steps)
-    lb = pb.tensor("u_lower", dt, dev).repeat(steps)
-    return MPCQP(H=H, q=q, w=w, rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu, hl=hl, ub=ub, lb=lb,
-                 layout=layout, c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=nu,
-                 fixed_action=action if fixed else None)
+    w = (disc[:N].reshape(N, 1) * xp.field(pb, "slack_weight", like)[bidx].reshape(1, nb)).reshape(N * nb)
+    return QPConstants(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, slices=dict(pb.param_slices),
+                       disc=disc, Qc=xp.field(pb, "state_cost", like), Rc=Rc,
+                       Rk=xp.kron_diag(2.0 * disc[offset:N], Rc) if steps else xp.zeros((0, 0), like), bidx=bidx,
+                       xu_f=xp.where(fin_u, xu, 0.0), xl_f=xp.where(fin_l, xl, 0.0), finite=(fin_u, fin_l),
+                       all_finite=bool(fin_u.all()) and bool(fin_l.all()), w=w,
+                       ub=xp.tile(xp.field(pb, "u_upper", like), (steps,)),
+                       lb=xp.tile(xp.field(pb, "u_lower", like), (steps,)))
+
+
+def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
+    """Build the condensed QP for a batch of (theta, state[, action]) triples.
+
+    Differentiable in ``theta``, ``state`` and ``action`` through plain torch operations
+    (:func:`condensed_data` with :func:`recursion_maps`).
+
+    Args:
+        theta: ``(n, p)`` one parameter set per problem (expand a shared one with ``theta.expand(n, -1)``).
+        state: ``(n, nx)`` initial states s.
+        action: ``(n, nu)`` imposed first inputs a for Q(s, a), or None for V(s).
+        problem: the fixed data.
+    Returns:
+        The structured QP (see :class:`MPCQP`).
+    """
+    pb = problem
+    if theta.shape[-1] != pb.num_params:
+        raise ValueError(f"theta must have last dimension p={pb.num_params}, got shape {tuple(theta.shape)}")
+    fixed = action is not None
+    k = qp_constants(pb, fixed, theta)
+    H, q, const, T_rows, hu, hl, c, Tfull = condensed_data(theta, state, action, k, recursion_maps)
+    return MPCQP(H=H, q=q, w=k.w.reshape(1, -1).expand(state.shape[0], -1), rho=float(pb.slack_ridge), const=const,
+                 T=T_rows, hu=hu, hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull,
+                 bounded=pb.bounded, nu_step=pb.nu, fixed_action=action)
 
 
 def predict(theta: Tensor, x: Tensor, u: Tensor, problem: LinearMPCProblem) -> Tensor:

@@ -1,21 +1,21 @@
-"""The small path's QPs: :mod:`torch_rlmpc.qp.condensed`'s condensed QP built in numpy, and a shared theta's cache.
+"""The small path's QPs: :func:`torch_rlmpc.qp.condensed.condensed_data` in numpy (the cached :class:`Consts`,
+:func:`power_maps`), and a shared theta's cache.
 
 :class:`SmallQP` carries :class:`~torch_rlmpc.qp.condensed.MPCQP`'s field names, so the formulas written once
 over an array namespace (:mod:`torch_rlmpc.qp.xp`) read it as they read the torch QP.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Optional
 
 import numpy as np
 import torch
 
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import (condensed_costs, data_finite, dense_form, rows_rhs, rows_times,
-                                      rows_transpose_times, s_psd_matrix, state_rows)
+from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, dense_form, qp_constants, rows_rhs,
+                                      rows_times, rows_transpose_times, s_psd_matrix)
 from torch_rlmpc.qp.reduced import condition_ok, probe_np
-from torch_rlmpc.qp.xp import NP
 
 
 class Decline(Exception):
@@ -23,34 +23,16 @@ class Decline(Exception):
 
 
 @dataclass
-class Consts:
-    """The problem's fixed data of one QP kind (V or Q) as numpy arrays, cached on the problem."""
+class Consts(QPConstants):
+    """:class:`~torch_rlmpc.qp.condensed.QPConstants` as numpy arrays, and the host path's own fixed data
+    of the QP kind, cached on the problem."""
 
-    N: int
-    nx: int
-    nu: int
-    steps: int
-    n_u: int
-    offset: int
-    disc: np.ndarray        # (N+1,)
-    Qc: np.ndarray          # (nx, nx)
-    Rc: np.ndarray          # (nu, nu)
-    Rk: np.ndarray          # (n_u, n_u) kron(diag(2 gamma^i), R) of the free inputs
-    bidx: np.ndarray        # (nb,)
-    w: np.ndarray           # (m2,)
-    xu_f: np.ndarray        # (nb,) finite upper bounds (0 where infinite)
-    xl_f: np.ndarray
-    finite: tuple           # (fin_u, fin_l) (nb,) bools: the state bounds that are finite
-    all_finite: bool
-    ub: np.ndarray          # (n_u,)
-    lb: np.ndarray
     valid: np.ndarray       # (m,) bool
     hconst: np.ndarray      # (m2 + 2 n_u,) the right-hand sides of the nn, bu and bl rows
     all_valid: bool
     m2: int
     m: int
     rho: float
-    slices: dict
     tidx: np.ndarray        # (N+1, steps): which power A^k B is block (i, j) of T (N: zero)
     layout: object          # the RowLayout
     bounded: tuple
@@ -58,36 +40,22 @@ class Consts:
 
 
 def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
+    """The QP kind's :class:`Consts` (cached on the problem): :func:`~torch_rlmpc.qp.condensed.qp_constants`
+    in numpy, and the host path's own fields."""
     key = ("small", fixed)
     c = pb._cache.get(key)
     if c is not None:
         return c
-    N, nx, nu = pb.horizon, pb.nx, pb.nu
-    steps = N - 1 if fixed else N
-    disc = pb.gamma ** np.arange(N + 1, dtype=np.float64)
-    offset = 1 if fixed else 0
-    Rc = np.array(pb.input_cost, dtype=np.float64)
-    bidx = np.array(pb.bounded, dtype=np.int64)
-    nb = len(bidx)
-    w = (disc[:N, None] * np.array(pb.slack_weight)[bidx][None, :]).reshape(N * nb)
-    xl, xu = np.array(pb.x_lower)[bidx], np.array(pb.x_upper)[bidx]
+    base = qp_constants(pb, fixed, np.empty(0))
+    N, steps, offset = base.N, base.steps, base.offset
     layout = pb.rows(fixed)
-    c = Consts(N=N, nx=nx, nu=nu, steps=steps, n_u=steps * nu, offset=offset, disc=disc,
-                Qc=np.array(pb.state_cost, dtype=np.float64), Rc=Rc,
-                Rk=np.kron(np.diag(2.0 * disc[offset:N]), Rc) if steps else np.zeros((0, 0)),
-                bidx=bidx, w=w, xu_f=np.where(np.isfinite(xu), xu, 0.0), xl_f=np.where(np.isfinite(xl), xl, 0.0),
-                finite=(np.isfinite(xu), np.isfinite(xl)), all_finite=bool(np.isfinite(xu).all() and np.isfinite(xl).all()),
-                ub=np.tile(np.array(pb.u_upper), steps), lb=np.tile(np.array(pb.u_lower), steps),
-                valid=np.array(layout.valid),
-                hconst=rows_rhs(NP, np.zeros((1, layout.m2)), np.zeros((1, layout.m2)),
-                                np.tile(np.array(pb.u_upper, dtype=np.float64), steps),
-                                np.tile(np.array(pb.u_lower, dtype=np.float64), steps))[0, 2 * layout.m2:],
-                all_valid=all(layout.valid), m2=layout.m2, m=layout.m,
-                rho=float(pb.slack_ridge), slices=dict(pb.param_slices), layout=layout,
-                tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
-                               for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
-                tensors=(torch.from_numpy(w.copy()), torch.from_numpy(np.tile(np.array(pb.u_upper), steps)),
-                         torch.from_numpy(np.tile(np.array(pb.u_lower), steps))))
+    c = Consts(**{f.name: getattr(base, f.name) for f in fields(QPConstants)}, valid=np.array(layout.valid),
+               hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)), base.ub, base.lb)[0, 2 * layout.m2:],
+               all_valid=all(layout.valid), m2=layout.m2, m=layout.m, rho=float(pb.slack_ridge), layout=layout,
+               tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
+                              for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
+               tensors=(torch.from_numpy(base.w.copy()), torch.from_numpy(base.ub.copy()),
+                        torch.from_numpy(base.lb.copy())))
     pb._cache[key] = c
     return c
 
@@ -132,30 +100,22 @@ class SmallQP:
         return self.const_rows
 
     def h(self) -> np.ndarray:
-        return rows_rhs(NP, self.hu, self.hl, self.k.ub, self.k.lb)
+        return rows_rhs(self.hu, self.hl, self.k.ub, self.k.lb)
 
     def G_times(self, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-        return rows_times(NP, self.T, u, sigma)
+        return rows_times(self.T, u, sigma)
 
     def GT_times(self, lam: np.ndarray):
         return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
 
 
-def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> SmallQP:
-    """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
-    and ``action (n, nu)`` or None. The trajectory maps by powers of A (one batched product per
-    step, not :func:`torch_rlmpc.qp.condensed.build_qp`'s differentiable recursion), then the same
-    :func:`~torch_rlmpc.qp.condensed.condensed_costs` and :func:`~torch_rlmpc.qp.condensed.state_rows`."""
-    k = consts(pb, action is not None)
-    N, nx, nu, n_u, off = k.N, k.nx, k.nu, k.n_u, k.offset
-    n1, n = theta.shape[0], state.shape[0]
-    sl = k.slices
-    A = theta[:, sl["A"]].reshape(n1, nx, nx)
-    Bm = theta[:, sl["B"]].reshape(n1, nx, nu)
-    bvec = theta[:, sl["b"]]
-    S = theta[:, sl["S"]].reshape(n1, nx, nx)
-    f = theta[:, sl["f"]]
-    fx, fu = f[:, :nx], f[:, nx:]
+def power_maps(A: np.ndarray, Bm: np.ndarray, bvec: np.ndarray, state: np.ndarray, action: Optional[np.ndarray],
+               k: Consts):
+    """The trajectory maps by powers of A, one batched product per step (not
+    :func:`~torch_rlmpc.qp.condensed.recursion_maps`' recursion): ``c (n, N+1, nx)``, ``Tfull (n1, N+1, nx, n_u)``
+    from ``A (n1, nx, nx)``, ``Bm (n1, nx, nu)``, ``bvec (n1, nx)``."""
+    N, nx, nu, n_u = k.N, k.nx, k.nu, k.n_u
+    n1 = A.shape[0]
     # powers P_i = A^i; x_i = P_i s + sum_{j<i} P_j b + sum_{t<i} P_{i-1-t} B u_t
     P = np.empty((n1, N + 1, nx, nx))
     P[:, 0] = np.eye(nx)
@@ -168,12 +128,16 @@ def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb
     c = np.matmul(P, state[:, None, :, None])[..., 0] + cb                          # (n, N+1, nx)
     if action is not None:
         c[:, 1:] += np.matmul(AB[:, :N], action[:, None, :, None])[..., 0]
-    H, q, const, Ts, cs = condensed_costs(Tfull, c, S, fx, fu, theta[:, sl["V0"]][:, 0], action, k.Qc, k.Rc,
-                                  k.Rk[None] if k.steps else None, k.disc, off)
-    bidx = k.bidx
-    x_up = k.xu_f + theta[:, sl["x_ub"]][:, bidx]
-    x_lo = k.xl_f + theta[:, sl["x_lb"]][:, bidx]
-    T, hu, hl = state_rows(NP, Ts, cs, x_up, x_lo, bidx, None if k.all_finite else k.finite)
+    return c, Tfull
+
+
+def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb: LinearMPCProblem) -> SmallQP:
+    """The condensed QPs of ``theta (n1, p)`` (n1 = 1: shared by the batch, or n), ``state (n, nx)``
+    and ``action (n, nu)`` or None: :func:`~torch_rlmpc.qp.condensed.condensed_data` on the cached
+    :class:`Consts`, with :func:`power_maps`."""
+    k = consts(pb, action is not None)
+    n = state.shape[0]
+    H, q, const, T, hu, hl, c, Tfull = condensed_data(theta, state, action, k, power_maps)
     return SmallQP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
                const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
 
@@ -262,10 +226,10 @@ def check_data(qp: SmallQP) -> None:
     """Raise :class:`Decline` unless every QP is finite and convex with a well-conditioned Hessian
     and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
     k = qp.k
-    if not data_finite(qp, NP).all():
+    if not data_finite(qp).all():
         raise Decline
     try:
-        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx), NP))
+        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx)))
         np.linalg.cholesky(qp.H)
     except np.linalg.LinAlgError:
         raise Decline from None
@@ -273,7 +237,7 @@ def check_data(qp: SmallQP) -> None:
     if n_u:
         p = probe_np(n_u)
         y = np.linalg.solve(qp.H, np.broadcast_to(p, qp.H.shape[:-1])[..., None])[..., 0]
-        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1), xp=NP).all():
+        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1)).all():
             raise Decline
 
 
@@ -289,7 +253,7 @@ def dense_of(p: Param):
     """``(Hd (nz, nz), Gd (m, nz))``: the theta's QP in dense form (absent rows zero), cached."""
     if p.dense is None:
         qp = p.qp0
-        Hd, Gd = dense_form(NP, qp.H, qp.T, qp.k.rho)
+        Hd, Gd = dense_form(qp.H, qp.T, qp.k.rho)
         Gd = Gd[0]
         Gd[~qp.k.valid] = 0.0
         p.dense = (Hd[0], np.ascontiguousarray(Gd))

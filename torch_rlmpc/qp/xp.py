@@ -1,21 +1,29 @@
 """Array-namespace adapters: the few operations whose spelling differs between numpy and torch.
 
-A formula shared by the torch path and the small (numpy) path is written once over an ``xp``
-argument, :data:`NP` or :data:`TORCH` (or infers it from its arrays: :func:`namespace_of`); everything that is spelled alike (``@``, ``+``, ``abs``,
+A formula shared by the torch path and the small (numpy) path is written once and infers its namespace,
+:data:`NP` or :data:`TORCH`, from its arrays (:func:`namespace_of`; no formula takes one as an argument or
+tests which one it has: what differs is an attribute here); everything that is spelled alike (``@``, ``+``, ``abs``,
 indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written directly. On numpy the
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
 calls (differentiable where the formula is).
 """
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
+
+
+_NULL = contextlib.nullcontext()
 
 
 class _Numpy:
     """The numpy spelling."""
 
     name = "numpy"
+    branch_free = False
+    """A data-dependent branch (``if bad.any():``) is cheap here: take it to skip work."""
     where = staticmethod(np.where)
     maximum = staticmethod(np.maximum)
     minimum = staticmethod(np.minimum)
@@ -23,6 +31,11 @@ class _Numpy:
     tile = staticmethod(np.tile)
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
+
+    @staticmethod
+    def no_grad():
+        """A context without autograd (nothing to do on numpy)."""
+        return _NULL
 
     @staticmethod
     def cat(arrays, axis=-1):
@@ -68,6 +81,26 @@ class _Numpy:
         return np.arange(k)
 
     @staticmethod
+    def powers(base, k, like):
+        """``base ** [0, 1, .., k-1]`` in ``like``'s float dtype."""
+        return base ** np.arange(k, dtype=like.dtype)
+
+    @staticmethod
+    def field(problem, name, like):
+        """A problem's field (a number list, infinities kept) as an array of ``like``'s float dtype."""
+        return np.array(getattr(problem, name), dtype=like.dtype)
+
+    @staticmethod
+    def index(seq, like):
+        """Indices ``seq`` (ints) as this namespace indexes with them: an int64 array."""
+        return np.array(seq, dtype=np.int64)
+
+    @staticmethod
+    def kron_diag(d, M):
+        """``kron(diag(d), M)`` of ``d (k,)``, ``M (r, s)``: ``(k r, k s)``."""
+        return np.kron(np.diag(d), M)
+
+    @staticmethod
     def zeros(shape, like):
         return np.zeros(shape, dtype=like.dtype)
 
@@ -86,6 +119,9 @@ class _Torch:
     """The torch spelling."""
 
     name = "torch"
+    branch_free = True
+    """A data-dependent branch costs a host sync (on a GPU): write the branch-free form."""
+    no_grad = staticmethod(torch.no_grad)
     where = staticmethod(torch.where)
     maximum = staticmethod(torch.maximum)
     minimum = staticmethod(torch.minimum)
@@ -132,6 +168,24 @@ class _Torch:
     @staticmethod
     def arange(k, like):
         return torch.arange(k, device=like.device)
+
+    @staticmethod
+    def powers(base, k, like):
+        return base ** torch.arange(k, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def field(problem, name, like):
+        """The problem's cached tensor of the field (read-only by convention)."""
+        return problem.tensor(name, like.dtype, like.device)
+
+    @staticmethod
+    def index(seq, like):
+        """A list (torch indexes with it as with a tensor of it)."""
+        return list(seq)
+
+    @staticmethod
+    def kron_diag(d, M):
+        return torch.kron(torch.diag(d), M)
 
     @staticmethod
     def zeros(shape, like):
