@@ -14,6 +14,8 @@ One iteration at the iterate ``p = (X, U, sigma)`` (batched, each sample on its 
    a sample whose QP solved OK and whose residual is at most ``tol`` stops there, OK;
 4. otherwise a step towards the QP's point that the l1 merit accepts (:mod:`torch_rlmpc.sqp.merit`).
 
+Only the samples still running are linearised, condensed and solved (compact indexing): a sample
+leaves the batch once it converged or failed, so no QP is solved again at a converged point.
 A sample still running after ``max_iter`` iterations is INACCURATE with
 :attr:`~torch_rlmpc.sqp.status.SQPReason.MAX_ITER`; one whose QP FAILED is FAILED with the QP's reason.
 Warm start: ``inputs (n, N, nu)`` (e.g. :func:`shift` of the previous solution) as the first
@@ -21,8 +23,8 @@ iterate's inputs, its states simulated from s; the QP's active set ``warm_start 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional
+from dataclasses import dataclass, replace
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -139,10 +141,51 @@ def _linearised_qp(layout, theta, state, action, p: Iterate):
     return qp, A, f - p.X[:, 1:], finite
 
 
+QP_BATCH_FIELDS = ("H", "q", "w", "const", "T", "hu", "hl", "c", "Tfull", "fixed_action")
+"""The fields of an :class:`~torch_rlmpc.qp.condensed.MPCQP` with one entry per sample (the rest are shared)."""
+
+
+def rows_of(t: Tensor, idx: Tensor) -> Tensor:
+    """The samples ``idx (k,)`` of a batch-first tensor ``(n, ...)``; one row shared by all (n = 1 or a
+    stride-0 expand, e.g. one theta for the batch) stays a stride-0 expand, so the model keeps its shared path."""
+    if t.shape[0] == 1 or t.stride(0) == 0:
+        return t[:1].expand(idx.shape[0], *t.shape[1:])
+    return t[idx]
+
+
+def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
+    """Every sample's last QP: ``part`` (of the samples ``idx``) written into ``full`` (None: ``part``
+    is the first, of the whole batch; its per-sample fields are copied once)."""
+    if full is None:
+        return replace(part, **{k: getattr(part, k).clone() for k in QP_BATCH_FIELDS if getattr(part, k) is not None})
+    for k in QP_BATCH_FIELDS:
+        if getattr(full, k) is not None:
+            getattr(full, k)[idx] = getattr(part, k)
+    return full
+
+
+def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, defects: Tensor,
+          mu: Tensor) -> Tuple[Iterate, Tensor]:
+    """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
+    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``defects (k, N, nx)``, ``mu (k,)``):
+    ``(next iterate, mu (k,))``."""
+    pb, cp = layout.problem, layout.cost(theta)
+    mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], lam))
+    l1 = defects.abs().flatten(1).sum(-1)
+    slope = directional(cost_gradient(pb, cp, p), p, q, l1, mu)
+    phi0 = cost(pb, cp, p) + mu * l1
+    active = torch.ones(mu.shape[0], dtype=torch.bool, device=mu.device)
+    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active)
+    return nxt, mu
+
+
 def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], backend: Backend,
               settings: SQPSettings, inputs: Optional[Tensor] = None,
               warm_start: Optional[Tensor] = None) -> SQPOutcome:
     """Solve a batch of nonlinear MPCs by SQP (no autograd; see :mod:`torch_rlmpc.sqp.sensitivity`).
+
+    Each iteration linearises, builds and solves the QPs of the samples still running only (a
+    sample that converged or failed leaves the batch: compact indexing).
 
     Args:
         layout: theta's layout (problem and model); theta: ``(n, p)`` float64.
@@ -155,45 +198,44 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         theta, state = theta.detach(), state.detach()
         action = None if action is None else action.detach()
         pb, n, dev = layout.problem, state.shape[0], state.device
-        cp = layout.cost(theta)
         p = initial_iterate(layout, theta, state, action, inputs)
-        done = torch.zeros(n, dtype=torch.bool, device=dev)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
         reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
         iterations = torch.zeros(n, dtype=torch.int64, device=dev)
         mu = torch.zeros(n, dtype=state.dtype, device=dev)
-        residual = lam = nu = None
-        mask = warm_start
+        residual = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
+        lam = nu = final_qp = None
+        mask = None if warm_start is None else warm_start.clone()
+        run = torch.arange(n, device=dev)                       # the samples still running
         for k in range(settings.max_iter):
-            qp, A, defects, finite = _linearised_qp(layout, theta, state, action, p)
-            sol = solve(qp, backend, warm_start=mask)
-            res = nlp_residual(qp, p, sol.lam, defects)
-            nu_p = costates(pb, A, cost_gradient(pb, cp, p)[0], sol.lam)
-            run = ~done
-            upd = run.unsqueeze(-1)
-            lam = sol.lam if lam is None else torch.where(upd, sol.lam, lam)
-            nu = nu_p if nu is None else torch.where(upd.unsqueeze(-1), nu_p, nu)
-            residual = res if residual is None else torch.where(run, res, residual)
-            iterations = torch.where(run, torch.full_like(iterations, k + 1), iterations)
-            failed = run & ((sol.status == int(SolveStatus.FAILED)) | ~finite)
-            conv = run & ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
-            status = torch.where(conv, torch.full_like(status, int(SolveStatus.OK)), status)
-            reason = torch.where(conv, torch.full_like(reason, int(FailureReason.NONE)), reason)
-            status = torch.where(failed, torch.full_like(status, int(SolveStatus.FAILED)), status)
+            th, st = rows_of(theta, run), state[run]
+            ac = None if action is None else action[run]
+            pk = p.take(run)
+            qp, A, defects, finite = _linearised_qp(layout, th, st, ac, pk)
+            sol = solve(qp, backend, warm_start=None if mask is None else mask[run])
+            res = nlp_residual(qp, pk, sol.lam, defects)
+            nu_p = costates(pb, A, cost_gradient(pb, layout.cost(th), pk)[0], sol.lam)
+            if lam is None:
+                lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
+            lam[run], nu[run], residual[run], iterations[run] = sol.lam, nu_p, res, k + 1
+            final_qp = _put_qp(final_qp, run, qp)
+            failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
+            conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
+            status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
             why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
-            reason = torch.where(failed, why, reason)
-            done = done | conv | failed
-            if bool(done.all()) or k + 1 == settings.max_iter:
+            status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
+            g = torch.nonzero(~(conv | failed)).flatten()          # positions (in run) that go on
+            if g.numel() == 0 or k + 1 == settings.max_iter:
                 break
-            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
-            mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], sol.lam))
-            l1 = defects.abs().flatten(1).sum(-1)
-            slope = directional(cost_gradient(pb, cp, p), p, q, l1, mu)
-            phi0 = cost(pb, cp, p) + mu * l1
-            p, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, ~done)
-            mask = active_mask(qp, sol.u, sol.sigma, sol.lam)
+            if mask is None:
+                mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
+            mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
+            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
+            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], defects[g], mu[run[g]])
+            run = run[g]
+            p, mu[run] = p.put(run, nxt), mu_g
         fixed = action is not None
-        out_sol = sol.replace(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, reason=reason,
-                              residual=residual)
-        return SQPOutcome(point=p, value=cost(pb, cp, p), lam=lam, nu=nu, status=status, reason=reason,
-                          residual=residual, iterations=iterations, qp=qp, solution=out_sol)
+        out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
+                             iterations=int(iterations.max()), reason=reason)
+        return SQPOutcome(point=p, value=cost(pb, layout.cost(theta), p), lam=lam, nu=nu, status=status,
+                          reason=reason, residual=residual, iterations=iterations, qp=final_qp, solution=out_sol)

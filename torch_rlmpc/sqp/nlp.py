@@ -54,6 +54,16 @@ class Iterate:
         return Iterate(X=torch.where(k3, self.X, other.X), U=torch.where(k3, self.U, other.U),
                        sigma=torch.where(k2, self.sigma, other.sigma))
 
+    def take(self, idx: Tensor) -> "Iterate":
+        """The samples ``idx (k,)`` (int64) of the batch."""
+        return Iterate(X=self.X[idx], U=self.U[idx], sigma=self.sigma[idx])
+
+    def put(self, idx: Tensor, part: "Iterate") -> "Iterate":
+        """A copy with the samples ``idx (k,)`` replaced by ``part`` (a batch of k)."""
+        X, U, sigma = self.X.clone(), self.U.clone(), self.sigma.clone()
+        X[idx], U[idx], sigma[idx] = part.X, part.U, part.sigma
+        return Iterate(X=X, U=U, sigma=sigma)
+
     def free_inputs(self, fixed: bool) -> Tensor:
         """The QP's free inputs ``(n, n_u)`` (without u_0 for Q(s, a))."""
         U = self.U[:, 1:] if fixed else self.U
