@@ -5,7 +5,8 @@
   linear model given as a module;
 - the linear MPC itself for a linear model given as a module: values, actions and J_Q within 1e-9;
 - central finite differences of V for J_Q (every entry of theta: costs, bound offsets, the model's);
-- the statuses: OK only at a converged point, INACCURATE with SQPReason.MAX_ITER at the limit.
+- the statuses: OK only at a converged point, INACCURATE with SQPReason.MAX_ITER at the limit or
+  SQPReason.STALLED on a residual floor above tol; converged samples leave the batch.
 """
 import re
 
@@ -190,6 +191,43 @@ def test_not_converged_is_flagged_and_raised():
     assert "did not converge" in res.failures()
     with pytest.raises(MPCSolveError, match="did not converge"):
         pendulum_mpc(max_iter=2, on_failure="raise")(pendulum_states(3, 0))
+
+
+def test_a_residual_floor_above_tol_stops_as_stalled():
+    mpc = pendulum_mpc(tol=1e-17, max_iter=50)          # below any float64 residual: never OK
+    res = mpc(pendulum_states(3, 0))
+    assert bool((res.status == int(SolveStatus.INACCURATE)).all())
+    assert bool((res.reason == int(SQPReason.STALLED)).all()) and int(res.iterations.max()) < 50
+    assert "stalled" in res.failures()
+
+
+def test_each_sample_leaves_the_batch_when_it_converges():
+    """Compact indexing: a batch gives each sample's own solve (values, inputs, iterations, duals),
+    and no sample's QP is solved after it converged (QP solves = its SQP iterations)."""
+    import torch_rlmpc.sqp.loop as loop
+    mpc = pendulum_mpc()
+    s = torch.cat([pendulum_states(5, 3), torch.zeros(1, 2, dtype=torch.float64)])
+    solved = []
+    real = loop.solve
+
+    def counting(qp, backend, **kw):
+        solved.append(qp.n)
+        return real(qp, backend, **kw)
+    loop.solve = counting
+    try:
+        batch = mpc(s)
+        alone = [mpc(s[i:i + 1]) for i in range(s.shape[0])]
+    finally:
+        loop.solve = real
+    its = batch.iterations
+    assert bool(batch.ok.all()) and int(its.min()) < int(its.max())
+    assert sum(solved[:int(its.max())]) == int(its.sum())
+    for i, one in enumerate(alone):
+        assert abs(int(one.iterations[0]) - int(its[i])) <= 1       # the last one at tol can round either way
+        assert abs(float(one.value[0].detach() - batch.value[i].detach())) <= 1e-12
+        np.testing.assert_allclose(one.inputs[0].numpy(), batch.inputs[i].numpy(), atol=1e-10)
+        np.testing.assert_allclose(one.costates[0].numpy(), batch.costates[i].numpy(), atol=1e-9)
+    np.testing.assert_array_equal(batch.active.numpy(), torch.cat([o.active for o in alone]).numpy())
 
 
 def test_warm_start_from_the_shifted_solution():

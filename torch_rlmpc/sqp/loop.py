@@ -17,7 +17,8 @@ One iteration at the iterate ``p = (X, U, sigma)`` (batched, each sample on its 
 Only the samples still running are linearised, condensed and solved (compact indexing): a sample
 leaves the batch once it converged or failed, so no QP is solved again at a converged point.
 A sample still running after ``max_iter`` iterations is INACCURATE with
-:attr:`~torch_rlmpc.sqp.status.SQPReason.MAX_ITER`; one whose QP FAILED is FAILED with the QP's reason.
+:attr:`~torch_rlmpc.sqp.status.SQPReason.MAX_ITER`, one whose residual stopped decreasing above
+``tol`` (a rounding floor) for ``stall`` iterations INACCURATE with ``STALLED``; one whose QP FAILED is FAILED with the QP's reason.
 Warm start: ``inputs (n, N, nu)`` (e.g. :func:`shift` of the previous solution) as the first
 iterate's inputs, its states simulated from s; the QP's active set ``warm_start (n, m)``.
 """
@@ -49,12 +50,17 @@ class SQPSettings:
     """SQP iterations (QP solves) per solve at most."""
     tol: float = 1e-10
     """The nonlinear KKT residual (:func:`nlp_residual`) at which a sample has converged."""
+    stall: int = 5
+    """A sample whose residual has not fallen below ``STALL_FACTOR`` times its best for this many
+    iterations stops, INACCURATE with :attr:`~torch_rlmpc.sqp.status.SQPReason.STALLED`."""
 
     def __post_init__(self):
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {self.max_iter!r}")
         if not (isinstance(self.tol, (int, float)) and 0 < self.tol < 1):
             raise ValueError(f"tol must be a number in (0, 1), got {self.tol!r}")
+        if isinstance(self.stall, bool) or not isinstance(self.stall, int) or self.stall < 1:
+            raise ValueError(f"stall must be a positive integer, got {self.stall!r}")
 
 
 @dataclass
@@ -141,6 +147,9 @@ def _linearised_qp(layout, theta, state, action, p: Iterate):
     return qp, A, f - p.X[:, 1:], finite
 
 
+STALL_FACTOR = 0.99
+"""A residual below this times the sample's best so far counts as progress."""
+
 QP_BATCH_FIELDS = ("H", "q", "w", "const", "T", "hu", "hl", "c", "Tfull", "fixed_action")
 """The fields of an :class:`~torch_rlmpc.qp.condensed.MPCQP` with one entry per sample (the rest are shared)."""
 
@@ -204,6 +213,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         iterations = torch.zeros(n, dtype=torch.int64, device=dev)
         mu = torch.zeros(n, dtype=state.dtype, device=dev)
         residual = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
+        best = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
+        since = torch.zeros(n, dtype=torch.int64, device=dev)         # iterations without progress
         lam = nu = final_qp = None
         mask = None if warm_start is None else warm_start.clone()
         run = torch.arange(n, device=dev)                       # the samples still running
@@ -224,7 +235,12 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
             why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
             status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
-            g = torch.nonzero(~(conv | failed)).flatten()          # positions (in run) that go on
+            better = res < STALL_FACTOR * best[run]
+            best[run] = torch.where(better, res, best[run])
+            since[run] = torch.where(better, torch.zeros_like(since[run]), since[run] + 1)
+            stalled = ~conv & ~failed & (since[run] >= settings.stall)
+            reason[run[stalled]] = int(SQPReason.STALLED)
+            g = torch.nonzero(~(conv | failed | stalled)).flatten()   # positions (in run) that go on
             if g.numel() == 0 or k + 1 == settings.max_iter:
                 break
             if mask is None:
