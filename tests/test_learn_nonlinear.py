@@ -162,6 +162,26 @@ def test_learning_with_sysid_reduces_the_prediction_error(learned):
     assert np.median(cost_last) < np.median(cost_first)
 
 
+def test_the_updates_solves_start_from_the_stored_plans():
+    """Q(s, a) starts from the plan at s, V(s') from the plan at s' (the next transition's; the newest's
+    own shifted); a linear trainer's buffer keeps no plans (its checkpoints are unchanged)."""
+    from torch_rlmpc.learning.buffer import ReplayBuffer
+    buf = ReplayBuffer(1, 3, 2, 1, 4, horizon=2)
+    z = torch.zeros(1, 2, dtype=torch.float64)
+    for t in range(4):                                  # slots 1, 2, 0 hold the plans of t = 1, 2, 3
+        plan = torch.tensor([[[10.0 * t], [10.0 * t + 1]]], dtype=torch.float64)
+        buf.add(z, torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64), z,
+                torch.zeros(1, 4, dtype=torch.bool), plan)
+    first_q, first_v = buf.plan_warm_starts()
+    assert first_q[:, :, 0].tolist() == [[30.0, 31.0], [10.0, 11.0], [20.0, 21.0]]
+    assert first_v[:, :, 0].tolist() == [[31.0, 31.0], [20.0, 21.0], [30.0, 31.0]]
+    assert ReplayBuffer(1, 3, 2, 1, 4).plan_warm_starts() == (None, None)
+    assert "plans" not in ReplayBuffer(1, 3, 2, 1, 4).state_dict()
+    tr = _trainer(pendulum_mpc(), ["sum"], TrainerConfig(steps=12))
+    tr.run()
+    assert torch.equal(tr.buffer.plans[:, tr.buffer.newest], tr.plan)
+
+
 def test_true_model_must_name_the_models_parameters():
     mpc = pendulum_mpc()
     for bad, match in (((np.eye(2), np.ones((2, 1)), np.zeros(2)), "dict of the model's parameters"),

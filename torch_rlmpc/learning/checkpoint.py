@@ -161,7 +161,7 @@ def check_checkpoint(sd) -> None:
         _check_rng_state(f"explore_rng[{k}]", st)
     _check_rng_state("fault_rng", sd["fault_rng"])
     check_entry_tensor("torch_rng", sd["torch_rng"], tuple(torch.get_rng_state().shape), torch.uint8)
-    ReplayBuffer.check_state(sd["buffer"], R, B, nx, nu, m, t=t)
+    ReplayBuffer.check_state(sd["buffer"], R, B, nx, nu, m, t=t, horizon=N if "model" in sd else None)
     if "model" in sd:
         ModelWindow.check_state(sd["pem"], R, nx, nu, config.pem_memory)
     else:

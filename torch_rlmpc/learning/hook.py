@@ -45,6 +45,8 @@ class LinearHook:
     """
 
     kind = "linear"
+    keeps_plans = False
+    """Whether the update's solves start from stored plans (an SQP's first iterates)."""
 
     def __init__(self, problem: LinearMPCProblem):
         self.problem = problem
@@ -66,8 +68,9 @@ class LinearHook:
         :class:`~torch_rlmpc.result.MPCResult` (``inputs``, a first guess, is not needed by one QP)."""
         return solve_mpc(theta, state, action, self.problem, backend, warm_start=warm_start)
 
-    def value_jacobian(self, theta: Tensor, state: Tensor, action: Optional[Tensor], backend, warm_start=None):
-        """``(values (n,), J_Q (n, p), result)``."""
+    def value_jacobian(self, theta: Tensor, state: Tensor, action: Optional[Tensor], backend, warm_start=None,
+                       inputs: Optional[Tensor] = None):
+        """``(values (n,), J_Q (n, p), result)`` (``inputs`` is not needed by one QP)."""
         return value_jacobian(theta, state, action, self.problem, backend, warm_start=warm_start)
 
     def predict(self, theta: Tensor, x: Tensor, u: Tensor) -> Tensor:
@@ -99,6 +102,7 @@ class ModelHook:
     """
 
     kind = "model"
+    keeps_plans = True
 
     def __init__(self, mpc: NonlinearMPC):
         self.mpc = mpc
@@ -123,9 +127,11 @@ class ModelHook:
         out = solve_sqp(self.layout, theta, state, action, backend, self.settings, inputs, warm_start)
         return sqp_result(out, out.value, self.problem)
 
-    def value_jacobian(self, theta: Tensor, state: Tensor, action: Optional[Tensor], backend, warm_start=None):
-        """``(values (n,), J_Q (n, p), result)``: J_Q by the Lagrangian at the converged point."""
-        out = solve_sqp(self.layout, theta, state, action, backend, self.settings, None, warm_start)
+    def value_jacobian(self, theta: Tensor, state: Tensor, action: Optional[Tensor], backend, warm_start=None,
+                       inputs: Optional[Tensor] = None):
+        """``(values (n,), J_Q (n, p), result)``: J_Q by the Lagrangian at the converged point (the SQP
+        from the first inputs ``inputs (n, N, nu)``, or zeros)."""
+        out = solve_sqp(self.layout, theta, state, action, backend, self.settings, inputs, warm_start)
         J = sensitivity.value_jacobian(self.layout, theta, state, action, out)
         res = sqp_result(out, out.value, self.problem)
         return res.value, J, res

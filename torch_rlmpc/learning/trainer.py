@@ -190,7 +190,8 @@ class Trainer:
         self.explore_rngs = [np.random.default_rng([s, 1]) for s in self.seeds]
         self.fault_rng = np.random.default_rng([cfg.seed, 2])
         self.plan = torch.zeros(R, pb.horizon, pb.nu, dtype=torch.float64)
-        self.buffer = ReplayBuffer(R, cfg.batch_size, pb.nx, pb.nu, pb.rows(False).m)
+        self.buffer = ReplayBuffer(R, cfg.batch_size, pb.nx, pb.nu, pb.rows(False).m,
+                                   horizon=pb.horizon if hook.keeps_plans else None)
         self.pem = hook.pem_window(R, cfg.pem_memory)
         # warm starts: the policy at s_t starts from the active set of the one at s_{t-1}
         self.last_active = torch.zeros(R, pb.rows(False).m, dtype=torch.bool)
@@ -238,7 +239,7 @@ class Trainer:
         newly = terminated & self.alive
         self.terminated_at[newly] = self.t + 1
         self.alive &= ~newly
-        self.buffer.add(s, u, cost, s_next, self.last_active)
+        self.buffer.add(s, u, cost, s_next, self.last_active, self.plan)
         self.state = s_next
         self.t += 1
         self.theta = self.guard.observe(self.t, s_next, cost, self.alive, self.theta)
@@ -331,6 +332,7 @@ class Trainer:
         probs = self._update_problems()
         th, s, a, warm_q = probs["q"]
         _, s2, _, warm_v = probs["v"]
+        first_q, first_v = self.buffer.plan_warm_starts()     # an SQP's first iterates (None: one QP)
         # only the runs still alive are solved (a lost run has nothing left to learn)
         live = torch.from_numpy(self.alive).repeat_interleave(B)
         q = torch.full((R * B,), float("nan"), dtype=torch.float64)
@@ -340,8 +342,9 @@ class Trainer:
         if bool(live.any()):
             th_live = th[live.to(th.device)]
             ql, Jl, res_q = hook.value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device),
-                                                self.backend, warm_start=warm_q[live].to(self.device))
-            res_v = self._solve(th_live, s2[live], None, warm_v[live])
+                                                self.backend, warm_start=warm_q[live].to(self.device),
+                                                inputs=None if first_q is None else first_q[live].to(self.device))
+            res_v = self._solve(th_live, s2[live], None, warm_v[live], inputs=None if first_v is None else first_v[live])
             q[live], J_Q[live], v2[live] = ql.cpu(), Jl.cpu(), res_v.value.cpu()
             ok_qv[live] = (res_q.ok & res_v.ok).cpu()
         q, J_Q, v2 = q.view(R, B), J_Q.view(R, B, p), v2.view(R, B)
