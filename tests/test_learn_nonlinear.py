@@ -78,6 +78,34 @@ def test_model_window_of_a_linear_model_is_the_exact_least_squares():
     np.testing.assert_allclose((em * em).sum().item(), (ee * ee).sum().item(), rtol=1e-8)
 
 
+def test_affine_models_window_statistics_equal_the_relinearised_window():
+    """The O(1) statistics of a model affine in its parameters (pendulum) give the normal equations and
+    the fit of the O(K) relinearisation, after the ring has wrapped (transitions leaving it) and with a
+    run that is not live; and they survive a checkpoint."""
+    hook = hook_for(pendulum_mpc("poor"))
+    assert hook.function.affine
+    stats = hook.pem_window(2, 4.0)                        # K = 20, lambda = 0.75
+    args = (2, 2, 1, hook.num_params, hook.model_slice, hook.function.parameter_jacobian, 4.0)
+    plain = ModelWindow(*args)
+    assert stats.stats is not None and plain.stats is None
+    x, u, x2 = held_out(n=130, seed=3)
+    for k in range(65):
+        live = torch.tensor([True, k % 3 != 0])
+        for w in (stats, plain):
+            w.add(x[2 * k:2 * k + 2], u[2 * k:2 * k + 2], x2[2 * k:2 * k + 2], live)
+    theta = torch.stack([hook.mpc.theta().detach(), hook.mpc.theta().detach() + 0.3])
+    (Js, es), (Jp, ep) = stats.compressed(theta), plain.compressed(theta)
+    np.testing.assert_allclose((Js.mT @ Js).numpy(), (Jp.mT @ Jp).numpy(), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose((Js.mT @ es.unsqueeze(-1)).numpy(), (Jp.mT @ ep.unsqueeze(-1)).numpy(),
+                               rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(stats.fit_loss().numpy(), plain.fit_loss().numpy(), rtol=1e-8, atol=1e-12)
+    again = hook.pem_window(2, 4.0)
+    again.load_state_dict(stats.state_dict())
+    assert all(torch.equal(again.stats[k], stats.stats[k]) for k in ("G", "h", "yy"))
+    with pytest.raises(ValueError, match="pem.G"):
+        again.load_state_dict(plain.state_dict())
+
+
 def test_window_capacity_and_forgetting():
     assert window_capacity(10.0) == 50 and window_capacity(math.inf) == window_capacity(1e9)
     with pytest.raises(ValueError, match="memory must be >= 1"):

@@ -67,6 +67,9 @@ class PendulumModel(nn.Module):
     ``forward(x (B, 2), u (B, 1)) -> (B, 2)``.
     """
 
+    affine_in_parameters = True
+    """The step is affine in ``(a, c, k, d)``: PEM keeps exact statistics."""
+
     def __init__(self, params: Sequence[float] = TRUE_PARAMS):
         super().__init__()
         p = torch.as_tensor(params, dtype=torch.float64).reshape(-1)

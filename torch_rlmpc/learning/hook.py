@@ -149,9 +149,10 @@ class ModelHook:
         return f, J
 
     def pem_window(self, runs: int, memory: float):
-        """The PEM window: Gauss-Newton on the model's Jacobian over the stored transitions."""
+        """The PEM window: Gauss-Newton on the model's Jacobian over the stored transitions (exact
+        statistics, O(1) per update, for a model affine in its parameters)."""
         return ModelWindow(runs, self.nx, self.nu, self.num_params, self.model_slice,
-                           self.function.parameter_jacobian, memory)
+                           self.function.parameter_jacobian, memory, affine=self.function.affine)
 
     def check_pem_state(self, sd, runs: int, memory: float) -> None:
         ModelWindow.check_state(sd, runs, self.nx, self.nu, memory)

@@ -18,8 +18,14 @@ and :meth:`ModelWindow.fit_loss` that minimum ``phi(w) - ||e||^2``: for a model 
 parameters (:class:`~torch_rlmpc.sqp.models.LinearModel`, or physics with unknown linear
 coefficients) both are exact, and one full step is the least-squares fit of the window.
 
-Cost: one ``vmap(jacrev)`` over the stored transitions per update, ``O(K)``; the linear model keeps
-the ``O(1)`` statistics of :class:`~torch_rlmpc.learning.pem.PEMWindow`.
+Cost: one ``vmap(jacrev)`` over the stored transitions per update, ``O(K)``. A model that declares
+itself affine in its parameters (``affine_in_parameters = True``: ``f_w(s, a) = c(s, a) + J(s, a) w``,
+:class:`~torch_rlmpc.sqp.models.LinearModel`, the pendulum case) has ``J_k`` independent of ``w``, so
+the window keeps the exact forgotten statistics ``G = sum w_k J_k^T J_k``, ``h = sum w_k J_k^T y_k``
+and ``yy = sum w_k ||y_k||^2`` of ``y_k = s'_k - c_k`` (``c_k = f_0(s_k, a_k)``), updated per
+transition (forgotten by ``lam``; the transition leaving the ring subtracted with its weight
+``lam^K``): then ``H = G``, ``g = h - G w`` and ``phi(w) = yy - 2 w^T h + w^T G w``, ``O(1)`` per
+update (one model Jacobian per new transition, and one per transition leaving the ring).
 """
 from __future__ import annotations
 
@@ -53,11 +59,12 @@ class ModelWindow:
         jacobian: ``(params (n, pm), x (n, nx), u (n, nu)) -> (f (n, nx), J (n, nx, pm))``, the model's
             prediction and its parameter Jacobian (:meth:`~torch_rlmpc.sqp.models.ModelFunction.parameter_jacobian`);
         memory: the effective number of transitions remembered (``>= 1``; inf: no forgetting).
+        affine: the model is affine in its parameters: keep the exact statistics (see the module doc).
     """
 
     def __init__(self, runs: int, nx: int, nu: int, num_params: int, model_slice: slice,
                  jacobian: Callable[[Tensor, Tensor, Tensor], Tuple[Tensor, Tensor]], memory: float,
-                 dtype=torch.float64):
+                 dtype=torch.float64, affine: bool = False):
         self.capacity = K = window_capacity(memory)
         self.memory = float(memory)
         self.forgetting = 1.0 - 1.0 / float(memory) if math.isfinite(memory) else 1.0
@@ -66,6 +73,10 @@ class ModelWindow:
         self.a = torch.zeros(runs, K, nu, dtype=dtype)
         self.s2 = torch.zeros(runs, K, nx, dtype=dtype)
         self.count = torch.zeros(runs, dtype=torch.int64)
+        pm = self.pm = model_slice.stop - model_slice.start
+        self.stats: Optional[Dict[str, Tensor]] = None if not affine else {
+            "G": torch.zeros(runs, pm, pm, dtype=dtype), "h": torch.zeros(runs, pm, dtype=dtype),
+            "yy": torch.zeros(runs, dtype=dtype)}
         self._fit: Optional[Tuple[float, Tensor]] = None
 
     def add(self, s: Tensor, a: Tensor, s2: Tensor, live: Tensor) -> None:
@@ -75,9 +86,29 @@ class ModelWindow:
         rows = torch.nonzero(ok).flatten()
         if rows.numel():
             slot = self.count[rows] % self.capacity
+            if self.stats is not None:
+                self._forget(rows, slot, s[rows], a[rows], s2[rows])
             self.s[rows, slot], self.a[rows, slot], self.s2[rows, slot] = s[rows], a[rows], s2[rows]
             self.count[rows] += 1
         self._fit = None
+
+    def _terms(self, s: Tensor, a: Tensor, s2: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """One transition's ``J^T J (k, pm, pm)``, ``J^T y (k, pm)``, ``||y||^2 (k,)`` (affine model)."""
+        c, J = self.jacobian(s.new_zeros(s.shape[0], self.pm), s, a)
+        y = s2 - c
+        return J.mT @ J, (J.mT @ y.unsqueeze(-1)).squeeze(-1), y.pow(2).sum(-1)
+
+    def _forget(self, rows: Tensor, slot: Tensor, s: Tensor, a: Tensor, s2: Tensor) -> None:
+        """The statistics of ``rows`` one transition on: forgotten by lam, the new one added and the one
+        leaving a full ring (weight ``lam^K`` by now) subtracted."""
+        lam, K = self.forgetting, self.capacity
+        new = self._terms(s, a, s2)
+        full = (self.count[rows] >= K).to(s.dtype)
+        old = self._terms(self.s[rows, slot], self.a[rows, slot], self.s2[rows, slot])
+        leave = full * lam ** K
+        for key, n_, o_ in zip(("G", "h", "yy"), new, old):
+            w = leave.view(-1, *([1] * (o_.dim() - 1)))
+            self.stats[key][rows] = lam * self.stats[key][rows] + n_ - w * o_
 
     def weights(self) -> Tensor:
         """``(R, K)`` the forgetting weight of every slot (0 where empty)."""
@@ -90,6 +121,11 @@ class ModelWindow:
 
     def _normal_equations(self, theta: Tensor):
         """``H (R, pm, pm)``, ``g (R, pm)`` and the loss ``phi (R,)`` at ``theta (R, p)``."""
+        if self.stats is not None:
+            m = theta[:, self.model_slice].detach()
+            G, h = self.stats["G"], self.stats["h"]
+            Gm = (G @ m.unsqueeze(-1)).squeeze(-1)
+            return G.clone(), h - Gm, self.stats["yy"] - 2.0 * (m * h).sum(-1) + (m * Gm).sum(-1)
         R, nx, nu = theta.shape[0], self.nx, self.nu
         used = int(min(self.capacity, int(self.count.max()) if R else 0))
         pm = self.model_slice.stop - self.model_slice.start
@@ -131,7 +167,8 @@ class ModelWindow:
         return self._fit[1]
 
     def state_dict(self) -> Dict[str, Tensor]:
-        return {"s": self.s.clone(), "a": self.a.clone(), "s2": self.s2.clone(), "count": self.count.clone()}
+        stats = {} if self.stats is None else {k: v.clone() for k, v in self.stats.items()}
+        return {"s": self.s.clone(), "a": self.a.clone(), "s2": self.s2.clone(), "count": self.count.clone(), **stats}
 
     @staticmethod
     def check_state(sd, runs: int, nx: int, nu: int, memory: float) -> None:
@@ -145,10 +182,20 @@ class ModelWindow:
         check_entry_tensor("pem.count", pem.get("count"), (runs,), torch.int64)
         if bool((pem["count"] < 0).any()):
             raise entry_error("pem.count", "must hold non-negative transition counts")
+        if "G" in pem:                  # the statistics of a model affine in its parameters
+            G = pem["G"]
+            pm = G.shape[-1] if isinstance(G, torch.Tensor) and G.dim() == 3 else 0
+            for key, shape in (("G", (runs, pm, pm)), ("h", (runs, pm)), ("yy", (runs,))):
+                check_entry_tensor(f"pem.{key}", pem.get(key), shape, torch.float64, finite=True)
 
     def load_state_dict(self, sd: Dict[str, object]) -> None:
         """Restore a :meth:`state_dict` of a window of the same sizes (checked first: :meth:`check_state`)."""
         self.check_state(sd, self.count.shape[0], self.nx, self.nu, self.memory)
+        if ("G" in sd) != (self.stats is not None) or ("G" in sd and sd["G"].shape[-1] != self.pm):
+            raise entry_error("pem.G", "must be present exactly for a model affine in its parameters, "
+                                       f"of shape (R, {self.pm}, {self.pm})")
         for k in ("s", "a", "s2", "count"):
             setattr(self, k, sd[k].clone())
+        if self.stats is not None:
+            self.stats = {k: sd[k].clone() for k in ("G", "h", "yy")}
         self._fit = None

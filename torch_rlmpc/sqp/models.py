@@ -28,6 +28,9 @@ class LinearModel(nn.Module):
         A, B, b: initial values (arrays, lists or tensors of those shapes).
     """
 
+    affine_in_parameters = True
+    """``f`` is affine in ``(A, B, b)``: PEM keeps exact statistics (:mod:`torch_rlmpc.learning.pem_model`)."""
+
     def __init__(self, A, B, b):
         super().__init__()
         A = torch.as_tensor(A, dtype=torch.float64)
@@ -50,12 +53,17 @@ class ModelFunction:
         model: an ``nn.Module`` whose ``forward(x (B, nx), u (B, nu))`` returns ``(B, nx)``; its
             parameters are read in ``named_parameters()`` order, its buffers are used as they are.
         nx, nu: the sizes (checked on one call with zeros: shape, dtype float64, finite).
+
+    A model affine in its parameters may say so with the class attribute ``affine_in_parameters = True``
+    (:attr:`affine`): the PEM window then keeps exact statistics instead of relinearising.
     """
 
     def __init__(self, model: nn.Module, nx: int, nu: int):
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be a torch.nn.Module with forward(x, u), got {type(model).__name__}")
         self.model, self.nx, self.nu = model, nx, nu
+        self.affine = bool(getattr(model, "affine_in_parameters", False))
+        """The model declares ``affine_in_parameters = True``: ``f = c(x, u) + J(x, u) w`` (not checked)."""
         named = list(model.named_parameters())
         self.names: List[str] = [n for n, _ in named]
         self.shapes: List[Tuple[int, ...]] = [tuple(p.shape) for _, p in named]
