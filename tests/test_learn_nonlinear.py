@@ -1,4 +1,4 @@
-"""Learning on a nonlinear MPC (issue 29): ``learn`` and the Trainer on a NonlinearMPC, the Gauss-Newton
+"""Learning on a nonlinear MPC: ``learn`` and the Trainer on a NonlinearMPC, the Gauss-Newton
 PEM window, checkpoints and TensorBoard.
 
 - the model window (learning/pem_model.py) with a linear model given as a module has the normal

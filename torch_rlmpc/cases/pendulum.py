@@ -1,4 +1,4 @@
-r"""A damped pendulum kept above an angle bound: the nonlinear case study (issue 29).
+r"""A damped pendulum kept above an angle bound: the nonlinear case study.
 
 State ``x = (phi, w)`` (rad, rad/s), input ``u`` (a normalised torque in [-1, 1]), ``dt = 0.1`` s.
 The model the MPC carries is the Euler step of ``phi'' = -a sin(phi) - c phi' + k u + d``::
