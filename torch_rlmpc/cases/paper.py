@@ -22,10 +22,10 @@ from __future__ import annotations
 import math
 from typing import Dict, List, Sequence, Tuple
 
-import gymnasium
 import numpy as np
 
 from torch_rlmpc import presets
+from torch_rlmpc.cases.start import FixedStartPlant
 from torch_rlmpc.problem import LinearMPCProblem
 
 TRUE_A = np.array([[0.9, 0.35], [0.0, 1.1]])
@@ -68,7 +68,7 @@ def initial_model(scenario: str = "nominal") -> Dict[str, np.ndarray]:
         raise ValueError(f"unknown scenario {scenario!r}; valid scenarios: {sorted(SCENARIOS)}") from None
 
 
-class PaperPlant(gymnasium.Env):
+class PaperPlant(FixedStartPlant):
     """The paper's real process as a gymnasium environment.
 
     Observation: the state ``(2,)`` float64; action: ``(1,)`` in [-1, 1]; reward: ``-Lbar(x, u)`` of
@@ -79,23 +79,13 @@ class PaperPlant(gymnasium.Env):
         x0: start state ``(2,)``.
     """
 
-    metadata = {"render_modes": []}
     problem = PROBLEM
     safety_box = SAFETY_BOX
 
-    def __init__(self, x0: Sequence[float] = DEFAULT_X0):
-        x0 = np.asarray(x0, dtype=np.float64)
-        if x0.shape != (2,) or not np.isfinite(x0).all():
-            raise ValueError(f"x0 must be 2 finite numbers, got {x0!r}")
-        self.x0 = x0
-        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float64)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float64)
-        self.state = x0.copy()
+    DEFAULT_X0 = DEFAULT_X0
 
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.state = self.x0.copy()
-        return self.state.copy(), {}
+    def __init__(self, x0: Sequence[float] = DEFAULT_X0):
+        super().__init__(x0)
 
     def _check_action(self, action) -> np.ndarray:
         try:

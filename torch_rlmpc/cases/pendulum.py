@@ -32,11 +32,11 @@ from __future__ import annotations
 import math
 from typing import Dict, Sequence
 
-import gymnasium
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torch_rlmpc.cases.start import FixedStartPlant
 from torch_rlmpc.problem import LinearMPCProblem
 
 DT = 0.1
@@ -109,7 +109,7 @@ def stage_cost(X: np.ndarray, U: np.ndarray) -> np.ndarray:
     return X[:, 0] ** 2 + 0.1 * X[:, 1] ** 2 + 0.1 * U[:, 0] ** 2 + viol.sum(-1)
 
 
-class PendulumEnv(gymnasium.Env):
+class PendulumEnv(FixedStartPlant):
     """The real pendulum as a gymnasium environment.
 
     Observation: ``(2,)`` float64; action: ``(1,)`` in [-1, 1]; reward ``-stage_cost`` of the state the
@@ -119,22 +119,12 @@ class PendulumEnv(gymnasium.Env):
         x0: start state ``(2,)``.
     """
 
-    metadata = {"render_modes": []}
     safety_box = SAFETY_BOX
 
-    def __init__(self, x0: Sequence[float] = DEFAULT_X0):
-        x0 = np.asarray(x0, dtype=np.float64)
-        if x0.shape != (2,) or not np.isfinite(x0).all():
-            raise ValueError(f"x0 must be 2 finite numbers, got {x0!r}")
-        self.x0 = x0
-        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float64)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float64)
-        self.state = x0.copy()
+    DEFAULT_X0 = DEFAULT_X0
 
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.state = self.x0.copy()
-        return self.state.copy(), {}
+    def __init__(self, x0: Sequence[float] = DEFAULT_X0):
+        super().__init__(x0)
 
     def step(self, action):
         if self._np_random is None:
