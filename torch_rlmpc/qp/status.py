@@ -41,6 +41,14 @@ class FailureReason(IntEnum):
     KKT_VIOLATED = 5
     DEGENERATE = 6
     ILL_CONDITIONED = 7
+    # the SQP's own (torch_rlmpc.sqp; from 100 so that they never collide with the QP's)
+    SQP_MAX_ITER = 101
+    """Not converged within ``max_iter`` SQP iterations (status INACCURATE)."""
+    SQP_MODEL_NOT_FINITE = 102
+    """The model's value or Jacobian is not finite along the trajectory (status FAILED)."""
+    SQP_STALLED = 103
+    """The nonlinear KKT residual stayed above tol without decreasing for ``SQPSettings.stall``
+    iterations (a rounding floor: status INACCURATE, stopped before ``max_iter``)."""
 
 
 REASON_TEXT: Dict[int, str] = {
@@ -55,6 +63,11 @@ REASON_TEXT: Dict[int, str] = {
                                "ill-conditioned active rows): its derivative cannot be trusted"),
     FailureReason.ILL_CONDITIONED: ("the condensed Hessian is too ill-conditioned (condition number above 1e12, e.g. "
                                     "an unstable A over a long horizon): its solution and derivative cannot be trusted"),
+    FailureReason.SQP_MAX_ITER: ("the SQP did not converge within its iteration limit (max_iter): the nonlinear KKT "
+                                 "residual is above tol"),
+    FailureReason.SQP_STALLED: ("the SQP stalled: the nonlinear KKT residual stopped decreasing above tol (a rounding "
+                                "floor; loosen tol)"),
+    FailureReason.SQP_MODEL_NOT_FINITE: "the model returned NaN or inf (or a non-finite Jacobian) along the trajectory",
 }
 """A sentence per :class:`FailureReason`."""
 

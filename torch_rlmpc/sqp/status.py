@@ -6,32 +6,24 @@ Otherwise it is INACCURATE with :attr:`SQPReason.MAX_ITER` (a finite point, not 
 iteration limit) or :attr:`SQPReason.STALLED` (its residual stopped decreasing above tol), or FAILED with the QP's reason (a subproblem that could not be solved) or
 :attr:`SQPReason.MODEL_NOT_FINITE` (the model returned NaN or inf along the trajectory).
 
-The values start at 100 so that they never collide with the QP's; their sentences are added to
-:data:`~torch_rlmpc.qp.status.REASON_TEXT` so that failure messages name them.
+They are members of :class:`~torch_rlmpc.qp.status.FailureReason` (from 101, so that they never
+collide with the QP's), with their sentences in :data:`~torch_rlmpc.qp.status.REASON_TEXT`; this
+module names them for the SQP.
 """
 from __future__ import annotations
 
 from enum import IntEnum
 
-from torch_rlmpc.qp.status import REASON_TEXT
+from torch_rlmpc.qp.status import FailureReason
 
 
 class SQPReason(IntEnum):
-    """Per-sample reason of an SQP solve that is not OK (beyond the QP's own reasons)."""
+    """Per-sample reason of an SQP solve that is not OK (beyond the QP's own reasons); the same
+    values as :class:`~torch_rlmpc.qp.status.FailureReason`'s ``SQP_*`` members."""
 
-    MAX_ITER = 101
+    MAX_ITER = int(FailureReason.SQP_MAX_ITER)
     """Not converged within ``max_iter`` SQP iterations (status INACCURATE)."""
-    MODEL_NOT_FINITE = 102
+    MODEL_NOT_FINITE = int(FailureReason.SQP_MODEL_NOT_FINITE)
     """The model's value or Jacobian is not finite along the trajectory (status FAILED)."""
-    STALLED = 103
-    """The nonlinear KKT residual stayed above tol without decreasing for ``SQPSettings.stall``
-    iterations (a rounding floor: status INACCURATE, stopped before ``max_iter``)."""
-
-
-REASON_TEXT.update({
-    SQPReason.MAX_ITER: ("the SQP did not converge within its iteration limit (max_iter): the nonlinear KKT "
-                         "residual is above tol"),
-    SQPReason.STALLED: ("the SQP stalled: the nonlinear KKT residual stopped decreasing above tol (a rounding "
-                        "floor; loosen tol)"),
-    SQPReason.MODEL_NOT_FINITE: "the model returned NaN or inf (or a non-finite Jacobian) along the trajectory",
-})
+    STALLED = int(FailureReason.SQP_STALLED)
+    """The nonlinear KKT residual stayed above tol without decreasing (status INACCURATE)."""
