@@ -84,9 +84,10 @@ class TrainerConfig:
     guard_window: int = 500
     """Safety rollback: a theta is certified after a window of this many steps inside the box; after a
     rollback the run does not learn for half a window."""
-    guard_cost_factor: float = 5.0
+    guard_cost_factor: float = 3.0
     """Safety rollback: also roll back when the last 100 steps' mean stage cost exceeds this factor
-    times the mean cost of the best certified window (inf disables this trigger)."""
+    times the mean cost of the best certified window (inf disables this trigger; 3 catches runs whose
+    learned cost drifts, e.g. the paper's poor parallel runs stuck near 1.0, which 5 let through)."""
     guard_shrink: float = 0.5
     """Safety rollback: factor applied to the run's step lengths (alpha and beta) at each rollback."""
     null_rtol: float = 1e-6
