@@ -1,6 +1,6 @@
 """The nonlinear MPC (torch_rlmpc.sqp, NonlinearMPC) against oracles.
 
-- CasADi + IPOPT on the same program written from the maths (tests/oracle_casadi.py): values within
+- CasADi + IPOPT on the same program written from the maths (experiments/ipopt_oracle.py): values within
   1e-6, first inputs within 1e-5, on random states of a pendulum whose angle bound is active and of a
   linear model given as a module;
 - the linear MPC itself for a linear model given as a module: values, actions and J_Q within 1e-9;
@@ -22,7 +22,7 @@ from torch_rlmpc.sqp.status import SQPReason
 from .helpers import random_actions, random_states
 
 ca = pytest.importorskip("casadi")
-from .oracle_casadi import solve_ipopt  # noqa: E402  (needs casadi)
+from experiments.ipopt_oracle import solve_ipopt  # noqa: E402  (needs casadi)
 
 DT = 0.1
 TRUE = (5.0, 0.5, 2.0)           # the pendulum's (g/l, damping, input gain)
