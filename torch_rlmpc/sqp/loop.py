@@ -12,7 +12,8 @@ One iteration at the iterate ``p = (X, U, sigma)`` (batched, each sample on its 
    is the nonlinear problem's KKT residual (the QP's gradient at the iterate is the exact reduced
    gradient: its maps are the model's first derivatives), together with the relative defects;
    a sample whose QP solved OK and whose residual is at most ``tol`` stops there, OK;
-4. otherwise a step towards the QP's point that the l1 merit accepts (:mod:`torch_rlmpc.sqp.merit`).
+4. otherwise a step towards the QP's point that the l1 merit accepts (:mod:`torch_rlmpc.sqp.merit`;
+   a rejected full step is first tried with its second-order correction, :func:`correction`).
 
 Only the samples still running are linearised, condensed and solved (compact indexing): a sample
 leaves the batch once it converged or failed, so no QP is solved again at a converged point.
@@ -53,6 +54,8 @@ class SQPSettings:
     stall: int = 5
     """A sample whose residual has not fallen below ``STALL_FACTOR`` times its best for this many
     iterations stops, INACCURATE with :attr:`~torch_rlmpc.sqp.status.SQPReason.STALLED`."""
+    correction: bool = True
+    """Try the second-order correction of a rejected full step (:func:`correction`; False: backtrack only)."""
 
     def __post_init__(self):
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
@@ -61,6 +64,8 @@ class SQPSettings:
             raise ValueError(f"tol must be a number in (0, 1), got {self.tol!r}")
         if isinstance(self.stall, bool) or not isinstance(self.stall, int) or self.stall < 1:
             raise ValueError(f"stall must be a positive integer, got {self.stall!r}")
+        if not isinstance(self.correction, bool):
+            raise ValueError(f"correction must be True or False, got {self.correction!r}")
 
 
 @dataclass
@@ -133,6 +138,18 @@ def _merit(layout: ThetaLayout, theta: Tensor, mu: Tensor):
     return phi
 
 
+def correction(layout: ThetaLayout, theta: Tensor):
+    """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
+    the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
+    linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states."""
+    pb, cp, params = layout.problem, layout.cost(theta), layout.model_params(theta)
+
+    def correct(t: Iterate) -> Iterate:
+        X = simulate(layout, params, t.X[:, 0], t.U)
+        return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X))
+    return correct
+
+
 def _linearised_qp(layout, theta, state, action, p: Iterate):
     """The model along ``p`` and the QP of its linearisation: ``(qp, A, defects, finite (n,))``."""
     pb = layout.problem
@@ -174,17 +191,18 @@ def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
 
 
 def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, defects: Tensor,
-          mu: Tensor) -> Tuple[Iterate, Tensor]:
+          mu: Tensor, correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``defects (k, N, nx)``, ``mu (k,)``):
-    ``(next iterate, mu (k,))``."""
+    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``defects (k, N, nx)``, ``mu (k,)``;
+    ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
     pb, cp = layout.problem, layout.cost(theta)
     mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], lam))
     l1 = defects.abs().flatten(1).sum(-1)
     slope = directional(cost_gradient(pb, cp, p), p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
     active = torch.ones(mu.shape[0], dtype=torch.bool, device=mu.device)
-    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active)
+    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active,
+                            correction(layout, theta) if correct else None)
     return nxt, mu
 
 
@@ -247,7 +265,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
-            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], defects[g], mu[run[g]])
+            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], defects[g], mu[run[g]],
+                              settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g
         fixed = action is not None

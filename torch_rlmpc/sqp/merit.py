@@ -7,10 +7,18 @@ linearised dynamics, the directional derivative is ``J'(p) D - mu ||d(p)||_1``; 
 the largest costate (``||nu||_inf``, the dual norm of l1: :func:`penalty`) it is negative wherever
 the step is not zero, and the search halves ``alpha`` from 1 until ``phi`` decreases by ``eta alpha``
 times it (per sample, batched).
+
+Second-order correction (the Maratos effect): near a solution the cost decreases along the step by
+``O(|D|^2)`` only, while the defects the model's curvature leaves after the full step are
+``O(|D|^2)`` too and weigh ``mu``, which the costates make large (slack weights of 100: ``mu ~ 200``);
+so the full step is rejected and the SQP crawls with ``alpha = 1/16 .. 1/32``, often to
+``max_iter``. A rejected full step is therefore first corrected (``correct``: the loop re-simulates
+the states from the step's inputs, removing the defects, a change of ``O(|D|^2)``) and the
+corrected point taken if it passes the same Armijo test; otherwise the search backtracks as above.
 """
 from __future__ import annotations
 
-from typing import Callable, Tuple
+from typing import Callable, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -45,26 +53,36 @@ def directional(grads: Tuple[Tensor, Tensor, Tensor], p: Iterate, q: Iterate, de
 
 
 def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0: Tensor, slope: Tensor,
-                active: Tensor) -> Tuple[Iterate, Tensor, Tensor]:
+                active: Tensor, correct: Optional[Callable[[Iterate], Iterate]] = None
+                ) -> Tuple[Iterate, Tensor, Tensor]:
     """Backtrack from the full step ``q`` towards ``p`` until ``phi`` decreases enough.
 
     Args:
         merit: ``phi(iterate) -> (n,)``; p: the iterate; q: the QP's point; phi0: ``phi(p) (n,)``;
             slope: the directional derivative ``(n,)``; active: ``(n,)`` bool, the samples that move.
+        correct: the second-order correction of the full step, ``iterate -> iterate`` (the same batch),
+            tried where the full step is rejected (None: none).
     Returns:
         ``(new iterate, alpha (n,), accepted (n,) bool)``: samples that are not active stay (alpha 0);
         those whose slope is not below the rounding level of phi (:data:`ROUNDING`: a step the merit
-        cannot rank) take the full step; a sample that no trial satisfies takes the last (smallest) one, not accepted.
+        cannot rank) take the full step; a rejected full step whose correction passes the test takes
+        the corrected point (alpha 1); a sample that no trial satisfies takes the last (smallest) one, not accepted.
     """
     n = phi0.shape[0]
     alpha = torch.ones(n, dtype=phi0.dtype, device=phi0.device)
     accepted = ~active | ~(slope < -ROUNDING * (1.0 + phi0.abs()))
     trial = p.step(q, alpha)
-    for _ in range(MAX_HALVINGS + 1):
+    for k in range(MAX_HALVINGS + 1):
         if bool(accepted.all()):
             break
         phi = merit(trial)
         ok = torch.isfinite(phi) & (phi <= phi0 + ARMIJO_ETA * alpha * slope)
+        if k == 0 and correct is not None and not bool((accepted | ok).all()):
+            fixed = correct(trial)
+            phi_c = merit(fixed)
+            ok_c = ~accepted & ~ok & torch.isfinite(phi_c) & (phi_c <= phi0 + ARMIJO_ETA * slope)
+            trial = fixed.where(ok_c, trial)
+            ok = ok | ok_c
         accepted = accepted | ok
         alpha = torch.where(accepted, alpha, 0.5 * alpha)
         trial = trial.where(accepted, p.step(q, alpha))
