@@ -82,7 +82,7 @@ def _pendulum() -> CaseStudy:
     return CaseStudy("pendulum", pend.PROBLEM, scenarios, lambda x0: pend.PendulumEnv(x0), pend.true_model(),
                      pend.DEFAULT_X0, (r"\phi", r"\omega"),
                      "a damped pendulum kept above an angle bound, nonlinear model solved by SQP (N = 10)",
-                     divergence_cost=10.0, make_mpc=_pendulum_mpc)
+                     divergence_cost=10.0, make_mpc=_pendulum_mpc, bounds=pend.PARAM_BOUNDS)
 
 
 CASES: Dict[str, Callable[[], CaseStudy]] = {"paper": _paper, "pointmass": _pointmass, "pendulum": _pendulum}

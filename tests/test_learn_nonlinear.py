@@ -240,7 +240,20 @@ def test_bounds_name_the_models_entries():
         learn(mpc, pd.PendulumEnv(), strategy="sum", steps=5, config=TrainerConfig(bounds={"A": (0.0, 1.0)}))
 
 
-# ---- checkpoints and TensorBoard ----------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_the_cases_bound_keeps_parallels_learned_angle_bound_at_least_the_plants():
+    """Without PARAM_BOUNDS parallel's SYSID part (along dQ) loosens the angle bound's offset below 0
+    within 100 steps (nominal, seed 0); with it the offset stays >= 0 at every step."""
+    mpc = pendulum_mpc()
+    lb = mpc.layout.slices["x_lb"].start
+    ends = {}
+    for bounds in (None, pd.PARAM_BOUNDS):
+        seen = []
+        tr = _trainer(mpc, ["parallel"], TrainerConfig(steps=100, bounds=bounds))
+        tr.run(callback=lambda t: seen.append(float(t.theta[0, lb])))
+        ends[bounds is None] = min(seen)
+    assert ends[True] < -0.01 <= 0.0 <= ends[False]
 def _trainer(mpc, strategies, cfg, logdirs=None):
     R = len(strategies)
     theta = mpc.theta().detach().unsqueeze(0).expand(R, -1).clone()

@@ -45,6 +45,11 @@ TRUE_PARAMS = (10.0, 0.3, 5.0, -2.0)
 """The plant's ``(a, c, k, d)``."""
 NOISE_LOW, NOISE_HIGH = -0.5, 0.5
 DEFAULT_X0 = (0.5, 0.0)
+PARAM_BOUNDS = {"x_lb[0]": (0.0, None)}
+"""The learned offset of the angle bound may tighten it, never loosen it (``phi >= 0`` is the plant's
+own bound): the study's default ``--bounds``, and for ``learn`` ``TrainerConfig(bounds=PARAM_BOUNDS)``.
+Without it the parallel strategy's SYSID part, which lies along dQ, moved the offset to -0.21 and the
+closed loop sat below the plant's bound (docs/nonlinear.md)."""
 SAFETY_BOX = ((-0.6, -6.0), (1.6, 6.0))
 """States beyond which a learning run is rolled back."""
 LOST_ANGLE = math.pi
