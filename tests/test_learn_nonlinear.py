@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from experiments import neural_model
 from torch_rlmpc import LinearMPCProblem, ParametricMPC, Trainer, TrainerConfig, learn
 from torch_rlmpc.cases import paper
 from torch_rlmpc.cases import pendulum as pd
@@ -38,17 +39,12 @@ def pendulum_mpc(scenario="nominal", problem=SHORT):
 
 def held_out(n=400, seed=7):
     """Transitions of the true plant from random states and inputs: ``(x (n, 2), u (n, 1), x+ (n, 2))``."""
-    g = np.random.default_rng(seed)
-    X = np.stack([g.uniform(-0.3, 1.2, n), g.uniform(-2.0, 2.0, n)], -1)
-    U = g.uniform(-1.0, 1.0, (n, 1))
-    X2 = pd.step_true(X, U, g.uniform(pd.NOISE_LOW, pd.NOISE_HIGH, n))
-    return (torch.from_numpy(X), torch.from_numpy(U), torch.from_numpy(X2))
+    return neural_model.held_out(neural_model.BROAD, n, seed)
 
 
 def prediction_rms(params, data) -> float:
-    x, u, x2 = data
-    with torch.no_grad():
-        return float((pd.PendulumModel(params)(x, u) - x2).pow(2).mean().sqrt())
+    """The one-step prediction RMS of the pendulum model with ``params`` on ``data``."""
+    return neural_model.prediction_rms(pd.PendulumModel(params), data)
 
 
 # ---- the window -------------------------------------------------------------------------------------
