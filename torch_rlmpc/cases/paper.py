@@ -20,7 +20,7 @@ both states up): the study's default ``--bounds``, and for ``learn`` ``TrainerCo
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -83,9 +83,6 @@ class PaperPlant(FixedStartPlant):
     safety_box = SAFETY_BOX
 
     DEFAULT_X0 = DEFAULT_X0
-
-    def __init__(self, x0: Sequence[float] = DEFAULT_X0):
-        super().__init__(x0)
 
     def _check_action(self, action) -> np.ndarray:
         try:

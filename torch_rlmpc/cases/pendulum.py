@@ -128,9 +128,6 @@ class PendulumEnv(FixedStartPlant):
 
     DEFAULT_X0 = DEFAULT_X0
 
-    def __init__(self, x0: Sequence[float] = DEFAULT_X0):
-        super().__init__(x0)
-
     def step(self, action):
         if self._np_random is None:
             raise RuntimeError("call reset() before step()")

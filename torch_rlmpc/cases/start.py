@@ -2,14 +2,15 @@
 fixed state: the shared part of the paper's plant and the pendulum (their ``step`` is their own)."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import gymnasium
 import numpy as np
 
 
 class FixedStartPlant(gymnasium.Env):
-    """``__init__(x0)`` checks the start state ``(2,)``; ``reset`` returns to it.
+    """``__init__(x0)`` checks the start state ``(2,)`` (None: the class's ``DEFAULT_X0``); ``reset``
+    returns to it.
 
     Subclasses set ``DEFAULT_X0`` (their default start) and write ``step``.
     """
@@ -17,7 +18,7 @@ class FixedStartPlant(gymnasium.Env):
     metadata = {"render_modes": []}
     DEFAULT_X0: Sequence[float] = (0.0, 0.0)
 
-    def __init__(self, x0: Sequence[float] = None):
+    def __init__(self, x0: Optional[Sequence[float]] = None):
         x0 = np.asarray(self.DEFAULT_X0 if x0 is None else x0, dtype=np.float64)
         if x0.shape != (2,) or not np.isfinite(x0).all():
             raise ValueError(f"x0 must be 2 finite numbers, got {x0!r}")
