@@ -26,7 +26,7 @@ iterate's inputs, its states simulated from s; the QP's active set ``warm_start 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -138,11 +138,12 @@ def _merit(layout: ThetaLayout, theta: Tensor, mu: Tensor):
     return phi
 
 
-def correction(layout: ThetaLayout, theta: Tensor):
+def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
     """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
     the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
-    linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states."""
-    pb, cp, params = layout.problem, layout.cost(theta), layout.model_params(theta)
+    linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states.
+    ``cp``: ``layout.cost(theta)``, which the caller has."""
+    pb, params = layout.problem, layout.model_params(theta)
 
     def correct(t: Iterate) -> Iterate:
         X = simulate(layout, params, t.X[:, 0], t.U)
@@ -202,7 +203,7 @@ def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tenso
     phi0 = cost(pb, cp, p) + mu * l1
     active = torch.ones(mu.shape[0], dtype=torch.bool, device=mu.device)
     nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active,
-                            correction(layout, theta) if correct else None)
+                            correction(layout, theta, cp) if correct else None)
     return nxt, mu
 
 
