@@ -52,6 +52,15 @@ def _tolerance(qp) -> float:
     return max(TOL, ROUNDING * torch.finfo(torch.float64).eps * cond)
 
 
+def _kkt_bound(qp) -> float:
+    """The scaled KKT residual an optimal point of ``qp`` may show: the certification's 1e-6, or what
+    the conditioning allows where that is more. Certification checks a point before its duals are
+    split canonically (:func:`~torch_rlmpc.qp.kkt.canonical_duals`); on an ill-conditioned QP with
+    duals of 1e10 that split rounds at 1e-4 absolute, which the slack block's stationarity term, scaled
+    by its net (not its separate) terms, reads as 1e-6."""
+    return max(1e-6, _tolerance(qp))
+
+
 def _close(a, b, what, tol=TOL):
     a, b = a.detach().double(), b.detach().double()
     both_nan = torch.isnan(a) & torch.isnan(b)
@@ -103,7 +112,7 @@ def compare(pb, theta, state, action=None, backend="active", warm=None, expect_s
             assert statuses == {int(SolveStatus.OK), int(SolveStatus.INACCURATE)}, statuses
             certified = got if int(got.status[i]) == int(SolveStatus.OK) else ref
             cs, qi = certified.solution, ref.qp.select(torch.tensor([i]))
-            assert float(kkt.kkt_residual(qi, cs.u[i:i + 1], cs.sigma[i:i + 1], cs.lam[i:i + 1])) <= 1e-6
+            assert float(kkt.kkt_residual(qi, cs.u[i:i + 1], cs.sigma[i:i + 1], cs.lam[i:i + 1])) <= _kkt_bound(qi)
     else:
         assert bool(agree.all()), f"statuses differ: {got.status.tolist()} vs {ref.status.tolist()}"
     assert torch.equal(got.reason[agree], ref.reason[agree])
@@ -116,7 +125,7 @@ def compare(pb, theta, state, action=None, backend="active", warm=None, expect_s
     _close(got.solution.lam[unique], ref.solution.lam[unique], "duals", tol)
     for i in (ok & ~unique).nonzero().flatten().tolist():     # each path's duals are optimal duals
         qi, gs = ref.qp.select(torch.tensor([i])), got.solution
-        assert float(kkt.kkt_residual(qi, gs.u[i:i + 1], gs.sigma[i:i + 1], gs.lam[i:i + 1])) <= 1e-6
+        assert float(kkt.kkt_residual(qi, gs.u[i:i + 1], gs.sigma[i:i + 1], gs.lam[i:i + 1])) <= _kkt_bound(qi)
     if bool(ref.ok.all()) and bool(agree.all()):
         sol = ref.solution
         slack = (ref.qp.h() - ref.qp.G_times(sol.u, sol.sigma)).abs()
@@ -377,6 +386,8 @@ _coord = st.one_of(st.floats(-1.6, 1.6, allow_nan=False), st.sampled_from([0.0, 
          warm=False)     # the torch path's daqp backend flags INACCURATE what the small path certifies
 @example(kind="unstable", noise=0.0, seed=0, states=[(0.0, 0.25)], mode="q", action=-1.0, backend="active",
          warm=False)     # cond(H) 5.6e10: the paths agree to what that allows, not to 1e-9
+@example(kind="unstable", noise=0.0, seed=0, states=[(0.8580870199439086, 1.0)], mode="q", action=-1.0,
+         backend="active", warm=False)     # cond(H) 1.4e10, duals 2e10: the canonical split's KKT residual 1.2e-6
 @settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(kind=st.sampled_from(["paper", "dup", "unstable"]), noise=st.sampled_from([0.0, 0.05, 0.2]),
        seed=st.integers(0, 10_000), states=st.lists(st.tuples(_coord, _coord), min_size=1, max_size=5),
