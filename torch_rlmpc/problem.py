@@ -325,10 +325,15 @@ class LinearMPCProblem:
         return torch.cat([mask[:, :3 * rv.m2], mask[:, rv.bu][:, nu:], mask[:, rv.bl][:, nu:]], dim=-1)
 
     def tensor(self, name: str, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
-        """A field as a (cached, read-only by convention) tensor; infinite bounds are kept."""
+        """A field as a (cached, read-only by convention) tensor; infinite bounds are kept.
+
+        Always a normal tensor, even when first asked for under ``torch.inference_mode()``: an
+        inference tensor in the cache would break every later autograd use of the problem
+        ("Inference tensors cannot be saved for backward")."""
         key = (name, dtype, str(device))
         if key not in self._cache:
-            self._cache[key] = torch.tensor(getattr(self, name), dtype=dtype, device=device)
+            with torch.inference_mode(False):
+                self._cache[key] = torch.tensor(getattr(self, name), dtype=dtype, device=device)
         return self._cache[key]
 
     def stage_cost(self, x: Tensor, u: Tensor) -> Tensor:
