@@ -50,11 +50,17 @@ def attach_value(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Opti
 
 def value_jacobian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor],
                    outcome: SQPOutcome) -> Tensor:
-    """``J_Q (n, p)``: ``dL/dtheta`` per sample at the outcome's point (NaN rows where not OK)."""
-    th = theta.detach().clone().requires_grad_(True)
-    ok, point, lam, nu = _safe(outcome)
-    with torch.enable_grad():
-        L = lagrangian(layout, th, state.detach(), None if action is None else action.detach(), point, lam, nu)
+    """``J_Q (n, p)``: ``dL/dtheta`` per sample at the outcome's point (NaN rows where not OK).
+
+    It takes one backward, so it runs with inference mode off and on normal clones of its inputs:
+    under ``torch.inference_mode()`` (or given tensors made there) J is the same as under
+    ``torch.no_grad()``; nothing of the caller's is recorded."""
+    with torch.inference_mode(False), torch.enable_grad():
+        th = theta.detach().clone().requires_grad_(True)
+        state = state.detach().clone()
+        action = None if action is None else action.detach().clone()
+        ok, point, lam, nu = _safe(outcome)          # torch.where: normal tensors even of inference ones
+        L = lagrangian(layout, th, state, action, point, lam, nu)
         (J,) = torch.autograd.grad(L.sum(), th, allow_unused=True)
     J = torch.zeros_like(th) if J is None else J
     return torch.where(ok.unsqueeze(-1), J, torch.full_like(J, float("nan")))
