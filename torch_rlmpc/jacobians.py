@@ -62,8 +62,12 @@ def value_jacobian(theta: Tensor, state: Tensor, action: Optional[Tensor], probl
     state = state.detach().to(COMPUTE_DTYPE)
     action = None if action is None else action.detach().to(COMPUTE_DTYPE)
     if method == "autograd":
-        th = th.clone().requires_grad_(True)
-        with torch.enable_grad():
+        # a backward needs inference mode off and normal tensors (under torch.inference_mode() the
+        # solve would record nothing and J would read zero): clones, as under torch.no_grad()
+        with torch.inference_mode(False), torch.enable_grad():
+            th = th.clone().requires_grad_(True)
+            state = state.clone()
+            action = None if action is None else action.clone()
             res = solve_mpc(th, state, action, problem, be, differentiate, warm_start, small_batch=False)
             if res.value.requires_grad:
                 (J,) = torch.autograd.grad(res.value.sum(), th, allow_unused=True)
