@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.validation import MAX_HORIZON, MAX_SOLVE_BYTES, describe, real_array, real_number, solve_bytes
+from torch_rlmpc.transforms import outside_transforms
 
 MAX_COST = math.sqrt(np.finfo(np.float64).max)
 """The largest magnitude of an entry of ``state_cost`` / ``input_cost`` (about 1.34e154): past it a
@@ -329,10 +330,11 @@ class LinearMPCProblem:
 
         Always a normal tensor, even when first asked for under ``torch.inference_mode()``: an
         inference tensor in the cache would break every later autograd use of the problem
-        ("Inference tensors cannot be saved for backward")."""
+        ("Inference tensors cannot be saved for backward"); and under a ``torch.func`` transform (a
+        wrapper of one transform level is dead once it returns)."""
         key = (name, dtype, str(device))
         if key not in self._cache:
-            with torch.inference_mode(False):
+            with torch.inference_mode(False), outside_transforms():
                 self._cache[key] = torch.tensor(getattr(self, name), dtype=dtype, device=device)
         return self._cache[key]
 

@@ -35,6 +35,7 @@ from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.residuals import amax
 from torch_rlmpc.qp.tolerances import RANK_TOL, SCHUR_REG
 from torch_rlmpc.qp.xp import namespace_of
+from torch_rlmpc.transforms import outside_transforms
 
 
 @dataclass
@@ -159,8 +160,9 @@ def probe(k: int, dtype: torch.dtype, device) -> Tensor:
     """A fixed generic unit vector of length k (no symmetry a null vector could be orthogonal to)."""
     key = (k, dtype, str(device))
     if key not in PROBES:
-        v = torch.frac(torch.arange(1, k + 1, dtype=torch.float64) * 0.6180339887498949 + 0.1) - 0.5
-        PROBES[key] = (v / v.norm().clamp(min=1e-300)).to(dtype=dtype, device=device)
+        with outside_transforms():           # an ordinary tensor even when first asked for under torch.func
+            v = torch.frac(torch.arange(1, k + 1, dtype=torch.float64) * 0.6180339887498949 + 0.1) - 0.5
+            PROBES[key] = (v / v.norm().clamp(min=1e-300)).to(dtype=dtype, device=device)
     return PROBES[key]
 
 
@@ -170,7 +172,8 @@ _PROBES_NP: Dict[int, "object"] = {}
 def probe_np(k: int):
     """:func:`probe` as a float64 numpy array (the small path's)."""
     if k not in _PROBES_NP:
-        _PROBES_NP[k] = probe(k, torch.float64, "cpu").numpy().copy()
+        with outside_transforms():
+            _PROBES_NP[k] = probe(k, torch.float64, "cpu").numpy().copy()
     return _PROBES_NP[k]
 
 

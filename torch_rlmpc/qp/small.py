@@ -48,6 +48,7 @@ from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
+from torch_rlmpc.transforms import numpy_of, transform_active
 from torch_rlmpc.validation import check_warm_start
 
 SMALL_BATCH_MAX = 32
@@ -95,6 +96,8 @@ def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
 
 
 def _np(t: Tensor) -> np.ndarray:
+    if transform_active():         # the values of a torch.func grad transform's tensor (no derivative is read here)
+        return np.ascontiguousarray(numpy_of(t), dtype=np.float64)
     t = t.detach()
     if t.dtype != torch.float64:
         t = t.to(torch.float64)
@@ -113,6 +116,8 @@ def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
     if warm_start is None or not backend.warm_start:
         return None
     check_warm_start(n, m, warm_start)
+    if transform_active():
+        return np.ascontiguousarray(numpy_of(warm_start), dtype=bool)
     w = warm_start.detach()
     if w.dtype != torch.bool or w.device.type != "cpu":
         w = w.to(device="cpu", dtype=torch.bool)

@@ -23,6 +23,7 @@ from torch_rlmpc.qp.condensed import MPCQP, dense_form, rows_times
 from torch_rlmpc.qp.masks import active_rows
 from torch_rlmpc.qp.small_qp import Consts, SmallQP, dense_of
 from torch_rlmpc.qp.tolerances import DAQP_INF
+from torch_rlmpc.transforms import numpy_of
 from torch_rlmpc.validation import dense_chunk, dense_qp_bytes
 
 
@@ -40,7 +41,7 @@ def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
     step = dense_chunk(n, dense_qp_bytes(qp.nz, qp.m))
     for start in range(0, n, step):              # the dense form of a chunk at a time (its memory is bounded)
         chunk = qp.select(slice(start, min(n, start + step)))
-        Hd, qd, Gd, hd = (t.detach().cpu().numpy() for t in chunk.dense())
+        Hd, qd, Gd, hd = (numpy_of(t) for t in chunk.dense())     # (also under torch.func.grad)
         lower = np.full(hd.shape[1], -DAQP_INF)
         lam = np.zeros(hd.shape)
         for c in range(chunk.n):
