@@ -26,6 +26,7 @@ from torch_rlmpc.qp.status import SolveStatus
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.loop import SQPOutcome
 from torch_rlmpc.sqp.nlp import lagrangian
+from torch_rlmpc.transforms import transform_active
 
 
 def _safe(outcome: SQPOutcome):
@@ -54,7 +55,16 @@ def value_jacobian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Op
 
     It takes one backward, so it runs with inference mode off and on normal clones of its inputs:
     under ``torch.inference_mode()`` (or given tensors made there) J is the same as under
-    ``torch.no_grad()``; nothing of the caller's is recorded."""
+    ``torch.no_grad()``; nothing of the caller's is recorded. Inside a ``torch.func`` transform the
+    same backward is taken by ``torch.func.grad`` (J carries no derivative there either)."""
+    if transform_active():
+        # inside a torch.func transform requires_grad_ is refused: the same derivative by torch.func.grad
+        ok, point, lam, nu = _safe(outcome)
+        state = state.detach().clone()
+        action = None if action is None else action.detach().clone()
+        # per-sample copies (a clone: a shared theta's expanded rows would be read as one parameter set)
+        J = torch.func.grad(lambda t: lagrangian(layout, t, state, action, point, lam, nu).sum())(theta.detach().clone())
+        return torch.where(ok.unsqueeze(-1), J, torch.full_like(J, float("nan")))
     with torch.inference_mode(False), torch.enable_grad():
         th = theta.detach().clone().requires_grad_(True)
         state = state.detach().clone()
