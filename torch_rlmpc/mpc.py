@@ -23,25 +23,13 @@ from torch_rlmpc.qp.kkt import MPCSolveError, MPCSolveWarning, SolveStatus, desc
 from torch_rlmpc.problem import PARAM_NAMES, LinearMPCProblem
 from torch_rlmpc.qp.condensed import predict as _predict
 from torch_rlmpc.validation import check_device, check_solve_memory, real_tensor
+from torch_rlmpc.transforms import refuse_vmap, vmap_message, vmapped
 from torch_rlmpc.terminal import DARE_RESIDUAL_TOL, dare_terminal_cost, project_psd  # noqa: F401  (mpc.<name>, as before)
 
 
-def _vmapped(x) -> bool:
-    """Whether ``x`` is (or wraps) a ``torch.func.vmap`` batched tensor: its values are not known at
-    this level, so no data-dependent check or branch can run on it."""
-    f = torch._C._functorch
-    if f.maybe_current_level() is None:          # no functorch transform active: one cheap call
-        return False
-    while isinstance(x, Tensor) and f.is_functorch_wrapped_tensor(x):
-        if f.is_batchedtensor(x):
-            return True
-        x = f.get_unwrapped(x)
-    return False
+_vmapped = vmapped       # (the name this module used before torch_rlmpc.transforms)
 
-
-VMAP_MESSAGE = ("the MPC's solve (forward, value, q_value, policy, jacobian) cannot run under torch.func.vmap: its "
-                "active-set solver branches on the data (which constraints are active, whether a solution is "
-                "certified); it is batched already, so call it on a (B, nx) batch instead (predict is vmap-able)")
+VMAP_MESSAGE = vmap_message("the MPC's solve (forward, value, q_value, policy, jacobian)")
 """Why a solve under ``torch.func.vmap`` is refused (see the README's section on the layer)."""
 
 
@@ -231,11 +219,13 @@ class ParametricMPC(nn.Module):
             raise ValueError("theta contains NaN or inf; every parameter must be finite")
         return theta.to(dtype=self.dtype, device=self.device).expand(batch, p)
 
-    def _inputs(self, state, action, theta=None):
+    def _refuse_vmap(self, call: str, *tensors) -> None:
+        """One clear error when a solve meets ``torch.func.vmap`` (:func:`~torch_rlmpc.transforms.vmap_message`)."""
+        refuse_vmap(f"{type(self).__name__}.{call}", *tensors, *self._parameters.values())
+
+    def _inputs(self, state, action, theta=None, call: str = "forward"):
         pb = self.problem
-        if torch._C._functorch.maybe_current_level() is not None and any(
-                _vmapped(v) for v in (state, action, theta, *self._parameters.values())):
-            raise RuntimeError(VMAP_MESSAGE)
+        self._refuse_vmap(call, state, action, theta)
         check_device("the module's parameter A", self.A)
         state = _check_batch("state", state, pb.nx, self.dtype, self.device)
         if action is not None:
@@ -302,16 +292,19 @@ class ParametricMPC(nn.Module):
 
     def value(self, state, *, theta=None, with_status: bool = False):
         """V(s): ``(B,)`` (NaN where FAILED); with ``with_status`` the pair ``(values, status (B,))``."""
+        self._refuse_vmap("value", state, theta)
         res = self(state, theta=theta)
         return (res.value, res.status) if with_status else res.value
 
     def q_value(self, state, action, *, theta=None, with_status: bool = False):
         """Q(s, a): ``(B,)`` (NaN where FAILED); with ``with_status`` the pair ``(values, status (B,))``."""
+        self._refuse_vmap("q_value", state, action, theta)
         res = self(state, action, theta=theta)
         return (res.value, res.status) if with_status else res.value
 
     def policy(self, state, *, theta=None, with_status: bool = False):
         """pi(s) = u_0*: ``(B, nu)`` (NaN where FAILED); with ``with_status`` the pair ``(actions, status (B,))``."""
+        self._refuse_vmap("policy", state, theta)
         res = self(state, theta=theta)
         return (res.action, res.status) if with_status else res.action
 
@@ -339,7 +332,7 @@ class ParametricMPC(nn.Module):
         Returns:
             ``(values (B,), J (B, p), result)``; rows of samples that are not OK are NaN in J.
         """
-        state, action = self._inputs(state, action, theta)
+        state, action = self._inputs(state, action, theta, "jacobian")
         n = state.shape[0]
         warm_start = self._warm(warm_start, n, action is not None)
         th = self.theta().detach().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)

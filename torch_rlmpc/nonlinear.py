@@ -25,6 +25,7 @@ from torch_rlmpc.sqp.models import ModelFunction
 from torch_rlmpc.sqp.result import SQPResult, sqp_result
 from torch_rlmpc.sqp.sensitivity import attach_value, value_jacobian
 from torch_rlmpc.terminal import dare_terminal_cost, project_psd
+from torch_rlmpc.transforms import refuse_vmap, vmapped
 from torch_rlmpc.validation import check_device, check_solve_memory, real_tensor
 
 ON_FAILURE = ("flag", "warn", "raise")
@@ -34,7 +35,8 @@ def _batch(name: str, x, width: int) -> Tensor:
     x = real_tensor(name, x, f"a tensor of shape (B, {width})")
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:
         raise ValueError(f"{name} must have shape (B, {width}) with B >= 1, got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x.detach()).all()):
+    # under vmap the values are unknown here (predict is vmap-able; the solves refuse vmap first)
+    if not vmapped(x) and not bool(torch.isfinite(x.detach()).all()):
         raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
     return x.to(torch.float64)
 
@@ -126,12 +128,18 @@ class NonlinearMPC(nn.Module):
             theta = theta.unsqueeze(0)
         if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] not in (1, batch):
             raise ValueError(f"theta must have shape ({p},), (1, {p}) or ({batch}, {p}), got {given}")
-        if not bool(torch.isfinite(theta.detach()).all()):
+        if not vmapped(theta) and not bool(torch.isfinite(theta.detach()).all()):     # (predict under vmap)
             raise ValueError("theta contains NaN or inf; every parameter must be finite")
         return theta.to(torch.float64).expand(batch, p)
 
-    def _inputs(self, state, action, theta):
+    def _refuse_vmap(self, call: str, *tensors) -> None:
+        """One clear error when a solve meets ``torch.func.vmap`` (:func:`~torch_rlmpc.transforms.vmap_message`,
+        the linear module's): the SQP and its active-set QP solver branch on the data."""
+        refuse_vmap(f"{type(self).__name__}.{call}", *tensors, *self.parameters())
+
+    def _inputs(self, state, action, theta, call: str = "forward"):
         pb = self.problem
+        self._refuse_vmap(call, state, action, theta)
         check_device("the module's parameter S", self.S)
         state = _batch("state", state, pb.nx)
         n = state.shape[0]
@@ -193,14 +201,17 @@ class NonlinearMPC(nn.Module):
 
     def value(self, state, *, theta=None):
         """V(s): ``(B,)``."""
+        self._refuse_vmap("value", state, theta)
         return self(state, theta=theta).value
 
     def q_value(self, state, action, *, theta=None):
         """Q(s, a): ``(B,)``."""
+        self._refuse_vmap("q_value", state, action, theta)
         return self(state, action, theta=theta).value
 
     def policy(self, state, *, theta=None):
         """pi(s) = u_0*: ``(B, nu)``."""
+        self._refuse_vmap("policy", state, theta)
         return self(state, theta=theta).action
 
     def predict(self, x, u, *, theta: Optional[Tensor] = None) -> Tensor:
@@ -218,7 +229,7 @@ class NonlinearMPC(nn.Module):
                  warm_start: Optional[Tensor] = None):
         """Values and their Jacobian with respect to theta, per sample: ``(values (B,), J (B, p), result)``
         (J by the Lagrangian at the converged point; NaN rows where not OK)."""
-        state, action, th = self._inputs(state, action, theta)
+        state, action, th = self._inputs(state, action, theta, "jacobian")
         inputs = self._first_inputs(inputs, state.shape[0])
         out = solve_sqp(self.layout, th.detach(), state.detach(), None if action is None else action.detach(),
                         self.backend, self.settings, inputs, warm_start)
