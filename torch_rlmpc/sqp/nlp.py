@@ -25,7 +25,7 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.sqp.layout import ThetaLayout
-from torch_rlmpc.sqp.tvqp import offset_bounds, stage_weights
+from torch_rlmpc.sqp.tvqp import constants, offset_bounds
 
 
 @dataclass
@@ -101,8 +101,8 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     """The objective J at the iterate: ``(n,)`` (``cp``: :meth:`ThetaLayout.cost`)."""
     pb, X, U, sigma = problem, it.X, it.U, it.sigma
     N, dt, dev = pb.horizon, X.dtype, X.device
-    disc, w = stage_weights(pb, dt, dev)
-    Q, R = pb.tensor("state_cost", dt, dev), pb.tensor("input_cost", dt, dev)
+    k = constants(pb, False, dt, dev)
+    disc, w, Q, R = k.disc, k.w, k.Qc, k.Rc
     Xs = X[:, :N]
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
         + (U * cp["fu"][:, None]).sum(-1)
@@ -117,8 +117,8 @@ def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate)
     """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate."""
     pb, X, U = problem, it.X, it.U
     N, dt, dev = pb.horizon, X.dtype, X.device
-    disc, w = stage_weights(pb, dt, dev)
-    Q, R = pb.tensor("state_cost", dt, dev), pb.tensor("input_cost", dt, dev)
+    k = constants(pb, False, dt, dev)
+    disc, w, Q, R = k.disc, k.w, k.Qc, k.Rc
     S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
     gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
     gN = 2.0 * disc[N] * (S @ X[:, N].unsqueeze(-1)).squeeze(-1)

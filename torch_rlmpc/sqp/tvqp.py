@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import MPCQP, condensed_costs, state_rows
+from torch_rlmpc.qp.condensed import MPCQP, QPConstants, condensed_costs, qp_constants, state_rows
 
 
 def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
@@ -50,26 +50,24 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     return torch.stack(c_list, dim=1), torch.stack(T_list, dim=1)
 
 
-def stage_weights(problem: LinearMPCProblem, dtype, device) -> Tuple[Tensor, Tensor]:
-    """``disc = gamma^i (N+1,)`` and the slacks' linear weights ``w (N nb,)`` (time-major)."""
-    pb = problem
-    N, bidx = pb.horizon, list(pb.bounded)
-    disc = pb.gamma ** torch.arange(N + 1, dtype=dtype, device=device)
-    w_b = pb.tensor("slack_weight", dtype, device)[bidx]
-    return disc, (disc[:N].view(N, 1) * w_b.view(1, len(bidx))).reshape(N * len(bidx))
+def constants(problem: LinearMPCProblem, fixed: bool, dtype, device) -> QPConstants:
+    """The QP kind's fixed data (:func:`~torch_rlmpc.qp.condensed.qp_constants`: ``disc (N+1,)``, the
+    slacks' weights ``w (N nb,)``, ``Qc``, ``Rc``, ``Rk``, the finite bounds ``xu_f``, ``xl_f (nb,)``, ``ub``,
+    ``lb (n_u,)``) as tensors of ``dtype`` on ``device``, cached on the problem (made once, not per iteration)."""
+    key = ("tv", bool(fixed), dtype, str(device))
+    k = problem._cache.get(key)
+    if k is None:
+        k = problem._cache[key] = qp_constants(problem, bool(fixed), torch.empty(0, dtype=dtype, device=device))
+    return k
 
 
 def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor):
     """The bounded coordinates' bounds with the learned offsets: ``x_up``, ``x_lo (n, nb)`` (0 where a
     bound is infinite), and ``(fin_u, fin_l) (nb,)`` bools or None when every bound is finite."""
-    pb, dt, dev = problem, x_lb.dtype, x_lb.device
-    bidx = list(pb.bounded)
-    xl, xu = pb.tensor("x_lower", dt, dev)[bidx], pb.tensor("x_upper", dt, dev)[bidx]
-    fin_u, fin_l = torch.isfinite(xu), torch.isfinite(xl)
-    x_up = torch.where(fin_u, xu, torch.zeros_like(xu)) + x_ub[:, bidx]
-    x_lo = torch.where(fin_l, xl, torch.zeros_like(xl)) + x_lb[:, bidx]
-    finite = None if (bool(fin_u.all()) and bool(fin_l.all())) else (fin_u, fin_l)
-    return x_up, x_lo, finite
+    k = constants(problem, False, x_lb.dtype, x_lb.device)
+    x_up = k.xu_f + x_ub[:, k.bidx]
+    x_lo = k.xl_f + x_lb[:, k.bidx]
+    return x_up, x_lo, None if k.all_finite else k.finite
 
 
 def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state: Tensor, action: Optional[Tensor],
@@ -85,21 +83,13 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
         The :class:`~torch_rlmpc.qp.condensed.MPCQP` (rows and variables as for the linear MPC).
     """
     pb = problem
-    n, N, nu = state.shape[0], pb.horizon, pb.nu
-    dt, dev = state.dtype, state.device
-    fixed = action is not None
-    offset = 1 if fixed else 0
-    steps = N - offset
+    n, fixed = state.shape[0], action is not None
+    k = constants(pb, fixed, state.dtype, state.device)
     c, Tfull = trajectory_maps(A, B, b, state, action)
-    disc, w = stage_weights(pb, dt, dev)
-    Qc, Rc = pb.tensor("state_cost", dt, dev), pb.tensor("input_cost", dt, dev)
-    Rk = torch.kron(torch.diag(2.0 * disc[offset:N]), Rc).unsqueeze(0) if steps else None
-    H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, Qc, Rc,
-                                          Rk, disc, offset)
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
+                                          k.Rk.unsqueeze(0) if k.steps else None, k.disc, k.offset)
     x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"])
-    T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, list(pb.bounded), finite)
-    ub = pb.tensor("u_upper", dt, dev).repeat(steps)
-    lb = pb.tensor("u_lower", dt, dev).repeat(steps)
-    return MPCQP(H=H, q=q, w=w.unsqueeze(0).expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
-                 hl=hl, ub=ub, lb=lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=nu,
+    T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, finite)
+    return MPCQP(H=H, q=q, w=k.w.unsqueeze(0).expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
+                 hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu,
                  fixed_action=action if fixed else None)
