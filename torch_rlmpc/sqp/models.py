@@ -7,7 +7,7 @@ with ``torch.func.functional_call``, so that
 - the same module serves a batch whose samples have their own parameters (``torch.func.vmap`` over
   the samples), and autograd reaches the flat parameters (J_Q, J_f, gradients of a loss);
 - its linearisation along a trajectory (``A_i = df/dx``, ``B_i = df/du`` at every ``(x_i, u_i)``) is
-  one batched ``vmap(jacrev(...))`` (:meth:`ModelFunction.jacobians`): the hook from a model to
+  one batched reverse pass (:meth:`ModelFunction.jacobians`): the hook from a model to
   the QP (:mod:`torch_rlmpc.sqp.tvqp` condenses it).
 
 :class:`LinearModel` is the linear MPC's ``A x + B u + b`` as such a component: with it the SQP
@@ -114,24 +114,30 @@ class ModelFunction:
         return torch.func.vmap(self._one)(params, x, u)
 
     def jacobians(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        """The model and its linearisation at every point of a trajectory, by ``vmap(jacrev)``.
+        """The model and its linearisation at every point of a trajectory, by one reverse pass.
+
+        The model maps each row on its own, so the rows of ``df/d(x, u)`` at all ``n K`` points are one
+        vector-Jacobian product: the points repeated ``nx`` times (copy ``j`` for output ``j``), one call
+        of the model on the ``nx n K`` rows, one backward with the identity's rows as the cotangents
+        (cheaper than ``vmap(jacrev)``, whose batching costs hundreds of small operations per call).
 
         Args:
             params: ``(n, pm)``; x: ``(n, K, nx)``; u: ``(n, K, nu)``.
         Returns:
             ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
         """
-        params, x, u = params.detach(), x.detach(), u.detach()
         n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
-
-        def point(th, xi, ui):
-            y = self._one(th, xi.unsqueeze(0), ui.unsqueeze(0))[0]
-            return y, y
-        jac = torch.func.jacrev(point, argnums=(1, 2), has_aux=True)
-        if self.shared(params):
-            (A, B), f = torch.func.vmap(jac, in_dims=(None, 0, 0))(params[0], x.reshape(n * K, nx), u.reshape(n * K, nu))
-            return f.reshape(n, K, nx), A.reshape(n, K, nx, nx), B.reshape(n, K, nx, nu)
-        (A, B), f = torch.func.vmap(torch.func.vmap(jac, in_dims=(None, 0, 0)))(params, x, u)
+        params = params.detach()
+        rep = params[:1].expand(nx * n, -1) if self.shared(params) else params.repeat(nx, 1)
+        with torch.enable_grad():
+            xr = x.detach().repeat(nx, 1, 1).requires_grad_(True)         # (nx n, K, nx), copy j first-major
+            ur = u.detach().repeat(nx, 1, 1).requires_grad_(True)
+            y = self(rep, xr, ur)                                          # (nx n, K, nx)
+            eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
+            gx, gu = torch.autograd.grad(y, (xr, ur), eye.reshape(nx * n, K, nx))
+        f = y[:n].detach()
+        A = gx.view(nx, n, K, nx).permute(1, 2, 0, 3)                     # A[i, k, j, :] = d f_j / d x
+        B = gu.view(nx, n, K, nu).permute(1, 2, 0, 3)
         return f, A, B
 
     def parameter_jacobian(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor]:
