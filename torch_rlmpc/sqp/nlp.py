@@ -146,10 +146,11 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
     if nb:
         lu, ll = row_duals(pb, lam)
         g[:, :N, list(pb.bounded)] += (lu - ll).reshape(n, N, nb)
-    nus = [g[:, N]]
+    gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
+    nus = [gs[N]]
     for i in range(N - 1, -1, -1):
-        nus.append(g[:, i] + (A[:, i].transpose(-1, -2) @ nus[-1].unsqueeze(-1)).squeeze(-1))
-    return torch.stack(nus[::-1], dim=1)
+        nus.append(gs[i] + ATs[i] @ nus[-1])
+    return torch.stack(nus[::-1], dim=1).squeeze(-1)
 
 
 def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,

@@ -32,22 +32,19 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     fixed = action is not None
     offset = 1 if fixed else 0
     n_u = (N - offset) * nu
-    c_list, T_list = [state], [state.new_zeros(n, nx, n_u)]
-    c_i, T_i = state, T_list[0]
+    As, bs, Bs = A.unbind(1), b.unsqueeze(-1).unbind(1), B.unbind(1)
+    c_list, T_list = [state.unsqueeze(-1)], [state.new_zeros(n, nx, n_u)]
     for i in range(N):
-        Ai = A[:, i]
-        c_next = (Ai @ c_i.unsqueeze(-1)).squeeze(-1) + b[:, i]
-        T_next = Ai @ T_i
+        c_next = As[i] @ c_list[-1] + bs[i]                          # (n, nx, 1)
+        T_next = As[i] @ T_list[-1]
         if fixed and i == 0:
-            c_next = c_next + (B[:, 0] @ action.unsqueeze(-1)).squeeze(-1)
-        else:
+            c_next = c_next + Bs[0] @ action.unsqueeze(-1)
+        else:                                 # columns of step j are zero in A_i T_i (causality): set them
             j = i - offset
-            T_next = T_next.clone()
-            T_next[:, :, j * nu:(j + 1) * nu] += B[:, i]
+            T_next[:, :, j * nu:(j + 1) * nu] = Bs[i]
         c_list.append(c_next)
         T_list.append(T_next)
-        c_i, T_i = c_next, T_next
-    return torch.stack(c_list, dim=1), torch.stack(T_list, dim=1)
+    return torch.stack(c_list, dim=1).squeeze(-1), torch.stack(T_list, dim=1)
 
 
 def constants(problem: LinearMPCProblem, fixed: bool, dtype, device) -> QPConstants:
