@@ -192,14 +192,15 @@ def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
 
 
 def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, defects: Tensor,
-          mu: Tensor, correct: bool = True) -> Tuple[Iterate, Tensor]:
+          mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
     (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``defects (k, N, nx)``, ``mu (k,)``;
+    ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
     pb, cp = layout.problem, layout.cost(theta)
     mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], lam))
     l1 = defects.abs().flatten(1).sum(-1)
-    slope = directional(cost_gradient(pb, cp, p), p, q, l1, mu)
+    slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
     active = torch.ones(mu.shape[0], dtype=torch.bool, device=mu.device)
     nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active,
@@ -244,7 +245,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             qp, A, defects, finite = _linearised_qp(layout, th, st, ac, pk)
             sol = solve(qp, backend, warm_start=None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, defects)
-            nu_p = costates(pb, A, cost_gradient(pb, layout.cost(th), pk)[0], sol.lam)
+            grads = cost_gradient(pb, layout.cost(th), pk)
+            nu_p = costates(pb, A, grads[0], sol.lam)
             if lam is None:
                 lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
             lam[run], nu[run], residual[run], iterations[run] = sol.lam, nu_p, res, k + 1
@@ -267,7 +269,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
             nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], defects[g], mu[run[g]],
-                              settings.correction)
+                              tuple(t[g] for t in grads), settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g
         fixed = action is not None
