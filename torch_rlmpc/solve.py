@@ -123,10 +123,7 @@ def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallba
                hu=_t(qp.hu), hl=_t(qp.hl), ub=ub_t, lb=lb_t, layout=k.layout, c=_t(qp.c),
                Tfull=Tfull_t, bounded=k.bounded, nu_step=k.nu,
                fixed_action=None if qp.action is None else _t(qp.action))
-    zeros_i = torch.zeros(n, dtype=torch.int64)
-    sol = QPSolution(u=_t(u), sigma=_t(sigma), lam=_t(lam), status=zeros_i, residual=_t(residual),
-                     iterations=iters, fallback=torch.zeros(n, dtype=torch.bool) if fallback else None,
-                     reason=zeros_i.clone(), mask=_t(mask), exact=torch.ones(n, dtype=torch.bool), bound=_t(bound))
+    sol = small.qp_solution(u, sigma, lam, mask, residual, bound, iters, fallback)
     states_t, slacks_t = _t(states), _t(sl)
     if dtype != torch.float64:
         states_t, slacks_t = states_t.to(dtype), slacks_t.to(dtype)

@@ -46,6 +46,7 @@ from torch import Tensor
 from torch_rlmpc.qp.masks import canonical_lam
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.small_kkt import HostSolution
+from torch_rlmpc.qp.status import QPSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
 from torch_rlmpc.validation import check_warm_start
@@ -92,6 +93,21 @@ def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
         if not (np.abs(qp.hu[0, cr]) <= BOUND_TOL).any() and not (np.abs(qp.hl[0, cr]) <= BOUND_TOL).any():
             return lam
     return canonical_lam(qp, lam, BOUND_TOL)
+
+
+def qp_solution(u: np.ndarray, sigma: np.ndarray, lam: np.ndarray, mask: np.ndarray, residual: np.ndarray,
+                bound: np.ndarray, iterations: int, fallback: bool) -> QPSolution:
+    """The :class:`~torch_rlmpc.qp.status.QPSolution` (float64 tensors, every sample OK and exact) of the
+    host path's certified solutions ``u (n, n_u)``, ``sigma (n, m2)``, ``lam (n, m)`` (canonical), their
+    active sets ``mask (n, m)``, residuals and bounds ``(n,)``."""
+    n = u.shape[0]
+
+    def t(a):
+        return torch.from_numpy(np.ascontiguousarray(a))
+    zeros_i = torch.zeros(n, dtype=torch.int64)
+    return QPSolution(u=t(u), sigma=t(sigma), lam=t(lam), status=zeros_i, residual=t(residual), iterations=iterations,
+                      fallback=torch.zeros(n, dtype=torch.bool) if fallback else None, reason=zeros_i.clone(),
+                      mask=t(mask), exact=torch.ones(n, dtype=torch.bool), bound=t(bound))
 
 
 def _np(t: Tensor) -> np.ndarray:

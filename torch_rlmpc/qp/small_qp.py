@@ -136,10 +136,15 @@ def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb
     and ``action (n, nu)`` or None: :func:`~torch_rlmpc.qp.condensed.condensed_data` on the cached
     :class:`Consts`, with :func:`power_maps`."""
     k = consts(pb, action is not None)
-    n = state.shape[0]
     H, q, const, T, hu, hl, c, Tfull = condensed_data(theta, state, action, k, power_maps)
-    return SmallQP(H=H, q=q, const=np.broadcast_to(const, (n,)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
-               const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
+    return from_arrays(H, q, const, T, hu, hl, c, Tfull, k, theta, action)
+
+
+def from_arrays(H, q, const, T, hu, hl, c, Tfull, k: Consts, theta: np.ndarray, action: Optional[np.ndarray]) -> SmallQP:
+    """A :class:`SmallQP` of condensed arrays (:class:`SmallQP`'s shapes; ``const`` broadcast to ``(n,)``),
+    the kind's :class:`Consts` ``k`` and the ``theta (n1, p)`` whose S (at ``k.slices["S"]``) the data check reads."""
+    return SmallQP(H=H, q=q, const=np.broadcast_to(const, (q.shape[0],)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
+                   const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
 
 
 PARAM_CACHE = 8

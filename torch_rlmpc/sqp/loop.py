@@ -35,7 +35,8 @@ from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.masks import active_mask
 from torch_rlmpc.qp.residuals import kkt_residual
 from torch_rlmpc.qp.status import FailureReason, QPSolution, SolveStatus
-from torch_rlmpc.solvers.registry import Backend, solve
+from torch_rlmpc.solvers.registry import Backend
+from torch_rlmpc.sqp.host import solve_subproblem
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.merit import directional, line_search, penalty
 from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor
@@ -243,7 +244,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             ac = None if action is None else action[run]
             pk = p.take(run)
             qp, A, defects, finite = _linearised_qp(layout, th, st, ac, pk)
-            sol = solve(qp, backend, warm_start=None if mask is None else mask[run])
+            sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, defects)
             grads = cost_gradient(pb, layout.cost(th), pk)
             nu_p = costates(pb, A, grads[0], sol.lam)

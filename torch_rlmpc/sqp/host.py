@@ -1,0 +1,64 @@
+"""The SQP's subproblems at small batches on the host: the linear MPC's small path for the time-varying QP.
+
+A subproblem of a small CPU batch (:func:`torch_rlmpc.qp.small.eligible`: the linear MPC's rule, at most
+``SMALL_BATCH_MAX`` samples) is handed to the backend's host entry (``backend.solve_host``, e.g.
+:func:`torch_rlmpc.solvers.active_set.solve_active_host`): the same reduced KKT system, residuals,
+mask rules, canonical duals, data checks and tolerances as the torch entry, written once over an
+array namespace, on numpy arrays of the :class:`~torch_rlmpc.qp.condensed.MPCQP` built in torch
+(:func:`~torch_rlmpc.qp.small_qp.from_arrays`). It returns only certified solutions (every sample OK);
+a batch it declines (data not finite, a Hessian not factorable or ill-conditioned, an S not PSD, a
+warm start and DAQP's set that do not pass) is solved by the torch entry, which owns every other status.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torch_rlmpc.qp import small
+from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.small_qp import Decline, check_data, consts, from_arrays
+from torch_rlmpc.qp.status import QPSolution
+from torch_rlmpc.solvers.registry import Backend, solve
+from torch_rlmpc.sqp.layout import ThetaLayout
+
+
+def _np(t: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().numpy())
+
+
+def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
+               warm_start: Optional[Tensor]) -> Optional[QPSolution]:
+    """The QPs ``qp`` (batch n, CPU, float64) by the backend's host entry: a :class:`QPSolution`
+    (every sample OK), or None where the batch is declined. ``theta (n, p)`` (its cost part: S for
+    the data check), ``warm_start (n, m)`` bool or None."""
+    pb = layout.problem
+    sl = layout.slices["S"]
+    k = consts(pb, qp.fixed_action is not None)
+    if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
+        return None                                     # S elsewhere in theta than the data check reads it
+    hq = from_arrays(_np(qp.H), _np(qp.q), _np(qp.const), _np(qp.T), _np(qp.hu), _np(qp.hl), _np(qp.c),
+                     _np(qp.Tfull), k, _np(theta), None if qp.fixed_action is None else _np(qp.fixed_action))
+    try:
+        check_data(hq)
+    except Decline:
+        return None
+    warm = None if warm_start is None or not backend.warm_start else _np(warm_start.to(torch.bool))
+    sol = backend.solve_host(hq, warm)
+    if sol is None:
+        return None
+    return small.qp_solution(sol.u, sol.sigma, small.canonical_duals(hq, sol.lam), sol.mask, sol.residual, sol.bound,
+                             sol.iterations, sol.fallback)
+
+
+def solve_subproblem(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
+                     warm_start: Optional[Tensor]) -> QPSolution:
+    """The SQP's QPs: on the host where the batch is small (:func:`torch_rlmpc.qp.small.eligible`) and
+    the host entry certifies it, else by :func:`torch_rlmpc.solvers.registry.solve` (the torch entry)."""
+    if qp.q.dtype == torch.float64 and small.eligible(qp.q.shape[0], qp.q.device, backend, False, layout.problem):
+        sol = solve_host(layout, qp, theta, backend, warm_start)
+        if sol is not None:
+            return sol
+    return solve(qp, backend, warm_start=warm_start)
