@@ -208,17 +208,17 @@ def test_each_sample_leaves_the_batch_when_it_converges():
     mpc = pendulum_mpc()
     s = torch.cat([pendulum_states(5, 3), torch.zeros(1, 2, dtype=torch.float64)])
     solved = []
-    real = loop.solve
+    real = loop.solve_subproblem
 
-    def counting(qp, backend, **kw):
+    def counting(layout, qp, *args):
         solved.append(qp.n)
-        return real(qp, backend, **kw)
-    loop.solve = counting
+        return real(layout, qp, *args)
+    loop.solve_subproblem = counting
     try:
         batch = mpc(s)
         alone = [mpc(s[i:i + 1]) for i in range(s.shape[0])]
     finally:
-        loop.solve = real
+        loop.solve_subproblem = real
     its = batch.iterations
     assert bool(batch.ok.all()) and int(its.min()) < int(its.max())
     assert sum(solved[:int(its.max())]) == int(its.sum())
