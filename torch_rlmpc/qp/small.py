@@ -111,7 +111,9 @@ def qp_solution(u: np.ndarray, sigma: np.ndarray, lam: np.ndarray, mask: np.ndar
                       mask=t(mask), exact=torch.ones(n, dtype=torch.bool), bound=t(bound))
 
 
-def _np(t: Tensor) -> np.ndarray:
+def as_numpy(t: Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array (contiguous; a view where it can be), also inside a ``torch.func``
+    grad-type transform (its values: no derivative is read on the host path)."""
     if transform_active():         # the values of a torch.func grad transform's tensor (no derivative is read here)
         return np.ascontiguousarray(numpy_of(t), dtype=np.float64)
     t = t.detach()
@@ -124,7 +126,7 @@ def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor]):
     th = theta.detach()
     if th.shape[0] > 1 and (th.stride(0) == 0 or bool((th == th[:1]).all())):
         th = th[:1]
-    return _np(th), _np(state), None if action is None else _np(action)
+    return as_numpy(th), as_numpy(state), None if action is None else as_numpy(action)
 
 
 def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:

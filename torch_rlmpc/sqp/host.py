@@ -23,10 +23,7 @@ from torch_rlmpc.qp.small_qp import Decline, check_data, consts, from_arrays
 from torch_rlmpc.qp.status import QPSolution
 from torch_rlmpc.solvers.registry import Backend, solve
 from torch_rlmpc.sqp.layout import ThetaLayout
-
-
-def _np(t: Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().numpy())
+from torch_rlmpc.transforms import numpy_of
 
 
 def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
@@ -39,13 +36,15 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
     k = consts(pb, qp.fixed_action is not None)
     if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
         return None                                     # S elsewhere in theta than the data check reads it
-    hq = from_arrays(_np(qp.H), _np(qp.q), _np(qp.const), _np(qp.T), _np(qp.hu), _np(qp.hl), _np(qp.c),
-                     _np(qp.Tfull), k, _np(theta), None if qp.fixed_action is None else _np(qp.fixed_action))
+    a = [small.as_numpy(t) for t in (qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull)]
+    hq = from_arrays(*a, k, small.as_numpy(theta), None if qp.fixed_action is None else small.as_numpy(qp.fixed_action))
     try:
         check_data(hq)
     except Decline:
         return None
-    warm = None if warm_start is None or not backend.warm_start else _np(warm_start.to(torch.bool))
+    warm = None
+    if warm_start is not None and backend.warm_start:
+        warm = np.ascontiguousarray(numpy_of(warm_start.to(torch.bool)))
     sol = backend.solve_host(hq, warm)
     if sol is None:
         return None

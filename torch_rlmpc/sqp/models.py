@@ -129,12 +129,13 @@ class ModelFunction:
         n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
         params = params.detach()
         rep = params[:1].expand(nx * n, -1) if self.shared(params) else params.repeat(nx, 1)
-        with torch.enable_grad():
-            xr = x.detach().repeat(nx, 1, 1).requires_grad_(True)         # (nx n, K, nx), copy j first-major
-            ur = u.detach().repeat(nx, 1, 1).requires_grad_(True)
-            y = self(rep, xr, ur)                                          # (nx n, K, nx)
-            eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
-            gx, gu = torch.autograd.grad(y, (xr, ur), eye.reshape(nx * n, K, nx))
+        xr = x.detach().repeat(nx, 1, 1)                                   # (nx n, K, nx), copy j first-major
+        ur = u.detach().repeat(nx, 1, 1)
+        # torch.func.vjp, not autograd.grad: it runs under torch.inference_mode() and inside the
+        # caller's torch.func transforms alike (requires_grad_ is refused in both)
+        y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)   # (nx n, K, nx)
+        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
+        gx, gu = pullback(eye.reshape(nx * n, K, nx))
         f = y[:n].detach()
         A = gx.view(nx, n, K, nx).permute(1, 2, 0, 3)                     # A[i, k, j, :] = d f_j / d x
         B = gu.view(nx, n, K, nu).permute(1, 2, 0, 3)
