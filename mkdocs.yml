@@ -64,6 +64,9 @@ nav:
       - A second case study (point mass): case-studies.md
       - "Point mass: summary": pointmass/summary.md
       - "Point mass: convergence": pointmass/convergence.md
+      - "Pendulum (nonlinear model): summary": pendulum/summary.md
+      - "Pendulum: convergence": pendulum/convergence.md
+      - "Pendulum: robust statistics": pendulum/robust.md
   - Speed: speed.md
   - Ray: ray.md
   - Reliability: reliability.md
