@@ -10,7 +10,9 @@ trajectories) at batch 1, 16 and 256, side by side with the batched torch path, 
 looped over the same QPs, and cvxpylayers when it is installed (an optional dependency of the
 benchmark only); the milliseconds per run-step of learning for R = 1, 14, 140 (and 1400) runs;
 per backend and batch size the cold forward and forward + J_Q times; the solvers side by side on
-the study's own QPs; and the projected time of the full study. Ratios are measured interleaved in
+the study's own QPs; the milliseconds per run-step of a short block of the default study (its 14
+scenario x strategy runs, one seed, run by the study's own code: ``study_ms_per_run_step`` in the
+JSON); and the projected time of the full study. Ratios are measured interleaved in
 one process (the machine's load moves absolute times); the main process uses one torch thread.
 """
 from __future__ import annotations
@@ -184,13 +186,30 @@ def learning_step_workers(runs_count: int, workers: int, steps: int, device: str
     return max(ms * len(idx) for ms, idx in zip(per_run, bounds)) / runs_count
 
 
-def full_study_seconds(device: str) -> float:
-    """Wall seconds of the full default study (experiments.compare on its defaults, into a temp folder)."""
+def _default_study(steps: int, seeds: int, device: str):
+    """The default study (experiments.compare's scenarios, strategies and workers) for ``steps`` steps
+    and ``seeds`` seeds, into a temp folder; returns (its rows, its learning wall seconds, the whole
+    call's wall seconds)."""
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        run_study(TrainerConfig(steps=DEFAULT_STEPS, device=device), list(BUILTIN_STRATEGIES), list(get_case("paper").scenarios),
-                  DEFAULT_SEEDS, out, progress=False, workers=default_workers())
-        return time.perf_counter() - t0
+        rows, _, wall = run_study(TrainerConfig(steps=steps, device=device), list(BUILTIN_STRATEGIES),
+                                  list(get_case("paper").scenarios), seeds, out, progress=False,
+                                  workers=default_workers())
+        return rows, wall, time.perf_counter() - t0
+
+
+def full_study_seconds(device: str) -> float:
+    """Wall seconds of the full default study (experiments.compare on its defaults, into a temp folder)."""
+    return _default_study(DEFAULT_STEPS, DEFAULT_SEEDS, device)[2]
+
+
+def study_block_ms(steps: int, device: str) -> float:
+    """Milliseconds of wall time per run-step of a short block of the default study: its scenarios x
+    strategies, one seed each (14 runs), ``steps`` steps, run by the study's own code with its default
+    workers. The time is run_study's learning wall (its worker processes' start included, the summary
+    and figures written after it not), so short blocks read high: compare equal blocks only."""
+    rows, wall, _ = _default_study(steps, 1, device)
+    return wall / (steps * len(rows)) * 1e3
 
 
 # ---- the small end: one controller, one run ---------------------------------------------------------
@@ -418,6 +437,21 @@ def _fmt(v, spec=".3f"):
     return "-" if v is None else format(v, spec)
 
 
+def _print_policy(prows) -> None:
+    print("Policy latency: V(s) and pi(s), no autograd, warm-started along closed-loop trajectories (ms per call of "
+          "the batch; library = its automatic path; torch path = every solve batched in torch; DAQP = its C solver "
+          "called once per QP on the same QPs, cold, no polishing):\n")
+    print("| problem | batch | library ms | torch path ms | DAQP looped ms | library / DAQP | torch path / DAQP | "
+          "cvxpylayers ms | OK fraction |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in prows:
+        print(f"| {r['problem']} | {r['batch']} | {r['library_ms']:.3f} | {r['torch_path_ms']:.3f} | {r['daqp_ms']:.3f} | "
+              f"{r['ratio_vs_daqp']:.2f} | {r['torch_ratio_vs_daqp']:.1f} | {_fmt(r['cvxpylayers_ms'])} | "
+              f"{r['ok_fraction']:.3f} |")
+    if all(r["cvxpylayers_ms"] is None for r in prows):
+        print("\n(cvxpylayers is not installed: its column is empty)")
+
+
 def _run(args, backends) -> int:
     torch.set_num_threads(1)          # small LAPACK calls under load: a second thread makes them very slow
     smoke, quick = args.smoke, args.quick or args.smoke
@@ -433,18 +467,7 @@ def _run(args, backends) -> int:
     pol_batches = [1, 16] if smoke else [1, 16, 256]
     traj = 4 if smoke else (10 if quick else 40)
     prows = [r for c in cases for r in policy_rows(c, pol_batches, traj, 1 if smoke else (2 if quick else 5))]
-    print("Policy latency: V(s) and pi(s), no autograd, warm-started along closed-loop trajectories (ms per call of "
-          "the batch; library = its automatic path; torch path = every solve batched in torch; DAQP = its C solver "
-          "called once per QP on the same QPs, cold, no polishing):\n")
-    print("| problem | batch | library ms | torch path ms | DAQP looped ms | library / DAQP | torch path / DAQP | "
-          "cvxpylayers ms | OK fraction |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for r in prows:
-        print(f"| {r['problem']} | {r['batch']} | {r['library_ms']:.3f} | {r['torch_path_ms']:.3f} | {r['daqp_ms']:.3f} | "
-              f"{r['ratio_vs_daqp']:.2f} | {r['torch_ratio_vs_daqp']:.1f} | {_fmt(r['cvxpylayers_ms'])} | "
-              f"{r['ok_fraction']:.3f} |")
-    if all(r["cvxpylayers_ms"] is None for r in prows):
-        print("\n(cvxpylayers is not installed: its column is empty)")
+    _print_policy(prows)
     Rs = {"paper": [1, 14] if smoke else [1, 14, 140, 1400],
           "pointmass": [1] if smoke else ([1, 14] if quick else [1, 14, 140, 1400])}
     warm, steps = (12, 5) if smoke else ((20, 10) if quick else (100, 40))
@@ -486,6 +509,10 @@ def _run(args, backends) -> int:
         per_run_workers = learning_step_workers(R_best, workers, 40, args.device, study_backend)
         print(f"\nR = {R_best} in {workers} worker processes (the study's default): "
               f"{per_run_workers:.3f} ms per run-step ({PEER_MS / per_run_workers:.1f}x faster than the peer)")
+    block_steps = 10 if smoke else (100 if quick else 400)
+    study_ms = study_block_ms(block_steps, args.device)
+    print(f"\nA default-study block (14 runs: its scenarios x strategies, 1 seed, {block_steps} steps, {workers} "
+          f"workers; run_study's learning wall, its workers' start included): {study_ms:.3f} ms per run-step")
     measured = full_study_seconds(args.device) if args.full_study else None
     if measured is not None:
         print(f"\nfull default study measured: {measured:.0f} s wall ({measured / 60:.1f} min), "
@@ -498,8 +525,8 @@ def _run(args, backends) -> int:
           f"{p1['ratio_vs_daqp']:.2f}x DAQP looped on the same QPs (torch path {p1['torch_ratio_vs_daqp']:.1f}x); "
           f"one learning run {r1['ms_per_run_step']:.3f} ms per step ({r1['x_faster_than_peer']:.1f}x faster than the "
           f"peer's {PEER_MS} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
-          f"{us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); load average at the end "
-          f"{load1}")
+          f"{us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); default-study block "
+          f"{study_ms:.3f} ms per run-step; load average at the end {load1}")
     if args.json is not None:
         headline = per_run_workers if per_run_workers is not None else rb["ms_per_run_step"]
         payload = {"policy_ms_batch1": p1["library_ms"], "policy_ms_batch1_torch_path": p1["torch_path_ms"],
@@ -507,7 +534,8 @@ def _run(args, backends) -> int:
                    "ms_per_step_R1": r1["ms_per_run_step"], "ms_per_step_R1_torch_path": r1["torch_path_ms_per_run_step"],
                    f"ms_per_run_step_R{rb['R']}": rb["ms_per_run_step"], "ms_per_run_step": headline,
                    "ms_per_run_step_workers": per_run_workers, "workers": workers, "runs": rb["R"],
-                   "us_per_qp": us_warm, "daqp_us_per_qp": us_daqp, "backend": study_backend, "device": device_name,
+                   "us_per_qp": us_warm, "study_ms_per_run_step": study_ms, "study_block_steps": block_steps,
+                   "daqp_us_per_qp": us_daqp, "backend": study_backend, "device": device_name,
                    "cold_daqp_us_per_qp": ref, "measured_full_study_s": measured, "machine": machine,
                    "load_average": {"start": load0, "end": load1}, "policy": prows, "run_steps": srows,
                    "table": rows, "study_qps": qrows, "cuda_tested": False}

@@ -142,11 +142,13 @@ def test_benchmark_quick_writes_the_headline_json(tmp_path):
     assert proc.returncode == 0, proc.stderr
     data = json.load(open(path))
     smoke_R = "ms_per_run_step_R14"         # --smoke stops at R = 14; --quick and the full run report R = 140
-    for key in ("policy_ms_batch1", "ms_per_step_R1", smoke_R, "us_per_qp", "daqp_us_per_qp", "ms_per_run_step"):
+    for key in ("policy_ms_batch1", "ms_per_step_R1", smoke_R, "us_per_qp", "daqp_us_per_qp", "ms_per_run_step",
+                "study_ms_per_run_step"):
         assert key in data and math.isfinite(data[key]) and data[key] > 0, key
     assert data["backend"] == "active" and data["device"] == "cpu"
     assert "| active | 256 |" in proc.stdout and "DAQP C solver looped" in proc.stdout
     assert "| paper | 1 |" in proc.stdout and "| pointmass | 1 |" in proc.stdout
+    assert "A default-study block (14 runs" in proc.stdout
     bad = run_cli("--backends", "nope", module="experiments.benchmark")
     assert bad.returncode == 2 and "unknown backend 'nope'" in bad.stderr and "Traceback" not in bad.stderr
 
