@@ -94,14 +94,6 @@ class SQPOutcome:
     solution: QPSolution
 
 
-def simulate(layout: ThetaLayout, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
-    """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)``."""
-    xs = [state]
-    for i in range(U.shape[1]):
-        xs.append(layout.model(params, xs[-1].unsqueeze(1), U[:, i:i + 1])[:, 0])
-    return torch.stack(xs, dim=1)
-
-
 def shift(inputs: Tensor) -> Tensor:
     """A warm start from a previous solution's inputs ``(n, N, nu)``: shifted by one step, the last repeated."""
     return torch.cat([inputs[:, 1:], inputs[:, -1:]], dim=1)
@@ -117,7 +109,7 @@ def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: O
     U = torch.clamp(U, pb.tensor("u_lower", dt, dev), pb.tensor("u_upper", dt, dev))
     if action is not None:
         U[:, 0] = action
-    X = simulate(layout, layout.model_params(theta), state, U)
+    X = layout.model.simulate(layout.model_params(theta), state, U)
     return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
 
 
@@ -147,7 +139,7 @@ def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
     pb, params = layout.problem, layout.model_params(theta)
 
     def correct(t: Iterate) -> Iterate:
-        X = simulate(layout, params, t.X[:, 0], t.U)
+        X = layout.model.simulate(params, t.X[:, 0], t.U)
         return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X))
     return correct
 

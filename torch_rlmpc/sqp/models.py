@@ -46,6 +46,26 @@ class LinearModel(nn.Module):
         return x @ self.A.T + u @ self.B.T + self.b
 
 
+class _Rollout(nn.Module):
+    """A model's states along an input sequence, as one module: a whole simulation is one
+    ``functional_call`` (the parameters bound once, not once per step)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, state: Tensor, U: Tensor) -> Tensor:
+        """``(B, N+1, nx)`` from ``state (B, nx)``, ``U (B, N, nu)``: ``x_{i+1} = model(x_i, u_i)``."""
+        xs = [state]
+        for i in range(U.shape[1]):
+            xs.append(self.model(xs[-1], U[:, i]))
+        return torch.stack(xs, dim=1)
+
+
+ROLLOUT_PREFIX = "model."
+"""The model's parameter names inside :class:`_Rollout`."""
+
+
 class ModelFunction:
     """A model as a pure function of its flat parameters.
 
@@ -78,6 +98,7 @@ class ModelFunction:
             got = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
+        self._rollout = _Rollout(model)
 
     @property
     def num_params(self) -> int:
@@ -99,6 +120,19 @@ class ModelFunction:
 
     def _one(self, flat: Tensor, x: Tensor, u: Tensor) -> Tensor:
         return torch.func.functional_call(self.model, self.unflatten(flat), (x, u))
+
+    def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
+        named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
+        return torch.func.functional_call(self._rollout, named, (state, U))
+
+    def simulate(self, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
+        """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)`` with
+        ``params (n, pm)``: one ``functional_call`` for the whole simulation (per-sample parameters:
+        under ``vmap``), each step the same call of the model as :meth:`__call__` at one point per sample."""
+        if self.shared(params):
+            return self._simulate_one(params[0], state, U)
+        one = lambda th, s, u: self._simulate_one(th, s.unsqueeze(0), u.unsqueeze(0))[0]   # noqa: E731
+        return torch.func.vmap(one)(params, state, U)
 
     @staticmethod
     def shared(params: Tensor) -> bool:
