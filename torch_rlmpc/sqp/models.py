@@ -99,6 +99,11 @@ class ModelFunction:
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
         self._rollout = _Rollout(model)
+        tensors = [t for _, t in model.named_parameters(remove_duplicate=False)]
+        tensors += [t for _, t in model.named_buffers(remove_duplicate=False)]
+        self._tied = len({id(t) for t in tensors}) < len(tensors)
+        """Some parameter or buffer is shared under two names: ``functional_call`` must tie them (it
+        costs a search of the module's names per call, skipped when there is no such tensor)."""
 
     @property
     def num_params(self) -> int:
@@ -119,11 +124,11 @@ class ModelFunction:
         return out
 
     def _one(self, flat: Tensor, x: Tensor, u: Tensor) -> Tensor:
-        return torch.func.functional_call(self.model, self.unflatten(flat), (x, u))
+        return torch.func.functional_call(self.model, self.unflatten(flat), (x, u), tie_weights=self._tied)
 
     def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
         named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
-        return torch.func.functional_call(self._rollout, named, (state, U))
+        return torch.func.functional_call(self._rollout, named, (state, U), tie_weights=self._tied)
 
     def simulate(self, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
         """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)`` with
