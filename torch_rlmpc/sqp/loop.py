@@ -195,9 +195,8 @@ def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tenso
     l1 = defects.abs().flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
-    active = torch.ones(mu.shape[0], dtype=torch.bool, device=mu.device)
-    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active,
-                            correction(layout, theta, cp) if correct else None)
+    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope,
+                            correct=correction(layout, theta, cp) if correct else None)
     return nxt, mu
 
 

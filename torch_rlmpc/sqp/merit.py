@@ -53,13 +53,14 @@ def directional(grads: Tuple[Tensor, Tensor, Tensor], p: Iterate, q: Iterate, de
 
 
 def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0: Tensor, slope: Tensor,
-                active: Tensor, correct: Optional[Callable[[Iterate], Iterate]] = None
+                active: Optional[Tensor] = None, correct: Optional[Callable[[Iterate], Iterate]] = None
                 ) -> Tuple[Iterate, Tensor, Tensor]:
     """Backtrack from the full step ``q`` towards ``p`` until ``phi`` decreases enough.
 
     Args:
         merit: ``phi(iterate) -> (n,)``; p: the iterate; q: the QP's point; phi0: ``phi(p) (n,)``;
-            slope: the directional derivative ``(n,)``; active: ``(n,)`` bool, the samples that move.
+            slope: the directional derivative ``(n,)``; active: ``(n,)`` bool, the samples that move
+            (None: all of them).
         correct: the second-order correction of the full step, ``iterate -> iterate`` (the same batch),
             tried where the full step is rejected (None: none).
     Returns:
@@ -70,21 +71,28 @@ def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0
     """
     n = phi0.shape[0]
     alpha = torch.ones(n, dtype=phi0.dtype, device=phi0.device)
-    accepted = ~active | ~(slope < -ROUNDING * (1.0 + phi0.abs()))
+    accepted = ~(slope < -ROUNDING * (1.0 + phi0.abs()))
+    if active is not None:
+        accepted = ~active | accepted
+    decrease = ARMIJO_ETA * slope              # times alpha (a power of 2: exact) the decrease required
     trial = p.step(q, alpha)
+    done = bool(accepted.all())
     for k in range(MAX_HALVINGS + 1):
-        if bool(accepted.all()):
+        if done:
             break
         phi = merit(trial)
-        ok = torch.isfinite(phi) & (phi <= phi0 + ARMIJO_ETA * alpha * slope)
-        if k == 0 and correct is not None and not bool((accepted | ok).all()):
+        ok = accepted | (torch.isfinite(phi) & (phi <= phi0 + decrease * alpha))
+        if k == 0 and correct is not None and not bool(ok.all()):
             fixed = correct(trial)
             phi_c = merit(fixed)
-            ok_c = ~accepted & ~ok & torch.isfinite(phi_c) & (phi_c <= phi0 + ARMIJO_ETA * slope)
+            ok_c = ~ok & torch.isfinite(phi_c) & (phi_c <= phi0 + decrease)
             trial = fixed.where(ok_c, trial)
             ok = ok | ok_c
-        accepted = accepted | ok
-        alpha = torch.where(accepted, alpha, 0.5 * alpha)
-        trial = trial.where(accepted, p.step(q, alpha))
-    alpha = torch.where(active, alpha, torch.zeros_like(alpha))
-    return p.where(~active, trial), alpha, accepted
+        accepted = ok
+        done = bool(accepted.all())
+        if not done:                                           # the next trial where still rejected
+            alpha = torch.where(accepted, alpha, 0.5 * alpha)
+            trial = trial.where(accepted, p.step(q, alpha))
+    if active is None:
+        return trial, alpha, accepted
+    return p.where(~active, trial), torch.where(active, alpha, torch.zeros_like(alpha)), accepted
