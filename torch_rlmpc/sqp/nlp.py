@@ -148,8 +148,8 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
         g[:, :N, list(pb.bounded)] += (lu - ll).reshape(n, N, nb)
     gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
     nus = [gs[N]]
-    for i in range(N - 1, -1, -1):
-        nus.append(gs[i] + ATs[i] @ nus[-1])
+    for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
+        nus.append(gs[i] + torch.bmm(ATs[i], nus[-1]))
     return torch.stack(nus[::-1], dim=1).squeeze(-1)
 
 

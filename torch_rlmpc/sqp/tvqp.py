@@ -34,11 +34,11 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     n_u = (N - offset) * nu
     As, bs, Bs = A.unbind(1), b.unsqueeze(-1).unbind(1), B.unbind(1)
     c_list, T_list = [state.unsqueeze(-1)], [state.new_zeros(n, nx, n_u)]
-    for i in range(N):
-        c_next = As[i] @ c_list[-1] + bs[i]                          # (n, nx, 1)
-        T_next = As[i] @ T_list[-1]
+    for i in range(N):                        # bmm: matmul's own kernel without its reshapes
+        c_next = torch.bmm(As[i], c_list[-1]) + bs[i]                # (n, nx, 1)
+        T_next = torch.bmm(As[i], T_list[-1])
         if fixed and i == 0:
-            c_next = c_next + Bs[0] @ action.unsqueeze(-1)
+            c_next = c_next + torch.bmm(Bs[0], action.unsqueeze(-1))
         else:                                 # columns of step j are zero in A_i T_i (causality): set them
             j = i - offset
             T_next[:, :, j * nu:(j + 1) * nu] = Bs[i]
