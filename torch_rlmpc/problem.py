@@ -237,8 +237,13 @@ class LinearMPCProblem:
     # ---- derived sizes and layouts ---------------------------------------------------------------
     @property
     def bounded(self) -> Tuple[int, ...]:
-        """Indices of the state coordinates with at least one finite bound (they have slacks)."""
-        return tuple(k for k in range(self.nx) if math.isfinite(self.x_lower[k]) or math.isfinite(self.x_upper[k]))
+        """Indices of the state coordinates with at least one finite bound (they have slacks); made once
+        (the problem is frozen), not at every access."""
+        b = self._cache.get("bounded")
+        if b is None:
+            b = self._cache["bounded"] = tuple(k for k in range(self.nx)
+                                               if math.isfinite(self.x_lower[k]) or math.isfinite(self.x_upper[k]))
+        return b
 
     @property
     def nb(self) -> int:

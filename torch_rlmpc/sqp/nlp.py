@@ -73,7 +73,8 @@ class Iterate:
 def bounded_states(problem: LinearMPCProblem, X: Tensor) -> Tensor:
     """The bounded coordinates of ``x_0 .. x_{N-1}``, time-major: ``(n, N nb)``."""
     N = problem.horizon
-    return X[:, :N][:, :, list(problem.bounded)].reshape(X.shape[0], -1)
+    bidx = constants(problem, False, X.dtype, X.device).bidx
+    return X[:, :N][:, :, bidx].reshape(X.shape[0], -1)
 
 
 def rows(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor, sigma: Tensor) -> Tuple[Tensor, Tensor]:
@@ -145,7 +146,7 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
     g = gX.clone()
     if nb:
         lu, ll = row_duals(pb, lam)
-        g[:, :N, list(pb.bounded)] += (lu - ll).reshape(n, N, nb)
+        g[:, :N, constants(pb, False, gX.dtype, gX.device).bidx] += (lu - ll).reshape(n, N, nb)
     gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
     nus = [gs[N]]
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
