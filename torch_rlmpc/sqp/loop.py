@@ -122,8 +122,9 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, defects: Tensor) -> Ten
     return torch.maximum(kkt, torch.where(torch.isfinite(d), d, torch.full_like(d, float("inf"))))
 
 
-def _merit(layout: ThetaLayout, theta: Tensor, mu: Tensor):
-    pb, cp, params = layout.problem, layout.cost(theta), layout.model_params(theta)
+def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor):
+    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``cp``: ``layout.cost(theta)``)."""
+    pb, params = layout.problem, layout.model_params(theta)
 
     def phi(p: Iterate) -> Tensor:
         d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
@@ -144,8 +145,9 @@ def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
     return correct
 
 
-def _linearised_qp(layout, theta, state, action, p: Iterate):
-    """The model along ``p`` and the QP of its linearisation: ``(qp, A, defects, finite (n,))``."""
+def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
+    """The model along ``p`` and the QP of its linearisation: ``(qp, A, defects, finite (n,))``
+    (``cp``: ``layout.cost(theta)``)."""
     pb = layout.problem
     f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
     finite = (torch.isfinite(f).flatten(1).all(-1) & torch.isfinite(A).flatten(1).all(-1)
@@ -154,7 +156,7 @@ def _linearised_qp(layout, theta, state, action, p: Iterate):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1].unsqueeze(-1)).squeeze(-1) - (B @ p.U.unsqueeze(-1)).squeeze(-1)
-    qp = build_tv_qp(A, B, b, layout.cost(theta), state, action, pb)
+    qp = build_tv_qp(A, B, b, cp, state, action, pb)
     return qp, A, f - p.X[:, 1:], finite
 
 
@@ -195,7 +197,7 @@ def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tenso
     l1 = defects.abs().flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
-    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope,
+    nxt, _, _ = line_search(_merit(layout, theta, cp, mu), p, q, phi0, slope,
                             correct=correction(layout, theta, cp) if correct else None)
     return nxt, mu
 
@@ -234,10 +236,11 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             th, st = rows_of(theta, run), state[run]
             ac = None if action is None else action[run]
             pk = p.take(run)
-            qp, A, defects, finite = _linearised_qp(layout, th, st, ac, pk)
+            cp = layout.cost(th)
+            qp, A, defects, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, defects)
-            grads = cost_gradient(pb, layout.cost(th), pk)
+            grads = cost_gradient(pb, cp, pk)
             nu_p = costates(pb, A, grads[0], sol.lam)
             if lam is None:
                 lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
