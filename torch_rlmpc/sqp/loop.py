@@ -113,13 +113,14 @@ def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: O
     return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
 
 
-def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, defects: Tensor) -> Tensor:
+def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor:
     """The nonlinear KKT residual ``(n,)``: the maximum of the QP's scaled KKT residual at the iterate
-    with the QP's duals and of the defects ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)``."""
+    with the QP's duals ``lam (n, m)`` and of the defects ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)``
+    (``gaps (n, N, nx)``: the defects' absolute values)."""
     fixed = qp.fixed_action is not None
     kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = defects.abs().flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
-    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, torch.full_like(d, float("inf"))))
+    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
+    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, float("inf")))
 
 
 def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor):
@@ -146,8 +147,8 @@ def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
 
 
 def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
-    """The model along ``p`` and the QP of its linearisation: ``(qp, A, defects, finite (n,))``
-    (``cp``: ``layout.cost(theta)``)."""
+    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite (n,))``, ``gaps
+    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``)."""
     pb = layout.problem
     f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
     finite = (torch.isfinite(f).flatten(1).all(-1) & torch.isfinite(A).flatten(1).all(-1)
@@ -157,7 +158,7 @@ def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1].unsqueeze(-1)).squeeze(-1) - (B @ p.U.unsqueeze(-1)).squeeze(-1)
     qp = build_tv_qp(A, B, b, cp, state, action, pb)
-    return qp, A, f - p.X[:, 1:], finite
+    return qp, A, (f - p.X[:, 1:]).abs(), finite
 
 
 STALL_FACTOR = 0.99
@@ -186,15 +187,16 @@ def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
     return full
 
 
-def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, defects: Tensor,
+def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, gaps: Tensor,
           mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``defects (k, N, nx)``, ``mu (k,)``;
+    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)`` the defects' absolute
+    values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
     pb, cp = layout.problem, layout.cost(theta)
     mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], lam))
-    l1 = defects.abs().flatten(1).sum(-1)
+    l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
     nxt, _, _ = line_search(_merit(layout, theta, cp, mu), p, q, phi0, slope,
@@ -237,9 +239,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             ac = None if action is None else action[run]
             pk = p.take(run)
             cp = layout.cost(th)
-            qp, A, defects, finite = _linearised_qp(layout, th, cp, st, ac, pk)
+            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
-            res = nlp_residual(qp, pk, sol.lam, defects)
+            res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk)
             nu_p = costates(pb, A, grads[0], sol.lam)
             if lam is None:
@@ -263,7 +265,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
-            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], defects[g], mu[run[g]],
+            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], gaps[g], mu[run[g]],
                               tuple(t[g] for t in grads), settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g
