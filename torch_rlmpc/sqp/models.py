@@ -20,6 +20,8 @@ from typing import Dict, List, Tuple
 import torch
 from torch import Tensor, nn
 
+from torch_rlmpc.transforms import transform_active
+
 
 class LinearModel(nn.Module):
     """``f(x, u) = A x + B u + b`` with parameters ``A (nx, nx)``, ``B (nx, nu)``, ``b (nx,)`` (float64).
@@ -170,15 +172,38 @@ class ModelFunction:
         rep = params[:1].expand(nx * n, -1) if self.shared(params) else params.repeat(nx, 1)
         xr = x.detach().repeat(nx, 1, 1)                                   # (nx n, K, nx), copy j first-major
         ur = u.detach().repeat(nx, 1, 1)
-        # torch.func.vjp, not autograd.grad: it runs under torch.inference_mode() and inside the
-        # caller's torch.func transforms alike (requires_grad_ is refused in both)
-        y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)   # (nx n, K, nx)
-        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
-        gx, gu = pullback(eye.reshape(nx * n, K, nx))
+        y, gx, gu = self._pullback(rep, xr, ur, n, K)
         f = y[:n].detach()
         A = gx.view(nx, n, K, nx).permute(1, 2, 0, 3)                     # A[i, k, j, :] = d f_j / d x
         B = gu.view(nx, n, K, nu).permute(1, 2, 0, 3)
         return f, A, B
+
+    def _pullback(self, rep: Tensor, xr: Tensor, ur: Tensor, n: int, K: int) -> Tuple[Tensor, Tensor, Tensor]:
+        """``y = model(xr, ur) (nx n, K, nx)`` and the vector-Jacobian products ``(nx n, K, nx)``,
+        ``(nx n, K, nu)`` of copy ``j``'s output ``j`` (the identity's rows as cotangents).
+
+        ``torch.autograd.grad`` in ordinary code (a few Python calls); ``torch.func.vjp`` (the same
+        backward, hundreds of Python calls of its own) where autograd cannot: under
+        ``torch.inference_mode()``, inside the caller's ``torch.func`` transforms (``requires_grad_``
+        is refused in both) or on inference tensors."""
+        nx = self.nx
+        plain = not (torch.is_inference_mode_enabled() or transform_active()
+                     or rep.is_inference() or xr.is_inference() or ur.is_inference())
+        if plain:
+            with torch.enable_grad():
+                xr, ur = xr.requires_grad_(), ur.requires_grad_()
+                y = self(rep, xr, ur)
+        else:
+            y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)
+        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
+        cot = eye.reshape(nx * n, K, nx)
+        if not plain:
+            gx, gu = pullback(cot)
+        elif y.requires_grad:             # unused inputs get zeros, as from vjp
+            gx, gu = torch.autograd.grad(y, (xr, ur), cot, materialize_grads=True)
+        else:
+            gx, gu = torch.zeros_like(xr), torch.zeros_like(ur)
+        return y.detach(), gx, gu
 
     def parameter_jacobian(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor]:
         """J_f for system identification: ``f (n, nx)`` and ``df/dparams (n, nx, pm)`` at ``x (n, nx)``,
