@@ -39,7 +39,7 @@ from torch_rlmpc.solvers.registry import Backend
 from torch_rlmpc.sqp.host import solve_subproblem
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.merit import directional, line_search, penalty
-from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor
+from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor, state_gradient
 from torch_rlmpc.sqp.status import SQPReason
 from torch_rlmpc.sqp.tvqp import build_tv_qp
 
@@ -195,7 +195,7 @@ def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tenso
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
     pb, cp = layout.problem, layout.cost(theta)
-    mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], lam))
+    mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X), lam))
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1

@@ -114,17 +114,24 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     return cp["V0"] + (stage * disc[:N]).sum(-1) + terminal + slack
 
 
-def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tuple[Tensor, Tensor, Tensor]:
-    """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate."""
-    pb, X, U = problem, it.X, it.U
-    N, dt, dev = pb.horizon, X.dtype, X.device
-    k = constants(pb, False, dt, dev)
-    disc, w, Q, R = k.disc, k.w, k.Qc, k.Rc
+def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor) -> Tensor:
+    """``dJ/dX (n, N+1, nx)`` at the states ``X (n, N+1, nx)`` (J's state terms only)."""
+    N = problem.horizon
+    k = constants(problem, False, X.dtype, X.device)
+    disc, Q = k.disc, k.Qc
     S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
     gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
     gN = 2.0 * disc[N] * (S @ X[:, N].unsqueeze(-1)).squeeze(-1)
-    gU = disc[:N].view(1, N, 1) * (2.0 * U @ R + cp["fu"][:, None])
-    return torch.cat([gx, gN.unsqueeze(1)], dim=1), gU, w + pb.slack_ridge * it.sigma
+    return torch.cat([gx, gN.unsqueeze(1)], dim=1)
+
+
+def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tuple[Tensor, Tensor, Tensor]:
+    """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate."""
+    pb, U = problem, it.U
+    N = pb.horizon
+    k = constants(pb, False, U.dtype, U.device)
+    gU = k.disc[:N].view(1, N, 1) * (2.0 * U @ k.Rc + cp["fu"][:, None])
+    return state_gradient(pb, cp, it.X), gU, k.w + pb.slack_ridge * it.sigma
 
 
 def row_duals(problem: LinearMPCProblem, lam: Tensor) -> Tuple[Tensor, Tensor]:
