@@ -39,7 +39,7 @@ from torch_rlmpc.solvers.registry import Backend
 from torch_rlmpc.sqp.host import solve_subproblem
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.merit import directional, line_search, penalty
-from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor
+from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor, state_gradient
 from torch_rlmpc.sqp.status import SQPReason
 from torch_rlmpc.sqp.tvqp import build_tv_qp
 
@@ -94,14 +94,6 @@ class SQPOutcome:
     solution: QPSolution
 
 
-def simulate(layout: ThetaLayout, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
-    """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)``."""
-    xs = [state]
-    for i in range(U.shape[1]):
-        xs.append(layout.model(params, xs[-1].unsqueeze(1), U[:, i:i + 1])[:, 0])
-    return torch.stack(xs, dim=1)
-
-
 def shift(inputs: Tensor) -> Tensor:
     """A warm start from a previous solution's inputs ``(n, N, nu)``: shifted by one step, the last repeated."""
     return torch.cat([inputs[:, 1:], inputs[:, -1:]], dim=1)
@@ -117,21 +109,23 @@ def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: O
     U = torch.clamp(U, pb.tensor("u_lower", dt, dev), pb.tensor("u_upper", dt, dev))
     if action is not None:
         U[:, 0] = action
-    X = simulate(layout, layout.model_params(theta), state, U)
+    X = layout.model.simulate(layout.model_params(theta), state, U)
     return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
 
 
-def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, defects: Tensor) -> Tensor:
+def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor:
     """The nonlinear KKT residual ``(n,)``: the maximum of the QP's scaled KKT residual at the iterate
-    with the QP's duals and of the defects ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)``."""
+    with the QP's duals ``lam (n, m)`` and of the defects ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)``
+    (``gaps (n, N, nx)``: the defects' absolute values)."""
     fixed = qp.fixed_action is not None
     kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = defects.abs().flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
-    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, torch.full_like(d, float("inf"))))
+    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
+    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, float("inf")))
 
 
-def _merit(layout: ThetaLayout, theta: Tensor, mu: Tensor):
-    pb, cp, params = layout.problem, layout.cost(theta), layout.model_params(theta)
+def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor):
+    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``cp``: ``layout.cost(theta)``)."""
+    pb, params = layout.problem, layout.model_params(theta)
 
     def phi(p: Iterate) -> Tensor:
         d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
@@ -147,13 +141,14 @@ def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
     pb, params = layout.problem, layout.model_params(theta)
 
     def correct(t: Iterate) -> Iterate:
-        X = simulate(layout, params, t.X[:, 0], t.U)
+        X = layout.model.simulate(params, t.X[:, 0], t.U)
         return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X))
     return correct
 
 
-def _linearised_qp(layout, theta, state, action, p: Iterate):
-    """The model along ``p`` and the QP of its linearisation: ``(qp, A, defects, finite (n,))``."""
+def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
+    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite (n,))``, ``gaps
+    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``)."""
     pb = layout.problem
     f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
     finite = (torch.isfinite(f).flatten(1).all(-1) & torch.isfinite(A).flatten(1).all(-1)
@@ -162,8 +157,8 @@ def _linearised_qp(layout, theta, state, action, p: Iterate):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1].unsqueeze(-1)).squeeze(-1) - (B @ p.U.unsqueeze(-1)).squeeze(-1)
-    qp = build_tv_qp(A, B, b, layout.cost(theta), state, action, pb)
-    return qp, A, f - p.X[:, 1:], finite
+    qp = build_tv_qp(A, B, b, cp, state, action, pb)
+    return qp, A, (f - p.X[:, 1:]).abs(), finite
 
 
 STALL_FACTOR = 0.99
@@ -192,20 +187,20 @@ def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
     return full
 
 
-def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, defects: Tensor,
+def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, gaps: Tensor,
           mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``defects (k, N, nx)``, ``mu (k,)``;
+    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)`` the defects' absolute
+    values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
     pb, cp = layout.problem, layout.cost(theta)
-    mu = penalty(mu, costates(pb, A, cost_gradient(pb, cp, q)[0], lam))
-    l1 = defects.abs().flatten(1).sum(-1)
+    mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X), lam))
+    l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
-    active = torch.ones(mu.shape[0], dtype=torch.bool, device=mu.device)
-    nxt, _, _ = line_search(_merit(layout, theta, mu), p, q, phi0, slope, active,
-                            correction(layout, theta, cp) if correct else None)
+    nxt, _, _ = line_search(_merit(layout, theta, cp, mu), p, q, phi0, slope,
+                            correct=correction(layout, theta, cp) if correct else None)
     return nxt, mu
 
 
@@ -243,10 +238,11 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             th, st = rows_of(theta, run), state[run]
             ac = None if action is None else action[run]
             pk = p.take(run)
-            qp, A, defects, finite = _linearised_qp(layout, th, st, ac, pk)
+            cp = layout.cost(th)
+            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
-            res = nlp_residual(qp, pk, sol.lam, defects)
-            grads = cost_gradient(pb, layout.cost(th), pk)
+            res = nlp_residual(qp, pk, sol.lam, gaps)
+            grads = cost_gradient(pb, cp, pk)
             nu_p = costates(pb, A, grads[0], sol.lam)
             if lam is None:
                 lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
@@ -269,7 +265,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
-            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], defects[g], mu[run[g]],
+            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], gaps[g], mu[run[g]],
                               tuple(t[g] for t in grads), settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g

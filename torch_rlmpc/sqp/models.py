@@ -20,6 +20,8 @@ from typing import Dict, List, Tuple
 import torch
 from torch import Tensor, nn
 
+from torch_rlmpc.transforms import transform_active
+
 
 class LinearModel(nn.Module):
     """``f(x, u) = A x + B u + b`` with parameters ``A (nx, nx)``, ``B (nx, nu)``, ``b (nx,)`` (float64).
@@ -44,6 +46,26 @@ class LinearModel(nn.Module):
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         """``(B, nx)`` from ``x (B, nx)``, ``u (B, nu)``."""
         return x @ self.A.T + u @ self.B.T + self.b
+
+
+class _Rollout(nn.Module):
+    """A model's states along an input sequence, as one module: a whole simulation is one
+    ``functional_call`` (the parameters bound once, not once per step)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, state: Tensor, U: Tensor) -> Tensor:
+        """``(B, N+1, nx)`` from ``state (B, nx)``, ``U (B, N, nu)``: ``x_{i+1} = model(x_i, u_i)``."""
+        xs = [state]
+        for i in range(U.shape[1]):
+            xs.append(self.model(xs[-1], U[:, i]))
+        return torch.stack(xs, dim=1)
+
+
+ROLLOUT_PREFIX = "model."
+"""The model's parameter names inside :class:`_Rollout`."""
 
 
 class ModelFunction:
@@ -78,6 +100,12 @@ class ModelFunction:
             got = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
+        self._rollout = _Rollout(model)
+        tensors = [t for _, t in model.named_parameters(remove_duplicate=False)]
+        tensors += [t for _, t in model.named_buffers(remove_duplicate=False)]
+        self._tied = len({id(t) for t in tensors}) < len(tensors)
+        """Some parameter or buffer is shared under two names: ``functional_call`` must tie them (it
+        costs a search of the module's names per call, skipped when there is no such tensor)."""
 
     @property
     def num_params(self) -> int:
@@ -98,7 +126,20 @@ class ModelFunction:
         return out
 
     def _one(self, flat: Tensor, x: Tensor, u: Tensor) -> Tensor:
-        return torch.func.functional_call(self.model, self.unflatten(flat), (x, u))
+        return torch.func.functional_call(self.model, self.unflatten(flat), (x, u), tie_weights=self._tied)
+
+    def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
+        named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
+        return torch.func.functional_call(self._rollout, named, (state, U), tie_weights=self._tied)
+
+    def simulate(self, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
+        """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)`` with
+        ``params (n, pm)``: one ``functional_call`` for the whole simulation (per-sample parameters:
+        under ``vmap``), each step the same call of the model as :meth:`__call__` at one point per sample."""
+        if self.shared(params):
+            return self._simulate_one(params[0], state, U)
+        one = lambda th, s, u: self._simulate_one(th, s.unsqueeze(0), u.unsqueeze(0))[0]   # noqa: E731
+        return torch.func.vmap(one)(params, state, U)
 
     @staticmethod
     def shared(params: Tensor) -> bool:
@@ -131,15 +172,38 @@ class ModelFunction:
         rep = params[:1].expand(nx * n, -1) if self.shared(params) else params.repeat(nx, 1)
         xr = x.detach().repeat(nx, 1, 1)                                   # (nx n, K, nx), copy j first-major
         ur = u.detach().repeat(nx, 1, 1)
-        # torch.func.vjp, not autograd.grad: it runs under torch.inference_mode() and inside the
-        # caller's torch.func transforms alike (requires_grad_ is refused in both)
-        y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)   # (nx n, K, nx)
-        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
-        gx, gu = pullback(eye.reshape(nx * n, K, nx))
+        y, gx, gu = self._pullback(rep, xr, ur, n, K)
         f = y[:n].detach()
         A = gx.view(nx, n, K, nx).permute(1, 2, 0, 3)                     # A[i, k, j, :] = d f_j / d x
         B = gu.view(nx, n, K, nu).permute(1, 2, 0, 3)
         return f, A, B
+
+    def _pullback(self, rep: Tensor, xr: Tensor, ur: Tensor, n: int, K: int) -> Tuple[Tensor, Tensor, Tensor]:
+        """``y = model(xr, ur) (nx n, K, nx)`` and the vector-Jacobian products ``(nx n, K, nx)``,
+        ``(nx n, K, nu)`` of copy ``j``'s output ``j`` (the identity's rows as cotangents).
+
+        ``torch.autograd.grad`` in ordinary code (a few Python calls); ``torch.func.vjp`` (the same
+        backward, hundreds of Python calls of its own) where autograd cannot: under
+        ``torch.inference_mode()``, inside the caller's ``torch.func`` transforms (``requires_grad_``
+        is refused in both) or on inference tensors."""
+        nx = self.nx
+        plain = not (torch.is_inference_mode_enabled() or transform_active()
+                     or rep.is_inference() or xr.is_inference() or ur.is_inference())
+        if plain:
+            with torch.enable_grad():
+                xr, ur = xr.requires_grad_(), ur.requires_grad_()
+                y = self(rep, xr, ur)
+        else:
+            y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)
+        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
+        cot = eye.reshape(nx * n, K, nx)
+        if not plain:
+            gx, gu = pullback(cot)
+        elif y.requires_grad:             # unused inputs get zeros, as from vjp
+            gx, gu = torch.autograd.grad(y, (xr, ur), cot, materialize_grads=True)
+        else:
+            gx, gu = torch.zeros_like(xr), torch.zeros_like(ur)
+        return y.detach(), gx, gu
 
     def parameter_jacobian(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor]:
         """J_f for system identification: ``f (n, nx)`` and ``df/dparams (n, nx, pm)`` at ``x (n, nx)``,
