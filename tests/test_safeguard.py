@@ -37,7 +37,10 @@ def _oracle(d0, M, lo, hi):
         if np.isfinite(hi[i]):
             cons.append(d[i] <= hi[i])
     Ms = 0.5 * (M + M.T)
-    cp.Problem(cp.Minimize(0.5 * cp.quad_form(d - d0, cp.psd_wrap(Ms))), cons).solve(solver=cp.CLARABEL)
+    # Clarabel's default gaps (1e-8 relative) leave the point 1e-5 off on an objective of 1e3 with
+    # cond(M) 800 (seed 233421): solved to 1e-10, the oracle's point is what the test compares
+    cp.Problem(cp.Minimize(0.5 * cp.quad_form(d - d0, cp.psd_wrap(Ms))), cons).solve(
+        solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     return d.value
 
 
@@ -45,6 +48,7 @@ def _oracle(d0, M, lo, hi):
 @given(seed=st.integers(0, 2 ** 31 - 1), p=st.integers(1, 12), R=st.integers(1, 4),
        pdas_iter=st.sampled_from([20, 1]))
 @example(seed=2381225, p=7, R=2, pdas_iter=20)      # the primal-dual rule cycles on its second problem
+@example(seed=233421, p=8, R=4, pdas_iter=20)       # the oracle's own tolerance, 1.5e-5 in the point
 def test_box_qp_matches_an_exact_qp_solver(seed, p, R, pdas_iter):
     # pdas_iter 1: most problems leave the primal-dual rule unsettled and the primal active set finishes them
     rng = np.random.default_rng(seed)
