@@ -78,9 +78,15 @@ def autograd_of(out, inputs, cotangent):
                                     materialize_grads=True))
 
 
-@pytest.mark.parametrize("n", BATCHES)
-@pytest.mark.parametrize("call", list(CALLS))
-@pytest.mark.parametrize("kind", ["linear", "nonlinear"])
+def each_kind_call_and_batch(test):
+    """Both MPC kinds x every public call x every batch size."""
+    for mark in (pytest.mark.parametrize("kind", ["linear", "nonlinear"]),       # as a decorator stack
+                 pytest.mark.parametrize("call", list(CALLS)), pytest.mark.parametrize("n", BATCHES)):
+        test = mark(test)
+    return test
+
+
+@each_kind_call_and_batch
 def test_grad_jacrev_vjp_in_the_state_equal_autograd(kind, call, n):
     m, f = make(kind), CALLS[call]
     s, a = states(kind, n), actions(n)
@@ -98,9 +104,7 @@ def test_grad_jacrev_vjp_in_the_state_equal_autograd(kind, call, n):
     torch.testing.assert_close(J, torch.eye(n, dtype=torch.float64)[:, :, None] * g_sum[:, None, :], **TOL)
 
 
-@pytest.mark.parametrize("n", BATCHES)
-@pytest.mark.parametrize("call", list(CALLS))
-@pytest.mark.parametrize("kind", ["linear", "nonlinear"])
+@each_kind_call_and_batch
 def test_grad_through_functional_call_in_the_parameters_equals_autograd(kind, call, n):
     m, f = make(kind), CALLS[call]
     s, a = states(kind, n), actions(n)

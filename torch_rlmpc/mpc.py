@@ -27,15 +27,13 @@ from torch_rlmpc.transforms import refuse_vmap, vmap_message, vmapped
 from torch_rlmpc.terminal import DARE_RESIDUAL_TOL, dare_terminal_cost, project_psd  # noqa: F401  (mpc.<name>, as before)
 
 
-_vmapped = vmapped       # (the name this module used before torch_rlmpc.transforms)
-
 VMAP_MESSAGE = vmap_message("the MPC's solve (forward, value, q_value, policy, jacobian)")
 """Why a solve under ``torch.func.vmap`` is refused (see the README's section on the layer)."""
 
 
 def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
     # under vmap the values are unknown here (predict is vmap-able; the solves refuse vmap first)
-    if not _vmapped(x) and not bool(torch.isfinite(x.detach()).all()):
+    if not vmapped(x) and not bool(torch.isfinite(x.detach()).all()):
         raise ValueError(f"{name} contains NaN or inf; every entry must be finite")
     return x.to(dtype=dtype, device=device)
 
@@ -215,7 +213,7 @@ class ParametricMPC(nn.Module):
         if theta.dim() != 2 or theta.shape[1] != p or theta.shape[0] not in (1, batch):
             shapes = f"({p},) or (1, {p})" if batch == 1 else f"({p},), (1, {p}) or ({batch}, {p})"
             raise ValueError(f"theta must have shape {shapes}, got {given}")
-        if not _vmapped(theta) and not bool(torch.isfinite(theta.detach()).all()):     # (predict under vmap)
+        if not vmapped(theta) and not bool(torch.isfinite(theta.detach()).all()):     # (predict under vmap)
             raise ValueError("theta contains NaN or inf; every parameter must be finite")
         return theta.to(dtype=self.dtype, device=self.device).expand(batch, p)
 
