@@ -29,6 +29,7 @@ from torch import Tensor
 from torch_rlmpc.problem import LinearMPCProblem, RowLayout
 from torch_rlmpc.qp.tolerances import S_PSD_TOL
 from torch_rlmpc.qp.xp import namespace_of
+from torch_rlmpc.transforms import outside_transforms
 
 
 @dataclass
@@ -438,6 +439,19 @@ def qp_constants(pb: LinearMPCProblem, fixed: bool, like) -> QPConstants:
                        lb=xp.tile(xp.field(pb, "u_lower", like), (steps,)))
 
 
+def cached_constants(pb: LinearMPCProblem, fixed: bool, dtype, device) -> QPConstants:
+    """:func:`qp_constants` as torch tensors of ``dtype`` on ``device``, made once per problem, QP kind,
+    dtype and device and kept in the problem's cache (the data depend on nothing else; ordinary tensors
+    even when first asked for under ``torch.inference_mode()`` or inside a ``torch.func`` transform, as
+    :meth:`~torch_rlmpc.problem.LinearMPCProblem.tensor`'s). Nothing writes into them."""
+    key = ("qp_constants", bool(fixed), dtype, str(device))
+    k = pb._cache.get(key)
+    if k is None:
+        with torch.inference_mode(False), outside_transforms():
+            k = pb._cache[key] = qp_constants(pb, bool(fixed), torch.empty(0, dtype=dtype, device=device))
+    return k
+
+
 def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> MPCQP:
     """Build the condensed QP for a batch of (theta, state[, action]) triples.
 
@@ -456,7 +470,7 @@ def build_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Li
     if theta.shape[-1] != pb.num_params:
         raise ValueError(f"theta must have last dimension p={pb.num_params}, got shape {tuple(theta.shape)}")
     fixed = action is not None
-    k = qp_constants(pb, fixed, theta)
+    k = cached_constants(pb, fixed, theta.dtype, theta.device)
     H, q, const, T_rows, hu, hl, c, Tfull = condensed_data(theta, state, action, k, recursion_maps)
     return MPCQP(H=H, q=q, w=k.w.reshape(1, -1).expand(state.shape[0], -1), rho=float(pb.slack_ridge), const=const,
                  T=T_rows, hu=hu, hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull,

@@ -25,7 +25,8 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.sqp.layout import ThetaLayout
-from torch_rlmpc.sqp.tvqp import constants, offset_bounds
+from torch_rlmpc.qp.condensed import cached_constants
+from torch_rlmpc.sqp.tvqp import offset_bounds
 
 
 @dataclass
@@ -73,7 +74,7 @@ class Iterate:
 def bounded_states(problem: LinearMPCProblem, X: Tensor) -> Tensor:
     """The bounded coordinates of ``x_0 .. x_{N-1}``, time-major: ``(n, N nb)``."""
     N = problem.horizon
-    bidx = constants(problem, False, X.dtype, X.device).bidx
+    bidx = cached_constants(problem, False, X.dtype, X.device).bidx
     return X[:, :N][:, :, bidx].reshape(X.shape[0], -1)
 
 
@@ -102,7 +103,7 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     """The objective J at the iterate: ``(n,)`` (``cp``: :meth:`ThetaLayout.cost`)."""
     pb, X, U, sigma = problem, it.X, it.U, it.sigma
     N, dt, dev = pb.horizon, X.dtype, X.device
-    k = constants(pb, False, dt, dev)
+    k = cached_constants(pb, False, dt, dev)
     disc, w, Q, R = k.disc, k.w, k.Qc, k.Rc
     Xs = X[:, :N]
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
@@ -117,7 +118,7 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
 def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor) -> Tensor:
     """``dJ/dX (n, N+1, nx)`` at the states ``X (n, N+1, nx)`` (J's state terms only)."""
     N = problem.horizon
-    k = constants(problem, False, X.dtype, X.device)
+    k = cached_constants(problem, False, X.dtype, X.device)
     disc, Q = k.disc, k.Qc
     S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
     gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
@@ -129,7 +130,7 @@ def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate)
     """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate."""
     pb, U = problem, it.U
     N = pb.horizon
-    k = constants(pb, False, U.dtype, U.device)
+    k = cached_constants(pb, False, U.dtype, U.device)
     gU = k.disc[:N].view(1, N, 1) * (2.0 * U @ k.Rc + cp["fu"][:, None])
     return state_gradient(pb, cp, it.X), gU, k.w + pb.slack_ridge * it.sigma
 
@@ -153,7 +154,7 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
     g = gX.clone()
     if nb:
         lu, ll = row_duals(pb, lam)
-        g[:, :N, constants(pb, False, gX.dtype, gX.device).bidx] += (lu - ll).reshape(n, N, nb)
+        g[:, :N, cached_constants(pb, False, gX.dtype, gX.device).bidx] += (lu - ll).reshape(n, N, nb)
     gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
     nus = [gs[N]]
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import MPCQP, QPConstants, condensed_costs, qp_constants, state_rows
+from torch_rlmpc.qp.condensed import MPCQP, cached_constants, condensed_costs, state_rows
 
 
 def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
@@ -47,21 +47,10 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     return torch.stack(c_list, dim=1).squeeze(-1), torch.stack(T_list, dim=1)
 
 
-def constants(problem: LinearMPCProblem, fixed: bool, dtype, device) -> QPConstants:
-    """The QP kind's fixed data (:func:`~torch_rlmpc.qp.condensed.qp_constants`: ``disc (N+1,)``, the
-    slacks' weights ``w (N nb,)``, ``Qc``, ``Rc``, ``Rk``, the finite bounds ``xu_f``, ``xl_f (nb,)``, ``ub``,
-    ``lb (n_u,)``) as tensors of ``dtype`` on ``device``, cached on the problem (made once, not per iteration)."""
-    key = ("tv", bool(fixed), dtype, str(device))
-    k = problem._cache.get(key)
-    if k is None:
-        k = problem._cache[key] = qp_constants(problem, bool(fixed), torch.empty(0, dtype=dtype, device=device))
-    return k
-
-
 def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor):
     """The bounded coordinates' bounds with the learned offsets: ``x_up``, ``x_lo (n, nb)`` (0 where a
     bound is infinite), and ``(fin_u, fin_l) (nb,)`` bools or None when every bound is finite."""
-    k = constants(problem, False, x_lb.dtype, x_lb.device)
+    k = cached_constants(problem, False, x_lb.dtype, x_lb.device)
     x_up = k.xu_f + x_ub[:, k.bidx]
     x_lo = k.xl_f + x_lb[:, k.bidx]
     return x_up, x_lo, None if k.all_finite else k.finite
@@ -81,7 +70,7 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
     """
     pb = problem
     n, fixed = state.shape[0], action is not None
-    k = constants(pb, fixed, state.dtype, state.device)
+    k = cached_constants(pb, fixed, state.dtype, state.device)
     c, Tfull = trajectory_maps(A, B, b, state, action)
     H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
                                           k.Rk.unsqueeze(0) if k.steps else None, k.disc, k.offset)
