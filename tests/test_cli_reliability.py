@@ -314,7 +314,7 @@ def test_2_a_study_whose_every_run_is_lost_still_writes_its_summaries(batch):
         out = os.path.join(batch["_paths"]["out"], key)
         rows = _rows(out)
         assert len(rows) == 1
-        for name in ("summary.md", "convergence.md", "history.npz", "figures/fig1_baseline.png",
+        for name in ("summary.md", "convergence.md", "identification.md", "history.npz", "figures/fig1_baseline.png",
                      "figures/fig2_stage_cost_nominal.png"):
             assert os.path.isfile(os.path.join(out, name)), name
         assert not glob.glob(os.path.join(out, "**", ".tmp-*"), recursive=True)

@@ -80,6 +80,40 @@ def test_a_full_step_on_exact_data_lands_on_the_true_model_and_dead_runs_keep_th
     assert torch.equal(new[:, others], theta[:, others])              # PEM moves only the model
 
 
+@settings(max_examples=examples(25), deadline=None)
+@given(nx=st.integers(1, 3), nu=st.integers(1, 2), K=st.integers(1, 15), memory=st.sampled_from([math.inf, 2.0, 30.0]),
+       constant_input=st.booleans(), seed=st.integers(0, 10_000))
+def test_least_squares_is_the_weighted_fit_closest_to_theta(nx, nu, K, memory, constant_input, seed):
+    """PEMWindow.least_squares against numpy's least squares on the stacked, forgotten data (the
+    oracle): the same fit where the data determine it (few transitions or a constant input leave
+    directions without data: there the fit keeps theta's values, so it is the fit closest to theta);
+    the cost's entries untouched; information() the smallest eigenvalue of the regressors' weighted Gram."""
+    pb = _problem(nx, nu)
+    rng = np.random.default_rng(seed)
+    R = 2
+    theta = torch.from_numpy(rng.standard_normal((R, pb.num_params)))
+    win = PEMWindow(R, pb, memory)
+    S, U, S2 = rng.standard_normal((K, R, nx)), rng.standard_normal((K, R, nu)), rng.standard_normal((K, R, nx))
+    if constant_input:
+        U[:] = 0.7
+    for k in range(K):
+        win.add(*(torch.from_numpy(v[k]) for v in (S, U, S2)), torch.ones(R, dtype=torch.bool))
+    fit = win.least_squares(theta)
+    lam = 1.0 - 1.0 / memory if math.isfinite(memory) else 1.0
+    w = np.sqrt(lam ** np.arange(K - 1, -1, -1))[:, None]
+    index = win.index.numpy()
+    ms = pb.model_slice
+    for r in range(R):
+        Z = np.concatenate([S[:, r], U[:, r], np.ones((K, 1))], axis=1) * w        # (K, d)
+        W0 = theta[r].numpy()[index]                                              # (nx, d)
+        D, *_ = np.linalg.lstsq(Z, S2[:, r] * w - Z @ W0.T, rcond=1e-8)            # minimum-norm step
+        np.testing.assert_allclose(fit[r].numpy()[index], W0 + D.T, rtol=0, atol=1e-7 * (1 + np.abs(W0 + D.T).max()))
+        eig = np.linalg.eigvalsh(Z.T @ Z)[0]
+        assert abs(float(win.information()[r]) - max(eig, 0.0)) <= 1e-9 * max(1.0, np.abs(Z).max() ** 2 * K)
+    others = [i for i in range(pb.num_params) if not ms.start <= i < ms.stop]
+    assert torch.equal(fit[:, others], theta[:, others])
+
+
 def test_memory_must_be_at_least_one_transition():
     with pytest.raises(ValueError, match="memory must be >= 1"):
         PEMWindow(1, _problem(1, 1), 0.5)

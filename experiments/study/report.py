@@ -14,6 +14,7 @@ import numpy as np
 from experiments.claims import evaluate as evaluate_claims, markdown as claims_markdown
 from experiments.figures import (DESCRIPTIONS as FIGURE_DESCRIPTIONS, lost_steps, paper_figures, read_png,
                                  strategy_color, strategy_label)
+from experiments.study.identification import identification_markdown
 from experiments.study.checkpoints import newest_complete_checkpoint
 from experiments.study.cli import StudyError, valid_strategies, fail, os_error_text
 from experiments.study.outdir import atomic_write, atomic_write_text
@@ -136,7 +137,8 @@ def run_hparams(config, runs, problem: str) -> List[dict]:
 def write_results(out, runs, history, case, config, scenarios, strategies, seeds, extra_header="",
                   hparams_experiment=True) -> List[dict]:
     """Every output of a finished study, each written atomically as soon as it is known: the summaries
-    first (summary.csv, summary.md, convergence.md, and claims.md for the paper's case), then
+    first (summary.csv, summary.md, robust.md, convergence.md, identification.md for a linear case, and
+    claims.md for the paper's case), then
     history.npz, then the figures. Returns the
     summary rows. With ``hparams_experiment`` the run ``figures`` also holds the study's one hparams
     experiment (every run's hyperparameters and their domains; see RunLoggers.experiment). Raises
@@ -148,6 +150,9 @@ def write_results(out, runs, history, case, config, scenarios, strategies, seeds
     atomic_write_text(os.path.join(out, "summary.md"), markdown_summary(rows, header))
     atomic_write_text(os.path.join(out, "robust.md"), robust_table(rows, strategies))
     atomic_write_text(os.path.join(out, "convergence.md"), convergence_table(runs, history))
+    if case.make_mpc is None:     # a linear case: each run's model beside its own data's least-squares fit
+        atomic_write_text(os.path.join(out, "identification.md"), identification_markdown(
+            [(r.scenario, r.strategy, r.seed) for r in runs], history, case, config.pem_memory))
     if case.name == "paper":      # the paper's section-4 claims, with 95% CIs over the seeds
         atomic_write_text(os.path.join(out, "claims.md"), claims_markdown(evaluate_claims(
             [(r.scenario, r.strategy, r.seed) for r in runs], history)))

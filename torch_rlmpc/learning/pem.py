@@ -85,18 +85,18 @@ class PEMWindow:
         self._fit = None
 
     def _root(self, rtol: float):
-        """``U (R, d, d)`` and ``sqrt(l) (R, d)`` of ``G = U diag(l) U^T``, and ``C^+ Y (R, d, nx)``
-        (eigenvalues below ``rtol`` times the largest dropped: no data in that direction)."""
+        """``U (R, d, d)``, ``sqrt(l) (R, d)`` and its pseudo-inverse ``(R, d)`` of ``G = U diag(l) U^T``,
+        and ``C^+ Y (R, d, nx)`` (eigenvalues below ``rtol`` times the largest dropped: no data in that direction)."""
         lam, U = torch.linalg.eigh(self.G)                                   # (R, d), (R, d, d)
         keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
         root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
         inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
-        return U, root, inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y
+        return U, root, inv_root, inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y
 
     def fit_loss(self, rtol: float = 1e-12) -> Tensor:
         """``(R,)`` the window's PEM loss at its least-squares fit, ``phi* = Syy - ||C^+ Y||_F^2`` (>= 0)."""
         if self._fit is None or self._fit[0] != rtol:
-            self._fit = (rtol, self._fit_of(self._root(rtol)[2]))
+            self._fit = (rtol, self._fit_of(self._root(rtol)[3]))
         return self._fit[1]
 
     def _fit_of(self, data: Tensor) -> Tensor:
@@ -108,7 +108,7 @@ class PEMWindow:
         Eigenvalues of G below ``rtol`` times the largest are dropped (no data in that direction)."""
         R, p = theta.shape
         nx, d = self.index.shape
-        U, root, data = self._root(rtol)
+        U, root, _, data = self._root(rtol)
         self._fit = (rtol, self._fit_of(data))                                # fit_loss needs no second eigh
         Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                         # C^T = diag(sqrt l) U^T
         W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
@@ -117,6 +117,26 @@ class PEMWindow:
         for i in range(nx):
             J[:, i][..., self.index[i]] = Ct
         return J.reshape(R, nx * d, p), e
+
+    def least_squares(self, theta: Tensor, rtol: float = 1e-12) -> Tensor:
+        """``(R, p)``: ``theta (R, p)`` with its model's entries moved to the window's least-squares fit,
+        the full Gauss-Newton step on phi (``W^T + G^+ (Y - G W^T)``); entries along directions without
+        data (eigenvalues of G below ``rtol`` times the largest) keep theta's values. What any
+        identification could reach with these data."""
+        R, p = theta.shape
+        nx, d = self.index.shape
+        U, root, inv_root, data = self._root(rtol)
+        W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
+        e = data - root.unsqueeze(-1) * (U.transpose(-1, -2) @ W.transpose(-1, -2))   # C^+ Y - C^T W^T (R, d, nx)
+        W_fit = W + (U @ (inv_root.unsqueeze(-1) * e)).transpose(-1, -2)                  # (C^T)^+ e = U diag(1/sqrt l) e
+        out = theta.clone()
+        out[:, self.index.reshape(-1)] = W_fit.reshape(R, nx * d)
+        return out
+
+    def information(self) -> Tensor:
+        """``(R,)`` the smallest eigenvalue of ``G (R, d, d)``: how well the window's data determine the
+        model's worst-determined direction (0: some direction has no data)."""
+        return torch.linalg.eigvalsh(self.G)[:, 0].clamp(min=0.0)
 
     def state_dict(self) -> Dict[str, Tensor]:
         return {"G": self.G.clone(), "Y": self.Y.clone(), "Syy": self.Syy.clone()}
