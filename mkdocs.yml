@@ -50,20 +50,25 @@ nav:
       - "Default study: convergence": convergence.md
       - "Default study: claims": claims.md
       - "Default study: robust statistics": robust.md
+      - "Default study: identification": identification.md
       - "50 seeds: summary": seeds50/results.md
       - "50 seeds: robust statistics": seeds50/robust.md
       - "50 seeds: convergence": seeds50/convergence.md
       - "50 seeds: claims": seeds50/claims.md
+      - "50 seeds: identification": seeds50/identification.md
       - "Previous defaults, 50 seeds: summary": paper50/results.md
       - "Previous defaults, 50 seeds: robust statistics": paper50/robust.md
       - "Previous defaults, 50 seeds: claims": paper50/claims.md
+      - "Previous defaults, 50 seeds: identification": paper50/identification.md
       - "Previous defaults, 10 seeds: summary": paper10/results.md
       - "Previous defaults, 10 seeds: robust statistics": paper10/robust.md
       - "Previous defaults, 10 seeds: claims": paper10/claims.md
+      - "Previous defaults, 10 seeds: identification": paper10/identification.md
       - "Without the sign of B, 10 seeds: summary": nobound10/results.md
       - A second case study (point mass): case-studies.md
       - "Point mass: summary": pointmass/summary.md
       - "Point mass: convergence": pointmass/convergence.md
+      - "Point mass: identification": pointmass/identification.md
       - "Pendulum (nonlinear model): summary": pendulum/summary.md
       - "Pendulum: convergence": pendulum/convergence.md
       - "Pendulum: robust statistics": pendulum/robust.md
