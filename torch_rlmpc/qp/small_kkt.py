@@ -9,10 +9,12 @@ them is a solver's: the backends' host entries (``solve_host``, :mod:`torch_rlmp
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from scipy.linalg import lapack
 
 from torch_rlmpc.qp import masks
 from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
@@ -154,7 +156,6 @@ def _operator(p: "Param", mask: np.ndarray) -> Optional[_Operator]:
     op = p.ops.get(key, False)
     if op is not False:
         return op
-    from scipy.linalg import lapack
     qp = p.qp0
     k = qp.k
     m2, n_u = k.m2, k.n_u
@@ -229,15 +230,19 @@ def _solve_cached(qp: SmallQP, mask: np.ndarray):
         sp = op.r[op.p_idx] @ u - hr_p
         sigma[op.p_idx] = sp
         lam[op.pos_pen] += k.rho * sp
-    return u[None], sigma[None], lam[None], np.array([op.well and bool(np.isfinite(u).all())])
+    return u[None], sigma[None], lam[None], np.array([op.well and bool(_ALL(np.isfinite(u)))])
 
 
 def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
     if b.shape[0] == 0:
         return b.copy()             # no free inputs (Q(s, a) at horizon 1): the reduced system is empty
-    from scipy.linalg import lapack
     x, _ = lapack.dpotrs(L, b, lower=1)
     return x
+
+
+# ``a.max()`` / ``a.min()`` / ``a.all()`` of a 1-D array are these reductions behind two Python frames
+# (numpy's ``_methods``): called directly in the one-QP hot loop, the same values at a third of the calls
+_MAX, _MIN, _ALL = np.maximum.reduce, np.minimum.reduce, np.logical_and.reduce
 
 
 def all_true(b: np.ndarray) -> bool:
@@ -259,19 +264,20 @@ def _one_residual(qp: SmallQP, u, sigma, lam):
     dense form (the same terms; 68 vs 160 us per call measured on a loaded machine, the single QP's
     hot loop): ``(res, numerator, slack (m,))`` as floats and an array."""
     k = qp.k
-    Hd, Gd = dense_of(qp.param)
+    p = qp.param
+    Hd, Gd = p.dense if p.dense is not None else dense_of(p)
     z = np.concatenate([u, sigma])
     qd = np.concatenate([qp.q[0], k.w])
     r = Hd @ z + qd + lam @ Gd
     h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])      # qp.h()[0], in one call
     slack = h - Gd @ z
-    num = max(float(np.abs(r).max()) if r.size else 0.0, -float(slack.min()), -float(lam.min()),
+    num = max(float(_MAX(np.abs(r))) if r.size else 0.0, -float(_MIN(slack)), -float(_MIN(lam)),
               abs(float(lam @ slack)), 0.0)
     if not k.all_valid:                     # a dual on an absent row (Gd's zero rows) is an error
-        num = max(num, float(np.abs(lam[~k.valid]).max()))
-    scale = 1.0 + max(float(np.abs(qd).max()) if qd.size else 0.0, 0.0) + float(np.abs(h).max()) \
-        + float(np.abs(lam).max())
+        num = max(num, float(_MAX(np.abs(lam[~k.valid]))))
+    scale = 1.0 + max(float(_MAX(np.abs(qd))) if qd.size else 0.0, 0.0) + float(_MAX(np.abs(h))) \
+        + float(_MAX(np.abs(lam)))
     res = num / scale
-    if not np.isfinite(res):
+    if not math.isfinite(res):
         return float("inf"), float("inf"), slack
     return res, num, slack
