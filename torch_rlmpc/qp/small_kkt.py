@@ -20,7 +20,7 @@ from torch_rlmpc.qp import masks
 from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
                                     system_parts)
 from torch_rlmpc.qp.residuals import relative_parts
-from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of
+from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of, rall, rmax, rmin, rsum
 from torch_rlmpc.qp.xp import NP
 
 
@@ -96,8 +96,9 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
         rhs = valid * (Cc @ y0)[..., 0] - dc
         p = probe_np(kmax) * valid
         bad = np.zeros(n, dtype=bool)
+        rp = np.concatenate([rhs[..., None], p[..., None]], axis=-1)     # (n, kmax, 2): np.stack's, in one call
         try:
-            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))         # (n, kmax, 2)
+            Z = np.linalg.solve(Sm, rp)
         except np.linalg.LinAlgError:
             for i in range(n):
                 try:
@@ -106,14 +107,14 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
                 except np.linalg.LinAlgError:
                     bad[i] = True
             Sm[:, ii, ii] += schur_ridge(Sm, bad, valid)
-            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
+            Z = np.linalg.solve(Sm, rp)
         muc = Z[..., 0]
-        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, (p * Z[..., 1]).sum(-1), (p * p).sum(-1))
+        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, rsum(p * Z[..., 1], -1), rsum(p * p, -1))
                 | (valid[:, 0] == 0)) & ~bad
         u = (y0 - W @ muc[..., None])[..., 0]
         mu = NP.put_cols(sy.E, order, muc * valid)
     sigma, lam = assemble(qp, sy, u, mu)
-    return u, sigma, lam, well & np.isfinite(u).all(-1)
+    return u, sigma, lam, well & rall(np.isfinite(u), -1)
 
 
 @dataclass
@@ -230,7 +231,7 @@ def _solve_cached(qp: SmallQP, mask: np.ndarray):
         sp = op.r[op.p_idx] @ u - hr_p
         sigma[op.p_idx] = sp
         lam[op.pos_pen] += k.rho * sp
-    return u[None], sigma[None], lam[None], np.array([op.well and bool(_ALL(np.isfinite(u)))])
+    return u[None], sigma[None], lam[None], np.array([op.well and bool(rall(np.isfinite(u)))])
 
 
 def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -238,11 +239,6 @@ def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
         return b.copy()             # no free inputs (Q(s, a) at horizon 1): the reduced system is empty
     x, _ = lapack.dpotrs(L, b, lower=1)
     return x
-
-
-# ``a.max()`` / ``a.min()`` / ``a.all()`` of a 1-D array are these reductions behind two Python frames
-# (numpy's ``_methods``): called directly in the one-QP hot loop, the same values at a third of the calls
-_MAX, _MIN, _ALL = np.maximum.reduce, np.minimum.reduce, np.logical_and.reduce
 
 
 def all_true(b: np.ndarray) -> bool:
@@ -271,12 +267,12 @@ def _one_residual(qp: SmallQP, u, sigma, lam):
     r = Hd @ z + qd + lam @ Gd
     h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])      # qp.h()[0], in one call
     slack = h - Gd @ z
-    num = max(float(_MAX(np.abs(r))) if r.size else 0.0, -float(_MIN(slack)), -float(_MIN(lam)),
+    num = max(float(rmax(np.abs(r))) if r.size else 0.0, -float(rmin(slack)), -float(rmin(lam)),
               abs(float(lam @ slack)), 0.0)
     if not k.all_valid:                     # a dual on an absent row (Gd's zero rows) is an error
-        num = max(num, float(_MAX(np.abs(lam[~k.valid]))))
-    scale = 1.0 + max(float(_MAX(np.abs(qd))) if qd.size else 0.0, 0.0) + float(_MAX(np.abs(h))) \
-        + float(_MAX(np.abs(lam)))
+        num = max(num, float(rmax(np.abs(lam[~k.valid]))))
+    scale = 1.0 + max(float(rmax(np.abs(qd))) if qd.size else 0.0, 0.0) + float(rmax(np.abs(h))) \
+        + float(rmax(np.abs(lam)))
     res = num / scale
     if not math.isfinite(res):
         return float("inf"), float("inf"), slack

@@ -18,6 +18,13 @@ from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, 
 from torch_rlmpc.qp.reduced import condition_ok, probe_np
 
 
+# ``a.sum(axis)``, ``a.all(axis)``, ``a.any()``, ``a.max()``, ``a.min()`` are these reductions behind two
+# Python frames (numpy's ``_methods``): the small path's hot loops call them directly (the same values,
+# a third of the calls; ``axis`` defaults to 0, which is all of a 1-D array)
+rsum, rall, rany, rmax, rmin = (np.add.reduce, np.logical_and.reduce, np.logical_or.reduce, np.maximum.reduce,
+                                np.minimum.reduce)
+
+
 class Decline(Exception):
     """This batch is not for the small path (the torch path solves it)."""
 
@@ -37,6 +44,8 @@ class Consts(QPConstants):
     layout: object          # the RowLayout
     bounded: tuple
     tensors: tuple          # w, ub, lb as tensors
+    has_up: np.ndarray      # (m2,) bool: valid[:m2], the present upper state rows
+    has_lo: np.ndarray      # (m2,) bool: valid[m2:2 m2], the present lower state rows
 
 
 def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
@@ -49,13 +58,15 @@ def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
     base = qp_constants(pb, fixed, np.empty(0))
     N, steps, offset = base.N, base.steps, base.offset
     layout = pb.rows(fixed)
-    c = Consts(**{f.name: getattr(base, f.name) for f in fields(QPConstants)}, valid=np.array(layout.valid),
+    valid = np.array(layout.valid)
+    c = Consts(**{f.name: getattr(base, f.name) for f in fields(QPConstants)}, valid=valid,
                hconst=rows_rhs(np.zeros((1, layout.m2)), np.zeros((1, layout.m2)), base.ub, base.lb)[0, 2 * layout.m2:],
                all_valid=all(layout.valid), m2=layout.m2, m=layout.m, rho=float(pb.slack_ridge), layout=layout,
                tidx=np.array([[i - 1 - (j + offset) if j + offset < i else N for j in range(steps)]
                               for i in range(N + 1)], dtype=np.int64).reshape(N + 1, steps), bounded=pb.bounded,
                tensors=(torch.from_numpy(base.w.copy()), torch.from_numpy(base.ub.copy()),
-                        torch.from_numpy(base.lb.copy())))
+                        torch.from_numpy(base.lb.copy())), has_up=valid[:layout.m2],
+               has_lo=valid[layout.m2:2 * layout.m2])
     pb._cache[key] = c
     return c
 
@@ -78,29 +89,29 @@ class SmallQP:
     theta: np.ndarray       # (n1, p)
     action: Optional[np.ndarray]
     param: Optional["Param"] = None   # the shared theta's cache, when built from it
+    n: int = field(init=False, repr=False, compare=False)   # the batch, q.shape[0]
 
-    @property
-    def n(self) -> int:
-        return self.q.shape[0]
-
-    # the fields and row products of :class:`~torch_rlmpc.qp.condensed.MPCQP` that the shared formulas read
-    w = property(lambda self: self.k.w)
-    rho = property(lambda self: self.k.rho)
-    ub = property(lambda self: self.k.ub)
-    lb = property(lambda self: self.k.lb)
-    valid = property(lambda self: self.k.valid)
-    all_valid = property(lambda self: self.k.all_valid)
-    m2 = property(lambda self: self.k.m2)
-    nu = property(lambda self: self.k.n_u)
-    layout = property(lambda self: self.k.layout)
-    has_up = property(lambda self: self.k.valid[:self.k.m2])
-    has_lo = property(lambda self: self.k.valid[self.k.m2:2 * self.k.m2])
+    def __post_init__(self):
+        # the batch and the fields of :class:`~torch_rlmpc.qp.condensed.MPCQP` that the shared formulas
+        # read, as plain attributes (the kind's, ``k``'s): a property would cost a call per read
+        k = self.k
+        self.n = self.q.shape[0]
+        self.w, self.rho, self.ub, self.lb, self.nu = k.w, k.rho, k.ub, k.lb, k.n_u
+        self.valid, self.all_valid, self.has_up, self.has_lo = k.valid, k.all_valid, k.has_up, k.has_lo
+        self.m2, self.layout = k.m2, k.layout
 
     def constant_rows(self) -> np.ndarray:
         return self.const_rows
 
     def h(self) -> np.ndarray:
-        return rows_rhs(self.hu, self.hl, self.k.ub, self.k.lb)
+        """:func:`~torch_rlmpc.qp.condensed.rows_rhs` ``(n, m)``: ``[hu, hl]`` and the constant rest
+        ``k.hconst`` (made by it), placed in one array."""
+        n, m2 = self.n, self.k.m2
+        out = np.empty((n, self.k.m))
+        out[:, :m2] = self.hu
+        out[:, m2:2 * m2] = self.hl
+        out[:, 2 * m2:] = self.k.hconst
+        return out
 
     def G_times(self, u: np.ndarray, sigma: np.ndarray) -> np.ndarray:
         return rows_times(self.T, u, sigma)
@@ -143,8 +154,10 @@ def build(theta: np.ndarray, state: np.ndarray, action: Optional[np.ndarray], pb
 def from_arrays(H, q, const, T, hu, hl, c, Tfull, k: Consts, theta: np.ndarray, action: Optional[np.ndarray]) -> SmallQP:
     """A :class:`SmallQP` of condensed arrays (:class:`SmallQP`'s shapes; ``const`` broadcast to ``(n,)``),
     the kind's :class:`Consts` ``k`` and the ``theta (n1, p)`` whose S (at ``k.slices["S"]``) the data check reads."""
-    return SmallQP(H=H, q=q, const=np.broadcast_to(const, (q.shape[0],)).copy(), T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
-                   const_rows=np.abs(T).sum(-1) == 0, k=k, theta=theta, action=action)
+    n = q.shape[0]
+    const = const.copy() if const.shape == (n,) else np.broadcast_to(const, (n,)).copy()
+    return SmallQP(H=H, q=q, const=const, T=T, hu=hu, hl=hl, c=c, Tfull=Tfull,
+                   const_rows=rsum(np.abs(T), -1) == 0, k=k, theta=theta, action=action)
 
 
 PARAM_CACHE = 8
@@ -221,7 +234,7 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
     q0 = p.qp0
     e = state if action is None else np.concatenate([state, action], -1)
     n = e.shape[0]
-    const = q0.const + e @ p.kl + ((e @ p.Kq) * e).sum(-1)
+    const = q0.const + e @ p.kl + rsum((e @ p.Kq) * e, -1)
     return SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
                c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
                const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
@@ -231,19 +244,44 @@ def check_data(qp: SmallQP) -> None:
     """Raise :class:`Decline` unless every QP is finite and convex with a well-conditioned Hessian
     and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
     k = qp.k
-    if not data_finite(qp).all():
+    if not rall(data_finite(qp)):
+        raise Decline
+    if not s_psd(qp.theta[:, k.slices["S"]], k):
         raise Decline
     try:
-        np.linalg.cholesky(s_psd_matrix(qp.theta[:, k.slices["S"]].reshape(-1, k.nx, k.nx)))
         np.linalg.cholesky(qp.H)
     except np.linalg.LinAlgError:
         raise Decline from None
     n_u = k.n_u
     if n_u:
         p = probe_np(n_u)
-        y = np.linalg.solve(qp.H, np.broadcast_to(p, qp.H.shape[:-1])[..., None])[..., 0]
-        if not condition_ok(np.diagonal(qp.H, 0, -2, -1), (p * y).sum(-1)).all():
+        y = np.linalg.solve(qp.H, p[None, :, None])[..., 0]          # (n1, n_u): H^-1 p, p broadcast
+        if not rall(condition_ok(qp.H.diagonal(0, -2, -1), rsum(p * y, -1))):
             raise Decline
+
+
+S_CACHE = 64
+"""Parameter sets whose S check (:func:`s_psd`) is kept per QP kind."""
+
+
+def s_psd(S: np.ndarray, k: Consts) -> bool:
+    """Whether every S of ``S (n1, nx nx)`` (flat, theta's S part) is PSD by
+    :func:`~torch_rlmpc.qp.condensed.s_psd_matrix`'s Cholesky test. The answer of a single S is kept
+    by its bytes (a function of its values alone: the SQP checks one theta's S at every iteration)."""
+    key = S.tobytes() if S.shape[0] == 1 else None
+    store = k.__dict__.setdefault("_s_psd", {})
+    ok = store.get(key) if key is not None else None
+    if ok is None:
+        try:
+            np.linalg.cholesky(s_psd_matrix(S.reshape(-1, k.nx, k.nx)))
+            ok = True
+        except np.linalg.LinAlgError:
+            ok = False
+        if key is not None:
+            if len(store) >= S_CACHE:
+                store.pop(next(iter(store)))
+            store[key] = ok
+    return ok
 
 
 def select_qp(qp: SmallQP, j: np.ndarray) -> SmallQP:
