@@ -47,7 +47,7 @@ from torch_rlmpc.qp.masks import canonical_lam
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.status import QPSolution
-from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, shared_param
+from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, rany, rsum, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
 from torch_rlmpc.transforms import numpy_of, transform_active
 from torch_rlmpc.validation import check_warm_start
@@ -59,7 +59,6 @@ SMALL_WORK_MAX = 480
 torch path along closed-loop trajectories (one thread, docs/speed.md): the paper's QPs
 (10 inputs) are faster here up to batch 64 (0.4x the torch path's time), the point mass's
 (40 inputs) up to about 16 (0.5x at 8, 1.05x at 16, 1.5x at 32)."""
-
 
 def has_host_entry(backend) -> bool:
     """Whether a backend (:class:`~torch_rlmpc.solvers.registry.Backend`) declares ``small_batch`` and
@@ -91,7 +90,7 @@ def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
     """:func:`torch_rlmpc.qp.kkt.canonical_duals` (:func:`~torch_rlmpc.qp.masks.canonical_lam`) in numpy."""
     if qp.n == 1 and qp.param is not None:
         cr = qp.param.cr                   # one QP of a cached theta: its constant rows are known
-        if not (np.abs(qp.hu[0, cr]) <= BOUND_TOL).any() and not (np.abs(qp.hl[0, cr]) <= BOUND_TOL).any():
+        if not rany(np.abs(qp.hu[0, cr]) <= BOUND_TOL) and not rany(np.abs(qp.hl[0, cr]) <= BOUND_TOL):
             return lam
     return canonical_lam(qp, lam, BOUND_TOL)
 
@@ -111,30 +110,36 @@ def qp_solution(u: np.ndarray, sigma: np.ndarray, lam: np.ndarray, mask: np.ndar
                       mask=t(mask), exact=torch.ones(n, dtype=torch.bool), bound=t(bound))
 
 
-def as_numpy(t: Tensor) -> np.ndarray:
+def as_numpy(t: Tensor, transformed: Optional[bool] = None) -> np.ndarray:
     """``t`` as a float64 numpy array (contiguous; a view where it can be), also inside a ``torch.func``
-    grad-type transform (its values: no derivative is read on the host path)."""
-    if transform_active():         # the values of a torch.func grad transform's tensor (no derivative is read here)
+    grad-type transform (its values: no derivative is read on the host path). ``transformed``: whether
+    such a transform is active, when the caller knows (None: asked here)."""
+    if transform_active() if transformed is None else transformed:
         return np.ascontiguousarray(numpy_of(t), dtype=np.float64)
-    t = t.detach()
+    if t.requires_grad:
+        t = t.detach()
     if t.dtype != torch.float64:
         t = t.to(torch.float64)
-    return t.numpy() if t.is_contiguous() else np.ascontiguousarray(t.numpy())
+    a = t.numpy()
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
-def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor]):
-    th = theta.detach()
-    if th.shape[0] > 1 and (th.stride(0) == 0 or bool((th == th[:1]).all())):
-        th = th[:1]
-    return as_numpy(th), as_numpy(state), None if action is None else as_numpy(action)
+def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor], transformed: bool):
+    th = theta
+    if th.shape[0] > 1:
+        th = th.detach()
+        if th.stride(0) == 0 or bool((th == th[:1]).all()):
+            th = th[:1]
+    return (as_numpy(th, transformed), as_numpy(state, transformed),
+            None if action is None else as_numpy(action, transformed))
 
 
-def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
+def _warm(warm_start, n: int, m: int, backend, transformed: bool) -> Optional[np.ndarray]:
     """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None)."""
     if warm_start is None or not backend.warm_start:
         return None
     check_warm_start(n, m, warm_start)
-    if transform_active():
+    if transformed:
         return np.ascontiguousarray(numpy_of(warm_start), dtype=bool)
     w = warm_start.detach()
     if w.dtype != torch.bool or w.device.type != "cpu":
@@ -142,17 +147,19 @@ def _warm(warm_start, n: int, m: int, backend) -> Optional[np.ndarray]:
     return w.numpy()
 
 
-def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem) -> SmallQP:
+def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
+            transformed: Optional[bool] = None) -> SmallQP:
     """The batch's numpy QPs (a shared theta's from its cache); raises :class:`Decline` where the
-    data are not for this path. ``theta (n, p)`` or ``(1, p)``, ``state (n, nx)``, ``action (n, nu)``."""
-    th, s, a = _numpy_inputs(theta, state, action)
+    data are not for this path. ``theta (n, p)`` or ``(1, p)``, ``state (n, nx)``, ``action (n, nu)``;
+    ``transformed``: whether a ``torch.func`` transform is active (None: asked here)."""
+    th, s, a = _numpy_inputs(theta, state, action, transform_active() if transformed is None else transformed)
     if th.shape[0] == 1:
         p = shared_param(th, problem, a is not None)
         if p.declined:
             raise Decline
         qp = build_shared(p, s, a)
         # a sum of finite numbers that overflows declines too (harmless: the torch path decides)
-        if not np.isfinite(qp.q.sum() + qp.hu.sum() + qp.hl.sum() + qp.const.sum()):
+        if not np.isfinite(rsum(qp.q, None) + rsum(qp.hu, None) + rsum(qp.hl, None) + rsum(qp.const, None)):
             raise Decline
     else:
         qp = build(th, s, a, problem)
@@ -165,9 +172,10 @@ def solve_host(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: 
     """The batch built on the host and solved by the backend's host entry (``backend.solve_host``):
     ``(SmallQP, HostSolution)``, or None where the batch is declined (by the build or by the backend).
     ``theta (n, p)``, ``state (n, nx)``, ``action (n, nu)`` or None, ``warm_start (n, m)`` bool or None."""
+    transformed = transform_active()
     try:
-        qp = host_qp(theta, state, action, problem)
+        qp = host_qp(theta, state, action, problem, transformed)
     except Decline:
         return None
-    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend))
+    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend, transformed))
     return None if sol is None else (qp, sol)
