@@ -152,7 +152,9 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     :func:`solve_active`'s does."""
     n = qp.n
     mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
-    tries = min(int(max_iter), SMALL_TRIES) if use_daqp else int(max_iter)
+    tries = int(max_iter)
+    if use_daqp and tries > SMALL_TRIES:
+        tries = SMALL_TRIES
     pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
     idx = None
     sub = qp
@@ -160,7 +162,7 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     # the path taken depends on the inputs only, never on what the caches hold: a resumed run
     # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
     # solves seen before, was measured 9% faster in learning and removed for this reason)
-    for it in range(max(tries, 1)):
+    for it in range(tries if tries > 1 else 1):
         iters = it + 1
         u, s, lam, well = host.solve_on(sub, mask)
         res, num, slack = host.residual(sub, u, s, lam)
@@ -169,7 +171,7 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
             pieces.append((idx, (u, s, lam, mask, res, num, slack)))
             sub = None
             break
-        if passed.any():
+        if passed.shape[0] > 1 and passed.any():      # (one QP that did not pass: none did)
             go = ~passed
             at = np.arange(n) if idx is None else idx
             pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
@@ -180,12 +182,12 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
         if not use_daqp:
             return None
         guess, found = daqp_active_sets_host(sub)
-        if not found.all():
+        if not host.all_true(found):
             return None
         guess = host.normalise(sub, guess)
         u, s, lam, well = host.solve_on(sub, guess)
         res, num, slack = host.residual(sub, u, s, lam)
-        if not (well & (res <= tol)).all():
+        if not host.all_true(well & (res <= tol)):
             return None
         pieces.append((idx, (u, s, lam, guess, res, num, slack)))
     u, s, lam, mask, res, num, slack = _gathered(pieces, n)

@@ -69,7 +69,7 @@ def _daqp_dense(qp: SmallQP, i: int):
         return qp.param.daqp
     k = qp.k
     m2 = k.m2
-    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+    vu, vl = k.has_up, k.has_lo
     if qp.param is not None:
         Hd, Gd = dense_of(qp.param)         # the cached dense form (its zeroed absent rows are not taken)
     else:
@@ -77,8 +77,7 @@ def _daqp_dense(qp: SmallQP, i: int):
         Hd, Gd = dense_form(qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
         Hd, Gd = Hd[0], Gd[0]
     Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
-    lower = np.concatenate([k.lb, np.zeros(m2), np.full(int(vu.sum()) + int(vl.sum()), -DAQP_INF)])
-    out = (Hd, Ad, lower)
+    out = (Hd, Ad, _daqp_rows(k)[3])
     if qp.param is not None:
         qp.param.daqp = out
     return out
@@ -91,15 +90,14 @@ def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
     import daqp
     k = qp.k
     n, m2 = qp.n, k.m2
-    vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
-    src, sgn = _daqp_rows(k)
+    vu, vl = k.has_up, k.has_lo
+    src, sgn, upper0, _ = _daqp_rows(k)
     mask = np.zeros((n, k.m), dtype=bool)
     found = np.zeros(n, dtype=bool)
-    inf_s = np.full(m2, DAQP_INF)
     Gd = dense_of(qp.param)[1] if qp.param is not None else None      # G z in one product (absent rows 0)
     for i in range(n):
         Hd, Ad, lower = _daqp_dense(qp, i)
-        upper = np.concatenate([k.ub, inf_s, qp.hu[i][vu], qp.hl[i][vl]])
+        upper = np.concatenate([upper0, qp.hu[i][vu], qp.hl[i][vl]])
         qd = np.concatenate([qp.q[i], k.w])
         x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
         if exitflag < 1 or x is None:
@@ -113,9 +111,11 @@ def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
     return mask, found
 
 
-def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray]:
+def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
-    present state rows) and its sign: ``(src (m,), sign (m,))``; absent rows read a zero sign."""
+    present state rows) and its sign, the simple bounds' upper ends ``[ub, DAQP_INF]`` and every
+    row's lower end ``[lb, 0, -DAQP_INF]``: ``(src (m,), sign (m,), upper0 (nz,), lower (nz + k,))``, k
+    the present state rows; absent rows read a zero sign (cached on ``k``: the kind's alone)."""
     out = k.__dict__.get("_daqp_rows")
     if out is None:
         m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
@@ -127,5 +127,6 @@ def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray]:
         src[2 * m2:3 * m2], sgn[2 * m2:3 * m2] = n_u + np.arange(m2), -1.0
         src[3 * m2:3 * m2 + n_u], sgn[3 * m2:3 * m2 + n_u] = np.arange(n_u), 1.0
         src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
-        out = k.__dict__["_daqp_rows"] = (src, sgn)
+        lower = np.concatenate([k.lb, np.zeros(m2), np.full(nvu + int(vl.sum()), -DAQP_INF)])
+        out = k.__dict__["_daqp_rows"] = (src, sgn, np.concatenate([k.ub, np.full(m2, DAQP_INF)]), lower)
     return out
