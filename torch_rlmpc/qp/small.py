@@ -103,7 +103,7 @@ def qp_solution(u: np.ndarray, sigma: np.ndarray, lam: np.ndarray, mask: np.ndar
     n = u.shape[0]
 
     def t(a):
-        return torch.from_numpy(np.ascontiguousarray(a))
+        return torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a))
     zeros_i = torch.zeros(n, dtype=torch.int64)
     return QPSolution(u=t(u), sigma=t(sigma), lam=t(lam), status=zeros_i, residual=t(residual), iterations=iterations,
                       fallback=torch.zeros(n, dtype=torch.bool) if fallback else None, reason=zeros_i.clone(),
@@ -141,7 +141,7 @@ def _warm(warm_start, n: int, m: int, backend, transformed: bool) -> Optional[np
     check_warm_start(n, m, warm_start)
     if transformed:
         return np.ascontiguousarray(numpy_of(warm_start), dtype=bool)
-    w = warm_start.detach()
+    w = warm_start.detach() if warm_start.requires_grad else warm_start
     if w.dtype != torch.bool or w.device.type != "cpu":
         w = w.to(device="cpu", dtype=torch.bool)
     return w.numpy()
