@@ -461,3 +461,23 @@ def test_model_jacobian_written_out_equals_autograd(name, pb, theta):
     assert torch.equal(J, model_jacobian_autograd(th, x, u, pb))
     from torch_rlmpc.qp.condensed import predict
     assert torch.equal(f, predict(th, x, u, pb))
+
+
+def test_host_lapack_gufuncs_are_numpy_linalg_bit_for_bit():
+    """The host path's ``lu_solve`` / ``cholesky`` (numpy's LAPACK gufuncs called directly) give
+    :func:`numpy.linalg.solve` / :func:`numpy.linalg.cholesky`'s floats exactly, broadcast a shared
+    right-hand side the same way, and raise LinAlgError where they do (singular, not PD)."""
+    from torch_rlmpc.qp.small_qp import cholesky, lu_solve
+    rng = np.random.default_rng(3)
+    M = rng.standard_normal((5, 6, 6))
+    A = M @ M.swapaxes(-1, -2) + 0.1 * np.eye(6)
+    B = rng.standard_normal((5, 6, 3))
+    assert np.array_equal(lu_solve(A, B), np.linalg.solve(A, B))
+    assert np.array_equal(lu_solve(M, B), np.linalg.solve(M, B))
+    p = rng.standard_normal(6)
+    assert np.array_equal(lu_solve(A, p[None, :, None]), np.linalg.solve(A, np.broadcast_to(p, (5, 6))[..., None]))
+    assert np.array_equal(cholesky(A), np.linalg.cholesky(A))
+    with pytest.raises(np.linalg.LinAlgError):
+        lu_solve(np.zeros((2, 3, 3)), B[:2, :3])
+    with pytest.raises(np.linalg.LinAlgError):
+        cholesky(-A)

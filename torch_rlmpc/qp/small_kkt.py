@@ -20,7 +20,7 @@ from torch_rlmpc.qp import masks
 from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
                                     system_parts)
 from torch_rlmpc.qp.residuals import relative_parts
-from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of, rall, rmax, rmin, rsum
+from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of, lu_solve, rall, rmax, rmin, rsum
 from torch_rlmpc.qp.xp import NP
 
 
@@ -83,12 +83,12 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
     Hp, qv = sy.Hp, sy.qv
     order, valid, kmax = compact(sy.E)
     if kmax == 0:
-        u = np.linalg.solve(Hp, -qv[..., None])[..., 0]
+        u = lu_solve(Hp, -qv[..., None])[..., 0]
         mu = np.zeros_like(sy.E)
         well = np.ones(n, dtype=bool)
     else:
         Cc, dc = compacted(sy, order, valid)                         # (n, kmax, n_u), (n, kmax)
-        Y = np.linalg.solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
+        Y = lu_solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
         y0, W = Y[..., :1], Y[..., 1:]                                   # Hp^-1 (-qv), Hp^-1 Cc'
         Sm = Cc @ W
         ii = np.arange(kmax)
@@ -98,7 +98,7 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
         bad = np.zeros(n, dtype=bool)
         rp = np.concatenate([rhs[..., None], p[..., None]], axis=-1)     # (n, kmax, 2): np.stack's, in one call
         try:
-            Z = np.linalg.solve(Sm, rp)
+            Z = lu_solve(Sm, rp)
         except np.linalg.LinAlgError:
             for i in range(n):
                 try:
@@ -107,7 +107,7 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
                 except np.linalg.LinAlgError:
                     bad[i] = True
             Sm[:, ii, ii] += schur_ridge(Sm, bad, valid)
-            Z = np.linalg.solve(Sm, rp)
+            Z = lu_solve(Sm, rp)
         muc = Z[..., 0]
         well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, rsum(p * Z[..., 1], -1), rsum(p * p, -1))
                 | (valid[:, 0] == 0)) & ~bad

@@ -25,6 +25,34 @@ rsum, rall, rany, rmax, rmin = (np.add.reduce, np.logical_and.reduce, np.logical
                                 np.minimum.reduce)
 
 
+def _lapack_gufuncs():
+    """``(lu_solve, cholesky)``: :func:`numpy.linalg.solve` and :func:`numpy.linalg.cholesky` for float64
+    stacks ``a (..., k, k)`` and ``b (..., k, r)`` of a's rank, by the LAPACK gufuncs they call, with the
+    same signature and error object (the same floats; LinAlgError alike), without their ~20 Python-level
+    checks and conversions per call (the small path's inputs are float64 arrays already). numpy's own
+    functions where those internals are not numpy 1's."""
+    if np.lib.NumpyVersion(np.__version__) >= "2.0.0":
+        return np.linalg.solve, np.linalg.cholesky
+    try:
+        from numpy.linalg import _umath_linalg
+        from numpy.linalg import linalg as la
+        s_ext = la.get_linalg_error_extobj(la._raise_linalgerror_singular)
+        c_ext = la.get_linalg_error_extobj(la._raise_linalgerror_nonposdef)
+        g_solve, g_chol = _umath_linalg.solve, _umath_linalg.cholesky_lo
+    except (ImportError, AttributeError):
+        return np.linalg.solve, np.linalg.cholesky
+
+    def lu_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return g_solve(a, b, signature="dd->d", extobj=s_ext)
+
+    def cholesky(a: np.ndarray) -> np.ndarray:
+        return g_chol(a, signature="d->d", extobj=c_ext)
+    return lu_solve, cholesky
+
+
+lu_solve, cholesky = _lapack_gufuncs()
+
+
 class Decline(Exception):
     """This batch is not for the small path (the torch path solves it)."""
 
@@ -249,13 +277,13 @@ def check_data(qp: SmallQP) -> None:
     if not s_psd(qp.theta[:, k.slices["S"]], k):
         raise Decline
     try:
-        np.linalg.cholesky(qp.H)
+        cholesky(qp.H)
     except np.linalg.LinAlgError:
         raise Decline from None
     n_u = k.n_u
     if n_u:
         p = probe_np(n_u)
-        y = np.linalg.solve(qp.H, p[None, :, None])[..., 0]          # (n1, n_u): H^-1 p, p broadcast
+        y = lu_solve(qp.H, p[None, :, None])[..., 0]                 # (n1, n_u): H^-1 p, p broadcast
         if not rall(condition_ok(qp.H.diagonal(0, -2, -1), rsum(p * y, -1))):
             raise Decline
 
