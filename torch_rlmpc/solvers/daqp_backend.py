@@ -89,7 +89,7 @@ def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
     exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's point)."""
     import daqp
     k = qp.k
-    n, m2 = qp.n, k.m2
+    n = qp.n
     vu, vl = k.has_up, k.has_lo
     src, sgn, upper0, _ = _daqp_rows(k)
     mask = np.zeros((n, k.m), dtype=bool)
