@@ -9,16 +9,18 @@ them is a solver's: the backends' host entries (``solve_host``, :mod:`torch_rlmp
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from scipy.linalg import lapack
 
 from torch_rlmpc.qp import masks
 from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
                                     system_parts)
 from torch_rlmpc.qp.residuals import relative_parts
-from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of
+from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of, lu_solve, rall, rmax, rmin, rsum
 from torch_rlmpc.qp.xp import NP
 
 
@@ -81,12 +83,12 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
     Hp, qv = sy.Hp, sy.qv
     order, valid, kmax = compact(sy.E)
     if kmax == 0:
-        u = np.linalg.solve(Hp, -qv[..., None])[..., 0]
+        u = lu_solve(Hp, -qv[..., None])[..., 0]
         mu = np.zeros_like(sy.E)
         well = np.ones(n, dtype=bool)
     else:
         Cc, dc = compacted(sy, order, valid)                         # (n, kmax, n_u), (n, kmax)
-        Y = np.linalg.solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
+        Y = lu_solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
         y0, W = Y[..., :1], Y[..., 1:]                                   # Hp^-1 (-qv), Hp^-1 Cc'
         Sm = Cc @ W
         ii = np.arange(kmax)
@@ -94,8 +96,9 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
         rhs = valid * (Cc @ y0)[..., 0] - dc
         p = probe_np(kmax) * valid
         bad = np.zeros(n, dtype=bool)
+        rp = np.concatenate([rhs[..., None], p[..., None]], axis=-1)     # (n, kmax, 2): np.stack's, in one call
         try:
-            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))         # (n, kmax, 2)
+            Z = lu_solve(Sm, rp)
         except np.linalg.LinAlgError:
             for i in range(n):
                 try:
@@ -104,14 +107,14 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
                 except np.linalg.LinAlgError:
                     bad[i] = True
             Sm[:, ii, ii] += schur_ridge(Sm, bad, valid)
-            Z = np.linalg.solve(Sm, np.stack([rhs, p], axis=-1))
+            Z = lu_solve(Sm, rp)
         muc = Z[..., 0]
-        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, (p * Z[..., 1]).sum(-1), (p * p).sum(-1))
+        well = (condition_ok(Sm.diagonal(0, -2, -1) * valid, rsum(p * Z[..., 1], -1), rsum(p * p, -1))
                 | (valid[:, 0] == 0)) & ~bad
         u = (y0 - W @ muc[..., None])[..., 0]
         mu = NP.put_cols(sy.E, order, muc * valid)
     sigma, lam = assemble(qp, sy, u, mu)
-    return u, sigma, lam, well & np.isfinite(u).all(-1)
+    return u, sigma, lam, well & rall(np.isfinite(u), -1)
 
 
 @dataclass
@@ -154,7 +157,6 @@ def _operator(p: "Param", mask: np.ndarray) -> Optional[_Operator]:
     op = p.ops.get(key, False)
     if op is not False:
         return op
-    from scipy.linalg import lapack
     qp = p.qp0
     k = qp.k
     m2, n_u = k.m2, k.n_u
@@ -229,13 +231,12 @@ def _solve_cached(qp: SmallQP, mask: np.ndarray):
         sp = op.r[op.p_idx] @ u - hr_p
         sigma[op.p_idx] = sp
         lam[op.pos_pen] += k.rho * sp
-    return u[None], sigma[None], lam[None], np.array([op.well and bool(np.isfinite(u).all())])
+    return u[None], sigma[None], lam[None], np.array([op.well and bool(rall(np.isfinite(u)))])
 
 
 def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
     if b.shape[0] == 0:
         return b.copy()             # no free inputs (Q(s, a) at horizon 1): the reduced system is empty
-    from scipy.linalg import lapack
     x, _ = lapack.dpotrs(L, b, lower=1)
     return x
 
@@ -259,19 +260,20 @@ def _one_residual(qp: SmallQP, u, sigma, lam):
     dense form (the same terms; 68 vs 160 us per call measured on a loaded machine, the single QP's
     hot loop): ``(res, numerator, slack (m,))`` as floats and an array."""
     k = qp.k
-    Hd, Gd = dense_of(qp.param)
+    p = qp.param
+    Hd, Gd = p.dense if p.dense is not None else dense_of(p)
     z = np.concatenate([u, sigma])
     qd = np.concatenate([qp.q[0], k.w])
     r = Hd @ z + qd + lam @ Gd
     h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])      # qp.h()[0], in one call
     slack = h - Gd @ z
-    num = max(float(np.abs(r).max()) if r.size else 0.0, -float(slack.min()), -float(lam.min()),
+    num = max(float(rmax(np.abs(r))) if r.size else 0.0, -float(rmin(slack)), -float(rmin(lam)),
               abs(float(lam @ slack)), 0.0)
     if not k.all_valid:                     # a dual on an absent row (Gd's zero rows) is an error
-        num = max(num, float(np.abs(lam[~k.valid]).max()))
-    scale = 1.0 + max(float(np.abs(qd).max()) if qd.size else 0.0, 0.0) + float(np.abs(h).max()) \
-        + float(np.abs(lam).max())
+        num = max(num, float(rmax(np.abs(lam[~k.valid]))))
+    scale = 1.0 + max(float(rmax(np.abs(qd))) if qd.size else 0.0, 0.0) + float(rmax(np.abs(h))) \
+        + float(rmax(np.abs(lam)))
     res = num / scale
-    if not np.isfinite(res):
+    if not math.isfinite(res):
         return float("inf"), float("inf"), slack
     return res, num, slack
