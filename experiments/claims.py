@@ -22,7 +22,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from experiments.study.cli import HelpFormatter, Parser, fail
-from experiments.study.outdir import atomic_write_text
+from experiments.study.outdir import write_table
 from experiments.study.stats import mean_ci95
 from torch_rlmpc.learning.history import History, moving_average
 
@@ -156,7 +156,7 @@ def markdown(rows: List[dict]) -> str:
     if not rows:
         return "No claim of the paper can be read off this study (it lacks the baseline or the paper's scenarios).\n"
     h = rows[0]["halves"]
-    names = [f"seeds {a}-{b}" for a, b, _ in h]
+    names = [f"seeds {a}-{b}" if a is not None else "no seeds (one seed: no halves)" for a, b, _ in h]
     out = ["| paper's claim | strategy | metric | difference (mean ± 95% CI) | seeds | verdict | "
            + " | ".join(names) + " |", "|---|---|---|---|---|---|" + "---|" * len(names)]
     for r in rows:
@@ -204,13 +204,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ValueError as exc:
         fail(PROG, str(exc))
     text = markdown(evaluate(runs, history))
-    out = args.out or os.path.join(args.study, "claims.md")
-    try:
-        atomic_write_text(out, text)
-    except OSError as exc:
-        fail(PROG, f"cannot write {out!r}: {exc.strerror or exc}")
-    sys.stdout.write(text)
-    return 0
+    return write_table(PROG, args.out or os.path.join(args.study, "claims.md"), text)
 
 
 if __name__ == "__main__":

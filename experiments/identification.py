@@ -35,7 +35,7 @@ from experiments.cases import get_case
 from experiments.claims import read_study
 from experiments.study.cli import HelpFormatter, Parser, fail
 from experiments.study.identification import COMMAND as PROG, identification_markdown
-from experiments.study.outdir import MARKER, atomic_write_text
+from experiments.study.outdir import MARKER, write_table
 from torch_rlmpc import TrainerConfig
 
 
@@ -78,13 +78,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         text = identification_markdown(runs, history, case, memory)
     except ValueError as exc:
         fail(PROG, str(exc))
-    out = args.out or os.path.join(args.study, "identification.md")
-    try:
-        atomic_write_text(out, text)
-    except OSError as exc:
-        fail(PROG, f"cannot write {out!r}: {exc.strerror or exc}")
-    sys.stdout.write(text)
-    return 0
+    return write_table(PROG, args.out or os.path.join(args.study, "identification.md"), text)
 
 
 if __name__ == "__main__":

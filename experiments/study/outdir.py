@@ -128,6 +128,17 @@ def atomic_write_text(path: str, text: str) -> None:
     atomic_write(path, lambda fh: fh.write(text), binary=False)
 
 
+def write_table(prog: str, out: str, text: str) -> int:
+    """A rereading command's last step: ``text`` written to ``out`` atomically and printed; one line
+    and exit 2 (``fail``) when it cannot be written. Returns 0."""
+    try:
+        atomic_write_text(out, text)
+    except OSError as exc:
+        fail(prog, f"cannot write {out!r}: {exc.strerror or exc}")
+    sys.stdout.write(text)
+    return 0
+
+
 def remove_temp_files(folder: str) -> None:
     """Remove the ``.tmp-*`` files that a killed process left in ``folder`` and below."""
     for root, _, files in os.walk(folder):
