@@ -25,7 +25,7 @@ from torch_rlmpc.sqp.models import ModelFunction
 from torch_rlmpc.sqp.result import SQPResult, sqp_result
 from torch_rlmpc.sqp.sensitivity import attach_value, value_jacobian
 from torch_rlmpc.terminal import dare_terminal_cost, project_psd
-from torch_rlmpc.transforms import refuse_vmap, vmapped
+from torch_rlmpc.transforms import refuse_vmap, transform_active, vmapped
 from torch_rlmpc.validation import check_device, check_solve_memory, real_tensor
 
 ON_FAILURE = ("flag", "warn", "raise")
@@ -134,8 +134,10 @@ class NonlinearMPC(nn.Module):
 
     def _refuse_vmap(self, call: str, *tensors) -> None:
         """One clear error when a solve meets ``torch.func.vmap`` (:func:`~torch_rlmpc.transforms.vmap_message`,
-        the linear module's): the SQP and its active-set QP solver branch on the data."""
-        refuse_vmap(f"{type(self).__name__}.{call}", *tensors, *self.parameters())
+        the linear module's): the SQP and its active-set QP solver branch on the data. Outside every
+        ``torch.func`` transform nothing is batched: the walk over the parameters is skipped."""
+        if transform_active():
+            refuse_vmap(f"{type(self).__name__}.{call}", *tensors, *self.parameters())
 
     def _inputs(self, state, action, theta, call: str = "forward"):
         pb = self.problem
