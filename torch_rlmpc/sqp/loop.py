@@ -176,15 +176,18 @@ def rows_of(t: Tensor, idx: Tensor) -> Tensor:
     return t[idx]
 
 
-def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
-    """Every sample's last QP: ``part`` (of the samples ``idx``) written into ``full`` (None: ``part``
-    is the first, of the whole batch; its per-sample fields are copied once)."""
-    if full is None:
-        return replace(part, **{k: getattr(part, k).clone() for k in QP_BATCH_FIELDS if getattr(part, k) is not None})
+def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int) -> Tuple[MPCQP, bool]:
+    """Every sample's last QP, ``(qp, owned)``: ``part`` (of the samples ``idx``, ``n`` in all) itself
+    while every sample still runs (each iteration's QP is a new one: nothing is copied), else ``part``
+    written into ``full`` (``owned`` False: its per-sample fields are copied first, once)."""
+    if part.q.shape[0] == n:
+        return part, False
+    if not owned:
+        full = replace(full, **{k: getattr(full, k).clone() for k in QP_BATCH_FIELDS if getattr(full, k) is not None})
     for k in QP_BATCH_FIELDS:
         if getattr(full, k) is not None:
             getattr(full, k)[idx] = getattr(part, k)
-    return full
+    return full, True
 
 
 def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, gaps: Tensor,
@@ -232,6 +235,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         best = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
         since = torch.zeros(n, dtype=torch.int64, device=dev)         # iterations without progress
         lam = nu = final_qp = None
+        owned = False                   # whether final_qp's per-sample fields are the loop's own copies
         mask = None if warm_start is None else warm_start.clone()
         run = torch.arange(n, device=dev)                       # the samples still running
         for k in range(settings.max_iter):
@@ -247,7 +251,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             if lam is None:
                 lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
             lam[run], nu[run], residual[run], iterations[run] = sol.lam, nu_p, res, k + 1
-            final_qp = _put_qp(final_qp, run, qp)
+            final_qp, owned = _put_qp(final_qp, owned, run, qp, n)
             failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
             conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
