@@ -156,10 +156,10 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
         lu, ll = row_duals(pb, lam)
         g[:, :N, cached_constants(pb, False, gX.dtype, gX.device).bidx] += (lu - ll).reshape(n, N, nb)
     gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
-    nus = [gs[N]]
+    nus = list(gs)                                 # nus[N] = gs[N]; the rest overwritten below
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
-        nus.append(gs[i] + torch.bmm(ATs[i], nus[-1]))
-    return torch.stack(nus[::-1], dim=1).squeeze(-1)
+        nus[i] = gs[i] + torch.bmm(ATs[i], nus[i + 1])
+    return torch.stack(nus, dim=1).squeeze(-1)
 
 
 def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,

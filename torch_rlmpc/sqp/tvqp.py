@@ -33,17 +33,16 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     offset = 1 if fixed else 0
     n_u = (N - offset) * nu
     As, bs, Bs = A.unbind(1), b.unsqueeze(-1).unbind(1), B.unbind(1)
-    c_list, T_list = [state.unsqueeze(-1)], [state.new_zeros(n, nx, n_u)]
+    c_list, T_list = [state.unsqueeze(-1)] * (N + 1), [state.new_zeros(n, nx, n_u)] * (N + 1)   # (filled below)
     for i in range(N):                        # bmm: matmul's own kernel without its reshapes
-        c_next = torch.bmm(As[i], c_list[-1]) + bs[i]                # (n, nx, 1)
-        T_next = torch.bmm(As[i], T_list[-1])
+        c_next = torch.bmm(As[i], c_list[i]) + bs[i]                 # (n, nx, 1)
+        T_next = torch.bmm(As[i], T_list[i])
         if fixed and i == 0:
             c_next = c_next + torch.bmm(Bs[0], action.unsqueeze(-1))
         else:                                 # columns of step j are zero in A_i T_i (causality): set them
             j = i - offset
             T_next[:, :, j * nu:(j + 1) * nu] = Bs[i]
-        c_list.append(c_next)
-        T_list.append(T_next)
+        c_list[i + 1], T_list[i + 1] = c_next, T_next
     return torch.stack(c_list, dim=1).squeeze(-1), torch.stack(T_list, dim=1)
 
 
