@@ -302,3 +302,30 @@ def test_the_docs_example_runs():
     ns = {}
     exec(compile(code, "docs/nonlinear.md", "exec"), ns)
     assert bool(ns["res"].ok.all()) and ns["J"].shape == (1, 15)
+
+
+def test_the_module_is_called_as_it_is_only_for_its_own_parameters(monkeypatch):
+    """ModelFunction skips functional_call where the flat parameters are the module's own, bit for bit:
+    the same floats as functional_call (values, Jacobians, simulations); not for other values, a
+    derivative asked of them, recording autograd, or a submodule replaced since."""
+    from torch_rlmpc.sqp.models import ModelFunction
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+    model = type("Net", (nn.Module,), {"forward": lambda self, x, u: self.net(torch.cat([x, u], -1))})()
+    model.net = net
+    fn = ModelFunction(model, 2, 1)
+    flat = fn.flat().detach().clone()
+    x, u = torch.randn(2, 4, 2, dtype=torch.float64), torch.randn(2, 4, 1, dtype=torch.float64)
+    params = flat.unsqueeze(0).expand(2, -1)
+    with torch.no_grad():
+        assert fn._own(flat) and not fn._own(flat + 1e-12)
+        assert not fn._own(flat.clone().requires_grad_(True))
+        direct = (fn(params, x, u), *fn.jacobians(params, x, u), fn.simulate(params, x[:, 0], u))
+        monkeypatch.setattr(ModelFunction, "_own", lambda self, flat, graph=False: False)
+        called = (fn(params, x, u), *fn.jacobians(params, x, u), fn.simulate(params, x[:, 0], u))
+        monkeypatch.undo()
+    assert all(torch.equal(a, b) for a, b in zip(direct, called))
+    assert not fn._own(flat) and fn._own(flat, graph=True)          # autograd on: only for a caller's own inputs
+    with torch.no_grad():
+        net[0] = nn.Linear(3, 8).double()
+        assert not fn._own(flat) and fn._own(fn.flat().detach())

@@ -2,7 +2,8 @@
 
 A model owns its parameters (``model.named_parameters()``, in that order); :class:`ModelFunction`
 reads them as one flat vector ``(pm,)`` (or one per sample, ``(n, pm)``) and evaluates the model
-with ``torch.func.functional_call``, so that
+with ``torch.func.functional_call`` (or calls the module as it is where those are its own parameters
+bit for bit and nothing can tell the two apart: :meth:`ModelFunction._own`), so that
 
 - the same module serves a batch whose samples have their own parameters (``torch.func.vmap`` over
   the samples), and autograd reaches the flat parameters (J_Q, J_f, gradients of a loss);
@@ -101,6 +102,14 @@ class ModelFunction:
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
         self._rollout = _Rollout(model)
+        self._places: List[Tuple[Tuple[str, ...], str, int, int, Tuple[int, ...]]] = []
+        """Per parameter: the submodules' path, its name there, its slice of the flat vector, its shape
+        (:meth:`_own` reads the module's parameters by dictionary lookups, no Python call)."""
+        start = 0
+        for name, shape, size in zip(self.names, self.shapes, self.sizes):
+            *path, attr = name.split(".")
+            self._places.append((tuple(path), attr, start, start + size, shape))
+            start += size
         tensors = [t for _, t in model.named_parameters(remove_duplicate=False)]
         tensors += [t for _, t in model.named_buffers(remove_duplicate=False)]
         self._tied = len({id(t) for t in tensors}) < len(tensors)
@@ -125,10 +134,38 @@ class ModelFunction:
             start += size
         return out
 
-    def _one(self, flat: Tensor, x: Tensor, u: Tensor) -> Tensor:
+    def _own(self, flat: Tensor, graph: bool = False) -> bool:
+        """Whether ``flat (pm,)`` holds the module's own parameters bit for bit (the same dtype, shapes and
+        strides as the views :meth:`unflatten` makes), so that calling the module as it is computes what
+        ``functional_call`` with ``flat`` computes, without its reparametrisation (tens of Python calls
+        per call): only where nothing can tell the two apart, i.e. no derivative is asked of ``flat``, no
+        ``torch.func`` transform is active, and autograd records nothing (``graph``: it may record, the
+        caller reads the derivatives of its own inputs only, not of the module's parameters)."""
+        if flat.requires_grad or transform_active() or not (graph or not torch.is_grad_enabled()):
+            return False
+        for path, attr, start, stop, shape in self._places:
+            m = self.model
+            try:
+                for part in path:
+                    m = m._modules[part]
+                t = m._parameters[attr]
+            except (KeyError, AttributeError, TypeError):
+                return False
+            if not isinstance(t, Tensor) or t.dtype != torch.float64 or t.shape != shape:
+                return False
+            v = flat[start:stop].reshape(shape)
+            if t.stride() != v.stride() or not torch.equal(t.view(torch.int64), v.view(torch.int64)):
+                return False
+        return True
+
+    def _one(self, flat: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
+        if self._own(flat, graph):
+            return self.model(x, u)
         return torch.func.functional_call(self.model, self.unflatten(flat), (x, u), tie_weights=self._tied)
 
     def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
+        if self._own(flat):
+            return self._rollout(state, U)
         named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
         return torch.func.functional_call(self._rollout, named, (state, U), tie_weights=self._tied)
 
@@ -146,11 +183,12 @@ class ModelFunction:
         """Whether a ``(n, pm)`` batch of parameters is one set for all samples (a stride-0 expand or n = 1)."""
         return params.shape[0] == 1 or params.stride(0) == 0
 
-    def __call__(self, params: Tensor, x: Tensor, u: Tensor) -> Tensor:
-        """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own)."""
+    def __call__(self, params: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
+        """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own).
+        ``graph``: the caller differentiates the result in ``x`` and ``u`` only (see :meth:`_own`)."""
         n, K = x.shape[0], x.shape[1]
         if self.shared(params):
-            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu))
+            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu), graph)
             return y.reshape(n, K, self.nx)
         return torch.func.vmap(self._one)(params, x, u)
 
@@ -192,7 +230,7 @@ class ModelFunction:
         if plain:
             with torch.enable_grad():
                 xr, ur = xr.requires_grad_(), ur.requires_grad_()
-                y = self(rep, xr, ur)
+                y = self(rep, xr, ur, graph=True)
         else:
             y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)
         eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
