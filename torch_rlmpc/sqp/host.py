@@ -23,7 +23,16 @@ from torch_rlmpc.qp.small_qp import Decline, check_data, consts, from_arrays
 from torch_rlmpc.qp.status import QPSolution
 from torch_rlmpc.solvers.registry import Backend, solve
 from torch_rlmpc.sqp.layout import ThetaLayout
-from torch_rlmpc.transforms import numpy_of
+from torch_rlmpc.transforms import numpy_of, transform_active
+
+
+def _arrays(*tensors: Optional[Tensor]) -> list:
+    """The SQP's tensors (float64, made under ``torch.no_grad()``, or None) as the arrays of
+    :func:`torch_rlmpc.qp.small.as_numpy` (contiguous; views where they are): outside a ``torch.func``
+    transform ``numpy()`` itself, its checks (detach, dtype, the transform's wrappers) having nothing to do."""
+    if transform_active():
+        return [None if t is None else small.as_numpy(t) for t in tensors]
+    return [None if t is None else t.numpy() if t.is_contiguous() else np.ascontiguousarray(t.numpy()) for t in tensors]
 
 
 def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
@@ -36,8 +45,8 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
     k = consts(pb, qp.fixed_action is not None)
     if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
         return None                                     # S elsewhere in theta than the data check reads it
-    a = [small.as_numpy(t) for t in (qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull)]
-    hq = from_arrays(*a, k, small.as_numpy(theta), None if qp.fixed_action is None else small.as_numpy(qp.fixed_action))
+    a = _arrays(qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action)
+    hq = from_arrays(*a[:8], k, a[8], a[9])
     try:
         check_data(hq)
     except Decline:
