@@ -237,10 +237,10 @@ class ModelFunction:
         cot = eye.reshape(nx * n, K, nx)
         if not plain:
             gx, gu = pullback(cot)
-        elif y.requires_grad:             # unused inputs get zeros, as from vjp
-            gx, gu = torch.autograd.grad(y, (xr, ur), cot, materialize_grads=True)
-        else:
-            gx, gu = torch.zeros_like(xr), torch.zeros_like(ur)
+        else:                             # unused inputs get zeros, as from vjp (not materialize_grads: its checks cost calls)
+            gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True) if y.requires_grad else (None, None)
+            gx = torch.zeros_like(xr) if gx is None else gx
+            gu = torch.zeros_like(ur) if gu is None else gu
         return y.detach(), gx, gu
 
     def parameter_jacobian(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor]:
