@@ -234,7 +234,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         residual = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
         best = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
         since = torch.zeros(n, dtype=torch.int64, device=dev)         # iterations without progress
-        lam = nu = final_qp = None
+        lam = final_qp = None
+        nu = state.new_zeros(n, pb.horizon + 1, pb.nx)          # written at each sample's last iteration
         owned = False                   # whether final_qp's per-sample fields are the loop's own copies
         mask = None if warm_start is None else warm_start.clone()
         run = torch.arange(n, device=dev)                       # the samples still running
@@ -247,10 +248,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk)
-            nu_p = costates(pb, A, grads[0], sol.lam)
             if lam is None:
-                lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
-            lam[run], nu[run], residual[run], iterations[run] = sol.lam, nu_p, res, k + 1
+                lam = sol.lam.new_zeros(n, sol.lam.shape[1])
+            lam[run], residual[run], iterations[run] = sol.lam, res, k + 1
             final_qp, owned = _put_qp(final_qp, owned, run, qp, n)
             failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
             conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
@@ -262,15 +262,20 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             since[run] = torch.where(better, torch.zeros_like(since[run]), since[run] + 1)
             stalled = ~conv & ~failed & (since[run] >= settings.stall)
             reason[run[stalled]] = int(SQPReason.STALLED)
-            g = torch.nonzero(~(conv | failed | stalled)).flatten()   # positions (in run) that go on
-            if g.numel() == 0 or k + 1 == settings.max_iter:
+            stop = conv | failed | stalled
+            g = torch.nonzero(~stop).flatten()                     # positions (in run) that go on
+            last = g.shape[0] == 0 or k + 1 == settings.max_iter
+            if last or g.shape[0] < run.shape[0]:     # the costates of the samples that stop here (all: last)
+                j = slice(None) if last else torch.nonzero(stop).flatten()
+                nu[run[j]] = costates(pb, A, grads[0], sol.lam)[j]
+            if last:
                 break
             if mask is None:
                 mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
             nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              tuple(t[g] for t in grads), settings.correction)
+                              (grads[0][g], grads[1][g], grads[2][g]), settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g
         fixed = action is not None
