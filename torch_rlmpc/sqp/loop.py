@@ -190,14 +190,14 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
     return full, True
 
 
-def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, gaps: Tensor,
-          mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
+def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
+          gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)`` the defects' absolute
-    values, ``mu (k,)``;
+    (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
+    the defects' absolute values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
-    pb, cp = layout.problem, layout.cost(theta)
+    pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X), lam))
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
@@ -240,10 +240,11 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         mask = None if warm_start is None else warm_start.clone()
         run = torch.arange(n, device=dev)                       # the samples still running
         for k in range(settings.max_iter):
-            th, st = rows_of(theta, run), state[run]
-            ac = None if action is None else action[run]
+            if k == 0 or run.shape[0] < n:     # (while every sample runs, the first iteration's rows)
+                th, st = rows_of(theta, run), state[run]
+                ac = None if action is None else action[run]
+                cp = layout.cost(th)
             pk = p.take(run)
-            cp = layout.cost(th)
             qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, gaps)
@@ -273,8 +274,13 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             if mask is None:
                 mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
-            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
-            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], gaps[g], mu[run[g]],
+            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
+            if g.shape[0] == run.shape[0]:     # every running sample goes on: the rows it has
+                th_g, cp_g, p_g = th, cp, pk
+            else:
+                th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
+                cp_g = layout.cost(th_g)
+            nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
                               (grads[0][g], grads[1][g], grads[2][g]), settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g
