@@ -206,19 +206,26 @@ class ModelFunction:
             ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
         """
         n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
-        params = params.detach()
-        rep = params[:1].expand(nx * n, -1) if self.shared(params) else params.repeat(nx, 1)
-        xr = x.detach().repeat(nx, 1, 1)                                   # (nx n, K, nx), copy j first-major
-        ur = u.detach().repeat(nx, 1, 1)
-        y, gx, gu = self._pullback(rep, xr, ur, n, K)
-        f = y[:n].detach()
+        params, x, u = params.detach(), x.detach(), u.detach()
+        if self.shared(params):           # one parameter set: the rows as one (nx n K, .) batch, copy j first-major
+            flat = params[0]
+            xr, ur = x.reshape(n * K, nx).repeat(nx, 1), u.reshape(n * K, nu).repeat(nx, 1)
+            call = lambda xx, uu, graph=False: self._one(flat, xx, uu, graph)     # noqa: E731
+        else:                             # per-sample sets: (nx n, K, .), sample i's set on each copy of its rows
+            rep = params.repeat(nx, 1)
+            xr, ur = x.repeat(nx, 1, 1), u.repeat(nx, 1, 1)
+            call = lambda xx, uu, graph=False: self(rep, xx, uu)                  # noqa: E731
+        y, gx, gu = self._pullback(call, params, xr, ur)
+        f = y[:n * K].view(n, K, nx) if y.dim() == 2 else y[:n]
         A = gx.view(nx, n, K, nx).permute(1, 2, 0, 3)                     # A[i, k, j, :] = d f_j / d x
         B = gu.view(nx, n, K, nu).permute(1, 2, 0, 3)
         return f, A, B
 
-    def _pullback(self, rep: Tensor, xr: Tensor, ur: Tensor, n: int, K: int) -> Tuple[Tensor, Tensor, Tensor]:
-        """``y = model(xr, ur) (nx n, K, nx)`` and the vector-Jacobian products ``(nx n, K, nx)``,
-        ``(nx n, K, nu)`` of copy ``j``'s output ``j`` (the identity's rows as cotangents).
+    def _pullback(self, call, params: Tensor, xr: Tensor, ur: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """``y = call(xr, ur)``, the model with ``params`` on the repeated rows (copy ``j`` first-major;
+        ``xr (nx r, nx)``, ``ur (nx r, nu)``, or 3-d ``(nx n, K, .)`` with ``y`` laid out alike), and the
+        vector-Jacobian products (``xr``'s and ``ur``'s shapes) of copy ``j``'s output ``j`` (the
+        identity's rows as cotangents).
 
         ``torch.autograd.grad`` in ordinary code (a few Python calls); ``torch.func.vjp`` (the same
         backward, hundreds of Python calls of its own) where autograd cannot: under
@@ -226,15 +233,15 @@ class ModelFunction:
         is refused in both) or on inference tensors."""
         nx = self.nx
         plain = not (torch.is_inference_mode_enabled() or transform_active()
-                     or rep.is_inference() or xr.is_inference() or ur.is_inference())
+                     or params.is_inference() or xr.is_inference() or ur.is_inference())
         if plain:
             with torch.enable_grad():
                 xr, ur = xr.requires_grad_(), ur.requires_grad_()
-                y = self(rep, xr, ur, graph=True)
+                y = call(xr, ur, graph=True)
         else:
-            y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)
-        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
-        cot = eye.reshape(nx * n, K, nx)
+            y, pullback = torch.func.vjp(lambda xx, uu: call(xx, uu), xr, ur)
+        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, nx)
+        cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
         if not plain:
             gx, gu = pullback(cot)
         else:                             # unused inputs get zeros, as from vjp (not materialize_grads: its checks cost calls)
