@@ -59,9 +59,9 @@ class _Rollout(nn.Module):
 
     def forward(self, state: Tensor, U: Tensor) -> Tensor:
         """``(B, N+1, nx)`` from ``state (B, nx)``, ``U (B, N, nu)``: ``x_{i+1} = model(x_i, u_i)``."""
-        xs = [state] * (U.shape[1] + 1)              # (filled below)
+        xs, model = [state] * (U.shape[1] + 1), self.model          # (xs filled below)
         for i in range(U.shape[1]):
-            xs[i + 1] = self.model(xs[i], U[:, i])
+            xs[i + 1] = model(xs[i], U[:, i])
         return torch.stack(xs, dim=1)
 
 

@@ -137,7 +137,7 @@ def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate)
 
 def row_duals(problem: LinearMPCProblem, lam: Tensor) -> Tuple[Tensor, Tensor]:
     """The state rows' duals ``(lam_up, lam_lo)`` ``(n, N nb)`` from the QP's duals ``(n, m)``."""
-    m2 = problem.horizon * problem.nb
+    m2 = problem.rows(False).m2                        # (the row layout is cached: one lookup)
     return lam[:, :m2], lam[:, m2:2 * m2]
 
 
@@ -150,11 +150,12 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
         lam: ``(n, m)`` the QP's duals.
     """
     pb = problem
-    n, N, nb = gX.shape[0], pb.horizon, pb.nb
+    bidx = cached_constants(pb, False, gX.dtype, gX.device).bidx
+    n, N, nb = gX.shape[0], pb.horizon, len(bidx)
     g = gX.clone()
     if nb:
         lu, ll = row_duals(pb, lam)
-        g[:, :N, cached_constants(pb, False, gX.dtype, gX.device).bidx] += (lu - ll).reshape(n, N, nb)
+        g[:, :N, bidx] += (lu - ll).reshape(n, N, nb)
     gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
     nus = list(gs)                                 # nus[N] = gs[N]; the rest overwritten below
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
