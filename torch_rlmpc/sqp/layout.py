@@ -62,12 +62,14 @@ class ThetaLayout:
 
     def cost(self, theta: Tensor) -> Dict[str, Tensor]:
         """The cost parameters of ``theta (n, p)``: ``V0 (n,)``, ``fx (n, nx)``, ``fu (n, nu)``,
-        ``S (n, nx, nx)``, ``x_lb (n, nx)``, ``x_ub (n, nx)``."""
+        ``S (n, nx, nx)``, ``x_lb (n, nx)``, ``x_ub (n, nx)``, and ``S_sym (n, nx, nx)``, S's symmetric part
+        ``(S + S') / 2`` (the terminal cost's matrix, made once per call here, read by every term of J)."""
         nx, n = self.problem.nx, theta.shape[0]
         sl = self.slices
         f = theta[:, sl["f"]]
-        return {"V0": theta[:, sl["V0"]][:, 0], "fx": f[:, :nx], "fu": f[:, nx:],
-                "S": theta[:, sl["S"]].reshape(n, nx, nx), "x_lb": theta[:, sl["x_lb"]], "x_ub": theta[:, sl["x_ub"]]}
+        S = theta[:, sl["S"]].reshape(n, nx, nx)
+        return {"V0": theta[:, sl["V0"]][:, 0], "fx": f[:, :nx], "fu": f[:, nx:], "S": S,
+                "S_sym": 0.5 * (S + S.transpose(-1, -2)), "x_lb": theta[:, sl["x_lb"]], "x_ub": theta[:, sl["x_ub"]]}
 
     def model_params(self, theta: Tensor) -> Tensor:
         """The model part of ``theta (n, p)``: ``(n, pm)``."""

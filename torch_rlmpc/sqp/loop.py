@@ -123,9 +123,10 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     return torch.maximum(kkt, torch.where(torch.isfinite(d), d, float("inf")))
 
 
-def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor):
-    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``cp``: ``layout.cost(theta)``)."""
-    pb, params = layout.problem, layout.model_params(theta)
+def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor):
+    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``: ``layout.model_params(theta)``,
+    ``cp``: ``layout.cost(theta)``)."""
+    pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
         d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
@@ -133,12 +134,12 @@ def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor
     return phi
 
 
-def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
+def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor]):
     """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
     the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
     linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states.
-    ``cp``: ``layout.cost(theta)``, which the caller has."""
-    pb, params = layout.problem, layout.model_params(theta)
+    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has."""
+    pb = layout.problem
 
     def correct(t: Iterate) -> Iterate:
         X = layout.model.simulate(params, t.X[:, 0], t.U)
@@ -202,8 +203,9 @@ def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate,
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
-    nxt, _, _ = line_search(_merit(layout, theta, cp, mu), p, q, phi0, slope,
-                            correct=correction(layout, theta, cp) if correct else None)
+    params = layout.model_params(theta)
+    nxt, _, _ = line_search(_merit(layout, params, cp, mu), p, q, phi0, slope,
+                            correct=correction(layout, params, cp) if correct else None)
     return nxt, mu
 
 
@@ -256,8 +258,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
             conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
-            why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
-            status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
+            if bool(failed.any()):
+                why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
+                status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
             better = res < STALL_FACTOR * best[run]
             best[run] = torch.where(better, res, best[run])
             since[run] = torch.where(better, torch.zeros_like(since[run]), since[run] + 1)

@@ -109,8 +109,7 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
         + (U * cp["fu"][:, None]).sum(-1)
     xN = X[:, N]
-    S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
-    terminal = disc[N] * ((xN.unsqueeze(-2) @ S).squeeze(-2) * xN).sum(-1)
+    terminal = disc[N] * ((xN.unsqueeze(-2) @ cp["S_sym"]).squeeze(-2) * xN).sum(-1)
     slack = (sigma * w).sum(-1) + 0.5 * pb.slack_ridge * (sigma * sigma).sum(-1)
     return cp["V0"] + (stage * disc[:N]).sum(-1) + terminal + slack
 
@@ -120,9 +119,8 @@ def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor) 
     N = problem.horizon
     k = cached_constants(problem, False, X.dtype, X.device)
     disc, Q = k.disc, k.Qc
-    S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
     gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
-    gN = 2.0 * disc[N] * (S @ X[:, N].unsqueeze(-1)).squeeze(-1)
+    gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N].unsqueeze(-1)).squeeze(-1)
     return torch.cat([gx, gN.unsqueeze(1)], dim=1)
 
 
