@@ -124,8 +124,8 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
 
 
 def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor):
-    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``: ``layout.model_params(theta)``,
-    ``cp``: ``layout.cost(theta)``)."""
+    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
+    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``)."""
     pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
@@ -192,7 +192,8 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
 
 
 def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
-          gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
+          gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor],
+          correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
     (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
     the defects' absolute values, ``mu (k,)``;

@@ -244,7 +244,7 @@ class ModelFunction:
         cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
         if not plain:
             gx, gu = pullback(cot)
-        else:                             # unused inputs get zeros, as from vjp (not materialize_grads: its checks cost calls)
+        else:                             # unused inputs get zeros, as from vjp (materialize_grads' checks cost calls)
             gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True) if y.requires_grad else (None, None)
             gx = torch.zeros_like(xr) if gx is None else gx
             gu = torch.zeros_like(ur) if gu is None else gu
