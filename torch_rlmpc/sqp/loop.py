@@ -123,9 +123,10 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     return torch.maximum(kkt, torch.where(torch.isfinite(d), d, float("inf")))
 
 
-def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor):
-    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``cp``: ``layout.cost(theta)``)."""
-    pb, params = layout.problem, layout.model_params(theta)
+def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor):
+    """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
+    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``)."""
+    pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
         d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
@@ -133,12 +134,12 @@ def _merit(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], mu: Tensor
     return phi
 
 
-def correction(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor]):
+def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor]):
     """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
     the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
     linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states.
-    ``cp``: ``layout.cost(theta)``, which the caller has."""
-    pb, params = layout.problem, layout.model_params(theta)
+    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has."""
+    pb = layout.problem
 
     def correct(t: Iterate) -> Iterate:
         X = layout.model.simulate(params, t.X[:, 0], t.U)
@@ -176,31 +177,36 @@ def rows_of(t: Tensor, idx: Tensor) -> Tensor:
     return t[idx]
 
 
-def _put_qp(full: Optional[MPCQP], idx: Tensor, part: MPCQP) -> MPCQP:
-    """Every sample's last QP: ``part`` (of the samples ``idx``) written into ``full`` (None: ``part``
-    is the first, of the whole batch; its per-sample fields are copied once)."""
-    if full is None:
-        return replace(part, **{k: getattr(part, k).clone() for k in QP_BATCH_FIELDS if getattr(part, k) is not None})
+def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int) -> Tuple[MPCQP, bool]:
+    """Every sample's last QP, ``(qp, owned)``: ``part`` (of the samples ``idx``, ``n`` in all) itself
+    while every sample still runs (each iteration's QP is a new one: nothing is copied), else ``part``
+    written into ``full`` (``owned`` False: its per-sample fields are copied first, once)."""
+    if part.q.shape[0] == n:
+        return part, False
+    if not owned:
+        full = replace(full, **{k: getattr(full, k).clone() for k in QP_BATCH_FIELDS if getattr(full, k) is not None})
     for k in QP_BATCH_FIELDS:
         if getattr(full, k) is not None:
             getattr(full, k)[idx] = getattr(part, k)
-    return full
+    return full, True
 
 
-def _step(layout: ThetaLayout, theta: Tensor, p: Iterate, q: Iterate, lam: Tensor, A: Tensor, gaps: Tensor,
-          mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], correct: bool = True) -> Tuple[Iterate, Tensor]:
+def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
+          gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor],
+          correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)`` the defects' absolute
-    values, ``mu (k,)``;
+    (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
+    the defects' absolute values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
-    pb, cp = layout.problem, layout.cost(theta)
+    pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X), lam))
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p) + mu * l1
-    nxt, _, _ = line_search(_merit(layout, theta, cp, mu), p, q, phi0, slope,
-                            correct=correction(layout, theta, cp) if correct else None)
+    params = layout.model_params(theta)
+    nxt, _, _ = line_search(_merit(layout, params, cp, mu), p, q, phi0, slope,
+                            correct=correction(layout, params, cp) if correct else None)
     return nxt, mu
 
 
@@ -231,42 +237,55 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         residual = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
         best = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
         since = torch.zeros(n, dtype=torch.int64, device=dev)         # iterations without progress
-        lam = nu = final_qp = None
+        lam = final_qp = None
+        nu = state.new_zeros(n, pb.horizon + 1, pb.nx)          # written at each sample's last iteration
+        owned = False                   # whether final_qp's per-sample fields are the loop's own copies
         mask = None if warm_start is None else warm_start.clone()
         run = torch.arange(n, device=dev)                       # the samples still running
         for k in range(settings.max_iter):
-            th, st = rows_of(theta, run), state[run]
-            ac = None if action is None else action[run]
+            if k == 0 or run.shape[0] < n:     # (while every sample runs, the first iteration's rows)
+                th, st = rows_of(theta, run), state[run]
+                ac = None if action is None else action[run]
+                cp = layout.cost(th)
             pk = p.take(run)
-            cp = layout.cost(th)
             qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk)
-            nu_p = costates(pb, A, grads[0], sol.lam)
             if lam is None:
-                lam, nu = sol.lam.new_zeros(n, sol.lam.shape[1]), nu_p.new_zeros(n, *nu_p.shape[1:])
-            lam[run], nu[run], residual[run], iterations[run] = sol.lam, nu_p, res, k + 1
-            final_qp = _put_qp(final_qp, run, qp)
+                lam = sol.lam.new_zeros(n, sol.lam.shape[1])
+            lam[run], residual[run], iterations[run] = sol.lam, res, k + 1
+            final_qp, owned = _put_qp(final_qp, owned, run, qp, n)
             failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
             conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
-            why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
-            status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
+            if bool(failed.any()):
+                why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
+                status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
             better = res < STALL_FACTOR * best[run]
             best[run] = torch.where(better, res, best[run])
             since[run] = torch.where(better, torch.zeros_like(since[run]), since[run] + 1)
             stalled = ~conv & ~failed & (since[run] >= settings.stall)
             reason[run[stalled]] = int(SQPReason.STALLED)
-            g = torch.nonzero(~(conv | failed | stalled)).flatten()   # positions (in run) that go on
-            if g.numel() == 0 or k + 1 == settings.max_iter:
+            stop = conv | failed | stalled
+            g = torch.nonzero(~stop).flatten()                     # positions (in run) that go on
+            last = g.shape[0] == 0 or k + 1 == settings.max_iter
+            if last or g.shape[0] < run.shape[0]:     # the costates of the samples that stop here (all: last)
+                j = slice(None) if last else torch.nonzero(stop).flatten()
+                nu[run[j]] = costates(pb, A, grads[0], sol.lam)[j]
+            if last:
                 break
             if mask is None:
                 mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
-            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma).take(g)
-            nxt, mu_g = _step(layout, rows_of(th, g), pk.take(g), q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              tuple(t[g] for t in grads), settings.correction)
+            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
+            if g.shape[0] == run.shape[0]:     # every running sample goes on: the rows it has
+                th_g, cp_g, p_g = th, cp, pk
+            else:
+                th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
+                cp_g = layout.cost(th_g)
+            nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
+                              (grads[0][g], grads[1][g], grads[2][g]), settings.correction)
             run = run[g]
             p, mu[run] = p.put(run, nxt), mu_g
         fixed = action is not None

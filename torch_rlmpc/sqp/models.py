@@ -2,7 +2,8 @@
 
 A model owns its parameters (``model.named_parameters()``, in that order); :class:`ModelFunction`
 reads them as one flat vector ``(pm,)`` (or one per sample, ``(n, pm)``) and evaluates the model
-with ``torch.func.functional_call``, so that
+with ``torch.func.functional_call`` (or calls the module as it is where those are its own parameters
+bit for bit and nothing can tell the two apart: :meth:`ModelFunction._own`), so that
 
 - the same module serves a batch whose samples have their own parameters (``torch.func.vmap`` over
   the samples), and autograd reaches the flat parameters (J_Q, J_f, gradients of a loss);
@@ -58,9 +59,9 @@ class _Rollout(nn.Module):
 
     def forward(self, state: Tensor, U: Tensor) -> Tensor:
         """``(B, N+1, nx)`` from ``state (B, nx)``, ``U (B, N, nu)``: ``x_{i+1} = model(x_i, u_i)``."""
-        xs = [state]
+        xs, model = [state] * (U.shape[1] + 1), self.model          # (xs filled below)
         for i in range(U.shape[1]):
-            xs.append(self.model(xs[-1], U[:, i]))
+            xs[i + 1] = model(xs[i], U[:, i])
         return torch.stack(xs, dim=1)
 
 
@@ -101,6 +102,14 @@ class ModelFunction:
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
         self._rollout = _Rollout(model)
+        self._places: List[Tuple[Tuple[str, ...], str, int, int, Tuple[int, ...]]] = []
+        """Per parameter: the submodules' path, its name there, its slice of the flat vector, its shape
+        (:meth:`_own` reads the module's parameters by dictionary lookups, no Python call)."""
+        start = 0
+        for name, shape, size in zip(self.names, self.shapes, self.sizes):
+            *path, attr = name.split(".")
+            self._places.append((tuple(path), attr, start, start + size, shape))
+            start += size
         tensors = [t for _, t in model.named_parameters(remove_duplicate=False)]
         tensors += [t for _, t in model.named_buffers(remove_duplicate=False)]
         self._tied = len({id(t) for t in tensors}) < len(tensors)
@@ -125,10 +134,38 @@ class ModelFunction:
             start += size
         return out
 
-    def _one(self, flat: Tensor, x: Tensor, u: Tensor) -> Tensor:
+    def _own(self, flat: Tensor, graph: bool = False) -> bool:
+        """Whether ``flat (pm,)`` holds the module's own parameters bit for bit (the same dtype, shapes and
+        strides as the views :meth:`unflatten` makes), so that calling the module as it is computes what
+        ``functional_call`` with ``flat`` computes, without its reparametrisation (tens of Python calls
+        per call): only where nothing can tell the two apart, i.e. no derivative is asked of ``flat``, no
+        ``torch.func`` transform is active, and autograd records nothing (``graph``: it may record, the
+        caller reads the derivatives of its own inputs only, not of the module's parameters)."""
+        if flat.requires_grad or transform_active() or not (graph or not torch.is_grad_enabled()):
+            return False
+        for path, attr, start, stop, shape in self._places:
+            m = self.model
+            try:
+                for part in path:
+                    m = m._modules[part]
+                t = m._parameters[attr]
+            except (KeyError, AttributeError, TypeError):
+                return False
+            if not isinstance(t, Tensor) or t.dtype != torch.float64 or t.shape != shape:
+                return False
+            v = flat[start:stop].reshape(shape)
+            if t.stride() != v.stride() or not torch.equal(t.view(torch.int64), v.view(torch.int64)):
+                return False
+        return True
+
+    def _one(self, flat: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
+        if self._own(flat, graph):
+            return self.model(x, u)
         return torch.func.functional_call(self.model, self.unflatten(flat), (x, u), tie_weights=self._tied)
 
     def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
+        if self._own(flat):
+            return self._rollout(state, U)
         named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
         return torch.func.functional_call(self._rollout, named, (state, U), tie_weights=self._tied)
 
@@ -146,11 +183,12 @@ class ModelFunction:
         """Whether a ``(n, pm)`` batch of parameters is one set for all samples (a stride-0 expand or n = 1)."""
         return params.shape[0] == 1 or params.stride(0) == 0
 
-    def __call__(self, params: Tensor, x: Tensor, u: Tensor) -> Tensor:
-        """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own)."""
+    def __call__(self, params: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
+        """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own).
+        ``graph``: the caller differentiates the result in ``x`` and ``u`` only (see :meth:`_own`)."""
         n, K = x.shape[0], x.shape[1]
         if self.shared(params):
-            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu))
+            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu), graph)
             return y.reshape(n, K, self.nx)
         return torch.func.vmap(self._one)(params, x, u)
 
@@ -168,19 +206,26 @@ class ModelFunction:
             ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
         """
         n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
-        params = params.detach()
-        rep = params[:1].expand(nx * n, -1) if self.shared(params) else params.repeat(nx, 1)
-        xr = x.detach().repeat(nx, 1, 1)                                   # (nx n, K, nx), copy j first-major
-        ur = u.detach().repeat(nx, 1, 1)
-        y, gx, gu = self._pullback(rep, xr, ur, n, K)
-        f = y[:n].detach()
+        params, x, u = params.detach(), x.detach(), u.detach()
+        if self.shared(params):           # one parameter set: the rows as one (nx n K, .) batch, copy j first-major
+            flat = params[0]
+            xr, ur = x.reshape(n * K, nx).repeat(nx, 1), u.reshape(n * K, nu).repeat(nx, 1)
+            call = lambda xx, uu, graph=False: self._one(flat, xx, uu, graph)     # noqa: E731
+        else:                             # per-sample sets: (nx n, K, .), sample i's set on each copy of its rows
+            rep = params.repeat(nx, 1)
+            xr, ur = x.repeat(nx, 1, 1), u.repeat(nx, 1, 1)
+            call = lambda xx, uu, graph=False: self(rep, xx, uu)                  # noqa: E731
+        y, gx, gu = self._pullback(call, params, xr, ur)
+        f = y[:n * K].view(n, K, nx) if y.dim() == 2 else y[:n]
         A = gx.view(nx, n, K, nx).permute(1, 2, 0, 3)                     # A[i, k, j, :] = d f_j / d x
         B = gu.view(nx, n, K, nu).permute(1, 2, 0, 3)
         return f, A, B
 
-    def _pullback(self, rep: Tensor, xr: Tensor, ur: Tensor, n: int, K: int) -> Tuple[Tensor, Tensor, Tensor]:
-        """``y = model(xr, ur) (nx n, K, nx)`` and the vector-Jacobian products ``(nx n, K, nx)``,
-        ``(nx n, K, nu)`` of copy ``j``'s output ``j`` (the identity's rows as cotangents).
+    def _pullback(self, call, params: Tensor, xr: Tensor, ur: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """``y = call(xr, ur)``, the model with ``params`` on the repeated rows (copy ``j`` first-major;
+        ``xr (nx r, nx)``, ``ur (nx r, nu)``, or 3-d ``(nx n, K, .)`` with ``y`` laid out alike), and the
+        vector-Jacobian products (``xr``'s and ``ur``'s shapes) of copy ``j``'s output ``j`` (the
+        identity's rows as cotangents).
 
         ``torch.autograd.grad`` in ordinary code (a few Python calls); ``torch.func.vjp`` (the same
         backward, hundreds of Python calls of its own) where autograd cannot: under
@@ -188,21 +233,21 @@ class ModelFunction:
         is refused in both) or on inference tensors."""
         nx = self.nx
         plain = not (torch.is_inference_mode_enabled() or transform_active()
-                     or rep.is_inference() or xr.is_inference() or ur.is_inference())
+                     or params.is_inference() or xr.is_inference() or ur.is_inference())
         if plain:
             with torch.enable_grad():
                 xr, ur = xr.requires_grad_(), ur.requires_grad_()
-                y = self(rep, xr, ur)
+                y = call(xr, ur, graph=True)
         else:
-            y, pullback = torch.func.vjp(lambda xx, uu: self(rep, xx, uu), xr, ur)
-        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, 1, nx).expand(nx, n, K, nx)
-        cot = eye.reshape(nx * n, K, nx)
+            y, pullback = torch.func.vjp(lambda xx, uu: call(xx, uu), xr, ur)
+        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, nx)
+        cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
         if not plain:
             gx, gu = pullback(cot)
-        elif y.requires_grad:             # unused inputs get zeros, as from vjp
-            gx, gu = torch.autograd.grad(y, (xr, ur), cot, materialize_grads=True)
-        else:
-            gx, gu = torch.zeros_like(xr), torch.zeros_like(ur)
+        else:                             # unused inputs get zeros, as from vjp (materialize_grads' checks cost calls)
+            gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True) if y.requires_grad else (None, None)
+            gx = torch.zeros_like(xr) if gx is None else gx
+            gu = torch.zeros_like(ur) if gu is None else gu
         return y.detach(), gx, gu
 
     def parameter_jacobian(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor]:

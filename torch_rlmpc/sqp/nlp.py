@@ -109,8 +109,7 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
         + (U * cp["fu"][:, None]).sum(-1)
     xN = X[:, N]
-    S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
-    terminal = disc[N] * ((xN.unsqueeze(-2) @ S).squeeze(-2) * xN).sum(-1)
+    terminal = disc[N] * ((xN.unsqueeze(-2) @ cp["S_sym"]).squeeze(-2) * xN).sum(-1)
     slack = (sigma * w).sum(-1) + 0.5 * pb.slack_ridge * (sigma * sigma).sum(-1)
     return cp["V0"] + (stage * disc[:N]).sum(-1) + terminal + slack
 
@@ -120,9 +119,8 @@ def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor) 
     N = problem.horizon
     k = cached_constants(problem, False, X.dtype, X.device)
     disc, Q = k.disc, k.Qc
-    S = 0.5 * (cp["S"] + cp["S"].transpose(-1, -2))
     gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
-    gN = 2.0 * disc[N] * (S @ X[:, N].unsqueeze(-1)).squeeze(-1)
+    gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N].unsqueeze(-1)).squeeze(-1)
     return torch.cat([gx, gN.unsqueeze(1)], dim=1)
 
 
@@ -137,7 +135,7 @@ def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate)
 
 def row_duals(problem: LinearMPCProblem, lam: Tensor) -> Tuple[Tensor, Tensor]:
     """The state rows' duals ``(lam_up, lam_lo)`` ``(n, N nb)`` from the QP's duals ``(n, m)``."""
-    m2 = problem.horizon * problem.nb
+    m2 = problem.rows(False).m2                        # (the row layout is cached: one lookup)
     return lam[:, :m2], lam[:, m2:2 * m2]
 
 
@@ -150,16 +148,17 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
         lam: ``(n, m)`` the QP's duals.
     """
     pb = problem
-    n, N, nb = gX.shape[0], pb.horizon, pb.nb
+    bidx = cached_constants(pb, False, gX.dtype, gX.device).bidx
+    n, N, nb = gX.shape[0], pb.horizon, len(bidx)
     g = gX.clone()
     if nb:
         lu, ll = row_duals(pb, lam)
-        g[:, :N, cached_constants(pb, False, gX.dtype, gX.device).bidx] += (lu - ll).reshape(n, N, nb)
+        g[:, :N, bidx] += (lu - ll).reshape(n, N, nb)
     gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
-    nus = [gs[N]]
+    nus = list(gs)                                 # nus[N] = gs[N]; the rest overwritten below
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
-        nus.append(gs[i] + torch.bmm(ATs[i], nus[-1]))
-    return torch.stack(nus[::-1], dim=1).squeeze(-1)
+        nus[i] = gs[i] + torch.bmm(ATs[i], nus[i + 1])
+    return torch.stack(nus, dim=1).squeeze(-1)
 
 
 def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,
