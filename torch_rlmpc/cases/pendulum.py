@@ -83,7 +83,7 @@ class PendulumModel(nn.Module):
         self.p = nn.Parameter(p.clone())
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
-        a, c, k, d = self.p[0], self.p[1], self.p[2], self.p[3]
+        a, c, k, d = self.p.unbind()             # one parameter lookup (the SQP calls this per iteration)
         phi, w = x[:, 0], x[:, 1]
         return torch.stack([phi + DT * w, w + DT * (-a * torch.sin(phi) - c * w + k * u[:, 0] + d)], -1)
 
