@@ -43,8 +43,9 @@ class _Numpy:
 
     @staticmethod
     def amax(v):
-        """Max over the last axis, 0 for an empty one."""
-        return v.max(-1) if v.shape[-1] else np.zeros(v.shape[:-1], dtype=v.dtype)
+        """Max over the last axis, 0 for an empty one (``np.maximum.reduce``: what ``v.max(-1)`` calls,
+        without its two Python frames)."""
+        return np.maximum.reduce(v, -1) if v.shape[-1] else np.zeros(v.shape[:-1], dtype=v.dtype)
 
     @staticmethod
     def clamp_min(v, lo):
@@ -61,19 +62,22 @@ class _Numpy:
 
     @staticmethod
     def stable_desc_order(E):
-        """Column indices sorting each row of E descending, ties in their order."""
-        return np.argsort(-E, axis=-1, kind="stable")
+        """Column indices sorting each row of E descending, ties in their order (the method
+        ``np.argsort`` calls)."""
+        return (-E).argsort(axis=-1, kind="stable")
 
     @staticmethod
     def take_cols(a, idx):
-        """``a[i, idx[i]]`` along axis 1 (trailing axes kept)."""
-        return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
+        """``a[i, idx[i]]`` along axis 1 (trailing axes kept): ``a (n, m, ...)``, ``idx (n, k)`` int ->
+        ``(n, k, ...)``. Plain fancy indexing, the index ``np.take_along_axis`` builds."""
+        return a[np.arange(a.shape[0])[:, None], idx]
 
     @staticmethod
     def put_cols(shape_like, idx, vals):
-        """Zeros like ``shape_like`` with ``vals`` at ``[i, idx[i]]``."""
-        out = np.zeros_like(shape_like)
-        np.put_along_axis(out, idx, vals, axis=1)
+        """Zeros of ``shape_like``'s shape and dtype ``(n, m)`` with ``vals (n, k)`` at ``[i, idx[i]]``
+        (fancy assignment, as ``np.put_along_axis`` does it)."""
+        out = np.zeros(shape_like.shape, dtype=shape_like.dtype)
+        out[np.arange(out.shape[0])[:, None], idx] = vals
         return out
 
     @staticmethod

@@ -1,0 +1,47 @@
+"""The numpy adapters of torch_rlmpc/qp/xp.py: the plain spellings the host path calls (fancy indexing,
+the ufunc reductions, the argsort method) give numpy's library functions' results bit for bit, and the
+torch adapters' (the batched path's) exactly."""
+import numpy as np
+import torch
+
+from torch_rlmpc.qp.xp import NP, TORCH
+
+
+def _data(seed=0):
+    rng = np.random.default_rng(seed)
+    E = rng.integers(0, 3, size=(5, 7)).astype(np.float64)        # many ties
+    E[1, 2] = np.nan
+    return rng, E
+
+
+def test_amax_is_the_max_method_and_nan_propagates_as_there():
+    rng, E = _data()
+    for v in (E, rng.standard_normal((2, 3, 4)), np.full((3, 2), -np.inf)):
+        assert np.array_equal(NP.amax(v), v.max(-1), equal_nan=True)
+    assert np.array_equal(NP.amax(np.zeros((3, 0))), np.zeros(3))
+    assert np.array_equal(NP.amax(E), TORCH.amax(torch.from_numpy(E)).numpy(), equal_nan=True)
+
+
+def test_stable_desc_order_is_argsort_and_keeps_ties_in_order_as_torch_does():
+    _, E = _data()
+    assert np.array_equal(NP.stable_desc_order(E), np.argsort(-E, axis=-1, kind="stable"))
+    F = E[[0, 2, 3, 4]]                                              # torch sorts NaN elsewhere: compare without
+    assert np.array_equal(NP.stable_desc_order(F), TORCH.stable_desc_order(torch.from_numpy(F)).numpy())
+
+
+def test_take_and_put_cols_are_take_and_put_along_axis():
+    rng, E = _data()
+    idx = rng.integers(0, 7, size=(5, 4))
+    assert np.array_equal(NP.take_cols(E, idx), np.take_along_axis(E, idx, axis=1), equal_nan=True)
+    C = rng.standard_normal((5, 7, 3))
+    assert np.array_equal(NP.take_cols(C, idx), np.take_along_axis(C, idx[..., None], axis=1))
+    assert np.array_equal(NP.take_cols(C, idx), TORCH.take_cols(torch.from_numpy(C), torch.from_numpy(idx)).numpy())
+    assert np.array_equal(NP.take_cols(E[:1], idx), np.take_along_axis(E[:1], idx, axis=1))   # one shared row
+    order = NP.stable_desc_order(E[[0, 2, 3, 4]])[:, :4]                 # distinct per row, as the callers'
+    vals = rng.standard_normal((4, 4))
+    ref = np.zeros((4, 7))
+    np.put_along_axis(ref, order, vals, axis=1)
+    out = NP.put_cols(E[[0, 2, 3, 4]], order, vals)
+    assert np.array_equal(out, ref) and out.dtype == ref.dtype and out.flags.c_contiguous
+    assert np.array_equal(out, TORCH.put_cols(torch.zeros(4, 7, dtype=torch.float64), torch.from_numpy(order),
+                                              torch.from_numpy(vals)).numpy())
