@@ -45,3 +45,16 @@ def test_take_and_put_cols_are_take_and_put_along_axis():
     assert np.array_equal(out, ref) and out.dtype == ref.dtype and out.flags.c_contiguous
     assert np.array_equal(out, TORCH.put_cols(torch.zeros(4, 7, dtype=torch.float64), torch.from_numpy(order),
                                               torch.from_numpy(vals)).numpy())
+
+
+def test_eye_is_a_cached_read_only_identity_and_namespace_of_takes_subclasses():
+    import pytest
+    from torch_rlmpc.qp.xp import namespace_of
+    like = np.zeros(1)
+    e = NP.eye(4, like)
+    assert np.array_equal(e, np.eye(4)) and e.dtype == np.float64 and NP.eye(4, like) is e
+    assert NP.eye(3, like.astype(np.float32)).dtype == np.float32
+    with pytest.raises(ValueError):
+        e[0, 0] = 2.0
+    assert namespace_of(np.zeros(2)) is NP and namespace_of(np.ma.zeros(2)) is NP
+    assert namespace_of(torch.zeros(2)) is TORCH and namespace_of(torch.nn.Parameter(torch.zeros(2))) is TORCH

@@ -16,6 +16,9 @@ import torch
 
 
 _NULL = contextlib.nullcontext()
+_EYES = {}
+"""``(k, dtype) -> (k, k)`` read-only identities of :meth:`_Numpy.eye`."""
+_EYES_MAX = 64
 
 
 class _Numpy:
@@ -58,7 +61,16 @@ class _Numpy:
 
     @staticmethod
     def eye(k, like):
-        return np.eye(k, dtype=like.dtype)
+        """The ``(k, k)`` identity in ``like``'s float dtype: made once per (k, dtype) and kept read-only
+        (the formulas only multiply by it; a write raises)."""
+        key = (k, like.dtype)
+        e = _EYES.get(key)
+        if e is None:
+            e = np.eye(k, dtype=like.dtype)
+            e.setflags(write=False)
+            if len(_EYES) < _EYES_MAX:
+                _EYES[key] = e
+        return e
 
     @staticmethod
     def stable_desc_order(E):
@@ -211,5 +223,9 @@ TORCH = _Torch()
 
 
 def namespace_of(a):
-    """The namespace of an array: :data:`TORCH` for a tensor, :data:`NP` for a numpy array."""
-    return TORCH if isinstance(a, torch.Tensor) else NP
+    """The namespace of an array: :data:`TORCH` for a tensor, :data:`NP` for a numpy array (the exact
+    types are told apart by ``type``; a subclass by ``isinstance``)."""
+    t = type(a)
+    if t is np.ndarray:
+        return NP
+    return TORCH if t is torch.Tensor or isinstance(a, torch.Tensor) else NP
