@@ -19,6 +19,7 @@ layout of the condensed QP (:class:`RowLayout`): every other module reads them f
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 from typing import Dict, Mapping, Optional, Tuple
@@ -93,8 +94,9 @@ class RowLayout:
     n_u: int
     valid: Tuple[bool, ...]
 
-    @property
+    @functools.cached_property
     def m(self) -> int:
+        """The number of rows (made at the first read; the layout is frozen)."""
         return 3 * self.m2 + 2 * self.n_u
 
     @property
@@ -293,11 +295,9 @@ class LinearMPCProblem:
         """theta ``(*batch, p)`` from named parameters ``name -> (*batch, *shape)``."""
         if "param_ndims" not in self._cache:       # (name, len(shape)) in theta's order
             self._cache["param_ndims"] = tuple((name, len(shape)) for name, shape in self.param_shapes.items())
-        parts = []
-        for name, nd in self._cache["param_ndims"]:
-            t = params[name]
-            parts.append(t.reshape(-1) if t.dim() == nd else t.reshape(*t.shape[: t.dim() - nd], -1))
-        return torch.cat(parts, dim=-1)
+        # each as (*batch, size): a vector parameter of no batch is that already (V0, f, b, x_lb, x_ub)
+        return torch.cat([t if (t := params[name]).ndim == nd == 1 else t.reshape(*t.shape[: t.ndim - nd], -1)
+                          for name, nd in self._cache["param_ndims"]], dim=-1)
 
     def unflatten(self, theta: Tensor) -> Dict[str, Tensor]:
         """Named views ``(*batch, *shape)`` of theta ``(*batch, p)``."""
