@@ -60,6 +60,21 @@ def test_a_solve_just_over_the_gate_with_its_dense_form_is_refused_before_buildi
                     lambda: m(S1))
 
 
+def test_the_gate_that_passed_once_runs_again_when_the_limit_the_backend_or_the_batch_changes(monkeypatch):
+    # the module remembers the last (backend, problem, batch, limit) the gate passed: a change of any is seen
+    m = ParametricMPC(PB, backend="ipm", **AB)
+    assert m(S1).value.shape == (1,)
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 1))
+    assert m(S1).value.shape == (1,)                                    # the structured ipm: no dense form
+    m.backend = get_backend("active")                                   # holds one QP in dense form
+    raises_one_line(ValueError, r"the solve of 1 problem\(s\) .* over the limit", lambda: m(S1))
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 2, dense=2))
+    assert m(S1.expand(2, -1)).value.shape == (2,)
+    raises_one_line(ValueError, r"the solve of 3 problem\(s\)", lambda: m(S1.expand(3, -1)))
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 2, dense=2) - 1)
+    raises_one_line(ValueError, r"the solve of 2 problem\(s\)", lambda: m(S1.expand(2, -1)))
+
+
 def test_the_structured_ipm_holds_no_dense_form(monkeypatch):
     monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 1))
     assert ParametricMPC(PB, backend="ipm", **AB)(S1).value.shape == (1,)

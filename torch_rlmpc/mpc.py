@@ -22,8 +22,9 @@ from torch_rlmpc.nonlinear import NonlinearMPC
 from torch_rlmpc.qp.kkt import MPCSolveError, MPCSolveWarning, SolveStatus, describe_failures
 from torch_rlmpc.problem import PARAM_NAMES, LinearMPCProblem
 from torch_rlmpc.qp.condensed import predict as _predict
+from torch_rlmpc import validation
 from torch_rlmpc.validation import check_device, check_solve_memory, real_tensor
-from torch_rlmpc.transforms import refuse_vmap, vmap_message, vmapped
+from torch_rlmpc.transforms import refuse_vmap, transform_active, vmap_message, vmapped
 from torch_rlmpc.terminal import DARE_RESIDUAL_TOL, dare_terminal_cost, project_psd  # noqa: F401  (mpc.<name>, as before)
 
 
@@ -48,7 +49,15 @@ def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
     return _finite(name, x, dtype, device)
 
 
-def _check_batch(name: str, x, width: int, dtype, device) -> Tensor:
+def _check_batch(name: str, x, width: int, dtype, device, transformed: bool = True) -> Tensor:
+    """``x`` as a finite ``(B, width)`` tensor (B >= 1) of ``dtype`` on ``device``, or one error line naming it.
+
+    Outside ``torch.func`` transforms (``transformed`` False) a tensor that is one already is
+    returned as it is after one finiteness test (what the checks below return for it: ``x.to`` is
+    ``x``); the checks below judge everything else."""
+    if (not transformed and isinstance(x, Tensor) and x.dtype == dtype and x.device == device and x.ndim == 2
+            and x.shape[1] == width and x.shape[0] >= 1 and bool(x.isfinite().all())):
+        return x
     x = real_tensor(name, x, f"a tensor of shape (B, {width})")      # floating point by the number rule
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:
         raise ValueError(f"{name} must have shape (B, {width}) with B >= 1, got {tuple(x.shape)}")
@@ -109,6 +118,9 @@ class ParametricMPC(nn.Module):
         if model is not None:
             return NonlinearMPC(*args, model=model, **kwargs)
         return super().__new__(cls)
+
+    _gate = None
+    """The (backend, problem, batch size, limit) of the last solve the memory gate passed (:meth:`_check_memory`)."""
 
     def __init__(self, problem: Union[LinearMPCProblem, str, None] = None, *, backend: Union[str, Backend] = "active",
                  differentiate: str = "polish", dtype: torch.dtype = torch.float64, on_failure: str = "flag",
@@ -218,25 +230,43 @@ class ParametricMPC(nn.Module):
         return theta.to(dtype=self.dtype, device=self.device).expand(batch, p)
 
     def _refuse_vmap(self, call: str, *tensors) -> None:
-        """One clear error when a solve meets ``torch.func.vmap`` (:func:`~torch_rlmpc.transforms.vmap_message`)."""
-        refuse_vmap(f"{type(self).__name__}.{call}", *tensors, *self._parameters.values())
+        """One clear error when a solve meets ``torch.func.vmap`` (:func:`~torch_rlmpc.transforms.vmap_message`);
+        nothing to look at outside ``torch.func`` transforms."""
+        if transform_active():
+            refuse_vmap(f"{type(self).__name__}.{call}", *tensors, *self._parameters.values())
 
     def _inputs(self, state, action, theta=None, call: str = "forward"):
+        """Check ``state (B, nx)`` and ``action (B, nu)`` or None (within the input bounds), refuse vmap
+        and pass the memory gate; returns them in the module's dtype and device."""
         pb = self.problem
-        self._refuse_vmap(call, state, action, theta)
-        check_device("the module's parameter A", self.A)
-        state = _check_batch("state", state, pb.nx, self.dtype, self.device)
+        transformed = transform_active()
+        if transformed:
+            self._refuse_vmap(call, state, action, theta)
+        A = self._parameters["A"]                 # self.A (functional_call swaps it here), without __getattr__
+        dtype, device = A.dtype, A.device
+        if device.type != "cpu":
+            check_device("the module's parameter A", A)
+        state = _check_batch("state", state, pb.nx, dtype, device, transformed)
         if action is not None:
-            action = _check_batch("action", action, pb.nu, self.dtype, self.device)
+            action = _check_batch("action", action, pb.nu, dtype, device, transformed)
             if action.shape[0] != state.shape[0]:
                 raise ValueError(f"action has batch size {action.shape[0]} but state has {state.shape[0]}; they must match")
-            lo = pb.tensor("u_lower", self.dtype, self.device)
-            hi = pb.tensor("u_upper", self.dtype, self.device)
-            a = action.detach()
-            if bool(((a < lo - 1e-12) | (a > hi + 1e-12)).any()):
+            lo = pb.tensor("u_lower", dtype, device)
+            hi = pb.tensor("u_upper", dtype, device)
+            if bool(((action < lo - 1e-12) | (action > hi + 1e-12)).any()):     # (comparisons record no graph)
                 raise ValueError(f"action must lie within the hard input bounds [{list(pb.u_lower)}, {list(pb.u_upper)}]")
-        check_solve_memory(pb, state.shape[0], dense=self.backend.dense_qps(pb, state.shape[0]))
+        self._check_memory(state.shape[0])
         return state, action
+
+    def _check_memory(self, n: int) -> None:
+        """:func:`~torch_rlmpc.validation.check_solve_memory` of a batch of ``n`` on this backend, run again
+        only when one of its inputs changed since it last passed: the backend (``dense_qps`` is a
+        function of the problem and ``n``), the problem, ``n`` or ``validation.MAX_SOLVE_BYTES``."""
+        be, pb = self.backend, self.problem
+        key = (be, pb, n, validation.MAX_SOLVE_BYTES)
+        if self._gate != key:                     # the same objects compare by identity: no dataclass __eq__
+            check_solve_memory(pb, n, dense=be.dense_qps(pb, n))
+            self._gate = key
 
     def _warm(self, warm_start, n: int, fixed_action: bool):
         """Check a warm start: None or a bool tensor ``(n, m)`` of the problem kind's rows."""
@@ -246,10 +276,11 @@ class ParametricMPC(nn.Module):
         if not isinstance(warm_start, Tensor) or warm_start.dtype != torch.bool:
             got = warm_start.dtype if isinstance(warm_start, Tensor) else type(warm_start).__name__
             raise TypeError(f"warm_start must be a bool tensor of shape ({n}, {m}) (active sets), got {got}")
-        if tuple(warm_start.shape) != (n, m):
+        if warm_start.shape != (n, m):
             raise ValueError(f"warm_start must have shape ({n}, {m}) (active sets of these problems), "
                              f"got {tuple(warm_start.shape)}")
-        check_device("warm_start", warm_start)
+        if warm_start.device.type != "cpu":
+            check_device("warm_start", warm_start)
         return warm_start
 
     # ---- evaluation --------------------------------------------------------------------------
@@ -271,9 +302,14 @@ class ParametricMPC(nn.Module):
         state, action = self._inputs(state, action, theta)
         n = state.shape[0]
         warm_start = self._warm(warm_start, n, action is not None)
-        th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
+        if theta is None:
+            th = self.theta().unsqueeze(0)
+            th = th if n == 1 else th.expand(n, -1)
+        else:
+            th = self._theta(theta, n)
         res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
-        self._report(res.status, res.reason, res.residual)
+        if self.on_failure != "flag":
+            self._report(res.status, res.reason, res.residual)
         return res
 
     def _report(self, status: Tensor, reason: Optional[Tensor], residual: Optional[Tensor]) -> None:
@@ -310,8 +346,9 @@ class ParametricMPC(nn.Module):
         """The model's prediction ``f_theta(x, u) = A x + B u + b``: ``(B, nx)`` for x ``(B, nx)``, u ``(B, nu)``."""
         pb = self.problem
         check_device("the module's parameter A", self.A)
-        x = _check_batch("x", x, pb.nx, self.dtype, self.device)
-        u = _check_batch("u", u, pb.nu, self.dtype, self.device)
+        transformed = transform_active()
+        x = _check_batch("x", x, pb.nx, self.dtype, self.device, transformed)
+        u = _check_batch("u", u, pb.nu, self.dtype, self.device, transformed)
         if u.shape[0] != x.shape[0]:
             raise ValueError(f"u has batch size {u.shape[0]} but x has {x.shape[0]}; they must match")
         th = self.theta() if theta is None else self._theta(theta, x.shape[0])
