@@ -58,3 +58,12 @@ def test_eye_is_a_cached_read_only_identity_and_namespace_of_takes_subclasses():
         e[0, 0] = 2.0
     assert namespace_of(np.zeros(2)) is NP and namespace_of(np.ma.zeros(2)) is NP
     assert namespace_of(torch.zeros(2)) is TORCH and namespace_of(torch.nn.Parameter(torch.zeros(2))) is TORCH
+
+
+def test_sum_last_is_the_sum_method():
+    rng = np.random.default_rng(5)
+    for v in (rng.standard_normal((3, 37)), rng.standard_normal((2, 4, 129)) * 1e8, np.zeros((2, 0))):
+        assert np.array_equal(NP.sum_last(v), v.sum(-1))
+        t = torch.from_numpy(v).requires_grad_()
+        assert torch.equal(TORCH.sum_last(t), t.sum(-1))
+        assert TORCH.sum_last(t).requires_grad

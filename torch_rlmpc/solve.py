@@ -72,7 +72,7 @@ def mpc_result(qp: MPCQP, sol: QPSolution, problem: LinearMPCProblem,
 
 def _t(a: np.ndarray, n: Optional[int] = None) -> Tensor:
     """``a (k, ...)`` as a tensor (no copy where contiguous), expanded to batch n where given."""
-    t = torch.from_numpy(np.ascontiguousarray(a))
+    t = torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a))
     return t.expand(n, *t.shape[1:]) if (n is not None and t.shape[0] != n) else t
 
 
@@ -195,9 +195,10 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
     out_dtype = theta.dtype
     needs_grad = torch.is_grad_enabled() and (theta.requires_grad or state.requires_grad
                                                or (action is not None and action.requires_grad))
-    be = get_backend(backend)
+    be = backend if isinstance(backend, Backend) else get_backend(backend)
     if small.routes_small(theta.shape[0], theta.device, be, problem, needs_grad, small_batch):
-        compute_dtype(theta.dtype)
+        if out_dtype != COMPUTE_DTYPE:
+            compute_dtype(out_dtype)                  # (refuses half precision)
         res = solve_small(theta, state, action, problem, be, warm_start)
         if res is not None:
             return res

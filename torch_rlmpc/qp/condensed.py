@@ -189,8 +189,9 @@ class MPCQP:
 
 def objective_of(H, q, w, rho: float, const, u, sigma):
     """``1/2 u' H u + q' u + w' sigma + rho/2 ||sigma||^2 + const``: ``(n,)``."""
+    rsum = namespace_of(u).sum_last                 # .sum(-1) (numpy's without its Python frame)
     quad = 0.5 * (u[:, None, :] @ H @ u[..., None]).reshape(-1)
-    return quad + (q * u).sum(-1) + (w * sigma).sum(-1) + 0.5 * rho * (sigma * sigma).sum(-1) + const
+    return quad + rsum(q * u) + rsum(w * sigma) + 0.5 * rho * rsum(sigma * sigma) + const
 
 
 def trajectory_of(c, Tfull, u):

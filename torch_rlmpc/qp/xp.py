@@ -5,11 +5,14 @@ A formula shared by the torch path and the small (numpy) path is written once an
 tests which one it has: what differs is an attribute here); everything that is spelled alike (``@``, ``+``, ``abs``,
 indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written directly. On numpy the
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
-calls (differentiable where the formula is).
+calls (differentiable where the formula is). ``sum_last`` is ``.sum(-1)`` for a formula on the host
+path's every solve: numpy's method goes through a Python frame (``_methods._sum``) to ``np.add.reduce``,
+which it calls directly (the same floats).
 """
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import numpy as np
 import torch
@@ -34,6 +37,8 @@ class _Numpy:
     tile = staticmethod(np.tile)
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
+    sum_last = functools.partial(np.add.reduce, axis=-1)
+    """``v.sum(-1)``: what the method calls."""
 
     @staticmethod
     def no_grad():
@@ -145,6 +150,7 @@ class _Torch:
     tile = staticmethod(torch.tile)
     broadcast_to = staticmethod(torch.broadcast_to)
     zeros_like = staticmethod(torch.zeros_like)
+    sum_last = functools.partial(torch.sum, dim=-1)
 
     @staticmethod
     def cat(tensors, axis=-1):
