@@ -67,3 +67,9 @@ def test_sum_last_is_the_sum_method():
         t = torch.from_numpy(v).requires_grad_()
         assert torch.equal(TORCH.sum_last(t), t.sum(-1))
         assert TORCH.sum_last(t).requires_grad
+
+
+def test_cat_joins_along_the_axis_given():
+    a, b = np.arange(6.0).reshape(2, 3), np.ones((2, 1))
+    assert np.array_equal(NP.cat([a, b], -1), np.concatenate([a, b], axis=-1))
+    assert np.array_equal(NP.cat([a, a], 0), TORCH.cat([torch.from_numpy(a)] * 2, 0).numpy())

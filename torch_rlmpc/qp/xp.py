@@ -45,9 +45,8 @@ class _Numpy:
         """A context without autograd (nothing to do on numpy)."""
         return _NULL
 
-    @staticmethod
-    def cat(arrays, axis=-1):
-        return np.concatenate(arrays, axis=axis)
+    cat = staticmethod(np.concatenate)
+    """``cat(arrays, axis)``: every caller gives the axis (numpy's own default, 0, is not torch's)."""
 
     @staticmethod
     def amax(v):
@@ -153,7 +152,7 @@ class _Torch:
     sum_last = functools.partial(torch.sum, dim=-1)
 
     @staticmethod
-    def cat(tensors, axis=-1):
+    def cat(tensors, axis):
         return torch.cat(tensors, dim=axis)
 
     @staticmethod
