@@ -38,6 +38,9 @@ cost's square (a TD error's, in learning) overflows float64."""
 PARAM_NAMES = ("V0", "f", "S", "A", "B", "b", "x_lb", "x_ub")
 """The learned parameters, in the order of the flat vector theta."""
 
+_DERIVED = ("_cache", "bounded", "nb")
+"""What a :class:`LinearMPCProblem` derives from its fields and keeps (the cache, the cached properties): not pickled."""
+
 
 def _array(name: str, value, shape: Tuple[int, ...]) -> np.ndarray:
     try:
@@ -237,18 +240,15 @@ class LinearMPCProblem:
         return cls(**dict(d))
 
     # ---- derived sizes and layouts ---------------------------------------------------------------
-    @property
+    @functools.cached_property
     def bounded(self) -> Tuple[int, ...]:
-        """Indices of the state coordinates with at least one finite bound (they have slacks); made once
-        (the problem is frozen), not at every access."""
-        b = self._cache.get("bounded")
-        if b is None:
-            b = self._cache["bounded"] = tuple(k for k in range(self.nx)
-                                               if math.isfinite(self.x_lower[k]) or math.isfinite(self.x_upper[k]))
-        return b
+        """Indices of the state coordinates with at least one finite bound (they have slacks); made at the
+        first read (the problem is frozen), then an attribute of the instance (not pickled)."""
+        return tuple(k for k in range(self.nx) if math.isfinite(self.x_lower[k]) or math.isfinite(self.x_upper[k]))
 
-    @property
+    @functools.cached_property
     def nb(self) -> int:
+        """How many state coordinates have slacks, ``len(bounded)`` (made at the first read, as ``bounded``)."""
         return len(self.bounded)
 
     @property
@@ -357,7 +357,7 @@ class LinearMPCProblem:
         return ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1) + (viol * w).sum(-1)
 
     def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k != "_cache"}
+        return {k: v for k, v in self.__dict__.items() if k not in _DERIVED}
 
     def __setstate__(self, state):
         self.__dict__.update(state)
