@@ -19,6 +19,7 @@ layout of the condensed QP (:class:`RowLayout`): every other module reads them f
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 from typing import Dict, Mapping, Optional, Tuple
@@ -36,6 +37,9 @@ cost's square (a TD error's, in learning) overflows float64."""
 
 PARAM_NAMES = ("V0", "f", "S", "A", "B", "b", "x_lb", "x_ub")
 """The learned parameters, in the order of the flat vector theta."""
+
+_DERIVED = ("_cache", "bounded", "nb")
+"""What a :class:`LinearMPCProblem` derives from its fields and keeps (the cache, the cached properties): not pickled."""
 
 
 def _array(name: str, value, shape: Tuple[int, ...]) -> np.ndarray:
@@ -93,8 +97,9 @@ class RowLayout:
     n_u: int
     valid: Tuple[bool, ...]
 
-    @property
+    @functools.cached_property
     def m(self) -> int:
+        """The number of rows (made at the first read; the layout is frozen)."""
         return 3 * self.m2 + 2 * self.n_u
 
     @property
@@ -235,18 +240,15 @@ class LinearMPCProblem:
         return cls(**dict(d))
 
     # ---- derived sizes and layouts ---------------------------------------------------------------
-    @property
+    @functools.cached_property
     def bounded(self) -> Tuple[int, ...]:
-        """Indices of the state coordinates with at least one finite bound (they have slacks); made once
-        (the problem is frozen), not at every access."""
-        b = self._cache.get("bounded")
-        if b is None:
-            b = self._cache["bounded"] = tuple(k for k in range(self.nx)
-                                               if math.isfinite(self.x_lower[k]) or math.isfinite(self.x_upper[k]))
-        return b
+        """Indices of the state coordinates with at least one finite bound (they have slacks); made at the
+        first read (the problem is frozen), then an attribute of the instance (not pickled)."""
+        return tuple(k for k in range(self.nx) if math.isfinite(self.x_lower[k]) or math.isfinite(self.x_upper[k]))
 
-    @property
+    @functools.cached_property
     def nb(self) -> int:
+        """How many state coordinates have slacks, ``len(bounded)`` (made at the first read, as ``bounded``)."""
         return len(self.bounded)
 
     @property
@@ -293,11 +295,9 @@ class LinearMPCProblem:
         """theta ``(*batch, p)`` from named parameters ``name -> (*batch, *shape)``."""
         if "param_ndims" not in self._cache:       # (name, len(shape)) in theta's order
             self._cache["param_ndims"] = tuple((name, len(shape)) for name, shape in self.param_shapes.items())
-        parts = []
-        for name, nd in self._cache["param_ndims"]:
-            t = params[name]
-            parts.append(t.reshape(-1) if t.dim() == nd else t.reshape(*t.shape[: t.dim() - nd], -1))
-        return torch.cat(parts, dim=-1)
+        # each as (*batch, size): a vector parameter of no batch is that already (V0, f, b, x_lb, x_ub)
+        return torch.cat([t if (t := params[name]).ndim == nd == 1 else t.reshape(*t.shape[: t.ndim - nd], -1)
+                          for name, nd in self._cache["param_ndims"]], dim=-1)
 
     def unflatten(self, theta: Tensor) -> Dict[str, Tensor]:
         """Named views ``(*batch, *shape)`` of theta ``(*batch, p)``."""
@@ -357,7 +357,7 @@ class LinearMPCProblem:
         return ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1) + (viol * w).sum(-1)
 
     def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k != "_cache"}
+        return {k: v for k, v in self.__dict__.items() if k not in _DERIVED}
 
     def __setstate__(self, state):
         self.__dict__.update(state)

@@ -5,17 +5,23 @@ A formula shared by the torch path and the small (numpy) path is written once an
 tests which one it has: what differs is an attribute here); everything that is spelled alike (``@``, ``+``, ``abs``,
 indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written directly. On numpy the
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
-calls (differentiable where the formula is).
+calls (differentiable where the formula is). ``sum_last`` is ``.sum(-1)`` for a formula on the host
+path's every solve: numpy's method goes through a Python frame (``_methods._sum``) to ``np.add.reduce``,
+which it calls directly (the same floats).
 """
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import numpy as np
 import torch
 
 
 _NULL = contextlib.nullcontext()
+_EYES = {}
+"""``(k, dtype) -> (k, k)`` read-only identities of :meth:`_Numpy.eye`."""
+_EYES_MAX = 64
 
 
 class _Numpy:
@@ -31,20 +37,22 @@ class _Numpy:
     tile = staticmethod(np.tile)
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
+    sum_last = functools.partial(np.add.reduce, axis=-1)
+    """``v.sum(-1)``: what the method calls."""
 
     @staticmethod
     def no_grad():
         """A context without autograd (nothing to do on numpy)."""
         return _NULL
 
-    @staticmethod
-    def cat(arrays, axis=-1):
-        return np.concatenate(arrays, axis=axis)
+    cat = staticmethod(np.concatenate)
+    """``cat(arrays, axis)``: every caller gives the axis (numpy's own default, 0, is not torch's)."""
 
     @staticmethod
     def amax(v):
-        """Max over the last axis, 0 for an empty one."""
-        return v.max(-1) if v.shape[-1] else np.zeros(v.shape[:-1], dtype=v.dtype)
+        """Max over the last axis, 0 for an empty one (``np.maximum.reduce``: what ``v.max(-1)`` calls,
+        without its two Python frames)."""
+        return np.maximum.reduce(v, -1) if v.shape[-1] else np.zeros(v.shape[:-1], dtype=v.dtype)
 
     @staticmethod
     def clamp_min(v, lo):
@@ -57,23 +65,35 @@ class _Numpy:
 
     @staticmethod
     def eye(k, like):
-        return np.eye(k, dtype=like.dtype)
+        """The ``(k, k)`` identity in ``like``'s float dtype: made once per (k, dtype) and kept read-only
+        (the formulas only multiply by it; a write raises)."""
+        key = (k, like.dtype)
+        e = _EYES.get(key)
+        if e is None:
+            e = np.eye(k, dtype=like.dtype)
+            e.setflags(write=False)
+            if len(_EYES) < _EYES_MAX:
+                _EYES[key] = e
+        return e
 
     @staticmethod
     def stable_desc_order(E):
-        """Column indices sorting each row of E descending, ties in their order."""
-        return np.argsort(-E, axis=-1, kind="stable")
+        """Column indices sorting each row of E descending, ties in their order (the method
+        ``np.argsort`` calls)."""
+        return (-E).argsort(axis=-1, kind="stable")
 
     @staticmethod
     def take_cols(a, idx):
-        """``a[i, idx[i]]`` along axis 1 (trailing axes kept)."""
-        return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
+        """``a[i, idx[i]]`` along axis 1 (trailing axes kept): ``a (n, m, ...)``, ``idx (n, k)`` int ->
+        ``(n, k, ...)``. Plain fancy indexing, the index ``np.take_along_axis`` builds."""
+        return a[np.arange(a.shape[0])[:, None], idx]
 
     @staticmethod
     def put_cols(shape_like, idx, vals):
-        """Zeros like ``shape_like`` with ``vals`` at ``[i, idx[i]]``."""
-        out = np.zeros_like(shape_like)
-        np.put_along_axis(out, idx, vals, axis=1)
+        """Zeros of ``shape_like``'s shape and dtype ``(n, m)`` with ``vals (n, k)`` at ``[i, idx[i]]``
+        (fancy assignment, as ``np.put_along_axis`` does it)."""
+        out = np.zeros(shape_like.shape, dtype=shape_like.dtype)
+        out[np.arange(out.shape[0])[:, None], idx] = vals
         return out
 
     @staticmethod
@@ -129,9 +149,10 @@ class _Torch:
     tile = staticmethod(torch.tile)
     broadcast_to = staticmethod(torch.broadcast_to)
     zeros_like = staticmethod(torch.zeros_like)
+    sum_last = functools.partial(torch.sum, dim=-1)
 
     @staticmethod
-    def cat(tensors, axis=-1):
+    def cat(tensors, axis):
         return torch.cat(tensors, dim=axis)
 
     @staticmethod
@@ -207,5 +228,9 @@ TORCH = _Torch()
 
 
 def namespace_of(a):
-    """The namespace of an array: :data:`TORCH` for a tensor, :data:`NP` for a numpy array."""
-    return TORCH if isinstance(a, torch.Tensor) else NP
+    """The namespace of an array: :data:`TORCH` for a tensor, :data:`NP` for a numpy array (the exact
+    types are told apart by ``type``; a subclass by ``isinstance``)."""
+    t = type(a)
+    if t is np.ndarray:
+        return NP
+    return TORCH if t is torch.Tensor or isinstance(a, torch.Tensor) else NP
