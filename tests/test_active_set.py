@@ -199,3 +199,40 @@ def test_kkt_residual_polish_and_canonical_duals():
     fixed = canonical_duals(qp_k, skew)
     assert torch.allclose(fixed.lam, sol.lam, atol=1e-10, rtol=0) and torch.equal(fixed.u, sol.u)
     assert isinstance(fixed, QPSolution)
+
+
+@pytest.mark.parametrize("degenerate", [False, True])
+def test_the_one_qp_host_route_is_the_general_loop_bit_for_bit(monkeypatch, degenerate):
+    """One QP of a cached theta takes solve_active_host's own route (1-D arrays, floats): the same
+    HostSolution, bit for bit, as the general loop over batches, from cold, wrong and right warm starts
+    (the DAQP step included), and on the vectorised solve where no cached factorisation is taken."""
+    from torch_rlmpc.qp import small, small_kkt
+    from torch_rlmpc.solvers.active_set import solve_active_host
+    if degenerate:
+        monkeypatch.setattr(small_kkt, "_operator", lambda p, mask, key=None: None)
+    be = ActiveSetBackend()
+    th = scenario_theta("poor")[None]
+    s = torch.cat([random_states(6, seed=4), torch.tensor([[0.0, 0.0], [4.0, -4.0], [0.0, 1.1]],
+                                                           dtype=torch.float64)])
+    m = PROBLEM.rows(False).m
+    g = torch.Generator().manual_seed(1)
+    for i in range(s.shape[0]):
+        for a in (None, torch.tensor([[0.4]], dtype=torch.float64)):
+            right = None
+            for warm in (None, torch.rand(1, m if a is None else PROBLEM.rows(True).m, generator=g) > 0.5, "right"):
+                if isinstance(warm, str):
+                    warm = right
+                w = None if warm is None else warm.numpy()
+                got = solve_active_host(small.host_qp(th, s[i:i + 1], a, PROBLEM), w, be.tol, be.accept_tol,
+                                        be.max_iter, be.c, be.use_daqp)
+                qp = small.host_qp(th, s[i:i + 1], a, PROBLEM)
+                qp.dh = None                             # (the general loop)
+                ref = solve_active_host(qp, w, be.tol, be.accept_tol, be.max_iter, be.c, be.use_daqp)
+                assert (got is None) == (ref is None)
+                if ref is None:
+                    continue
+                for f in ("u", "sigma", "lam", "mask", "residual", "bound", "slack"):
+                    x, y = getattr(got, f), getattr(ref, f)
+                    assert x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes(), f
+                assert (got.iterations, got.fallback) == (ref.iterations, ref.fallback)
+                right = torch.from_numpy(ref.mask)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 from scipy.linalg import lapack
@@ -20,7 +20,7 @@ from torch_rlmpc.qp import masks
 from torch_rlmpc.qp.reduced import (assemble, compact, compacted, condition_ok, duals, probe_np, schur_ridge,
                                     system_parts)
 from torch_rlmpc.qp.residuals import relative_parts
-from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of, lu_solve, rall, rmax, rmin, rsum
+from torch_rlmpc.qp.small_qp import MASK_CACHE, Param, SmallQP, dense_of, lu_solve, one_rhs, rall, rmax, rmin, rsum
 from torch_rlmpc.qp.xp import NP
 
 
@@ -54,17 +54,25 @@ class HostSolution:
 def normalise(qp: SmallQP, mask: np.ndarray, score: Optional[np.ndarray] = None) -> np.ndarray:
     """:func:`torch_rlmpc.qp.kkt.normalise` (without the half mode): ``(n, m)`` bool."""
     if score is None and qp.n == 1 and qp.param is not None:
-        # a warm start of one QP: the result depends on the mask and the signs of the constant rows only
-        cr = qp.const_rows[0]
-        key = mask.tobytes() + (qp.hu[0][cr] < 0).tobytes() + (qp.hl[0][cr] < 0).tobytes()
-        out = qp.param.norm.get(key)
-        if out is None:
-            out = masks.normalise(qp, mask)
-            if len(qp.param.norm) >= MASK_CACHE:
-                qp.param.norm.pop(next(iter(qp.param.norm)))
-            qp.param.norm[key] = out
-        return out
+        one_rhs(qp)
+        return normalise_one(qp, mask)[0]
     return masks.normalise(qp, mask, score)
+
+
+def normalise_one(qp: SmallQP, mask: np.ndarray) -> Tuple[np.ndarray, bytes]:
+    """:func:`normalise` of a warm start ``mask (1, m)`` of one QP of a cached theta (``qp.dh`` made):
+    ``(mask (1, m), its bytes)`` (the key of its factorisation, :func:`solve_one`). The result depends
+    on the mask and the signs of the constant rows only: it is kept by those."""
+    p = qp.param
+    key = mask.tobytes() + (qp.dh[p.cr_h] < 0).tobytes()
+    out = p.norm.get(key)
+    if out is None:
+        out = masks.normalise(qp, mask)
+        out = (out, out.tobytes())
+        if len(p.norm) >= MASK_CACHE:
+            p.norm.pop(next(iter(p.norm)))
+        p.norm[key] = out
+    return out
 
 
 def solve_on(qp: SmallQP, mask: np.ndarray):
@@ -150,10 +158,12 @@ class _Operator:
     lam0: np.ndarray        # (m,) the duals' constant part (w on free rows' nn, on equality rows' nn, on penalty rows)
 
 
-def _operator(p: "Param", mask: np.ndarray) -> Optional[_Operator]:
-    """The factorised system of active set ``mask (m,)`` for the theta of ``p`` (cached); None where a
-    factorisation fails (a degenerate set: the vectorised :func:`solve_on` regularises it)."""
-    key = mask.tobytes()
+def _operator(p: "Param", mask: np.ndarray, key: Optional[bytes] = None) -> Optional[_Operator]:
+    """The factorised system of active set ``mask (m,)`` (``key``: its bytes, if known) for the theta of
+    ``p`` (cached); None where a factorisation fails (a degenerate set: the vectorised :func:`solve_on`
+    regularises it)."""
+    if key is None:
+        key = mask.tobytes()
     op = p.ops.get(key, False)
     if op is not False:
         return op
@@ -204,24 +214,51 @@ def _solve_cached(qp: SmallQP, mask: np.ndarray):
     op = _operator(qp.param, mask[0])
     if op is None:
         return None
+    one_rhs(qp)
+    z, lam, well = _on_operator(qp, op)
+    n_u = qp.k.n_u
+    return z[:n_u][None], z[n_u:][None], lam[None], np.array([well])
+
+
+def solve_one(qp: SmallQP, mask: np.ndarray, key: Optional[bytes] = None) -> Tuple[np.ndarray, np.ndarray, bool]:
+    """:func:`solve_on` of one QP of a cached theta (``qp.dh`` made) on ``mask (m,)`` (``key``: its bytes),
+    on 1-D arrays: ``(z (n_u + m2,) = [u, sigma], lam (m,), well)``."""
+    op = _operator(qp.param, mask, key)
+    if op is None:                  # (a degenerate set: the vectorised form regularises it)
+        u, sigma, lam, well = solve_on(qp, mask[None])
+        return np.concatenate([u[0], sigma[0]]), lam[0], bool(well[0])
+    return _on_operator(qp, op)
+
+
+def _on_operator(qp: SmallQP, op: _Operator) -> Tuple[np.ndarray, np.ndarray, bool]:
+    """The exact solution of one QP (``qp.dh`` made) by a cached factorisation ``op``: ``(z, lam, well)``
+    as :func:`solve_one`."""
     k = qp.k
-    h_ul = np.concatenate([qp.hu[0], qp.hl[0]])
-    q = qp.q[0]
+    n_u = k.n_u
+    dh = qp.dh
+    h_ul = dh[n_u + k.m2:]                              # [hu, hl, ...]: where s_pos and p_pos index
+    q = dh[:n_u]
     if op.p_idx.size:
         hr_p = h_ul[op.p_pos]
         q = q + op.rpp @ (op.w_p - k.rho * hr_p)
-    y0 = _potrs(op.LH, -q)
+    y0 = lapack.dpotrs(op.LH, -q, lower=1)[0] if n_u else -q   # (no free inputs: Q(s, a) at horizon 1)
     ns = op.s_idx.size
+    z = np.zeros(n_u + k.m2)                            # [u, sigma]
     if op.LS is not None:
-        d = op.d0.copy()
-        d[:ns] = h_ul[op.s_pos]
-        mu_c = _potrs(op.LS, op.C @ y0 - d)
-        u = y0 - op.W @ mu_c
+        if not op.b_idx.size:
+            d = h_ul[op.s_pos]
+        elif ns:
+            d = op.d0.copy()
+            d[:ns] = h_ul[op.s_pos]
+        else:
+            d = op.d0
+        mu_c = lapack.dpotrs(op.LS, op.C @ y0 - d, lower=1)[0]
+        z[:n_u] = y0 - op.W @ mu_c
     else:
         mu_c = op.d0
-        u = y0
+        z[:n_u] = y0
+    u = z[:n_u]
     lam = op.lam0.copy()
-    sigma = np.zeros(k.m2)
     if ns:
         lam[op.pos_side] = mu_c[:ns]
         lam[op.pos_nn] -= mu_c[:ns]
@@ -229,16 +266,9 @@ def _solve_cached(qp: SmallQP, mask: np.ndarray):
         lam[op.pos_b] = mu_c[ns:]
     if op.p_idx.size:
         sp = op.r[op.p_idx] @ u - hr_p
-        sigma[op.p_idx] = sp
+        z[n_u + op.p_idx] = sp
         lam[op.pos_pen] += k.rho * sp
-    return u[None], sigma[None], lam[None], np.array([op.well and bool(rall(np.isfinite(u)))])
-
-
-def _potrs(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    if b.shape[0] == 0:
-        return b.copy()             # no free inputs (Q(s, a) at horizon 1): the reduced system is empty
-    x, _ = lapack.dpotrs(L, b, lower=1)
-    return x
+    return z, lam, op.well and bool(rall(np.isfinite(u)))
 
 
 def all_true(b: np.ndarray) -> bool:
@@ -247,33 +277,36 @@ def all_true(b: np.ndarray) -> bool:
 
 
 def residual(qp: SmallQP, u, s, lam):
-    """:func:`torch_rlmpc.qp.residuals.relative_parts` (one QP of a cached theta: :func:`_one_residual`):
+    """:func:`torch_rlmpc.qp.residuals.relative_parts` (one QP of a cached theta: :func:`residual_one`):
     ``(res (n,), numerator (n,), slack (n, m))`` of ``u (n, n_u)``, ``s (n, m2)``, ``lam (n, m)``."""
     if qp.n == 1 and qp.param is not None:
-        res, num, slack = _one_residual(qp, u[0], s[0], lam[0])
+        one_rhs(qp)
+        res, num, slack = residual_one(qp, np.concatenate([u[0], s[0]]), lam[0])
         return np.array([res]), np.array([num]), slack[None]
     return relative_parts(qp, u, s, lam)
 
 
-def _one_residual(qp: SmallQP, u, sigma, lam):
-    """:func:`torch_rlmpc.qp.residuals.relative_parts` of one QP of a cached theta, on 1-D arrays and the
-    dense form (the same terms; 68 vs 160 us per call measured on a loaded machine, the single QP's
-    hot loop): ``(res, numerator, slack (m,))`` as floats and an array."""
+def residual_one(qp: SmallQP, z, lam):
+    """:func:`torch_rlmpc.qp.residuals.relative_parts` of one QP of a cached theta (``qp.dh`` made), on
+    ``z (n_u + m2,) = [u, sigma]``, ``lam (m,)`` and the dense form (the same terms; 68 vs 160 us per
+    call measured on a loaded machine, the single QP's hot loop): ``(res, numerator, slack (m,))`` as
+    floats and an array."""
     k = qp.k
     p = qp.param
     Hd, Gd = p.dense if p.dense is not None else dense_of(p)
-    z = np.concatenate([u, sigma])
-    qd = np.concatenate([qp.q[0], k.w])
+    dh = qp.dh
+    nz = k.n_u + k.m2
+    qd, h = dh[:nz], dh[nz:]                # [q, w] and qp.h()[0]
     r = Hd @ z + qd + lam @ Gd
-    h = np.concatenate([qp.hu[0], qp.hl[0], k.hconst])      # qp.h()[0], in one call
     slack = h - Gd @ z
     num = max(float(rmax(np.abs(r))) if r.size else 0.0, -float(rmin(slack)), -float(rmin(lam)),
               abs(float(lam @ slack)), 0.0)
     if not k.all_valid:                     # a dual on an absent row (Gd's zero rows) is an error
         num = max(num, float(rmax(np.abs(lam[~k.valid]))))
-    scale = 1.0 + max(float(rmax(np.abs(qd))) if qd.size else 0.0, 0.0) + float(rmax(np.abs(h))) \
-        + float(rmax(np.abs(lam)))
-    res = num / scale
+    s0 = qp.scale0
+    if s0 is None:                          # 1 + max|qd| + max|h| (the same sums in the same order)
+        s0 = qp.scale0 = 1.0 + (float(rmax(np.abs(qd))) if qd.size else 0.0) + float(rmax(np.abs(h)))
+    res = num / (s0 + float(rmax(np.abs(lam))))
     if not math.isfinite(res):
         return float("inf"), float("inf"), slack
     return res, num, slack

@@ -117,6 +117,11 @@ class SmallQP:
     theta: np.ndarray       # (n1, p)
     action: Optional[np.ndarray]
     param: Optional["Param"] = None   # the shared theta's cache, when built from it
+    # a single QP's dense linear term and right-hand side, ``(n_u + m2 + m,)``: ``[q, w, hu, hl, hconst]``
+    # (the dense residual's ``[qd, h]``; :func:`one_rhs`), and ``1 + max|qd| + max|h|`` (its scale's
+    # fixed part), made once per QP rather than at every exact solve and residual
+    dh: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+    scale0: Optional[float] = field(default=None, repr=False, compare=False)
     n: int = field(init=False, repr=False, compare=False)   # the batch, q.shape[0]
 
     def __post_init__(self):
@@ -146,6 +151,14 @@ class SmallQP:
 
     def GT_times(self, lam: np.ndarray):
         return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
+
+
+def one_rhs(qp: SmallQP) -> np.ndarray:
+    """``qp.dh`` of a single QP ``(n_u + m2 + m,)``: ``[q, w, hu, hl, hconst]``, made when first asked for."""
+    if qp.dh is None:
+        k = qp.k
+        qp.dh = np.concatenate([qp.q[0], k.w, qp.hu[0], qp.hl[0], k.hconst])
+    return qp.dh
 
 
 def power_maps(A: np.ndarray, Bm: np.ndarray, bvec: np.ndarray, state: np.ndarray, action: Optional[np.ndarray],
@@ -216,6 +229,7 @@ class Param:
     norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs
     dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
     cr: Optional[np.ndarray] = None   # indices of the constant state rows
+    cr_h: Optional[np.ndarray] = None   # ... of their hu, then hl, entries in a single QP's ``dh``
 
 
 def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param:
@@ -245,7 +259,9 @@ def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param
     if fixed:
         Kq[nx:, nx:] += k.Rc
     c1 = qb.const[1:] - qb.const[0]                                     # const(e_j) - k0 = kl_j + K_jj
-    p = Param(cr=np.flatnonzero(qb.const_rows[0]), qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
+    cr = np.flatnonzero(qb.const_rows[0])
+    nz = k.n_u + k.m2
+    p = Param(cr=cr, cr_h=np.concatenate([nz + cr, nz + k.m2 + cr]), qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
                Kq=Kq, kl=c1 - np.diagonal(Kq), declined=False, ops={})
     try:
         check_data(qp0)
@@ -263,9 +279,12 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
     e = state if action is None else np.concatenate([state, action], -1)
     n = e.shape[0]
     const = q0.const + e @ p.kl + rsum((e @ p.Kq) * e, -1)
-    return SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
-               c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
-               const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
+    qp = SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
+                 c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
+                 const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
+    if n == 1:
+        one_rhs(qp)                 # (read by every exact solve and residual of the one QP)
+    return qp
 
 
 def check_data(qp: SmallQP) -> None:

@@ -151,10 +151,12 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     ``FAST_ACCEPT * accept_tol`` (:func:`~torch_rlmpc.qp.tolerances.fast_accepts`). ``fallback``: the solution reports a ``fallback (n,)`` mask, as
     :func:`solve_active`'s does."""
     n = qp.n
-    mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
     tries = int(max_iter)
     if use_daqp and tries > SMALL_TRIES:
         tries = SMALL_TRIES
+    if n == 1 and tries <= 1 and use_daqp and qp.param is not None and qp.dh is not None:
+        return _solve_one(qp, warm_start, tol, accept_tol, fallback)
+    mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
     pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
     idx = None
     sub = qp
@@ -195,6 +197,30 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
         return None                # the scaled check decides this one (torch path)
     return HostSolution(u=u, sigma=s, lam=lam, mask=mask, residual=res, bound=num, iterations=iters, slack=slack,
                         fallback=fallback)
+
+
+def _solve_one(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float,
+               fallback: bool) -> Optional[HostSolution]:
+    """:func:`solve_active_host` of one QP of a cached theta with DAQP and one try: the same steps (the
+    warm start ``(1, m)`` or None, then DAQP's set) on 1-D arrays and floats
+    (:func:`~torch_rlmpc.qp.small_kkt.solve_one`, :func:`~torch_rlmpc.qp.small_kkt.residual_one`)."""
+    mask, key = host.normalise_one(qp, np.zeros((1, qp.k.m), dtype=bool) if warm_start is None else warm_start)
+    z, lam, well = host.solve_one(qp, mask[0], key)
+    res, num, slack = host.residual_one(qp, z, lam)
+    if not (well and res <= tol):
+        guess, found = daqp_active_sets_host(qp)
+        if not found[0]:
+            return None
+        mask, key = host.normalise_one(qp, guess)
+        z, lam, well = host.solve_one(qp, mask[0], key)
+        res, num, slack = host.residual_one(qp, z, lam)
+        if not (well and res <= tol):
+            return None
+    if not fast_accepts(num, accept_tol):
+        return None                # the scaled check decides this one (torch path)
+    n_u = qp.k.n_u
+    return HostSolution(u=z[:n_u][None], sigma=z[n_u:][None], lam=lam[None], mask=mask, residual=np.array([res]),
+                        bound=np.array([num]), iterations=1, slack=slack[None], fallback=fallback)
 
 
 def _gathered(pieces, n: int):
