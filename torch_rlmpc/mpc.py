@@ -237,7 +237,8 @@ class ParametricMPC(nn.Module):
 
     def _inputs(self, state, action, theta=None, call: str = "forward"):
         """Check ``state (B, nx)`` and ``action (B, nu)`` or None (within the input bounds), refuse vmap
-        and pass the memory gate; returns them in the module's dtype and device."""
+        and pass the memory gate; returns ``(state, action, transformed)``: them in the module's dtype
+        and device, and whether a ``torch.func`` transform is active."""
         pb = self.problem
         transformed = transform_active()
         if transformed:
@@ -256,7 +257,7 @@ class ParametricMPC(nn.Module):
             if bool(((action < lo - 1e-12) | (action > hi + 1e-12)).any()):     # (comparisons record no graph)
                 raise ValueError(f"action must lie within the hard input bounds [{list(pb.u_lower)}, {list(pb.u_upper)}]")
         self._check_memory(state.shape[0])
-        return state, action
+        return state, action, transformed
 
     def _check_memory(self, n: int) -> None:
         """:func:`~torch_rlmpc.validation.check_solve_memory` of a batch of ``n`` on this backend, run again
@@ -299,7 +300,7 @@ class ParametricMPC(nn.Module):
         Returns:
             :class:`~torch_rlmpc.solve.MPCResult`; ``value`` is V(s) or Q(s, a), ``action`` pi(s) for V.
         """
-        state, action = self._inputs(state, action, theta)
+        state, action, transformed = self._inputs(state, action, theta)
         n = state.shape[0]
         warm_start = self._warm(warm_start, n, action is not None)
         if theta is None:
@@ -307,7 +308,8 @@ class ParametricMPC(nn.Module):
             th = th if n == 1 else th.expand(n, -1)
         else:
             th = self._theta(theta, n)
-        res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start)
+        res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start,
+                        transformed=transformed, warm_checked=True)
         if self.on_failure != "flag":
             self._report(res.status, res.reason, res.residual)
         return res
@@ -367,7 +369,7 @@ class ParametricMPC(nn.Module):
         Returns:
             ``(values (B,), J (B, p), result)``; rows of samples that are not OK are NaN in J.
         """
-        state, action = self._inputs(state, action, theta, "jacobian")
+        state, action, _ = self._inputs(state, action, theta, "jacobian")
         n = state.shape[0]
         warm_start = self._warm(warm_start, n, action is not None)
         th = self.theta().detach().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)

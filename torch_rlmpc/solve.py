@@ -76,6 +76,11 @@ def _t(a: np.ndarray, n: Optional[int] = None) -> Tensor:
     return t.expand(n, *t.shape[1:]) if (n is not None and t.shape[0] != n) else t
 
 
+def _ts(*arrays):
+    """:func:`_t` of each array (no expansion), in one call: a list of tensors."""
+    return [torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a)) for a in arrays]
+
+
 def _theta_tensors(qp: SmallQP, n: int):
     """``H, T, Tfull`` as tensors of batch n (a shared theta's made once)."""
     p = qp.param
@@ -99,13 +104,12 @@ def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype) -> LazyResul
     lam = small.canonical_duals(qp, sol.lam)
     active = active_rows(qp, lam, slack)
     value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
-    inputs = _t(inputs_of(u, qp.action, k.nu))
-    value_t, res_t = _t(value), _t(sol.residual)
+    inputs, value_t, res_t, active_t = _ts(inputs_of(u, qp.action, k.nu), value, sol.residual, active)
     if dtype != torch.float64:
         inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
     zeros_i = torch.zeros(n, dtype=torch.int64)
     return LazyResult(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
-                      reason=zeros_i, active_cache=_t(active), make=_lazy_parts,
+                      reason=zeros_i, active_cache=active_t, make=_lazy_parts,
                       args=(qp, u, sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback, dtype))
 
 
@@ -173,7 +177,8 @@ def build_checked(theta: Tensor, state: Tensor, action: Optional[Tensor], proble
 
 def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem,
               backend: Union[str, Backend] = "active", differentiate: str = "polish",
-              warm_start: Optional[Tensor] = None, small_batch: Optional[bool] = None) -> MPCResult:
+              warm_start: Optional[Tensor] = None, small_batch: Optional[bool] = None, *,
+              transformed: Optional[bool] = None, warm_checked: bool = False) -> MPCResult:
     """Solve a batch of MPCs (no input validation: see :class:`~torch_rlmpc.mpc.ParametricMPC`).
 
     Args:
@@ -187,6 +192,8 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
             backend that declares ``small_batch``, is solved in numpy and DAQP
             (:mod:`torch_rlmpc.qp.small`; the same results), the rest in batched torch; False forces
             the torch path, True the small path wherever it is allowed (still no autograd).
+        transformed: whether a ``torch.func`` transform is active, when the caller knows (None: asked
+            where needed); warm_checked: the warm start's shape is checked already (by the module).
     Returns:
         :class:`MPCResult` (in theta's dtype), differentiable (through the solution of its OK samples)
         when autograd is enabled and an input requires grad. A non-PSD S or a Hessian that is not
@@ -199,7 +206,7 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
     if small.routes_small(theta.shape[0], theta.device, be, problem, needs_grad, small_batch):
         if out_dtype != COMPUTE_DTYPE:
             compute_dtype(out_dtype)                  # (refuses half precision)
-        res = solve_small(theta, state, action, problem, be, warm_start)
+        res = solve_small(theta, state, action, problem, be, warm_start, transformed, warm_checked)
         if res is not None:
             return res
     qp, reason, _, _, _ = build_checked(theta, state, action, problem, needs_grad)
@@ -209,7 +216,7 @@ def solve_mpc(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: L
 
 
 def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
-                warm_start: Optional[Tensor] = None):
+                warm_start: Optional[Tensor] = None, transformed: Optional[bool] = None, warm_checked: bool = False):
     """The small-batch path of :func:`torch_rlmpc.solve.solve_mpc` (same arguments, no autograd).
 
     Args:
@@ -218,5 +225,5 @@ def solve_small(theta: Tensor, state: Tensor, action: Optional[Tensor], problem:
         :class:`~torch_rlmpc.result.LazyResult` (every sample OK, float64 tensors, or theta's
         dtype), or None when the batch needs the torch path (see :mod:`torch_rlmpc.qp.small`).
     """
-    out = small.solve_host(theta, state, action, problem, backend, warm_start)
+    out = small.solve_host(theta, state, action, problem, backend, warm_start, transformed, warm_checked)
     return None if out is None else host_result(*out, theta.dtype)

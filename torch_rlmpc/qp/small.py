@@ -88,9 +88,9 @@ def routes_small(n: int, device, backend, problem: LinearMPCProblem, needs_grad:
 
 def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
     """:func:`torch_rlmpc.qp.kkt.canonical_duals` (:func:`~torch_rlmpc.qp.masks.canonical_lam`) in numpy."""
-    if qp.n == 1 and qp.param is not None:
-        cr = qp.param.cr                   # one QP of a cached theta: its constant rows are known
-        if not rany(np.abs(qp.hu[0, cr]) <= BOUND_TOL) and not rany(np.abs(qp.hl[0, cr]) <= BOUND_TOL):
+    if qp.dh is not None and qp.param is not None:
+        # one QP of a cached theta: its constant rows' hu and hl are known in its dh
+        if not rany(np.abs(qp.dh[qp.param.cr_h]) <= BOUND_TOL):
             return lam
     return canonical_lam(qp, lam, BOUND_TOL)
 
@@ -134,11 +134,13 @@ def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor], transf
             None if action is None else as_numpy(action, transformed))
 
 
-def _warm(warm_start, n: int, m: int, backend, transformed: bool) -> Optional[np.ndarray]:
-    """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None)."""
+def _warm(warm_start, n: int, m: int, backend, transformed: bool, checked: bool = False) -> Optional[np.ndarray]:
+    """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None);
+    ``checked``: its shape is checked already."""
     if warm_start is None or not backend.warm_start:
         return None
-    check_warm_start(n, m, warm_start)
+    if not checked:
+        check_warm_start(n, m, warm_start)
     if transformed:
         return np.ascontiguousarray(numpy_of(warm_start), dtype=bool)
     w = warm_start.detach() if warm_start.requires_grad else warm_start
@@ -168,14 +170,18 @@ def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Lin
 
 
 def solve_host(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
-               warm_start: Optional[Tensor] = None) -> Optional[Tuple[SmallQP, HostSolution]]:
+               warm_start: Optional[Tensor] = None, transformed: Optional[bool] = None,
+               warm_checked: bool = False) -> Optional[Tuple[SmallQP, HostSolution]]:
     """The batch built on the host and solved by the backend's host entry (``backend.solve_host``):
     ``(SmallQP, HostSolution)``, or None where the batch is declined (by the build or by the backend).
-    ``theta (n, p)``, ``state (n, nx)``, ``action (n, nu)`` or None, ``warm_start (n, m)`` bool or None."""
-    transformed = transform_active()
+    ``theta (n, p)``, ``state (n, nx)``, ``action (n, nu)`` or None, ``warm_start (n, m)`` bool or None;
+    ``transformed``: whether a ``torch.func`` transform is active, when the caller knows (None: asked
+    here); ``warm_checked``: the warm start's shape is checked already."""
+    if transformed is None:
+        transformed = transform_active()
     try:
         qp = host_qp(theta, state, action, problem, transformed)
     except Decline:
         return None
-    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend, transformed))
+    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend, transformed, warm_checked))
     return None if sol is None else (qp, sol)
