@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torch_rlmpc.solvers.daqp_backend import daqp_active_sets, daqp_active_sets_host
+from torch_rlmpc.solvers.daqp_backend import daqp_active_set_host, daqp_active_sets, daqp_active_sets_host
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
                                 solve_reduced, status_of)
@@ -208,10 +208,10 @@ def _solve_one(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept
     z, lam, well = host.solve_one(qp, mask[0], key)
     res, num, slack = host.residual_one(qp, z, lam)
     if not (well and res <= tol):
-        guess, found = daqp_active_sets_host(qp)
-        if not found[0]:
+        guess = daqp_active_set_host(qp)
+        if guess is None:
             return None
-        mask, key = host.normalise_one(qp, guess)
+        mask, key = host.normalise_one(qp, guess[None])
         z, lam, well = host.solve_one(qp, mask[0], key)
         res, num, slack = host.residual_one(qp, z, lam)
         if not (well and res <= tol):

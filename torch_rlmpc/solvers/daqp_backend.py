@@ -12,7 +12,7 @@ degenerate QPs) differ between them; both end in the same exact solve and the sa
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -84,31 +84,42 @@ def _daqp_dense(qp: SmallQP, i: int):
 
 
 def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
-    """DAQP's active sets, one QP at a time, cold (measured: DAQP warm-started from the failed guess
-    was slower, 346-366 vs 268-296 us per QP): ``(mask (n, m), found (n,))``. The rows whose dual
-    exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's point)."""
+    """DAQP's active sets, one QP at a time (:func:`daqp_active_set_host`): ``(mask (n, m), found (n,))``."""
+    mask = np.zeros((qp.n, qp.k.m), dtype=bool)
+    found = np.zeros(qp.n, dtype=bool)
+    rows = _daqp_rows(qp.k)
+    for i in range(qp.n):
+        mi = daqp_active_set_host(qp, i, rows)
+        if mi is not None:
+            mask[i], found[i] = mi, True
+    return mask, found
+
+
+def daqp_active_set_host(qp: SmallQP, i: int = 0, rows: Optional[tuple] = None) -> Optional[np.ndarray]:
+    """DAQP's active set of QP ``i``, cold (measured: DAQP warm-started from the failed guess was
+    slower, 346-366 vs 268-296 us per QP): ``mask (m,)``, or None where DAQP finds none. The rows whose
+    dual exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's
+    point). A single QP's ``dh`` (:func:`~torch_rlmpc.qp.small_qp.one_rhs`) gives its ``[q, w]`` and
+    ``h`` where made (DAQP leaves its inputs as they are). ``rows``: :func:`_daqp_rows` of the kind, if known."""
     import daqp
     k = qp.k
-    n = qp.n
-    vu, vl = k.has_up, k.has_lo
-    src, sgn, upper0, _ = _daqp_rows(k)
-    mask = np.zeros((n, k.m), dtype=bool)
-    found = np.zeros(n, dtype=bool)
-    Gd = dense_of(qp.param)[1] if qp.param is not None else None      # G z in one product (absent rows 0)
-    for i in range(n):
-        Hd, Ad, lower = _daqp_dense(qp, i)
-        upper = np.concatenate([upper0, qp.hu[i][vu], qp.hl[i][vl]])
-        qd = np.concatenate([qp.q[i], k.w])
-        x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
-        if exitflag < 1 or x is None:
-            continue
-        full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
-        Gz = Gd @ x if Gd is not None else rows_times(qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u],
-                                                       x[None, k.n_u:])[0]
-        slack = np.concatenate([qp.hu[i], qp.hl[i], k.hconst]) - Gz
-        mask[i] = active_rows(qp, full, slack)
-        found[i] = True
-    return mask, found
+    nz = k.n_u + k.m2
+    src, sgn, upper0, _ = _daqp_rows(k) if rows is None else rows
+    Hd, Ad, lower = _daqp_dense(qp, i)
+    dh = qp.dh
+    upper = np.concatenate([upper0, qp.hu[i][k.has_up], qp.hl[i][k.has_lo]])
+    qd = dh[:nz] if dh is not None else np.concatenate([qp.q[i], k.w])
+    x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
+    if exitflag < 1 or x is None:
+        return None
+    full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
+    p = qp.param
+    if p is not None:                                                # G z in one product (absent rows 0)
+        Gz = (p.dense if p.dense is not None else dense_of(p))[1] @ x
+    else:
+        Gz = rows_times(qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u], x[None, k.n_u:])[0]
+    h = dh[nz:] if dh is not None else np.concatenate([qp.hu[i], qp.hl[i], k.hconst])
+    return active_rows(qp, full, h - Gz)
 
 
 def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
