@@ -206,10 +206,13 @@ def test_the_one_qp_host_route_is_the_general_loop_bit_for_bit(monkeypatch, dege
     """One QP of a cached theta takes solve_active_host's own route (1-D arrays, floats): the same
     HostSolution, bit for bit, as the general loop over batches, from cold, wrong and right warm starts
     (the DAQP step included), and on the vectorised solve where no cached factorisation is taken."""
-    from torch_rlmpc.qp import small, small_kkt
+    from torch_rlmpc.qp import small
     from torch_rlmpc.solvers.active_set import solve_active_host
-    if degenerate:
-        monkeypatch.setattr(small_kkt, "_operator", lambda p, mask, key=None: None)
+
+    class Degenerate(dict):                 # every set's factorisation "failed": the vectorised solve
+        def get(self, key, default=None):
+            return None
+
     be = ActiveSetBackend()
     th = scenario_theta("poor")[None]
     s = torch.cat([random_states(6, seed=4), torch.tensor([[0.0, 0.0], [4.0, -4.0], [0.0, 1.1]],
@@ -223,8 +226,10 @@ def test_the_one_qp_host_route_is_the_general_loop_bit_for_bit(monkeypatch, dege
                 if isinstance(warm, str):
                     warm = right
                 w = None if warm is None else warm.numpy()
-                got = solve_active_host(small.host_qp(th, s[i:i + 1], a, PROBLEM), w, be.tol, be.accept_tol,
-                                        be.max_iter, be.c, be.use_daqp)
+                qp = small.host_qp(th, s[i:i + 1], a, PROBLEM)
+                if degenerate:
+                    monkeypatch.setattr(qp.param, "ops", Degenerate())
+                got = solve_active_host(qp, w, be.tol, be.accept_tol, be.max_iter, be.c, be.use_daqp)
                 qp = small.host_qp(th, s[i:i + 1], a, PROBLEM)
                 qp.dh = None                             # (the general loop)
                 ref = solve_active_host(qp, w, be.tol, be.accept_tol, be.max_iter, be.c, be.use_daqp)

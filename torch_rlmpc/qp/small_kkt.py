@@ -211,28 +211,23 @@ def _operator(p: "Param", mask: np.ndarray, key: Optional[bytes] = None) -> Opti
 
 def _solve_cached(qp: SmallQP, mask: np.ndarray):
     """:func:`solve_on` for one QP of a cached theta, by its cached factorisation; None if there is none."""
-    op = _operator(qp.param, mask[0])
-    if op is None:
+    if _operator(qp.param, mask[0]) is None:
         return None
     one_rhs(qp)
-    z, lam, well = _on_operator(qp, op)
+    z, lam, well = solve_one(qp, mask[0])           # (its factorisation found again)
     n_u = qp.k.n_u
     return z[:n_u][None], z[n_u:][None], lam[None], np.array([well])
 
 
 def solve_one(qp: SmallQP, mask: np.ndarray, key: Optional[bytes] = None) -> Tuple[np.ndarray, np.ndarray, bool]:
     """:func:`solve_on` of one QP of a cached theta (``qp.dh`` made) on ``mask (m,)`` (``key``: its bytes),
-    on 1-D arrays: ``(z (n_u + m2,) = [u, sigma], lam (m,), well)``."""
-    op = _operator(qp.param, mask, key)
+    on 1-D arrays, by the factorisation cached for the set: ``(z (n_u + m2,) = [u, sigma], lam (m,), well)``."""
+    op = qp.param.ops.get(key, False) if key is not None else False       # (_operator's lookup, inline)
+    if op is False:
+        op = _operator(qp.param, mask, key)
     if op is None:                  # (a degenerate set: the vectorised form regularises it)
         u, sigma, lam, well = solve_on(qp, mask[None])
         return np.concatenate([u[0], sigma[0]]), lam[0], bool(well[0])
-    return _on_operator(qp, op)
-
-
-def _on_operator(qp: SmallQP, op: _Operator) -> Tuple[np.ndarray, np.ndarray, bool]:
-    """The exact solution of one QP (``qp.dh`` made) by a cached factorisation ``op``: ``(z, lam, well)``
-    as :func:`solve_one`."""
     k = qp.k
     n_u = k.n_u
     dh = qp.dh

@@ -230,6 +230,7 @@ class Param:
     dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
     cr: Optional[np.ndarray] = None   # indices of the constant state rows
     cr_h: Optional[np.ndarray] = None   # ... of their hu, then hl, entries in a single QP's ``dh``
+    c0: Optional[np.ndarray] = None     # (1, (N+1) nx) qp0.c, flat
 
 
 def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param:
@@ -261,7 +262,7 @@ def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param
     c1 = qb.const[1:] - qb.const[0]                                     # const(e_j) - k0 = kl_j + K_jj
     cr = np.flatnonzero(qb.const_rows[0])
     nz = k.n_u + k.m2
-    p = Param(cr=cr, cr_h=np.concatenate([nz + cr, nz + k.m2 + cr]), qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
+    p = Param(cr=cr, cr_h=np.concatenate([nz + cr, nz + k.m2 + cr]), c0=flat_c[:1], qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
                Kq=Kq, kl=c1 - np.diagonal(Kq), declined=False, ops={})
     try:
         check_data(qp0)
@@ -280,7 +281,7 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
     n = e.shape[0]
     const = q0.const + e @ p.kl + rsum((e @ p.Kq) * e, -1)
     qp = SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
-                 c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
+                 c=(p.c0 + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
                  const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
     if n == 1:
         one_rhs(qp)                 # (read by every exact solve and residual of the one QP)
