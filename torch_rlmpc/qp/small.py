@@ -124,16 +124,6 @@ def as_numpy(t: Tensor, transformed: Optional[bool] = None) -> np.ndarray:
     return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
-def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor], transformed: bool):
-    th = theta
-    if th.shape[0] > 1:
-        th = th.detach()
-        if th.stride(0) == 0 or bool((th == th[:1]).all()):
-            th = th[:1]
-    return (as_numpy(th, transformed), as_numpy(state, transformed),
-            None if action is None else as_numpy(action, transformed))
-
-
 def _warm(warm_start, n: int, m: int, backend, transformed: bool, checked: bool = False) -> Optional[np.ndarray]:
     """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None);
     ``checked``: its shape is checked already."""
@@ -154,7 +144,14 @@ def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Lin
     """The batch's numpy QPs (a shared theta's from its cache); raises :class:`Decline` where the
     data are not for this path. ``theta (n, p)`` or ``(1, p)``, ``state (n, nx)``, ``action (n, nu)``;
     ``transformed``: whether a ``torch.func`` transform is active (None: asked here)."""
-    th, s, a = _numpy_inputs(theta, state, action, transform_active() if transformed is None else transformed)
+    if transformed is None:
+        transformed = transform_active()
+    if theta.shape[0] > 1:                  # one theta shared by the batch: its (1, p)
+        theta = theta.detach()
+        if theta.stride(0) == 0 or bool((theta == theta[:1]).all()):
+            theta = theta[:1]
+    th, s = as_numpy(theta, transformed), as_numpy(state, transformed)
+    a = None if action is None else as_numpy(action, transformed)
     if th.shape[0] == 1:
         p = shared_param(th, problem, a is not None)
         if p.declined:
