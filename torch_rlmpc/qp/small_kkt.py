@@ -92,8 +92,9 @@ def solve_on(qp: SmallQP, mask: np.ndarray):
     order, valid, kmax = compact(sy.E)
     if kmax == 0:
         u = lu_solve(Hp, -qv[..., None])[..., 0]
-        mu = np.zeros_like(sy.E)
-        well = np.ones(n, dtype=bool)
+        mu = np.zeros(sy.E.shape, dtype=sy.E.dtype)        # (np.zeros_like and np.ones: Python frames)
+        well = np.zeros(n, dtype=bool)
+        well[:] = True
     else:
         Cc, dc = compacted(sy, order, valid)                         # (n, kmax, n_u), (n, kmax)
         Y = lu_solve(Hp, np.concatenate([-qv[..., None], Cc.transpose(0, 2, 1)], axis=-1))
@@ -267,8 +268,9 @@ def solve_one(qp: SmallQP, mask: np.ndarray, key: Optional[bytes] = None) -> Tup
 
 
 def all_true(b: np.ndarray) -> bool:
-    """``b.all()`` for a (n,) bool array, without numpy's reduction machinery for one QP (its hot loop)."""
-    return bool(b[0]) if b.shape[0] == 1 else bool(b.all())
+    """``b.all()`` for a (n,) bool array: one QP's element, else the reduction ``b.all()`` calls (not its
+    two Python frames)."""
+    return bool(b[0]) if b.shape[0] == 1 else bool(rall(b))
 
 
 def residual(qp: SmallQP, u, s, lam):

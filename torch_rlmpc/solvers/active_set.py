@@ -46,7 +46,7 @@ from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, r
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp import small_kkt as host
 from torch_rlmpc.qp.small_kkt import HostSolution
-from torch_rlmpc.qp.small_qp import SmallQP, select_qp
+from torch_rlmpc.qp.small_qp import SmallQP, rany, select_qp
 from torch_rlmpc.qp.tolerances import fast_accepts
 from torch_rlmpc.validation import check_warm_start
 
@@ -173,10 +173,10 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
             pieces.append((idx, (u, s, lam, mask, res, num, slack)))
             sub = None
             break
-        if passed.shape[0] > 1 and passed.any():      # (one QP that did not pass: none did)
+        if passed.shape[0] > 1 and rany(passed):      # (one QP that did not pass: none did)
             go = ~passed
             at = np.arange(n) if idx is None else idx
-            pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
+            pieces.append((at[passed], [p[passed] for p in (u, s, lam, mask, res, num, slack)]))
             sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
         if it + 1 < tries:
             mask = pdas_mask(sub, u, s, lam, c, slack)
