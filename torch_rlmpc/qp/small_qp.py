@@ -74,6 +74,7 @@ class Consts(QPConstants):
     tensors: tuple          # w, ub, lb as tensors
     has_up: np.ndarray      # (m2,) bool: valid[:m2], the present upper state rows
     has_lo: np.ndarray      # (m2,) bool: valid[m2:2 m2], the present lower state rows
+    s_checks: dict = field(default_factory=dict, repr=False, compare=False)   # S bytes -> s_psd's answer
 
 
 def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
@@ -317,7 +318,7 @@ def s_psd(S: np.ndarray, k: Consts) -> bool:
     :func:`~torch_rlmpc.qp.condensed.s_psd_matrix`'s Cholesky test. The answer of a single S is kept
     by its bytes (a function of its values alone: the SQP checks one theta's S at every iteration)."""
     key = S.tobytes() if S.shape[0] == 1 else None
-    store = k.__dict__.setdefault("_s_psd", {})
+    store = k.s_checks
     ok = store.get(key) if key is not None else None
     if ok is None:
         try:
