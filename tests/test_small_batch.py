@@ -481,3 +481,24 @@ def test_host_lapack_gufuncs_are_numpy_linalg_bit_for_bit():
         lu_solve(np.zeros((2, 3, 3)), B[:2, :3])
     with pytest.raises(np.linalg.LinAlgError):
         cholesky(-A)
+
+
+def test_check_data_with_its_theta_part_checked_keeps_the_per_qp_checks():
+    """check_data(theta_checked=True) leaves S to check_theta (which declines a non-PSD S) and still
+    declines a QP whose Hessian is not positive definite."""
+    from torch_rlmpc.qp.small_qp import Decline, build, check_data, check_theta
+    th = scenario_theta("nominal").clone()
+    S = PROBLEM.param_slices["S"]
+    bad_s = th.clone()
+    bad_s[S] = -bad_s[S]
+    s = random_states(2, 3).numpy()
+    qp = build(bad_s[None].numpy(), s, None, PROBLEM)
+    with pytest.raises(Decline):
+        check_theta(qp)
+    with pytest.raises(Decline):
+        check_data(qp)
+    check_data(build(th[None].numpy(), s, None, PROBLEM), theta_checked=True)
+    qp = build(th[None].numpy(), s, None, PROBLEM)
+    qp.H = -qp.H
+    with pytest.raises(Decline):
+        check_data(qp, theta_checked=True)

@@ -289,13 +289,15 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
     return qp
 
 
-def check_data(qp: SmallQP) -> None:
+def check_data(qp: SmallQP, theta_checked: bool = False) -> None:
     """Raise :class:`Decline` unless every QP is finite and convex with a well-conditioned Hessian
-    and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
+    and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons).
+    ``theta_checked``: :func:`check_theta` passed already for these QPs' theta (the SQP's QPs of one
+    solve share one: the per-QP checks alone remain)."""
     k = qp.k
     if not rall(data_finite(qp)):
         raise Decline
-    if not s_psd(qp.theta[:, k.slices["S"]], k):
+    if not theta_checked and not s_psd(qp.theta[:, k.slices["S"]], k):     # (check_theta, without its frame)
         raise Decline
     try:
         cholesky(qp.H)
@@ -307,6 +309,13 @@ def check_data(qp: SmallQP) -> None:
         y = lu_solve(qp.H, p[None, :, None])[..., 0]                 # (n1, n_u): H^-1 p, p broadcast
         if not rall(condition_ok(qp.H.diagonal(0, -2, -1), rsum(p * y, -1))):
             raise Decline
+
+
+def check_theta(qp: SmallQP) -> None:
+    """The part of :func:`check_data` that reads theta alone: raise :class:`Decline` unless every S
+    of ``qp.theta (n1, p)`` is PSD (:func:`s_psd`)."""
+    if not s_psd(qp.theta[:, qp.k.slices["S"]], qp.k):
+        raise Decline
 
 
 S_CACHE = 64
