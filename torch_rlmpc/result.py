@@ -78,8 +78,8 @@ class LazyResult(MPCResult):
     _LAZY = ("states", "slacks", "qp", "solution")
 
     def __init__(self, *, value, action, inputs, status, residual, reason, active_cache, make, args):
-        self.__dict__.update(value=value, action=action, inputs=inputs, status=status, residual=residual,
-                             reason=reason, active_cache=active_cache, _lazy=(make, args))
+        self.__dict__ = {"value": value, "action": action, "inputs": inputs, "status": status, "residual": residual,
+                         "reason": reason, "active_cache": active_cache, "_lazy": (make, args)}   # (no update call)
 
     def _fill(self):
         d = self.__dict__

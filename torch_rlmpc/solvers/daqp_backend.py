@@ -105,7 +105,8 @@ def daqp_active_set_host(qp: SmallQP, i: int = 0, rows: Optional[tuple] = None) 
     k = qp.k
     nz = k.n_u + k.m2
     src, sgn, upper0, _ = _daqp_rows(k) if rows is None else rows
-    Hd, Ad, lower = _daqp_dense(qp, i)
+    p = qp.param
+    Hd, Ad, lower = p.daqp if p is not None and p.daqp is not None else _daqp_dense(qp, i)   # (its cache, inline)
     dh = qp.dh
     upper = np.concatenate([upper0, qp.hu[i][k.has_up], qp.hl[i][k.has_lo]])
     qd = dh[:nz] if dh is not None else np.concatenate([qp.q[i], k.w])
@@ -113,7 +114,6 @@ def daqp_active_set_host(qp: SmallQP, i: int = 0, rows: Optional[tuple] = None) 
     if exitflag < 1 or x is None:
         return None
     full = np.maximum(sgn * np.asarray(info["lam"])[src], 0.0)      # the duals in the rows' order
-    p = qp.param
     if p is not None:                                                # G z in one product (absent rows 0)
         Gz = (p.dense if p.dense is not None else dense_of(p))[1] @ x
     else:
