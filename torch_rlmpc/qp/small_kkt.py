@@ -6,6 +6,11 @@ These are the host forms of :func:`torch_rlmpc.qp.kkt.solve_reduced` and
 where they can be; the cached factorisations of one theta's QP are the host's own). What iterates
 them is a solver's: the backends' host entries (``solve_host``, :mod:`torch_rlmpc.solvers`) return a
 :class:`HostSolution`.
+
+One QP of a cached theta (the controller in the loop) has its own forms on 1-D arrays and floats:
+:func:`normalise_one`, :func:`solve_one`, :func:`residual_one`, reading the QP's dense ``[q, w, h]``
+made once (``SmallQP.dh``); :func:`normalise`, :func:`solve_on` and :func:`residual` call them for
+such a QP in a batch of one.
 """
 from __future__ import annotations
 

@@ -29,7 +29,8 @@ and the residual (:func:`~torch_rlmpc.qp.residuals.relative_parts`), each writte
 namespace. Not shared yet: the loops' bookkeeping (the torch entry scatters into preallocated
 tensors and hands stragglers on to the interior point; the host entry collects pieces and declines),
 the factorisation (torch's batched solve against numpy's, plus the host's cached Cholesky factors of
-one theta's QP) and the host's one-QP residual on the dense form.
+one theta's QP) and the host's one-QP route (:func:`_solve_one`: 1-D arrays, the residual on the
+dense form).
 """
 from __future__ import annotations
 
