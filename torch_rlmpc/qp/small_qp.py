@@ -227,7 +227,7 @@ class Param:
     ops: dict               # active set (bytes) -> _Operator
     daqp: Optional[tuple] = None   # DAQP's form of the theta part (see _daqp_dense)
     tensors: Optional[tuple] = None   # H, T, Tfull as tensors (see _theta_tensors)
-    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs
+    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs: (mask, its bytes)
     dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
     cr: Optional[np.ndarray] = None   # indices of the constant state rows
     cr_h: Optional[np.ndarray] = None   # ... of their hu, then hl, entries in a single QP's ``dh``
