@@ -88,9 +88,9 @@ def routes_small(n: int, device, backend, problem: LinearMPCProblem, needs_grad:
 
 def canonical_duals(qp: SmallQP, lam: np.ndarray) -> np.ndarray:
     """:func:`torch_rlmpc.qp.kkt.canonical_duals` (:func:`~torch_rlmpc.qp.masks.canonical_lam`) in numpy."""
-    if qp.n == 1 and qp.param is not None:
-        cr = qp.param.cr                   # one QP of a cached theta: its constant rows are known
-        if not rany(np.abs(qp.hu[0, cr]) <= BOUND_TOL) and not rany(np.abs(qp.hl[0, cr]) <= BOUND_TOL):
+    if qp.dh is not None and qp.param is not None:
+        # one QP of a cached theta: its constant rows' hu and hl are known in its dh
+        if not rany(np.abs(qp.dh[qp.param.cr_h]) <= BOUND_TOL):
             return lam
     return canonical_lam(qp, lam, BOUND_TOL)
 
@@ -124,21 +124,13 @@ def as_numpy(t: Tensor, transformed: Optional[bool] = None) -> np.ndarray:
     return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
-def _numpy_inputs(theta: Tensor, state: Tensor, action: Optional[Tensor], transformed: bool):
-    th = theta
-    if th.shape[0] > 1:
-        th = th.detach()
-        if th.stride(0) == 0 or bool((th == th[:1]).all()):
-            th = th[:1]
-    return (as_numpy(th, transformed), as_numpy(state, transformed),
-            None if action is None else as_numpy(action, transformed))
-
-
-def _warm(warm_start, n: int, m: int, backend, transformed: bool) -> Optional[np.ndarray]:
-    """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None)."""
+def _warm(warm_start, n: int, m: int, backend, transformed: bool, checked: bool = False) -> Optional[np.ndarray]:
+    """The warm start ``(n, m)`` as a numpy bool array, for a backend that uses one (else None);
+    ``checked``: its shape is checked already."""
     if warm_start is None or not backend.warm_start:
         return None
-    check_warm_start(n, m, warm_start)
+    if not checked:
+        check_warm_start(n, m, warm_start)
     if transformed:
         return np.ascontiguousarray(numpy_of(warm_start), dtype=bool)
     w = warm_start.detach() if warm_start.requires_grad else warm_start
@@ -152,7 +144,14 @@ def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Lin
     """The batch's numpy QPs (a shared theta's from its cache); raises :class:`Decline` where the
     data are not for this path. ``theta (n, p)`` or ``(1, p)``, ``state (n, nx)``, ``action (n, nu)``;
     ``transformed``: whether a ``torch.func`` transform is active (None: asked here)."""
-    th, s, a = _numpy_inputs(theta, state, action, transform_active() if transformed is None else transformed)
+    if transformed is None:
+        transformed = transform_active()
+    if theta.shape[0] > 1:                  # one theta shared by the batch: its (1, p)
+        theta = theta.detach()
+        if theta.stride(0) == 0 or bool((theta == theta[:1]).all()):
+            theta = theta[:1]
+    th, s = as_numpy(theta, transformed), as_numpy(state, transformed)
+    a = None if action is None else as_numpy(action, transformed)
     if th.shape[0] == 1:
         p = shared_param(th, problem, a is not None)
         if p.declined:
@@ -168,14 +167,18 @@ def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Lin
 
 
 def solve_host(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: LinearMPCProblem, backend,
-               warm_start: Optional[Tensor] = None) -> Optional[Tuple[SmallQP, HostSolution]]:
+               warm_start: Optional[Tensor] = None, transformed: Optional[bool] = None,
+               warm_checked: bool = False) -> Optional[Tuple[SmallQP, HostSolution]]:
     """The batch built on the host and solved by the backend's host entry (``backend.solve_host``):
     ``(SmallQP, HostSolution)``, or None where the batch is declined (by the build or by the backend).
-    ``theta (n, p)``, ``state (n, nx)``, ``action (n, nu)`` or None, ``warm_start (n, m)`` bool or None."""
-    transformed = transform_active()
+    ``theta (n, p)``, ``state (n, nx)``, ``action (n, nu)`` or None, ``warm_start (n, m)`` bool or None;
+    ``transformed``: whether a ``torch.func`` transform is active, when the caller knows (None: asked
+    here); ``warm_checked``: the warm start's shape is checked already."""
+    if transformed is None:
+        transformed = transform_active()
     try:
         qp = host_qp(theta, state, action, problem, transformed)
     except Decline:
         return None
-    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend, transformed))
+    sol = backend.solve_host(qp, _warm(warm_start, qp.n, qp.k.m, backend, transformed, warm_checked))
     return None if sol is None else (qp, sol)

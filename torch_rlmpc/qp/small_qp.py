@@ -74,6 +74,7 @@ class Consts(QPConstants):
     tensors: tuple          # w, ub, lb as tensors
     has_up: np.ndarray      # (m2,) bool: valid[:m2], the present upper state rows
     has_lo: np.ndarray      # (m2,) bool: valid[m2:2 m2], the present lower state rows
+    s_checks: dict = field(default_factory=dict, repr=False, compare=False)   # S bytes -> s_psd's answer
 
 
 def consts(pb: LinearMPCProblem, fixed: bool) -> Consts:
@@ -117,6 +118,11 @@ class SmallQP:
     theta: np.ndarray       # (n1, p)
     action: Optional[np.ndarray]
     param: Optional["Param"] = None   # the shared theta's cache, when built from it
+    # a single QP's dense linear term and right-hand side, ``(n_u + m2 + m,)``: ``[q, w, hu, hl, hconst]``
+    # (the dense residual's ``[qd, h]``; :func:`one_rhs`), and ``1 + max|qd| + max|h|`` (its scale's
+    # fixed part), made once per QP rather than at every exact solve and residual
+    dh: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+    scale0: Optional[float] = field(default=None, repr=False, compare=False)
     n: int = field(init=False, repr=False, compare=False)   # the batch, q.shape[0]
 
     def __post_init__(self):
@@ -146,6 +152,14 @@ class SmallQP:
 
     def GT_times(self, lam: np.ndarray):
         return rows_transpose_times(self.T, lam, self.k.m2, self.k.n_u)
+
+
+def one_rhs(qp: SmallQP) -> np.ndarray:
+    """``qp.dh`` of a single QP ``(n_u + m2 + m,)``: ``[q, w, hu, hl, hconst]``, made when first asked for."""
+    if qp.dh is None:
+        k = qp.k
+        qp.dh = np.concatenate([qp.q[0], k.w, qp.hu[0], qp.hl[0], k.hconst])
+    return qp.dh
 
 
 def power_maps(A: np.ndarray, Bm: np.ndarray, bvec: np.ndarray, state: np.ndarray, action: Optional[np.ndarray],
@@ -213,9 +227,11 @@ class Param:
     ops: dict               # active set (bytes) -> _Operator
     daqp: Optional[tuple] = None   # DAQP's form of the theta part (see _daqp_dense)
     tensors: Optional[tuple] = None   # H, T, Tfull as tensors (see _theta_tensors)
-    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs
+    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs: (mask, its bytes)
     dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
     cr: Optional[np.ndarray] = None   # indices of the constant state rows
+    cr_h: Optional[np.ndarray] = None   # ... of their hu, then hl, entries in a single QP's ``dh``
+    c0: Optional[np.ndarray] = None     # (1, (N+1) nx) qp0.c, flat
 
 
 def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param:
@@ -245,7 +261,9 @@ def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param
     if fixed:
         Kq[nx:, nx:] += k.Rc
     c1 = qb.const[1:] - qb.const[0]                                     # const(e_j) - k0 = kl_j + K_jj
-    p = Param(cr=np.flatnonzero(qb.const_rows[0]), qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
+    cr = np.flatnonzero(qb.const_rows[0])
+    nz = k.n_u + k.m2
+    p = Param(cr=cr, cr_h=np.concatenate([nz + cr, nz + k.m2 + cr]), c0=flat_c[:1], qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
                Kq=Kq, kl=c1 - np.diagonal(Kq), declined=False, ops={})
     try:
         check_data(qp0)
@@ -263,18 +281,23 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
     e = state if action is None else np.concatenate([state, action], -1)
     n = e.shape[0]
     const = q0.const + e @ p.kl + rsum((e @ p.Kq) * e, -1)
-    return SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
-               c=(q0.c.reshape(1, -1) + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
-               const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
+    qp = SmallQP(H=q0.H, q=q0.q + e @ p.Qe, const=const, T=q0.T, hu=q0.hu + e @ p.Hue, hl=q0.hl + e @ p.Hle,
+                 c=(p.c0 + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
+                 const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
+    if n == 1:
+        one_rhs(qp)                 # (read by every exact solve and residual of the one QP)
+    return qp
 
 
-def check_data(qp: SmallQP) -> None:
+def check_data(qp: SmallQP, theta_checked: bool = False) -> None:
     """Raise :class:`Decline` unless every QP is finite and convex with a well-conditioned Hessian
-    and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons)."""
+    and a PSD S (the torch path gives the FAILED / INACCURATE statuses and their reasons).
+    ``theta_checked``: :func:`check_theta` passed already for these QPs' theta (the SQP's QPs of one
+    solve share one: the per-QP checks alone remain)."""
     k = qp.k
     if not rall(data_finite(qp)):
         raise Decline
-    if not s_psd(qp.theta[:, k.slices["S"]], k):
+    if not theta_checked and not s_psd(qp.theta[:, k.slices["S"]], k):     # (check_theta, without its frame)
         raise Decline
     try:
         cholesky(qp.H)
@@ -288,6 +311,13 @@ def check_data(qp: SmallQP) -> None:
             raise Decline
 
 
+def check_theta(qp: SmallQP) -> None:
+    """The part of :func:`check_data` that reads theta alone: raise :class:`Decline` unless every S
+    of ``qp.theta (n1, p)`` is PSD (:func:`s_psd`)."""
+    if not s_psd(qp.theta[:, qp.k.slices["S"]], qp.k):
+        raise Decline
+
+
 S_CACHE = 64
 """Parameter sets whose S check (:func:`s_psd`) is kept per QP kind."""
 
@@ -297,7 +327,7 @@ def s_psd(S: np.ndarray, k: Consts) -> bool:
     :func:`~torch_rlmpc.qp.condensed.s_psd_matrix`'s Cholesky test. The answer of a single S is kept
     by its bytes (a function of its values alone: the SQP checks one theta's S at every iteration)."""
     key = S.tobytes() if S.shape[0] == 1 else None
-    store = k.__dict__.setdefault("_s_psd", {})
+    store = k.s_checks
     ok = store.get(key) if key is not None else None
     if ok is None:
         try:

@@ -29,7 +29,8 @@ and the residual (:func:`~torch_rlmpc.qp.residuals.relative_parts`), each writte
 namespace. Not shared yet: the loops' bookkeeping (the torch entry scatters into preallocated
 tensors and hands stragglers on to the interior point; the host entry collects pieces and declines),
 the factorisation (torch's batched solve against numpy's, plus the host's cached Cholesky factors of
-one theta's QP) and the host's one-QP residual on the dense form.
+one theta's QP) and the host's one-QP route (:func:`_solve_one`: 1-D arrays, the residual on the
+dense form).
 """
 from __future__ import annotations
 
@@ -39,14 +40,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torch_rlmpc.solvers.daqp_backend import daqp_active_sets, daqp_active_sets_host
+from torch_rlmpc.solvers.daqp_backend import daqp_active_set_host, daqp_active_sets, daqp_active_sets_host
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
                                 solve_reduced, status_of)
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp import small_kkt as host
 from torch_rlmpc.qp.small_kkt import HostSolution
-from torch_rlmpc.qp.small_qp import SmallQP, select_qp
+from torch_rlmpc.qp.small_qp import SmallQP, rany, select_qp
 from torch_rlmpc.qp.tolerances import fast_accepts
 from torch_rlmpc.validation import check_warm_start
 
@@ -151,10 +152,12 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     ``FAST_ACCEPT * accept_tol`` (:func:`~torch_rlmpc.qp.tolerances.fast_accepts`). ``fallback``: the solution reports a ``fallback (n,)`` mask, as
     :func:`solve_active`'s does."""
     n = qp.n
-    mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
     tries = int(max_iter)
     if use_daqp and tries > SMALL_TRIES:
         tries = SMALL_TRIES
+    if n == 1 and tries <= 1 and use_daqp and qp.param is not None and qp.dh is not None:
+        return _solve_one(qp, warm_start, tol, accept_tol, fallback)
+    mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
     pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
     idx = None
     sub = qp
@@ -171,10 +174,10 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
             pieces.append((idx, (u, s, lam, mask, res, num, slack)))
             sub = None
             break
-        if passed.shape[0] > 1 and passed.any():      # (one QP that did not pass: none did)
+        if passed.shape[0] > 1 and rany(passed):      # (one QP that did not pass: none did)
             go = ~passed
             at = np.arange(n) if idx is None else idx
-            pieces.append((at[passed], tuple(p[passed] for p in (u, s, lam, mask, res, num, slack))))
+            pieces.append((at[passed], [p[passed] for p in (u, s, lam, mask, res, num, slack)]))
             sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
         if it + 1 < tries:
             mask = pdas_mask(sub, u, s, lam, c, slack)
@@ -195,6 +198,30 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
         return None                # the scaled check decides this one (torch path)
     return HostSolution(u=u, sigma=s, lam=lam, mask=mask, residual=res, bound=num, iterations=iters, slack=slack,
                         fallback=fallback)
+
+
+def _solve_one(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float,
+               fallback: bool) -> Optional[HostSolution]:
+    """:func:`solve_active_host` of one QP of a cached theta with DAQP and one try: the same steps (the
+    warm start ``(1, m)`` or None, then DAQP's set) on 1-D arrays and floats
+    (:func:`~torch_rlmpc.qp.small_kkt.solve_one`, :func:`~torch_rlmpc.qp.small_kkt.residual_one`)."""
+    mask, key = host.normalise_one(qp, np.zeros((1, qp.k.m), dtype=bool) if warm_start is None else warm_start)
+    z, lam, well = host.solve_one(qp, mask[0], key)
+    res, num, slack = host.residual_one(qp, z, lam)
+    if not (well and res <= tol):
+        guess = daqp_active_set_host(qp)
+        if guess is None:
+            return None
+        mask, key = host.normalise_one(qp, guess[None])
+        z, lam, well = host.solve_one(qp, mask[0], key)
+        res, num, slack = host.residual_one(qp, z, lam)
+        if not (well and res <= tol):
+            return None
+    if not fast_accepts(num, accept_tol):
+        return None                # the scaled check decides this one (torch path)
+    n_u = qp.k.n_u
+    return HostSolution(u=z[:n_u][None], sigma=z[n_u:][None], lam=lam[None], mask=mask, residual=np.array([res]),
+                        bound=np.array([num]), iterations=1, slack=slack[None], fallback=fallback)
 
 
 def _gathered(pieces, n: int):
