@@ -502,3 +502,20 @@ def test_check_data_with_its_theta_part_checked_keeps_the_per_qp_checks():
     qp.H = -qp.H
     with pytest.raises(Decline):
         check_data(qp, theta_checked=True)
+
+
+def test_a_results_active_set_is_its_own():
+    """The host path keeps normalised warm-start masks per theta; a result's ``solution.mask`` is a
+    copy, so a caller who edits it in place changes neither another result nor a later solve."""
+    from torch_rlmpc import ParametricMPC
+    mpc = ParametricMPC()
+    s = torch.tensor([[0.2, 0.1]], dtype=torch.float64)
+    with torch.no_grad():
+        first = mpc(s)
+        a = mpc(s, warm_start=first.solution.mask)
+        b = mpc(s, warm_start=first.solution.mask)
+        kept = b.solution.mask.clone()
+        a.solution.mask.logical_not_()
+        c = mpc(s, warm_start=first.solution.mask)
+    assert torch.equal(b.solution.mask, kept) and torch.equal(c.solution.mask, kept)
+    assert torch.equal(c.value, b.value) and int(c.status[0]) == 0

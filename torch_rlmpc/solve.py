@@ -127,7 +127,9 @@ def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallba
                hu=_t(qp.hu), hl=_t(qp.hl), ub=ub_t, lb=lb_t, layout=k.layout, c=_t(qp.c),
                Tfull=Tfull_t, bounded=k.bounded, nu_step=k.nu,
                fixed_action=None if qp.action is None else _t(qp.action))
-    sol = small.qp_solution(u, sigma, lam, mask, residual, bound, iters, fallback)
+    # the mask may be the host path's cached normalised active set (shared by every solve that
+    # reached it): the result gets its own copy, so editing it in place changes nothing else
+    sol = small.qp_solution(u, sigma, lam, mask.copy(), residual, bound, iters, fallback)
     states_t, slacks_t = _t(states), _t(sl)
     if dtype != torch.float64:
         states_t, slacks_t = states_t.to(dtype), slacks_t.to(dtype)
