@@ -89,29 +89,45 @@ def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
     Absent rows (infinite bounds) do not count, except that a non-zero dual on one is an error. A
     point with a non-finite entry has residual inf.
     """
-    with torch.no_grad():
-        lam_v = mask_rows(qp, lam)
-        gu, gs = qp.GT_times(lam_v)
-        Hu = (qp.H @ u.unsqueeze(-1)).squeeze(-1)
-        r_u = Hu + qp.q + gu
-        r_s = qp.rho * sigma + qp.w + gs
-        stat_u = amax(r_u.abs()) / (1.0 + torch.maximum(torch.maximum(amax(Hu.abs()), amax(qp.q.abs())),
-                                                         amax(gu.abs())))
-        stat_s = amax(r_s.abs()) / (1.0 + torch.maximum(torch.maximum(amax(qp.w.abs()), qp.rho * amax(sigma.abs())),
-                                                         amax(gs.abs())))
-        Tu = (qp.T @ u.unsqueeze(-1)).squeeze(-1)
-        n = u.shape[0]
-        ub, lb = qp.ub.expand(n, -1), qp.lb.expand(n, -1)
-        h = torch.cat([qp.hu, qp.hl, sigma.new_zeros(sigma.shape), ub, -lb], dim=-1)
-        Gz = torch.cat([Tu - sigma, -Tu - sigma, -sigma, u, -u], dim=-1)
-        st = Tu.abs() + sigma.abs()
-        row_scale = 1.0 + torch.cat([st + qp.hu.abs(), st + qp.hl.abs(), sigma.abs(), ub.abs(), lb.abs()], dim=-1)
-        slack = mask_rows(qp, h - Gz)
-        lam_scale = 1.0 + amax(lam_v.abs())
-        prim = amax((-slack).clamp(min=0) / row_scale)
-        dual = amax((-lam_v).clamp(min=0)) / lam_scale
-        comp = amax(lam_v.clamp(min=0) * slack.clamp(min=0) / row_scale) / lam_scale
-        absent = amax((lam - lam_v).abs()) / lam_scale if not qp.all_valid else torch.zeros_like(prim)
-        res = torch.stack([stat_u, stat_s, prim, dual, comp, absent], dim=-1).amax(-1)
-        finite = torch.isfinite(u).all(-1) & torch.isfinite(sigma).all(-1) & torch.isfinite(lam).all(-1)
-        return torch.where(finite & torch.isfinite(res), res, torch.full_like(res, float("inf")))
+    if torch.is_grad_enabled():          # (the SQP calls it without autograd: no context to enter)
+        with torch.no_grad():
+            return _kkt_residual(qp, u, sigma, lam)
+    return _kkt_residual(qp, u, sigma, lam)
+
+
+def _kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
+    """:func:`kkt_residual` of ``u (n, n_u)``, ``sigma (n, m2)``, ``lam (n, m)``: ``(n,)``, autograd off.
+
+    The maxima of each term's parts are taken together, over one stacked array per block (a maximum is
+    exact in any order: the same floats as one maximum per part); ``|rho sigma|`` is ``rho |sigma|``
+    (``rho > 0``), and its largest entry ``rho max |sigma|``."""
+    all_valid = qp.all_valid
+    lam_v = lam if all_valid else mask_rows(qp, lam)
+    gu, gs = qp.GT_times(lam_v)
+    Hu = (qp.H @ u[..., None])[..., 0]
+    r_u = Hu + qp.q + gu
+    rs = qp.rho * sigma
+    r_s = rs + qp.w + gs
+    mu = amax(torch.stack([r_u, Hu, qp.q, gu], 1).abs())                 # (n, 4)
+    ms = amax(torch.stack([r_s, qp.w, rs, gs], 1).abs())
+    stat_u = mu[:, 0] / (1.0 + mu[:, 1:].amax(-1))
+    stat_s = ms[:, 0] / (1.0 + ms[:, 1:].amax(-1))
+    Tu = (qp.T @ u[..., None])[..., 0]
+    n, ub, lb = u.shape[0], qp.ub, qp.lb
+    # h - G z per block: h = [hu, hl, 0, ub, -lb], G z = [T u - sigma, -T u - sigma, -sigma, u, -u]
+    slack = torch.cat([qp.hu - (Tu - sigma), qp.hl - (-Tu - sigma), 0.0 - (-sigma), ub - u, -lb - (-u)], dim=-1)
+    sa = sigma.abs()
+    st = Tu.abs() + sa
+    row_scale = 1.0 + torch.cat([st + qp.hu.abs(), st + qp.hl.abs(), sa, ub.abs().expand(n, -1),
+                                 lb.abs().expand(n, -1)], dim=-1)
+    if not all_valid:
+        slack = mask_rows(qp, slack)
+    # (n, 4): max of the scaled violations, of the scaled complementarity, of -lam and of |lam|
+    mr = amax(torch.stack([(-slack).clamp(min=0) / row_scale, lam_v.clamp(min=0) * slack.clamp(min=0) / row_scale,
+                           (-lam_v).clamp(min=0), lam_v.abs()], 1))
+    lam_scale = 1.0 + mr[:, 3]
+    prim, comp, dual = mr[:, 0], mr[:, 1] / lam_scale, mr[:, 2] / lam_scale
+    absent = amax((lam - lam_v).abs()) / lam_scale if not all_valid else torch.zeros_like(prim)
+    res = torch.stack([stat_u, stat_s, prim, dual, comp, absent], dim=-1).amax(-1)
+    finite = torch.isfinite(torch.cat([u, sigma, lam, res[:, None]], dim=-1)).all(-1)
+    return torch.where(finite, res, float("inf"))
