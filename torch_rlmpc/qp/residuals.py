@@ -62,11 +62,14 @@ def _relative_parts(qp, u, sigma, lam, xp):
     slack = h - qp.G_times(u, sigma)
     if not all_valid:
         slack = xp.where(qp.valid, slack, 0.0)
-    num = maximum(maximum(maximum(amax(abs(r_u)), amax(abs(r_s))), amax(xp.clamp_min(-slack, 0.0))),
-                  maximum(amax(xp.clamp_min(-lam_v, 0.0)), abs((lam_v * slack).sum(-1))))
+    # each maximum over the terms side by side in one array (a maximum is exact in any order)
+    parts = [abs(r_u), abs(r_s), xp.clamp_min(-slack, 0.0), xp.clamp_min(-lam_v, 0.0),
+             abs(xp.sum_last(lam_v * slack))[:, None]]
     if not all_valid:
-        num = maximum(num, amax(abs(lam - lam_v)))
-    scale = 1.0 + maximum(amax(abs(qp.q)), amax(abs(qp.w))) + amax(abs(h)) + amax(abs(lam_v))
+        parts.append(abs(lam - lam_v))
+    num = amax(xp.cat(parts, -1))
+    mh = amax(abs(xp.cat([h[:, None], lam_v[:, None]], 1)))              # (n, 2): max |h|, max |lam|
+    scale = 1.0 + maximum(amax(abs(qp.q)), amax(abs(qp.w))) + mh[:, 0] + mh[:, 1]
     res = num / scale
     # a non-finite entry of the point makes res NaN or inf (it reaches H u, rho sigma or G' lam)
     bad = ~xp.isfinite(res)
