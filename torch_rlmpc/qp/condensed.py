@@ -272,10 +272,12 @@ def data_finite(qp, trajectory: bool = False):
 
     def flat(a):
         return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
-    ok = flat(qp.H) & flat(qp.q) & flat(qp.T) & flat(qp.hu) & flat(qp.hl) & xp.isfinite(qp.const)
+    # the per-sample arrays (n, .) side by side, one test; those of the parameters (n1 = 1 or n) each
+    rows = [qp.q, qp.hu, qp.hl, qp.const[:, None]]
     if trajectory:
-        ok = ok & flat(qp.c) & flat(qp.Tfull)
-    return ok
+        rows.append(qp.c.reshape(qp.c.shape[0], -1))
+    ok = flat(qp.H) & flat(qp.T) & xp.isfinite(xp.cat(rows, -1)).all(-1)
+    return ok & flat(qp.Tfull) if trajectory else ok
 
 
 def s_psd_matrix(S):
