@@ -303,22 +303,25 @@ def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: i
     S_sym = 0.5 * (S + S.swapaxes(-1, -2))
     # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
     # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
+    # (the per-step weights broadcast as (N, 1) columns: indexing, no reshape call)
     Ts, cs = Tfull[:, :N], c[:, :N]
     X = Ts.reshape(n1, N * nx, n_u)
-    QT = (Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)            # (n1, N, nx, n_u): W_i T_i
+    XT = X.swapaxes(-1, -2)
+    wd = (2.0 * disc[:N])[:, None]                                   # (N, 1)
+    QT = (Qc @ Ts) * wd[..., None]                                   # (n1, N, nx, n_u): W_i T_i
     Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
-    wd = (2.0 * disc[:N]).reshape(1, N, 1)
     TN, cN = Tfull[:, N], c[:, N]
+    TNT = TN.swapaxes(-1, -2)
     ST = S_sym @ TN                                                  # (n1, nx, n_u)
     Sc = (S_sym @ cN[..., None])[..., 0]                             # (n, nx)
-    H = X.swapaxes(-1, -2) @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TN.swapaxes(-1, -2) @ ST
+    H = XT @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TNT @ ST
     if Rk is not None:
         H = H + Rk
     H = 0.5 * (H + H.swapaxes(-1, -2))
-    g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                  # (n1, N, nx)
-    q = ((X.swapaxes(-1, -2) @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
-         + (2.0 * disc[N]) * (TN.swapaxes(-1, -2) @ Sc[..., None])[..., 0]
-         + (disc[offset:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(fu.shape[0], n_u))
+    g = disc[:N, None] * fx[:, None, :]                              # (n1, N, nx)
+    q = ((XT @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
+         + (2.0 * disc[N]) * (TNT @ Sc[..., None])[..., 0]
+         + (disc[offset:N, None] * fu[:, None, :]).reshape(fu.shape[0], n_u))
     const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + V0
     if action is not None:
         const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
