@@ -119,8 +119,8 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     (``gaps (n, N, nx)``: the defects' absolute values)."""
     fixed = qp.fixed_action is not None
     kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
-    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, float("inf")))
+    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))     # >= 0, or NaN
+    return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
 
 
 def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor):
