@@ -285,8 +285,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 cp_g = layout.cost(th_g)
             nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
                               (grads[0][g], grads[1][g], grads[2][g]), settings.correction)
-            run = run[g]
-            p, mu[run] = p.put(run, nxt), mu_g
+            run = run[g]               # (every sample still running: nxt is the whole batch, in order)
+            p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
         fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)
