@@ -156,7 +156,7 @@ def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
     if not bool(finite.all()):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
-    b = f - (A @ p.X[:, :-1].unsqueeze(-1)).squeeze(-1) - (B @ p.U.unsqueeze(-1)).squeeze(-1)
+    b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
     qp = build_tv_qp(A, B, b, cp, state, action, pb)
     return qp, A, (f - p.X[:, 1:]).abs(), finite
 

@@ -109,7 +109,7 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
         + (U * cp["fu"][:, None]).sum(-1)
     xN = X[:, N]
-    terminal = disc[N] * ((xN.unsqueeze(-2) @ cp["S_sym"]).squeeze(-2) * xN).sum(-1)
+    terminal = disc[N] * ((xN[:, None] @ cp["S_sym"])[:, 0] * xN).sum(-1)
     slack = (sigma * w).sum(-1) + 0.5 * pb.slack_ridge * (sigma * sigma).sum(-1)
     return cp["V0"] + (stage * disc[:N]).sum(-1) + terminal + slack
 
@@ -119,9 +119,9 @@ def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor) 
     N = problem.horizon
     k = cached_constants(problem, False, X.dtype, X.device)
     disc, Q = k.disc, k.Qc
-    gx = disc[:N].view(1, N, 1) * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
-    gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N].unsqueeze(-1)).squeeze(-1)
-    return torch.cat([gx, gN.unsqueeze(1)], dim=1)
+    gx = disc[:N, None] * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
+    gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N][..., None])[..., 0]
+    return torch.cat([gx, gN[:, None]], dim=1)
 
 
 def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tuple[Tensor, Tensor, Tensor]:
@@ -129,7 +129,7 @@ def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate)
     pb, U = problem, it.U
     N = pb.horizon
     k = cached_constants(pb, False, U.dtype, U.device)
-    gU = k.disc[:N].view(1, N, 1) * (2.0 * U @ k.Rc + cp["fu"][:, None])
+    gU = k.disc[:N, None] * (2.0 * U @ k.Rc + cp["fu"][:, None])
     return state_gradient(pb, cp, it.X), gU, k.w + pb.slack_ridge * it.sigma
 
 
@@ -154,11 +154,11 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> T
     if nb:
         lu, ll = row_duals(pb, lam)
         g[:, :N, bidx] += (lu - ll).reshape(n, N, nb)
-    gs, ATs = g.unsqueeze(-1).unbind(1), A.transpose(-1, -2).unbind(1)     # (n, nx, 1), (n, nx, nx) per step
+    gs, ATs = g[..., None].unbind(1), A.mT.unbind(1)     # (n, nx, 1), (n, nx, nx) per step (views: no call)
     nus = list(gs)                                 # nus[N] = gs[N]; the rest overwritten below
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
         nus[i] = gs[i] + torch.bmm(ATs[i], nus[i + 1])
-    return torch.stack(nus, dim=1).squeeze(-1)
+    return torch.stack(nus, dim=1)[..., 0]
 
 
 def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,
