@@ -153,7 +153,7 @@ class NonlinearMPC(nn.Module):
             if bool(((action.detach() < lo - 1e-12) | (action.detach() > hi + 1e-12)).any()):
                 raise ValueError(f"action must lie within the hard input bounds [{list(pb.u_lower)}, {list(pb.u_upper)}]")
         check_solve_memory(pb, n, dense=self.backend.dense_qps(pb, n))
-        th = self.theta().unsqueeze(0).expand(n, -1) if theta is None else self._theta(theta, n)
+        th = self.theta()[None].expand(n, -1) if theta is None else self._theta(theta, n)
         return state, action, th
 
     def _first_inputs(self, inputs, n: int) -> Optional[Tensor]:

@@ -409,10 +409,10 @@ def recursion_maps(A: Tensor, Bm: Tensor, bvec: Tensor, state: Tensor, action: O
     c_list, T_list = [state], [state.new_zeros(n, nx, n_u)]
     c_i, T_i = state, T_list[0]
     for i in range(k.N):
-        c_next = (A @ c_i.unsqueeze(-1)).squeeze(-1) + bvec
+        c_next = (A @ c_i[..., None])[..., 0] + bvec
         T_next = A @ T_i
         if fixed and i == 0:
-            c_next = c_next + (Bm @ action.unsqueeze(-1)).squeeze(-1)
+            c_next = c_next + (Bm @ action[..., None])[..., 0]
         else:
             j = i - offset
             T_next = T_next + F.pad(Bm, (j * nu, n_u - (j + 1) * nu))

@@ -69,7 +69,7 @@ class ThetaLayout:
         f = theta[:, sl["f"]]
         S = theta[:, sl["S"]].reshape(n, nx, nx)
         return {"V0": theta[:, sl["V0"]][:, 0], "fx": f[:, :nx], "fu": f[:, nx:], "S": S,
-                "S_sym": 0.5 * (S + S.transpose(-1, -2)), "x_lb": theta[:, sl["x_lb"]], "x_ub": theta[:, sl["x_ub"]]}
+                "S_sym": 0.5 * (S + S.mT), "x_lb": theta[:, sl["x_lb"]], "x_ub": theta[:, sl["x_ub"]]}
 
     def model_params(self, theta: Tensor) -> Tensor:
         """The model part of ``theta (n, p)``: ``(n, pm)``."""

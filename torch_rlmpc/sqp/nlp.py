@@ -45,13 +45,13 @@ class Iterate:
 
     def step(self, other: "Iterate", alpha: Tensor) -> "Iterate":
         """``self + alpha (other - self)`` per sample, ``alpha (n,)``."""
-        a = alpha.view(-1, 1, 1)
+        a = alpha[:, None, None]
         return Iterate(X=self.X + a * (other.X - self.X), U=self.U + a * (other.U - self.U),
-                       sigma=self.sigma + alpha.view(-1, 1) * (other.sigma - self.sigma))
+                       sigma=self.sigma + alpha[:, None] * (other.sigma - self.sigma))
 
     def where(self, keep: Tensor, other: "Iterate") -> "Iterate":
         """``self`` where ``keep (n,)``, else ``other``."""
-        k3, k2 = keep.view(-1, 1, 1), keep.view(-1, 1)
+        k3, k2 = keep[:, None, None], keep[:, None]
         return Iterate(X=torch.where(k3, self.X, other.X), U=torch.where(k3, self.U, other.U),
                        sigma=torch.where(k2, self.sigma, other.sigma))
 

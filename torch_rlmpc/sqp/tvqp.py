@@ -72,9 +72,9 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
     k = cached_constants(pb, fixed, state.dtype, state.device)
     c, Tfull = trajectory_maps(A, B, b, state, action)
     H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
-                                          k.Rk.unsqueeze(0) if k.steps else None, k.disc, k.offset)
+                                          k.Rk[None] if k.steps else None, k.disc, k.offset)
     x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"])
     T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, finite)
-    return MPCQP(H=H, q=q, w=k.w.unsqueeze(0).expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
+    return MPCQP(H=H, q=q, w=k.w[None].expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
                  hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu,
                  fixed_action=action if fixed else None)
