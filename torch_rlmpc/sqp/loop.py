@@ -246,7 +246,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 th, st = rows_of(theta, run), state[run]
                 ac = None if action is None else action[run]
                 cp = layout.cost(th)
-            pk = p.take(run)
+            pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
             qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, gaps)
