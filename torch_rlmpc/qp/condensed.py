@@ -272,10 +272,12 @@ def data_finite(qp, trajectory: bool = False):
 
     def flat(a):
         return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
-    ok = flat(qp.H) & flat(qp.q) & flat(qp.T) & flat(qp.hu) & flat(qp.hl) & xp.isfinite(qp.const)
+    # the per-sample arrays (n, .) side by side, one test; those of the parameters (n1 = 1 or n) each
+    rows = [qp.q, qp.hu, qp.hl, qp.const[:, None]]
     if trajectory:
-        ok = ok & flat(qp.c) & flat(qp.Tfull)
-    return ok
+        rows.append(qp.c.reshape(qp.c.shape[0], -1))
+    ok = flat(qp.H) & flat(qp.T) & xp.isfinite(xp.cat(rows, -1)).all(-1)
+    return ok & flat(qp.Tfull) if trajectory else ok
 
 
 def s_psd_matrix(S):
@@ -301,22 +303,25 @@ def condensed_costs(Tfull, c, S, fx, fu, V0, action, Qc, Rc, Rk, disc, offset: i
     S_sym = 0.5 * (S + S.swapaxes(-1, -2))
     # 1/2 x' W x per step: W_i = 2 gamma^i Q (i < N), W_N = 2 gamma^N S; the sums over steps are
     # single batched matrix products over the stacked (N nx) rows (einsum chose slow paths here)
+    # (the per-step weights broadcast as (N, 1) columns: indexing, no reshape call)
     Ts, cs = Tfull[:, :N], c[:, :N]
     X = Ts.reshape(n1, N * nx, n_u)
-    QT = (Qc @ Ts) * (2.0 * disc[:N]).reshape(1, N, 1, 1)            # (n1, N, nx, n_u): W_i T_i
+    XT = X.swapaxes(-1, -2)
+    wd = (2.0 * disc[:N])[:, None]                                   # (N, 1)
+    QT = (Qc @ Ts) * wd[..., None]                                   # (n1, N, nx, n_u): W_i T_i
     Qcs = cs @ Qc                                                    # (n, N, nx) (Q symmetric)
-    wd = (2.0 * disc[:N]).reshape(1, N, 1)
     TN, cN = Tfull[:, N], c[:, N]
+    TNT = TN.swapaxes(-1, -2)
     ST = S_sym @ TN                                                  # (n1, nx, n_u)
     Sc = (S_sym @ cN[..., None])[..., 0]                             # (n, nx)
-    H = X.swapaxes(-1, -2) @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TN.swapaxes(-1, -2) @ ST
+    H = XT @ QT.reshape(n1, N * nx, n_u) + (2.0 * disc[N]) * TNT @ ST
     if Rk is not None:
         H = H + Rk
     H = 0.5 * (H + H.swapaxes(-1, -2))
-    g = disc[:N].reshape(1, N, 1) * fx[:, None, :]                  # (n1, N, nx)
-    q = ((X.swapaxes(-1, -2) @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
-         + (2.0 * disc[N]) * (TN.swapaxes(-1, -2) @ Sc[..., None])[..., 0]
-         + (disc[offset:N].reshape(1, -1, 1) * fu[:, None, :]).reshape(fu.shape[0], n_u))
+    g = disc[:N, None] * fx[:, None, :]                              # (n1, N, nx)
+    q = ((XT @ (wd * Qcs + g).reshape(-1, N * nx, 1))[..., 0]
+         + (2.0 * disc[N]) * (TNT @ Sc[..., None])[..., 0]
+         + (disc[offset:N, None] * fu[:, None, :]).reshape(fu.shape[0], n_u))
     const = (disc[:N] * (Qcs * cs).sum(-1)).sum(-1) + disc[N] * (Sc * cN).sum(-1) + (g * cs).sum((-1, -2)) + V0
     if action is not None:
         const = const + ((action @ Rc) * action).sum(-1) + (fu * action).sum(-1)
@@ -404,10 +409,10 @@ def recursion_maps(A: Tensor, Bm: Tensor, bvec: Tensor, state: Tensor, action: O
     c_list, T_list = [state], [state.new_zeros(n, nx, n_u)]
     c_i, T_i = state, T_list[0]
     for i in range(k.N):
-        c_next = (A @ c_i.unsqueeze(-1)).squeeze(-1) + bvec
+        c_next = (A @ c_i[..., None])[..., 0] + bvec
         T_next = A @ T_i
         if fixed and i == 0:
-            c_next = c_next + (Bm @ action.unsqueeze(-1)).squeeze(-1)
+            c_next = c_next + (Bm @ action[..., None])[..., 0]
         else:
             j = i - offset
             T_next = T_next + F.pad(Bm, (j * nu, n_u - (j + 1) * nu))

@@ -119,8 +119,8 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     (``gaps (n, N, nx)``: the defects' absolute values)."""
     fixed = qp.fixed_action is not None
     kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))
-    return torch.maximum(kkt, torch.where(torch.isfinite(d), d, float("inf")))
+    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))     # >= 0, or NaN
+    return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
 
 
 def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor):
@@ -152,12 +152,11 @@ def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
     (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``)."""
     pb = layout.problem
     f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
-    finite = (torch.isfinite(f).flatten(1).all(-1) & torch.isfinite(A).flatten(1).all(-1)
-              & torch.isfinite(B).flatten(1).all(-1))
+    finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
     if not bool(finite.all()):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
-    b = f - (A @ p.X[:, :-1].unsqueeze(-1)).squeeze(-1) - (B @ p.U.unsqueeze(-1)).squeeze(-1)
+    b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
     qp = build_tv_qp(A, B, b, cp, state, action, pb)
     return qp, A, (f - p.X[:, 1:]).abs(), finite
 
@@ -247,7 +246,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 th, st = rows_of(theta, run), state[run]
                 ac = None if action is None else action[run]
                 cp = layout.cost(th)
-            pk = p.take(run)
+            pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
             qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
             res = nlp_residual(qp, pk, sol.lam, gaps)
@@ -286,8 +285,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 cp_g = layout.cost(th_g)
             nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
                               (grads[0][g], grads[1][g], grads[2][g]), settings.correction)
-            run = run[g]
-            p, mu[run] = p.put(run, nxt), mu_g
+            run = run[g]               # (every sample still running: nxt is the whole batch, in order)
+            p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
         fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)

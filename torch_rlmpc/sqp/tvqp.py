@@ -32,18 +32,18 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     fixed = action is not None
     offset = 1 if fixed else 0
     n_u = (N - offset) * nu
-    As, bs, Bs = A.unbind(1), b.unsqueeze(-1).unbind(1), B.unbind(1)
-    c_list, T_list = [state.unsqueeze(-1)] * (N + 1), [state.new_zeros(n, nx, n_u)] * (N + 1)   # (filled below)
+    As, bs, Bs = A.unbind(1), b[..., None].unbind(1), B.unbind(1)
+    c_list, T_list = [state[..., None]] * (N + 1), [state.new_zeros(n, nx, n_u)] * (N + 1)   # (filled below)
     for i in range(N):                        # bmm: matmul's own kernel without its reshapes
         c_next = torch.bmm(As[i], c_list[i]) + bs[i]                 # (n, nx, 1)
         T_next = torch.bmm(As[i], T_list[i])
         if fixed and i == 0:
-            c_next = c_next + torch.bmm(Bs[0], action.unsqueeze(-1))
+            c_next = c_next + torch.bmm(Bs[0], action[..., None])
         else:                                 # columns of step j are zero in A_i T_i (causality): set them
             j = i - offset
             T_next[:, :, j * nu:(j + 1) * nu] = Bs[i]
         c_list[i + 1], T_list[i + 1] = c_next, T_next
-    return torch.stack(c_list, dim=1).squeeze(-1), torch.stack(T_list, dim=1)
+    return torch.stack(c_list, dim=1)[..., 0], torch.stack(T_list, dim=1)
 
 
 def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor):
@@ -72,9 +72,9 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
     k = cached_constants(pb, fixed, state.dtype, state.device)
     c, Tfull = trajectory_maps(A, B, b, state, action)
     H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
-                                          k.Rk.unsqueeze(0) if k.steps else None, k.disc, k.offset)
+                                          k.Rk[None] if k.steps else None, k.disc, k.offset)
     x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"])
     T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, finite)
-    return MPCQP(H=H, q=q, w=k.w.unsqueeze(0).expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
+    return MPCQP(H=H, q=q, w=k.w[None].expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
                  hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu,
                  fixed_action=action if fixed else None)
