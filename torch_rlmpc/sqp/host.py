@@ -11,7 +11,7 @@ warm start and DAQP's set that do not pass) is solved by the torch entry, which 
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -35,11 +35,12 @@ def _arrays(*tensors: Optional[Tensor]) -> list:
     return [None if t is None else t.numpy() if t.is_contiguous() else np.ascontiguousarray(t.numpy()) for t in tensors]
 
 
-def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
-               warm_start: Optional[Tensor]) -> Optional[QPSolution]:
+def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, warm_start: Optional[Tensor],
+               theta_checked: bool = False) -> Optional[QPSolution]:
     """The QPs ``qp`` (batch n, CPU, float64) by the backend's host entry: a :class:`QPSolution`
     (every sample OK), or None where the batch is declined. ``theta (n, p)`` (its cost part: S for
-    the data check), ``warm_start (n, m)`` bool or None."""
+    the data check), ``warm_start (n, m)`` bool or None; ``theta_checked``: every S of ``theta``
+    passed the data check's S test already (:func:`~torch_rlmpc.qp.small_qp.check_data`)."""
     pb = layout.problem
     sl = layout.slices["S"]
     k = consts(pb, qp.fixed_action is not None)
@@ -48,7 +49,7 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
     a = _arrays(qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action)
     hq = from_arrays(*a[:8], k, a[8], a[9])
     try:
-        check_data(hq)
+        check_data(hq, theta_checked)
     except Decline:
         return None
     warm = None
@@ -61,12 +62,15 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
                              sol.iterations, sol.fallback)
 
 
-def solve_subproblem(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend,
-                     warm_start: Optional[Tensor]) -> QPSolution:
+def solve_subproblem(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, warm_start: Optional[Tensor],
+                     theta_checked: bool = False) -> Tuple[QPSolution, bool]:
     """The SQP's QPs: on the host where the batch is small (:func:`torch_rlmpc.qp.small.eligible`) and
-    the host entry certifies it, else by :func:`torch_rlmpc.solvers.registry.solve` (the torch entry)."""
+    the host entry certifies it, else by :func:`torch_rlmpc.solvers.registry.solve` (the torch entry).
+    ``(solution, checked)``: ``checked`` whether every S of ``theta (n, p)`` is known to pass the host
+    data check's S test (``theta_checked``, or a host solve certified it; S is fixed for a whole SQP
+    solve, and a later QP's theta is a subset of its rows, so the loop passes it back)."""
     if qp.q.dtype == torch.float64 and small.eligible(qp.q.shape[0], qp.q.device, backend, False, layout.problem):
-        sol = solve_host(layout, qp, theta, backend, warm_start)
+        sol = solve_host(layout, qp, theta, backend, warm_start, theta_checked)
         if sol is not None:
-            return sol
-    return solve(qp, backend, warm_start=warm_start)
+            return sol, True
+    return solve(qp, backend, warm_start=warm_start), theta_checked

@@ -239,6 +239,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         lam = final_qp = None
         nu = state.new_zeros(n, pb.horizon + 1, pb.nx)          # written at each sample's last iteration
         owned = False                   # whether final_qp's per-sample fields are the loop's own copies
+        s_checked = False               # whether theta's S passed the host data check (host.solve_subproblem)
         mask = None if warm_start is None else warm_start.clone()
         run = torch.arange(n, device=dev)                       # the samples still running
         for k in range(settings.max_iter):
@@ -248,7 +249,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 cp = layout.cost(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
             qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
-            sol = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run])
+            sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk)
             if lam is None:
