@@ -31,7 +31,7 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import Tensor
 
-from torch_rlmpc.qp.condensed import MPCQP
+from torch_rlmpc.qp.condensed import MPCQP, QPConstants, cached_constants
 from torch_rlmpc.qp.masks import active_mask
 from torch_rlmpc.qp.residuals import kkt_residual
 from torch_rlmpc.qp.status import FailureReason, QPSolution, SolveStatus
@@ -123,14 +123,15 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
 
 
-def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor):
+def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants):
     """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
-    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``)."""
+    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, ``kc``: the problem's
+    :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s))."""
     pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
         d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
-        return cost(pb, cp, p) + mu * d.abs().flatten(1).sum(-1)
+        return cost(pb, cp, p, kc) + mu * d.abs().flatten(1).sum(-1)
     return phi
 
 
@@ -191,20 +192,21 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
 
 
 def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
-          gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor],
+          gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], kc: QPConstants,
           correct: bool = True) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
     (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
     the defects' absolute values, ``mu (k,)``;
-    ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has;
+    ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has; ``kc``: the
+    problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s);
     ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
     pb = layout.problem
-    mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X), lam))
+    mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
-    phi0 = cost(pb, cp, p) + mu * l1
+    phi0 = cost(pb, cp, p, kc) + mu * l1
     params = layout.model_params(theta)
-    nxt, _, _ = line_search(_merit(layout, params, cp, mu), p, q, phi0, slope,
+    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc), p, q, phi0, slope,
                             correct=correction(layout, params, cp) if correct else None)
     return nxt, mu
 
@@ -228,6 +230,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         theta, state = theta.detach(), state.detach()
         action = None if action is None else action.detach()
         pb, n, dev = layout.problem, state.shape[0], state.device
+        kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
         p = initial_iterate(layout, theta, state, action, inputs)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
         reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
@@ -251,7 +254,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
             sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
             res = nlp_residual(qp, pk, sol.lam, gaps)
-            grads = cost_gradient(pb, cp, pk)
+            grads = cost_gradient(pb, cp, pk, kc)
             if lam is None:
                 lam = sol.lam.new_zeros(n, sol.lam.shape[1])
             lam[run], residual[run], iterations[run] = sol.lam, res, k + 1
@@ -272,7 +275,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             last = g.shape[0] == 0 or k + 1 == settings.max_iter
             if last or g.shape[0] < run.shape[0]:     # the costates of the samples that stop here (all: last)
                 j = slice(None) if last else torch.nonzero(stop).flatten()
-                nu[run[j]] = costates(pb, A, grads[0], sol.lam)[j]
+                nu[run[j]] = costates(pb, A, grads[0], sol.lam, kc)[j]
             if last:
                 break
             if mask is None:
@@ -285,11 +288,11 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
                 cp_g = layout.cost(th_g)
             nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              (grads[0][g], grads[1][g], grads[2][g]), settings.correction)
+                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
         fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)
-        return SQPOutcome(point=p, value=cost(pb, layout.cost(theta), p), lam=lam, nu=nu, status=status,
+        return SQPOutcome(point=p, value=cost(pb, layout.cost(theta), p, kc), lam=lam, nu=nu, status=status,
                           reason=reason, residual=residual, iterations=iterations, qp=final_qp, solution=out_sol)

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.sqp.layout import ThetaLayout
-from torch_rlmpc.qp.condensed import cached_constants
+from torch_rlmpc.qp.condensed import QPConstants, cached_constants
 from torch_rlmpc.sqp.tvqp import offset_bounds
 
 
@@ -99,11 +99,13 @@ def slack_floor(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor) -
     return torch.clamp(torch.maximum(up, lo), min=0.0)
 
 
-def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tensor:
-    """The objective J at the iterate: ``(n,)`` (``cp``: :meth:`ThetaLayout.cost`)."""
+def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate, k: Optional[QPConstants] = None) -> Tensor:
+    """The objective J at the iterate: ``(n,)`` (``cp``: :meth:`ThetaLayout.cost`; ``k``: the problem's
+    :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s) in X's dtype and device, looked up if None)."""
     pb, X, U, sigma = problem, it.X, it.U, it.sigma
-    N, dt, dev = pb.horizon, X.dtype, X.device
-    k = cached_constants(pb, False, dt, dev)
+    N = pb.horizon
+    if k is None:
+        k = cached_constants(pb, False, X.dtype, X.device)
     disc, w, Q, R = k.disc, k.w, k.Qc, k.Rc
     Xs = X[:, :N]
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
@@ -114,23 +116,28 @@ def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tenso
     return cp["V0"] + (stage * disc[:N]).sum(-1) + terminal + slack
 
 
-def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor) -> Tensor:
-    """``dJ/dX (n, N+1, nx)`` at the states ``X (n, N+1, nx)`` (J's state terms only)."""
+def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor,
+                   k: Optional[QPConstants] = None) -> Tensor:
+    """``dJ/dX (n, N+1, nx)`` at the states ``X (n, N+1, nx)`` (J's state terms only; ``k`` as :func:`cost`'s)."""
     N = problem.horizon
-    k = cached_constants(problem, False, X.dtype, X.device)
+    if k is None:
+        k = cached_constants(problem, False, X.dtype, X.device)
     disc, Q = k.disc, k.Qc
     gx = disc[:N, None] * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
     gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N][..., None])[..., 0]
     return torch.cat([gx, gN[:, None]], dim=1)
 
 
-def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate) -> Tuple[Tensor, Tensor, Tensor]:
-    """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate."""
+def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate,
+                  k: Optional[QPConstants] = None) -> Tuple[Tensor, Tensor, Tensor]:
+    """``dJ/dX (n, N+1, nx)``, ``dJ/dU (n, N, nu)``, ``dJ/dsigma (n, N nb)`` at the iterate
+    (``k`` as :func:`cost`'s)."""
     pb, U = problem, it.U
     N = pb.horizon
-    k = cached_constants(pb, False, U.dtype, U.device)
+    if k is None:
+        k = cached_constants(pb, False, U.dtype, U.device)
     gU = k.disc[:N, None] * (2.0 * U @ k.Rc + cp["fu"][:, None])
-    return state_gradient(pb, cp, it.X), gU, k.w + pb.slack_ridge * it.sigma
+    return state_gradient(pb, cp, it.X, k), gU, k.w + pb.slack_ridge * it.sigma
 
 
 def row_duals(problem: LinearMPCProblem, lam: Tensor) -> Tuple[Tensor, Tensor]:
@@ -139,16 +146,16 @@ def row_duals(problem: LinearMPCProblem, lam: Tensor) -> Tuple[Tensor, Tensor]:
     return lam[:, :m2], lam[:, m2:2 * m2]
 
 
-def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor) -> Tensor:
+def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor, k: Optional[QPConstants] = None) -> Tensor:
     """The costates ``nu (n, N+1, nx)`` of the dynamics from stationarity in x:
     ``nu_N = dJ/dx_N``, ``nu_i = dJ/dx_i + dg/dx_i' lam + A_i' nu_{i+1}``.
 
     Args:
         A: ``(n, N, nx, nx)`` the model's ``df/dx`` along the trajectory; gX: ``(n, N+1, nx)`` ``dJ/dX``;
-        lam: ``(n, m)`` the QP's duals.
+        lam: ``(n, m)`` the QP's duals; k: as :func:`cost`'s (in gX's dtype and device).
     """
     pb = problem
-    bidx = cached_constants(pb, False, gX.dtype, gX.device).bidx
+    bidx = (cached_constants(pb, False, gX.dtype, gX.device) if k is None else k).bidx
     n, N, nb = gX.shape[0], pb.horizon, len(bidx)
     g = gX.clone()
     if nb:
