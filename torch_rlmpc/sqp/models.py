@@ -122,8 +122,18 @@ class ModelFunction:
         return sum(self.sizes)
 
     def flat(self) -> Tensor:
-        """The model's own parameters as one vector ``(pm,)``, differentiable in them."""
-        ps = [p.reshape(-1) for p in self.model.parameters()]
+        """The model's own parameters as one vector ``(pm,)``, differentiable in them: read by dictionary
+        lookups at their places (:attr:`_places`, ``named_parameters()`` order), or by ``parameters()``
+        where a place no longer holds a tensor (the module's parameters changed since)."""
+        ps = []
+        try:
+            for path, attr, _, _, _ in self._places:
+                m = self.model
+                for part in path:
+                    m = m._modules[part]
+                ps.append(m._parameters[attr].reshape(-1))
+        except (KeyError, AttributeError, TypeError):
+            ps = [p.reshape(-1) for p in self.model.parameters()]
         return torch.cat(ps) if ps else torch.zeros(0, dtype=torch.float64)
 
     def unflatten(self, flat: Tensor) -> Dict[str, Tensor]:
