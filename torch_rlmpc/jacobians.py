@@ -137,11 +137,12 @@ def value_jacobian_small(theta: Tensor, state: Tensor, action: Optional[Tensor],
     if out is None:
         return None
     qp, sol = out
-    result = host_result(qp, sol, torch.float64)
+    lam = small.canonical_duals(qp, sol.lam)                          # (n, m): the result's and J's
+    result = host_result(qp, sol, torch.float64, lam)
     x, inputs = trajectory_of(qp.c, qp.Tfull, sol.u), inputs_of(sol.u, qp.action, qp.k.nu)
-    J = torch.from_numpy(lagrangian_jacobian(qp.theta, x, inputs, small.canonical_duals(qp, sol.lam), qp.k))
+    J = torch.from_numpy(lagrangian_jacobian(qp.theta, x, inputs, lam, qp.k))
     value = result.value
     if theta.dtype != torch.float64:
         value, J = value.to(theta.dtype), J.to(theta.dtype)
-        result = host_result(qp, sol, theta.dtype)
+        result = host_result(qp, sol, theta.dtype, lam)
     return value, J, result

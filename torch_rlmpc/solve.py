@@ -91,9 +91,10 @@ def _theta_tensors(qp: SmallQP, n: int):
     return tuple(t.expand(n, *t.shape[1:]) for t in p.tensors)
 
 
-def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype) -> LazyResult:
+def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype, lam: Optional[np.ndarray] = None) -> LazyResult:
     """The :class:`~torch_rlmpc.result.LazyResult` of the host path's certified solutions (every sample
     OK, batch n = ``qp.n``): :func:`mpc_result` for a :class:`~torch_rlmpc.qp.small_kkt.HostSolution`.
+    ``lam (n, m)``: ``small.canonical_duals(qp, sol.lam)`` where the caller has them (made here if None).
 
     Value, action, inputs, status, residual, reason and the active set are made at once; the
     predicted states, slacks, the QP and the raw solution when first read (the same tensors the
@@ -101,7 +102,8 @@ def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype) -> LazyResul
     k = qp.k
     n = qp.n
     u, sigma, slack = sol.u, sol.sigma, sol.slack
-    lam = small.canonical_duals(qp, sol.lam)
+    if lam is None:
+        lam = small.canonical_duals(qp, sol.lam)
     active = active_rows(qp, lam, slack)
     value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
     inputs, value_t, res_t, active_t = _ts(inputs_of(u, qp.action, k.nu), value, sol.residual, active)
