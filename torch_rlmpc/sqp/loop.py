@@ -148,9 +148,10 @@ def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor]):
     return correct
 
 
-def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
+def _linearised_qp(layout, theta, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants):
     """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite (n,))``, ``gaps
-    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``)."""
+    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``;
+    ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes)."""
     pb = layout.problem
     f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
     finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
@@ -158,7 +159,7 @@ def _linearised_qp(layout, theta, cp, state, action, p: Iterate):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
-    qp = build_tv_qp(A, B, b, cp, state, action, pb)
+    qp = build_tv_qp(A, B, b, cp, state, action, pb, kq, kc)
     return qp, A, (f - p.X[:, 1:]).abs(), finite
 
 
@@ -231,6 +232,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         action = None if action is None else action.detach()
         pb, n, dev = layout.problem, state.shape[0], state.device
         kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
+        kq = kc if action is None else cached_constants(pb, True, state.dtype, dev)     # (the QPs' kind)
         p = initial_iterate(layout, theta, state, action, inputs)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
         reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
@@ -251,7 +253,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 ac = None if action is None else action[run]
                 cp = layout.cost(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
-            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk)
+            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk, kq, kc)
             sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk, kc)

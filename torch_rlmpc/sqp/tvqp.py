@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.condensed import MPCQP, cached_constants, condensed_costs, state_rows
+from torch_rlmpc.qp.condensed import MPCQP, QPConstants, cached_constants, condensed_costs, state_rows
 
 
 def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
@@ -46,17 +46,21 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     return torch.stack(c_list, dim=1)[..., 0], torch.stack(T_list, dim=1)
 
 
-def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor):
+def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor, k: Optional[QPConstants] = None):
     """The bounded coordinates' bounds with the learned offsets: ``x_up``, ``x_lo (n, nb)`` (0 where a
-    bound is infinite), and ``(fin_u, fin_l) (nb,)`` bools or None when every bound is finite."""
-    k = cached_constants(problem, False, x_lb.dtype, x_lb.device)
+    bound is infinite), and ``(fin_u, fin_l) (nb,)`` bools or None when every bound is finite (``k``: the
+    problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s) in x_lb's dtype and device, looked
+    up if None)."""
+    if k is None:
+        k = cached_constants(problem, False, x_lb.dtype, x_lb.device)
     x_up = k.xu_f + x_ub[:, k.bidx]
     x_lo = k.xl_f + x_lb[:, k.bidx]
     return x_up, x_lo, None if k.all_finite else k.finite
 
 
 def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state: Tensor, action: Optional[Tensor],
-                problem: LinearMPCProblem) -> MPCQP:
+                problem: LinearMPCProblem, k: Optional[QPConstants] = None,
+                kv: Optional[QPConstants] = None) -> MPCQP:
     """The condensed QP of the MPC with the time-varying affine model ``(A_i, B_i, b_i)``.
 
     Args:
@@ -64,16 +68,19 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
         cost: the cost parameters (:meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost`): ``V0 (n,)``,
             ``fx (n, nx)``, ``fu (n, nu)``, ``S (n, nx, nx)``, ``x_lb``, ``x_ub (n, nx)``.
         state: ``(n, nx)``; action: ``(n, nu)`` for Q(s, a), or None for V(s).
+        k, kv: the problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of this QP's kind and of
+            V(s) (state's dtype and device), looked up where None.
     Returns:
         The :class:`~torch_rlmpc.qp.condensed.MPCQP` (rows and variables as for the linear MPC).
     """
     pb = problem
     n, fixed = state.shape[0], action is not None
-    k = cached_constants(pb, fixed, state.dtype, state.device)
+    if k is None:
+        k = cached_constants(pb, fixed, state.dtype, state.device)
     c, Tfull = trajectory_maps(A, B, b, state, action)
     H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
                                           k.Rk[None] if k.steps else None, k.disc, k.offset)
-    x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"])
+    x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"], kv)
     T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, finite)
     return MPCQP(H=H, q=q, w=k.w[None].expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
                  hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu,
