@@ -106,8 +106,10 @@ class NonlinearMPC(nn.Module):
     # ---- parameters -------------------------------------------------------------------------
     def theta(self) -> Tensor:
         """The flat parameter vector ``(p,)`` (layout: :class:`~torch_rlmpc.sqp.layout.ThetaLayout`),
-        differentiable in the cost parameters and the model's."""
-        return torch.cat([self.V0, self.f, self.S.reshape(-1), self.function.flat(), self.x_lb, self.x_ub])
+        differentiable in the cost parameters and the model's (read from ``_parameters``: the same
+        tensors as the attributes, without ``nn.Module.__getattr__``)."""
+        ps = self._parameters
+        return torch.cat([ps["V0"], ps["f"], ps["S"].reshape(-1), self.function.flat(), ps["x_lb"], ps["x_ub"]])
 
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:
