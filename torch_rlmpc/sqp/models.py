@@ -125,16 +125,28 @@ class ModelFunction:
         """The model's own parameters as one vector ``(pm,)``, differentiable in them: read by dictionary
         lookups at their places (:attr:`_places`, ``named_parameters()`` order), or by ``parameters()``
         where a place no longer holds a tensor (the module's parameters changed since)."""
-        ps = []
+        ts = self._placed()
+        if ts is None:
+            ts = list(self.model.parameters())
+        ps = [t.reshape(-1) for t in ts]
+        return torch.cat(ps) if ps else torch.zeros(0, dtype=torch.float64)
+
+    def _placed(self):
+        """The module's parameters at their places (:attr:`_places`), by dictionary lookups; None where a
+        place no longer holds one (the module's parameters changed since)."""
+        out = []
         try:
             for path, attr, _, _, _ in self._places:
                 m = self.model
                 for part in path:
                     m = m._modules[part]
-                ps.append(m._parameters[attr].reshape(-1))
+                t = m._parameters[attr]
+                if t is None:
+                    return None
+                out.append(t)
         except (KeyError, AttributeError, TypeError):
-            ps = [p.reshape(-1) for p in self.model.parameters()]
-        return torch.cat(ps) if ps else torch.zeros(0, dtype=torch.float64)
+            return None
+        return out
 
     def unflatten(self, flat: Tensor) -> Dict[str, Tensor]:
         """Named views of a flat ``(pm,)`` vector."""
@@ -153,14 +165,10 @@ class ModelFunction:
         caller reads the derivatives of its own inputs only, not of the module's parameters)."""
         if flat.requires_grad or transform_active() or not (graph or not torch.is_grad_enabled()):
             return False
-        for path, attr, start, stop, shape in self._places:
-            m = self.model
-            try:
-                for part in path:
-                    m = m._modules[part]
-                t = m._parameters[attr]
-            except (KeyError, AttributeError, TypeError):
-                return False
+        ts = self._placed()
+        if ts is None:
+            return False
+        for t, (_, _, start, stop, shape) in zip(ts, self._places):
             if not isinstance(t, Tensor) or t.dtype != torch.float64 or t.shape != shape:
                 return False
             v = flat[start:stop].reshape(shape)
