@@ -241,8 +241,7 @@ class ParametricMPC(nn.Module):
         and device, and whether a ``torch.func`` transform is active."""
         pb = self.problem
         transformed = transform_active()
-        if transformed:
-            self._refuse_vmap(call, state, action, theta)
+        self._refuse_vmap(call, state, action, theta)
         A = self._parameters["A"]                 # self.A (functional_call swaps it here), without __getattr__
         dtype, device = A.dtype, A.device
         if device.type != "cpu":
@@ -310,8 +309,7 @@ class ParametricMPC(nn.Module):
             th = self._theta(theta, n)
         res = solve_mpc(th, state, action, self.problem, self.backend, self.differentiate, warm_start=warm_start,
                         transformed=transformed, warm_checked=True)
-        if self.on_failure != "flag":
-            self._report(res.status, res.reason, res.residual)
+        self._report(res.status, res.reason, res.residual)
         return res
 
     def _report(self, status: Tensor, reason: Optional[Tensor], residual: Optional[Tensor]) -> None:

@@ -217,10 +217,11 @@ def _operator(p: "Param", mask: np.ndarray, key: Optional[bytes] = None) -> Opti
 
 def _solve_cached(qp: SmallQP, mask: np.ndarray):
     """:func:`solve_on` for one QP of a cached theta, by its cached factorisation; None if there is none."""
-    if _operator(qp.param, mask[0]) is None:
+    key = mask[0].tobytes()
+    if _operator(qp.param, mask[0], key) is None:
         return None
     one_rhs(qp)
-    z, lam, well = solve_one(qp, mask[0])           # (its factorisation found again)
+    z, lam, well = solve_one(qp, mask[0], key)      # (its factorisation found again by the key)
     n_u = qp.k.n_u
     return z[:n_u][None], z[n_u:][None], lam[None], np.array([well])
 
