@@ -102,6 +102,15 @@ class PEMWindow:
     def _fit_of(self, data: Tensor) -> Tensor:
         return (self.Syy - data.pow(2).flatten(1).sum(-1)).clamp(min=0.0)
 
+    def _excess(self, theta: Tensor, U: Tensor, root: Tensor, data: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """``C^T = diag(sqrt l) U^T (R, d, d)``, ``W (R, nx, d)`` of ``theta (R, p)`` and the square-root
+        residual ``e = C^+ Y - C^T W^T (R, d, nx)`` (``||e||^2``: the excess loss of W), from :meth:`_root`."""
+        R = theta.shape[0]
+        nx, d = self.index.shape
+        Ct = root.unsqueeze(-1) * U.transpose(-1, -2)
+        W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
+        return Ct, W, data - Ct @ W.transpose(-1, -2)
+
     def compressed(self, theta: Tensor, rtol: float = 1e-12) -> Tuple[Tensor, Tensor]:
         """The square-root PEM problem at ``theta (R, p)``: ``(J_f (R, nx d, p), e (R, nx d))`` with
         ``J_f^T J_f`` and ``J_f^T e`` those of the whole forgotten window (see the module doc).
@@ -110,9 +119,8 @@ class PEMWindow:
         nx, d = self.index.shape
         U, root, _, data = self._root(rtol)
         self._fit = (rtol, self._fit_of(data))                                # fit_loss needs no second eigh
-        Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                         # C^T = diag(sqrt l) U^T
-        W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
-        e = (data - Ct @ W.transpose(-1, -2)).transpose(-1, -2).reshape(R, nx * d)
+        Ct, _, e = self._excess(theta, U, root, data)
+        e = e.transpose(-1, -2).reshape(R, nx * d)
         J = torch.zeros(R, nx, d, p, dtype=theta.dtype)
         for i in range(nx):
             J[:, i][..., self.index[i]] = Ct
@@ -123,11 +131,10 @@ class PEMWindow:
         the full Gauss-Newton step on phi (``W^T + G^+ (Y - G W^T)``); entries along directions without
         data (eigenvalues of G below ``rtol`` times the largest) keep theta's values. What any
         identification could reach with these data."""
-        R, p = theta.shape
+        R = theta.shape[0]
         nx, d = self.index.shape
         U, root, inv_root, data = self._root(rtol)
-        W = theta[:, self.index.reshape(-1)].reshape(R, nx, d)
-        e = data - root.unsqueeze(-1) * (U.transpose(-1, -2) @ W.transpose(-1, -2))   # C^+ Y - C^T W^T (R, d, nx)
+        _, W, e = self._excess(theta, U, root, data)
         W_fit = W + (U @ (inv_root.unsqueeze(-1) * e)).transpose(-1, -2)                  # (C^T)^+ e = U diag(1/sqrt l) e
         out = theta.clone()
         out[:, self.index.reshape(-1)] = W_fit.reshape(R, nx * d)
