@@ -25,6 +25,17 @@ from torch import Tensor
 from torch_rlmpc.validation import check_entry_dict, check_entry_tensor, entry_error
 
 
+_MAX = np.finfo(np.float64).max
+_any = np.logical_or.reduce
+"""``_any(mask (R,))``: whether any entry is True (one call)."""
+
+
+def _nan_to_num(c: np.ndarray, nan: float) -> np.ndarray:
+    """``np.nan_to_num(c, nan=nan)`` of a float64 array ``(R,)`` (a new array): NaN to ``nan``, +-inf to
+    the largest finite float of its sign, in three ufuncs."""
+    return np.where(np.isnan(c), nan, np.minimum(np.maximum(c, -_MAX), _MAX))
+
+
 class SafetyGuard:
     """Rollback state of R runs.
 
@@ -46,6 +57,7 @@ class SafetyGuard:
             self.low = self.high = None
         self.window, self.cost_factor, self.shrink = int(window), float(cost_factor), float(shrink)
         self.enabled = self.low is not None or math.isfinite(self.cost_factor)
+        self._quiet_limit = 0.0 < self.cost_factor < math.inf
         self.theta_candidate = theta.clone()
         self.theta_best = theta.clone()
         self.best_cost = np.full(R, np.inf)
@@ -71,29 +83,34 @@ class SafetyGuard:
         if not self.enabled:
             return theta
         if self.low is not None:
-            over = ((x < self.low) | (x > self.high)).any(-1).numpy() | ~torch.isfinite(x).all(-1).numpy()
+            over = ((x < self.low) | (x > self.high) | ~torch.isfinite(x)).any(-1).numpy()
         else:
             over = ~torch.isfinite(x).all(-1).numpy()
         self.window_ok &= ~over
         c = cost.numpy()
+        c_inf = _nan_to_num(c, np.inf)               # a lost cost counts as infinite
         if self.measure_target:
             cooling = self.cooldown > 0
-            self.target_cost += np.where(cooling, np.nan_to_num(c, nan=np.inf), 0.0)
-            self.target_count += cooling.astype(np.int64)
+            self.target_cost += np.where(cooling, c_inf, 0.0)
+            self.target_count += cooling
             ends = cooling & (self.cooldown == 1)            # the target's evaluation is complete
-            if ends.any():
+            if _any(ends):
                 with np.errstate(invalid="ignore"):
                     self.best_cost = np.where(ends, self.target_cost / np.maximum(self.target_count, 1), self.best_cost)
                 self.target_cost[ends], self.target_count[ends] = 0.0, 0
-        self.cost_ring[:, t % self.cost_ring.shape[1]] = np.nan_to_num(c, nan=0.0)
+        n = self.cost_ring.shape[1]
+        self.cost_ring[:, t % n] = _nan_to_num(c, 0.0)
         self.cost_count += 1
-        full = self.cost_count >= self.cost_ring.shape[1]
-        with np.errstate(invalid="ignore"):
-            costly = full & (self.cost_ring.mean(1) > self.cost_factor * self.best_cost)
-        self.window_cost += np.nan_to_num(c, nan=np.inf)
+        full = self.cost_count >= n
+        if self._quiet_limit:          # cost_factor * best_cost cannot be inf * 0
+            costly = full & (np.add.reduce(self.cost_ring, 1) / n > self.cost_factor * self.best_cost)
+        else:
+            with np.errstate(invalid="ignore"):
+                costly = full & (np.add.reduce(self.cost_ring, 1) / n > self.cost_factor * self.best_cost)
+        self.window_cost += c_inf
         self.cooldown = np.maximum(self.cooldown - 1, 0)
         trig = (over | costly) & (self.cooldown == 0) & alive
-        if trig.any():
+        if _any(trig):
             idx = torch.from_numpy(np.flatnonzero(trig))
             safe = self.theta_best[idx]
             theta = theta.clone()
