@@ -46,6 +46,9 @@ ESCAPE_LIMIT = 2.0
 PROBLEM = LinearMPCProblem(nx=2, nu=1, horizon=10, gamma=0.9, state_cost=np.eye(2), input_cost=[[0.5]],
                            x_lower=(0.0, -1.0), x_upper=(1.0, 1.0), slack_weight=(100.0, 100.0),
                            u_lower=(-1.0,), u_upper=(1.0,))
+# the stage cost's constants (2,), made once; _ALL(mask, axis): every entry True along axis, one call
+_X_LOWER, _X_UPPER, _SLACK_WEIGHT = (np.array(v) for v in (PROBLEM.x_lower, PROBLEM.x_upper, PROBLEM.slack_weight))
+_ALL = np.logical_and.reduce
 
 SCENARIOS: Dict[str, Dict[str, np.ndarray]] = {
     "nominal": {"A": np.array([[1.0, 0.25], [0.0, 1.0]]), "B": np.array([[0.0312], [0.25]])},
@@ -109,12 +112,17 @@ class PaperPlant(FixedStartPlant):
         Args:
             actions: ``(R, 1)``. Returns ``(next (R, 2), cost (R,), terminated (R,))``.
         """
-        X = np.stack([env.state for env in envs])
+        X = np.array([env.state for env in envs])
         U = np.asarray(actions, dtype=np.float64).reshape(len(envs), 1)
-        for env, u in zip(envs, U):
-            if env._np_random is None:
-                raise RuntimeError("call reset() before step()")
-            env._check_action(u)
+        # every action finite and in [-1, 1] (NaN fails the test): one vectorised check; else the
+        # plant-by-plant checks, in their order, raise the first error
+        if all(env._np_random is not None for env in envs) and _ALL(np.abs(U) <= 1.0 + 1e-12, None):
+            pass
+        else:
+            for env, u in zip(envs, U):
+                if env._np_random is None:
+                    raise RuntimeError("call reset() before step()")
+                env._check_action(u)
         e = np.array([env.np_random.uniform(DISTURBANCE_LOW, DISTURBANCE_HIGH) for env in envs])
         X2, cost = _dynamics(X, U, e)
         for env, x in zip(envs, X2):
@@ -136,16 +144,17 @@ def _dynamics(X: np.ndarray, U: np.ndarray, e: np.ndarray):
     (a11, a12), (a21, a22) = TRUE_A
     b1, b2 = TRUE_B[:, 0]
     x1, x2, u = X[:, 0], X[:, 1], U[:, 0]
-    X2 = np.stack([a11 * x1 + a12 * x2 + b1 * u + e, a21 * x1 + a22 * x2 + b2 * u], axis=-1)
+    X2 = np.empty((x1.shape[0], 2))
+    X2[:, 0] = a11 * x1 + a12 * x2 + b1 * u + e
+    X2[:, 1] = a21 * x1 + a22 * x2 + b2 * u
     return X2, _stage_cost(X, U)
 
 
 def _stage_cost(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-    lo, hi = np.array(PROBLEM.x_lower), np.array(PROBLEM.x_upper)
-    viol = (np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)) * np.array(PROBLEM.slack_weight)
+    viol = (np.maximum(_X_LOWER - X, 0.0) + np.maximum(X - _X_UPPER, 0.0)) * _SLACK_WEIGHT
     x1, x2 = X[:, 0], X[:, 1]
     return x1 * x1 + x2 * x2 + 0.5 * U[:, 0] * U[:, 0] + viol[:, 0] + viol[:, 1]
 
 
 def _lost(X: np.ndarray) -> np.ndarray:
-    return (np.abs(X[:, 1]) > ESCAPE_LIMIT) | ~np.isfinite(X).all(-1)
+    return (np.abs(X[:, 1]) > ESCAPE_LIMIT) | ~_ALL(np.isfinite(X), -1)

@@ -186,6 +186,7 @@ class PlantBatch:
         kind = type(self.envs[0])
         self._batch_step = getattr(kind, "step_batch", None) if all(type(e) is kind for e in self.envs) else None
         self.state: Optional[np.ndarray] = None
+        self._all = np.arange(len(self.envs))        # the indices of every env
 
     @property
     def num_plants(self) -> int:
@@ -224,13 +225,12 @@ class PlantBatch:
         the rules of the module docstring.
         """
         U = u.detach().cpu().numpy().astype(np.float64)
-        X2 = self.state.copy()
-        cost = np.full(self.num_plants, np.nan)
-        term = np.zeros(self.num_plants, dtype=bool)
-        idx = np.flatnonzero(alive)
+        R = len(self.envs)
+        every = bool(np.logical_and.reduce(alive, None))       # all runs alive (the usual case)
+        idx = self._all if every else np.flatnonzero(alive)
         t = self.t + 1
         if self._batch_step is not None and idx.size:
-            x2, c, tm = self._batch_step([self.envs[i] for i in idx], U[idx])
+            x2, c, tm = self._batch_step(self.envs if every else [self.envs[i] for i in idx], U if every else U[idx])
             n = idx.size
             x2, c, tm = np.asarray(x2), np.asarray(c), np.asarray(tm)
             if x2.shape != (n, self.nx) or c.shape != (n,) or tm.shape != (n,) or x2.dtype.kind not in "iuf" \
@@ -238,8 +238,13 @@ class PlantBatch:
                 raise ValueError(f"envs' step_batch, step {t}: must return real states ({n}, {self.nx}), real costs "
                                  f"({n},) and terminated ({n},), got {x2.dtype} {x2.shape}, {c.dtype} {c.shape}, "
                                  f"{tm.dtype} {tm.shape}")
-            X2[idx], cost[idx], term[idx] = x2, c, tm
+            if every:          # the new arrays themselves, as float64 and bool copies
+                X2, cost, term = x2.astype(np.float64), c.astype(np.float64), tm.astype(bool)
+            else:
+                X2, cost, term = self.state.copy(), np.full(R, np.nan), np.zeros(R, dtype=bool)
+                X2[idx], cost[idx], term[idx] = x2, c, tm
         else:
+            X2, cost, term = self.state.copy(), np.full(R, np.nan), np.zeros(R, dtype=bool)
             for i in idx:
                 out = self.envs[i].step(U[i])
                 if not (isinstance(out, tuple) and len(out) == 5):
@@ -259,8 +264,9 @@ class PlantBatch:
         # one vectorised check: a non-finite state or cost is an error unless that step ended the run
         # (the sum of the live runs' values is finite when they all are: the detailed check runs only
         # when it is not)
-        if idx.size and not math.isfinite(X2.sum() + cost.sum() if idx.size == self.num_plants
-                                          else X2[idx].sum() + cost[idx].sum()):
+        total = np.add.reduce
+        if idx.size and not math.isfinite(total(X2, None) + total(cost) if idx.size == R
+                                          else total(X2[idx], None) + total(cost[idx])):
             bad = ~(np.isfinite(X2[idx]).all(1) & np.isfinite(cost[idx])) & ~term[idx]
             if bad.any():
                 k = int(idx[np.flatnonzero(bad)[0]])
