@@ -55,24 +55,32 @@ class Recorder:
 
     def __init__(self, x0: np.ndarray, nu: Optional[int] = None):
         self.nu = nu
-        self.records: Dict[str, List[np.ndarray]] = {k: [] for k in STEP_RECORDS + ("actions",)}
+        # one dict of the step's records per step (each ``(R,)``, actions ``(R, nu)``), read as
+        # float64 when stacked: an append is one list append, not one per record
+        self.rows: List[Dict[str, np.ndarray]] = []
         self.states: List[np.ndarray] = [np.array(x0, dtype=np.float64)]
 
     def append(self, values: Dict[str, np.ndarray], state: np.ndarray) -> None:
-        for key, val in values.items():
-            self.records[key].append(np.asarray(val, dtype=np.float64))
+        """Take one step's records ``values`` (every key of :data:`STEP_RECORDS` and ``actions``; kept
+        as given, so not to be changed afterwards) and the state ``(R, nx)`` it led to."""
+        self.rows.append(values)
         self.states.append(np.array(state, dtype=np.float64))
+
+    @staticmethod
+    def _stacked(key: str, rows, axis: int) -> np.ndarray:
+        """The records ``key`` of ``rows`` stacked along ``axis``, as float64."""
+        return np.stack([r[key] for r in rows], axis=axis, dtype=np.float64)
 
     def last(self, key: str, n: int = 1) -> np.ndarray:
         """The last ``n`` records of ``key`` stacked along axis 1: ``(R, n)`` (or ``(R, n, nu)``)."""
-        return np.stack(self.records[key][-n:], axis=1)
+        return self._stacked(key, self.rows[-n:], 1)
 
     def stack(self, key: str, R: int) -> np.ndarray:
-        vals = self.records[key]
-        return np.stack(vals, axis=1) if vals else np.zeros((R, 0))
+        return self._stacked(key, self.rows, 1) if self.rows else np.zeros((R, 0))
 
     def state_dict(self) -> Dict[str, object]:
-        out = {k: torch.from_numpy(np.stack(v)) if v else None for k, v in self.records.items()}
+        out = {k: torch.from_numpy(self._stacked(k, self.rows, 0)) if self.rows else None
+               for k in STEP_RECORDS + ("actions",)}
         out["states"] = torch.from_numpy(np.stack(self.states))
         return out
 
@@ -101,9 +109,10 @@ class Recorder:
             actions = sd.get("actions") if isinstance(sd, dict) else None
             nu = actions.shape[-1] if isinstance(actions, Tensor) and actions.dim() == 3 else 0
         self.check_state(sd, R, nx, nu)
-        for k in self.records:
-            v = sd.get(k)
-            self.records[k] = [] if v is None else [row.numpy().copy() for row in v]
+        keys = STEP_RECORDS + ("actions",)
+        t = sd["states"].shape[0] - 1
+        columns = {k: sd[k].numpy() for k in keys if sd.get(k) is not None}
+        self.rows = [{k: columns[k][i].copy() for k in keys} for i in range(t)]
         self.states = [row.numpy().copy() for row in sd["states"]]
 
 
