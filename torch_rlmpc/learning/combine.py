@@ -114,7 +114,10 @@ def _parallel_projector(dQ: Tensor) -> Tensor:
     return torch.where((nrm2 > 0).unsqueeze(-1), P, torch.zeros_like(P))   # dQ = 0: nothing is parallel
 
 
-def _steps(J_Q, delta, J_f, e, lambda_q, lambda_f):
+def _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps=None):
+    """``(dQ (..., p), df (..., p))``: ``gn_steps`` when the caller made them (of these same arguments), else made here."""
+    if gn_steps is not None:
+        return gn_steps
     return gauss_newton_step(J_Q, delta, lambda_q), gauss_newton_step(J_f, e, lambda_f)
 
 
@@ -122,51 +125,51 @@ def _mv(P: Tensor, v: Tensor) -> Tensor:
     return (P @ v.unsqueeze(-1)).squeeze(-1)
 
 
-def rl(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
+def rl(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, gn_steps=None) -> Tensor:
     """Baseline, RL only: ``alpha dQ``."""
     _check(alpha, beta, lambda_q, lambda_f)
-    return alpha * gauss_newton_step(J_Q, delta, lambda_q)
+    return alpha * (gauss_newton_step(J_Q, delta, lambda_q) if gn_steps is None else gn_steps[0])
 
 
-def weighted_sum(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
+def weighted_sum(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, gn_steps=None) -> Tensor:
     """Weighted sum of steps: ``alpha dQ + beta df``."""
     _check(alpha, beta, lambda_q, lambda_f)
-    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
+    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps)
     return alpha * dQ + beta * df
 
 
-def parallel(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
+def parallel(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, gn_steps=None) -> Tensor:
     """``alpha dQ + beta P df`` with ``P = dQ dQ^T / dQ^T dQ`` (0 when dQ = 0)."""
     _check(alpha, beta, lambda_q, lambda_f)
-    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
+    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps)
     return alpha * dQ + beta * _mv(_parallel_projector(dQ), df)
 
 
-def orthogonal(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f) -> Tensor:
+def orthogonal(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, gn_steps=None) -> Tensor:
     """``alpha dQ + beta (I - P) df`` with ``P = dQ dQ^T / dQ^T dQ`` (all of df when dQ = 0)."""
     _check(alpha, beta, lambda_q, lambda_f)
-    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
+    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps)
     return alpha * dQ + beta * (df - _mv(_parallel_projector(dQ), df))
 
 
 def nullspace(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f,
-              null_rtol=DEFAULT_OPTIONS["null_rtol"]) -> Tensor:
+              null_rtol=DEFAULT_OPTIONS["null_rtol"], gn_steps=None) -> Tensor:
     """``alpha dQ + beta N N^T df``, N an orthonormal basis of the numerical null space of J_Q^T J_Q."""
     _check(alpha, beta, lambda_q, lambda_f)
-    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
+    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps)
     return alpha * dQ + beta * _mv(nullspace_projector(J_Q, null_rtol), df)
 
 
 def singular_value(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, svd_k=DEFAULT_OPTIONS["svd_k"],
-                   svd_rtol=DEFAULT_OPTIONS["svd_rtol"]) -> Tensor:
+                   svd_rtol=DEFAULT_OPTIONS["svd_rtol"], gn_steps=None) -> Tensor:
     """``alpha dQ + beta V_k V_k^T df`` on the least sensitive singular directions of J_Q^T J_Q."""
     _check(alpha, beta, lambda_q, lambda_f)
-    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f)
+    dQ, df = _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps)
     return alpha * dQ + beta * _mv(smallest_singular_projector(J_Q, svd_k, svd_rtol), df)
 
 
 def hierarchical(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rtol=DEFAULT_OPTIONS["null_rtol"],
-                 hier_lambda=DEFAULT_OPTIONS["hier_lambda"]) -> Tensor:
+                 hier_lambda=DEFAULT_OPTIONS["hier_lambda"], gn_steps=None) -> Tensor:
     """Quasi-Newton step on the KKT system of ``min phi s.t. grad psi = 0`` (see the module doc).
 
     ``alpha dQ + beta N (N^T (J_f^T J_f + lambda_f I) N)^-1 N^T (J_f^T e - J_f^T J_f alpha dQ)``.
@@ -180,7 +183,7 @@ def hierarchical(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rt
             raise ValueError(f"hier_lambda must be >= 0, got {hier_lambda!r}")
         lambda_f = hier_lambda
     p = J_Q.shape[-1]
-    dQ = alpha * gauss_newton_step(J_Q, delta, lambda_q)
+    dQ = alpha * (gauss_newton_step(J_Q, delta, lambda_q) if gn_steps is None else gn_steps[0])
     P = nullspace_projector(J_Q, null_rtol)
     I = torch.eye(p, dtype=J_Q.dtype, device=J_Q.device)
     JfT = J_f.transpose(-1, -2)
@@ -218,12 +221,19 @@ class Strategy:
     name: str
     fn: StrategyFn
     options: Mapping[str, object] = field(default_factory=dict)
+    takes_steps: bool = False
+    """``fn`` also takes ``gn_steps=(dQ (..., p), df (..., p))``, the two Gauss-Newton steps of its
+    arguments made by the caller (the built-in strategies do; the trainer makes them once per update)."""
 
     def __call__(self, J_Q: Tensor, delta: Tensor, J_f: Tensor, e: Tensor, *, alpha, beta, lambda_q, lambda_f,
-                 **options) -> Tensor:
+                 gn_steps=None, **options) -> Tensor:
+        """The strategy's step ``(..., p)``; ``gn_steps``: ``(dQ, df)`` of these arguments when the caller
+        has them (used by a strategy that takes them, else ignored)."""
         _check(alpha, beta, lambda_q, lambda_f)
         check_options(options, self.name)
         own = {k: options.get(k, default) for k, default in self.options.items()}
+        if gn_steps is not None and self.takes_steps:
+            own["gn_steps"] = gn_steps
         return self.fn(J_Q, delta, J_f, e, alpha=alpha, beta=beta, lambda_q=lambda_q, lambda_f=lambda_f, **own)
 
 
@@ -231,13 +241,21 @@ STRATEGIES: Dict[str, Strategy] = {}
 """The registered strategies by name, in registration order (the built-in seven first)."""
 
 
+_DECLARED: list = [None, None]      # (the registered strategies, their declared options) last seen
+
+
 def declared_options() -> Dict[str, object]:
-    """Every option that a registered strategy declares, with its default (the first declaration's)."""
-    out: Dict[str, object] = {}
-    for st in STRATEGIES.values():
-        for k, v in getattr(st, "options", {}).items():
-            out.setdefault(k, v)
-    return out
+    """Every option that a registered strategy declares, with its default (the first declaration's).
+
+    Made again only when the registered strategies have changed (a copy is returned)."""
+    now = tuple(STRATEGIES.values())
+    if _DECLARED[0] != now:
+        out: Dict[str, object] = {}
+        for st in now:
+            for k, v in getattr(st, "options", {}).items():
+                out.setdefault(k, v)
+        _DECLARED[:] = [now, out]
+    return dict(_DECLARED[1])
 
 
 def check_options(options: Mapping[str, object], strategy: Optional[str] = None) -> None:
@@ -281,9 +299,9 @@ def register_strategy(name: str, fn: StrategyFn, options: Optional[Mapping[str, 
     if not callable(fn):
         raise ValueError(f"strategy {name!r}: fn must be callable, got {type(fn).__name__}")
     for k, v in options.items():
-        if not isinstance(k, str) or not k.isidentifier() or k in STEP_ARGUMENTS:
+        if not isinstance(k, str) or not k.isidentifier() or k in STEP_ARGUMENTS + ("gn_steps",):
             raise ValueError(f"strategy {name!r}: an option name must be an identifier other than "
-                             f"{', '.join(STEP_ARGUMENTS)}, got {k!r}")
+                             f"{', '.join(STEP_ARGUMENTS)} and gn_steps, got {k!r}")
         if not isinstance(v, _PLAIN) or (isinstance(v, float) and math.isnan(v)):
             raise ValueError(f"strategy {name!r}: the default of option {k!r} must be None, a bool, int, float "
                              f"(not NaN) or str, got {v!r}")
@@ -326,6 +344,6 @@ for _name, _fn, _opts in (
         ("hierarchical", hierarchical, {**_NULL, "hier_lambda": DEFAULT_OPTIONS["hier_lambda"]}),
         ("parallel", parallel, {}), ("orthogonal", orthogonal, {}), ("nullspace", nullspace, _NULL),
         ("svd", singular_value, {"svd_k": DEFAULT_OPTIONS["svd_k"], "svd_rtol": DEFAULT_OPTIONS["svd_rtol"]})):
-    STRATEGIES[_name] = Strategy(_name, _fn, _opts)
+    STRATEGIES[_name] = Strategy(_name, _fn, _opts, takes_steps=True)
 BUILTIN_STRATEGIES = tuple(STRATEGIES)
 """The seven strategies of the paper, in its order (they cannot be replaced or removed)."""

@@ -362,15 +362,18 @@ class Trainer:
         okt = torch.from_numpy(ok)
         delta = torch.where(okt[:, None], delta, torch.zeros_like(delta))
         J_Q = torch.where(okt[:, None, None], J_Q, torch.zeros_like(J_Q))
-        # the two Gauss-Newton steps themselves: dq is the RL part of every step (and both are logged)
+        # the two Gauss-Newton steps, made once: dq is the RL part of every step, both are logged, and the
+        # built-in strategies take them instead of making them again
         dq = gauss_newton_step(J_Q, delta, cfg.lambda_q)
         df = gauss_newton_step(J_f, e, cfg.lambda_f)
         step = torch.zeros(R, p, dtype=torch.float64)
         opts = cfg.strategy_options()
         for name, idx in self.groups.items():
+            # one strategy for every run: the arrays themselves, not copies of them
+            args = (J_Q, delta, J_f, e, dq, df) if len(idx) == R else (J_Q[idx], delta[idx], J_f[idx], e[idx], dq[idx], df[idx])
             try:
-                step[idx] = STRATEGIES[name](J_Q[idx], delta[idx], J_f[idx], e[idx], alpha=cfg.alpha, beta=cfg.beta,
-                                             lambda_q=cfg.lambda_q, lambda_f=cfg.lambda_f, **opts)
+                step[idx] = STRATEGIES[name](*args[:4], alpha=cfg.alpha, beta=cfg.beta, lambda_q=cfg.lambda_q,
+                                             lambda_f=cfg.lambda_f, gn_steps=args[4:], **opts)
             except torch.linalg.LinAlgError:
                 step[idx] = float("nan")   # e.g. an SVD that does not converge: rejected and counted below
         frozen = torch.from_numpy(self.guard.frozen)
