@@ -227,7 +227,7 @@ class PlantBatch:
         U = u.detach().cpu().numpy().astype(np.float64)
         R = len(self.envs)
         every = bool(np.logical_and.reduce(alive, None))       # all runs alive (the usual case)
-        idx = self._all if every else np.flatnonzero(alive)
+        idx = self._all if every else alive.nonzero()[0]
         t = self.t + 1
         if self._batch_step is not None and idx.size:
             x2, c, tm = self._batch_step(self.envs if every else [self.envs[i] for i in idx], U if every else U[idx])

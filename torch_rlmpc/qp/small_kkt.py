@@ -178,7 +178,7 @@ def _operator(p: "Param", mask: np.ndarray, key: Optional[bytes] = None) -> Opti
     m2, n_u = k.m2, k.n_u
     sy = system_parts(qp, mask[None])
     up, lo, bu, bl, pen, eqs, r = sy.up[0], sy.lo[0], sy.bu[0], sy.bl[0], sy.pen[0], sy.eqs[0], sy.r[0]
-    e_idx = np.flatnonzero(sy.E[0])                     # the equality rows (state rows, then input bounds)
+    e_idx = sy.E[0].nonzero()[0]                        # the equality rows (state rows, then input bounds)
     s_idx, b_idx = e_idx[e_idx < m2], e_idx[e_idx >= m2] - m2
     C, bval = sy.C[0][e_idx], sy.d[0][m2 + b_idx]
     LH, info = lapack.dpotrf(sy.Hp[0], lower=1, clean=1)
@@ -199,7 +199,7 @@ def _operator(p: "Param", mask: np.ndarray, key: Optional[bytes] = None) -> Opti
             # reduced.duals in index form: its constant part (sigma = 0, mu = 0) and where mu and
             # the penalty rows' slacks enter
             lam0 = duals(qp, sy, np.zeros((1, m2)), np.zeros((1, m2 + n_u)))[0]
-            p_idx = np.flatnonzero(pen)
+            p_idx = pen.nonzero()[0]          # (one call: np.flatnonzero of a 1-D array)
             lo_i = lo.astype(np.int64)
             pos_pen = p_idx + m2 * lo_i[p_idx]
             op = _Operator(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, rp=(r * pen[:, None]).T, LH=LH,
