@@ -77,12 +77,17 @@ class PEMWindow:
         G = lam * self.G + z.unsqueeze(-1) * z.unsqueeze(-2)
         Y = lam * self.Y + z.unsqueeze(-1) * s2.unsqueeze(-2)
         Syy = lam * self.Syy + (s2 * s2).sum(-1)
+        self._fit = None
+        # every run live and every statistic finite (a finite total says so; NaN, inf or an overflowing
+        # total take the run-by-run test): all of them are taken
+        if bool(live.all()) and bool(torch.isfinite(G.sum() + Y.sum() + Syy.sum())):
+            self.G, self.Y, self.Syy = G, Y, Syy
+            return
         ok = (live & torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
               & torch.isfinite(Syy))
         self.G = torch.where(ok[:, None, None], G, self.G)
         self.Y = torch.where(ok[:, None, None], Y, self.Y)
         self.Syy = torch.where(ok, Syy, self.Syy)
-        self._fit = None
 
     def _root(self, rtol: float):
         """``U (R, d, d)``, ``sqrt(l) (R, d)`` and its pseudo-inverse ``(R, d)`` of ``G = U diag(l) U^T``,
@@ -90,7 +95,7 @@ class PEMWindow:
         lam, U = torch.linalg.eigh(self.G)                                   # (R, d), (R, d, d)
         keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
         root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
-        inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
+        inv_root = torch.where(keep, torch.where(keep, root, torch.ones_like(root)).reciprocal(), torch.zeros_like(root))
         return U, root, inv_root, inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y
 
     def fit_loss(self, rtol: float = 1e-12) -> Tensor:

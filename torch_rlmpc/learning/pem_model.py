@@ -151,7 +151,7 @@ class ModelWindow:
         lam, U = torch.linalg.eigh(H)
         keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
         root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
-        inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
+        inv_root = torch.where(keep, torch.where(keep, root, torch.ones_like(root)).reciprocal(), torch.zeros_like(root))
         Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                                   # (R, pm, pm)
         e = inv_root * (U.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)              # (R, pm)
         J = theta.new_zeros(R, Ct.shape[1], p)
