@@ -72,10 +72,11 @@ def cap_step(step: Tensor, problem, max_step_norm: float = math.inf,
     finite_step = torch.isfinite(step).all(-1)
     step = torch.where(finite_step[:, None], step, torch.zeros_like(step)).clone()
     mnorm = torch.linalg.norm(step[:, ms], dim=-1)
-    mscale = torch.clamp(max_model_step_norm / torch.where(mnorm > 0, mnorm, torch.ones_like(mnorm)), max=1.0)
+    # c / t as t.reciprocal() * c: what Tensor.__rdiv__ computes, without its two Python frames
+    mscale = torch.clamp(torch.where(mnorm > 0, mnorm, torch.ones_like(mnorm)).reciprocal() * max_model_step_norm, max=1.0)
     step[:, ms] = step[:, ms] * mscale[:, None]
     norm = torch.linalg.norm(step, dim=-1)
-    scale = torch.clamp(max_step_norm / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
+    scale = torch.clamp(torch.where(norm > 0, norm, torch.ones_like(norm)).reciprocal() * max_step_norm, max=1.0)
     return step * scale[:, None], finite_step
 
 
@@ -207,6 +208,11 @@ class Trainer:
         self.groups = {name: torch.tensor([r for r in range(R) if strategies[r] == name])
                        for name in STRATEGIES if name in strategies}
         self.recorder = Recorder(self.state.numpy(), pb.nu)
+        self._no_update_values = (np.full(R, np.nan), np.zeros(R))
+        for a in self._no_update_values:
+            a.setflags(write=False)
+        self._u_bounds = (pb.tensor("u_lower"), pb.tensor("u_upper"))      # (nu,) each, the clip of the actions
+        self._param_error = (None, -1, None)          # (theta, its version, its param_error (R,))
         self.loggers = None
         if logdirs is not None:
             self.loggers = RunLoggers(logdirs, hook)
@@ -263,10 +269,15 @@ class Trainer:
 
     def param_error(self) -> np.ndarray:
         """``(R,)`` norm of the model parameters (A, B, b, or the model module's) minus the true ones
-        (NaN without a true model)."""
+        (NaN without a true model); read-only, made again only when theta has changed."""
         if self.true_model is None:
-            return np.full(self.R, np.nan)
-        return torch.linalg.norm(self.theta[:, self.hook.model_slice].cpu() - self.true_model, dim=-1).numpy()
+            return self._no_update_values[0]
+        theta, cached = self.theta, self._param_error
+        if cached[0] is not theta or cached[1] != theta._version:      # theta changed since (replaced or written)
+            err = torch.linalg.norm(theta[:, self.hook.model_slice].cpu() - self.true_model, dim=-1).numpy()
+            err.setflags(write=False)     # kept by the records of every step until theta changes
+            self._param_error = cached = (theta, theta._version, err)
+        return cached[2]
 
     def counters(self) -> Dict[str, np.ndarray]:
         return {"solver_failures": self.solver_failures, "rejected_steps": self.rejected_steps,
@@ -295,33 +306,37 @@ class Trainer:
     def act(self) -> Tuple[Tensor, np.ndarray]:
         """Policy solve for every live run; returns ``(actions (R, nu), failed (R,))``."""
         cfg, pb = self.config, self.problem
-        live = torch.from_numpy(self.alive)
+        every = bool(np.logical_and.reduce(self.alive))       # every run alive (the usual case): no indexing
+        live = slice(None) if every else torch.from_numpy(self.alive)
         ok = np.zeros(self.R, dtype=bool)
         plan = self.plan.clone()
         shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
-        if bool(live.any()):
+        if every or bool(live.any()):
             # the last plan shifted by one step: the SQP's first iterate (one QP needs none)
-            res = self._solve(self.theta[live.to(self.device)], self.state[live], None, self.last_active[live],
-                              inputs=shifted[live] if self.hook.kind == "model" else None)
+            res = self._solve(self.theta if every else self.theta[live.to(self.device)], self.state[live], None,
+                              self.last_active[live], inputs=shifted[live] if self.hook.kind == "model" else None)
             self.last_active[live] = res.active.cpu()
             ok[self.alive] = res.ok.cpu().numpy()
             plan[live] = res.inputs.cpu()
         ok &= ~self._faults(self.R)
         self.plan = torch.where(torch.from_numpy(ok)[:, None, None], plan, shifted)
         u = self.plan[:, 0].clone()
-        u[~live] = 0.0
+        if not every:
+            u[~live] = 0.0
         if cfg.exploration != "none" and cfg.exploration_scale > 0:
             sc, nu = cfg.exploration_scale, pb.nu
             draw = ((lambda g: g.normal(0.0, sc, size=nu)) if cfg.exploration == "gaussian"
                     else (lambda g: g.uniform(-sc, sc, size=nu)))
             u = u + torch.tensor(np.stack([draw(g) for g in self.explore_rngs]), dtype=torch.float64)
-        lo, hi = pb.tensor("u_lower"), pb.tensor("u_upper")
+        lo, hi = self._u_bounds
         return torch.maximum(torch.minimum(u, hi), lo), ~ok & self.alive
 
     # ---- learning --------------------------------------------------------------------------------
     def _no_update(self) -> Dict[str, np.ndarray]:
-        nan = np.full(self.R, np.nan)
-        return {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": np.zeros(self.R),
+        """The records of a step without an update (read-only arrays ``(R,)``, made once: the recorder
+        keeps them as they are)."""
+        nan, zero = self._no_update_values
+        return {"td_abs": nan, "model_residual": nan, "dq_norm": nan, "df_norm": nan, "step_norm": zero,
                 "model_fraction": nan}
 
     @torch.no_grad()
@@ -334,13 +349,14 @@ class Trainer:
         _, s2, _, warm_v = probs["v"]
         first_q, first_v = self.buffer.plan_warm_starts()     # an SQP's first iterates (None: one QP)
         # only the runs still alive are solved (a lost run has nothing left to learn)
-        live = torch.from_numpy(self.alive).repeat_interleave(B)
+        every = bool(np.logical_and.reduce(self.alive))       # every run alive (the usual case): no indexing
+        live = slice(None) if every else torch.from_numpy(self.alive).repeat_interleave(B)
         q = torch.full((R * B,), float("nan"), dtype=torch.float64)
         J_Q = torch.zeros(R * B, p, dtype=torch.float64)
         v2 = q.clone()
         ok_qv = torch.zeros(R * B, dtype=torch.bool)
-        if bool(live.any()):
-            th_live = th[live.to(th.device)]
+        if every or bool(live.any()):
+            th_live = th if every else th[live.to(th.device)]
             ql, Jl, res_q = hook.value_jacobian(th_live, s[live].to(self.device), a[live].to(self.device),
                                                 self.backend, warm_start=warm_q[live].to(self.device),
                                                 inputs=None if first_q is None else first_q[live].to(self.device))
