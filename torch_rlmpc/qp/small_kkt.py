@@ -192,7 +192,7 @@ def _operator(p: "Param", mask: np.ndarray, key: Optional[bytes] = None) -> Opti
             if info_s == 0:
                 pr = probe_np(C.shape[0])
                 y, _ = lapack.dpotrs(LS, pr, lower=1)
-                well = bool(condition_ok(np.diagonal(Sm)[None], np.array([pr @ y]), pr @ pr)[0])
+                well = bool(condition_ok(Sm.diagonal()[None], np.array([pr @ y]), pr @ pr)[0])
             else:
                 LS = None
         if LS is not None or not C.shape[0]:

@@ -264,7 +264,7 @@ def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param
     cr = qb.const_rows[0].nonzero()[0]      # np.flatnonzero of the 1-D row mask, in one call
     nz = k.n_u + k.m2
     p = Param(cr=cr, cr_h=np.concatenate([nz + cr, nz + k.m2 + cr]), c0=flat_c[:1], qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
-               Kq=Kq, kl=c1 - np.diagonal(Kq), declined=False, ops={})
+               Kq=Kq, kl=c1 - Kq.diagonal(), declined=False, ops={})
     try:
         check_data(qp0)
     except Decline:
