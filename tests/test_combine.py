@@ -188,3 +188,22 @@ def test_registry_names_and_errors():
             STRATEGIES["sum"](*prob, **kw)
     with pytest.raises(ValueError, match="svd_k"):
         STRATEGIES["svd"](*prob, **KW, svd_k=99)
+
+
+def test_builtin_strategies_take_the_callers_gauss_newton_steps():
+    """Given (dQ, df) of their own arguments (the trainer's, made once per update), the built-in
+    strategies return the same bits as when they make them; a strategy that does not take them
+    is called without."""
+    g = torch.Generator().manual_seed(3)
+    J_Q, delta = torch.randn(3, 10, 9, generator=g, dtype=torch.float64), torch.randn(3, 10, generator=g, dtype=torch.float64)
+    J_f, e = torch.randn(3, 20, 9, generator=g, dtype=torch.float64), torch.randn(3, 20, generator=g, dtype=torch.float64)
+    kw = dict(alpha=0.7, beta=0.3, lambda_q=0.1, lambda_f=0.01)
+    steps = (gauss_newton_step(J_Q, delta, kw["lambda_q"]), gauss_newton_step(J_f, e, kw["lambda_f"]))
+    for name in BUILTIN_STRATEGIES:
+        st = STRATEGIES[name]
+        assert st.takes_steps
+        own, given = st(J_Q, delta, J_f, e, **kw), st(J_Q, delta, J_f, e, gn_steps=steps, **kw)
+        assert own.numpy().tobytes() == given.numpy().tobytes(), name
+    from torch_rlmpc.learning.combine import Strategy
+    plain = Strategy("plain", lambda J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f: alpha * delta[..., :1])
+    assert torch.equal(plain(J_Q, delta, J_f, e, gn_steps=steps, **kw), 0.7 * delta[..., :1])

@@ -201,3 +201,33 @@ def test_a_lost_run_stops_and_does_not_disturb_the_others():
     alone = make_trainer([runs[1]], cfg).run(40)
     np.testing.assert_allclose(h.states[1], alone.states[0], rtol=0, atol=1e-9)
     np.testing.assert_allclose(h.theta[1], alone.theta[0], rtol=0, atol=1e-9)
+
+
+def test_guard_nan_to_num_is_numpys():
+    """The guard's three-ufunc nan_to_num gives numpy's bytes (NaN, +-inf, -0.0, extremes)."""
+    from torch_rlmpc.learning.guard import _nan_to_num
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        c = rng.normal(size=6) * 10.0 ** rng.integers(-300, 300, 6)
+        for v, p in ((np.nan, 0.2), (np.inf, 0.1), (-np.inf, 0.1), (-0.0, 0.1)):
+            c[rng.random(6) < p] = v
+        for nan in (0.0, np.inf):
+            assert _nan_to_num(c, nan).tobytes() == np.nan_to_num(c, nan=nan).tobytes()
+
+
+def test_paper_step_batch_checks_like_step():
+    """The batch's one vectorised action check refuses what a plant's own step refuses, with its error."""
+    envs = [PaperPlant(), PaperPlant()]
+    for k, env in enumerate(envs):
+        env.reset(seed=k)
+    with pytest.raises(ValueError, match="action must be 1 finite number"):
+        PaperPlant.step_batch(envs, np.array([[0.5], [np.nan]]))
+    with pytest.raises(ValueError, match="action must be 1 finite number"):
+        PaperPlant.step_batch(envs, np.array([[1.5], [0.0]]))
+    with pytest.raises(RuntimeError, match="reset"):
+        PaperPlant.step_batch([PaperPlant()], np.array([[0.0]]))
+    a, b = [PaperPlant() for _ in range(2)]
+    a.reset(seed=4), b.reset(seed=4)
+    x2, cost, lost = PaperPlant.step_batch([a], np.array([[0.3]]))
+    obs, _, term, _, info = b.step(np.array([0.3]))
+    assert x2[0].tobytes() == obs.tobytes() and cost[0] == info["stage_cost"] and lost[0] == term

@@ -116,9 +116,10 @@ class PaperPlant(FixedStartPlant):
         U = np.asarray(actions, dtype=np.float64).reshape(len(envs), 1)
         # every action finite and in [-1, 1] (NaN fails the test): one vectorised check; else the
         # plant-by-plant checks, in their order, raise the first error
-        if all(env._np_random is not None for env in envs) and _ALL(np.abs(U) <= 1.0 + 1e-12, None):
-            pass
-        else:
+        ready = True
+        for env in envs:
+            ready = ready and env._np_random is not None
+        if not (ready and _ALL(np.abs(U) <= 1.0 + 1e-12, None)):
             for env, u in zip(envs, U):
                 if env._np_random is None:
                     raise RuntimeError("call reset() before step()")

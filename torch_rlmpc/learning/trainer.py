@@ -213,6 +213,8 @@ class Trainer:
             a.setflags(write=False)
         self._u_bounds = (pb.tensor("u_lower"), pb.tensor("u_upper"))      # (nu,) each, the clip of the actions
         self._param_error = (None, -1, None)          # (theta, its version, its param_error (R,))
+        self._no_faults = np.zeros(R, dtype=bool)
+        self._no_faults.setflags(write=False)
         self.loggers = None
         if logdirs is not None:
             self.loggers = RunLoggers(logdirs, hook)
@@ -238,7 +240,7 @@ class Trainer:
         """Advance every run by one closed-loop step (and update when due)."""
         cfg = self.config
         u, failed = self.act()
-        self.solver_failures += failed.astype(np.int64)
+        self.solver_failures += failed            # (bool counts as 0 / 1)
         s = self.state
         s_next, cost, terminated = self.plants.step(u, self.alive)
         self.pem.add(s, u, s_next, torch.from_numpy(self.alive))
@@ -264,7 +266,7 @@ class Trainer:
     def _faults(self, n: int) -> np.ndarray:
         """Fault drill: which of n solves are declared failed on purpose."""
         if self.config.fault_rate <= 0:
-            return np.zeros(n, dtype=bool)
+            return self._no_faults if n == self.R else np.zeros(n, dtype=bool)
         return self.fault_rng.random(n) < self.config.fault_rate
 
     def param_error(self) -> np.ndarray:
