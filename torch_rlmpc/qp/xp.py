@@ -151,22 +151,18 @@ class _Torch:
     zeros_like = staticmethod(torch.zeros_like)
     sum_last = functools.partial(torch.sum, dim=-1)
 
-    @staticmethod
-    def cat(tensors, axis):
-        return torch.cat(tensors, dim=axis)
+    cat = staticmethod(torch.cat)
+    """``cat(tensors, axis)`` (torch's own function: every caller gives the axis, positionally)."""
 
     @staticmethod
     def amax(v):
         """Max over the last axis, 0 for an empty one."""
         return v.amax(-1) if v.shape[-1] else v.new_zeros(v.shape[:-1])
 
-    @staticmethod
-    def clamp_min(v, lo):
-        return v.clamp(min=lo)
-
-    @staticmethod
-    def floats(b, like):
-        return b.to(like.dtype)
+    clamp_min = staticmethod(torch.clamp_min)
+    """``clamp_min(v, lo)``: ``v.clamp(min=lo)``, the same floats and gradient, without a Python frame."""
+    floats = staticmethod(torch.Tensor.type_as)
+    """``floats(b, like)``: ``b.to(like.dtype)`` on ``like``'s device (``b.type_as(like)``, one call)."""
 
     @staticmethod
     def eye(k, like):
