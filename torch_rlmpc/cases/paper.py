@@ -68,6 +68,11 @@ def initial_model(scenario: str = "nominal") -> Dict[str, np.ndarray]:
         raise ValueError(f"unknown scenario {scenario!r}; valid scenarios: {sorted(SCENARIOS)}") from None
 
 
+def _actions_ok(U: np.ndarray) -> np.ndarray:
+    """``(R,)`` bool: each action of ``U (R, 1)`` is finite and in [-1, 1] (to rounding)."""
+    return np.isfinite(U).all(-1) & (np.abs(U[:, 0]) <= 1.0 + 1e-12)
+
+
 class PaperPlant(FixedStartPlant):
     """The paper's real process as a gymnasium environment.
 
@@ -89,7 +94,7 @@ class PaperPlant(FixedStartPlant):
             u = np.asarray(action, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
             raise ValueError(f"action must be 1 number in [-1, 1], got {action!r}") from None
-        if u.shape != (1,) or not np.isfinite(u).all() or abs(u[0]) > 1.0 + 1e-12:
+        if u.shape != (1,) or not _actions_ok(u[None])[0]:
             raise ValueError(f"action must be 1 finite number in [-1, 1], got {action!r}")
         return u
 
@@ -111,10 +116,12 @@ class PaperPlant(FixedStartPlant):
         """
         X = np.stack([env.state for env in envs])
         U = np.asarray(actions, dtype=np.float64).reshape(len(envs), 1)
+        ok = bool(_actions_ok(U).all())             # each action checked by name only where one is bad
         for env, u in zip(envs, U):
             if env._np_random is None:
                 raise RuntimeError("call reset() before step()")
-            env._check_action(u)
+            if not ok:
+                env._check_action(u)
         e = np.array([env.np_random.uniform(DISTURBANCE_LOW, DISTURBANCE_HIGH) for env in envs])
         X2, cost = _dynamics(X, U, e)
         for env, x in zip(envs, X2):

@@ -13,8 +13,9 @@ from torch_rlmpc.qp.xp import namespace_of
 
 
 def split_mask(qp: MPCQP, v: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The parts ``(up, lo, nn, bu, bl)`` of ``v (n, m)`` (views): ``(n, m2)`` three times, ``(n, n_u)`` twice."""
     L = qp.layout
-    return v[:, L.up], v[:, L.lo], v[:, L.nn], v[:, L.bu], v[:, L.bl]
+    return namespace_of(v).split_cols(v, (L.m2, L.m2, L.m2, L.n_u, L.n_u))
 
 
 def active_rows(qp: MPCQP, lam: Tensor, slack: Tensor) -> Tensor:

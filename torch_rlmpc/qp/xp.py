@@ -89,6 +89,15 @@ class _Numpy:
         return a[np.arange(a.shape[0])[:, None], idx]
 
     @staticmethod
+    def split_cols(a, sizes):
+        """``a (n, sum(sizes), ...)`` cut along axis 1 into views ``(n, s, ...)``, one per size, in order."""
+        out, i = [], 0
+        for s in sizes:
+            out.append(a[:, i:i + s])
+            i += s
+        return out
+
+    @staticmethod
     def put_cols(shape_like, idx, vals):
         """Zeros of ``shape_like``'s shape and dtype ``(n, m)`` with ``vals (n, k)`` at ``[i, idx[i]]``
         (fancy assignment, as ``np.put_along_axis`` does it)."""
@@ -177,6 +186,9 @@ class _Torch:
         if a.dim() == 2:
             return torch.gather(a, 1, idx)
         return torch.gather(a, 1, idx.reshape(idx.shape + (1,) * (a.dim() - 2)).expand(-1, -1, *a.shape[2:]))
+
+    split_cols = functools.partial(torch.Tensor.split_with_sizes, dim=1)
+    """``split_cols(a, sizes)``: one call for all the views."""
 
     @staticmethod
     def put_cols(shape_like, idx, vals):
