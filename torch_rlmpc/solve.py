@@ -24,6 +24,7 @@ from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP
 from torch_rlmpc.result import LazyResult, MPCResult
 from torch_rlmpc.qp.tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
+from torch_rlmpc.qp.xp import no_grad
 
 COMPUTE_DTYPE = torch.float64
 """The dtype every QP is built and solved in."""
@@ -141,7 +142,7 @@ def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallba
 def s_reason(theta: Tensor, problem: LinearMPCProblem) -> Tensor:
     """``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason`: S_NOT_PSD where the symmetric part of S
     has an eigenvalue below ``-S_PSD_TOL max(1, |S|_max)`` (the MPC is then not convex), else NONE."""
-    with torch.no_grad():
+    with no_grad():
         n, nx = theta.shape[0], problem.nx
         th = theta[:1] if (n > 1 and theta.stride(0) == 0) else theta     # one shared parameter set
         S = th.detach()[:, problem.param_slices["S"]].reshape(-1, nx, nx)

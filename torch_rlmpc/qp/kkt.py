@@ -44,6 +44,7 @@ from torch_rlmpc.qp.status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolv
                                    SolveStatus, describe_failures, status_of)
 from torch_rlmpc.qp.tolerances import (BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL,  # noqa: F401
                                         fast_accepts)
+from torch_rlmpc.qp.xp import no_grad
 
 
 def hessian_reason(qp: MPCQP) -> Tensor:
@@ -52,7 +53,7 @@ def hessian_reason(qp: MPCQP) -> Tensor:
     where its estimated condition number exceeds ``1 / RANK_TOL``, else NONE. (The Hessian of every
     reduced system is the condensed Hessian plus positive semidefinite penalty terms: at least as
     well conditioned, up to the tiny slack ridge, so this one check covers them all.)"""
-    with torch.no_grad():
+    with no_grad():
         R = FailureReason
         L, info = torch.linalg.cholesky_ex(qp.H)
         bad = ~well_conditioned(L, qp.H) | (info != 0)         # NaN / inf data are not well conditioned
@@ -129,7 +130,7 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
     well-posed active set: DEGENERATE; or an ILL_CONDITIONED Hessian, whatever the point). Sets
     ``status``, ``reason``, ``mask``, ``exact`` and ``residual``.
     """
-    with torch.no_grad():
+    with no_grad():
         n, m = qp.n, qp.m
         dev = qp.H.device
         pre = hessian_reason(qp) if reason is None else reason

@@ -186,22 +186,23 @@ def well_conditioned(Lf: Tensor, A: Tensor, valid: Optional[Tensor] = None) -> T
     unless p is nearly orthogonal to its weakest direction (the probe has no symmetry: not for
     duplicated rows, whose weakest direction is e_i - e_j). One triangular solve. ``valid`` restricts
     A to its valid coordinates (A block-diagonal with identity padding elsewhere); a sample without
-    any valid coordinate is well-conditioned. NaN gives False.
+    any valid coordinate is well-conditioned. NaN gives False. (No autograd: A and Lf are detached,
+    ``valid`` is data.)
     """
-    with torch.no_grad():
-        n, k = A.shape[0], A.shape[-1]
-        if k == 0 or n == 0:
-            return torch.ones(n, dtype=torch.bool, device=A.device)
-        dia = A.detach().diagonal(dim1=-2, dim2=-1)
-        x = probe(k, A.dtype, A.device)
-        if valid is not None:
-            x, dia = x * valid, dia * valid
-        y = torch.linalg.solve_triangular(Lf.detach(), x.unsqueeze(-1).expand(n, k, 1), upper=False)
-        quad = (y * y).sum((-2, -1))
-        if valid is None:
-            return condition_ok(dia, quad)
-        # the probe restricted to the valid rows is not a unit vector: its squared norm scales the bound
-        return condition_ok(dia, quad, (x * x).sum(-1)) | (valid[:, 0] == 0)
+    shape = A.shape
+    n, k = shape[0], shape[-1]
+    if k == 0 or n == 0:
+        return torch.ones(n, dtype=torch.bool, device=A.device)
+    dia = A.detach().diagonal(dim1=-2, dim2=-1)
+    x = probe(k, A.dtype, A.device)
+    if valid is not None:
+        x, dia = x * valid, dia * valid
+    y = torch.linalg.solve_triangular(Lf.detach(), x.unsqueeze(-1).expand(n, k, 1), upper=False)
+    quad = (y * y).sum((-2, -1))
+    if valid is None:
+        return condition_ok(dia, quad)
+    # the probe restricted to the valid rows is not a unit vector: its squared norm scales the bound
+    return condition_ok(dia, quad, (x * x).sum(-1)) | (valid[:, 0] == 0)
 
 
 class Factors:
@@ -219,10 +220,15 @@ class Factors:
             return self.base if sel is None else self.base & sel
         if sel is None:
             return self.base & well_conditioned(self.Ls, self.S, self.valid)
-        idx = sel.nonzero().squeeze(-1)
         w = torch.zeros_like(self.base)
-        w[idx] = self.base[idx] & well_conditioned(self.Ls[idx], self.S[idx], self.valid[idx])
+        w[sel] = self.well_at(sel)
         return w
+
+    def well_at(self, sel: Tensor) -> Tensor:
+        """:meth:`well` of the samples in ``sel (n,)`` bool only: ``(k,)`` bool, k = ``sel.sum()``."""
+        if self.Ls is None:
+            return self.base[sel]
+        return self.base[sel] & well_conditioned(self.Ls[sel], self.S[sel], self.valid[sel])
 
 
 def solve_reduced(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = True):

@@ -144,13 +144,19 @@ class _Numpy:
         return np.asarray(a, dtype=like.dtype)
 
 
+def no_grad():
+    """``torch.no_grad()`` where autograd is on, else a null context: the same effect (entering
+    ``torch.no_grad`` with autograd already off changes nothing), without its two calls of a nested entry."""
+    return torch.no_grad() if torch.is_grad_enabled() else _NULL
+
+
 class _Torch:
     """The torch spelling."""
 
     name = "torch"
     branch_free = True
     """A data-dependent branch costs a host sync (on a GPU): write the branch-free form."""
-    no_grad = staticmethod(torch.no_grad)
+    no_grad = staticmethod(no_grad)
     where = staticmethod(torch.where)
     maximum = staticmethod(torch.maximum)
     minimum = staticmethod(torch.minimum)
@@ -183,9 +189,8 @@ class _Torch:
 
     @staticmethod
     def take_cols(a, idx):
-        if a.dim() == 2:
-            return torch.gather(a, 1, idx)
-        return torch.gather(a, 1, idx.reshape(idx.shape + (1,) * (a.dim() - 2)).expand(-1, -1, *a.shape[2:]))
+        d = a.dim()
+        return torch.take_along_dim(a, idx if d == 2 else idx.view(*idx.shape, *([1] * (d - 2))), 1)
 
     split_cols = functools.partial(torch.Tensor.split_with_sizes, dim=1)
     """``split_cols(a, sizes)``: one call for all the views."""

@@ -50,6 +50,7 @@ from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP, rany, select_qp
 from torch_rlmpc.qp.tolerances import fast_accepts
 from torch_rlmpc.validation import check_warm_start
+from torch_rlmpc.qp.xp import no_grad
 
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
@@ -70,7 +71,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         :class:`~torch_rlmpc.qp.kkt.QPSolution` whose ``fallback (n,)`` marks the samples solved by the
         interior point.
     """
-    with torch.no_grad():
+    with no_grad():
         n, m, nu, m2 = qp.n, qp.m, qp.nu, qp.m2
         dt, dev = qp.H.dtype, qp.H.device
         if warm_start is None:
@@ -98,7 +99,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             if bool(passed.any()):
                 j = idx[passed]
                 u[j], sigma[j], lam[j], residual[j], bound[j] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
-                solved[j], solved_on[j], exact[j] = True, mask[passed], fac.well(passed)[passed]
+                solved[j], solved_on[j], exact[j] = True, mask[passed], fac.well_at(passed)
             go_on = ok & ~passed
             if not bool(go_on.any()):
                 break
@@ -120,7 +121,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
                 passed = found & ok & (res <= tol)
                 k = j[passed]
                 u[k], sigma[k], lam[k], residual[k], bound[k] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
-                solved[k], solved_on[k], exact[k] = True, guess[passed], fac.well(passed)[passed]
+                solved[k], solved_on[k], exact[k] = True, guess[passed], fac.well_at(passed)
         fallback = ~solved
         failed = None
         if bool(fallback.any()):

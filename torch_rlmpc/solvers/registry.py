@@ -48,6 +48,7 @@ from torch_rlmpc.qp.kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, 
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.small_kkt import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP
+from torch_rlmpc.qp.xp import no_grad
 
 
 class _KeepGrad(torch.autograd.Function):
@@ -165,7 +166,7 @@ class Backend:
             reason: ``(n,)`` int64 :class:`~torch_rlmpc.qp.kkt.FailureReason` already known for some
                 samples (e.g. S not PSD): those are FAILED with it and not solved.
         """
-        with torch.no_grad():
+        with no_grad():
             if warm_start is not None and self.warm_start:
                 check_warm_start(qp.n, qp.m, warm_start)
             else:
