@@ -19,6 +19,7 @@ constants and a shared theta's parts. The two trajectory maps round differently 
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -63,14 +64,30 @@ class MPCQP:
     nu_step: int       # inputs per time step
     fixed_action: Optional[Tensor] = None  # (n, nu) when u_0 is imposed (Q), else None
 
-    @property
+    MEMO = ("_h_memo", "_const_memo", "_scale_memo")
+    """The names of the values of the QP's data alone that :meth:`memo` keeps."""
+
+    @functools.cached_property
     def n(self) -> int:
+        """Number of QPs (read once: the QP's tensors are not replaced by others of another size)."""
         return self.H.shape[0]
 
-    @property
+    @functools.cached_property
     def nu(self) -> int:
-        """Number of free inputs ``n_u`` (the u part of z)."""
+        """Number of free inputs ``n_u`` (the u part of z; read once, as :attr:`n`)."""
         return self.H.shape[-1]
+
+    def memo(self, name: str, make, *args):
+        """``make(*args)``, a value of the QP's data alone (``name`` in :data:`MEMO`): kept on the QP where
+        made without autograd, and passed on by :meth:`select` (the QP's tensors are not edited in
+        place); made anew where autograd is on (so that it carries the gradient)."""
+        if torch.is_grad_enabled():
+            return make(*args)
+        d = self.__dict__
+        v = d.get(name)
+        if v is None:
+            v = d[name] = make(*args)
+        return v
 
     @property
     def m2(self) -> int:
@@ -112,7 +129,7 @@ class MPCQP:
 
     def h(self) -> Tensor:
         """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""
-        return rows_rhs(self.hu, self.hl, self.ub, self.lb)
+        return self.memo("_h_memo", rows_rhs, self.hu, self.hl, self.ub, self.lb)
 
     def G_times(self, u: Tensor, sigma: Tensor) -> Tensor:
         """``G z`` for ``z = [u, sigma]``: ``(n, m)`` (absent rows included, as if they existed)."""
@@ -136,15 +153,23 @@ class MPCQP:
 
     def constant_rows(self) -> Tensor:
         """``(n, m2)`` bool: state rows that do not depend on the free inputs (x_0 = s, and x_1 for Q)."""
-        return self.T.detach().abs().sum(-1) == 0
+        return self.memo("_const_memo", _constant_rows, self.T)
 
     def select(self, idx: Tensor) -> "MPCQP":
-        """The sub-batch ``idx`` (an index or boolean tensor over the n problems) as a new MPCQP."""
+        """The sub-batch ``idx`` (an index or boolean tensor over the n problems) as a new MPCQP (with
+        the selected rows of the values :meth:`memo` kept, where autograd is off)."""
         fa = None if self.fixed_action is None else self.fixed_action[idx]
-        return MPCQP(H=self.H[idx], q=self.q[idx], w=self.w[idx], rho=self.rho, const=self.const[idx],
-                     T=self.T[idx], hu=self.hu[idx], hl=self.hl[idx], ub=self.ub, lb=self.lb, layout=self.layout,
-                     c=self.c[idx], Tfull=self.Tfull[idx], bounded=self.bounded, nu_step=self.nu_step,
-                     fixed_action=fa)
+        out = MPCQP(H=self.H[idx], q=self.q[idx], w=self.w[idx], rho=self.rho, const=self.const[idx],
+                    T=self.T[idx], hu=self.hu[idx], hl=self.hl[idx], ub=self.ub, lb=self.lb, layout=self.layout,
+                    c=self.c[idx], Tfull=self.Tfull[idx], bounded=self.bounded, nu_step=self.nu_step,
+                    fixed_action=fa)
+        if not torch.is_grad_enabled():
+            d, od = self.__dict__, out.__dict__
+            for name in self.MEMO:
+                v = d.get(name)
+                if v is not None:
+                    od[name] = v[idx]
+        return out
 
     def split(self, z: Tensor) -> Tuple[Tensor, Tensor]:
         """``z (n, nz)`` -> ``(u (n, n_u), sigma (n, m2))``."""
@@ -218,6 +243,11 @@ def slacks_of(sigma, bounded, N: int, nx: int):
     return out
 
 
+def _constant_rows(T):
+    """:meth:`MPCQP.constant_rows` of ``T (n, m2, n_u)``: ``(n, m2)`` bool."""
+    return T.detach().abs().sum(-1) == 0
+
+
 # ---- the rows G z <= h, written once for torch and numpy (the namespace is the arrays') ----------
 
 def rows_rhs(hu, hl, ub, lb):
@@ -237,8 +267,7 @@ def rows_times(T, u, sigma):
 
 def rows_transpose_times(T, lam, m2: int, nu: int):
     """``G' lam`` as its u part ``(n, n_u)`` and sigma part ``(n, m2)``."""
-    lup, llo, lnn = lam[:, :m2], lam[:, m2: 2 * m2], lam[:, 2 * m2: 3 * m2]
-    lbu, lbl = lam[:, 3 * m2: 3 * m2 + nu], lam[:, 3 * m2 + nu:]
+    lup, llo, lnn, lbu, lbl = namespace_of(lam).split_cols(lam, (m2, m2, m2, nu, nu))
     gu = ((lup - llo)[:, None, :] @ T)[:, 0] + lbu - lbl
     gs = -lup - llo - lnn
     return gu, gs

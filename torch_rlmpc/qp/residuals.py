@@ -57,7 +57,7 @@ def _relative_parts(qp, u, sigma, lam, xp):
     gu, gs = qp.GT_times(lam_v)
     r_u = (qp.H @ u[..., None])[..., 0] + qp.q + gu
     r_s = qp.rho * sigma + qp.w + gs
-    amax, maximum = xp.amax, xp.maximum
+    amax = xp.amax
     h = qp.h()
     slack = h - qp.G_times(u, sigma)
     if not all_valid:
@@ -68,14 +68,19 @@ def _relative_parts(qp, u, sigma, lam, xp):
     if not all_valid:
         parts.append(abs(lam - lam_v))
     num = amax(xp.cat(parts, -1))
-    mh = amax(abs(xp.cat([h[:, None], lam_v[:, None]], 1)))              # (n, 2): max |h|, max |lam|
-    scale = 1.0 + maximum(amax(abs(qp.q)), amax(abs(qp.w))) + mh[:, 0] + mh[:, 1]
+    scale = qp.memo("_scale_memo", data_scale, qp, xp) + amax(abs(lam_v))
     res = num / scale
     # a non-finite entry of the point makes res NaN or inf (it reaches H u, rho sigma or G' lam)
     bad = ~xp.isfinite(res)
     if xp.branch_free or bad.any():          # (no host sync on the torch path)
         res, num = xp.where(bad, float("inf"), res), xp.where(bad, float("inf"), num)
     return res, num, slack
+
+
+def data_scale(qp, xp):
+    """``(n,)``: ``1 + max(|q|_max, |w|_max) + |h|_max``, the part of :func:`relative_residual`'s scale
+    that depends on the QP's data alone (its last term, ``+ |lam|_max``, is the point's)."""
+    return 1.0 + xp.maximum(xp.amax(abs(qp.q)), xp.amax(abs(qp.w))) + xp.amax(abs(qp.h()))
 
 
 def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:

@@ -137,6 +137,10 @@ class SmallQP:
     def constant_rows(self) -> np.ndarray:
         return self.const_rows
 
+    def memo(self, name: str, make, *args):
+        """``make(*args)``: :meth:`~torch_rlmpc.qp.condensed.MPCQP.memo`'s interface (nothing kept here)."""
+        return make(*args)
+
     def h(self) -> np.ndarray:
         """:func:`~torch_rlmpc.qp.condensed.rows_rhs` ``(n, m)``: ``[hu, hl]`` and the constant rest
         ``k.hconst`` (made by it), placed in one array."""

@@ -24,6 +24,23 @@ _EYES = {}
 _EYES_MAX = 64
 
 
+class _Cuts(dict):
+    """``sizes -> `` the indices ``(:, i:i + s)`` of :meth:`_Numpy.split_cols`, made at the first ask."""
+
+    def __missing__(self, sizes):
+        out, i = [], 0
+        for s in sizes:
+            out.append((slice(None), slice(i, i + s)))
+            i += s
+        out = tuple(out)
+        if len(self) < _EYES_MAX:
+            self[sizes] = out
+        return out
+
+
+_CUTS = _Cuts()
+
+
 class _Numpy:
     """The numpy spelling."""
 
@@ -91,11 +108,7 @@ class _Numpy:
     @staticmethod
     def split_cols(a, sizes):
         """``a (n, sum(sizes), ...)`` cut along axis 1 into views ``(n, s, ...)``, one per size, in order."""
-        out, i = [], 0
-        for s in sizes:
-            out.append(a[:, i:i + s])
-            i += s
-        return out
+        return tuple(map(a.__getitem__, _CUTS[sizes]))
 
     @staticmethod
     def put_cols(shape_like, idx, vals):
@@ -171,8 +184,13 @@ class _Torch:
 
     @staticmethod
     def amax(v):
-        """Max over the last axis, 0 for an empty one."""
-        return v.amax(-1) if v.shape[-1] else v.new_zeros(v.shape[:-1])
+        """Max over the last axis, 0 for an empty one (torch refuses that reduction: asked only then)."""
+        try:
+            return v.amax(-1)
+        except IndexError:
+            if v.shape[-1]:
+                raise
+            return v.new_zeros(v.shape[:-1])
 
     clamp_min = staticmethod(torch.clamp_min)
     """``clamp_min(v, lo)``: ``v.clamp(min=lo)``, the same floats and gradient, without a Python frame."""
