@@ -47,6 +47,8 @@ class System:
     lo: Tensor
     bu: Tensor
     bl: Tensor
+    lo_f: Tensor       # (n, m2) lo as floats
+    bl_f: Tensor       # (n, n_u) bl as floats
     pen: Tensor        # (n, m2) penalty weight of each slack row (1, or 0.5 in half mode)
     eqs: Tensor        # (n, m2) 1.0 on equality-mode rows
     r: Tensor          # (n, m2, n_u) signed T rows
@@ -69,7 +71,8 @@ def system_parts(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
     H = qp.H
     fl = xp.floats
     side = up | lo
-    sgn = 1.0 - 2.0 * fl(lo, H)                                        # +1 upper, -1 lower
+    lo_f, bl_f = fl(lo, H), fl(bl, H)
+    sgn = 1.0 - 2.0 * lo_f                                             # +1 upper, -1 lower
     eq = side & nn
     if half:
         hc = eq & qp.constant_rows()
@@ -78,7 +81,7 @@ def system_parts(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
     else:
         pen = fl(side & ~nn, H)
     eqs = fl(eq, H)
-    bsgn = 1.0 - 2.0 * fl(bl, H)
+    bsgn = 1.0 - 2.0 * bl_f
     T = qp.T
     r = sgn[..., None] * T                                             # (n, m2, n_u)
     hr = xp.where(lo, qp.hl, qp.hu)                                    # (n, m2)
@@ -88,7 +91,8 @@ def system_parts(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
     C = xp.cat([r, bsgn[..., None] * xp.eye(qp.nu, H)], 1)            # (n, m2 + n_u, n_u)
     d = xp.cat([hr, xp.where(bl, -qp.lb, qp.ub)], -1)                  # (n, m2 + n_u)
     E = xp.cat([eqs, fl(bu | bl, H)], -1)                              # (n, m2 + n_u)
-    return System(up=up, lo=lo, bu=bu, bl=bl, pen=pen, eqs=eqs, r=r, hr=hr, C=C, d=d, E=E, Hp=Hp, qv=qv)
+    return System(up=up, lo=lo, bu=bu, bl=bl, lo_f=lo_f, bl_f=bl_f, pen=pen, eqs=eqs, r=r, hr=hr, C=C, d=d, E=E,
+                  Hp=Hp, qv=qv)
 
 
 def system(qp: MPCQP, mask: Tensor, half: bool = False) -> System:
@@ -139,12 +143,12 @@ def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor) -> Tensor:
     a free row's nonnegativity row ``w``; a held input bound its multiplier."""
     m2 = qp.m2
     pen, eqs, w = sy.pen, sy.eqs, qp.w
-    mu_s, mu_b = mu[:, :m2], mu[:, m2:]
-    lam_side = eqs * mu_s + pen * (w + qp.rho * sigma)
     xp = namespace_of(sigma)
+    mu_s, mu_b = xp.split_cols(mu, (m2, qp.nu))
+    lam_side = eqs * mu_s + pen * (w + qp.rho * sigma)
     fl = xp.floats
-    return xp.cat([lam_side * fl(sy.up, sigma), lam_side * fl(sy.lo, sigma), (1.0 - pen) * (w - eqs * mu_s),
-                   mu_b * fl(sy.bu, sigma), mu_b * fl(sy.bl, sigma)], -1)
+    return xp.cat([lam_side * fl(sy.up, sigma), lam_side * sy.lo_f, (1.0 - pen) * (w - eqs * mu_s),
+                   mu_b * fl(sy.bu, sigma), mu_b * sy.bl_f], -1)
 
 
 def condition_ok(dia: Tensor, quad: Tensor, pp=1.0) -> Tensor:
@@ -186,18 +190,20 @@ def well_conditioned(Lf: Tensor, A: Tensor, valid: Optional[Tensor] = None) -> T
     unless p is nearly orthogonal to its weakest direction (the probe has no symmetry: not for
     duplicated rows, whose weakest direction is e_i - e_j). One triangular solve. ``valid`` restricts
     A to its valid coordinates (A block-diagonal with identity padding elsewhere); a sample without
-    any valid coordinate is well-conditioned. NaN gives False. (No autograd: A and Lf are detached,
-    ``valid`` is data.)
+    any valid coordinate is well-conditioned. NaN gives False. (No autograd: A and Lf are detached
+    where it is on, ``valid`` is data.)
     """
     shape = A.shape
     n, k = shape[0], shape[-1]
     if k == 0 or n == 0:
         return torch.ones(n, dtype=torch.bool, device=A.device)
-    dia = A.detach().diagonal(dim1=-2, dim2=-1)
+    if torch.is_grad_enabled():
+        A, Lf = A.detach(), Lf.detach()
+    dia = A.diagonal(dim1=-2, dim2=-1)
     x = probe(k, A.dtype, A.device)
     if valid is not None:
         x, dia = x * valid, dia * valid
-    y = torch.linalg.solve_triangular(Lf.detach(), x.unsqueeze(-1).expand(n, k, 1), upper=False)
+    y = torch.linalg.solve_triangular(Lf, x.unsqueeze(-1).expand(n, k, 1), upper=False)
     quad = (y * y).sum((-2, -1))
     if valid is None:
         return condition_ok(dia, quad)
