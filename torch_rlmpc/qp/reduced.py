@@ -247,7 +247,7 @@ def solve_reduced(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = Tru
     # compact the equality rows: the first kmax columns of a stable sort hold each sample's active
     # rows (padding rows are masked out), so the Schur complement is (kmax x kmax), not (m2 + n_u)^2
     order, valid, kmax = compact(E)
-    base = (info == 0)
+    base = factored = info == 0
     Ls = S = None
     if kmax == 0:
         u = torch.linalg.solve_triangular(L.transpose(-1, -2), z0, upper=True).squeeze(-1)
@@ -268,7 +268,7 @@ def solve_reduced(qp: MPCQP, mask: Tensor, half: bool = False, check: bool = Tru
         mu = torch.zeros_like(E).scatter(1, order, muc.squeeze(-1) * valid)
         ok_s = info_s == 0
     sigma, lam = assemble(qp, sy, u, mu)
-    ok = (info == 0) & ok_s
+    ok = factored & ok_s
     fac = Factors(Ls, S, valid, base & ok)
     return u, sigma, lam, ok, (fac.well() if check else fac)
 
