@@ -71,6 +71,11 @@ def initial_model(scenario: str = "nominal") -> Dict[str, np.ndarray]:
         raise ValueError(f"unknown scenario {scenario!r}; valid scenarios: {sorted(SCENARIOS)}") from None
 
 
+def _actions_ok(U: np.ndarray) -> np.ndarray:
+    """``(R,)`` bool: each action of ``U (R, 1)`` is finite and in [-1, 1] (to rounding)."""
+    return np.isfinite(U).all(-1) & (np.abs(U[:, 0]) <= 1.0 + 1e-12)
+
+
 class PaperPlant(FixedStartPlant):
     """The paper's real process as a gymnasium environment.
 
@@ -92,7 +97,7 @@ class PaperPlant(FixedStartPlant):
             u = np.asarray(action, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
             raise ValueError(f"action must be 1 number in [-1, 1], got {action!r}") from None
-        if u.shape != (1,) or not np.isfinite(u).all() or abs(u[0]) > 1.0 + 1e-12:
+        if u.shape != (1,) or not _actions_ok(u[None])[0]:
             raise ValueError(f"action must be 1 finite number in [-1, 1], got {action!r}")
         return u
 
@@ -114,12 +119,12 @@ class PaperPlant(FixedStartPlant):
         """
         X = np.array([env.state for env in envs])
         U = np.asarray(actions, dtype=np.float64).reshape(len(envs), 1)
-        # every action finite and in [-1, 1] (NaN fails the test): one vectorised check; else the
-        # plant-by-plant checks, in their order, raise the first error
+        # every action finite and in [-1, 1]: one vectorised check; else the plant-by-plant checks, in
+        # their order, raise the first error
         ready = True
         for env in envs:
             ready = ready and env._np_random is not None
-        if not (ready and _ALL(np.abs(U) <= 1.0 + 1e-12, None)):
+        if not (ready and _ALL(_actions_ok(U), None)):
             for env, u in zip(envs, U):
                 if env._np_random is None:
                     raise RuntimeError("call reset() before step()")

@@ -24,6 +24,23 @@ _EYES = {}
 _EYES_MAX = 64
 
 
+class _Cuts(dict):
+    """``sizes -> `` the indices ``(:, i:i + s)`` of :meth:`_Numpy.split_cols`, made at the first ask."""
+
+    def __missing__(self, sizes):
+        out, i = [], 0
+        for s in sizes:
+            out.append((slice(None), slice(i, i + s)))
+            i += s
+        out = tuple(out)
+        if len(self) < _EYES_MAX:
+            self[sizes] = out
+        return out
+
+
+_CUTS = _Cuts()
+
+
 class _Numpy:
     """The numpy spelling."""
 
@@ -89,6 +106,11 @@ class _Numpy:
         return a[np.arange(a.shape[0])[:, None], idx]
 
     @staticmethod
+    def split_cols(a, sizes):
+        """``a (n, sum(sizes), ...)`` cut along axis 1 into views ``(n, s, ...)``, one per size, in order."""
+        return tuple(map(a.__getitem__, _CUTS[sizes]))
+
+    @staticmethod
     def put_cols(shape_like, idx, vals):
         """Zeros of ``shape_like``'s shape and dtype ``(n, m)`` with ``vals (n, k)`` at ``[i, idx[i]]``
         (fancy assignment, as ``np.put_along_axis`` does it)."""
@@ -135,13 +157,19 @@ class _Numpy:
         return np.asarray(a, dtype=like.dtype)
 
 
+def no_grad():
+    """``torch.no_grad()`` where autograd is on, else a null context: the same effect (entering
+    ``torch.no_grad`` with autograd already off changes nothing), without its two calls of a nested entry."""
+    return torch.no_grad() if torch.is_grad_enabled() else _NULL
+
+
 class _Torch:
     """The torch spelling."""
 
     name = "torch"
     branch_free = True
     """A data-dependent branch costs a host sync (on a GPU): write the branch-free form."""
-    no_grad = staticmethod(torch.no_grad)
+    no_grad = staticmethod(no_grad)
     where = staticmethod(torch.where)
     maximum = staticmethod(torch.maximum)
     minimum = staticmethod(torch.minimum)
@@ -151,22 +179,23 @@ class _Torch:
     zeros_like = staticmethod(torch.zeros_like)
     sum_last = functools.partial(torch.sum, dim=-1)
 
-    @staticmethod
-    def cat(tensors, axis):
-        return torch.cat(tensors, dim=axis)
+    cat = staticmethod(torch.cat)
+    """``cat(tensors, axis)`` (torch's own function: every caller gives the axis, positionally)."""
 
     @staticmethod
     def amax(v):
-        """Max over the last axis, 0 for an empty one."""
-        return v.amax(-1) if v.shape[-1] else v.new_zeros(v.shape[:-1])
+        """Max over the last axis, 0 for an empty one (torch refuses that reduction: asked only then)."""
+        try:
+            return v.amax(-1)
+        except IndexError:
+            if v.shape[-1]:
+                raise
+            return v.new_zeros(v.shape[:-1])
 
-    @staticmethod
-    def clamp_min(v, lo):
-        return v.clamp(min=lo)
-
-    @staticmethod
-    def floats(b, like):
-        return b.to(like.dtype)
+    clamp_min = staticmethod(torch.clamp_min)
+    """``clamp_min(v, lo)``: ``v.clamp(min=lo)``, the same floats and gradient, without a Python frame."""
+    floats = staticmethod(torch.Tensor.type_as)
+    """``floats(b, like)``: ``b.to(like.dtype)`` on ``like``'s device (``b.type_as(like)``, one call)."""
 
     @staticmethod
     def eye(k, like):
@@ -178,9 +207,11 @@ class _Torch:
 
     @staticmethod
     def take_cols(a, idx):
-        if a.dim() == 2:
-            return torch.gather(a, 1, idx)
-        return torch.gather(a, 1, idx.reshape(idx.shape + (1,) * (a.dim() - 2)).expand(-1, -1, *a.shape[2:]))
+        d = a.dim()
+        return torch.take_along_dim(a, idx if d == 2 else idx.view(*idx.shape, *([1] * (d - 2))), 1)
+
+    split_cols = functools.partial(torch.Tensor.split_with_sizes, dim=1)
+    """``split_cols(a, sizes)``: one call for all the views."""
 
     @staticmethod
     def put_cols(shape_like, idx, vals):
