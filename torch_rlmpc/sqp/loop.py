@@ -100,16 +100,17 @@ def shift(inputs: Tensor) -> Tensor:
 
 
 def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor],
-                    inputs: Optional[Tensor]) -> Iterate:
+                    inputs: Optional[Tensor], own: Optional[bool] = None) -> Iterate:
     """The first iterate: ``inputs`` (or zeros) clipped to the input bounds, with u_0 = a for Q(s, a),
-    the states simulated from s and the smallest feasible slacks."""
+    the states simulated from s and the smallest feasible slacks (``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None)."""
     pb = layout.problem
     n, dt, dev = state.shape[0], state.dtype, state.device
     U = state.new_zeros(n, pb.horizon, pb.nu) if inputs is None else inputs.to(dt).clone()
     U = torch.clamp(U, pb.tensor("u_lower", dt, dev), pb.tensor("u_upper", dt, dev))
     if action is not None:
         U[:, 0] = action
-    X = layout.model.simulate(layout.model_params(theta), state, U)
+    X = layout.model.simulate(layout.model_params(theta), state, U, own)
     return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
 
 
@@ -123,37 +124,42 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
 
 
-def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants):
+def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants,
+           own: Optional[bool] = None):
     """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
     ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, ``kc``: the problem's
-    :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s))."""
+    :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s); ``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
     pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
-        d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
+        d = layout.model(params, p.X[:, :-1], p.U, own=own) - p.X[:, 1:]
         return cost(pb, cp, p, kc) + mu * d.abs().flatten(1).sum(-1)
     return phi
 
 
-def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor]):
+def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: Optional[bool] = None):
     """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
     the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
     linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states.
-    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has."""
+    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has;
+    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None."""
     pb = layout.problem
 
     def correct(t: Iterate) -> Iterate:
-        X = layout.model.simulate(params, t.X[:, 0], t.U)
+        X = layout.model.simulate(params, t.X[:, 0], t.U, own)
         return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X))
     return correct
 
 
-def _linearised_qp(layout, theta, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants):
+def _linearised_qp(layout, theta, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants,
+                   own: Optional[bool] = None):
     """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite (n,))``, ``gaps
     (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``;
-    ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes)."""
+    ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes;
+    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None)."""
     pb = layout.problem
-    f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
+    f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U, own)
     finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
     if not bool(finite.all()):
         k = ~finite
@@ -194,21 +200,22 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
 
 def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
           gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], kc: QPConstants,
-          correct: bool = True) -> Tuple[Iterate, Tensor]:
+          correct: bool = True, own: Optional[bool] = None) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
     (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
     the defects' absolute values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has; ``kc``: the
     problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s);
-    ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
+    ``correct``: try the second-order correction of a rejected full step; ``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None): ``(next iterate, mu (k,))``."""
     pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
     phi0 = cost(pb, cp, p, kc) + mu * l1
     params = layout.model_params(theta)
-    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc), p, q, phi0, slope,
-                            correct=correction(layout, params, cp) if correct else None)
+    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own), p, q, phi0, slope,
+                            correct=correction(layout, params, cp, own) if correct else None)
     return nxt, mu
 
 
@@ -233,7 +240,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         pb, n, dev = layout.problem, state.shape[0], state.device
         kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
         kq = kc if action is None else cached_constants(pb, True, state.dtype, dev)     # (the QPs' kind)
-        p = initial_iterate(layout, theta, state, action, inputs)
+        own = layout.model.owns(layout.model_params(theta))    # (every model call below: autograd off)
+        p = initial_iterate(layout, theta, state, action, inputs, own)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
         reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
         iterations = torch.zeros(n, dtype=torch.int64, device=dev)
@@ -253,7 +261,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 ac = None if action is None else action[run]
                 cp = layout.cost(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
-            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk, kq, kc)
+            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk, kq, kc, own)
             sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk, kc)
@@ -290,7 +298,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
                 cp_g = layout.cost(th_g)
             nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction)
+                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
         fixed = action is not None

@@ -16,7 +16,7 @@ reproduces the linear MPC (one QP, and a second to confirm it).
 """
 from __future__ import annotations
 
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -176,23 +176,31 @@ class ModelFunction:
                 return False
         return True
 
-    def _one(self, flat: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
-        if self._own(flat, graph):
+    def owns(self, params: Tensor) -> bool:
+        """Whether ``params (n, pm)`` is one set for all samples (:meth:`shared`) that is the module's own
+        (:meth:`_own`, asked with autograd off): the ``own`` that :meth:`__call__`, :meth:`simulate` and
+        :meth:`jacobians` take, for a caller that makes all its calls with these parameters without
+        autograd (e.g. the SQP: one test per solve instead of one per call)."""
+        return self.shared(params) and self._own(params[0])
+
+    def _one(self, flat: Tensor, x: Tensor, u: Tensor, graph: bool = False, own: Optional[bool] = None) -> Tensor:
+        if self._own(flat, graph) if own is None else own:
             return self.model(x, u)
         return torch.func.functional_call(self.model, self.unflatten(flat), (x, u), tie_weights=self._tied)
 
-    def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
-        if self._own(flat):
+    def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor, own: Optional[bool] = None) -> Tensor:
+        if self._own(flat) if own is None else own:
             return self._rollout(state, U)
         named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
         return torch.func.functional_call(self._rollout, named, (state, U), tie_weights=self._tied)
 
-    def simulate(self, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
+    def simulate(self, params: Tensor, state: Tensor, U: Tensor, own: Optional[bool] = None) -> Tensor:
         """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)`` with
         ``params (n, pm)``: one ``functional_call`` for the whole simulation (per-sample parameters:
-        under ``vmap``), each step the same call of the model as :meth:`__call__` at one point per sample."""
+        under ``vmap``), each step the same call of the model as :meth:`__call__` at one point per sample.
+        ``own``: :meth:`owns` of ``params``, which the caller has, or None (tested here)."""
         if self.shared(params):
-            return self._simulate_one(params[0], state, U)
+            return self._simulate_one(params[0], state, U, own)
         one = lambda th, s, u: self._simulate_one(th, s.unsqueeze(0), u.unsqueeze(0))[0]   # noqa: E731
         return torch.func.vmap(one)(params, state, U)
 
@@ -201,16 +209,17 @@ class ModelFunction:
         """Whether a ``(n, pm)`` batch of parameters is one set for all samples (a stride-0 expand or n = 1)."""
         return params.shape[0] == 1 or params.stride(0) == 0
 
-    def __call__(self, params: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
+    def __call__(self, params: Tensor, x: Tensor, u: Tensor, graph: bool = False, own: Optional[bool] = None) -> Tensor:
         """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own).
-        ``graph``: the caller differentiates the result in ``x`` and ``u`` only (see :meth:`_own`)."""
+        ``graph``: the caller differentiates the result in ``x`` and ``u`` only (see :meth:`_own`);
+        ``own``: :meth:`owns` of ``params``, which the caller has, or None (tested here)."""
         n, K = x.shape[0], x.shape[1]
         if self.shared(params):
-            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu), graph)
+            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu), graph, own)
             return y.reshape(n, K, self.nx)
         return torch.func.vmap(self._one)(params, x, u)
 
-    def jacobians(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    def jacobians(self, params: Tensor, x: Tensor, u: Tensor, own: Optional[bool] = None) -> Tuple[Tensor, Tensor, Tensor]:
         """The model and its linearisation at every point of a trajectory, by one reverse pass.
 
         The model maps each row on its own, so the rows of ``df/d(x, u)`` at all ``n K`` points are one
@@ -219,7 +228,8 @@ class ModelFunction:
         (cheaper than ``vmap(jacrev)``, whose batching costs hundreds of small operations per call).
 
         Args:
-            params: ``(n, pm)``; x: ``(n, K, nx)``; u: ``(n, K, nu)``.
+            params: ``(n, pm)``; x: ``(n, K, nx)``; u: ``(n, K, nu)``; own: :meth:`owns` of ``params``,
+            which the caller has, or None (tested here).
         Returns:
             ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
         """
@@ -228,7 +238,8 @@ class ModelFunction:
         if self.shared(params):           # one parameter set: the rows as one (nx n K, .) batch, copy j first-major
             flat = params[0]
             xr, ur = x.reshape(n * K, nx).repeat(nx, 1), u.reshape(n * K, nu).repeat(nx, 1)
-            call = lambda xx, uu, graph=False: self._one(flat, xx, uu, graph)     # noqa: E731
+            call = lambda xx, uu, graph=False: self._one(flat, xx, uu, graph, own if graph else None)   # noqa: E731
+            # (own holds for the plain pass, graph=True; the vjp pass of _pullback, under a transform, decides again)
         else:                             # per-sample sets: (nx n, K, .), sample i's set on each copy of its rows
             rep = params.repeat(nx, 1)
             xr, ur = x.repeat(nx, 1, 1), u.repeat(nx, 1, 1)
