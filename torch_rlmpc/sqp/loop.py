@@ -120,7 +120,7 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     (``gaps (n, N, nx)``: the defects' absolute values)."""
     fixed = qp.fixed_action is not None
     kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))     # >= 0, or NaN
+    d = gaps.amax((1, 2)) / (1.0 + point.X.abs().amax((1, 2)))     # >= 0, or NaN
     return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
 
 
@@ -154,14 +154,19 @@ def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: 
 
 def _linearised_qp(layout, theta, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants,
                    own: Optional[bool] = None):
-    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite (n,))``, ``gaps
+    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite)``, ``finite (n,)`` bool,
+    or None where every sample's model and Jacobians are finite, ``gaps
     (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``;
     ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes;
     ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None)."""
     pb = layout.problem
     f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U, own)
-    finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
-    if not bool(finite.all()):
+    finite = None
+    # a sum is finite only where every term is (an inf or NaN entry makes it inf or NaN): per sample only
+    # where the sum is not (some entry is not finite, or the sum overflowed)
+    if not bool(torch.isfinite(f.sum() + A.sum() + B.sum())):
+        finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
+    if finite is not None and not bool(finite.all()):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
@@ -269,11 +274,14 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 lam = sol.lam.new_zeros(n, sol.lam.shape[1])
             lam[run], residual[run], iterations[run] = sol.lam, res, k + 1
             final_qp, owned = _put_qp(final_qp, owned, run, qp, n)
-            failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
+            failed = sol.status == int(SolveStatus.FAILED)
+            if finite is not None:
+                failed = failed | ~finite
             conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
             if bool(failed.any()):
-                why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
+                why = sol.reason if finite is None else \
+                    torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
                 status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
             better = res < STALL_FACTOR * best[run]
             best[run] = torch.where(better, res, best[run])
