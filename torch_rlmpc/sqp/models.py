@@ -110,6 +110,9 @@ class ModelFunction:
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
         self._rollout = _Rollout(model)
+        self._cot = None
+        """The cotangents of the last plain :meth:`_pullback` (read only, by autograd: kept for the next
+        call of the same shape, dtype and device)."""
         self._places: List[Tuple[Tuple[str, ...], str, int, int, Tuple[int, ...]]] = []
         """Per parameter: the submodules' path, its name there, its slice of the flat vector, its shape
         (:meth:`_own` reads the module's parameters by dictionary lookups, no Python call)."""
@@ -278,8 +281,12 @@ class ModelFunction:
                 y = call(xr, ur, graph=True)
         else:
             y, pullback = torch.func.vjp(lambda xx, uu: call(xx, uu), xr, ur)
-        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, nx)
-        cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
+        cot = self._cot if plain else None        # (the last plain call's, where it fits: the SQP's repeat it)
+        if cot is None or cot.shape != y.shape or cot.dtype != y.dtype or cot.device != y.device:
+            eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, nx)
+            cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
+            if plain:
+                self._cot = cot
         if not plain:
             gx, gu = pullback(cot)
         else:                             # unused inputs get zeros, as from vjp (materialize_grads' checks cost calls)
