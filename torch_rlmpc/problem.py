@@ -97,28 +97,30 @@ class RowLayout:
     n_u: int
     valid: Tuple[bool, ...]
 
+    # m and the blocks' slices: made at the first read and kept (the layout is frozen; the solvers read
+    # them at every mask split)
     @functools.cached_property
     def m(self) -> int:
         """The number of rows (made at the first read; the layout is frozen)."""
         return 3 * self.m2 + 2 * self.n_u
 
-    @property
+    @functools.cached_property
     def up(self) -> slice:
         return slice(0, self.m2)
 
-    @property
+    @functools.cached_property
     def lo(self) -> slice:
         return slice(self.m2, 2 * self.m2)
 
-    @property
+    @functools.cached_property
     def nn(self) -> slice:
         return slice(2 * self.m2, 3 * self.m2)
 
-    @property
+    @functools.cached_property
     def bu(self) -> slice:
         return slice(3 * self.m2, 3 * self.m2 + self.n_u)
 
-    @property
+    @functools.cached_property
     def bl(self) -> slice:
         return slice(3 * self.m2 + self.n_u, self.m)
 
