@@ -101,13 +101,12 @@ def qp_solution(u: np.ndarray, sigma: np.ndarray, lam: np.ndarray, mask: np.ndar
     host path's certified solutions ``u (n, n_u)``, ``sigma (n, m2)``, ``lam (n, m)`` (canonical), their
     active sets ``mask (n, m)``, residuals and bounds ``(n,)``."""
     n = u.shape[0]
-
-    def t(a):
-        return torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a))
+    u, sigma, lam, residual, mask, bound = [torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a))
+                                            for a in (u, sigma, lam, residual, mask, bound)]
     zeros_i = torch.zeros(n, dtype=torch.int64)
-    return QPSolution(u=t(u), sigma=t(sigma), lam=t(lam), status=zeros_i, residual=t(residual), iterations=iterations,
+    return QPSolution(u=u, sigma=sigma, lam=lam, status=zeros_i, residual=residual, iterations=iterations,
                       fallback=torch.zeros(n, dtype=torch.bool) if fallback else None, reason=zeros_i.clone(),
-                      mask=t(mask), exact=torch.ones(n, dtype=torch.bool), bound=t(bound))
+                      mask=mask, exact=torch.ones(n, dtype=torch.bool), bound=bound)
 
 
 def as_numpy(t: Tensor, transformed: Optional[bool] = None) -> np.ndarray:

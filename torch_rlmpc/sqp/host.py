@@ -29,10 +29,12 @@ from torch_rlmpc.transforms import numpy_of, transform_active
 def _arrays(*tensors: Optional[Tensor]) -> list:
     """The SQP's tensors (float64, made under ``torch.no_grad()``, or None) as the arrays of
     :func:`torch_rlmpc.qp.small.as_numpy` (contiguous; views where they are): outside a ``torch.func``
-    transform ``numpy()`` itself, its checks (detach, dtype, the transform's wrappers) having nothing to do."""
+    transform ``numpy()`` itself, its checks (detach, dtype, the transform's wrappers) having nothing to do
+    (the array's own contiguity flag read: an attribute, where ``is_contiguous()`` is a call)."""
     if transform_active():
         return [None if t is None else small.as_numpy(t) for t in tensors]
-    return [None if t is None else t.numpy() if t.is_contiguous() else np.ascontiguousarray(t.numpy()) for t in tensors]
+    arrays = [None if t is None else t.numpy() for t in tensors]
+    return [a if a is None or a.flags.c_contiguous else np.ascontiguousarray(a) for a in arrays]
 
 
 def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, warm_start: Optional[Tensor],
