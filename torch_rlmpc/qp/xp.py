@@ -126,8 +126,10 @@ class _Numpy:
 
     @staticmethod
     def fill_diagonal(block, value):
-        """Set the diagonal of every matrix of the view ``block (..., k, k)`` to ``value``, in place."""
-        np.einsum("...ii->...i", block)[...] = value
+        """Set the diagonal of every matrix of the view ``block (..., k, k)`` to ``value``, in place (by
+        fancy indexing: ``np.einsum``'s writable diagonal view costs its dispatcher's Python frames)."""
+        i = np.arange(block.shape[-1])
+        block[..., i, i] = value
 
     @staticmethod
     def asarray(a, like):
