@@ -125,17 +125,28 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
 
 
 def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants,
-           own: Optional[bool] = None):
+           own: Optional[bool] = None, seen: Optional[list] = None):
     """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
     ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, ``kc``: the problem's
     :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s); ``own``: the model's
-    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None; ``seen``: a list
+    ``[iterate, J (n,)]`` that each evaluation overwrites with its iterate and cost, or None)."""
     pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
         d = layout.model(params, p.X[:, :-1], p.U, own=own) - p.X[:, 1:]
-        return cost(pb, cp, p, kc) + mu * d.abs().flatten(1).sum(-1)
+        J = cost(pb, cp, p, kc)
+        if seen is not None:
+            seen[:] = p, J
+        return J + mu * d.abs().flatten(1).sum(-1)
     return phi
+
+
+def known_cost(seen: list, p: Iterate, problem, cp: Dict[str, Tensor], kc: QPConstants) -> Tensor:
+    """J at ``p`` ``(n,)``: the merit's own value where it evaluated this very iterate last (``seen``, as
+    :func:`_merit` writes it: the accepted trial of a line search is the loop's next iterate; iterates
+    are never written into), else :func:`~torch_rlmpc.sqp.nlp.cost` with ``cp`` of p's rows."""
+    return seen[1] if seen[0] is p else cost(problem, cp, p, kc)
 
 
 def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: Optional[bool] = None):
@@ -205,21 +216,22 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
 
 def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
           gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], kc: QPConstants,
-          correct: bool = True, own: Optional[bool] = None) -> Tuple[Iterate, Tensor]:
+          correct: bool = True, own: Optional[bool] = None, seen: Optional[list] = None) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
     (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
     the defects' absolute values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has; ``kc``: the
     problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s);
     ``correct``: try the second-order correction of a rejected full step; ``own``: the model's
-    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None): ``(next iterate, mu (k,))``."""
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None; ``seen``: the
+    loop's ``[iterate, J]`` of :func:`known_cost`, read for ``p`` and written by the merit): ``(next iterate, mu (k,))``."""
     pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
     l1 = gaps.flatten(1).sum(-1)
     slope = directional(grads, p, q, l1, mu)
-    phi0 = cost(pb, cp, p, kc) + mu * l1
+    phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, cp, kc)) + mu * l1
     params = layout.model_params(theta)
-    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own), p, q, phi0, slope,
+    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own, seen), p, q, phi0, slope,
                             correct=correction(layout, params, cp, own) if correct else None)
     return nxt, mu
 
@@ -246,6 +258,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
         kq = kc if action is None else cached_constants(pb, True, state.dtype, dev)     # (the QPs' kind)
         own = layout.model.owns(layout.model_params(theta))    # (every model call below: autograd off)
+        seen = [None, None]                 # the merit's last iterate and its J (known_cost)
         p = initial_iterate(layout, theta, state, action, inputs, own)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
         reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
@@ -306,11 +319,12 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
                 cp_g = layout.cost(th_g)
             nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own)
+                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own, seen)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
         fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)
-        return SQPOutcome(point=p, value=cost(pb, layout.cost(theta), p, kc), lam=lam, nu=nu, status=status,
+        value = seen[1] if seen[0] is p else cost(pb, layout.cost(theta), p, kc)     # (known_cost's, cp made only if needed)
+        return SQPOutcome(point=p, value=value, lam=lam, nu=nu, status=status,
                           reason=reason, residual=residual, iterations=iterations, qp=final_qp, solution=out_sol)
