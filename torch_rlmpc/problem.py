@@ -105,6 +105,11 @@ class RowLayout:
         return 3 * self.m2 + 2 * self.n_u
 
     @functools.cached_property
+    def all_valid(self) -> bool:
+        """Every row is present (no infinite state bound)."""
+        return all(self.valid)
+
+    @functools.cached_property
     def up(self) -> slice:
         return slice(0, self.m2)
 

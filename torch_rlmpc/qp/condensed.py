@@ -108,7 +108,7 @@ class MPCQP:
 
     @property
     def all_valid(self) -> bool:
-        return all(self.layout.valid)
+        return self.layout.all_valid
 
     def h(self) -> Tensor:
         """Right-hand side of all rows, ``(n, m)`` (0 on absent rows)."""

@@ -245,7 +245,9 @@ class ModelFunction:
             ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
         """
         n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
-        params, x, u = params.detach(), x.detach(), u.detach()
+        # (detached where they need it: requires_grad is an attribute, detach() a call)
+        params = params.detach() if params.requires_grad else params
+        x, u = x.detach() if x.requires_grad else x, u.detach() if u.requires_grad else u
         if self.shared(params):           # one parameter set: the rows as one (nx n K, .) batch, copy j first-major
             flat = params[0]
             xr, ur = x.reshape(n * K, nx).repeat(nx, 1), u.reshape(n * K, nu).repeat(nx, 1)
@@ -273,8 +275,8 @@ class ModelFunction:
         ``torch.inference_mode()``, inside the caller's ``torch.func`` transforms (``requires_grad_``
         is refused in both) or on inference tensors."""
         nx = self.nx
-        plain = not (torch.is_inference_mode_enabled() or transform_active()
-                     or params.is_inference() or xr.is_inference() or ur.is_inference())
+        # (xr and ur are the caller's fresh repeats: outside inference mode never inference tensors)
+        plain = not (torch.is_inference_mode_enabled() or transform_active() or params.is_inference())
         if plain:
             with torch.enable_grad():
                 xr, ur = xr.requires_grad_(), ur.requires_grad_()
