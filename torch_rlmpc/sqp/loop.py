@@ -138,7 +138,7 @@ def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tenso
         J = cost(pb, cp, p, kc)
         if seen is not None:
             seen[:] = p, J
-        return J + mu * d.abs().flatten(1).sum(-1)
+        return J + mu * d.abs().sum((1, 2))          # (contiguous: the one reduction of flatten(1).sum(-1))
     return phi
 
 
@@ -227,7 +227,7 @@ def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate,
     loop's ``[iterate, J]`` of :func:`known_cost`, read for ``p`` and written by the merit): ``(next iterate, mu (k,))``."""
     pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
-    l1 = gaps.flatten(1).sum(-1)
+    l1 = gaps.sum((1, 2))                     # (contiguous: the one reduction of flatten(1).sum(-1))
     slope = directional(grads, p, q, l1, mu)
     phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, cp, kc)) + mu * l1
     params = layout.model_params(theta)
@@ -298,7 +298,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
             better = res < STALL_FACTOR * best[run]
             best[run] = torch.where(better, res, best[run])
-            since[run] = torch.where(better, torch.zeros_like(since[run]), since[run] + 1)
+            since[run] = (since[run] + 1) * ~better           # 0 where better
             stalled = ~conv & ~failed & (since[run] >= settings.stall)
             reason[run[stalled]] = int(SQPReason.STALLED)
             stop = conv | failed | stalled

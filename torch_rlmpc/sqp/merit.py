@@ -48,7 +48,8 @@ def penalty(mu: Tensor, nu: Tensor) -> Tensor:
 def directional(grads: Tuple[Tensor, Tensor, Tensor], p: Iterate, q: Iterate, defect_l1: Tensor, mu: Tensor) -> Tensor:
     """``D phi (n,)`` along ``q - p``: ``J'(p) (q - p) - mu ||d(p)||_1``."""
     gX, gU, gS = grads
-    dJ = ((q.X - p.X) * gX).flatten(1).sum(-1) + ((q.U - p.U) * gU).flatten(1).sum(-1) + ((q.sigma - p.sigma) * gS).sum(-1)
+    # (the products are contiguous: a sum over their last two axes is the one reduction of flatten(1).sum(-1))
+    dJ = ((q.X - p.X) * gX).sum((1, 2)) + ((q.U - p.U) * gU).sum((1, 2)) + ((q.sigma - p.sigma) * gS).sum(-1)
     return dJ - mu * defect_l1
 
 
