@@ -83,7 +83,9 @@ class PendulumModel(nn.Module):
         self.p = nn.Parameter(p.clone())
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
-        a, c, k, d = self.p.unbind()             # one parameter lookup (the SQP calls this per iteration)
+        # one parameter lookup (the SQP calls this per iteration), from _parameters: the same tensor as
+        # self.p (also under torch.func.functional_call, which swaps it there) without nn.Module.__getattr__
+        a, c, k, d = self._parameters["p"].unbind()
         phi, w = x[:, 0], x[:, 1]
         return torch.stack([phi + DT * w, w + DT * (-a * torch.sin(phi) - c * w + k * u[:, 0] + d)], -1)
 
