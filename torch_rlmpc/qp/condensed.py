@@ -271,12 +271,12 @@ def data_finite(qp, trajectory: bool = False):
     xp = namespace_of(qp.H)
 
     def flat(a):
-        return xp.isfinite(a).reshape(a.shape[0], -1).all(-1)
+        return xp.all_last(xp.isfinite(a).reshape(a.shape[0], -1))
     # the per-sample arrays (n, .) side by side, one test; those of the parameters (n1 = 1 or n) each
     rows = [qp.q, qp.hu, qp.hl, qp.const[:, None]]
     if trajectory:
         rows.append(qp.c.reshape(qp.c.shape[0], -1))
-    ok = flat(qp.H) & flat(qp.T) & xp.isfinite(xp.cat(rows, -1)).all(-1)
+    ok = flat(qp.H) & flat(qp.T) & xp.all_last(xp.isfinite(xp.cat(rows, -1)))
     return ok & flat(qp.Tfull) if trajectory else ok
 
 

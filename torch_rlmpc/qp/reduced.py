@@ -103,7 +103,7 @@ def compact(E: Tensor) -> Tuple[Tensor, Tensor, int]:
     """The first kmax columns of a stable sort of ``E (n, m2 + n_u)`` hold each sample's equality rows:
     ``(order (n, kmax), valid (n, kmax), kmax)``."""
     xp = namespace_of(E)
-    counts = E.sum(-1)
+    counts = xp.sum_last(E)
     kmax = int(counts.max()) if E.shape[0] > 0 else 0
     order = xp.stable_desc_order(E)[:, :kmax]                          # (n, kmax)
     valid = xp.floats(xp.arange(kmax, E)[None, :] < counts[:, None], E)

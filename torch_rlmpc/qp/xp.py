@@ -7,7 +7,7 @@ indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written di
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
 calls (differentiable where the formula is). ``sum_last`` is ``.sum(-1)`` for a formula on the host
 path's every solve: numpy's method goes through a Python frame (``_methods._sum``) to ``np.add.reduce``,
-which it calls directly (the same floats).
+which it calls directly (the same floats); ``all_last`` is ``.all(-1)`` alike.
 """
 from __future__ import annotations
 
@@ -38,6 +38,8 @@ class _Numpy:
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
     sum_last = functools.partial(np.add.reduce, axis=-1)
+    all_last = functools.partial(np.logical_and.reduce, axis=-1)
+    """``v.all(-1)``: what the method calls, without its frame (``_methods._all``)."""
     """``v.sum(-1)``: what the method calls."""
 
     @staticmethod
@@ -152,6 +154,7 @@ class _Torch:
     broadcast_to = staticmethod(torch.broadcast_to)
     zeros_like = staticmethod(torch.zeros_like)
     sum_last = functools.partial(torch.sum, dim=-1)
+    all_last = functools.partial(torch.all, dim=-1)
 
     @staticmethod
     def cat(tensors, axis):
