@@ -46,12 +46,12 @@ def canonical_lam(qp: MPCQP, lam: Tensor, tol: float = BOUND_TOL) -> Tensor:
     when no row is on its bound)."""
     on_up, on_lo = on_bound(qp, tol)
     either = on_up | on_lo
-    if not bool(either.any()):
+    xp = namespace_of(lam)
+    if not bool(xp.any_last(xp.any_last(either))):       # (either (n, m2): any of all)
         return lam
     m2 = qp.m2
     lup, llo, lnn = lam[:, :m2], lam[:, m2:2 * m2], lam[:, 2 * m2:3 * m2]
     half = 0.5 * (lup + llo + lnn)
-    xp = namespace_of(lam)
     return xp.cat([xp.where(on_up, half, lup), xp.where(on_lo, half, llo), xp.where(either, half, lnn),
                    lam[:, 3 * m2:]], -1)
 

@@ -73,7 +73,7 @@ def _relative_parts(qp, u, sigma, lam, xp):
     res = num / scale
     # a non-finite entry of the point makes res NaN or inf (it reaches H u, rho sigma or G' lam)
     bad = ~xp.isfinite(res)
-    if xp.branch_free or bad.any():          # (no host sync on the torch path)
+    if xp.branch_free or xp.any_last(bad):          # (no host sync on the torch path)
         res, num = xp.where(bad, float("inf"), res), xp.where(bad, float("inf"), num)
     return res, num, slack
 

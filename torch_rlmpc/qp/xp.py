@@ -39,7 +39,8 @@ class _Numpy:
     zeros_like = staticmethod(np.zeros_like)
     sum_last = functools.partial(np.add.reduce, axis=-1)
     all_last = functools.partial(np.logical_and.reduce, axis=-1)
-    """``v.all(-1)``: what the method calls, without its frame (``_methods._all``)."""
+    """``v.all(-1)``: what the method calls, without its frame (``_methods._all``); ``any_last`` alike."""
+    any_last = functools.partial(np.logical_or.reduce, axis=-1)
     """``v.sum(-1)``: what the method calls."""
 
     @staticmethod
@@ -155,6 +156,7 @@ class _Torch:
     zeros_like = staticmethod(torch.zeros_like)
     sum_last = functools.partial(torch.sum, dim=-1)
     all_last = functools.partial(torch.all, dim=-1)
+    any_last = functools.partial(torch.any, dim=-1)
 
     @staticmethod
     def cat(tensors, axis):
