@@ -142,9 +142,10 @@ def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor) -> Tensor:
     mu_s, mu_b = mu[:, :m2], mu[:, m2:]
     lam_side = eqs * mu_s + pen * (w + qp.rho * sigma)
     xp = namespace_of(sigma)
-    fl = xp.floats
-    return xp.cat([lam_side * fl(sy.up, sigma), lam_side * fl(sy.lo, sigma), (1.0 - pen) * (w - eqs * mu_s),
-                   mu_b * fl(sy.bu, sigma), mu_b * fl(sy.bl, sigma)], -1)
+    # (a float array times a bool mask: the mask promoted to the array's dtype, 1.0 / 0.0 as floats() makes
+    # it, in the product itself: the same floats without a conversion call per block)
+    return xp.cat([lam_side * sy.up, lam_side * sy.lo, (1.0 - pen) * (w - eqs * mu_s),
+                   mu_b * sy.bu, mu_b * sy.bl], -1)
 
 
 def condition_ok(dia: Tensor, quad: Tensor, pp=1.0) -> Tensor:

@@ -278,7 +278,7 @@ class ModelFunction:
         # (xr and ur are the caller's fresh repeats: outside inference mode never inference tensors)
         plain = not (torch.is_inference_mode_enabled() or transform_active() or params.is_inference())
         if plain:
-            with torch.enable_grad():
+            with torch.set_grad_enabled(True):     # (enable_grad's own: one Python call fewer)
                 xr, ur = xr.requires_grad_(), ur.requires_grad_()
                 y = call(xr, ur, graph=True)
         else:
