@@ -26,13 +26,14 @@ from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.transforms import numpy_of, transform_active
 
 
-def _arrays(*tensors: Optional[Tensor]) -> list:
+def _arrays(transformed: bool, *tensors: Optional[Tensor]) -> list:
     """The SQP's tensors (float64, made under ``torch.no_grad()``, or None) as the arrays of
     :func:`torch_rlmpc.qp.small.as_numpy` (contiguous; views where they are): outside a ``torch.func``
-    transform ``numpy()`` itself, its checks (detach, dtype, the transform's wrappers) having nothing to do
-    (the array's own contiguity flag read: an attribute, where ``is_contiguous()`` is a call)."""
-    if transform_active():
-        return [None if t is None else small.as_numpy(t) for t in tensors]
+    transform (``transformed``: :func:`~torch_rlmpc.transforms.transform_active`) ``numpy()`` itself, its
+    checks (detach, dtype, the transform's wrappers) having nothing to do (the array's own contiguity flag
+    read: an attribute, where ``is_contiguous()`` is a call); there also a bool tensor, as it is."""
+    if transformed:
+        return [None if t is None else small.as_numpy(t, True) for t in tensors]
     arrays = [None if t is None else t.numpy() for t in tensors]
     return [a if a is None or a.flags.c_contiguous else np.ascontiguousarray(a) for a in arrays]
 
@@ -48,15 +49,16 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, 
     k = consts(pb, qp.fixed_action is not None)
     if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
         return None                                     # S elsewhere in theta than the data check reads it
-    a = _arrays(qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action)
+    tf = transform_active()
+    w = warm_start.to(torch.bool) if warm_start is not None and backend.warm_start else None
+    a = _arrays(tf, qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action,
+                None if tf else w)                     # (the warm start with the rest outside a transform)
     hq = from_arrays(*a[:8], k, a[8], a[9])
     try:
         check_data(hq, theta_checked)
     except Decline:
         return None
-    warm = None
-    if warm_start is not None and backend.warm_start:
-        warm = np.ascontiguousarray(numpy_of(warm_start.to(torch.bool)))
+    warm = None if w is None else np.ascontiguousarray(numpy_of(w)) if tf else a[10]
     sol = backend.solve_host(hq, warm)
     if sol is None:
         return None
