@@ -163,15 +163,16 @@ def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: 
     return correct
 
 
-def _linearised_qp(layout, theta, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants,
+def _linearised_qp(layout, params, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants,
                    own: Optional[bool] = None):
     """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite)``, ``finite (n,)`` bool,
     or None where every sample's model and Jacobians are finite, ``gaps
-    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``;
+    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``params (n, pm)``:
+    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the loop has;
     ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes;
-    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None)."""
+    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
     pb = layout.problem
-    f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U, own)
+    f, A, B = layout.model.jacobians(params, p.X[:, :-1], p.U, own)
     finite = None
     # a sum is finite only where every term is (an inf or NaN entry makes it inf or NaN): per sample only
     # where the sum is not (some entry is not finite, or the sum overflowed)
@@ -214,23 +215,22 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
     return full, True
 
 
-def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
+def _step(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
           gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], kc: QPConstants,
           correct: bool = True, own: Optional[bool] = None, seen: Optional[list] = None) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
-    the defects' absolute values, ``mu (k,)``;
+    (``params (k, pm)``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``,
+    ``A (k, N, nx, nx)``, ``gaps (k, N, nx)`` the defects' absolute values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has; ``kc``: the
     problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s);
     ``correct``: try the second-order correction of a rejected full step; ``own``: the model's
-    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None; ``seen``: the
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None; ``seen``: the
     loop's ``[iterate, J]`` of :func:`known_cost`, read for ``p`` and written by the merit): ``(next iterate, mu (k,))``."""
     pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
     l1 = gaps.sum((1, 2))                     # (contiguous: the one reduction of flatten(1).sum(-1))
     slope = directional(grads, p, q, l1, mu)
     phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, cp, kc)) + mu * l1
-    params = layout.model_params(theta)
     nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own, seen), p, q, phi0, slope,
                             correct=correction(layout, params, cp, own) if correct else None)
     return nxt, mu
@@ -277,9 +277,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             if k == 0 or run.shape[0] < n:     # (while every sample runs, the first iteration's rows)
                 th, st = rows_of(theta, run), state[run]
                 ac = None if action is None else action[run]
-                cp = layout.cost(th)
+                cp, params = layout.cost(th), layout.model_params(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
-            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk, kq, kc, own)
+            qp, A, gaps, finite = _linearised_qp(layout, params, cp, st, ac, pk, kq, kc, own)
             sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk, kc)
@@ -314,11 +314,11 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
             if g.shape[0] == run.shape[0]:     # every running sample goes on: the rows it has
-                th_g, cp_g, p_g = th, cp, pk
+                params_g, cp_g, p_g = params, cp, pk
             else:
                 th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
-                cp_g = layout.cost(th_g)
-            nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
+                cp_g, params_g = layout.cost(th_g), layout.model_params(th_g)
+            nxt, mu_g = _step(layout, params_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
                               (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own, seen)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
