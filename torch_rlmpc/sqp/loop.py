@@ -26,7 +26,7 @@ iterate's inputs, its states simulated from s; the QP's active set ``warm_start 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -142,11 +142,12 @@ def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tenso
     return phi
 
 
-def known_cost(seen: list, p: Iterate, problem, cp: Dict[str, Tensor], kc: QPConstants) -> Tensor:
+def known_cost(seen: list, p: Iterate, problem, cost_params: Callable[[], Dict[str, Tensor]], kc: QPConstants) -> Tensor:
     """J at ``p`` ``(n,)``: the merit's own value where it evaluated this very iterate last (``seen``, as
     :func:`_merit` writes it: the accepted trial of a line search is the loop's next iterate; iterates
-    are never written into), else :func:`~torch_rlmpc.sqp.nlp.cost` with ``cp`` of p's rows."""
-    return seen[1] if seen[0] is p else cost(problem, cp, p, kc)
+    are never written into), else :func:`~torch_rlmpc.sqp.nlp.cost` with ``cost_params()``, the cost
+    parameters of p's rows (made only then)."""
+    return seen[1] if seen[0] is p else cost(problem, cost_params(), p, kc)
 
 
 def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: Optional[bool] = None):
@@ -230,7 +231,7 @@ def _step(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], p: Iterate
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
     l1 = gaps.sum((1, 2))                     # (contiguous: the one reduction of flatten(1).sum(-1))
     slope = directional(grads, p, q, l1, mu)
-    phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, cp, kc)) + mu * l1
+    phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, lambda: cp, kc)) + mu * l1
     nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own, seen), p, q, phi0, slope,
                             correct=correction(layout, params, cp, own) if correct else None)
     return nxt, mu
@@ -325,6 +326,6 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)
-        value = seen[1] if seen[0] is p else cost(pb, layout.cost(theta), p, kc)     # (known_cost's, cp made only if needed)
+        value = known_cost(seen, p, pb, lambda: layout.cost(theta), kc)
         return SQPOutcome(point=p, value=value, lam=lam, nu=nu, status=status,
                           reason=reason, residual=residual, iterations=iterations, qp=final_qp, solution=out_sol)
