@@ -107,7 +107,7 @@ def compact(E: Tensor) -> Tuple[Tensor, Tensor, int]:
     """The first kmax columns of a stable sort of ``E (n, m2 + n_u)`` hold each sample's equality rows:
     ``(order (n, kmax), valid (n, kmax), kmax)``."""
     xp = namespace_of(E)
-    counts = E.sum(-1)
+    counts = xp.sum_last(E)
     kmax = int(counts.max()) if E.shape[0] > 0 else 0
     order = xp.stable_desc_order(E)[:, :kmax]                          # (n, kmax)
     valid = xp.floats(xp.arange(kmax, E)[None, :] < counts[:, None], E)
@@ -146,9 +146,11 @@ def duals(qp: MPCQP, sy: System, sigma: Tensor, mu: Tensor) -> Tensor:
     xp = namespace_of(sigma)
     mu_s, mu_b = xp.split_cols(mu, (m2, qp.nu))
     lam_side = eqs * mu_s + pen * (w + qp.rho * sigma)
-    fl = xp.floats
-    return xp.cat([lam_side * fl(sy.up, sigma), lam_side * sy.lo_f, (1.0 - pen) * (w - eqs * mu_s),
-                   mu_b * fl(sy.bu, sigma), mu_b * sy.bl_f], -1)
+    # (the blocks' masks: lo and bl as the floats system_parts made, up and bu as bools promoted to the
+    # array's dtype in the product itself, 1.0 / 0.0 as floats() makes them: the same floats, no
+    # conversion call per block)
+    return xp.cat([lam_side * sy.up, lam_side * sy.lo_f, (1.0 - pen) * (w - eqs * mu_s),
+                   mu_b * sy.bu, mu_b * sy.bl_f], -1)
 
 
 def condition_ok(dia: Tensor, quad: Tensor, pp=1.0) -> Tensor:

@@ -7,7 +7,7 @@ indexing with ``None``, ``.sum(-1)``, ``.reshape``, ``.swapaxes``) is written di
 adapters are the plain numpy calls (no torch in the loop of the small path); on torch plain torch
 calls (differentiable where the formula is). ``sum_last`` is ``.sum(-1)`` for a formula on the host
 path's every solve: numpy's method goes through a Python frame (``_methods._sum``) to ``np.add.reduce``,
-which it calls directly (the same floats).
+which it calls directly (the same floats); ``all_last`` is ``.all(-1)`` alike.
 """
 from __future__ import annotations
 
@@ -55,6 +55,9 @@ class _Numpy:
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
     sum_last = functools.partial(np.add.reduce, axis=-1)
+    all_last = functools.partial(np.logical_and.reduce, axis=-1)
+    """``v.all(-1)``: what the method calls, without its frame (``_methods._all``); ``any_last`` alike."""
+    any_last = functools.partial(np.logical_or.reduce, axis=-1)
     """``v.sum(-1)``: what the method calls."""
 
     @staticmethod
@@ -148,8 +151,10 @@ class _Numpy:
 
     @staticmethod
     def fill_diagonal(block, value):
-        """Set the diagonal of every matrix of the view ``block (..., k, k)`` to ``value``, in place."""
-        np.einsum("...ii->...i", block)[...] = value
+        """Set the diagonal of every matrix of the view ``block (..., k, k)`` to ``value``, in place (by
+        fancy indexing: ``np.einsum``'s writable diagonal view costs its dispatcher's Python frames)."""
+        i = np.arange(block.shape[-1])
+        block[..., i, i] = value
 
     @staticmethod
     def asarray(a, like):
@@ -178,6 +183,8 @@ class _Torch:
     broadcast_to = staticmethod(torch.broadcast_to)
     zeros_like = staticmethod(torch.zeros_like)
     sum_last = functools.partial(torch.sum, dim=-1)
+    all_last = functools.partial(torch.all, dim=-1)
+    any_last = functools.partial(torch.any, dim=-1)
 
     cat = staticmethod(torch.cat)
     """``cat(tensors, axis)`` (torch's own function: every caller gives the axis, positionally)."""

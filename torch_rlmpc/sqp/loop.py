@@ -26,7 +26,7 @@ iterate's inputs, its states simulated from s; the QP's active set ``warm_start 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -100,16 +100,17 @@ def shift(inputs: Tensor) -> Tensor:
 
 
 def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor],
-                    inputs: Optional[Tensor]) -> Iterate:
+                    inputs: Optional[Tensor], own: Optional[bool] = None) -> Iterate:
     """The first iterate: ``inputs`` (or zeros) clipped to the input bounds, with u_0 = a for Q(s, a),
-    the states simulated from s and the smallest feasible slacks."""
+    the states simulated from s and the smallest feasible slacks (``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of theta's model part, or None)."""
     pb = layout.problem
     n, dt, dev = state.shape[0], state.dtype, state.device
     U = state.new_zeros(n, pb.horizon, pb.nu) if inputs is None else inputs.to(dt).clone()
     U = torch.clamp(U, pb.tensor("u_lower", dt, dev), pb.tensor("u_upper", dt, dev))
     if action is not None:
         U[:, 0] = action
-    X = layout.model.simulate(layout.model_params(theta), state, U)
+    X = layout.model.simulate(layout.model_params(theta), state, U, own)
     return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
 
 
@@ -119,43 +120,66 @@ def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor
     (``gaps (n, N, nx)``: the defects' absolute values)."""
     fixed = qp.fixed_action is not None
     kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = gaps.flatten(1).amax(-1) / (1.0 + point.X.abs().flatten(1).amax(-1))     # >= 0, or NaN
+    d = gaps.amax((1, 2)) / (1.0 + point.X.abs().amax((1, 2)))     # >= 0, or NaN
     return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
 
 
-def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants):
+def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants,
+           own: Optional[bool] = None, seen: Optional[list] = None):
     """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
     ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, ``kc``: the problem's
-    :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s))."""
+    :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s); ``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None; ``seen``: a list
+    ``[iterate, J (n,)]`` that each evaluation overwrites with its iterate and cost, or None)."""
     pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
-        d = layout.model(params, p.X[:, :-1], p.U) - p.X[:, 1:]
-        return cost(pb, cp, p, kc) + mu * d.abs().flatten(1).sum(-1)
+        d = layout.model(params, p.X[:, :-1], p.U, own=own) - p.X[:, 1:]
+        J = cost(pb, cp, p, kc)
+        if seen is not None:
+            seen[:] = p, J
+        return J + mu * d.abs().sum((1, 2))          # (contiguous: the one reduction of flatten(1).sum(-1))
     return phi
 
 
-def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor]):
+def known_cost(seen: list, p: Iterate, problem, cost_params: Callable[[], Dict[str, Tensor]], kc: QPConstants) -> Tensor:
+    """J at ``p`` ``(n,)``: the merit's own value where it evaluated this very iterate last (``seen``, as
+    :func:`_merit` writes it: the accepted trial of a line search is the loop's next iterate; iterates
+    are never written into), else :func:`~torch_rlmpc.sqp.nlp.cost` with ``cost_params()``, the cost
+    parameters of p's rows (made only then)."""
+    return seen[1] if seen[0] is p else cost(problem, cost_params(), p, kc)
+
+
+def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: Optional[bool] = None):
     """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
     the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
     linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states.
-    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has."""
+    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has;
+    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None."""
     pb = layout.problem
 
     def correct(t: Iterate) -> Iterate:
-        X = layout.model.simulate(params, t.X[:, 0], t.U)
+        X = layout.model.simulate(params, t.X[:, 0], t.U, own)
         return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X))
     return correct
 
 
-def _linearised_qp(layout, theta, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants):
-    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite (n,))``, ``gaps
-    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``cp``: ``layout.cost(theta)``;
-    ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes)."""
+def _linearised_qp(layout, params, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants,
+                   own: Optional[bool] = None):
+    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite)``, ``finite (n,)`` bool,
+    or None where every sample's model and Jacobians are finite, ``gaps
+    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``params (n, pm)``:
+    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the loop has;
+    ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes;
+    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
     pb = layout.problem
-    f, A, B = layout.model.jacobians(layout.model_params(theta), p.X[:, :-1], p.U)
-    finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
-    if not bool(finite.all()):
+    f, A, B = layout.model.jacobians(params, p.X[:, :-1], p.U, own)
+    finite = None
+    # a sum is finite only where every term is (an inf or NaN entry makes it inf or NaN): per sample only
+    # where the sum is not (some entry is not finite, or the sum overflowed)
+    if not bool(torch.isfinite(f.sum() + A.sum() + B.sum())):
+        finite = torch.isfinite(torch.cat([f.flatten(1), A.flatten(1), B.flatten(1)], dim=1)).all(-1)
+    if finite is not None and not bool(finite.all()):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
@@ -192,23 +216,24 @@ def _put_qp(full: Optional[MPCQP], owned: bool, idx: Tensor, part: MPCQP, n: int
     return full, True
 
 
-def _step(layout: ThetaLayout, theta: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
+def _step(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], p: Iterate, q: Iterate, lam: Tensor, A: Tensor,
           gaps: Tensor, mu: Tensor, grads: Tuple[Tensor, Tensor, Tensor], kc: QPConstants,
-          correct: bool = True) -> Tuple[Iterate, Tensor]:
+          correct: bool = True, own: Optional[bool] = None, seen: Optional[list] = None) -> Tuple[Iterate, Tensor]:
     """The globalised step of the k samples still running from ``p`` towards the QP's point ``q``
-    (``theta (k, p)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``, ``A (k, N, nx, nx)``, ``gaps (k, N, nx)``
-    the defects' absolute values, ``mu (k,)``;
+    (``params (k, pm)``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, ``lam (k, m)``,
+    ``A (k, N, nx, nx)``, ``gaps (k, N, nx)`` the defects' absolute values, ``mu (k,)``;
     ``grads``: :func:`~torch_rlmpc.sqp.nlp.cost_gradient` at ``p``, which the loop has; ``kc``: the
     problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s);
-    ``correct``: try the second-order correction of a rejected full step): ``(next iterate, mu (k,))``."""
+    ``correct``: try the second-order correction of a rejected full step; ``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None; ``seen``: the
+    loop's ``[iterate, J]`` of :func:`known_cost`, read for ``p`` and written by the merit): ``(next iterate, mu (k,))``."""
     pb = layout.problem
     mu = penalty(mu, costates(pb, A, state_gradient(pb, cp, q.X, kc), lam, kc))
-    l1 = gaps.flatten(1).sum(-1)
+    l1 = gaps.sum((1, 2))                     # (contiguous: the one reduction of flatten(1).sum(-1))
     slope = directional(grads, p, q, l1, mu)
-    phi0 = cost(pb, cp, p, kc) + mu * l1
-    params = layout.model_params(theta)
-    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc), p, q, phi0, slope,
-                            correct=correction(layout, params, cp) if correct else None)
+    phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, lambda: cp, kc)) + mu * l1
+    nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own, seen), p, q, phi0, slope,
+                            correct=correction(layout, params, cp, own) if correct else None)
     return nxt, mu
 
 
@@ -233,7 +258,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         pb, n, dev = layout.problem, state.shape[0], state.device
         kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
         kq = kc if action is None else cached_constants(pb, True, state.dtype, dev)     # (the QPs' kind)
-        p = initial_iterate(layout, theta, state, action, inputs)
+        own = layout.model.owns(layout.model_params(theta))    # (every model call below: autograd off)
+        seen = [None, None]                 # the merit's last iterate and its J (known_cost)
+        p = initial_iterate(layout, theta, state, action, inputs, own)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
         reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
         iterations = torch.zeros(n, dtype=torch.int64, device=dev)
@@ -251,9 +278,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             if k == 0 or run.shape[0] < n:     # (while every sample runs, the first iteration's rows)
                 th, st = rows_of(theta, run), state[run]
                 ac = None if action is None else action[run]
-                cp = layout.cost(th)
+                cp, params = layout.cost(th), layout.model_params(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
-            qp, A, gaps, finite = _linearised_qp(layout, th, cp, st, ac, pk, kq, kc)
+            qp, A, gaps, finite = _linearised_qp(layout, params, cp, st, ac, pk, kq, kc, own)
             sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
             res = nlp_residual(qp, pk, sol.lam, gaps)
             grads = cost_gradient(pb, cp, pk, kc)
@@ -261,15 +288,18 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 lam = sol.lam.new_zeros(n, sol.lam.shape[1])
             lam[run], residual[run], iterations[run] = sol.lam, res, k + 1
             final_qp, owned = _put_qp(final_qp, owned, run, qp, n)
-            failed = (sol.status == int(SolveStatus.FAILED)) | ~finite
+            failed = sol.status == int(SolveStatus.FAILED)
+            if finite is not None:
+                failed = failed | ~finite
             conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
             if bool(failed.any()):
-                why = torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
+                why = sol.reason if finite is None else \
+                    torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
                 status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
             better = res < STALL_FACTOR * best[run]
             best[run] = torch.where(better, res, best[run])
-            since[run] = torch.where(better, torch.zeros_like(since[run]), since[run] + 1)
+            since[run] = (since[run] + 1) * ~better           # 0 where better
             stalled = ~conv & ~failed & (since[run] >= settings.stall)
             reason[run[stalled]] = int(SQPReason.STALLED)
             stop = conv | failed | stalled
@@ -285,16 +315,17 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
             mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
             q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
             if g.shape[0] == run.shape[0]:     # every running sample goes on: the rows it has
-                th_g, cp_g, p_g = th, cp, pk
+                params_g, cp_g, p_g = params, cp, pk
             else:
                 th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
-                cp_g = layout.cost(th_g)
-            nxt, mu_g = _step(layout, th_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction)
+                cp_g, params_g = layout.cost(th_g), layout.model_params(th_g)
+            nxt, mu_g = _step(layout, params_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
+                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own, seen)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
         fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)
-        return SQPOutcome(point=p, value=cost(pb, layout.cost(theta), p, kc), lam=lam, nu=nu, status=status,
+        value = known_cost(seen, p, pb, lambda: layout.cost(theta), kc)
+        return SQPOutcome(point=p, value=value, lam=lam, nu=nu, status=status,
                           reason=reason, residual=residual, iterations=iterations, qp=final_qp, solution=out_sol)

@@ -16,7 +16,7 @@ reproduces the linear MPC (one QP, and a second to confirm it).
 """
 from __future__ import annotations
 
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -69,6 +69,14 @@ ROLLOUT_PREFIX = "model."
 """The model's parameter names inside :class:`_Rollout`."""
 
 
+ENGINE_BACKWARD = getattr(torch.autograd.graph, "_engine_run_backward", None)
+"""The backward that ``torch.autograd.grad`` runs after normalising and checking its arguments (our
+``(y,)``, ``(cot,)`` of y's shape and the inputs ``(xr, ur)`` need neither): ``grad`` itself costs about
+45 Python calls per call, the most of any step of an SQP iteration at batch 1. Its arguments are
+``grad``'s own call of it (retain_graph and create_graph False, allow_unused True, no accumulation);
+None where torch has no such function (``torch.autograd.grad`` then: the same gradients)."""
+
+
 class ModelFunction:
     """A model as a pure function of its flat parameters.
 
@@ -102,6 +110,9 @@ class ModelFunction:
             raise ValueError(f"model(x (1, {nx}), u (1, {nu})) must return a float64 tensor of shape (1, {nx}), "
                              f"got {got}")
         self._rollout = _Rollout(model)
+        self._cot = None
+        """The cotangents of the last plain :meth:`_pullback` (read only, by autograd: kept for the next
+        call of the same shape, dtype and device)."""
         self._places: List[Tuple[Tuple[str, ...], str, int, int, Tuple[int, ...]]] = []
         """Per parameter: the submodules' path, its name there, its slice of the flat vector, its shape
         (:meth:`_own` reads the module's parameters by dictionary lookups, no Python call)."""
@@ -176,23 +187,31 @@ class ModelFunction:
                 return False
         return True
 
-    def _one(self, flat: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
-        if self._own(flat, graph):
+    def owns(self, params: Tensor) -> bool:
+        """Whether ``params (n, pm)`` is one set for all samples (:meth:`shared`) that is the module's own
+        (:meth:`_own`, asked with autograd off): the ``own`` that :meth:`__call__`, :meth:`simulate` and
+        :meth:`jacobians` take, for a caller that makes all its calls with these parameters without
+        autograd (e.g. the SQP: one test per solve instead of one per call)."""
+        return self.shared(params) and self._own(params[0])
+
+    def _one(self, flat: Tensor, x: Tensor, u: Tensor, graph: bool = False, own: Optional[bool] = None) -> Tensor:
+        if self._own(flat, graph) if own is None else own:
             return self.model(x, u)
         return torch.func.functional_call(self.model, self.unflatten(flat), (x, u), tie_weights=self._tied)
 
-    def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor) -> Tensor:
-        if self._own(flat):
+    def _simulate_one(self, flat: Tensor, state: Tensor, U: Tensor, own: Optional[bool] = None) -> Tensor:
+        if self._own(flat) if own is None else own:
             return self._rollout(state, U)
         named = {ROLLOUT_PREFIX + k: v for k, v in self.unflatten(flat).items()}
         return torch.func.functional_call(self._rollout, named, (state, U), tie_weights=self._tied)
 
-    def simulate(self, params: Tensor, state: Tensor, U: Tensor) -> Tensor:
+    def simulate(self, params: Tensor, state: Tensor, U: Tensor, own: Optional[bool] = None) -> Tensor:
         """States ``(n, N+1, nx)`` of the model from ``state (n, nx)`` under ``U (n, N, nu)`` with
         ``params (n, pm)``: one ``functional_call`` for the whole simulation (per-sample parameters:
-        under ``vmap``), each step the same call of the model as :meth:`__call__` at one point per sample."""
+        under ``vmap``), each step the same call of the model as :meth:`__call__` at one point per sample.
+        ``own``: :meth:`owns` of ``params``, which the caller has, or None (tested here)."""
         if self.shared(params):
-            return self._simulate_one(params[0], state, U)
+            return self._simulate_one(params[0], state, U, own)
         one = lambda th, s, u: self._simulate_one(th, s.unsqueeze(0), u.unsqueeze(0))[0]   # noqa: E731
         return torch.func.vmap(one)(params, state, U)
 
@@ -201,16 +220,17 @@ class ModelFunction:
         """Whether a ``(n, pm)`` batch of parameters is one set for all samples (a stride-0 expand or n = 1)."""
         return params.shape[0] == 1 or params.stride(0) == 0
 
-    def __call__(self, params: Tensor, x: Tensor, u: Tensor, graph: bool = False) -> Tensor:
+    def __call__(self, params: Tensor, x: Tensor, u: Tensor, graph: bool = False, own: Optional[bool] = None) -> Tensor:
         """``f (n, K, nx)`` at ``x (n, K, nx)``, ``u (n, K, nu)`` with ``params (n, pm)`` (sample i's own).
-        ``graph``: the caller differentiates the result in ``x`` and ``u`` only (see :meth:`_own`)."""
+        ``graph``: the caller differentiates the result in ``x`` and ``u`` only (see :meth:`_own`);
+        ``own``: :meth:`owns` of ``params``, which the caller has, or None (tested here)."""
         n, K = x.shape[0], x.shape[1]
         if self.shared(params):
-            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu), graph)
+            y = self._one(params[0], x.reshape(n * K, self.nx), u.reshape(n * K, self.nu), graph, own)
             return y.reshape(n, K, self.nx)
         return torch.func.vmap(self._one)(params, x, u)
 
-    def jacobians(self, params: Tensor, x: Tensor, u: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    def jacobians(self, params: Tensor, x: Tensor, u: Tensor, own: Optional[bool] = None) -> Tuple[Tensor, Tensor, Tensor]:
         """The model and its linearisation at every point of a trajectory, by one reverse pass.
 
         The model maps each row on its own, so the rows of ``df/d(x, u)`` at all ``n K`` points are one
@@ -219,16 +239,20 @@ class ModelFunction:
         (cheaper than ``vmap(jacrev)``, whose batching costs hundreds of small operations per call).
 
         Args:
-            params: ``(n, pm)``; x: ``(n, K, nx)``; u: ``(n, K, nu)``.
+            params: ``(n, pm)``; x: ``(n, K, nx)``; u: ``(n, K, nu)``; own: :meth:`owns` of ``params``,
+            which the caller has, or None (tested here).
         Returns:
             ``f (n, K, nx)``, ``A = df/dx (n, K, nx, nx)``, ``B = df/du (n, K, nx, nu)`` (detached).
         """
         n, K, nx, nu = x.shape[0], x.shape[1], self.nx, self.nu
-        params, x, u = params.detach(), x.detach(), u.detach()
+        # (detached where they need it: requires_grad is an attribute, detach() a call)
+        params = params.detach() if params.requires_grad else params
+        x, u = x.detach() if x.requires_grad else x, u.detach() if u.requires_grad else u
         if self.shared(params):           # one parameter set: the rows as one (nx n K, .) batch, copy j first-major
             flat = params[0]
             xr, ur = x.reshape(n * K, nx).repeat(nx, 1), u.reshape(n * K, nu).repeat(nx, 1)
-            call = lambda xx, uu, graph=False: self._one(flat, xx, uu, graph)     # noqa: E731
+            call = lambda xx, uu, graph=False: self._one(flat, xx, uu, graph, own if graph else None)   # noqa: E731
+            # (own holds for the plain pass, graph=True; the vjp pass of _pullback, under a transform, decides again)
         else:                             # per-sample sets: (nx n, K, .), sample i's set on each copy of its rows
             rep = params.repeat(nx, 1)
             xr, ur = x.repeat(nx, 1, 1), u.repeat(nx, 1, 1)
@@ -245,25 +269,35 @@ class ModelFunction:
         vector-Jacobian products (``xr``'s and ``ur``'s shapes) of copy ``j``'s output ``j`` (the
         identity's rows as cotangents).
 
-        ``torch.autograd.grad`` in ordinary code (a few Python calls); ``torch.func.vjp`` (the same
+        autograd's backward (:data:`ENGINE_BACKWARD`, or ``torch.autograd.grad``) in ordinary code (a few
+        Python calls); ``torch.func.vjp`` (the same
         backward, hundreds of Python calls of its own) where autograd cannot: under
         ``torch.inference_mode()``, inside the caller's ``torch.func`` transforms (``requires_grad_``
         is refused in both) or on inference tensors."""
         nx = self.nx
-        plain = not (torch.is_inference_mode_enabled() or transform_active()
-                     or params.is_inference() or xr.is_inference() or ur.is_inference())
+        # (xr and ur are the caller's fresh repeats: outside inference mode never inference tensors)
+        plain = not (torch.is_inference_mode_enabled() or transform_active() or params.is_inference())
         if plain:
-            with torch.enable_grad():
+            with torch.set_grad_enabled(True):     # (enable_grad's own: one Python call fewer)
                 xr, ur = xr.requires_grad_(), ur.requires_grad_()
                 y = call(xr, ur, graph=True)
         else:
             y, pullback = torch.func.vjp(lambda xx, uu: call(xx, uu), xr, ur)
-        eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, nx)
-        cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
+        cot = self._cot if plain else None        # (the last plain call's, where it fits: the SQP's repeat it)
+        if cot is None or cot.shape != y.shape or cot.dtype != y.dtype or cot.device != y.device:
+            eye = torch.eye(nx, dtype=y.dtype, device=y.device).view(nx, 1, nx)
+            cot = eye.expand(nx, y.numel() // (nx * nx), nx).reshape(y.shape)
+            if plain:
+                self._cot = cot
         if not plain:
             gx, gu = pullback(cot)
         else:                             # unused inputs get zeros, as from vjp (materialize_grads' checks cost calls)
-            gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True) if y.requires_grad else (None, None)
+            if not y.requires_grad:
+                gx = gu = None
+            elif ENGINE_BACKWARD is not None and type(y) is Tensor:     # (no subclass: nothing for grad to dispatch)
+                gx, gu = ENGINE_BACKWARD((y,), (cot,), False, False, (xr, ur), True, accumulate_grad=False)
+            else:
+                gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True)
             gx = torch.zeros_like(xr) if gx is None else gx
             gu = torch.zeros_like(ur) if gu is None else gu
         return y.detach(), gx, gu
