@@ -161,10 +161,11 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor, k: O
     if nb:
         lu, ll = row_duals(pb, lam)
         g[:, :N, bidx] += (lu - ll).reshape(n, N, nb)
-    nu = g[..., None]                              # (n, N+1, nx, 1): nu_N = g_N; the rest overwritten below
-    for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes (indexing, .mT: no call)
-        nu[:, i] = g[:, i, :, None] + torch.bmm(A[:, i].mT, nu[:, i + 1])
-    return nu[..., 0]
+    gs, ATs = g[..., None].unbind(1), A.mT.unbind(1)     # (n, nx, 1), (n, nx, nx) per step (views: no call)
+    nus = list(gs)                                 # nus[N] = gs[N]; the rest overwritten below
+    for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
+        nus[i] = gs[i] + torch.bmm(ATs[i], nus[i + 1])
+    return torch.stack(nus, dim=1)[..., 0]
 
 
 def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,

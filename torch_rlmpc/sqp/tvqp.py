@@ -32,19 +32,18 @@ def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Opti
     fixed = action is not None
     offset = 1 if fixed else 0
     n_u = (N - offset) * nu
-    # both filled step by step (indexing and assignment: no call per step but the products)
-    c, Tfull = state.new_empty(n, N + 1, nx, 1), state.new_zeros(n, N + 1, nx, n_u)
-    c[:, 0] = state[..., None]
+    As, bs, Bs = A.unbind(1), b[..., None].unbind(1), B.unbind(1)
+    c_list, T_list = [state[..., None]] * (N + 1), [state.new_zeros(n, nx, n_u)] * (N + 1)   # (filled below)
     for i in range(N):                        # bmm: matmul's own kernel without its reshapes
-        c_next = torch.bmm(A[:, i], c[:, i]) + b[:, i, :, None]      # (n, nx, 1)
+        c_next = torch.bmm(As[i], c_list[i]) + bs[i]                 # (n, nx, 1)
+        T_next = torch.bmm(As[i], T_list[i])
         if fixed and i == 0:
-            c_next = c_next + torch.bmm(B[:, 0], action[..., None])
-        c[:, i + 1] = c_next
-        Tfull[:, i + 1] = torch.bmm(A[:, i], Tfull[:, i])
-        if not (fixed and i == 0):            # columns of step j are zero in A_i T_i (causality): set them
+            c_next = c_next + torch.bmm(Bs[0], action[..., None])
+        else:                                 # columns of step j are zero in A_i T_i (causality): set them
             j = i - offset
-            Tfull[:, i + 1, :, j * nu:(j + 1) * nu] = B[:, i]
-    return c[..., 0], Tfull
+            T_next[:, :, j * nu:(j + 1) * nu] = Bs[i]
+        c_list[i + 1], T_list[i + 1] = c_next, T_next
+    return torch.stack(c_list, dim=1)[..., 0], torch.stack(T_list, dim=1)
 
 
 def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor, k: Optional[QPConstants] = None):
