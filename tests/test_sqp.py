@@ -330,25 +330,3 @@ def test_the_module_is_called_as_it_is_only_for_its_own_parameters(monkeypatch):
         net[0] = nn.Linear(3, 8).double()
         assert not fn._own(flat) and fn._own(fn.flat().detach())
 
-
-def test_the_linearisation_takes_the_same_backward_as_autograd_grad(monkeypatch):
-    """ModelFunction.jacobians calls autograd's engine entry directly where torch has it (a private
-    function, for fewer Python calls); the public ``torch.autograd.grad`` must give the same bits, and
-    the written-out derivative of the pendulum the same values (so a torch whose entry changed fails here)."""
-    from torch_rlmpc.sqp import models
-    mf = models.ModelFunction(Pendulum(), 2, 1)
-    g = torch.Generator().manual_seed(5)
-    x = torch.randn(3, 4, 2, generator=g, dtype=torch.float64)
-    u = torch.randn(3, 4, 1, generator=g, dtype=torch.float64)
-    params = mf.flat().detach().expand(3, -1)
-    f, A, B = mf.jacobians(params, x, u)
-    monkeypatch.setattr(models, "ENGINE_BACKWARD", None)
-    f2, A2, B2 = mf.jacobians(params, x, u)
-    assert torch.equal(f, f2) and torch.equal(A, A2) and torch.equal(B, B2)
-    a, c, k = TRUE
-    phi, w = x[..., 0], x[..., 1]
-    one, zero = torch.ones_like(phi), torch.zeros_like(phi)
-    expect_A = torch.stack([torch.stack([one, DT * one], -1),
-                            torch.stack([-DT * a * torch.cos(phi), (1 - DT * c) * one], -1)], -2)
-    assert (A - expect_A).abs().max() <= 1e-15
-    assert (B[..., 0, 0] - zero).abs().max() == 0 and (B[..., 1, 0] - DT * k).abs().max() <= 1e-15

@@ -69,14 +69,6 @@ ROLLOUT_PREFIX = "model."
 """The model's parameter names inside :class:`_Rollout`."""
 
 
-ENGINE_BACKWARD = getattr(torch.autograd.graph, "_engine_run_backward", None)
-"""The backward that ``torch.autograd.grad`` runs after normalising and checking its arguments (our
-``(y,)``, ``(cot,)`` of y's shape and the inputs ``(xr, ur)`` need neither): ``grad`` itself costs about
-45 Python calls per call, the most of any step of an SQP iteration at batch 1. Its arguments are
-``grad``'s own call of it (retain_graph and create_graph False, allow_unused True, no accumulation);
-None where torch has no such function (``torch.autograd.grad`` then: the same gradients)."""
-
-
 class ModelFunction:
     """A model as a pure function of its flat parameters.
 
@@ -269,8 +261,7 @@ class ModelFunction:
         vector-Jacobian products (``xr``'s and ``ur``'s shapes) of copy ``j``'s output ``j`` (the
         identity's rows as cotangents).
 
-        autograd's backward (:data:`ENGINE_BACKWARD`, or ``torch.autograd.grad``) in ordinary code (a few
-        Python calls); ``torch.func.vjp`` (the same
+        ``torch.autograd.grad`` in ordinary code (a few Python calls); ``torch.func.vjp`` (the same
         backward, hundreds of Python calls of its own) where autograd cannot: under
         ``torch.inference_mode()``, inside the caller's ``torch.func`` transforms (``requires_grad_``
         is refused in both) or on inference tensors."""
@@ -292,12 +283,7 @@ class ModelFunction:
         if not plain:
             gx, gu = pullback(cot)
         else:                             # unused inputs get zeros, as from vjp (materialize_grads' checks cost calls)
-            if not y.requires_grad:
-                gx = gu = None
-            elif ENGINE_BACKWARD is not None and type(y) is Tensor:     # (no subclass: nothing for grad to dispatch)
-                gx, gu = ENGINE_BACKWARD((y,), (cot,), False, False, (xr, ur), True, accumulate_grad=False)
-            else:
-                gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True)
+            gx, gu = torch.autograd.grad(y, (xr, ur), cot, allow_unused=True) if y.requires_grad else (None, None)
             gx = torch.zeros_like(xr) if gx is None else gx
             gu = torch.zeros_like(ur) if gu is None else gu
         return y.detach(), gx, gu
