@@ -48,6 +48,16 @@ def regressors(s: Tensor, a: Tensor) -> Tensor:
     return torch.cat([s, a, torch.ones_like(s[..., :1])], dim=-1)
 
 
+def psd_root(G: Tensor, rtol: float) -> Tuple[Tensor, Tensor, Tensor]:
+    """``U (R, d, d)``, ``sqrt(l) (R, d)`` and its pseudo-inverse ``(R, d)`` of a symmetric PSD
+    ``G (R, d, d) = U diag(l) U^T`` (eigenvalues at most ``rtol`` times the largest dropped: 0 in both)."""
+    lam, U = torch.linalg.eigh(G)
+    keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
+    root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
+    inv_root = torch.where(keep, 1.0 / torch.where(keep, root, torch.ones_like(root)), torch.zeros_like(root))
+    return U, root, inv_root
+
+
 class PEMWindow:
     """The exponentially forgotten regression statistics of R runs.
 
@@ -92,10 +102,7 @@ class PEMWindow:
     def _root(self, rtol: float):
         """``U (R, d, d)``, ``sqrt(l) (R, d)`` and its pseudo-inverse ``(R, d)`` of ``G = U diag(l) U^T``,
         and ``C^+ Y (R, d, nx)`` (eigenvalues below ``rtol`` times the largest dropped: no data in that direction)."""
-        lam, U = torch.linalg.eigh(self.G)                                   # (R, d), (R, d, d)
-        keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
-        root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
-        inv_root = torch.where(keep, torch.where(keep, root, torch.ones_like(root)).reciprocal(), torch.zeros_like(root))
+        U, root, inv_root = psd_root(self.G, rtol)
         return U, root, inv_root, inv_root.unsqueeze(-1) * (U.transpose(-1, -2) @ self.Y)       # C^+ Y
 
     def fit_loss(self, rtol: float = 1e-12) -> Tensor:

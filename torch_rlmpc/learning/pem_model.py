@@ -35,6 +35,7 @@ from typing import Callable, Dict, Optional, Tuple
 import torch
 from torch import Tensor
 
+from torch_rlmpc.learning.pem import psd_root
 from torch_rlmpc.validation import check_entry_dict, check_entry_tensor, entry_error
 
 WINDOW_SPAN = 5.0
@@ -148,10 +149,7 @@ class ModelWindow:
         with ``J_f^T J_f = H`` and ``J_f^T e = g`` of the window (see the module doc)."""
         R, p = theta.shape
         H, g, loss = self._normal_equations(theta)
-        lam, U = torch.linalg.eigh(H)
-        keep = lam > rtol * lam.amax(-1, keepdim=True).clamp(min=0.0)
-        root = torch.where(keep, lam.clamp(min=0.0).sqrt(), torch.zeros_like(lam))
-        inv_root = torch.where(keep, torch.where(keep, root, torch.ones_like(root)).reciprocal(), torch.zeros_like(root))
+        U, root, inv_root = psd_root(H, rtol)
         Ct = root.unsqueeze(-1) * U.transpose(-1, -2)                                   # (R, pm, pm)
         e = inv_root * (U.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)              # (R, pm)
         J = theta.new_zeros(R, Ct.shape[1], p)
