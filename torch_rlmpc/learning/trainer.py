@@ -71,13 +71,14 @@ def cap_step(step: Tensor, problem, max_step_norm: float = math.inf,
     ms = problem.model_slice
     finite_step = torch.isfinite(step).all(-1)
     step = torch.where(finite_step[:, None], step, torch.zeros_like(step)).clone()
-    mnorm = torch.linalg.norm(step[:, ms], dim=-1)
-    # c / t as t.reciprocal() * c: what Tensor.__rdiv__ computes, without its two Python frames
-    mscale = torch.clamp(torch.where(mnorm > 0, mnorm, torch.ones_like(mnorm)).reciprocal() * max_model_step_norm, max=1.0)
-    step[:, ms] = step[:, ms] * mscale[:, None]
-    norm = torch.linalg.norm(step, dim=-1)
-    scale = torch.clamp(torch.where(norm > 0, norm, torch.ones_like(norm)).reciprocal() * max_step_norm, max=1.0)
-    return step * scale[:, None], finite_step
+    step[:, ms] = step[:, ms] * _cap_scale(step[:, ms], max_model_step_norm)[:, None]
+    return step * _cap_scale(step, max_step_norm)[:, None], finite_step
+
+
+def _cap_scale(v: Tensor, cap: float) -> Tensor:
+    """``(R,)``: ``min(1, cap / |v_r|)`` for the rows of ``v (R, k)`` (1 for a zero row)."""
+    norm = torch.linalg.norm(v, dim=-1)
+    return torch.clamp(cap / torch.where(norm > 0, norm, torch.ones_like(norm)), max=1.0)
 
 
 def apply_step(theta: Tensor, step: Tensor, ok: Tensor, problem):
@@ -305,10 +306,14 @@ class Trainer:
         return {"q": (th, buf.s.reshape(R * B, -1), buf.a.reshape(R * B, -1), warm_q),
                 "v": (th, buf.s2.reshape(R * B, -1), None, warm_v)}
 
+    def _every_alive(self) -> bool:
+        """Every run is alive (the usual case): the solves take the arrays whole, with no indexing."""
+        return bool(np.logical_and.reduce(self.alive))
+
     def act(self) -> Tuple[Tensor, np.ndarray]:
         """Policy solve for every live run; returns ``(actions (R, nu), failed (R,))``."""
         cfg, pb = self.config, self.problem
-        every = bool(np.logical_and.reduce(self.alive))       # every run alive (the usual case): no indexing
+        every = self._every_alive()
         live = slice(None) if every else torch.from_numpy(self.alive)
         ok = np.zeros(self.R, dtype=bool)
         plan = self.plan.clone()
@@ -351,7 +356,7 @@ class Trainer:
         _, s2, _, warm_v = probs["v"]
         first_q, first_v = self.buffer.plan_warm_starts()     # an SQP's first iterates (None: one QP)
         # only the runs still alive are solved (a lost run has nothing left to learn)
-        every = bool(np.logical_and.reduce(self.alive))       # every run alive (the usual case): no indexing
+        every = self._every_alive()
         live = slice(None) if every else torch.from_numpy(self.alive).repeat_interleave(B)
         q = torch.full((R * B,), float("nan"), dtype=torch.float64)
         J_Q = torch.zeros(R * B, p, dtype=torch.float64)
