@@ -103,10 +103,11 @@ class SafetyGuard:
         self.cost_count += 1
         full = self.cost_count >= n
         if self._quiet_limit:          # cost_factor * best_cost cannot be inf * 0
-            costly = full & (np.add.reduce(self.cost_ring, 1) / n > self.cost_factor * self.best_cost)
+            limit = self.cost_factor * self.best_cost
         else:
             with np.errstate(invalid="ignore"):
-                costly = full & (np.add.reduce(self.cost_ring, 1) / n > self.cost_factor * self.best_cost)
+                limit = self.cost_factor * self.best_cost
+        costly = full & (np.add.reduce(self.cost_ring, 1) / n > limit)
         self.window_cost += c_inf
         self.cooldown = np.maximum(self.cooldown - 1, 0)
         trig = (over | costly) & (self.cooldown == 0) & alive
