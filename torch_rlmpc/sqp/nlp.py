@@ -99,13 +99,18 @@ def slack_floor(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor) -
     return torch.clamp(torch.maximum(up, lo), min=0.0)
 
 
+def _v_constants(problem: LinearMPCProblem, k: Optional[QPConstants], like: Tensor) -> QPConstants:
+    """``k``, or where None the problem's :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s) in
+    ``like``'s dtype and device (the constants of the NLP's cost terms)."""
+    return cached_constants(problem, False, like.dtype, like.device) if k is None else k
+
+
 def cost(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate, k: Optional[QPConstants] = None) -> Tensor:
     """The objective J at the iterate: ``(n,)`` (``cp``: :meth:`ThetaLayout.cost`; ``k``: the problem's
     :func:`~torch_rlmpc.qp.condensed.cached_constants` of V(s) in X's dtype and device, looked up if None)."""
     pb, X, U, sigma = problem, it.X, it.U, it.sigma
     N = pb.horizon
-    if k is None:
-        k = cached_constants(pb, False, X.dtype, X.device)
+    k = _v_constants(pb, k, X)
     disc, w, Q, R = k.disc, k.w, k.Qc, k.Rc
     Xs = X[:, :N]
     stage = ((Xs @ Q) * Xs).sum(-1) + ((U @ R) * U).sum(-1) + (Xs * cp["fx"][:, None]).sum(-1) \
@@ -120,8 +125,7 @@ def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor,
                    k: Optional[QPConstants] = None) -> Tensor:
     """``dJ/dX (n, N+1, nx)`` at the states ``X (n, N+1, nx)`` (J's state terms only; ``k`` as :func:`cost`'s)."""
     N = problem.horizon
-    if k is None:
-        k = cached_constants(problem, False, X.dtype, X.device)
+    k = _v_constants(problem, k, X)
     disc, Q = k.disc, k.Qc
     gx = disc[:N, None] * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
     gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N][..., None])[..., 0]
@@ -134,8 +138,7 @@ def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate,
     (``k`` as :func:`cost`'s)."""
     pb, U = problem, it.U
     N = pb.horizon
-    if k is None:
-        k = cached_constants(pb, False, U.dtype, U.device)
+    k = _v_constants(pb, k, U)
     gU = k.disc[:N, None] * (2.0 * U @ k.Rc + cp["fu"][:, None])
     return state_gradient(pb, cp, it.X, k), gU, k.w + pb.slack_ridge * it.sigma
 
@@ -155,7 +158,7 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor, k: O
         lam: ``(n, m)`` the QP's duals; k: as :func:`cost`'s (in gX's dtype and device).
     """
     pb = problem
-    bidx = (cached_constants(pb, False, gX.dtype, gX.device) if k is None else k).bidx
+    bidx = _v_constants(pb, k, gX).bidx
     n, N, nb = gX.shape[0], pb.horizon, len(bidx)
     g = gX.clone()
     if nb:
