@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.qp.condensed import MPCQP
-from torch_rlmpc.qp.xp import namespace_of
+from torch_rlmpc.qp.xp import namespace_of, no_grad
 
 
 def mask_rows(qp: MPCQP, v: Tensor, fill: float = 0.0) -> Tensor:
@@ -97,10 +97,8 @@ def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
     Absent rows (infinite bounds) do not count, except that a non-zero dual on one is an error. A
     point with a non-finite entry has residual inf.
     """
-    if torch.is_grad_enabled():          # (the SQP calls it without autograd: no context to enter)
-        with torch.no_grad():
-            return _kkt_residual(qp, u, sigma, lam)
-    return _kkt_residual(qp, u, sigma, lam)
+    with no_grad():
+        return _kkt_residual(qp, u, sigma, lam)
 
 
 def _kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:

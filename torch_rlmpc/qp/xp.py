@@ -21,7 +21,7 @@ import torch
 _NULL = contextlib.nullcontext()
 _EYES = {}
 """``(k, dtype) -> (k, k)`` read-only identities of :meth:`_Numpy.eye`."""
-_EYES_MAX = 64
+_CACHE_MAX = 64
 
 
 class _Cuts(dict):
@@ -33,7 +33,7 @@ class _Cuts(dict):
             out.append((slice(None), slice(i, i + s)))
             i += s
         out = tuple(out)
-        if len(self) < _EYES_MAX:
+        if len(self) < _CACHE_MAX:
             self[sizes] = out
         return out
 
@@ -55,10 +55,10 @@ class _Numpy:
     broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
     sum_last = functools.partial(np.add.reduce, axis=-1)
+    """``v.sum(-1)``: what the method calls."""
     all_last = functools.partial(np.logical_and.reduce, axis=-1)
     """``v.all(-1)``: what the method calls, without its frame (``_methods._all``); ``any_last`` alike."""
     any_last = functools.partial(np.logical_or.reduce, axis=-1)
-    """``v.sum(-1)``: what the method calls."""
 
     @staticmethod
     def no_grad():
@@ -92,7 +92,7 @@ class _Numpy:
         if e is None:
             e = np.eye(k, dtype=like.dtype)
             e.setflags(write=False)
-            if len(_EYES) < _EYES_MAX:
+            if len(_EYES) < _CACHE_MAX:
                 _EYES[key] = e
         return e
 
