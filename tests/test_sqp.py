@@ -208,17 +208,25 @@ def test_each_sample_leaves_the_batch_when_it_converges():
     mpc = pendulum_mpc()
     s = torch.cat([pendulum_states(5, 3), torch.zeros(1, 2, dtype=torch.float64)])
     solved = []
-    real = loop.solve_subproblem
+    real, real_host = loop.solve_subproblem, loop.solve_linearised
 
     def counting(layout, qp, *args):
         solved.append(qp.n)
         return real(layout, qp, *args)
-    loop.solve_subproblem = counting
+
+    def counting_host(layout, A, *args):       # (a small batch's QPs are built on the host: counted there)
+        solved.append(A.shape[0])
+        got = real_host(layout, A, *args)
+        if got is not None:
+            return got
+        solved.pop()                           # (declined: the torch build's solve counts it)
+        return None
+    loop.solve_subproblem, loop.solve_linearised = counting, counting_host
     try:
         batch = mpc(s)
         alone = [mpc(s[i:i + 1]) for i in range(s.shape[0])]
     finally:
-        loop.solve_subproblem = real
+        loop.solve_subproblem, loop.solve_linearised = real, real_host
     its = batch.iterations
     assert bool(batch.ok.all()) and int(its.min()) < int(its.max())
     assert sum(solved[:int(its.max())]) == int(its.sum())
@@ -330,3 +338,38 @@ def test_the_module_is_called_as_it_is_only_for_its_own_parameters(monkeypatch):
         net[0] = nn.Linear(3, 8).double()
         assert not fn._own(flat) and fn._own(fn.flat().detach())
 
+
+
+def test_a_small_batch_built_on_the_host_equals_the_torch_build():
+    """A solve whose batch is small from its start builds and checks its QPs in numpy
+    (host.solve_linearised); the torch build of the same solve (the host route turned off) gives the
+    same statuses and iterations, and values, inputs, duals and costates to rounding."""
+    import torch_rlmpc.sqp.loop as loop
+    mpc = pendulum_mpc()
+    s = pendulum_states(6, 5)
+    a = torch.linspace(-0.8, 0.8, 6, dtype=torch.float64)[:, None]
+    calls = []
+    real_host = loop.solve_linearised
+
+    def counting_host(*args):
+        calls.append(1)
+        return real_host(*args)
+    loop.solve_linearised = counting_host
+    try:
+        host = [mpc(s), mpc(s[2:3]), mpc(s, a), mpc(s[4:5], a[4:5])]
+    finally:
+        loop.solve_linearised = real_host
+    assert len(calls) >= 4
+    real = loop.host_solve
+    loop.host_solve = lambda *args: False
+    try:
+        torch_built = [mpc(s), mpc(s[2:3]), mpc(s, a), mpc(s[4:5], a[4:5])]
+    finally:
+        loop.host_solve = real
+    for h, t in zip(host, torch_built):
+        assert bool(h.ok.all()) and torch.equal(h.status, t.status)
+        assert (h.iterations - t.iterations).abs().max() <= 1          # the last one at tol can round either way
+        np.testing.assert_allclose(h.value.detach().numpy(), t.value.detach().numpy(), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(h.inputs.numpy(), t.inputs.numpy(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(h.duals.numpy(), t.duals.numpy(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(h.costates.numpy(), t.costates.numpy(), rtol=0, atol=1e-9)

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.qp.condensed import MPCQP
-from torch_rlmpc.qp.xp import namespace_of, no_grad
+from torch_rlmpc.qp.xp import namespace_of
 
 
 def mask_rows(qp: MPCQP, v: Tensor, fill: float = 0.0) -> Tensor:
@@ -97,43 +97,47 @@ def kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
     Absent rows (infinite bounds) do not count, except that a non-zero dual on one is an error. A
     point with a non-finite entry has residual inf.
     """
-    with no_grad():
+    with namespace_of(u).no_grad():
         return _kkt_residual(qp, u, sigma, lam)
 
 
 def _kkt_residual(qp: MPCQP, u: Tensor, sigma: Tensor, lam: Tensor) -> Tensor:
     """:func:`kkt_residual` of ``u (n, n_u)``, ``sigma (n, m2)``, ``lam (n, m)``: ``(n,)``, autograd off.
 
-    The maxima of each term's parts are taken together, over one stacked array per block (a maximum is
-    exact in any order: the same floats as one maximum per part); ``|rho sigma|`` is ``rho |sigma|``
-    (``rho > 0``), and its largest entry ``rho max |sigma|``."""
+    Written once for both paths, in the namespace of the arrays (an :class:`MPCQP` and tensors, or the
+    small path's numpy QP and arrays). The maxima of each term's parts are taken together, over one
+    stacked array per block (a maximum is exact in any order: the same floats as one maximum per part);
+    ``|rho sigma|`` is ``rho |sigma|`` (``rho > 0``), and its largest entry ``rho max |sigma|``."""
+    xp = namespace_of(u)
+    amax = xp.amax
     all_valid = qp.all_valid
-    lam_v = lam if all_valid else mask_rows(qp, lam)
+    lam_v = lam if all_valid else xp.where(qp.valid, lam, 0.0)
     gu, gs = qp.GT_times(lam_v)
     Hu = (qp.H @ u[..., None])[..., 0]
     r_u = Hu + qp.q + gu
     rs = qp.rho * sigma
     r_s = rs + qp.w + gs
-    mu = amax(torch.stack([r_u, Hu, qp.q, gu], 1).abs())                 # (n, 4)
-    ms = amax(torch.stack([r_s, qp.w, rs, gs], 1).abs())
-    stat_u = mu[:, 0] / (1.0 + mu[:, 1:].amax(-1))
-    stat_s = ms[:, 0] / (1.0 + ms[:, 1:].amax(-1))
+    mu = amax(abs(xp.stack([r_u, Hu, qp.q, gu], 1)))                       # (n, 4)
+    ms = amax(abs(xp.stack([r_s, xp.broadcast_to(qp.w, r_s.shape), rs, gs], 1)))
+    stat_u = mu[:, 0] / (1.0 + amax(mu[:, 1:]))
+    stat_s = ms[:, 0] / (1.0 + amax(ms[:, 1:]))
     Tu = (qp.T @ u[..., None])[..., 0]
     n, ub, lb = u.shape[0], qp.ub, qp.lb
     # h - G z per block: h = [hu, hl, 0, ub, -lb], G z = [T u - sigma, -T u - sigma, -sigma, u, -u]
-    slack = torch.cat([qp.hu - (Tu - sigma), qp.hl - (-Tu - sigma), 0.0 - (-sigma), ub - u, -lb - (-u)], dim=-1)
-    sa = sigma.abs()
-    st = Tu.abs() + sa
-    row_scale = 1.0 + torch.cat([st + qp.hu.abs(), st + qp.hl.abs(), sa, ub.abs().expand(n, -1),
-                                 lb.abs().expand(n, -1)], dim=-1)
+    slack = xp.cat([qp.hu - (Tu - sigma), qp.hl - (-Tu - sigma), 0.0 - (-sigma), ub - u, -lb - (-u)], -1)
+    sa = abs(sigma)
+    st = abs(Tu) + sa
+    row_scale = 1.0 + xp.cat([st + abs(qp.hu), st + abs(qp.hl), sa, xp.broadcast_to(abs(ub), (n, ub.shape[0])),
+                              xp.broadcast_to(abs(lb), (n, lb.shape[0]))], -1)
     if not all_valid:
-        slack = mask_rows(qp, slack)
+        slack = xp.where(qp.valid, slack, 0.0)
     # (n, 4): max of the scaled violations, of the scaled complementarity, of -lam and of |lam|
-    mr = amax(torch.stack([(-slack).clamp(min=0) / row_scale, lam_v.clamp(min=0) * slack.clamp(min=0) / row_scale,
-                           (-lam_v).clamp(min=0), lam_v.abs()], 1))
+    pos = xp.clamp_min
+    mr = amax(xp.stack([pos(-slack, 0.0) / row_scale, pos(lam_v, 0.0) * pos(slack, 0.0) / row_scale,
+                        pos(-lam_v, 0.0), abs(lam_v)], 1))
     lam_scale = 1.0 + mr[:, 3]
     prim, comp, dual = mr[:, 0], mr[:, 1] / lam_scale, mr[:, 2] / lam_scale
-    absent = amax((lam - lam_v).abs()) / lam_scale if not all_valid else torch.zeros_like(prim)
-    res = torch.stack([stat_u, stat_s, prim, dual, comp, absent], dim=-1).amax(-1)
-    finite = torch.isfinite(torch.cat([u, sigma, lam, res[:, None]], dim=-1)).all(-1)
-    return torch.where(finite, res, float("inf"))
+    absent = amax(abs(lam - lam_v)) / lam_scale if not all_valid else xp.zeros_like(prim)
+    res = amax(xp.stack([stat_u, stat_s, prim, dual, comp, absent], -1))
+    finite = xp.all_last(xp.isfinite(xp.cat([u, sigma, lam, res[:, None]], -1)))
+    return xp.where(finite, res, float("inf"))

@@ -67,6 +67,15 @@ class _Numpy:
 
     cat = staticmethod(np.concatenate)
     """``cat(arrays, axis)``: every caller gives the axis (numpy's own default, 0, is not torch's)."""
+    stack = staticmethod(np.stack)
+    """``stack(arrays, axis)``: the axis given, as for ``cat``."""
+    bmm = staticmethod(np.matmul)
+    """``bmm(a (n, i, j), b (n, j, k))``: the batched matrix product."""
+
+    @staticmethod
+    def unbind(a, axis):
+        """The views ``a[:, i]`` (along ``axis``) as a tuple."""
+        return tuple(np.moveaxis(a, axis, 0))
 
     @staticmethod
     def amax(v):
@@ -188,6 +197,10 @@ class _Torch:
 
     cat = staticmethod(torch.cat)
     """``cat(tensors, axis)`` (torch's own function: every caller gives the axis, positionally)."""
+    stack = staticmethod(torch.stack)
+    bmm = staticmethod(torch.bmm)
+    """matmul's own kernel for 3-d batches, without its reshapes."""
+    unbind = staticmethod(torch.unbind)
 
     @staticmethod
     def amax(v):

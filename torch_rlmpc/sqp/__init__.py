@@ -26,7 +26,7 @@ The design, one concept per module:
   active set and, across solves, from the previous solution shifted by one step.
 - **Globalisation** (:mod:`~torch_rlmpc.sqp.merit`): an l1 merit on the dynamics defects with a
   backtracking Armijo line search (the state rows are linear, so only the dynamics need a penalty).
-- **Convergence and statuses** (:func:`~torch_rlmpc.sqp.loop.nlp_residual`,
+- **Convergence and statuses** (:func:`~torch_rlmpc.sqp.nlp.nlp_residual`,
   :mod:`~torch_rlmpc.sqp.status`): OK only where the QP solved OK and the nonlinear KKT residual
   (the QP's scaled KKT residual at the iterate with the QP's duals, and the relative defects) is at
   most ``tol``; INACCURATE with ``SQPReason.MAX_ITER`` at the iteration limit; FAILED with the QP's

@@ -8,6 +8,13 @@ array namespace, on numpy arrays of the :class:`~torch_rlmpc.qp.condensed.MPCQP`
 (:func:`~torch_rlmpc.qp.small_qp.from_arrays`). It returns only certified solutions (every sample OK);
 a batch it declines (data not finite, a Hessian not factorable or ill-conditioned, an S not PSD, a
 warm start and DAQP's set that do not pass) is solved by the torch entry, which owns every other status.
+
+A solve whose batch is small from its start (:func:`host_solve`: the loop asks once) also builds its QPs
+on the host: :func:`solve_linearised` gives the linearised model's arrays to
+:func:`~torch_rlmpc.sqp.tvqp.tv_qp_data` in numpy (the torch build's own formulas) and checks the iterate
+there (:func:`~torch_rlmpc.qp.residuals.kkt_residual` on the numpy QP); only the model and its Jacobians
+stay in torch. A larger batch whose running samples fall below the limit keeps its torch-built QPs (so
+its results are those of the torch build, bit for bit).
 """
 from __future__ import annotations
 
@@ -19,10 +26,12 @@ from torch import Tensor
 
 from torch_rlmpc.qp import small
 from torch_rlmpc.qp.condensed import MPCQP
-from torch_rlmpc.qp.small_qp import Decline, check_data, consts, from_arrays
+from torch_rlmpc.qp.small_qp import Decline, SmallQP, check_data, consts, from_arrays
 from torch_rlmpc.qp.status import QPSolution
 from torch_rlmpc.solvers.registry import Backend, solve
 from torch_rlmpc.sqp.layout import ThetaLayout
+from torch_rlmpc.sqp.nlp import Iterate, nlp_residual
+from torch_rlmpc.sqp.tvqp import tv_qp_data
 from torch_rlmpc.transforms import numpy_of, transform_active
 
 
@@ -38,6 +47,71 @@ def _arrays(transformed: bool, *tensors: Optional[Tensor]) -> list:
     return [a if a is None or a.flags.c_contiguous else np.ascontiguousarray(a) for a in arrays]
 
 
+COST_KEYS = ("S", "fx", "fu", "V0", "x_lb", "x_ub")
+"""The cost parameters (:meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost`) the QP's build reads."""
+
+
+def host_solve(n: int, state: Tensor, backend: Backend, layout: ThetaLayout) -> bool:
+    """Whether a solve of ``n`` samples (``state (n, nx)``) builds and checks its QPs on the host: float64 and
+    :func:`torch_rlmpc.qp.small.eligible` (the linear MPC's rule) at its start."""
+    return state.dtype == torch.float64 and small.eligible(n, state.device, backend, False, layout.problem)
+
+
+def _host_warm(warm_start: Optional[Tensor], backend: Backend, tf: bool) -> Optional[np.ndarray]:
+    """The warm start ``(n, m)`` as the host entry takes it (a bool array), or None."""
+    if warm_start is None or not backend.warm_start:
+        return None
+    w = warm_start.to(torch.bool)
+    return np.ascontiguousarray(numpy_of(w)) if tf else w.numpy()
+
+
+def solve_linearised(layout: ThetaLayout, A: Tensor, B: Tensor, b: Tensor, cp: dict, state: Tensor,
+                     action: Optional[Tensor], theta: Tensor, backend: Backend, warm_start: Optional[Tensor],
+                     point: Iterate, gaps: Tensor, theta_checked: bool = False
+                     ) -> Optional[Tuple[MPCQP, QPSolution, Tensor]]:
+    """The QPs of the model linearised as ``x_{i+1} = A_i x_i + B_i u_i + b_i`` at the iterate ``point``
+    (``A (n, N, nx, nx)``, ``B (n, N, nx, nu)``, ``b (n, N, nx)``, ``gaps (n, N, nx)`` the defects' absolute
+    values; ``cp``: :meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost` of ``theta (n, p)``; ``state (n, nx)``,
+    ``action (n, nu)`` or None) built in numpy, solved by the backend's host entry and the iterate's
+    :func:`~torch_rlmpc.sqp.nlp.nlp_residual` taken there: ``(qp, solution, residual (n,))``, every sample
+    certified OK, or None where declined (the caller builds and solves them in torch).
+    ``warm_start (n, m)`` bool or None; ``theta_checked`` as :func:`solve_host`'s."""
+    pb = layout.problem
+    fixed = action is not None
+    k = consts(pb, fixed)
+    sl = layout.slices["S"]
+    if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
+        return None                                     # S elsewhere in theta than the data check reads it
+    tf = transform_active()
+    a = _arrays(tf, A, B, b, state, action, theta, point.X, point.U, point.sigma, gaps,
+                *(cp[key] for key in COST_KEYS))
+    H, q, const, T, hu, hl, c, Tfull = tv_qp_data(a[0], a[1], a[2], dict(zip(COST_KEYS, a[10:])), a[3], a[4], pb, k,
+                                                  consts(pb, False))
+    hq = from_arrays(H, q, const, T, hu, hl, c, Tfull, k, a[5], a[4])
+    try:
+        check_data(hq, theta_checked)
+    except Decline:
+        return None
+    sol = backend.solve_host(hq, _host_warm(warm_start, backend, tf))
+    if sol is None:
+        return None
+    lam = small.canonical_duals(hq, sol.lam)
+    res = nlp_residual(hq, Iterate(X=a[6], U=a[7], sigma=a[8]), lam, a[9], fixed)
+    out = small.qp_solution(sol.u, sol.sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback)
+    return as_mpcqp(hq, layout, action), out, torch.from_numpy(res)
+
+
+def as_mpcqp(hq: SmallQP, layout: ThetaLayout, action: Optional[Tensor]) -> MPCQP:
+    """The host QPs ``hq`` as the :class:`~torch_rlmpc.qp.condensed.MPCQP` that the torch build gives
+    (tensors viewing hq's arrays; ``action (n, nu)`` the imposed first input, or None)."""
+    pb, k, n = layout.problem, hq.k, hq.n
+    w, ub, lb = k.tensors
+    H, q, const, T, hu, hl, c, Tfull = (torch.from_numpy(x) for x in (hq.H, hq.q, hq.const, hq.T, hq.hu, hq.hl,
+                                                                       hq.c, hq.Tfull))
+    return MPCQP(H=H, q=q, w=w[None].expand(n, -1), rho=hq.rho, const=const, T=T, hu=hu, hl=hl, ub=ub, lb=lb,
+                 layout=k.layout, c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu, fixed_action=action)
+
+
 def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, warm_start: Optional[Tensor],
                theta_checked: bool = False) -> Optional[QPSolution]:
     """The QPs ``qp`` (batch n, CPU, float64) by the backend's host entry: a :class:`QPSolution`
@@ -50,16 +124,13 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, 
     if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
         return None                                     # S elsewhere in theta than the data check reads it
     tf = transform_active()
-    w = warm_start.to(torch.bool) if warm_start is not None and backend.warm_start else None
-    a = _arrays(tf, qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action,
-                None if tf else w)                     # (the warm start with the rest outside a transform)
+    a = _arrays(tf, qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action)
     hq = from_arrays(*a[:8], k, a[8], a[9])
     try:
         check_data(hq, theta_checked)
     except Decline:
         return None
-    warm = None if w is None else np.ascontiguousarray(numpy_of(w)) if tf else a[10]
-    sol = backend.solve_host(hq, warm)
+    sol = backend.solve_host(hq, _host_warm(warm_start, backend, tf))
     if sol is None:
         return None
     return small.qp_solution(sol.u, sol.sigma, small.canonical_duals(hq, sol.lam), sol.mask, sol.residual, sol.bound,

@@ -7,7 +7,7 @@ One iteration at the iterate ``p = (X, U, sigma)`` (batched, each sample on its 
    a Gauss-Newton SQP (the QP's Hessian is the cost's: positive definite, no second derivative of
    the model), solved by any backend through :func:`torch_rlmpc.solvers.registry.solve`, warm
    started with the previous iteration's active set;
-3. the convergence test (:func:`nlp_residual`): the QP's scaled KKT residual
+3. the convergence test (:func:`~torch_rlmpc.sqp.nlp.nlp_residual`): the QP's scaled KKT residual
    (:func:`~torch_rlmpc.qp.residuals.kkt_residual`) at the iterate itself with the QP's duals, which
    is the nonlinear problem's KKT residual (the QP's gradient at the iterate is the exact reduced
    gradient: its maps are the model's first derivatives), together with the relative defects;
@@ -33,13 +33,12 @@ from torch import Tensor
 
 from torch_rlmpc.qp.condensed import MPCQP, QPConstants, cached_constants
 from torch_rlmpc.qp.masks import active_mask
-from torch_rlmpc.qp.residuals import kkt_residual
 from torch_rlmpc.qp.status import FailureReason, QPSolution, SolveStatus
 from torch_rlmpc.solvers.registry import Backend
-from torch_rlmpc.sqp.host import solve_subproblem
+from torch_rlmpc.sqp.host import host_solve, solve_linearised, solve_subproblem
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.merit import directional, line_search, penalty
-from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, slack_floor, state_gradient
+from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, nlp_residual, slack_floor, state_gradient
 from torch_rlmpc.sqp.status import SQPReason
 from torch_rlmpc.sqp.tvqp import build_tv_qp
 
@@ -51,7 +50,7 @@ class SQPSettings:
     max_iter: int = 50
     """SQP iterations (QP solves) per solve at most."""
     tol: float = 1e-10
-    """The nonlinear KKT residual (:func:`nlp_residual`) at which a sample has converged."""
+    """The nonlinear KKT residual (:func:`~torch_rlmpc.sqp.nlp.nlp_residual`) at which a sample has converged."""
     stall: int = 5
     """A sample whose residual has not fallen below ``STALL_FACTOR`` times its best for this many
     iterations stops, INACCURATE with :attr:`~torch_rlmpc.sqp.status.SQPReason.STALLED`."""
@@ -114,16 +113,6 @@ def initial_iterate(layout: ThetaLayout, theta: Tensor, state: Tensor, action: O
     return Iterate(X=X, U=U, sigma=slack_floor(pb, layout.cost(theta), X))
 
 
-def nlp_residual(qp: MPCQP, point: Iterate, lam: Tensor, gaps: Tensor) -> Tensor:
-    """The nonlinear KKT residual ``(n,)``: the maximum of the QP's scaled KKT residual at the iterate
-    with the QP's duals ``lam (n, m)`` and of the defects ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)``
-    (``gaps (n, N, nx)``: the defects' absolute values)."""
-    fixed = qp.fixed_action is not None
-    kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
-    d = gaps.amax((1, 2)) / (1.0 + point.X.abs().amax((1, 2)))     # >= 0, or NaN
-    return torch.maximum(kkt, torch.nan_to_num(d, nan=float("inf"), posinf=float("inf")))
-
-
 def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tensor, kc: QPConstants,
            own: Optional[bool] = None, seen: Optional[list] = None):
     """The l1 merit ``phi (n,)`` of :mod:`torch_rlmpc.sqp.merit` at an iterate (``params``:
@@ -164,15 +153,13 @@ def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: 
     return correct
 
 
-def _linearised_qp(layout, params, cp, state, action, p: Iterate, kq: QPConstants, kc: QPConstants,
-                   own: Optional[bool] = None):
-    """The model along ``p`` and the QP of its linearisation: ``(qp, A, gaps, finite)``, ``finite (n,)`` bool,
-    or None where every sample's model and Jacobians are finite, ``gaps
-    (n, N, nx)`` the defects' absolute values ``|model(x_i, u_i) - x_{i+1}|`` (``params (n, pm)``:
-    ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the loop has;
-    ``kq``, ``kc``: the problem's cached constants of the QP's kind and of V(s), as :func:`build_tv_qp` takes;
-    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
-    pb = layout.problem
+def _linearised(layout, params, p: Iterate, own: Optional[bool] = None):
+    """The model along ``p`` and its linearisation ``x_{i+1} = A_i x_i + B_i u_i + b_i``: ``(A, B, b, gaps,
+    finite)``, ``A (n, N, nx, nx)``, ``B (n, N, nx, nu)``, ``b (n, N, nx)``, ``gaps (n, N, nx)`` the defects'
+    absolute values ``|model(x_i, u_i) - x_{i+1}|``, ``finite (n,)`` bool, or None where every sample's
+    model and Jacobians are finite (a sample's that are not are zeros in A, B, b) (``params (n, pm)``:
+    ``layout.model_params(theta)``; ``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
     f, A, B = layout.model.jacobians(params, p.X[:, :-1], p.U, own)
     finite = None
     # a sum is finite only where every term is (an inf or NaN entry makes it inf or NaN): per sample only
@@ -183,8 +170,23 @@ def _linearised_qp(layout, params, cp, state, action, p: Iterate, kq: QPConstant
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
     b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
-    qp = build_tv_qp(A, B, b, cp, state, action, pb, kq, kc)
-    return qp, A, (f - p.X[:, 1:]).abs(), finite
+    return A, B, b, (f - p.X[:, 1:]).abs(), finite
+
+
+def _subproblem(layout, A, B, b, cp, state, action, theta, backend, warm, p: Iterate, gaps, checked: bool, host: bool,
+                kq: QPConstants, kc: QPConstants):
+    """The QPs of the linearisation ``(A, B, b)`` (:func:`_linearised`) at the iterate ``p`` of the samples
+    running, solved, and p's :func:`~torch_rlmpc.sqp.nlp.nlp_residual`: ``(qp, solution, residual (k,),
+    checked)``; built and checked on the host where ``host`` and the host entry certifies them
+    (:func:`~torch_rlmpc.sqp.host.solve_linearised`), else built in torch (``kq``, ``kc``: the cached
+    constants of the QPs' kind and of V(s)) and solved by :func:`~torch_rlmpc.sqp.host.solve_subproblem`
+    (``warm (k, m)`` bool or None; ``checked``: theta's S is known to pass the host data check)."""
+    got = solve_linearised(layout, A, B, b, cp, state, action, theta, backend, warm, p, gaps, checked) if host else None
+    if got is not None:
+        return (*got, True)
+    qp = build_tv_qp(A, B, b, cp, state, action, layout.problem, kq, kc)
+    sol, checked = solve_subproblem(layout, qp, theta, backend, warm, checked)
+    return qp, sol, nlp_residual(qp, p, sol.lam, gaps, action is not None), checked
 
 
 STALL_FACTOR = 0.99
@@ -259,6 +261,8 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
         kq = kc if action is None else cached_constants(pb, True, state.dtype, dev)     # (the QPs' kind)
         own = layout.model.owns(layout.model_params(theta))    # (every model call below: autograd off)
+        host = host_solve(n, state, backend, layout)          # (the QPs built and checked in numpy)
+        fixed = action is not None
         seen = [None, None]                 # the merit's last iterate and its J (known_cost)
         p = initial_iterate(layout, theta, state, action, inputs, own)
         status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
@@ -280,9 +284,9 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 ac = None if action is None else action[run]
                 cp, params = layout.cost(th), layout.model_params(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
-            qp, A, gaps, finite = _linearised_qp(layout, params, cp, st, ac, pk, kq, kc, own)
-            sol, s_checked = solve_subproblem(layout, qp, th, backend, None if mask is None else mask[run], s_checked)
-            res = nlp_residual(qp, pk, sol.lam, gaps)
+            A, B, b, gaps, finite = _linearised(layout, params, pk, own)
+            qp, sol, res, s_checked = _subproblem(layout, A, B, b, cp, st, ac, th, backend, None if mask is None
+                                                  else mask[run], pk, gaps, s_checked, host and finite is None, kq, kc)
             grads = cost_gradient(pb, cp, pk, kc)
             if lam is None:
                 lam = sol.lam.new_zeros(n, sol.lam.shape[1])
@@ -323,7 +327,6 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                               (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own, seen)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
-        fixed = action is not None
         out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
                              iterations=int(iterations.max()), reason=reason)
         value = known_cost(seen, p, pb, lambda: layout.cost(theta), kc)

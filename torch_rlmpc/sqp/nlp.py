@@ -26,6 +26,8 @@ from torch import Tensor
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.qp.condensed import QPConstants, cached_constants
+from torch_rlmpc.qp.residuals import kkt_residual
+from torch_rlmpc.qp.xp import namespace_of
 from torch_rlmpc.sqp.tvqp import offset_bounds
 
 
@@ -169,6 +171,19 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor, k: O
     for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
         nus[i] = gs[i] + torch.bmm(ATs[i], nus[i + 1])
     return torch.stack(nus, dim=1)[..., 0]
+
+
+def nlp_residual(qp, point: Iterate, lam, gaps, fixed: bool):
+    """The nonlinear KKT residual ``(n,)``: the maximum of the QP's scaled KKT residual at the iterate
+    with the QP's duals ``lam (n, m)`` (:func:`~torch_rlmpc.qp.residuals.kkt_residual`) and of the defects
+    ``max |model(x_i, u_i) - x_{i+1}| / (1 + max |x|)`` (``gaps (n, N, nx)``: the defects' absolute values;
+    ``fixed``: the QP imposes u_0, Q(s, a)). Tensors and an :class:`~torch_rlmpc.qp.condensed.MPCQP`, or
+    numpy arrays and the small path's QP alike (:mod:`torch_rlmpc.qp.xp`)."""
+    xp = namespace_of(lam)
+    kkt = kkt_residual(qp, point.free_inputs(fixed), point.sigma, lam)
+    n = gaps.shape[0]
+    d = xp.amax(gaps.reshape(n, -1)) / (1.0 + xp.amax(abs(point.X).reshape(n, -1)))     # >= 0, or NaN
+    return xp.maximum(kkt, xp.where(d == d, d, float("inf")))
 
 
 def lagrangian(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optional[Tensor], it: Iterate,

@@ -1,7 +1,7 @@
 """The SQP's own reasons for a status other than OK (next to the QP's :class:`~torch_rlmpc.qp.status.FailureReason`).
 
 A sample of an SQP solve is OK only at a converged point: its QP subproblem solved OK and the
-nonlinear KKT residual (:func:`torch_rlmpc.sqp.loop.nlp_residual`) at most the SQP's ``tol``.
+nonlinear KKT residual (:func:`torch_rlmpc.sqp.nlp.nlp_residual`) at most the SQP's ``tol``.
 Otherwise it is INACCURATE with :attr:`SQPReason.MAX_ITER` (a finite point, not converged within the
 iteration limit) or :attr:`SQPReason.STALLED` (its residual stopped decreasing above tol), or FAILED with the QP's reason (a subproblem that could not be solved) or
 :attr:`SQPReason.MODEL_NOT_FINITE` (the model returned NaN or inf along the trajectory).

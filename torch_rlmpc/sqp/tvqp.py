@@ -14,36 +14,38 @@ from __future__ import annotations
 
 from typing import Dict, Optional, Tuple
 
-import torch
 from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import MPCQP, QPConstants, cached_constants, condensed_costs, state_rows
+from torch_rlmpc.qp.xp import namespace_of
 
 
 def trajectory_maps(A: Tensor, B: Tensor, b: Tensor, state: Tensor, action: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
     """``c (n, N+1, nx)`` and ``Tfull (n, N+1, nx, n_u)`` with ``x = c + Tfull u`` for the free inputs
-    ``u (n, n_u)`` (time-major; without u_0 when ``action (n, nu)`` imposes it).
+    ``u (n, n_u)`` (time-major; without u_0 when ``action (n, nu)`` imposes it); tensors or numpy
+    arrays alike (:mod:`torch_rlmpc.qp.xp`).
 
     Args:
         A: ``(n, N, nx, nx)``; B: ``(n, N, nx, nu)``; b: ``(n, N, nx)``; state: ``(n, nx)``.
     """
     n, N, nx, nu = B.shape
+    xp = namespace_of(B)
     fixed = action is not None
     offset = 1 if fixed else 0
     n_u = (N - offset) * nu
-    As, bs, Bs = A.unbind(1), b[..., None].unbind(1), B.unbind(1)
-    c_list, T_list = [state[..., None]] * (N + 1), [state.new_zeros(n, nx, n_u)] * (N + 1)   # (filled below)
-    for i in range(N):                        # bmm: matmul's own kernel without its reshapes
-        c_next = torch.bmm(As[i], c_list[i]) + bs[i]                 # (n, nx, 1)
-        T_next = torch.bmm(As[i], T_list[i])
+    As, bs, Bs = xp.unbind(A, 1), xp.unbind(b[..., None], 1), xp.unbind(B, 1)
+    c_list, T_list = [state[..., None]] * (N + 1), [xp.zeros((n, nx, n_u), state)] * (N + 1)   # (filled below)
+    for i in range(N):
+        c_next = xp.bmm(As[i], c_list[i]) + bs[i]                    # (n, nx, 1)
+        T_next = xp.bmm(As[i], T_list[i])
         if fixed and i == 0:
-            c_next = c_next + torch.bmm(Bs[0], action[..., None])
+            c_next = c_next + xp.bmm(Bs[0], action[..., None])
         else:                                 # columns of step j are zero in A_i T_i (causality): set them
             j = i - offset
             T_next[:, :, j * nu:(j + 1) * nu] = Bs[i]
         c_list[i + 1], T_list[i + 1] = c_next, T_next
-    return torch.stack(c_list, dim=1)[..., 0], torch.stack(T_list, dim=1)
+    return xp.stack(c_list, 1)[..., 0], xp.stack(T_list, 1)
 
 
 def offset_bounds(problem: LinearMPCProblem, x_lb: Tensor, x_ub: Tensor, k: Optional[QPConstants] = None):
@@ -77,11 +79,21 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
     n, fixed = state.shape[0], action is not None
     if k is None:
         k = cached_constants(pb, fixed, state.dtype, state.device)
-    c, Tfull = trajectory_maps(A, B, b, state, action)
-    H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
-                                          k.Rk[None] if k.steps else None, k.disc, k.offset)
-    x_up, x_lo, finite = offset_bounds(pb, cost["x_lb"], cost["x_ub"], kv)
-    T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, finite)
+    H, q, const, T_rows, hu, hl, c, Tfull = tv_qp_data(A, B, b, cost, state, action, pb, k, kv)
     return MPCQP(H=H, q=q, w=k.w[None].expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
                  hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu,
                  fixed_action=action if fixed else None)
+
+
+def tv_qp_data(A, B, b, cost: Dict, state, action, problem: LinearMPCProblem, k: QPConstants,
+               kv: Optional[QPConstants] = None):
+    """:func:`build_tv_qp`'s arrays ``(H, q, const, T, hu, hl, c, Tfull)`` (:class:`~torch_rlmpc.qp.condensed.MPCQP`'s
+    shapes), written once for tensors and for the small path's numpy arrays: ``A``, ``B``, ``b``, ``cost``'s
+    ``S``, ``fx``, ``fu``, ``V0``, ``x_lb``, ``x_ub``, ``state``, ``action`` and the constants ``k`` (this QP's
+    kind) and ``kv`` (V(s)'s, looked up in torch where None) all of one namespace."""
+    c, Tfull = trajectory_maps(A, B, b, state, action)
+    H, q, const, Ts, cs = condensed_costs(Tfull, c, cost["S"], cost["fx"], cost["fu"], cost["V0"], action, k.Qc, k.Rc,
+                                          k.Rk[None] if k.steps else None, k.disc, k.offset)
+    x_up, x_lo, finite = offset_bounds(problem, cost["x_lb"], cost["x_ub"], kv)
+    T_rows, hu, hl = state_rows(Ts, cs, x_up, x_lo, k.bidx, finite)
+    return H, q, const, T_rows, hu, hl, c, Tfull
