@@ -30,6 +30,7 @@ class CaseStudy:
     divergence_cost: float = math.inf  # a run whose last 100 steps cost at least this on average has diverged
     bounds: Optional[Dict[str, Tuple[Optional[float], Optional[float]]]] = None   # the study's default --bounds
     make_mpc: Optional[Callable[[str], object]] = None   # a nonlinear case: scenario -> its NonlinearMPC
+    model_label: str = "[A,B,b]"   # the model's parameters as the figures' parameter-error axis names them
 
     def initial_theta(self, scenario: str) -> torch.Tensor:
         """The flat initial parameters ``(p,)`` of a scenario (S from the DARE, as ParametricMPC does)."""
@@ -82,7 +83,8 @@ def _pendulum() -> CaseStudy:
     return CaseStudy("pendulum", pend.PROBLEM, scenarios, lambda x0: pend.PendulumEnv(x0), pend.true_model(),
                      pend.DEFAULT_X0, (r"\phi", r"\omega"),
                      "a damped pendulum kept above an angle bound, nonlinear model solved by SQP (N = 10)",
-                     divergence_cost=10.0, make_mpc=_pendulum_mpc, bounds=pend.PARAM_BOUNDS)
+                     divergence_cost=10.0, make_mpc=_pendulum_mpc, bounds=pend.PARAM_BOUNDS,
+                     model_label="[" + ",".join(pend.PARAM_NAMES) + "]")
 
 
 CASES: Dict[str, Callable[[], CaseStudy]] = {"paper": _paper, "pointmass": _pointmass, "pendulum": _pendulum}

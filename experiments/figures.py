@@ -24,10 +24,10 @@ FONT = {"font.size": 12, "axes.titlesize": 13, "legend.fontsize": 10}
 DESCRIPTIONS = {
     "fig1_baseline": "fig. 1 of the paper: one baseline (RL-only) run's states and input over time, with the bounds",
     "fig2_stage_cost_nominal": "fig. 2: 100-step moving average of the stage cost per strategy, nominal initial model",
-    "fig3_param_error_nominal": "fig. 3: parameter error ||[A,B,b] - true|| per strategy, nominal initial model",
+    "fig3_param_error_nominal": "fig. 3: parameter error (model parameters - true, 2-norm) per strategy, nominal initial model",
     "fig4_td_error_nominal": "fig. 4: 100-step moving average of |TD error| per strategy, nominal initial model",
     "fig5_stage_cost_poor": "fig. 5: 100-step moving average of the stage cost per strategy, poor initial model",
-    "fig6_param_error_poor": "fig. 6: parameter error ||[A,B,b] - true|| per strategy, poor initial model",
+    "fig6_param_error_poor": "fig. 6: parameter error (model parameters - true, 2-norm) per strategy, poor initial model",
     "performance_profiles": "performance profiles: the fraction of runs whose final cost (ma100) is at most x, per "
                             "strategy and scenario (a lost run is never below x)",
 }
@@ -180,7 +180,7 @@ def paper_figures(folder: str, runs, history, case) -> Dict[str, str]:
     Args:
         runs: the RunSpec of each row of the history.
         history: the trainer's :class:`~torch_rlmpc.learning.history.History`.
-        case: the case study (bounds and labels for fig. 1).
+        case: the case study (bounds and labels for fig. 1, its model's parameter names for figs. 3 and 6).
     """
     os.makedirs(folder, exist_ok=True)
     out = {}
@@ -211,11 +211,12 @@ def paper_figures(folder: str, runs, history, case) -> Dict[str, str]:
                                            history.actions[i0],
                                            f"{LABELS.get(base_strategy, base_strategy)}, {base_sc} scenario, seed {runs[i0].seed}",
                                            case)
+    perr = f"parameter error ||{case.model_label} - true||"
     specs = [("fig2_stage_cost_nominal", "nominal", ma_cost, "100-step moving average of stage cost"),
-             ("fig3_param_error_nominal", "nominal", history.param_error, "parameter error ||[A,B,b] - true||"),
+             ("fig3_param_error_nominal", "nominal", history.param_error, perr),
              ("fig4_td_error_nominal", "nominal", ma_td, "100-step moving average of |TD error|"),
              ("fig5_stage_cost_poor", "poor", ma_cost, "100-step moving average of stage cost"),
-             ("fig6_param_error_poor", "poor", history.param_error, "parameter error ||[A,B,b] - true||")]
+             ("fig6_param_error_poor", "poor", history.param_error, perr)]
     for name, scenario, data, ylabel in specs:
         if scenario not in scenarios:
             continue

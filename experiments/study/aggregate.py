@@ -18,7 +18,7 @@ import numpy as np
 from torch_rlmpc.learning.history import moving_average
 from torch_rlmpc.learning.logger import RunLoggers
 
-SERIES = {"cost_ma100": "100-step average stage cost", "param_error": "parameter error ||[A,B,b] - true||"}
+SERIES = {"cost_ma100": "100-step average stage cost", "param_error": "parameter error (the model's parameters - true, 2-norm)"}
 """The aggregated series (tag stem -> what it is)."""
 QUANTILES = (0.1, 0.9)
 
