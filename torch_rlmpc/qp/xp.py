@@ -17,6 +17,8 @@ import functools
 import numpy as np
 import torch
 
+from torch_rlmpc.transforms import numpy_of
+
 
 _NULL = contextlib.nullcontext()
 _EYES = {}
@@ -74,8 +76,42 @@ class _Numpy:
 
     @staticmethod
     def unbind(a, axis):
-        """The views ``a[:, i]`` (along ``axis``) as a tuple."""
-        return tuple(np.moveaxis(a, axis, 0))
+        """The views along ``axis`` (``a[:, i]`` for axis 1) as a tuple (``swapaxes``: a method, where
+        ``np.moveaxis`` normalises its axes in Python)."""
+        return tuple(a.swapaxes(0, axis))
+
+    flatnonzero = staticmethod(np.flatnonzero)
+    """The indices ``(k,)`` (int64) of the true entries of a 1-d bool array."""
+    copy = staticmethod(np.copy)
+
+    @staticmethod
+    def full(shape, value, like):
+        """``shape`` filled with ``value`` in ``like``'s float dtype."""
+        return np.full(shape, value, dtype=like.dtype)
+
+    @staticmethod
+    def full_int(shape, value, like):
+        """``shape`` filled with ``value``, int64."""
+        return np.full(shape, value, dtype=np.int64)
+
+    @staticmethod
+    def falses(shape, like):
+        return np.zeros(shape, dtype=bool)
+
+    @staticmethod
+    def to_torch(a):
+        """A tensor viewing ``a`` (the model, a torch module, takes tensors)."""
+        return torch.from_numpy(a)
+
+    @staticmethod
+    def from_torch(t):
+        """A CPU tensor ``t`` (made without autograd) as an array viewing it; inside a grad-type
+        ``torch.func`` transform, whose wrappers ``numpy()`` refuses, its values
+        (:func:`~torch_rlmpc.transforms.numpy_of`)."""
+        try:
+            return t.numpy()
+        except RuntimeError:
+            return numpy_of(t)
 
     @staticmethod
     def amax(v):
@@ -201,6 +237,32 @@ class _Torch:
     bmm = staticmethod(torch.bmm)
     """matmul's own kernel for 3-d batches, without its reshapes."""
     unbind = staticmethod(torch.unbind)
+    copy = staticmethod(torch.clone)
+
+    @staticmethod
+    def flatnonzero(b):
+        return torch.nonzero(b).flatten()
+
+    @staticmethod
+    def full(shape, value, like):
+        return torch.full(shape, value, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def full_int(shape, value, like):
+        return torch.full(shape, value, dtype=torch.int64, device=like.device)
+
+    @staticmethod
+    def falses(shape, like):
+        return torch.zeros(shape, dtype=torch.bool, device=like.device)
+
+    @staticmethod
+    def to_torch(t):
+        """``t`` itself."""
+        return t
+
+    @staticmethod
+    def from_torch(t):
+        return t
 
     @staticmethod
     def amax(v):

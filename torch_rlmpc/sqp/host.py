@@ -28,6 +28,7 @@ from torch_rlmpc.qp import small
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, check_data, consts, from_arrays
 from torch_rlmpc.qp.status import QPSolution
+from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.solvers.registry import Backend, solve
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.nlp import Iterate, nlp_residual
@@ -47,58 +48,45 @@ def _arrays(transformed: bool, *tensors: Optional[Tensor]) -> list:
     return [a if a is None or a.flags.c_contiguous else np.ascontiguousarray(a) for a in arrays]
 
 
-COST_KEYS = ("S", "fx", "fu", "V0", "x_lb", "x_ub")
-"""The cost parameters (:meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost`) the QP's build reads."""
-
-
 def host_solve(n: int, state: Tensor, backend: Backend, layout: ThetaLayout) -> bool:
-    """Whether a solve of ``n`` samples (``state (n, nx)``) builds and checks its QPs on the host: float64 and
+    """Whether a solve of ``n`` samples (``state (n, nx)``) runs on the host: float64 and
     :func:`torch_rlmpc.qp.small.eligible` (the linear MPC's rule) at its start."""
     return state.dtype == torch.float64 and small.eligible(n, state.device, backend, False, layout.problem)
 
 
-def _host_warm(warm_start: Optional[Tensor], backend: Backend, tf: bool) -> Optional[np.ndarray]:
-    """The warm start ``(n, m)`` as the host entry takes it (a bool array), or None."""
-    if warm_start is None or not backend.warm_start:
-        return None
-    w = warm_start.to(torch.bool)
-    return np.ascontiguousarray(numpy_of(w)) if tf else w.numpy()
-
-
-def solve_linearised(layout: ThetaLayout, A: Tensor, B: Tensor, b: Tensor, cp: dict, state: Tensor,
-                     action: Optional[Tensor], theta: Tensor, backend: Backend, warm_start: Optional[Tensor],
-                     point: Iterate, gaps: Tensor, theta_checked: bool = False
-                     ) -> Optional[Tuple[MPCQP, QPSolution, Tensor]]:
+def solve_linearised(layout: ThetaLayout, A: np.ndarray, B: np.ndarray, b: np.ndarray, cp: dict, state: np.ndarray,
+                     action: Optional[np.ndarray], theta: Tensor, backend: Backend, warm_start: Optional[np.ndarray],
+                     point: Iterate, gaps: np.ndarray, theta_checked: bool = False):
     """The QPs of the model linearised as ``x_{i+1} = A_i x_i + B_i u_i + b_i`` at the iterate ``point``
-    (``A (n, N, nx, nx)``, ``B (n, N, nx, nu)``, ``b (n, N, nx)``, ``gaps (n, N, nx)`` the defects' absolute
-    values; ``cp``: :meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost` of ``theta (n, p)``; ``state (n, nx)``,
-    ``action (n, nu)`` or None) built in numpy, solved by the backend's host entry and the iterate's
-    :func:`~torch_rlmpc.sqp.nlp.nlp_residual` taken there: ``(qp, solution, residual (n,))``, every sample
-    certified OK, or None where declined (the caller builds and solves them in torch).
-    ``warm_start (n, m)`` bool or None; ``theta_checked`` as :func:`solve_host`'s."""
+    (numpy arrays: ``A (n, N, nx, nx)``, ``B (n, N, nx, nu)``, ``b (n, N, nx)``, ``gaps (n, N, nx)`` the
+    defects' absolute values; ``cp``: :meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost` of ``theta (n, p)``
+    as arrays; ``state (n, nx)``, ``action (n, nu)`` or None) built in numpy
+    (:func:`~torch_rlmpc.sqp.tvqp.tv_qp_data`), solved by the backend's host entry and the iterate's
+    :func:`~torch_rlmpc.sqp.nlp.nlp_residual` taken there: ``(qp, hq, u, sigma, lam, residual)``, the
+    :class:`~torch_rlmpc.qp.condensed.MPCQP` (tensors viewing hq's arrays), the numpy QP, the solution
+    ``u (n, n_u)``, ``sigma (n, m2)``, canonical duals ``(n, m)`` and ``(n,)``, every sample certified OK;
+    or None where declined (the caller builds and solves them in torch). ``warm_start (n, m)`` bool or
+    None; ``theta_checked`` as :func:`solve_host`'s."""
     pb = layout.problem
     fixed = action is not None
     k = consts(pb, fixed)
     sl = layout.slices["S"]
     if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
         return None                                     # S elsewhere in theta than the data check reads it
-    tf = transform_active()
-    a = _arrays(tf, A, B, b, state, action, theta, point.X, point.U, point.sigma, gaps,
-                *(cp[key] for key in COST_KEYS))
-    H, q, const, T, hu, hl, c, Tfull = tv_qp_data(a[0], a[1], a[2], dict(zip(COST_KEYS, a[10:])), a[3], a[4], pb, k,
-                                                  consts(pb, False))
-    hq = from_arrays(H, q, const, T, hu, hl, c, Tfull, k, a[5], a[4])
+    th = np.ascontiguousarray(NP.from_torch(theta))
+    H, q, const, T, hu, hl, c, Tfull = tv_qp_data(A, B, b, cp, state, action, pb, k, consts(pb, False))
+    hq = from_arrays(H, q, const, T, hu, hl, c, Tfull, k, th, action)
     try:
         check_data(hq, theta_checked)
     except Decline:
         return None
-    sol = backend.solve_host(hq, _host_warm(warm_start, backend, tf))
+    warm = None if warm_start is None or not backend.warm_start else np.ascontiguousarray(warm_start, dtype=bool)
+    sol = backend.solve_host(hq, warm)
     if sol is None:
         return None
     lam = small.canonical_duals(hq, sol.lam)
-    res = nlp_residual(hq, Iterate(X=a[6], U=a[7], sigma=a[8]), lam, a[9], fixed)
-    out = small.qp_solution(sol.u, sol.sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback)
-    return as_mpcqp(hq, layout, action), out, torch.from_numpy(res)
+    res = nlp_residual(hq, point, lam, gaps, fixed)
+    return as_mpcqp(hq, layout, None if action is None else torch.from_numpy(action)), hq, sol.u, sol.sigma, lam, res
 
 
 def as_mpcqp(hq: SmallQP, layout: ThetaLayout, action: Optional[Tensor]) -> MPCQP:
@@ -110,6 +98,25 @@ def as_mpcqp(hq: SmallQP, layout: ThetaLayout, action: Optional[Tensor]) -> MPCQ
                                                                        hq.c, hq.Tfull))
     return MPCQP(H=H, q=q, w=w[None].expand(n, -1), rho=hq.rho, const=const, T=T, hu=hu, hl=hl, ub=ub, lb=lb,
                  layout=k.layout, c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu, fixed_action=action)
+
+
+def _host_warm(warm_start: Optional[Tensor], backend: Backend, tf: bool) -> Optional[np.ndarray]:
+    """The warm start ``(n, m)`` as the host entry takes it (a bool array), or None."""
+    if warm_start is None or not backend.warm_start:
+        return None
+    w = warm_start.to(torch.bool)
+    return np.ascontiguousarray(numpy_of(w)) if tf else w.numpy()
+
+
+def host_view(qp: MPCQP, layout: ThetaLayout, theta: Tensor) -> SmallQP:
+    """The torch QPs ``qp`` (CPU, float64, no autograd) as the host's :class:`~torch_rlmpc.qp.small_qp.SmallQP`
+    viewing their arrays (``theta (n, p)``: theta's rows), for formulas written once over both (the active set, the
+    trajectory) where a host solve builds its QPs in torch (a batch the host entry declined)."""
+    fixed = qp.fixed_action is not None
+    F = NP.from_torch
+    arrays = [F(t) for t in (qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull)]
+    return from_arrays(*arrays, consts(layout.problem, fixed), np.ascontiguousarray(F(theta)),
+                       F(qp.fixed_action) if fixed else None)
 
 
 def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, warm_start: Optional[Tensor],

@@ -26,16 +26,18 @@ iterate's inputs, its states simulated from s; the QP's active set ``warm_start 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
 
-from torch_rlmpc.qp.condensed import MPCQP, QPConstants, cached_constants
+from torch_rlmpc.qp.condensed import MPCQP, QPConstants, cached_constants, inputs_of, trajectory_of
 from torch_rlmpc.qp.masks import active_mask
+from torch_rlmpc.qp.small_qp import consts
+from torch_rlmpc.qp.xp import NP, TORCH, namespace_of
 from torch_rlmpc.qp.status import FailureReason, QPSolution, SolveStatus
 from torch_rlmpc.solvers.registry import Backend
-from torch_rlmpc.sqp.host import host_solve, solve_linearised, solve_subproblem
+from torch_rlmpc.sqp.host import host_solve, host_view, solve_linearised, solve_subproblem
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.merit import directional, line_search, penalty
 from torch_rlmpc.sqp.nlp import Iterate, cost, cost_gradient, costates, nlp_residual, slack_floor, state_gradient
@@ -123,11 +125,12 @@ def _merit(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], mu: Tenso
     pb = layout.problem
 
     def phi(p: Iterate) -> Tensor:
-        d = layout.model(params, p.X[:, :-1], p.U, own=own) - p.X[:, 1:]
+        xp = namespace_of(p.X)                      # (the model takes and gives tensors)
+        d = xp.from_torch(layout.model(params, xp.to_torch(p.X[:, :-1]), xp.to_torch(p.U), own=own)) - p.X[:, 1:]
         J = cost(pb, cp, p, kc)
         if seen is not None:
             seen[:] = p, J
-        return J + mu * d.abs().sum((1, 2))          # (contiguous: the one reduction of flatten(1).sum(-1))
+        return J + mu * abs(d).sum((1, 2))          # (contiguous: the one reduction of flatten(1).sum(-1))
     return phi
 
 
@@ -139,17 +142,19 @@ def known_cost(seen: list, p: Iterate, problem, cost_params: Callable[[], Dict[s
     return seen[1] if seen[0] is p else cost(problem, cost_params(), p, kc)
 
 
-def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], own: Optional[bool] = None):
+def correction(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], kc: QPConstants, own: Optional[bool] = None):
     """The second-order correction of a step (:mod:`torch_rlmpc.sqp.merit`): ``iterate -> iterate`` with
     the iterate's inputs, the states re-simulated from its ``x_0`` by the model (no defects: the
     linearised dynamics' error, ``O(|step|^2)``, removed) and the smallest feasible slacks of those states.
-    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)``, which the caller has;
-    ``own``: the model's :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None."""
+    ``params``: ``layout.model_params(theta)``, ``cp``: ``layout.cost(theta)`` (in the iterates' namespace),
+    which the caller has; ``kc``: the problem's constants of V(s) in that namespace; ``own``: the model's
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None."""
     pb = layout.problem
 
     def correct(t: Iterate) -> Iterate:
-        X = layout.model.simulate(params, t.X[:, 0], t.U, own)
-        return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X))
+        xp = namespace_of(t.X)
+        X = xp.from_torch(layout.model.simulate(params, xp.to_torch(t.X[:, 0]), xp.to_torch(t.U), own))
+        return Iterate(X=X, U=t.U, sigma=slack_floor(pb, cp, X, kc))
     return correct
 
 
@@ -159,8 +164,10 @@ def _linearised(layout, params, p: Iterate, own: Optional[bool] = None):
     absolute values ``|model(x_i, u_i) - x_{i+1}|``, ``finite (n,)`` bool, or None where every sample's
     model and Jacobians are finite (a sample's that are not are zeros in A, B, b) (``params (n, pm)``:
     ``layout.model_params(theta)``; ``own``: the model's
-    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None)."""
-    f, A, B = layout.model.jacobians(params, p.X[:, :-1], p.U, own)
+    :meth:`~torch_rlmpc.sqp.models.ModelFunction.owns` of ``params``, or None). The arrays in p's namespace
+    (the model is called on tensors); ``finite`` a tensor."""
+    xp = namespace_of(p.X)
+    f, A, B = layout.model.jacobians(params, xp.to_torch(p.X[:, :-1]), xp.to_torch(p.U), own)
     finite = None
     # a sum is finite only where every term is (an inf or NaN entry makes it inf or NaN): per sample only
     # where the sum is not (some entry is not finite, or the sum overflowed)
@@ -169,24 +176,53 @@ def _linearised(layout, params, p: Iterate, own: Optional[bool] = None):
     if finite is not None and not bool(finite.all()):
         k = ~finite
         f, A, B = (torch.where(k.view(-1, *([1] * (t.dim() - 1))), torch.zeros_like(t), t) for t in (f, A, B))
+    f, A, B = xp.from_torch(f), xp.from_torch(A), xp.from_torch(B)
     b = f - (A @ p.X[:, :-1, :, None])[..., 0] - (B @ p.U[..., None])[..., 0]
-    return A, B, b, (f - p.X[:, 1:]).abs(), finite
+    return A, B, b, abs(f - p.X[:, 1:]), finite
+
+
+class _Sub(NamedTuple):
+    """A subproblem's QPs and solution: ``qp`` the :class:`~torch_rlmpc.qp.condensed.MPCQP` (tensors), the rest
+    in the loop's namespace: ``src`` the QPs that the shared formulas read (qp itself, or the host's
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP`), ``u (k, n_u)``, ``sigma (k, m2)``, ``lam (k, m)``, ``status``,
+    ``reason (k,)`` int64, ``res (k,)`` the iterate's nonlinear residual; ``checked``: theta's S is known to
+    pass the host data check."""
+
+    qp: MPCQP
+    src: object
+    u: Tensor
+    sigma: Tensor
+    lam: Tensor
+    status: Tensor
+    reason: Tensor
+    res: Tensor
+    checked: bool
 
 
 def _subproblem(layout, A, B, b, cp, state, action, theta, backend, warm, p: Iterate, gaps, checked: bool, host: bool,
-                kq: QPConstants, kc: QPConstants):
+                finite: bool, kq: QPConstants, kc: QPConstants) -> _Sub:
     """The QPs of the linearisation ``(A, B, b)`` (:func:`_linearised`) at the iterate ``p`` of the samples
-    running, solved, and p's :func:`~torch_rlmpc.sqp.nlp.nlp_residual`: ``(qp, solution, residual (k,),
-    checked)``; built and checked on the host where ``host`` and the host entry certifies them
-    (:func:`~torch_rlmpc.sqp.host.solve_linearised`), else built in torch (``kq``, ``kc``: the cached
-    constants of the QPs' kind and of V(s)) and solved by :func:`~torch_rlmpc.sqp.host.solve_subproblem`
-    (``warm (k, m)`` bool or None; ``checked``: theta's S is known to pass the host data check)."""
-    got = solve_linearised(layout, A, B, b, cp, state, action, theta, backend, warm, p, gaps, checked) if host else None
+    running, solved, and p's :func:`~torch_rlmpc.sqp.nlp.nlp_residual` (a :class:`_Sub`; the arrays, ``cp``,
+    ``state (k, nx)``, ``action (k, nu)`` or None, ``warm (k, m)`` bool or None in the loop's namespace,
+    ``theta (k, p)`` a tensor): built, solved and checked on the host where ``host`` (a host solve:
+    numpy arrays), ``finite`` (every sample's model and Jacobians are) and the host entry certifies them (:func:`~torch_rlmpc.sqp.host.solve_linearised`), else built in torch
+    (``kq``, ``kc``: the cached constants of the QPs' kind and of V(s) as tensors) and solved by
+    :func:`~torch_rlmpc.sqp.host.solve_subproblem` (``checked``: theta's S is known to pass the host
+    data check)."""
+    xp = namespace_of(b)
+    got = solve_linearised(layout, A, B, b, cp, state, action, theta, backend, warm, p, gaps, checked) \
+        if host and finite else None
     if got is not None:
-        return (*got, True)
-    qp = build_tv_qp(A, B, b, cp, state, action, layout.problem, kq, kc)
-    sol, checked = solve_subproblem(layout, qp, theta, backend, warm, checked)
-    return qp, sol, nlp_residual(qp, p, sol.lam, gaps, action is not None), checked
+        qp, hq, u, sigma, lam, res = got
+        zeros = xp.full_int((u.shape[0],), 0, u)
+        return _Sub(qp, hq, u, sigma, lam, zeros, zeros, res, True)
+    T, F = xp.to_torch, xp.from_torch
+    ta = None if action is None else T(action)
+    qp = build_tv_qp(T(A), T(B), T(b), {key: T(v) for key, v in cp.items()}, T(state), ta, layout.problem, kq, kc)
+    sol, checked = solve_subproblem(layout, qp, theta, backend, None if warm is None else T(warm), checked)
+    res = nlp_residual(qp, Iterate(X=T(p.X), U=T(p.U), sigma=T(p.sigma)), sol.lam, T(gaps), action is not None)
+    src = host_view(qp, layout, theta) if host else qp
+    return _Sub(qp, src, F(sol.u), F(sol.sigma), F(sol.lam), F(sol.status), F(sol.reason), F(res), checked)
 
 
 STALL_FACTOR = 0.99
@@ -235,7 +271,7 @@ def _step(layout: ThetaLayout, params: Tensor, cp: Dict[str, Tensor], p: Iterate
     slope = directional(grads, p, q, l1, mu)
     phi0 = (cost(pb, cp, p, kc) if seen is None else known_cost(seen, p, pb, lambda: cp, kc)) + mu * l1
     nxt, _, _ = line_search(_merit(layout, params, cp, mu, kc, own, seen), p, q, phi0, slope,
-                            correct=correction(layout, params, cp, own) if correct else None)
+                            correct=correction(layout, params, cp, kc, own) if correct else None)
     return nxt, mu
 
 
@@ -261,74 +297,90 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         kc = cached_constants(pb, False, state.dtype, dev)     # (V(s)'s: the NLP's cost terms)
         kq = kc if action is None else cached_constants(pb, True, state.dtype, dev)     # (the QPs' kind)
         own = layout.model.owns(layout.model_params(theta))    # (every model call below: autograd off)
-        host = host_solve(n, state, backend, layout)          # (the QPs built and checked in numpy)
+        host = host_solve(n, state, backend, layout)     # (the loop on numpy arrays: only the model in torch)
+        xp = NP if host else TORCH
+        F, T = xp.from_torch, xp.to_torch                # (tensors to the loop's arrays and back)
+        kx = consts(pb, False) if host else kc           # (V(s)'s constants in the loop's namespace)
         fixed = action is not None
         seen = [None, None]                 # the merit's last iterate and its J (known_cost)
-        p = initial_iterate(layout, theta, state, action, inputs, own)
-        status = torch.full((n,), int(SolveStatus.INACCURATE), dtype=torch.int64, device=dev)
-        reason = torch.full((n,), int(SQPReason.MAX_ITER), dtype=torch.int64, device=dev)
-        iterations = torch.zeros(n, dtype=torch.int64, device=dev)
-        mu = torch.zeros(n, dtype=state.dtype, device=dev)
-        residual = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
-        best = torch.full((n,), float("inf"), dtype=state.dtype, device=dev)
-        since = torch.zeros(n, dtype=torch.int64, device=dev)         # iterations without progress
+        p0 = initial_iterate(layout, theta, state, action, inputs, own)
+        p = Iterate(X=F(p0.X), U=F(p0.U), sigma=F(p0.sigma))
+        state_x, action_x = F(state), None if action is None else F(action)
+        like = p.X
+        status = xp.full_int((n,), int(SolveStatus.INACCURATE), like)
+        reason = xp.full_int((n,), int(SQPReason.MAX_ITER), like)
+        iterations = xp.full_int((n,), 0, like)
+        mu = xp.zeros((n,), like)
+        residual = xp.full((n,), float("inf"), like)
+        best = xp.full((n,), float("inf"), like)
+        since = xp.full_int((n,), 0, like)         # iterations without progress
         lam = final_qp = None
-        nu = state.new_zeros(n, pb.horizon + 1, pb.nx)          # written at each sample's last iteration
+        nu = xp.zeros((n, pb.horizon + 1, pb.nx), like)          # written at each sample's last iteration
         owned = False                   # whether final_qp's per-sample fields are the loop's own copies
         s_checked = False               # whether theta's S passed the host data check (host.solve_subproblem)
-        mask = None if warm_start is None else warm_start.clone()
-        run = torch.arange(n, device=dev)                       # the samples still running
+        mask = None if warm_start is None else xp.copy(F(warm_start))
+        run = xp.arange(n, like)                       # the samples still running
         for k in range(settings.max_iter):
             if k == 0 or run.shape[0] < n:     # (while every sample runs, the first iteration's rows)
-                th, st = rows_of(theta, run), state[run]
-                ac = None if action is None else action[run]
-                cp, params = layout.cost(th), layout.model_params(th)
-            pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's tensors)
+                idx = T(run)
+                th, st = rows_of(theta, idx), state_x[run]
+                ac = None if action is None else action_x[run]
+                cp, params = {key: F(v) for key, v in layout.cost(th).items()}, layout.model_params(th)
+            pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's arrays)
             A, B, b, gaps, finite = _linearised(layout, params, pk, own)
-            qp, sol, res, s_checked = _subproblem(layout, A, B, b, cp, st, ac, th, backend, None if mask is None
-                                                  else mask[run], pk, gaps, s_checked, host and finite is None, kq, kc)
-            grads = cost_gradient(pb, cp, pk, kc)
+            sub = _subproblem(layout, A, B, b, cp, st, ac, th, backend, None if mask is None else mask[run], pk,
+                              gaps, s_checked, host, finite is None, kq, kc)
+            s_checked, res = sub.checked, sub.res
+            grads = cost_gradient(pb, cp, pk, kx)
             if lam is None:
-                lam = sol.lam.new_zeros(n, sol.lam.shape[1])
-            lam[run], residual[run], iterations[run] = sol.lam, res, k + 1
-            final_qp, owned = _put_qp(final_qp, owned, run, qp, n)
-            failed = sol.status == int(SolveStatus.FAILED)
+                lam = xp.zeros((n, sub.lam.shape[1]), like)
+            lam[run], residual[run], iterations[run] = sub.lam, res, k + 1
+            final_qp, owned = _put_qp(final_qp, owned, idx, sub.qp, n)
+            failed = sub.status == int(SolveStatus.FAILED)
             if finite is not None:
+                finite = F(finite)
                 failed = failed | ~finite
-            conv = ~failed & (sol.status == int(SolveStatus.OK)) & (res <= settings.tol)
+            conv = ~failed & (sub.status == int(SolveStatus.OK)) & (res <= settings.tol)
             status[run[conv]], reason[run[conv]] = int(SolveStatus.OK), int(FailureReason.NONE)
             if bool(failed.any()):
-                why = sol.reason if finite is None else \
-                    torch.where(finite, sol.reason, torch.full_like(sol.reason, int(SQPReason.MODEL_NOT_FINITE)))
+                why = sub.reason if finite is None else xp.where(finite, sub.reason, int(SQPReason.MODEL_NOT_FINITE))
                 status[run[failed]], reason[run[failed]] = int(SolveStatus.FAILED), why[failed]
             better = res < STALL_FACTOR * best[run]
-            best[run] = torch.where(better, res, best[run])
+            best[run] = xp.where(better, res, best[run])
             since[run] = (since[run] + 1) * ~better           # 0 where better
             stalled = ~conv & ~failed & (since[run] >= settings.stall)
             reason[run[stalled]] = int(SQPReason.STALLED)
             stop = conv | failed | stalled
-            g = torch.nonzero(~stop).flatten()                     # positions (in run) that go on
+            g = xp.flatnonzero(~stop)                     # positions (in run) that go on
             last = g.shape[0] == 0 or k + 1 == settings.max_iter
             if last or g.shape[0] < run.shape[0]:     # the costates of the samples that stop here (all: last)
-                j = slice(None) if last else torch.nonzero(stop).flatten()
-                nu[run[j]] = costates(pb, A, grads[0], sol.lam, kc)[j]
+                j = slice(None) if last else xp.flatnonzero(stop)
+                nu[run[j]] = costates(pb, A, grads[0], sub.lam, kx)[j]
             if last:
                 break
             if mask is None:
-                mask = torch.zeros(n, sol.lam.shape[1], dtype=torch.bool, device=dev)
-            mask[run] = active_mask(qp, sol.u, sol.sigma, sol.lam)
-            q = Iterate(X=qp.trajectory(sol.u), U=qp.inputs(sol.u), sigma=sol.sigma)
+                mask = xp.falses((n, sub.lam.shape[1]), like)
+            mask[run] = active_mask(sub.src, sub.u, sub.sigma, sub.lam)
+            q = Iterate(X=trajectory_of(sub.src.c, sub.src.Tfull, sub.u), U=inputs_of(sub.u, ac, pb.nu), sigma=sub.sigma)
             if g.shape[0] == run.shape[0]:     # every running sample goes on: the rows it has
                 params_g, cp_g, p_g = params, cp, pk
             else:
-                th_g, p_g, q = rows_of(th, g), pk.take(g), q.take(g)
-                cp_g, params_g = layout.cost(th_g), layout.model_params(th_g)
-            nxt, mu_g = _step(layout, params_g, cp_g, p_g, q, sol.lam[g], A[g], gaps[g], mu[run[g]],
-                              (grads[0][g], grads[1][g], grads[2][g]), kc, settings.correction, own, seen)
+                th_g, p_g, q = rows_of(th, T(g)), pk.take(g), q.take(g)
+                cp_g, params_g = {key: F(v) for key, v in layout.cost(th_g).items()}, layout.model_params(th_g)
+            nxt, mu_g = _step(layout, params_g, cp_g, p_g, q, sub.lam[g], A[g], gaps[g], mu[run[g]],
+                              (grads[0][g], grads[1][g], grads[2][g]), kx, settings.correction, own, seen)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
-        out_sol = QPSolution(u=p.free_inputs(fixed), sigma=p.sigma, lam=lam, status=status, residual=residual,
-                             iterations=int(iterations.max()), reason=reason)
-        value = known_cost(seen, p, pb, lambda: layout.cost(theta), kc)
-        return SQPOutcome(point=p, value=value, lam=lam, nu=nu, status=status,
-                          reason=reason, residual=residual, iterations=iterations, qp=final_qp, solution=out_sol)
+        value = known_cost(seen, p, pb, lambda: {key: F(v) for key, v in layout.cost(theta).items()}, kx)
+        return _outcome(*(T(a) for a in (p.X, p.U, p.sigma, value, lam, nu, status, reason, residual, iterations)),
+                        final_qp, fixed)
+
+
+def _outcome(X, U, sigma, value, lam, nu, status, reason, residual, iterations, qp: MPCQP, fixed: bool) -> SQPOutcome:
+    """The :class:`SQPOutcome` of the loop's final arrays (tensors: the point's ``X``, ``U``, ``sigma``, and
+    the per-sample results), its last QPs ``qp`` and whether u_0 was imposed (``fixed``)."""
+    point = Iterate(X=X, U=U, sigma=sigma)
+    sol = QPSolution(u=point.free_inputs(fixed), sigma=sigma, lam=lam, status=status, residual=residual,
+                     iterations=int(iterations.max()), reason=reason)
+    return SQPOutcome(point=point, value=value, lam=lam, nu=nu, status=status, reason=reason, residual=residual,
+                      iterations=iterations, qp=qp, solution=sol)

@@ -23,6 +23,7 @@ from typing import Callable, Optional, Tuple
 import torch
 from torch import Tensor
 
+from torch_rlmpc.qp.xp import namespace_of
 from torch_rlmpc.sqp.nlp import Iterate
 
 ARMIJO_ETA = 1e-4
@@ -41,8 +42,9 @@ PENALTY_MARGIN = 1.1
 
 def penalty(mu: Tensor, nu: Tensor) -> Tensor:
     """The l1 penalty ``(n,)``: never decreasing, at least ``PENALTY_MARGIN ||nu||_inf + 1``."""
-    need = PENALTY_MARGIN * nu.detach().abs().flatten(1).amax(-1) + 1.0
-    return torch.maximum(mu, need)
+    xp = namespace_of(nu)
+    need = PENALTY_MARGIN * xp.amax(abs(nu).reshape(nu.shape[0], -1)) + 1.0
+    return xp.maximum(mu, need)
 
 
 def directional(grads: Tuple[Tensor, Tensor, Tensor], p: Iterate, q: Iterate, defect_l1: Tensor, mu: Tensor) -> Tensor:
@@ -70,9 +72,9 @@ def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0
         cannot rank) take the full step; a rejected full step whose correction passes the test takes
         the corrected point (alpha 1); a sample that no trial satisfies takes the last (smallest) one, not accepted.
     """
-    n = phi0.shape[0]
-    alpha = torch.ones(n, dtype=phi0.dtype, device=phi0.device)
-    accepted = ~(slope < -ROUNDING * (1.0 + phi0.abs()))
+    n, xp = phi0.shape[0], namespace_of(phi0)
+    alpha = xp.full((n,), 1.0, phi0)
+    accepted = ~(slope < -ROUNDING * (1.0 + abs(phi0)))
     if active is not None:
         accepted = ~active | accepted
     decrease = ARMIJO_ETA * slope              # times alpha (a power of 2: exact) the decrease required
@@ -82,18 +84,18 @@ def line_search(merit: Callable[[Iterate], Tensor], p: Iterate, q: Iterate, phi0
         if done:
             break
         phi = merit(trial)
-        ok = accepted | (torch.isfinite(phi) & (phi <= phi0 + decrease * alpha))
+        ok = accepted | (xp.isfinite(phi) & (phi <= phi0 + decrease * alpha))
         if k == 0 and correct is not None and not bool(ok.all()):
             fixed = correct(trial)
             phi_c = merit(fixed)
-            ok_c = ~ok & torch.isfinite(phi_c) & (phi_c <= phi0 + decrease)
+            ok_c = ~ok & xp.isfinite(phi_c) & (phi_c <= phi0 + decrease)
             trial = fixed.where(ok_c, trial)
             ok = ok | ok_c
         accepted = ok
         done = bool(accepted.all())
         if not done:                                           # the next trial where still rejected
-            alpha = torch.where(accepted, alpha, 0.5 * alpha)
+            alpha = xp.where(accepted, alpha, 0.5 * alpha)
             trial = trial.where(accepted, p.step(q, alpha))
     if active is None:
         return trial, alpha, accepted
-    return p.where(~active, trial), torch.where(active, alpha, torch.zeros_like(alpha)), accepted
+    return p.where(~active, trial), xp.where(active, alpha, 0.0), accepted

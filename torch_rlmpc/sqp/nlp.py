@@ -53,9 +53,9 @@ class Iterate:
 
     def where(self, keep: Tensor, other: "Iterate") -> "Iterate":
         """``self`` where ``keep (n,)``, else ``other``."""
-        k3, k2 = keep[:, None, None], keep[:, None]
-        return Iterate(X=torch.where(k3, self.X, other.X), U=torch.where(k3, self.U, other.U),
-                       sigma=torch.where(k2, self.sigma, other.sigma))
+        k3, k2, where = keep[:, None, None], keep[:, None], namespace_of(keep).where
+        return Iterate(X=where(k3, self.X, other.X), U=where(k3, self.U, other.U),
+                       sigma=where(k2, self.sigma, other.sigma))
 
     def take(self, idx: Tensor) -> "Iterate":
         """The samples ``idx (k,)`` (int64) of the batch."""
@@ -63,7 +63,8 @@ class Iterate:
 
     def put(self, idx: Tensor, part: "Iterate") -> "Iterate":
         """A copy with the samples ``idx (k,)`` replaced by ``part`` (a batch of k)."""
-        X, U, sigma = self.X.clone(), self.U.clone(), self.sigma.clone()
+        copy = namespace_of(self.X).copy
+        X, U, sigma = copy(self.X), copy(self.U), copy(self.sigma)
         X[idx], U[idx], sigma[idx] = part.X, part.U, part.sigma
         return Iterate(X=X, U=U, sigma=sigma)
 
@@ -73,32 +74,38 @@ class Iterate:
         return U.reshape(U.shape[0], -1)
 
 
-def bounded_states(problem: LinearMPCProblem, X: Tensor) -> Tensor:
-    """The bounded coordinates of ``x_0 .. x_{N-1}``, time-major: ``(n, N nb)``."""
+def bounded_states(problem: LinearMPCProblem, X: Tensor, k: Optional[QPConstants] = None) -> Tensor:
+    """The bounded coordinates of ``x_0 .. x_{N-1}``, time-major: ``(n, N nb)`` (``k``: the problem's
+    constants of V(s) in X's namespace, dtype and device; for tensors looked up if None)."""
     N = problem.horizon
-    bidx = cached_constants(problem, False, X.dtype, X.device).bidx
+    bidx = _v_constants(problem, k, X).bidx
     return X[:, :N][:, :, bidx].reshape(X.shape[0], -1)
 
 
-def rows(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor, sigma: Tensor) -> Tuple[Tensor, Tensor]:
+def rows(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor, sigma: Tensor,
+         k: Optional[QPConstants] = None) -> Tuple[Tensor, Tensor]:
     """The state rows ``g <= 0``: ``up = x - sigma - x_up``, ``lo = x_lo - x - sigma``, each ``(n, N nb)``
-    (0 on the rows of infinite bounds)."""
-    N = problem.horizon
-    x_up, x_lo, finite = offset_bounds(problem, cost["x_lb"], cost["x_ub"])
-    xb = bounded_states(problem, X)
-    up = xb - sigma - x_up.repeat(1, N)
-    lo = x_lo.repeat(1, N) - xb - sigma
+    (0 on the rows of infinite bounds); tensors or numpy arrays alike (``k`` as :func:`bounded_states`')."""
+    N, xp = problem.horizon, namespace_of(X)
+    k = _v_constants(problem, k, X)
+    x_up, x_lo, finite = offset_bounds(problem, cost["x_lb"], cost["x_ub"], k)
+    xb = bounded_states(problem, X, k)
+    up = xb - sigma - xp.tile(x_up, (1, N))
+    lo = xp.tile(x_lo, (1, N)) - xb - sigma
     if finite is not None:
-        up = torch.where(finite[0].repeat(N), up, torch.zeros_like(up))
-        lo = torch.where(finite[1].repeat(N), lo, torch.zeros_like(lo))
+        up = xp.where(xp.tile(finite[0], (N,)), up, 0.0)
+        lo = xp.where(xp.tile(finite[1], (N,)), lo, 0.0)
     return up, lo
 
 
-def slack_floor(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor) -> Tensor:
-    """The smallest feasible slacks of the states ``X``: ``max(0, x - x_up, x_lo - x)`` ``(n, N nb)``."""
-    zero = X.new_zeros(X.shape[0], problem.horizon * problem.nb)
-    up, lo = rows(problem, cost, X, zero)
-    return torch.clamp(torch.maximum(up, lo), min=0.0)
+def slack_floor(problem: LinearMPCProblem, cost: Dict[str, Tensor], X: Tensor,
+                k: Optional[QPConstants] = None) -> Tensor:
+    """The smallest feasible slacks of the states ``X``: ``max(0, x - x_up, x_lo - x)`` ``(n, N nb)``
+    (``k`` as :func:`bounded_states`')."""
+    xp = namespace_of(X)
+    zero = xp.zeros((X.shape[0], problem.horizon * problem.nb), X)
+    up, lo = rows(problem, cost, X, zero, k)
+    return xp.clamp_min(xp.maximum(up, lo), 0.0)
 
 
 def _v_constants(problem: LinearMPCProblem, k: Optional[QPConstants], like: Tensor) -> QPConstants:
@@ -131,7 +138,7 @@ def state_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], X: Tensor,
     disc, Q = k.disc, k.Qc
     gx = disc[:N, None] * (2.0 * X[:, :N] @ Q + cp["fx"][:, None])
     gN = 2.0 * disc[N] * (cp["S_sym"] @ X[:, N][..., None])[..., 0]
-    return torch.cat([gx, gN[:, None]], dim=1)
+    return namespace_of(X).cat([gx, gN[:, None]], 1)
 
 
 def cost_gradient(problem: LinearMPCProblem, cp: Dict[str, Tensor], it: Iterate,
@@ -159,18 +166,18 @@ def costates(problem: LinearMPCProblem, A: Tensor, gX: Tensor, lam: Tensor, k: O
         A: ``(n, N, nx, nx)`` the model's ``df/dx`` along the trajectory; gX: ``(n, N+1, nx)`` ``dJ/dX``;
         lam: ``(n, m)`` the QP's duals; k: as :func:`cost`'s (in gX's dtype and device).
     """
-    pb = problem
+    pb, xp = problem, namespace_of(gX)
     bidx = _v_constants(pb, k, gX).bidx
     n, N, nb = gX.shape[0], pb.horizon, len(bidx)
-    g = gX.clone()
+    g = xp.copy(gX)
     if nb:
         lu, ll = row_duals(pb, lam)
         g[:, :N, bidx] += (lu - ll).reshape(n, N, nb)
-    gs, ATs = g[..., None].unbind(1), A.mT.unbind(1)     # (n, nx, 1), (n, nx, nx) per step (views: no call)
+    gs, ATs = xp.unbind(g[..., None], 1), xp.unbind(A.swapaxes(-1, -2), 1)   # (n, nx, 1), (n, nx, nx) per step
     nus = list(gs)                                 # nus[N] = gs[N]; the rest overwritten below
-    for i in range(N - 1, -1, -1):                 # bmm: matmul's own kernel without its reshapes
-        nus[i] = gs[i] + torch.bmm(ATs[i], nus[i + 1])
-    return torch.stack(nus, dim=1)[..., 0]
+    for i in range(N - 1, -1, -1):
+        nus[i] = gs[i] + xp.bmm(ATs[i], nus[i + 1])
+    return xp.stack(nus, 1)[..., 0]
 
 
 def nlp_residual(qp, point: Iterate, lam, gaps, fixed: bool):
