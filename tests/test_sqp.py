@@ -341,9 +341,10 @@ def test_the_module_is_called_as_it_is_only_for_its_own_parameters(monkeypatch):
 
 
 def test_a_small_batch_built_on_the_host_equals_the_torch_build():
-    """A solve whose batch is small from its start builds and checks its QPs in numpy
-    (host.solve_linearised); the torch build of the same solve (the host route turned off) gives the
-    same statuses and iterations, and values, inputs, duals and costates to rounding."""
+    """A solve whose batch is small from its start runs its loop on numpy arrays and builds and checks
+    its QPs there (host.solve_linearised); the torch loop of the same solve (the host route turned off)
+    gives the same statuses and iterations, and values, inputs, duals and costates to rounding; so does
+    the numpy loop on QPs built in torch (every host build declined)."""
     import torch_rlmpc.sqp.loop as loop
     mpc = pendulum_mpc()
     s = pendulum_states(6, 5)
@@ -366,6 +367,15 @@ def test_a_small_batch_built_on_the_host_equals_the_torch_build():
         torch_built = [mpc(s), mpc(s[2:3]), mpc(s, a), mpc(s[4:5], a[4:5])]
     finally:
         loop.host_solve = real
+    loop.solve_linearised = lambda *args: None          # every host build declined: built in torch, read back
+    try:
+        declined = [mpc(s), mpc(s[2:3]), mpc(s, a), mpc(s[4:5], a[4:5])]
+    finally:
+        loop.solve_linearised = real_host
+    for d, t in zip(declined, torch_built):                 # the numpy loop on torch-built QPs
+        assert torch.equal(d.status, t.status) and torch.equal(d.iterations, t.iterations)
+        np.testing.assert_allclose(d.value.detach().numpy(), t.value.detach().numpy(), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(d.inputs.numpy(), t.inputs.numpy(), rtol=0, atol=1e-9)
     for h, t in zip(host, torch_built):
         assert bool(h.ok.all()) and torch.equal(h.status, t.status)
         assert (h.iterations - t.iterations).abs().max() <= 1          # the last one at tol can round either way

@@ -9,12 +9,14 @@ array namespace, on numpy arrays of the :class:`~torch_rlmpc.qp.condensed.MPCQP`
 a batch it declines (data not finite, a Hessian not factorable or ill-conditioned, an S not PSD, a
 warm start and DAQP's set that do not pass) is solved by the torch entry, which owns every other status.
 
-A solve whose batch is small from its start (:func:`host_solve`: the loop asks once) also builds its QPs
-on the host: :func:`solve_linearised` gives the linearised model's arrays to
-:func:`~torch_rlmpc.sqp.tvqp.tv_qp_data` in numpy (the torch build's own formulas) and checks the iterate
-there (:func:`~torch_rlmpc.qp.residuals.kkt_residual` on the numpy QP); only the model and its Jacobians
-stay in torch. A larger batch whose running samples fall below the limit keeps its torch-built QPs (so
-its results are those of the torch build, bit for bit).
+A solve whose batch is small from its start (:func:`host_solve`: the loop asks once) runs its whole loop
+on numpy arrays (:func:`torch_rlmpc.sqp.loop.solve_sqp`; only the model and its Jacobians are called in
+torch): :func:`solve_linearised` builds the linearised model's QPs in numpy
+(:func:`~torch_rlmpc.sqp.tvqp.tv_qp_data`, the torch build's own formulas), solves them by the host
+entry and checks the iterate there (:func:`~torch_rlmpc.sqp.nlp.nlp_residual`); a batch it declines
+is built and solved in torch and read back (:func:`host_view`). A larger batch whose running samples
+fall below the limit keeps its torch loop and its torch-built QPs (its results are those of the torch
+path, bit for bit) and hands only the QP solves to the host entry (:func:`solve_subproblem`).
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from torch_rlmpc.qp.xp import NP
 from torch_rlmpc.solvers.registry import Backend, solve
 from torch_rlmpc.sqp.layout import ThetaLayout
 from torch_rlmpc.sqp.nlp import Iterate, nlp_residual
-from torch_rlmpc.sqp.tvqp import tv_qp_data
+from torch_rlmpc.sqp.tvqp import tv_mpcqp, tv_qp_data
 from torch_rlmpc.transforms import numpy_of, transform_active
 
 
@@ -92,12 +94,9 @@ def solve_linearised(layout: ThetaLayout, A: np.ndarray, B: np.ndarray, b: np.nd
 def as_mpcqp(hq: SmallQP, layout: ThetaLayout, action: Optional[Tensor]) -> MPCQP:
     """The host QPs ``hq`` as the :class:`~torch_rlmpc.qp.condensed.MPCQP` that the torch build gives
     (tensors viewing hq's arrays; ``action (n, nu)`` the imposed first input, or None)."""
-    pb, k, n = layout.problem, hq.k, hq.n
-    w, ub, lb = k.tensors
-    H, q, const, T, hu, hl, c, Tfull = (torch.from_numpy(x) for x in (hq.H, hq.q, hq.const, hq.T, hq.hu, hq.hl,
-                                                                       hq.c, hq.Tfull))
-    return MPCQP(H=H, q=q, w=w[None].expand(n, -1), rho=hq.rho, const=const, T=T, hu=hu, hl=hl, ub=ub, lb=lb,
-                 layout=k.layout, c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu, fixed_action=action)
+    w, ub, lb = hq.k.tensors
+    data = tuple(torch.from_numpy(x) for x in (hq.H, hq.q, hq.const, hq.T, hq.hu, hq.hl, hq.c, hq.Tfull))
+    return tv_mpcqp(data, w, ub, lb, layout.problem, action)
 
 
 def _host_warm(warm_start: Optional[Tensor], backend: Backend, tf: bool) -> Optional[np.ndarray]:

@@ -22,6 +22,11 @@ A sample still running after ``max_iter`` iterations is INACCURATE with
 ``tol`` (a rounding floor) for ``stall`` iterations INACCURATE with ``STALLED``; one whose QP FAILED is FAILED with the QP's reason.
 Warm start: ``inputs (n, N, nu)`` (e.g. :func:`shift` of the previous solution) as the first
 iterate's inputs, its states simulated from s; the QP's active set ``warm_start (n, m)``.
+
+The loop is written once over an array namespace (:mod:`torch_rlmpc.qp.xp`): a batch small enough for
+the host at its start (:func:`~torch_rlmpc.sqp.host.host_solve`) runs it on numpy arrays, the model
+and its Jacobians called on tensors viewing them (:mod:`torch_rlmpc.sqp.host`); any other batch on
+tensors. The outcome is tensors either way.
 """
 from __future__ import annotations
 

@@ -76,13 +76,19 @@ def build_tv_qp(A: Tensor, B: Tensor, b: Tensor, cost: Dict[str, Tensor], state:
         The :class:`~torch_rlmpc.qp.condensed.MPCQP` (rows and variables as for the linear MPC).
     """
     pb = problem
-    n, fixed = state.shape[0], action is not None
     if k is None:
-        k = cached_constants(pb, fixed, state.dtype, state.device)
-    H, q, const, T_rows, hu, hl, c, Tfull = tv_qp_data(A, B, b, cost, state, action, pb, k, kv)
-    return MPCQP(H=H, q=q, w=k.w[None].expand(n, -1), rho=float(pb.slack_ridge), const=const, T=T_rows, hu=hu,
-                 hl=hl, ub=k.ub, lb=k.lb, layout=pb.rows(fixed), c=c, Tfull=Tfull, bounded=pb.bounded, nu_step=pb.nu,
-                 fixed_action=action if fixed else None)
+        k = cached_constants(pb, action is not None, state.dtype, state.device)
+    return tv_mpcqp(tv_qp_data(A, B, b, cost, state, action, pb, k, kv), k.w, k.ub, k.lb, pb, action)
+
+
+def tv_mpcqp(data, w: Tensor, ub: Tensor, lb: Tensor, problem: LinearMPCProblem, action: Optional[Tensor]) -> MPCQP:
+    """The :class:`~torch_rlmpc.qp.condensed.MPCQP` of :func:`tv_qp_data`'s tensors ``data`` with the QP kind's
+    slack weights ``w (m2,)`` and input bounds ``ub``, ``lb (n_u,)``, and ``action (n, nu)`` or None."""
+    H, q, const, T_rows, hu, hl, c, Tfull = data
+    fixed = action is not None
+    return MPCQP(H=H, q=q, w=w[None].expand(q.shape[0], -1), rho=float(problem.slack_ridge), const=const, T=T_rows,
+                 hu=hu, hl=hl, ub=ub, lb=lb, layout=problem.rows(fixed), c=c, Tfull=Tfull, bounded=problem.bounded,
+                 nu_step=problem.nu, fixed_action=action)
 
 
 def tv_qp_data(A, B, b, cost: Dict, state, action, problem: LinearMPCProblem, k: QPConstants,
