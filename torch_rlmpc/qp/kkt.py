@@ -134,21 +134,22 @@ def certify(qp: MPCQP, sol: QPSolution, accept_tol: float, reason: Optional[Tens
         n, m = qp.n, qp.m
         dev = qp.H.device
         pre = hessian_reason(qp) if reason is None else reason
-        excluded = (pre == 1) | (pre == 2) | (pre == 3)                 # EXCLUDED: no solution to certify
-        capped = (pre != 0) & ~excluded                                 # ILL_CONDITIONED: at best INACCURATE
         u, sigma, lam = sol.u, sol.sigma, sol.lam
         exact = sol.exact if sol.exact is not None else torch.zeros(n, dtype=torch.bool, device=dev)
-        mask = sol.mask if sol.mask is not None else torch.zeros(n, m, dtype=torch.bool, device=dev)
         if sol.exact is not None and sol.bound is not None:
             # fast path: an exact active-set solution has complementarity to rounding by construction,
             # and its largest absolute violation bounds every other term of the scaled check (whose
             # denominators are at least 1): no need to compute the latter
             fast = exact & (pre == 0) & fast_accepts(sol.bound, accept_tol)
             if bool(fast.all()):
+                # every sample OK (fast is a new all-True tensor: the result's own exact)
                 zeros = torch.zeros(n, dtype=torch.int64, device=dev)
-                return sol.replace(status=zeros, reason=zeros.clone(), exact=exact.clone())
+                return sol.replace(status=zeros, reason=zeros.clone(), exact=fast)
         else:
             fast = torch.zeros(n, dtype=torch.bool, device=dev)
+        excluded = (pre == EXCLUDED[0]) | (pre == EXCLUDED[1]) | (pre == EXCLUDED[2])   # no solution to certify
+        capped = (pre != 0) & ~excluded                                 # ILL_CONDITIONED: at best INACCURATE
+        mask = sol.mask if sol.mask is not None else torch.zeros(n, m, dtype=torch.bool, device=dev)
         if bool(fast.any()):
             # the scaled check only where the fast path does not decide (a sample's residual is its
             # own: the same numbers as checking the whole batch, at the cost of the few slow ones)
