@@ -310,8 +310,11 @@ class Trainer:
         """Every run is alive (the usual case): the solves take the arrays whole, with no indexing."""
         return bool(np.logical_and.reduce(self.alive))
 
+    @torch.no_grad()
     def act(self) -> Tuple[Tensor, np.ndarray]:
-        """Policy solve for every live run; returns ``(actions (R, nu), failed (R,))``."""
+        """Policy solve for every live run; returns ``(actions (R, nu), failed (R,))`` (autograd off: the
+        policy's values are read, never differentiated; the solves' own no-grad contexts then cost nothing
+        and the QPs keep what depends on their data alone for the active-set iterations)."""
         cfg, pb = self.config, self.problem
         every = self._every_alive()
         live = slice(None) if every else torch.from_numpy(self.alive)
