@@ -14,7 +14,7 @@ own seed, never seen by the learning): :data:`NEAR` the closed loop's neighbourh
 the wider box of the case's tests.
 
 ``python -m experiments.neural_model``: horizon 5 (the case's is 10; halves the solves' cost), 1
-run, svd, 500 steps, exploration 0.3 (the plant's excitation); about 80 s on one core
+run, svd, 500 steps, exploration 0.3 (the plant's excitation); about 30 s on one core
 (``--help`` lists the flags). The MLP fits where the data are: the closed loop settles at
 ``|phi| < 0.2``, and the longer it learns there the worse the model extrapolates (the curve).
 """
