@@ -39,7 +39,7 @@ from torch_rlmpc.qp.masks import (active_mask, active_rows, canonical_lam, consi
 from torch_rlmpc.qp.condensed import MPCQP, data_finite
 from torch_rlmpc.qp.reduced import (Factors, System, probe, reduce_active_set, solve_on_active_set, solve_reduced,
                                     system, well_conditioned)
-from torch_rlmpc.qp.residuals import amax, kkt_residual, mask_rows, relative_parts, relative_residual  # noqa: F401
+from torch_rlmpc.qp.residuals import amax, kkt_residual, relative_parts, relative_residual  # noqa: F401
 from torch_rlmpc.qp.status import (EXCLUDED, REASON_TEXT, FailureReason, MPCSolveError, MPCSolveWarning, QPSolution,
                                    SolveStatus, describe_failures, status_of)
 from torch_rlmpc.qp.tolerances import (BOUND_TOL, FAST_ACCEPT, LOOSE_RANK_TOL, RANK_TOL, RESOLVE_TOL,  # noqa: F401

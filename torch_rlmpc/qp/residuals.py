@@ -7,18 +7,10 @@ from __future__ import annotations
 
 from typing import Tuple
 
-import torch
 from torch import Tensor
 
 from torch_rlmpc.qp.condensed import MPCQP
 from torch_rlmpc.qp.xp import namespace_of
-
-
-def mask_rows(qp: MPCQP, v: Tensor, fill: float = 0.0) -> Tensor:
-    """``v (n, m)`` with the absent rows set to ``fill``."""
-    if qp.all_valid:
-        return v
-    return torch.where(qp.valid, v, torch.full_like(v, fill))
 
 
 def amax(v: Tensor) -> Tensor:

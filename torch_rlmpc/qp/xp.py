@@ -80,9 +80,13 @@ class _Numpy:
         ``np.moveaxis`` normalises its axes in Python)."""
         return tuple(a.swapaxes(0, axis))
 
-    flatnonzero = staticmethod(np.flatnonzero)
-    """The indices ``(k,)`` (int64) of the true entries of a 1-d bool array."""
-    copy = staticmethod(np.copy)
+    @staticmethod
+    def flatnonzero(b):
+        """The indices ``(k,)`` (int64) of the true entries of a 1-d bool array (the method ``np.flatnonzero``
+        calls, without its Python frame)."""
+        return b.nonzero()[0]
+
+    copy = staticmethod(np.ndarray.copy)
 
     @staticmethod
     def full(shape, value, like):

@@ -50,10 +50,17 @@ def _arrays(transformed: bool, *tensors: Optional[Tensor]) -> list:
     return [a if a is None or a.flags.c_contiguous else np.ascontiguousarray(a) for a in arrays]
 
 
-def host_solve(n: int, state: Tensor, backend: Backend, layout: ThetaLayout) -> bool:
-    """Whether a solve of ``n`` samples (``state (n, nx)``) runs on the host: float64 and
-    :func:`torch_rlmpc.qp.small.eligible` (the linear MPC's rule) at its start."""
-    return state.dtype == torch.float64 and small.eligible(n, state.device, backend, False, layout.problem)
+def _s_where_checked(layout: ThetaLayout, k) -> bool:
+    """Whether theta's S part (``layout``'s) is where the host data check (the QP kind's constants ``k``) reads it."""
+    sl, ks = layout.slices["S"], k.slices["S"]
+    return (sl.start, sl.stop) == (ks.start, ks.stop)
+
+
+def host_solve(n: int, like: Tensor, backend: Backend, layout: ThetaLayout) -> bool:
+    """Whether a batch of ``n`` samples (``like``: one of its tensors, e.g. the states ``(n, nx)``) runs on
+    the host: float64 and :func:`torch_rlmpc.qp.small.eligible` (the linear MPC's rule). The loop asks at
+    a solve's start, :func:`solve_subproblem` for each QP batch of the torch loop."""
+    return like.dtype == torch.float64 and small.eligible(n, like.device, backend, False, layout.problem)
 
 
 def solve_linearised(layout: ThetaLayout, A: np.ndarray, B: np.ndarray, b: np.ndarray, cp: dict, state: np.ndarray,
@@ -72,9 +79,8 @@ def solve_linearised(layout: ThetaLayout, A: np.ndarray, B: np.ndarray, b: np.nd
     pb = layout.problem
     fixed = action is not None
     k = consts(pb, fixed)
-    sl = layout.slices["S"]
-    if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
-        return None                                     # S elsewhere in theta than the data check reads it
+    if not _s_where_checked(layout, k):
+        return None
     th = np.ascontiguousarray(NP.from_torch(theta))
     H, q, const, T, hu, hl, c, Tfull = tv_qp_data(A, B, b, cp, state, action, pb, k, consts(pb, False))
     hq = from_arrays(H, q, const, T, hu, hl, c, Tfull, k, th, action)
@@ -124,11 +130,9 @@ def solve_host(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Backend, 
     (every sample OK), or None where the batch is declined. ``theta (n, p)`` (its cost part: S for
     the data check), ``warm_start (n, m)`` bool or None; ``theta_checked``: every S of ``theta``
     passed the data check's S test already (:func:`~torch_rlmpc.qp.small_qp.check_data`)."""
-    pb = layout.problem
-    sl = layout.slices["S"]
-    k = consts(pb, qp.fixed_action is not None)
-    if (sl.start, sl.stop) != (k.slices["S"].start, k.slices["S"].stop):
-        return None                                     # S elsewhere in theta than the data check reads it
+    k = consts(layout.problem, qp.fixed_action is not None)
+    if not _s_where_checked(layout, k):
+        return None
     tf = transform_active()
     a = _arrays(tf, qp.H, qp.q, qp.const, qp.T, qp.hu, qp.hl, qp.c, qp.Tfull, theta, qp.fixed_action)
     hq = from_arrays(*a[:8], k, a[8], a[9])
@@ -150,7 +154,7 @@ def solve_subproblem(layout: ThetaLayout, qp: MPCQP, theta: Tensor, backend: Bac
     ``(solution, checked)``: ``checked`` whether every S of ``theta (n, p)`` is known to pass the host
     data check's S test (``theta_checked``, or a host solve certified it; S is fixed for a whole SQP
     solve, and a later QP's theta is a subset of its rows, so the loop passes it back)."""
-    if qp.q.dtype == torch.float64 and small.eligible(qp.q.shape[0], qp.q.device, backend, False, layout.problem):
+    if host_solve(qp.q.shape[0], qp.q, backend, layout):
         sol = solve_host(layout, qp, theta, backend, warm_start, theta_checked)
         if sol is not None:
             return sol, True

@@ -225,7 +225,7 @@ def _subproblem(layout, A, B, b, cp, state, action, theta, backend, warm, p: Ite
     ta = None if action is None else T(action)
     qp = build_tv_qp(T(A), T(B), T(b), {key: T(v) for key, v in cp.items()}, T(state), ta, layout.problem, kq, kc)
     sol, checked = solve_subproblem(layout, qp, theta, backend, None if warm is None else T(warm), checked)
-    res = nlp_residual(qp, Iterate(X=T(p.X), U=T(p.U), sigma=T(p.sigma)), sol.lam, T(gaps), action is not None)
+    res = nlp_residual(qp, p.map(T), sol.lam, T(gaps), action is not None)
     src = host_view(qp, layout, theta) if host else qp
     return _Sub(qp, src, F(sol.u), F(sol.sigma), F(sol.lam), F(sol.status), F(sol.reason), F(res), checked)
 
@@ -309,7 +309,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
         fixed = action is not None
         seen = [None, None]                 # the merit's last iterate and its J (known_cost)
         p0 = initial_iterate(layout, theta, state, action, inputs, own)
-        p = Iterate(X=F(p0.X), U=F(p0.U), sigma=F(p0.sigma))
+        p = p0.map(F)
         state_x, action_x = F(state), None if action is None else F(action)
         like = p.X
         status = xp.full_int((n,), int(SolveStatus.INACCURATE), like)
@@ -330,7 +330,7 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 idx = T(run)
                 th, st = rows_of(theta, idx), state_x[run]
                 ac = None if action is None else action_x[run]
-                cp, params = {key: F(v) for key, v in layout.cost(th).items()}, layout.model_params(th)
+                cp, params = _cost_arrays(layout, th, F), layout.model_params(th)
             pk = p if run.shape[0] == n else p.take(run)   # (nothing writes into an iterate's arrays)
             A, B, b, gaps, finite = _linearised(layout, params, pk, own)
             sub = _subproblem(layout, A, B, b, cp, st, ac, th, backend, None if mask is None else mask[run], pk,
@@ -371,20 +371,27 @@ def solve_sqp(layout: ThetaLayout, theta: Tensor, state: Tensor, action: Optiona
                 params_g, cp_g, p_g = params, cp, pk
             else:
                 th_g, p_g, q = rows_of(th, T(g)), pk.take(g), q.take(g)
-                cp_g, params_g = {key: F(v) for key, v in layout.cost(th_g).items()}, layout.model_params(th_g)
+                cp_g, params_g = _cost_arrays(layout, th_g, F), layout.model_params(th_g)
             nxt, mu_g = _step(layout, params_g, cp_g, p_g, q, sub.lam[g], A[g], gaps[g], mu[run[g]],
                               (grads[0][g], grads[1][g], grads[2][g]), kx, settings.correction, own, seen)
             run = run[g]               # (every sample still running: nxt is the whole batch, in order)
             p, mu[run] = nxt if run.shape[0] == n else p.put(run, nxt), mu_g
-        value = known_cost(seen, p, pb, lambda: {key: F(v) for key, v in layout.cost(theta).items()}, kx)
-        return _outcome(*(T(a) for a in (p.X, p.U, p.sigma, value, lam, nu, status, reason, residual, iterations)),
+        value = known_cost(seen, p, pb, lambda: _cost_arrays(layout, theta, F), kx)
+        return _outcome(p.map(T), *(T(a) for a in (value, lam, nu, status, reason, residual, iterations)),
                         final_qp, fixed)
 
 
-def _outcome(X, U, sigma, value, lam, nu, status, reason, residual, iterations, qp: MPCQP, fixed: bool) -> SQPOutcome:
-    """The :class:`SQPOutcome` of the loop's final arrays (tensors: the point's ``X``, ``U``, ``sigma``, and
-    the per-sample results), its last QPs ``qp`` and whether u_0 was imposed (``fixed``)."""
-    point = Iterate(X=X, U=U, sigma=sigma)
+def _cost_arrays(layout: ThetaLayout, theta: Tensor, F) -> Dict:
+    """:meth:`~torch_rlmpc.sqp.layout.ThetaLayout.cost` of ``theta (n, p)`` in the loop's namespace
+    (``F``: its ``from_torch``)."""
+    return {key: F(v) for key, v in layout.cost(theta).items()}
+
+
+def _outcome(point: Iterate, value, lam, nu, status, reason, residual, iterations, qp: MPCQP,
+             fixed: bool) -> SQPOutcome:
+    """The :class:`SQPOutcome` of the loop's final point and arrays (tensors: the per-sample results),
+    its last QPs ``qp`` and whether u_0 was imposed (``fixed``)."""
+    sigma = point.sigma
     sol = QPSolution(u=point.free_inputs(fixed), sigma=sigma, lam=lam, status=status, residual=residual,
                      iterations=int(iterations.max()), reason=reason)
     return SQPOutcome(point=point, value=value, lam=lam, nu=nu, status=status, reason=reason, residual=residual,

@@ -68,6 +68,10 @@ class Iterate:
         X[idx], U[idx], sigma[idx] = part.X, part.U, part.sigma
         return Iterate(X=X, U=U, sigma=sigma)
 
+    def map(self, f) -> "Iterate":
+        """The iterate with ``f`` applied to each of its arrays (e.g. into another array namespace)."""
+        return Iterate(X=f(self.X), U=f(self.U), sigma=f(self.sigma))
+
     def free_inputs(self, fixed: bool) -> Tensor:
         """The QP's free inputs ``(n, n_u)`` (without u_0 for Q(s, a))."""
         U = self.U[:, 1:] if fixed else self.U
