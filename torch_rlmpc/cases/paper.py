@@ -121,10 +121,7 @@ class PaperPlant(FixedStartPlant):
         U = np.asarray(actions, dtype=np.float64).reshape(len(envs), 1)
         # every action finite and in [-1, 1]: one vectorised check; else the plant-by-plant checks, in
         # their order, raise the first error
-        ready = True
-        for env in envs:
-            ready = ready and env._np_random is not None
-        if not (ready and _ALL(_actions_ok(U), None)):
+        if not (all(env._np_random is not None for env in envs) and _ALL(_actions_ok(U), None)):
             for env, u in zip(envs, U):
                 if env._np_random is None:
                     raise RuntimeError("call reset() before step()")

@@ -114,11 +114,16 @@ def _parallel_projector(dQ: Tensor) -> Tensor:
     return torch.where((nrm2 > 0).unsqueeze(-1), P, torch.zeros_like(P))   # dQ = 0: nothing is parallel
 
 
+def _dq(J_Q, delta, lambda_q, gn_steps=None):
+    """``dQ (..., p)``: the caller's (``gn_steps[0]``, of these same arguments), else made here."""
+    return gauss_newton_step(J_Q, delta, lambda_q) if gn_steps is None else gn_steps[0]
+
+
 def _steps(J_Q, delta, J_f, e, lambda_q, lambda_f, gn_steps=None):
     """``(dQ (..., p), df (..., p))``: ``gn_steps`` when the caller made them (of these same arguments), else made here."""
     if gn_steps is not None:
         return gn_steps
-    return gauss_newton_step(J_Q, delta, lambda_q), gauss_newton_step(J_f, e, lambda_f)
+    return _dq(J_Q, delta, lambda_q), gauss_newton_step(J_f, e, lambda_f)
 
 
 def _mv(P: Tensor, v: Tensor) -> Tensor:
@@ -128,7 +133,7 @@ def _mv(P: Tensor, v: Tensor) -> Tensor:
 def rl(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, gn_steps=None) -> Tensor:
     """Baseline, RL only: ``alpha dQ``."""
     _check(alpha, beta, lambda_q, lambda_f)
-    return alpha * (gauss_newton_step(J_Q, delta, lambda_q) if gn_steps is None else gn_steps[0])
+    return alpha * _dq(J_Q, delta, lambda_q, gn_steps)
 
 
 def weighted_sum(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, gn_steps=None) -> Tensor:
@@ -183,7 +188,7 @@ def hierarchical(J_Q, delta, J_f, e, *, alpha, beta, lambda_q, lambda_f, null_rt
             raise ValueError(f"hier_lambda must be >= 0, got {hier_lambda!r}")
         lambda_f = hier_lambda
     p = J_Q.shape[-1]
-    dQ = alpha * (gauss_newton_step(J_Q, delta, lambda_q) if gn_steps is None else gn_steps[0])
+    dQ = alpha * _dq(J_Q, delta, lambda_q, gn_steps)
     P = nullspace_projector(J_Q, null_rtol)
     I = torch.eye(p, dtype=J_Q.dtype, device=J_Q.device)
     JfT = J_f.transpose(-1, -2)

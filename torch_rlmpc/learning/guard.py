@@ -15,6 +15,7 @@ halving the step each time, until the run stopped learning at a theta that was n
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Dict, Optional, Sequence, Tuple
 
@@ -26,6 +27,7 @@ from torch_rlmpc.validation import check_entry_dict, check_entry_tensor, entry_e
 
 
 _MAX = np.finfo(np.float64).max
+_NULL = contextlib.nullcontext()
 _any = np.logical_or.reduce
 """``_any(mask (R,))``: whether any entry is True (one call)."""
 
@@ -102,11 +104,9 @@ class SafetyGuard:
         self.cost_ring[:, t % n] = _nan_to_num(c, 0.0)
         self.cost_count += 1
         full = self.cost_count >= n
-        if self._quiet_limit:          # cost_factor * best_cost cannot be inf * 0
+        # (inf * 0 is possible only for a cost factor of 0 or inf: only then the errstate's context)
+        with _NULL if self._quiet_limit else np.errstate(invalid="ignore"):
             limit = self.cost_factor * self.best_cost
-        else:
-            with np.errstate(invalid="ignore"):
-                limit = self.cost_factor * self.best_cost
         costly = full & (np.add.reduce(self.cost_ring, 1) / n > limit)
         self.window_cost += c_inf
         self.cooldown = np.maximum(self.cooldown - 1, 0)
