@@ -3,7 +3,9 @@
 Every public forward of both kinds (``ParametricMPC`` on the paper's problem, the pendulum's
 ``NonlinearMPC``) gives under ``torch.inference_mode()`` exactly the values it gives under
 ``torch.no_grad()``, on a batch of 1 (the small host path) and of 40 (the torch path); a plain call
-(autograd on, so the linear layer polishes its solution) agrees to 1e-12. Where a result needs
+(autograd on, so the linear layer polishes its solution) agrees to 1e-12 absolute plus 1e-13 relative
+(the polish is torch's solve on the set the compiled loop found: values of 100 round to 1e-14 of
+them). Where a result needs
 autograd inside (the SQP's J_Q, the linear ``method="autograd"``), it is computed on normal clones,
 never silently zero; and a first call under inference mode leaves the module trainable (the
 problem's cached field tensors stay normal tensors).
@@ -46,7 +48,7 @@ def _close(got, ref, atol):
         if atol == 0.0:
             assert torch.equal(g.nan_to_num(0.0), r.nan_to_num(0.0))
         else:
-            torch.testing.assert_close(g.nan_to_num(0.0), r.nan_to_num(0.0), rtol=0.0, atol=atol)
+            torch.testing.assert_close(g.nan_to_num(0.0), r.nan_to_num(0.0), rtol=0.1 * atol, atol=atol)
 
 
 def _linear():

@@ -1,4 +1,4 @@
-"""A batched, warm-startable primal-dual active-set method for the structured MPC QP (no autograd).
+"""A warm-startable primal-dual active-set method for the structured MPC QP (no autograd).
 
 Backend ``"active"``. Each iteration solves the QP *exactly* on a guessed active set
 (:func:`torch_rlmpc.qp.kkt.solve_on_active_set`), then checks the full KKT conditions of the original
@@ -31,6 +31,13 @@ tensors and hands stragglers on to the interior point; the host entry collects p
 the factorisation (torch's batched solve against numpy's, plus the host's cached Cholesky factors of
 one theta's QP) and the host's one-QP route (:func:`_solve_one`: 1-D arrays, the residual on the
 dense form).
+
+On the CPU, :func:`solve_active`'s iterations (and the exact solve on DAQP's sets) run compiled
+(:mod:`torch_rlmpc.solvers.pdas_compiled`, the backend's ``compiled`` setting): the same steps, one QP
+at a time in machine code. It restates the rule, the normalisation, the reduced system and the
+residual as loops (numba compiles loops over arrays, not this module's array-namespace code);
+tests/test_compiled_loop.py holds it to the torch forms iteration by iteration. The batched torch
+iterations (:func:`_iterate`) remain for tensors on other devices.
 """
 from __future__ import annotations
 
@@ -40,6 +47,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torch_rlmpc.solvers import pdas_compiled
 from torch_rlmpc.solvers.daqp_backend import daqp_active_set_host, daqp_active_sets, daqp_active_sets_host
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
@@ -54,7 +62,8 @@ from torch_rlmpc.qp.xp import no_grad
 
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
-                 use_daqp: bool = True, ipm_max_iter: int = 60, warm_start: Optional[Tensor] = None) -> QPSolution:
+                 use_daqp: bool = True, ipm_max_iter: int = 60, warm_start: Optional[Tensor] = None,
+                 compiled: bool = False, compiled_max_iter: int = 10) -> QPSolution:
     """Batched primal-dual active-set solve with DAQP and interior point fallbacks.
 
     Args:
@@ -67,46 +76,28 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         ipm_max_iter: iterations of the interior point fallback.
         warm_start: optional ``(n, m)`` bool guess of the active set (e.g. ``MPCResult.active`` of
             a previous solve); None starts from the unconstrained solution.
+        compiled: run the iterations in the compiled loop
+            (:func:`torch_rlmpc.solvers.pdas_compiled.pdas_batch`) where it applies (:func:`compiled_applies`:
+            a CPU float64 batch, numba installed); the fallbacks are the same.
+        compiled_max_iter: the compiled loop's iterations (in place of ``max_iter``).
     Returns:
         :class:`~torch_rlmpc.qp.kkt.QPSolution` whose ``fallback (n,)`` marks the samples solved by the
         interior point.
     """
     with no_grad():
-        n, m, nu, m2 = qp.n, qp.m, qp.nu, qp.m2
-        dt, dev = qp.H.dtype, qp.H.device
+        n, m = qp.n, qp.m
+        dev = qp.H.device
         if warm_start is None:
             mask = torch.zeros(n, m, dtype=torch.bool, device=dev)
         else:
             check_warm_start(qp.n, qp.m, warm_start)
             mask = warm_start.to(device=dev, dtype=torch.bool)
-        mask = normalise(qp, mask)
-        u = torch.zeros(n, nu, dtype=dt, device=dev)
-        sigma = torch.zeros(n, m2, dtype=dt, device=dev)
-        lam = torch.zeros(n, m, dtype=dt, device=dev)
-        residual = torch.full((n,), float("inf"), dtype=dt, device=dev)
-        solved = torch.zeros(n, dtype=torch.bool, device=dev)
-        solved_on = torch.zeros(n, m, dtype=torch.bool, device=dev)      # the active set of each solved sample
-        exact = torch.zeros(n, dtype=torch.bool, device=dev)             # ... and whether it is well-posed
-        bound = torch.full((n,), float("inf"), dtype=dt, device=dev)     # ... and its largest KKT violation
-        idx = torch.arange(n, device=dev)
-        sub = qp
-        iters = 0
-        for it in range(int(max_iter)):
-            iters = it + 1
-            uu, ss, ll, ok, fac = solve_reduced(sub, mask, check=False)
-            res, num, slack = relative_parts(sub, uu, ss, ll)
-            passed = ok & (res <= tol)
-            if bool(passed.any()):
-                j = idx[passed]
-                u[j], sigma[j], lam[j], residual[j], bound[j] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
-                solved[j], solved_on[j], exact[j] = True, mask[passed], fac.well_at(passed)
-            go_on = ok & ~passed
-            if not bool(go_on.any()):
-                break
-            if not bool(go_on.all()):
-                sub, uu, ss, ll, idx = sub.select(go_on), uu[go_on], ss[go_on], ll[go_on], idx[go_on]
-                slack = slack[go_on]
-            mask = pdas_mask(sub, uu, ss, ll, float(c), slack)
+        if compiled and compiled_applies(qp):
+            u, sigma, lam, residual, bound, solved, exact, solved_on, iters = pdas_compiled.solve_batch(
+                qp, mask, tol, c, compiled_max_iter)
+        else:
+            u, sigma, lam, residual, bound, solved, exact, solved_on, iters = _iterate(qp, normalise(qp, mask), tol,
+                                                                                      max_iter, c)
         rest = ~solved
         if bool(rest.any()) and use_daqp:
             # stragglers (the active-set rule cycles on some ill-conditioned problems): DAQP's dual
@@ -115,13 +106,19 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             sub = qp.select(j)
             guess, found = daqp_active_sets(sub)
             if bool(found.any()):
-                guess = normalise(sub, guess)
-                uu, ss, ll, ok, fac = solve_reduced(sub, guess, check=False)
-                res, num = relative_residual(sub, uu, ss, ll, with_bound=True)
-                passed = found & ok & (res <= tol)
+                if compiled and compiled_applies(sub):       # the exact solve and check: one pass of the loop
+                    uu, ss, ll, res, num, ok, ex, guess, _ = pdas_compiled.solve_batch(sub, guess, tol, c, 1)
+                    passed = found & ok
+                    ex = ex[passed]
+                else:
+                    guess = normalise(sub, guess)
+                    uu, ss, ll, ok, fac = solve_reduced(sub, guess, check=False)
+                    res, num = relative_residual(sub, uu, ss, ll, with_bound=True)
+                    passed = found & ok & (res <= tol)
+                    ex = fac.well_at(passed)
                 k = j[passed]
                 u[k], sigma[k], lam[k], residual[k], bound[k] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
-                solved[k], solved_on[k], exact[k] = True, guess[passed], fac.well_at(passed)
+                solved[k], solved_on[k], exact[k] = True, guess[passed], ex
         fallback = ~solved
         failed = None
         if bool(fallback.any()):
@@ -136,13 +133,56 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
                           bound=bound)
 
 
+def compiled_applies(qp: MPCQP) -> bool:
+    """Whether the compiled loop takes this batch: numba is installed and the QP's tensors are float64
+    on the CPU (the loop reads their memory)."""
+    return pdas_compiled.AVAILABLE and qp.H.device.type == "cpu" and qp.H.dtype == torch.float64
+
+
+def _iterate(qp: MPCQP, mask: Tensor, tol: float, max_iter: int, c: float):
+    """The batched torch iterations from the normalised ``mask (n, m)``: ``(u, sigma, lam, residual,
+    bound, solved, exact, active, iterations)`` as :func:`~torch_rlmpc.solvers.pdas_compiled.solve_batch`
+    returns them (unsolved samples: zeros, an infinite residual and bound, False)."""
+    n, m, nu, m2 = qp.n, qp.m, qp.nu, qp.m2
+    dt, dev = qp.H.dtype, qp.H.device
+    u = torch.zeros(n, nu, dtype=dt, device=dev)
+    sigma = torch.zeros(n, m2, dtype=dt, device=dev)
+    lam = torch.zeros(n, m, dtype=dt, device=dev)
+    residual = torch.full((n,), float("inf"), dtype=dt, device=dev)
+    solved = torch.zeros(n, dtype=torch.bool, device=dev)
+    solved_on = torch.zeros(n, m, dtype=torch.bool, device=dev)      # the active set of each solved sample
+    exact = torch.zeros(n, dtype=torch.bool, device=dev)             # ... and whether it is well-posed
+    bound = torch.full((n,), float("inf"), dtype=dt, device=dev)     # ... and its largest KKT violation
+    idx = torch.arange(n, device=dev)
+    sub = qp
+    iters = 0
+    for it in range(int(max_iter)):
+        iters = it + 1
+        uu, ss, ll, ok, fac = solve_reduced(sub, mask, check=False)
+        res, num, slack = relative_parts(sub, uu, ss, ll)
+        passed = ok & (res <= tol)
+        if bool(passed.any()):
+            j = idx[passed]
+            u[j], sigma[j], lam[j], residual[j], bound[j] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
+            solved[j], solved_on[j], exact[j] = True, mask[passed], fac.well_at(passed)
+        go_on = ok & ~passed
+        if not bool(go_on.any()):
+            break
+        if not bool(go_on.all()):
+            sub, uu, ss, ll, idx = sub.select(go_on), uu[go_on], ss[go_on], ll[go_on], idx[go_on]
+            slack = slack[go_on]
+        mask = pdas_mask(sub, uu, ss, ll, float(c), slack)
+    return u, sigma, lam, residual, bound, solved, exact, solved_on, iters
+
+
 SMALL_TRIES = 1
 """Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
 goes to DAQP (measured: see the docs/speed.md)."""
 
 
 def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int,
-                      c: float, use_daqp: bool, fallback: bool = True) -> Optional[HostSolution]:
+                      c: float, use_daqp: bool, fallback: bool = True, compiled: bool = False,
+                      compiled_max_iter: int = 10) -> Optional[HostSolution]:
     """The small-batch host entry: certified exact solutions of every QP of the batch, or None.
 
     Tries the warm start ``(n, m)`` bool (None: the unconstrained solution), then DAQP's active set
@@ -151,7 +191,10 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     (:func:`~torch_rlmpc.qp.small_kkt.solve_on`) and the dense residual. None (the batch declined:
     the torch entry solves it) where a QP does not pass at ``tol`` or its largest violation exceeds
     ``FAST_ACCEPT * accept_tol`` (:func:`~torch_rlmpc.qp.tolerances.fast_accepts`). ``fallback``: the solution reports a ``fallback (n,)`` mask, as
-    :func:`solve_active`'s does."""
+    :func:`solve_active`'s does. ``compiled`` (numba installed): the compiled loop's
+    ``compiled_max_iter`` iterations first, then DAQP's sets (:func:`_solve_host_compiled`)."""
+    if compiled and pdas_compiled.AVAILABLE:
+        return _solve_host_compiled(qp, warm_start, tol, accept_tol, compiled_max_iter, c, use_daqp, fallback)
     n = qp.n
     tries = int(max_iter)
     if use_daqp and tries > SMALL_TRIES:
@@ -198,6 +241,36 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
     if not host.all_true(fast_accepts(num, accept_tol)):
         return None                # the scaled check decides this one (torch path)
     return HostSolution(u=u, sigma=s, lam=lam, mask=mask, residual=res, bound=num, iterations=iters, slack=slack,
+                        fallback=fallback)
+
+
+def _solve_host_compiled(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float,
+                         max_iter: int, c: float, use_daqp: bool, fallback: bool) -> Optional[HostSolution]:
+    """:func:`solve_active_host` by the compiled loop: ``max_iter`` iterations from the warm start,
+    DAQP's set and one exact pass for the QPs that did not pass exactly, None where any QP still
+    does not (or its largest violation exceeds ``FAST_ACCEPT * accept_tol``)."""
+    n, m = qp.n, qp.k.m
+    out = pdas_compiled.solve_arrays(qp, np.zeros((n, m), dtype=bool) if warm_start is None else warm_start,
+                                     tol, c, max_iter)
+    u, s, lam, res, num, solved, exact, act, iters, slack = out
+    ok = solved & exact
+    if not host.all_true(ok):
+        if not use_daqp:
+            return None
+        j = np.flatnonzero(~ok)
+        sub = qp if n == 1 else select_qp(qp, j)
+        guess, found = daqp_active_sets_host(sub)
+        if not host.all_true(found):
+            return None
+        part = pdas_compiled.solve_arrays(sub, guess, tol, c, 1)
+        if not host.all_true(part[5] & part[6]):
+            return None
+        for full, p in zip((u, s, lam, res, num, act, slack), (part[0], part[1], part[2], part[3], part[4], part[7],
+                                                               part[9])):
+            full[j] = p
+    if not host.all_true(fast_accepts(num, accept_tol)):
+        return None                # the scaled check decides this one (torch path)
+    return HostSolution(u=u, sigma=s, lam=lam, mask=act, residual=res, bound=num, iterations=iters, slack=slack,
                         fallback=fallback)
 
 

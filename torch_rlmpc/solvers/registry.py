@@ -190,13 +190,21 @@ class ActiveSetBackend(Backend):
     """Exact solves on a warm-startable guessed active set (:func:`torch_rlmpc.solvers.active_set.solve_active`)."""
 
     max_iter: int = 3
-    """Active-set iterations before a sample is handed to DAQP and then to the interior point."""
+    """Batched torch iterations before a sample is handed to DAQP and then to the interior point."""
     c: float = 1.0
     """The constant c of the primal-dual active-set rule lam + c (G z - h) > 0."""
     use_daqp: bool = True
     """Try DAQP's active set on the problems the batched iterations did not finish, before the ipm."""
     ipm_max_iter: int = 60
     """Iterations of the interior point fallback."""
+    compiled: bool = True
+    """Run the iterations of a CPU float64 batch in the compiled loop (numba,
+    :mod:`torch_rlmpc.solvers.pdas_compiled`): the same method without torch's per-operation cost (the
+    results agree with the torch loop's to rounding). False, or without numba: the batched torch loop."""
+    compiled_max_iter: int = 10
+    """The compiled loop's iterations before a QP goes to DAQP. There an iteration costs one QP's
+    arithmetic, not a batch's dispatch, so more of them pay (measured on the study's QPs: 9.3% are
+    left after 3 iterations, 3.3% after 12; a 70-run study shard's step 7-9% faster at 10 than at 3)."""
 
     name: ClassVar[str] = "active"
     warm_start: ClassVar[bool] = True
@@ -209,12 +217,13 @@ class ActiveSetBackend(Backend):
 
     def _solve(self, qp, warm_start=None):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
-                            warm_start)
+                            warm_start, self.compiled, self.compiled_max_iter)
 
     def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
         """The same method on the host (:func:`~torch_rlmpc.solvers.active_set.solve_active_host`):
         ``warm_start`` an ``(n, m)`` bool numpy array or None; None where the batch is declined."""
-        return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp)
+        return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp,
+                                 compiled=self.compiled, compiled_max_iter=self.compiled_max_iter)
 
 
 @dataclass
