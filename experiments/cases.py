@@ -64,14 +64,15 @@ def _paper() -> CaseStudy:
 
 
 def _pointmass() -> CaseStudy:
-    # 40 free inputs: more batched active-set iterations are cheaper than handing the stragglers to
-    # DAQP one QP at a time (measured on the study's QPs: update solves 131 ms with 20 iterations vs
-    # 342 ms with 3 at R x B = 200; the paper's 10-input QPs are fastest with 3)
+    # 40 free inputs: more active-set iterations are cheaper than handing the stragglers to DAQP one
+    # QP at a time (measured on the study's QPs, batched torch loop: update solves 131 ms with 20
+    # iterations vs 342 ms with 3 at R x B = 200; the paper's 10-input QPs are fastest with 3); the
+    # compiled loop gets the same 20
     return CaseStudy("pointmass", LinearMPCProblem(**pm.problem_kwargs()), pm.SCENARIOS,
                      lambda x0: pm.PointMassEnv(x0), pm.true_model(), tuple(pm.DEFAULT_X0),
                      ("p_x", "p_y", "v_x", "v_y"),
                      "a point mass in the plane pushed by a wind vortex (4 states, 2 inputs, N = 20)",
-                     backend=ActiveSetBackend(max_iter=20))
+                     backend=ActiveSetBackend(max_iter=20, compiled_max_iter=20))
 
 
 def _pendulum_mpc(scenario: str):
