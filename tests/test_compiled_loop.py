@@ -81,11 +81,10 @@ def _compare(qp, warm, max_iter=3):
         nxt = pdas_mask(qp, U, S, L, 1.0, slack)
         go = well & (R > tol)
         act2 = pdas_compiled.solve_batch(qp, mask, tol, 1.0, 2)[7]
-        first = pdas_compiled.solve_batch(qp, mask, tol, 1.0, 1)[5]
         # the set the compiled loop moved to: its second pass's (where the first did not pass); a row
         # whose score lam - c (h - G z) is zero to rounding (weakly active) may go either way
         score = L - slack
-        differ = (act2 != nxt) & (go & ~first)[:, None]
+        differ = (act2 != nxt) & (go & ~solved)[:, None]
         assert torch.all(score[differ].abs() <= 1e-9 * (1.0 + L.abs().amax(-1, keepdim=True).expand_as(L)[differ]))
         mask = torch.where((ok & (R > tol))[:, None], nxt, mask)      # both loops go on from the torch rule's set
     assert compared >= qp.n                      # (the comparison has content: a pass per QP at least)
@@ -123,7 +122,8 @@ def test_absent_rows_match_the_torch_loop(with_action):
     warm = _warm(qp, "garbage", 4)
     _compare(qp, warm, max_iter=10)
     # a garbage warm start holds absent rows too: normalised away, never active, their duals 0
-    act, lam = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 10)[7], pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 10)[2]
+    out = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 10)
+    act, lam = out[7], out[2]
     assert not act[:, ~qp.valid].any() and bool((lam[:, ~qp.valid] == 0).all())
 
 

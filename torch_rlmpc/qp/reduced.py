@@ -159,6 +159,9 @@ def condition_ok(dia: Tensor, quad: Tensor, pp=1.0) -> Tensor:
     return namespace_of(dia).amax(abs(dia)) * quad <= pp / RANK_TOL
 
 
+PROBE_PHI = 0.6180339887498949
+"""The probe's generator: entry i (from 1) is ``frac(i PROBE_PHI + 0.1) - 0.5`` before normalising."""
+
 PROBES: Dict[Tuple[int, torch.dtype, str], Tensor] = {}
 
 
@@ -167,7 +170,7 @@ def probe(k: int, dtype: torch.dtype, device) -> Tensor:
     key = (k, dtype, str(device))
     if key not in PROBES:
         with outside_transforms():           # an ordinary tensor even when first asked for under torch.func
-            v = torch.frac(torch.arange(1, k + 1, dtype=torch.float64) * 0.6180339887498949 + 0.1) - 0.5
+            v = torch.frac(torch.arange(1, k + 1, dtype=torch.float64) * PROBE_PHI + 0.1) - 0.5
             PROBES[key] = (v / v.norm().clamp(min=1e-300)).to(dtype=dtype, device=device)
     return PROBES[key]
 

@@ -92,7 +92,8 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         else:
             check_warm_start(qp.n, qp.m, warm_start)
             mask = warm_start.to(device=dev, dtype=torch.bool)
-        if compiled and compiled_applies(qp):
+        compiled = compiled and compiled_applies(qp)      # (a sub-batch has the same device and dtype)
+        if compiled:
             u, sigma, lam, residual, bound, solved, exact, solved_on, iters = pdas_compiled.solve_batch(
                 qp, mask, tol, c, compiled_max_iter)
         else:
@@ -106,7 +107,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             sub = qp.select(j)
             guess, found = daqp_active_sets(sub)
             if bool(found.any()):
-                if compiled and compiled_applies(sub):       # the exact solve and check: one pass of the loop
+                if compiled:                                # the exact solve and check: one pass of the loop
                     uu, ss, ll, res, num, ok, ex, guess, _ = pdas_compiled.solve_batch(sub, guess, tol, c, 1)
                     passed = found & ok
                     ex = ex[passed]

@@ -22,8 +22,11 @@ backend keeps its torch loop.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
+from torch_rlmpc.qp.reduced import PROBE_PHI
 from torch_rlmpc.qp.tolerances import RANK_TOL, SCHUR_REG
+from torch_rlmpc.transforms import numpy_of
 
 try:                                    # an optional dependency: the torch loop is used without it
     from numba import njit
@@ -36,10 +39,6 @@ except ImportError:                     # pragma: no cover - exercised where num
         if args and callable(args[0]):
             return args[0]
         return lambda f: f
-
-PHI = 0.6180339887498949
-"""The probe's generator (:func:`torch_rlmpc.qp.reduced.probe`): entry i is ``frac(i PHI + 0.1) - 0.5``."""
-
 
 @njit(cache=True)
 def _cholesky(A, L, k):
@@ -234,7 +233,7 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
             # the condition estimate: max |diag S| p' S^-1 p <= |p|^2 / RANK_TOL, p the probe
             pp = 0.0
             for e in range(ke):
-                v = (e + 1) * PHI + 0.1
+                v = (e + 1) * PROBE_PHI + 0.1          # (reduced.probe's entries)
                 y[e] = v - np.floor(v) - 0.5
                 pp += y[e] * y[e]
             _forward(Ls, y, ke)
@@ -410,11 +409,11 @@ def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
     ``(u (n, n_u), sigma (n, m2), lam (n, m), residual (n,), bound (n,), solved (n,), exact (n,),
     active (n, m), iterations, slack (n, m))``, iterations the exact solves of the longest-running QP.
     Unsolved QPs have an infinite residual and bound."""
-    n, m2, nu, m = qp.n, qp.m2, qp.nu, qp.m if hasattr(qp, "m") else qp.k.m
+    act = np.array(mask, dtype=np.bool_)
+    n, m2, nu, m = qp.n, qp.m2, qp.nu, act.shape[1]
     w = np.ascontiguousarray(qp.w)
     if w.ndim == 1:
         w = w[None]
-    act = np.array(mask, dtype=np.bool_)
     u, sig, lam = np.zeros((n, nu)), np.zeros((n, m2)), np.zeros((n, m))
     res, num = np.full(n, np.inf), np.full(n, np.inf)
     solved, exact = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
@@ -431,8 +430,7 @@ class _Arrays:
     """An :class:`~torch_rlmpc.qp.condensed.MPCQP`'s arrays as numpy views (what :func:`solve_arrays` reads)."""
 
     def __init__(self, qp):
-        from torch_rlmpc.transforms import numpy_of
-        self.n, self.m2, self.nu, self.m = qp.n, qp.m2, qp.nu, qp.m
+        self.n, self.m2, self.nu = qp.n, qp.m2, qp.nu
         self.H, self.q, self.T, self.hu, self.hl = (numpy_of(t) for t in (qp.H, qp.q, qp.T, qp.hu, qp.hl))
         w = qp.w
         self.w = numpy_of(w[:1] if w.dim() == 2 and w.shape[0] > 1 and w.stride(0) == 0 else w)   # (an expanded row)
@@ -443,7 +441,5 @@ class _Arrays:
 def solve_batch(qp, mask, tol: float, c: float, max_iter: int):
     """:func:`solve_arrays` on a torch :class:`~torch_rlmpc.qp.condensed.MPCQP` (CPU, float64) and a
     ``mask (n, m)`` bool tensor: the same tuple, its arrays as tensors (their memory)."""
-    import torch
-    from torch_rlmpc.transforms import numpy_of
     out = solve_arrays(_Arrays(qp), numpy_of(mask), tol, c, max_iter)
     return tuple(torch.from_numpy(o) for o in out[:8]) + (out[8],)
