@@ -201,43 +201,41 @@ def test_kkt_residual_polish_and_canonical_duals():
     assert isinstance(fixed, QPSolution)
 
 
-@pytest.mark.parametrize("degenerate", [False, True])
-def test_the_one_qp_host_route_is_the_general_loop_bit_for_bit(monkeypatch, degenerate):
-    """One QP of a cached theta takes solve_active_host's own route (1-D arrays, floats): the same
-    HostSolution, bit for bit, as the general loop over batches, from cold, wrong and right warm starts
-    (the DAQP step included), and on the vectorised solve where no cached factorisation is taken."""
+@pytest.mark.parametrize("iters", [1, 10])
+def test_the_host_entry_solves_each_qp_as_it_does_inside_a_batch(monkeypatch, iters):
+    """The host entry's kernel works one QP at a time: one QP of a cached theta's batch gets the same
+    HostSolution, bit for bit, alone as inside the batch, from cold, wrong and right warm starts (the
+    DAQP step included); without numba the host entry declines (the torch entry solves the batch)."""
     from torch_rlmpc.qp import small
+    from torch_rlmpc.qp.small_qp import select_qp
+    from torch_rlmpc.solvers import pdas_compiled
+    from torch_rlmpc.solvers import active_set
     from torch_rlmpc.solvers.active_set import solve_active_host
 
-    class Degenerate(dict):                 # every set's factorisation "failed": the vectorised solve
-        def get(self, key, default=None):
-            return None
-
+    daqp_calls = []
+    real = active_set.daqp_active_sets_host
+    monkeypatch.setattr(active_set, "daqp_active_sets_host", lambda qp: daqp_calls.append(qp.n) or real(qp))
     be = ActiveSetBackend()
     th = scenario_theta("poor")[None]
     s = torch.cat([random_states(6, seed=4), torch.tensor([[0.0, 0.0], [4.0, -4.0], [0.0, 1.1]],
                                                            dtype=torch.float64)])
-    m = PROBLEM.rows(False).m
+    n = s.shape[0]
     g = torch.Generator().manual_seed(1)
-    for i in range(s.shape[0]):
-        for a in (None, torch.tensor([[0.4]], dtype=torch.float64)):
-            right = None
-            for warm in (None, torch.rand(1, m if a is None else PROBLEM.rows(True).m, generator=g) > 0.5, "right"):
-                if isinstance(warm, str):
-                    warm = right
-                w = None if warm is None else warm.numpy()
-                qp = small.host_qp(th, s[i:i + 1], a, PROBLEM)
-                if degenerate:
-                    monkeypatch.setattr(qp.param, "ops", Degenerate())
-                got = solve_active_host(qp, w, be.tol, be.accept_tol, be.max_iter, be.c, be.use_daqp)
-                qp = small.host_qp(th, s[i:i + 1], a, PROBLEM)
-                qp.dh = None                             # (the general loop)
-                ref = solve_active_host(qp, w, be.tol, be.accept_tol, be.max_iter, be.c, be.use_daqp)
-                assert (got is None) == (ref is None)
-                if ref is None:
-                    continue
+    args = (be.tol, be.accept_tol, iters, be.c, be.use_daqp)
+    for a in (None, torch.full((n, 1), 0.4, dtype=torch.float64)):
+        m = PROBLEM.rows(a is not None).m
+        cold = solve_active_host(small.host_qp(th, s, a, PROBLEM), None, *args)
+        assert cold is not None
+        for warm in (None, (torch.rand(n, m, generator=g) > 0.5).numpy(), cold.mask):
+            qp = small.host_qp(th, s, a, PROBLEM)
+            whole = solve_active_host(qp, warm, *args)
+            assert whole is not None
+            for i in range(n):
+                one = solve_active_host(select_qp(qp, np.array([i])), None if warm is None else warm[i:i + 1], *args)
+                assert one is not None
                 for f in ("u", "sigma", "lam", "mask", "residual", "bound", "slack"):
-                    x, y = getattr(got, f), getattr(ref, f)
+                    x, y = getattr(one, f), getattr(whole, f)[i:i + 1]
                     assert x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes(), f
-                assert (got.iterations, got.fallback) == (ref.iterations, ref.fallback)
-                right = torch.from_numpy(ref.mask)
+    assert daqp_calls or iters > 1                     # one pass from a wrong set: DAQP's sets compared too
+    monkeypatch.setattr(pdas_compiled, "AVAILABLE", False)
+    assert solve_active_host(small.host_qp(th, s, None, PROBLEM), None, *args) is None

@@ -20,7 +20,7 @@ from torch_rlmpc.problem import LinearMPCProblem
 from torch_rlmpc.qp.condensed import (MPCQP, build_qp, data_finite, inputs_of, objective_of, s_psd_matrix,
                                       slacks_of, trajectory_of)
 from torch_rlmpc.qp.masks import active_rows
-from torch_rlmpc.qp.small_kkt import HostSolution
+from torch_rlmpc.qp.status import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP
 from torch_rlmpc.result import LazyResult, MPCResult
 from torch_rlmpc.qp.tolerances import S_PSD_TOL  # noqa: F401  (functional.S_PSD_TOL, as before)
@@ -94,7 +94,7 @@ def _theta_tensors(qp: SmallQP, n: int):
 
 def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype, lam: Optional[np.ndarray] = None) -> LazyResult:
     """The :class:`~torch_rlmpc.result.LazyResult` of the host path's certified solutions (every sample
-    OK, batch n = ``qp.n``): :func:`mpc_result` for a :class:`~torch_rlmpc.qp.small_kkt.HostSolution`.
+    OK, batch n = ``qp.n``): :func:`mpc_result` for a :class:`~torch_rlmpc.qp.status.HostSolution`.
     ``lam (n, m)``: ``small.canonical_duals(qp, sol.lam)`` where the caller has them (made here if None).
 
     Value, action, inputs, status, residual, reason and the active set are made at once; the

@@ -2,10 +2,10 @@
 
 At batch 1 the torch path costs torch's per-operation overhead (some hundred small tensor
 operations), not arithmetic: a 10-input QP needs a 10 x 10 factorisation and a few matrix products.
-Here the condensed QP (:func:`torch_rlmpc.qp.condensed.condensed_data`, as for the torch path) is built in numpy, solved
-exactly on the warm-start active set (the reduced KKT system of :mod:`torch_rlmpc.qp.reduced`, the same
-equations); what does not pass gets DAQP's active set and the same exact solve (without DAQP: up to
-the backend's ``max_iter`` updates by the primal-dual active-set rule).
+Here the condensed QP (:func:`torch_rlmpc.qp.condensed.condensed_data`, as for the torch path) is built in
+numpy and handed to the backend's host entry, which solves it on the QP's arrays (the ``active``
+backend: its compiled loop from the warm-start active set, the same kernel as its torch entry's, then
+DAQP's active set for what does not pass).
 
 The path only returns results it can certify the way :func:`torch_rlmpc.qp.kkt.certify` does on its
 fast path: every sample the exact solution on a well-posed active set (the same condition estimate
@@ -21,10 +21,9 @@ J_Q is :func:`torch_rlmpc.qp.sensitivity.lagrangian_jacobian` on the host arrays
 (the Lagrangian sensitivity by the costates of the uncondensed problem) that the torch route calls
 on tensors.
 
-Modules: :mod:`torch_rlmpc.qp.small_qp` builds the numpy QPs (and caches a shared theta's),
-:mod:`torch_rlmpc.qp.small_kkt` solves them exactly on an active set and checks them; the backend's
-host entry (``backend.solve_host``: :func:`torch_rlmpc.solvers.active_set.solve_active_host`, DAQP's
-:func:`torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`) iterates those and certifies the batch
+Modules: :mod:`torch_rlmpc.qp.small_qp` builds the numpy QPs (and caches a shared theta's); the
+backend's host entry (``backend.solve_host``: :func:`torch_rlmpc.solvers.active_set.solve_active_host`,
+DAQP's through it) solves them, certifies the batch (:class:`~torch_rlmpc.qp.status.HostSolution`)
 or declines it; this module decides the path, converts the inputs, calls the backend
 (:func:`solve_host`); :func:`torch_rlmpc.solve.solve_small` and
 :func:`torch_rlmpc.jacobians.value_jacobian_small` return the results. The arithmetic shared with the
@@ -45,8 +44,7 @@ from torch import Tensor
 
 from torch_rlmpc.qp.masks import canonical_lam
 from torch_rlmpc.problem import LinearMPCProblem
-from torch_rlmpc.qp.small_kkt import HostSolution
-from torch_rlmpc.qp.status import QPSolution
+from torch_rlmpc.qp.status import HostSolution, QPSolution
 from torch_rlmpc.qp.small_qp import Decline, SmallQP, build, build_shared, check_data, rany, rsum, shared_param
 from torch_rlmpc.qp.tolerances import BOUND_TOL
 from torch_rlmpc.transforms import numpy_of, transform_active

@@ -25,6 +25,12 @@ rsum, rall, rany, rmax, rmin = (np.add.reduce, np.logical_and.reduce, np.logical
                                 np.minimum.reduce)
 
 
+def all_true(b: np.ndarray) -> bool:
+    """``b.all()`` for a (n,) bool array: one QP's element, else the reduction ``b.all()`` calls (not its
+    two Python frames)."""
+    return bool(b[0]) if b.shape[0] == 1 else bool(rall(b))
+
+
 def _lapack_gufuncs():
     """``(lu_solve, cholesky)``: :func:`numpy.linalg.solve` and :func:`numpy.linalg.cholesky` for float64
     stacks ``a (..., k, k)`` and ``b (..., k, r)`` of a's rank, by the LAPACK gufuncs they call, with the
@@ -119,10 +125,8 @@ class SmallQP:
     action: Optional[np.ndarray]
     param: Optional["Param"] = None   # the shared theta's cache, when built from it
     # a single QP's dense linear term and right-hand side, ``(n_u + m2 + m,)``: ``[q, w, hu, hl, hconst]``
-    # (the dense residual's ``[qd, h]``; :func:`one_rhs`), and ``1 + max|qd| + max|h|`` (its scale's
-    # fixed part), made once per QP rather than at every exact solve and residual
+    # (DAQP's ``[qd, h]`` and the canonical duals' constant rows; :func:`one_rhs`), made once per QP
     dh: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
-    scale0: Optional[float] = field(default=None, repr=False, compare=False)
     n: int = field(init=False, repr=False, compare=False)   # the batch, q.shape[0]
 
     def __post_init__(self):
@@ -210,10 +214,6 @@ PARAM_CACHE = 8
 """Parameter sets whose QP data are kept per problem and QP kind (the policy and update solves of a run share one)."""
 
 
-MASK_CACHE = 512
-"""Active sets whose factorised reduced KKT system is kept per parameter set."""
-
-
 @dataclass
 class Param:
     """The QP data of one theta that do not depend on the state (and action), and affine maps
@@ -228,11 +228,9 @@ class Param:
     Kq: np.ndarray          # (ne, ne)
     kl: np.ndarray          # (ne,)
     declined: bool          # the data checks failed (the torch path owns this theta)
-    ops: dict               # active set (bytes) -> _Operator
     daqp: Optional[tuple] = None   # DAQP's form of the theta part (see _daqp_dense)
     tensors: Optional[tuple] = None   # H, T, Tfull as tensors (see _theta_tensors)
-    norm: dict = field(default_factory=dict)   # normalised warm starts of single QPs: (mask, its bytes)
-    dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)) for the single-QP residual
+    dense: Optional[tuple] = None   # (Hd (nz, nz), Gd (m, nz)): DAQP's form and its G z
     cr: Optional[np.ndarray] = None   # indices of the constant state rows
     cr_h: Optional[np.ndarray] = None   # ... of their hu, then hl, entries in a single QP's ``dh``
     c0: Optional[np.ndarray] = None     # (1, (N+1) nx) qp0.c, flat
@@ -268,7 +266,7 @@ def shared_param(theta1: np.ndarray, pb: LinearMPCProblem, fixed: bool) -> Param
     cr = qb.const_rows[0].nonzero()[0]      # np.flatnonzero of the 1-D row mask, in one call
     nz = k.n_u + k.m2
     p = Param(cr=cr, cr_h=np.concatenate([nz + cr, nz + k.m2 + cr]), c0=flat_c[:1], qp0=qp0, Ce=Ce, Qe=qb.q[1:] - qb.q[:1], Hue=qb.hu[1:] - qb.hu[:1], Hle=qb.hl[1:] - qb.hl[:1],
-               Kq=Kq, kl=c1 - Kq.diagonal(), declined=False, ops={})
+               Kq=Kq, kl=c1 - Kq.diagonal(), declined=False)
     try:
         check_data(qp0)
     except Decline:
@@ -289,7 +287,7 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
                  c=(p.c0 + e @ p.Ce).reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull,
                  const_rows=q0.const_rows, k=q0.k, theta=q0.theta, action=action, param=p)
     if n == 1:
-        one_rhs(qp)                 # (read by every exact solve and residual of the one QP)
+        one_rhs(qp)                 # (read by DAQP and the canonical duals of the one QP)
     return qp
 
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Dict, List, Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -148,6 +149,33 @@ class QPSolution:
         d = dict(self.__dict__)
         d.update(changes)
         return QPSolution(**d)
+
+
+@dataclass
+class HostSolution:
+    """What a backend's small-batch host entry returns: certified exact solutions of every QP of a
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP` batch of n (the host form of :class:`QPSolution`, every
+    sample OK; numpy arrays).
+
+    Attributes:
+        u: ``(n, n_u)`` free inputs; sigma: ``(n, m2)`` slacks; lam: ``(n, m)`` duals (not yet canonical).
+        mask: ``(n, m)`` bool, the active set each solution is exact on.
+        residual: ``(n,)`` relative KKT residual; bound: ``(n,)`` its numerator (largest absolute violation).
+        iterations: exact solves of the longest-running sample.
+        slack: ``(n, m)`` ``h - G z`` at the solution.
+        fallback: whether the backend reports a ``fallback (n,)`` mask (all False here), as its torch
+            entry's :class:`QPSolution` does.
+    """
+
+    u: np.ndarray
+    sigma: np.ndarray
+    lam: np.ndarray
+    mask: np.ndarray
+    residual: np.ndarray
+    bound: np.ndarray
+    iterations: int
+    slack: np.ndarray
+    fallback: bool = False
 
 
 def status_of(residual: Tensor, accept_tol: float, failed: Optional[Tensor] = None) -> Tensor:

@@ -22,22 +22,19 @@ iterations. Cold, it starts from the unconstrained solution and typically needs 
 Two entries, one method: :func:`solve_active` takes a batch of torch QPs
 (:class:`~torch_rlmpc.qp.condensed.MPCQP`), :func:`solve_active_host` the small path's numpy QPs
 (:class:`~torch_rlmpc.qp.small_qp.SmallQP`, :mod:`torch_rlmpc.qp.small`) and either certifies every QP
-of the batch or declines it (None: the torch entry then solves it). They share the active-set rule
-(:func:`~torch_rlmpc.qp.masks.pdas_mask`), the normalisation of a set
-(:func:`~torch_rlmpc.qp.masks.normalise`), the reduced system (:func:`~torch_rlmpc.qp.reduced.system_parts`)
-and the residual (:func:`~torch_rlmpc.qp.residuals.relative_parts`), each written once over an array
-namespace. Not shared yet: the loops' bookkeeping (the torch entry scatters into preallocated
-tensors and hands stragglers on to the interior point; the host entry collects pieces and declines),
-the factorisation (torch's batched solve against numpy's, plus the host's cached Cholesky factors of
-one theta's QP) and the host's one-QP route (:func:`_solve_one`: 1-D arrays, the residual on the
-dense form).
+of the batch or declines it (None: the torch entry then solves it). On the CPU both run the same
+compiled loop (:mod:`torch_rlmpc.solvers.pdas_compiled`, one QP at a time in machine code) on the
+QP's arrays, and hand what it leaves to DAQP's active set and one more pass of the loop; the torch
+entry then goes on to the interior point, the host entry declines. The torch entry's batched torch
+iterations (:func:`_iterate`: the active-set rule :func:`~torch_rlmpc.qp.masks.pdas_mask`, the
+normalisation :func:`~torch_rlmpc.qp.masks.normalise`, the reduced system
+:func:`~torch_rlmpc.qp.reduced.system_parts`, the residual :func:`~torch_rlmpc.qp.residuals.relative_parts`)
+remain for tensors on other devices, float32, the backend's ``compiled=False`` and an install
+without numba (where the host entry declines every batch).
 
-On the CPU, :func:`solve_active`'s iterations (and the exact solve on DAQP's sets) run compiled
-(:mod:`torch_rlmpc.solvers.pdas_compiled`, the backend's ``compiled`` setting): the same steps, one QP
-at a time in machine code. It restates the rule, the normalisation, the reduced system and the
-residual as loops (numba compiles loops over arrays, not this module's array-namespace code);
-tests/test_compiled_loop.py holds it to the torch forms iteration by iteration. The batched torch
-iterations (:func:`_iterate`) remain for tensors on other devices.
+The compiled loop restates the rule, the normalisation, the reduced system and the residual as
+loops (numba compiles loops over arrays, not the array-namespace code of qp/);
+tests/test_compiled_loop.py holds it to the torch forms iteration by iteration.
 """
 from __future__ import annotations
 
@@ -48,14 +45,13 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.solvers import pdas_compiled
-from torch_rlmpc.solvers.daqp_backend import daqp_active_set_host, daqp_active_sets, daqp_active_sets_host
+from torch_rlmpc.solvers.daqp_backend import daqp_active_sets, daqp_active_sets_host
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
                                 solve_reduced, status_of)
 from torch_rlmpc.qp.condensed import MPCQP
-from torch_rlmpc.qp import small_kkt as host
-from torch_rlmpc.qp.small_kkt import HostSolution
-from torch_rlmpc.qp.small_qp import SmallQP, rany, select_qp
+from torch_rlmpc.qp.status import HostSolution
+from torch_rlmpc.qp.small_qp import SmallQP, all_true, select_qp
 from torch_rlmpc.qp.tolerances import fast_accepts
 from torch_rlmpc.validation import check_warm_start
 from torch_rlmpc.qp.xp import no_grad
@@ -176,135 +172,40 @@ def _iterate(qp: MPCQP, mask: Tensor, tol: float, max_iter: int, c: float):
     return u, sigma, lam, residual, bound, solved, exact, solved_on, iters
 
 
-SMALL_TRIES = 1
-"""Exact solves (the warm start, then primal-dual active-set updates) before a QP of the small path
-goes to DAQP (measured: see the docs/speed.md)."""
-
-
 def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int,
-                      c: float, use_daqp: bool, fallback: bool = True, compiled: bool = False,
-                      compiled_max_iter: int = 10) -> Optional[HostSolution]:
+                      c: float, use_daqp: bool, fallback: bool = True) -> Optional[HostSolution]:
     """The small-batch host entry: certified exact solutions of every QP of the batch, or None.
 
-    Tries the warm start ``(n, m)`` bool (None: the unconstrained solution), then DAQP's active set
-    (without DAQP: up to ``max_iter`` primal-dual active-set updates). One QP of a cached theta takes
-    the same steps on the factorisations cached per active set
-    (:func:`~torch_rlmpc.qp.small_kkt.solve_on`) and the dense residual. None (the batch declined:
-    the torch entry solves it) where a QP does not pass at ``tol`` or its largest violation exceeds
-    ``FAST_ACCEPT * accept_tol`` (:func:`~torch_rlmpc.qp.tolerances.fast_accepts`). ``fallback``: the solution reports a ``fallback (n,)`` mask, as
-    :func:`solve_active`'s does. ``compiled`` (numba installed): the compiled loop's
-    ``compiled_max_iter`` iterations first, then DAQP's sets (:func:`_solve_host_compiled`)."""
-    if compiled and pdas_compiled.AVAILABLE:
-        return _solve_host_compiled(qp, warm_start, tol, accept_tol, compiled_max_iter, c, use_daqp, fallback)
-    n = qp.n
-    tries = int(max_iter)
-    if use_daqp and tries > SMALL_TRIES:
-        tries = SMALL_TRIES
-    if n == 1 and tries <= 1 and use_daqp and qp.param is not None and qp.dh is not None:
-        return _solve_one(qp, warm_start, tol, accept_tol, fallback)
-    mask = host.normalise(qp, np.zeros((n, qp.k.m), dtype=bool) if warm_start is None else warm_start)
-    pieces = []                     # (indices into the batch or None for all of it, the parts solved there)
-    idx = None
-    sub = qp
-    iters = 0
-    # the path taken depends on the inputs only, never on what the caches hold: a resumed run
-    # repeats its solves bit for bit (a skip of warm starts "from another theta", keyed on the
-    # solves seen before, was measured 9% faster in learning and removed for this reason)
-    for it in range(tries if tries > 1 else 1):
-        iters = it + 1
-        u, s, lam, well = host.solve_on(sub, mask)
-        res, num, slack = host.residual(sub, u, s, lam)
-        passed = well & (res <= tol)
-        if host.all_true(passed):
-            pieces.append((idx, (u, s, lam, mask, res, num, slack)))
-            sub = None
-            break
-        if passed.shape[0] > 1 and rany(passed):      # (one QP that did not pass: none did)
-            go = ~passed
-            at = np.arange(n) if idx is None else idx
-            pieces.append((at[passed], [p[passed] for p in (u, s, lam, mask, res, num, slack)]))
-            sub, u, s, lam, slack, idx, mask = select_qp(sub, go), u[go], s[go], lam[go], slack[go], at[go], mask[go]
-        if it + 1 < tries:
-            mask = pdas_mask(sub, u, s, lam, c, slack)
-    if sub is not None:
-        if not use_daqp:
-            return None
-        guess, found = daqp_active_sets_host(sub)
-        if not host.all_true(found):
-            return None
-        guess = host.normalise(sub, guess)
-        u, s, lam, well = host.solve_on(sub, guess)
-        res, num, slack = host.residual(sub, u, s, lam)
-        if not host.all_true(well & (res <= tol)):
-            return None
-        pieces.append((idx, (u, s, lam, guess, res, num, slack)))
-    u, s, lam, mask, res, num, slack = _gathered(pieces, n)
-    if not host.all_true(fast_accepts(num, accept_tol)):
-        return None                # the scaled check decides this one (torch path)
-    return HostSolution(u=u, sigma=s, lam=lam, mask=mask, residual=res, bound=num, iterations=iters, slack=slack,
-                        fallback=fallback)
-
-
-def _solve_host_compiled(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float,
-                         max_iter: int, c: float, use_daqp: bool, fallback: bool) -> Optional[HostSolution]:
-    """:func:`solve_active_host` by the compiled loop: ``max_iter`` iterations from the warm start,
-    DAQP's set and one exact pass for the QPs that did not pass exactly, None where any QP still
-    does not (or its largest violation exceeds ``FAST_ACCEPT * accept_tol``)."""
+    The compiled loop (:func:`~torch_rlmpc.solvers.pdas_compiled.solve_arrays`, the torch entry's
+    kernel) runs ``max_iter`` exact solves from the warm start ``(n, m)`` bool (None: the
+    unconstrained solution); a QP that did not pass exactly gets DAQP's active set
+    (:func:`~torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`) and one more pass on it. None
+    (the batch declined: the torch entry solves it) where numba is not installed, where a QP still
+    does not pass at ``tol`` on a well-posed set, or where its largest violation exceeds
+    ``FAST_ACCEPT * accept_tol`` (:func:`~torch_rlmpc.qp.tolerances.fast_accepts`). ``fallback``: the
+    solution reports a ``fallback (n,)`` mask, as :func:`solve_active`'s does."""
+    if not pdas_compiled.AVAILABLE:
+        return None
     n, m = qp.n, qp.k.m
     out = pdas_compiled.solve_arrays(qp, np.zeros((n, m), dtype=bool) if warm_start is None else warm_start,
                                      tol, c, max_iter)
     u, s, lam, res, num, solved, exact, act, iters, slack = out
     ok = solved & exact
-    if not host.all_true(ok):
+    if not all_true(ok):
         if not use_daqp:
             return None
         j = np.flatnonzero(~ok)
         sub = qp if n == 1 else select_qp(qp, j)
         guess, found = daqp_active_sets_host(sub)
-        if not host.all_true(found):
+        if not all_true(found):
             return None
         part = pdas_compiled.solve_arrays(sub, guess, tol, c, 1)
-        if not host.all_true(part[5] & part[6]):
+        if not all_true(part[5] & part[6]):
             return None
         for full, p in zip((u, s, lam, res, num, act, slack), (part[0], part[1], part[2], part[3], part[4], part[7],
                                                                part[9])):
             full[j] = p
-    if not host.all_true(fast_accepts(num, accept_tol)):
+    if not all_true(fast_accepts(num, accept_tol)):
         return None                # the scaled check decides this one (torch path)
     return HostSolution(u=u, sigma=s, lam=lam, mask=act, residual=res, bound=num, iterations=iters, slack=slack,
                         fallback=fallback)
-
-
-def _solve_one(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float,
-               fallback: bool) -> Optional[HostSolution]:
-    """:func:`solve_active_host` of one QP of a cached theta with DAQP and one try: the same steps (the
-    warm start ``(1, m)`` or None, then DAQP's set) on 1-D arrays and floats
-    (:func:`~torch_rlmpc.qp.small_kkt.solve_one`, :func:`~torch_rlmpc.qp.small_kkt.residual_one`)."""
-    mask, key = host.normalise_one(qp, np.zeros((1, qp.k.m), dtype=bool) if warm_start is None else warm_start)
-    z, lam, well = host.solve_one(qp, mask[0], key)
-    res, num, slack = host.residual_one(qp, z, lam)
-    if not (well and res <= tol):
-        guess = daqp_active_set_host(qp)
-        if guess is None:
-            return None
-        mask, key = host.normalise_one(qp, guess[None])
-        z, lam, well = host.solve_one(qp, mask[0], key)
-        res, num, slack = host.residual_one(qp, z, lam)
-        if not (well and res <= tol):
-            return None
-    if not fast_accepts(num, accept_tol):
-        return None                # the scaled check decides this one (torch path)
-    n_u = qp.k.n_u
-    return HostSolution(u=z[:n_u][None], sigma=z[n_u:][None], lam=lam[None], mask=mask, residual=np.array([res]),
-                        bound=np.array([num]), iterations=1, slack=slack[None], fallback=fallback)
-
-
-def _gathered(pieces, n: int):
-    """The parts of the pieces ``(indices or None, parts)`` placed in batch order: arrays ``(n, ...)``."""
-    if len(pieces) == 1 and pieces[0][0] is None:
-        return pieces[0][1]         # one piece covering the batch in order (always for one QP)
-    out = [np.empty((n,) + p.shape[1:], dtype=p.dtype) for p in pieces[0][1]]
-    for at, parts in pieces:
-        for o, p in zip(out, parts):
-            o[at] = p
-    return out

@@ -7,7 +7,7 @@ A backend is a dataclass that owns its settings and declares what it can do:
 - ``small_batch``: a small batch that needs no autograd may be solved on the host path instead
   (:mod:`torch_rlmpc.qp.small`: numpy and DAQP, the same results), through the backend's host entry
   ``solve_host(qp, warm_start)`` (a numpy :class:`~torch_rlmpc.qp.small_qp.SmallQP` in, a
-  :class:`~torch_rlmpc.qp.small_kkt.HostSolution` or None out); a backend without one (``solve_host``
+  :class:`~torch_rlmpc.qp.status.HostSolution` or None out); a backend without one (``solve_host``
   None, as for any class that defines its own ``_solve`` and no ``solve_host``) is solved by ``solve``;
 - ``dense_qps(problem, n)``: how many QPs of a batch it holds in dense form at once (the memory
   gate, :func:`torch_rlmpc.validation.check_solve_memory`, counts them).
@@ -46,7 +46,7 @@ from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify,
                                 hessian_reason, normalise, polish, relative_residual, solve_reduced, status_of)
 from torch_rlmpc.qp.condensed import MPCQP
-from torch_rlmpc.qp.small_kkt import HostSolution
+from torch_rlmpc.qp.status import HostSolution
 from torch_rlmpc.qp.small_qp import SmallQP
 from torch_rlmpc.qp.xp import no_grad
 
@@ -119,7 +119,7 @@ class Backend:
     solve_host: ClassVar[Optional[Callable]] = None
     """The small-batch host entry, a method ``solve_host(qp, warm_start=None)``: certified solutions of
     every QP of a numpy :class:`~torch_rlmpc.qp.small_qp.SmallQP` batch (a
-    :class:`~torch_rlmpc.qp.small_kkt.HostSolution`), or None to leave the batch to :meth:`solve`.
+    :class:`~torch_rlmpc.qp.status.HostSolution`), or None to leave the batch to :meth:`solve`.
     None here: no host entry (a class that defines ``_solve`` and not ``solve_host`` gets None too,
     so that an inherited host entry never stands in for a new algorithm)."""
 
@@ -220,10 +220,14 @@ class ActiveSetBackend(Backend):
                             warm_start, self.compiled, self.compiled_max_iter)
 
     def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
-        """The same method on the host (:func:`~torch_rlmpc.solvers.active_set.solve_active_host`):
-        ``warm_start`` an ``(n, m)`` bool numpy array or None; None where the batch is declined."""
-        return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp,
-                                 compiled=self.compiled, compiled_max_iter=self.compiled_max_iter)
+        """The same method on the host (:func:`~torch_rlmpc.solvers.active_set.solve_active_host`: the
+        compiled loop's ``compiled_max_iter`` iterations, then DAQP's sets): ``warm_start`` an ``(n, m)``
+        bool numpy array or None; None where the batch is declined (always with ``compiled=False``:
+        the torch loop then solves it)."""
+        if not self.compiled:
+            return None
+        return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.compiled_max_iter, self.c,
+                                 self.use_daqp)
 
 
 @dataclass
@@ -262,10 +266,10 @@ class DAQPBackend(Backend):
 
     def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
         """DAQP's active sets on the host (:func:`~torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`),
-        through the active-set method's host loop with no warm start and no active-set update: the
-        unconstrained solution is checked first (it passes where no row is active), DAQP's set solves
-        the rest. None where the batch is declined."""
-        return solve_active_host(qp, None, self.tol, self.accept_tol, 0, 1.0, True, fallback=False)
+        through the active-set method's host entry with no warm start and one pass: the unconstrained
+        solution is checked first (it passes where no row is active), DAQP's set solves the rest. None
+        where the batch is declined."""
+        return solve_active_host(qp, None, self.tol, self.accept_tol, 1, 1.0, True, fallback=False)
 
 
 @dataclass
