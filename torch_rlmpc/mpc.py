@@ -39,6 +39,14 @@ def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
     return x.to(dtype=dtype, device=device)
 
 
+def _all_finite(x: Tensor) -> bool:
+    """Whether every entry of ``x`` is finite: on its numpy view where it has one (a CPU tensor that
+    needs no grad: two numpy calls, against three torch operations at a batch-1 solve's scale)."""
+    if x.device.type == "cpu" and not x.requires_grad and not x.is_conj():
+        return bool(np.logical_and.reduce(np.isfinite(x.numpy()), None))
+    return bool(x.isfinite().all())
+
+
 def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
     x = real_tensor(name, x, f"an array of numbers of shape {shape}")
     if tuple(x.shape) != tuple(shape):
@@ -56,7 +64,7 @@ def _check_batch(name: str, x, width: int, dtype, device, transformed: bool = Tr
     returned as it is after one finiteness test (what the checks below return for it: ``x.to`` is
     ``x``); the checks below judge everything else."""
     if (not transformed and isinstance(x, Tensor) and x.dtype == dtype and x.device == device and x.ndim == 2
-            and x.shape[1] == width and x.shape[0] >= 1 and bool(x.isfinite().all())):
+            and x.shape[1] == width and x.shape[0] >= 1 and _all_finite(x)):
         return x
     x = real_tensor(name, x, f"a tensor of shape (B, {width})")      # floating point by the number rule
     if x.dim() != 2 or x.shape[1] != width or x.shape[0] < 1:

@@ -321,20 +321,30 @@ def _residual(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, u, sig, lam, m2
 
 
 @njit(cache=True)
-def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, max_iter,
-               u, sig, lam, res, num, solved, exact, iters, slk):
+def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, max_iter):
     """The active-set loop over a batch of n QPs (:class:`~torch_rlmpc.qp.condensed.MPCQP`'s arrays:
     ``H (n or 1, nu, nu)``, ``q (n, nu)``, ``w (n or 1, m2)``, ``T (n or 1, m2, nu)``, ``hu``, ``hl (n, m2)``,
     ``ub``, ``lb (nu,)``, ``valid (m,)``), from the warm starts ``mask (n, m)`` (edited in place: on
     return each solved QP's active set).
 
-    Fills, per QP, the solution ``u``, ``sig``, ``lam``, its residual ``res`` and numerator ``num``,
-    its slacks ``slk (n, m)`` (``h - G z``, 0 on absent rows), ``solved`` (it passed), ``exact``
-    (well-posed) and ``iters`` (exact solves made). A QP whose
-    reduced system does not factor stops there unsolved, as in the torch loop."""
+    Returns, per QP, the solution ``u (n, nu)``, ``sig (n, m2)``, ``lam (n, m)``, its residual ``res (n,)``
+    and numerator ``num (n,)`` (inf where unsolved), ``solved (n,)`` (it passed), ``exact (n,)``
+    (well-posed), its slacks ``slk (n, m)`` (``h - G z``, 0 on absent rows) and the exact solves of the
+    longest-running QP. A QP whose reduced system does not factor stops there unsolved, as in the
+    torch loop. (The outputs are made here: a call from Python then costs one dispatch, not the
+    allocations as well.)"""
     n, m2, nu = q.shape[0], T.shape[1], T.shape[2]
     m = 3 * m2 + 2 * nu
     K = m2 + nu
+    u = np.zeros((n, nu))
+    sig = np.zeros((n, m2))
+    lam = np.zeros((n, m))
+    res = np.full(n, np.inf)
+    num = np.full(n, np.inf)
+    solved = np.zeros(n, dtype=np.bool_)
+    exact = np.zeros(n, dtype=np.bool_)
+    slk = np.zeros((n, m))
+    most = 0
     work = (np.empty((nu, nu)), np.empty((nu, nu)), np.empty((K, nu)), np.empty((nu, K)), np.empty((K, K)),
             np.empty((K, K)), np.empty(m2), np.empty(m2), np.empty(m2), np.empty(K), np.empty(nu), np.empty(K),
             np.empty(max(nu, K)))
@@ -397,9 +407,10 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
                     score[p] = lam[i, p] - c * slack[p]
                     trial[p] = score[p] > 0.0
                 _normalise(trial, score, True, up_ok, lo_ok, const, cup, clo, m2, nu)
-        iters[i] = it
+        most = max(most, it)
         for p in range(m):
             mask[i, p] = trial[p]
+    return u, sig, lam, res, num, solved, exact, slk, most
 
 
 def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
@@ -410,20 +421,14 @@ def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
     active (n, m), iterations, slack (n, m))``, iterations the exact solves of the longest-running QP.
     Unsolved QPs have an infinite residual and bound."""
     act = np.array(mask, dtype=np.bool_)
-    n, m2, nu, m = qp.n, qp.m2, qp.nu, act.shape[1]
-    w = np.ascontiguousarray(qp.w)
+    w = qp.w
     if w.ndim == 1:
         w = w[None]
-    u, sig, lam = np.zeros((n, nu)), np.zeros((n, m2)), np.zeros((n, m))
-    res, num = np.full(n, np.inf), np.full(n, np.inf)
-    solved, exact = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
-    iters = np.zeros(n, dtype=np.int64)
-    slk = np.zeros((n, m))
     a = np.ascontiguousarray
-    pdas_batch(a(qp.H), a(qp.q), w, float(qp.rho), a(qp.T), a(qp.hu), a(qp.hl), a(qp.ub), a(qp.lb),
-               a(qp.valid), bool(qp.all_valid), act, float(tol), float(c), int(max_iter),
-               u, sig, lam, res, num, solved, exact, iters, slk)
-    return u, sig, lam, res, num, solved, exact, act, (int(iters.max()) if n else 0), slk
+    u, sig, lam, res, num, solved, exact, slk, iters = pdas_batch(
+        a(qp.H), a(qp.q), a(w), float(qp.rho), a(qp.T), a(qp.hu), a(qp.hl), a(qp.ub), a(qp.lb), a(qp.valid),
+        bool(qp.all_valid), act, float(tol), float(c), int(max_iter))
+    return u, sig, lam, res, num, solved, exact, act, iters, slk
 
 
 class _Arrays:
