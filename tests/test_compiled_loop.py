@@ -13,6 +13,7 @@ from torch_rlmpc.cases import pointmass
 from torch_rlmpc.qp.condensed import build_qp
 from torch_rlmpc.qp.kkt import active_mask, normalise, pdas_mask, relative_parts, solve_reduced
 from torch_rlmpc.solvers import active_set, pdas_compiled
+from torch_rlmpc.solvers.arrays import QPArrays
 from torch_rlmpc.solvers.registry import solve
 
 pytestmark = pytest.mark.skipif(not pdas_compiled.AVAILABLE, reason="numba is not installed")
@@ -237,7 +238,7 @@ def test_a_shared_theta_reads_its_one_copy():
         rho, all_valid = qp.rho, qp.all_valid
     assert torch.equal(qp.H, qp.H[:1].expand_as(qp.H))         # (perturbed_theta: one theta for all)
     a = pdas_compiled.solve_arrays(Shared, warm, 1e-12, 1.0, 10)
-    b = pdas_compiled.solve_arrays(pdas_compiled._Arrays(qp), warm, 1e-12, 1.0, 10)
+    b = pdas_compiled.solve_arrays(QPArrays(qp), warm, 1e-12, 1.0, 10)
     assert a[8] == b[8] and a[5].any()
     for x, y in zip(a[:8] + a[9:], b[:8] + b[9:]):
         assert np.array_equal(x, y)

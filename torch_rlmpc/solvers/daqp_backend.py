@@ -1,14 +1,13 @@
-"""DAQP (a compiled dual active-set solver made for embedded MPC) on the dense form, one QP at a time.
+"""DAQP (a compiled dual active-set solver made for embedded MPC), one QP at a time: one formulation.
 
 Only the active set is taken from DAQP: its solutions are accurate to about 1e-8, and the exact
-solve on its active set (:func:`torch_rlmpc.qp.kkt.solve_on_active_set`) gives values and duals to
-rounding. Used by the ``"daqp"`` backend and by the ``"active"`` backend for its stragglers, on both
-entries: :func:`daqp_active_sets` for a torch :class:`~torch_rlmpc.qp.condensed.MPCQP` (every row a
-general row of DAQP's), :func:`daqp_active_sets_host` for the small path's numpy
-:class:`~torch_rlmpc.qp.small_qp.SmallQP` (input bounds and slack nonnegativity as DAQP's simple
-bounds, the theta part cached per theta). The two formulations are not one yet: the torch entry's
-dense form holds the bound rows as general rows, and DAQP's active sets (hence the iterates of
-degenerate QPs) differ between them; both end in the same exact solve and the same check.
+solve on its active set gives values and duals to rounding. Used by the ``"daqp"`` backend and by
+the ``"active"`` backend for its stragglers, on both entries, in one formulation: per QP, the
+variables ``z = [u, sigma]`` with the input bounds and the slacks' nonnegativity as DAQP's simple
+bounds and the present state rows as its general rows (:func:`daqp_active_set_host`). The host
+entry passes the small path's :class:`~torch_rlmpc.qp.small_qp.SmallQP` (with a shared theta's
+dense form cached), the torch entry (:func:`daqp_active_sets`) the numpy views of its
+:class:`~torch_rlmpc.qp.condensed.MPCQP` (:class:`~torch_rlmpc.solvers.arrays.QPArrays`).
 """
 from __future__ import annotations
 
@@ -18,76 +17,54 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torch_rlmpc.qp.kkt import active_mask
-from torch_rlmpc.qp.condensed import MPCQP, dense_form, rows_times
+from torch_rlmpc.qp.condensed import MPCQP, dense_form, rows_rhs, rows_times
 from torch_rlmpc.qp.masks import active_rows
-from torch_rlmpc.qp.small_qp import Consts, SmallQP, dense_of
+from torch_rlmpc.qp.small_qp import dense_of
 from torch_rlmpc.qp.tolerances import DAQP_INF
-from torch_rlmpc.transforms import numpy_of
-from torch_rlmpc.validation import dense_chunk, dense_qp_bytes
+from torch_rlmpc.solvers.arrays import QPArrays
 
 
 def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
-    """Active sets found by DAQP, one QP at a time: ``(mask (n, m) bool, found (n,) bool)``.
-
-    The dense form is made for a chunk of QPs at a time (:func:`~torch_rlmpc.validation.dense_chunk`):
-    it is ``3 N nb`` rows by ``N nb`` columns per QP, and the whole batch's could exceed the memory
-    the solve was estimated to need."""
-    import daqp
-    n = qp.n
-    z = np.zeros((n, qp.nz))
-    found = np.zeros(n, dtype=bool)
-    lam_full = torch.zeros(n, qp.m, dtype=qp.H.dtype, device=qp.H.device)
-    step = dense_chunk(n, dense_qp_bytes(qp.nz, qp.m))
-    for start in range(0, n, step):              # the dense form of a chunk at a time (its memory is bounded)
-        chunk = qp.select(slice(start, min(n, start + step)))
-        Hd, qd, Gd, hd = (numpy_of(t) for t in chunk.dense())     # (also under torch.func.grad)
-        lower = np.full(hd.shape[1], -DAQP_INF)
-        lam = np.zeros(hd.shape)
-        for c in range(chunk.n):
-            x, _, exitflag, info = daqp.solve(Hd[c], qd[c], Gd[c], hd[c], lower)
-            if exitflag >= 1 and x is not None:
-                i = start + c
-                z[i], lam[c], found[i] = x, np.maximum(np.asarray(info["lam"]), 0.0), True
-        del Hd, Gd
-        lam_full[start:start + chunk.n] = chunk.full_duals(torch.as_tensor(lam, dtype=qp.H.dtype, device=qp.H.device))
-    dev, dt = qp.H.device, qp.H.dtype
-    uu, ss = qp.split(torch.as_tensor(z, dtype=dt, device=dev))
-    mask = active_mask(qp, uu, ss, lam_full)
-    return mask, torch.as_tensor(found, device=dev)
+    """Active sets found by DAQP for a torch QP, one QP at a time (:func:`daqp_active_sets_host` on
+    its :class:`~torch_rlmpc.solvers.arrays.QPArrays`): ``(mask (n, m) bool, found (n,) bool)`` on
+    the QP's device."""
+    mask, found = daqp_active_sets_host(QPArrays(qp))
+    dev = qp.H.device
+    return torch.from_numpy(mask).to(dev), torch.from_numpy(found).to(dev)
 
 
-def _daqp_dense(qp: SmallQP, i: int):
+def _daqp_dense(qp, i: int, rows):
     """DAQP's form of QP ``i``'s theta part: ``(Hd (nz, nz), Ad (k, nz), lower (nz + k,))``, nz = n_u + m2
-    and k the present state rows (cached on a shared theta's
-    :class:`~torch_rlmpc.qp.small_qp.Param`):
-    :func:`~torch_rlmpc.qp.condensed.dense_form`'s Hessian and state rows.
+    and k the present state rows (cached on a shared theta's :class:`~torch_rlmpc.qp.small_qp.Param`):
+    :func:`~torch_rlmpc.qp.condensed.dense_form`'s Hessian and state rows. ``qp``: a
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP` or :class:`~torch_rlmpc.solvers.arrays.QPArrays`.
 
     The slacks' nonnegativity and the input bounds are DAQP's simple bounds; the state rows its
     general rows (absent ones left out)."""
-    if qp.param is not None and qp.param.daqp is not None:
-        return qp.param.daqp
-    k = qp.k
-    m2 = k.m2
-    vu, vl = k.has_up, k.has_lo
-    if qp.param is not None:
-        Hd, Gd = dense_of(qp.param)         # the cached dense form (its zeroed absent rows are not taken)
+    p = qp.param
+    if p is not None and p.daqp is not None:
+        return p.daqp
+    m2 = qp.m2
+    if p is not None:
+        Hd, Gd = dense_of(p)                # the cached dense form (its zeroed absent rows are not taken)
     else:
         pi = 0 if qp.H.shape[0] == 1 else i
-        Hd, Gd = dense_form(qp.H[pi:pi + 1], qp.T[pi:pi + 1], k.rho)
+        Hd, Gd = dense_form(qp.H[pi:pi + 1], qp.T[pi:pi + 1], qp.rho)
         Hd, Gd = Hd[0], Gd[0]
-    Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][vu], Gd[m2:2 * m2][vl]], 0))
-    out = (Hd, Ad, _daqp_rows(k)[3])
-    if qp.param is not None:
-        qp.param.daqp = out
+    Ad = np.ascontiguousarray(np.concatenate([Gd[:m2][qp.has_up], Gd[m2:2 * m2][qp.has_lo]], 0))
+    out = (Hd, Ad, rows[3])
+    if p is not None:
+        p.daqp = out
     return out
 
 
-def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
-    """DAQP's active sets, one QP at a time (:func:`daqp_active_set_host`): ``(mask (n, m), found (n,))``."""
-    mask = np.zeros((qp.n, qp.k.m), dtype=bool)
+def daqp_active_sets_host(qp) -> Tuple[np.ndarray, np.ndarray]:
+    """DAQP's active sets, one QP at a time (:func:`daqp_active_set_host`): ``(mask (n, m), found (n,))``.
+    ``qp``: a :class:`~torch_rlmpc.qp.small_qp.SmallQP` or :class:`~torch_rlmpc.solvers.arrays.QPArrays`."""
+    m = qp.valid.shape[0]
+    mask = np.zeros((qp.n, m), dtype=bool)
     found = np.zeros(qp.n, dtype=bool)
-    rows = _daqp_rows(qp.k)
+    rows = _daqp_rows(qp)
     for i in range(qp.n):
         mi = daqp_active_set_host(qp, i, rows)
         if mi is not None:
@@ -95,21 +72,23 @@ def daqp_active_sets_host(qp: SmallQP) -> Tuple[np.ndarray, np.ndarray]:
     return mask, found
 
 
-def daqp_active_set_host(qp: SmallQP, i: int = 0, rows: Optional[tuple] = None) -> Optional[np.ndarray]:
-    """DAQP's active set of QP ``i``, cold (measured: DAQP warm-started from the failed guess was
-    slower, 346-366 vs 268-296 us per QP): ``mask (m,)``, or None where DAQP finds none. The rows whose
-    dual exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`, as the torch path reads DAQP's
-    point). A single QP's ``dh`` (:func:`~torch_rlmpc.qp.small_qp.one_rhs`) gives its ``[q, w]`` and
-    ``h`` where made (DAQP leaves its inputs as they are). ``rows``: :func:`_daqp_rows` of the kind, if known."""
+def daqp_active_set_host(qp, i: int = 0, rows: Optional[tuple] = None) -> Optional[np.ndarray]:
+    """DAQP's active set of QP ``i`` (a :class:`~torch_rlmpc.qp.small_qp.SmallQP` or
+    :class:`~torch_rlmpc.solvers.arrays.QPArrays`), cold (measured: DAQP warm-started from the failed
+    guess was slower, 346-366 vs 268-296 us per QP): ``mask (m,)``, or None where DAQP finds none. The
+    rows whose dual exceeds their slack (:func:`~torch_rlmpc.qp.masks.active_rows`). A single QP's
+    ``dh`` (:func:`~torch_rlmpc.qp.small_qp.one_rhs`) gives its ``[q, w]`` and ``h`` where made (DAQP
+    leaves its inputs as they are). ``rows``: :func:`_daqp_rows` of the QP, if known."""
     import daqp
-    k = qp.k
-    nz = k.n_u + k.m2
-    src, sgn, upper0, _ = _daqp_rows(k) if rows is None else rows
+    nu, m2 = qp.nu, qp.m2
+    nz = nu + m2
+    src, sgn, upper0, _ = _daqp_rows(qp) if rows is None else rows
     p = qp.param
-    Hd, Ad, lower = p.daqp if p is not None and p.daqp is not None else _daqp_dense(qp, i)   # (its cache, inline)
+    Hd, Ad, lower = p.daqp if p is not None and p.daqp is not None else _daqp_dense(qp, i, rows or _daqp_rows(qp))
     dh = qp.dh
-    upper = np.concatenate([upper0, qp.hu[i][k.has_up], qp.hl[i][k.has_lo]])
-    qd = dh[:nz] if dh is not None else np.concatenate([qp.q[i], k.w])
+    upper = np.concatenate([upper0, qp.hu[i][qp.has_up], qp.hl[i][qp.has_lo]])
+    w = qp.w
+    qd = dh[:nz] if dh is not None else np.concatenate([qp.q[i], w if w.ndim == 1 else w[min(i, w.shape[0] - 1)]])
     x, _, exitflag, info = daqp.solve(Hd, qd, Ad, upper, lower)
     if exitflag < 1 or x is None:
         return None
@@ -117,27 +96,31 @@ def daqp_active_set_host(qp: SmallQP, i: int = 0, rows: Optional[tuple] = None) 
     if p is not None:                                                # G z in one product (absent rows 0)
         Gz = (p.dense if p.dense is not None else dense_of(p))[1] @ x
     else:
-        Gz = rows_times(qp.T[min(i, qp.T.shape[0] - 1)], x[None, :k.n_u], x[None, k.n_u:])[0]
-    h = dh[nz:] if dh is not None else np.concatenate([qp.hu[i], qp.hl[i], k.hconst])
+        Gz = rows_times(qp.T[min(i, qp.T.shape[0] - 1)], x[None, :nu], x[None, nu:])[0]
+    h = dh[nz:] if dh is not None else rows_rhs(qp.hu[i:i + 1], qp.hl[i:i + 1], qp.ub, qp.lb)[0]
     return active_rows(qp, full, h - Gz)
 
 
-def _daqp_rows(k: Consts) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _daqp_rows(qp) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
     present state rows) and its sign, the simple bounds' upper ends ``[ub, DAQP_INF]`` and every
     row's lower end ``[lb, 0, -DAQP_INF]``: ``(src (m,), sign (m,), upper0 (nz,), lower (nz + k,))``, k
-    the present state rows; absent rows read a zero sign (cached on ``k``: the kind's alone)."""
-    out = k.__dict__.get("_daqp_rows")
+    the present state rows; absent rows read a zero sign (a :class:`~torch_rlmpc.qp.small_qp.SmallQP`'s
+    cached on its kind: the kind's alone)."""
+    k = qp.k                                # (None for QPArrays)
+    out = None if k is None else k.__dict__.get("_daqp_rows")
     if out is None:
-        m2, n_u, nz = k.m2, k.n_u, k.n_u + k.m2
-        vu, vl = k.valid[:m2], k.valid[m2:2 * m2]
+        m2, n_u, nz, m = qp.m2, qp.nu, qp.nu + qp.m2, qp.valid.shape[0]
+        vu, vl = qp.valid[:m2], qp.valid[m2:2 * m2]
         nvu = int(vu.sum())
-        src, sgn = np.zeros(k.m, dtype=np.int64), np.zeros(k.m)
+        src, sgn = np.zeros(m, dtype=np.int64), np.zeros(m)
         src[:m2][vu], sgn[:m2][vu] = nz + np.arange(nvu), 1.0
         src[m2:2 * m2][vl], sgn[m2:2 * m2][vl] = nz + nvu + np.arange(int(vl.sum())), 1.0
         src[2 * m2:3 * m2], sgn[2 * m2:3 * m2] = n_u + np.arange(m2), -1.0
         src[3 * m2:3 * m2 + n_u], sgn[3 * m2:3 * m2 + n_u] = np.arange(n_u), 1.0
         src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
-        lower = np.concatenate([k.lb, np.zeros(m2), np.full(nvu + int(vl.sum()), -DAQP_INF)])
-        out = k.__dict__["_daqp_rows"] = (src, sgn, np.concatenate([k.ub, np.full(m2, DAQP_INF)]), lower)
+        lower = np.concatenate([qp.lb, np.zeros(m2), np.full(nvu + int(vl.sum()), -DAQP_INF)])
+        out = (src, sgn, np.concatenate([qp.ub, np.full(m2, DAQP_INF)]), lower)
+        if k is not None:
+            k.__dict__["_daqp_rows"] = out
     return out

@@ -26,6 +26,7 @@ import torch
 
 from torch_rlmpc.qp.reduced import PROBE_PHI
 from torch_rlmpc.qp.tolerances import RANK_TOL, SCHUR_REG
+from torch_rlmpc.solvers.arrays import QPArrays
 from torch_rlmpc.transforms import numpy_of
 
 try:                                    # an optional dependency: the torch loop is used without it
@@ -415,7 +416,7 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
 
 def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
     """:func:`pdas_batch` on a QP's numpy arrays (the small path's
-    :class:`~torch_rlmpc.qp.small_qp.SmallQP`, or :func:`solve_batch`'s views of an
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP`, or the :class:`~torch_rlmpc.solvers.arrays.QPArrays` of an
     :class:`~torch_rlmpc.qp.condensed.MPCQP`) from the warm starts ``mask (n, m)`` bool (normalised or not):
     ``(u (n, n_u), sigma (n, m2), lam (n, m), residual (n,), bound (n,), solved (n,), exact (n,),
     active (n, m), iterations, slack (n, m))``, iterations the exact solves of the longest-running QP.
@@ -431,20 +432,8 @@ def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
     return u, sig, lam, res, num, solved, exact, act, iters, slk
 
 
-class _Arrays:
-    """An :class:`~torch_rlmpc.qp.condensed.MPCQP`'s arrays as numpy views (what :func:`solve_arrays` reads)."""
-
-    def __init__(self, qp):
-        self.n, self.m2, self.nu = qp.n, qp.m2, qp.nu
-        self.H, self.q, self.T, self.hu, self.hl = (numpy_of(t) for t in (qp.H, qp.q, qp.T, qp.hu, qp.hl))
-        w = qp.w
-        self.w = numpy_of(w[:1] if w.dim() == 2 and w.shape[0] > 1 and w.stride(0) == 0 else w)   # (an expanded row)
-        self.ub, self.lb, self.valid = numpy_of(qp.ub), numpy_of(qp.lb), numpy_of(qp.valid)
-        self.rho, self.all_valid = qp.rho, qp.all_valid
-
-
 def solve_batch(qp, mask, tol: float, c: float, max_iter: int):
     """:func:`solve_arrays` on a torch :class:`~torch_rlmpc.qp.condensed.MPCQP` (CPU, float64) and a
     ``mask (n, m)`` bool tensor: the same tuple, its arrays as tensors (their memory)."""
-    out = solve_arrays(_Arrays(qp), numpy_of(mask), tol, c, max_iter)
+    out = solve_arrays(QPArrays(qp), numpy_of(mask), tol, c, max_iter)
     return tuple(torch.from_numpy(o) for o in out[:8]) + (out[8],)
