@@ -239,3 +239,19 @@ def test_the_host_entry_solves_each_qp_as_it_does_inside_a_batch(monkeypatch, it
     assert daqp_calls or iters > 1                     # one pass from a wrong set: DAQP's sets compared too
     monkeypatch.setattr(pdas_compiled, "AVAILABLE", False)
     assert solve_active_host(small.host_qp(th, s, None, PROBLEM), None, *args) is None
+
+
+def test_daqps_sets_of_a_batch_are_its_sets_one_qp_at_a_time():
+    """The torch entry's DAQP formulation, made for a chunk of QPs at once, hands DAQP the same problem
+    as one QP at a time: the same active sets, bit for bit (DAQP reads its arrays' memory as
+    C-ordered; a strided row of the batch's arrays gave it other constraints)."""
+    from torch_rlmpc.solvers import daqp_backend
+    from torch_rlmpc.solvers.arrays import QPArrays
+    th = torch.stack([perturbed_theta(k) for k in range(12)])          # each QP its own theta part
+    for action in (None, random_actions(12, seed=3)):
+        qp = QPArrays(build_qp(th, 3 * random_states(12, seed=5), action, PROBLEM))
+        batch, found = daqp_backend.daqp_active_sets_host(qp)
+        one = [daqp_backend.daqp_active_set_host(qp, i) for i in range(qp.n)]
+        assert found.all() and all(o is not None for o in one)
+        assert np.array_equal(batch, np.stack(one))
+        assert batch[:, :qp.m2].any()                   # state rows active: the general rows were read

@@ -68,10 +68,10 @@ def test_the_gate_that_passed_once_runs_again_when_the_limit_the_backend_or_the_
     assert m(S1).value.shape == (1,)                                    # the structured ipm: no dense form
     m.backend = get_backend("active")                                   # holds one QP in dense form
     raises_one_line(ValueError, r"the solve of 1 problem\(s\) .* over the limit", lambda: m(S1))
-    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 2, dense=1))   # (one QP's, per QP)
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 2, dense=2))
     assert m(S1.expand(2, -1)).value.shape == (2,)
     raises_one_line(ValueError, r"the solve of 3 problem\(s\)", lambda: m(S1.expand(3, -1)))
-    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 2, dense=1) - 1)
+    monkeypatch.setattr(validation, "MAX_SOLVE_BYTES", validation.solve_bytes(PB, 2, dense=2) - 1)
     raises_one_line(ValueError, r"the solve of 2 problem\(s\)", lambda: m(S1.expand(2, -1)))
 
 
@@ -80,9 +80,9 @@ def test_the_structured_ipm_holds_no_dense_form(monkeypatch):
     assert ParametricMPC(PB, backend="ipm", **AB)(S1).value.shape == (1,)
 
 
-def test_daqp_makes_one_qps_dense_form_at_a_time(monkeypatch):
-    """DAQP's formulation is made per QP (both entries): the batch's dense form is never made, each
-    dense_form call holds one QP, and the memory gate counts one."""
+def test_daqp_makes_its_form_a_chunk_at_a_time(monkeypatch):
+    """DAQP's formulation (both entries) is made for a chunk of QPs at a time, never for the whole
+    batch's dense form: each dense_form call holds at most the chunk, and the result is the same."""
     from torch_rlmpc.solvers import daqp_backend
     m = ParametricMPC(PB, backend="daqp", **AB)
     s = torch.tensor([[0.9, 0.5], [-0.9, 2.0], [0.2, -3.0], [0.0, 0.0], [1.5, 1.0]], dtype=torch.float64)
@@ -99,10 +99,10 @@ def test_daqp_makes_one_qps_dense_form_at_a_time(monkeypatch):
         raise AssertionError("the batch's dense form was made")
     monkeypatch.setattr(daqp_backend, "dense_form", dense_form)
     monkeypatch.setattr(condensed.MPCQP, "dense", no_batch_dense)
-    again = solve_mpc(th, s, None, PB, m.backend, small_batch=False)
-    assert sizes == [1] * 5
-    assert torch.equal(again.value, whole.value) and torch.equal(again.active, whole.active)
-    assert all(get_backend(b).dense_qps(PB, n) == 1 for b in ("daqp", "active") for n in (1, 5, 1000))
+    monkeypatch.setattr(validation, "DENSE_CHUNK_BYTES", 2 * validation.dense_bytes(PB))
+    chunked = solve_mpc(th, s, None, PB, m.backend, small_batch=False)
+    assert sizes == [2, 2, 1]
+    assert torch.equal(chunked.value, whole.value) and torch.equal(chunked.active, whole.active)
 
 
 # ---- 2: strings are not numbers; an overflowing cost -----------------------------------------------

@@ -22,6 +22,7 @@ from torch_rlmpc.qp.masks import active_rows
 from torch_rlmpc.qp.small_qp import dense_of
 from torch_rlmpc.qp.tolerances import DAQP_INF
 from torch_rlmpc.solvers.arrays import QPArrays
+from torch_rlmpc.validation import dense_chunk, dense_qp_bytes
 
 
 def daqp_active_sets(qp: MPCQP) -> Tuple[Tensor, Tensor]:
@@ -59,16 +60,56 @@ def _daqp_dense(qp, i: int, rows):
 
 
 def daqp_active_sets_host(qp) -> Tuple[np.ndarray, np.ndarray]:
-    """DAQP's active sets, one QP at a time (:func:`daqp_active_set_host`): ``(mask (n, m), found (n,))``.
-    ``qp``: a :class:`~torch_rlmpc.qp.small_qp.SmallQP` or :class:`~torch_rlmpc.solvers.arrays.QPArrays`."""
+    """DAQP's active sets, one QP at a time: ``(mask (n, m), found (n,))``. ``qp``: a
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP` or :class:`~torch_rlmpc.solvers.arrays.QPArrays`.
+
+    A shared theta's QPs (the small path's ``param``) read its cached form
+    (:func:`daqp_active_set_host`); QPs with their own theta part have their forms made a chunk at a
+    time (:func:`~torch_rlmpc.validation.dense_chunk`: the dense form is ``m`` by ``nz`` per QP), and
+    their slacks and active rows read once for the chunk: the same numbers as one QP at a time (the
+    forms are copies of H and T; the products are the same per QP)."""
     m = qp.valid.shape[0]
-    mask = np.zeros((qp.n, m), dtype=bool)
-    found = np.zeros(qp.n, dtype=bool)
+    n, m2, nu = qp.n, qp.m2, qp.nu
+    nz = nu + m2
+    mask = np.zeros((n, m), dtype=bool)
+    found = np.zeros(n, dtype=bool)
     rows = _daqp_rows(qp)
-    for i in range(qp.n):
-        mi = daqp_active_set_host(qp, i, rows)
-        if mi is not None:
-            mask[i], found[i] = mi, True
+    if qp.param is not None:
+        for i in range(n):
+            mi = daqp_active_set_host(qp, i, rows)
+            if mi is not None:
+                mask[i], found[i] = mi, True
+        return mask, found
+    import daqp
+    src, sgn, upper0, lower = rows
+    w = qp.w if qp.w.ndim == 2 else qp.w[None]
+    shared = qp.H.shape[0] == 1                 # (a theta part of leading dimension 1, shared by the batch)
+    step = n if shared else dense_chunk(n, dense_qp_bytes(nz, m))
+    for start in range(0, n, step):
+        stop = min(n, start + step)
+        th = slice(0, 1) if shared else slice(start, stop)
+        Hd, Gd = dense_form(qp.H[th], qp.T[th], qp.rho)
+        # C-contiguous rows: DAQP reads its arrays' memory as C-ordered (a strided view, such as a
+        # row of a concatenation along axis 1, gives it another problem)
+        c = np.ascontiguousarray
+        Ad = c(np.concatenate([Gd[:, :m2][:, qp.has_up], Gd[:, m2:2 * m2][:, qp.has_lo]], 1))
+        del Gd
+        qd = c(np.concatenate([qp.q[start:stop], np.broadcast_to(w[:1] if w.shape[0] == 1 else w[start:stop],
+                                                                  (stop - start, m2))], 1))
+        upper = c(np.concatenate([np.broadcast_to(upper0, (stop - start, nz)), qp.hu[start:stop][:, qp.has_up],
+                                  qp.hl[start:stop][:, qp.has_lo]], 1))
+        X = np.zeros((stop - start, nz))
+        lam = np.zeros((stop - start, m))
+        for r in range(stop - start):
+            j = 0 if shared else r
+            x, _, exitflag, info = daqp.solve(Hd[j], qd[r], Ad[j], upper[r], lower)
+            if exitflag >= 1 and x is not None:
+                X[r], lam[r], found[start + r] = x, np.maximum(sgn * np.asarray(info["lam"])[src], 0.0), True
+        del Hd, Ad
+        T = qp.T[th] if not shared else qp.T[:1]
+        slack = (rows_rhs(qp.hu[start:stop], qp.hl[start:stop], qp.ub, qp.lb)
+                 - rows_times(T, X[:, :nu], X[:, nu:]))
+        mask[start:stop] = active_rows(qp, lam, slack) & found[start:stop, None]
     return mask, found
 
 

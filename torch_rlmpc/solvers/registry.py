@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.solvers.active_set import solve_active, solve_active_host
-from torch_rlmpc.validation import check_warm_start
+from torch_rlmpc.validation import check_warm_start, dense_bytes, dense_chunk
 from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (EXCLUDED, QPSolution, SolveStatus, active_mask, canonical_duals, certify,
@@ -211,9 +211,9 @@ class ActiveSetBackend(Backend):
     small_batch: ClassVar[bool] = True
 
     def dense_qps(self, problem, n: int) -> int:
-        """DAQP's form of one QP at a time (its stragglers, on both entries; a shared theta's on the
-        small path)."""
-        return min(n, 1)
+        """DAQP's form of its stragglers (both entries), a chunk of :func:`~torch_rlmpc.validation.dense_chunk`
+        at a time (a shared theta's: one, on the small path)."""
+        return dense_chunk(n, dense_bytes(problem))
 
     def _solve(self, qp, warm_start=None):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
@@ -251,8 +251,9 @@ class DAQPBackend(Backend):
     small_batch: ClassVar[bool] = True
 
     def dense_qps(self, problem, n: int) -> int:
-        """DAQP reads one QP at a time, in its form made for that QP alone."""
-        return min(n, 1)
+        """DAQP reads one QP at a time; their forms are made a chunk at a time
+        (:func:`~torch_rlmpc.validation.dense_chunk`)."""
+        return dense_chunk(n, dense_bytes(problem))
 
     def _solve(self, qp, warm_start=None):
         with torch.no_grad():
