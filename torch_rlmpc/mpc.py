@@ -40,11 +40,15 @@ def _finite(name: str, x: Tensor, dtype, device) -> Tensor:
 
 
 def _all_finite(x: Tensor) -> bool:
-    """Whether every entry of ``x`` is finite: on its numpy view where it has one (a CPU tensor that
-    needs no grad: two numpy calls, against three torch operations at a batch-1 solve's scale)."""
-    if x.device.type == "cpu" and not x.requires_grad and not x.is_conj():
+    """Whether every entry of ``x`` is finite: on its numpy view where it has one (a float64 or float32
+    CPU tensor that needs no grad: two numpy calls, against three torch operations at a batch-1
+    solve's scale; numpy has no bfloat16)."""
+    if x.dtype in _NUMPY_FLOATS and x.device.type == "cpu" and not x.requires_grad and not x.is_conj():
         return bool(np.logical_and.reduce(np.isfinite(x.numpy()), None))
     return bool(x.isfinite().all())
+
+
+_NUMPY_FLOATS = (torch.float64, torch.float32)
 
 
 def _to_tensor(name: str, x, shape, dtype, device) -> Tensor:
