@@ -18,11 +18,10 @@ from torch_rlmpc.qp.condensed import (QPConstants, condensed_data, data_finite, 
 from torch_rlmpc.qp.reduced import condition_ok, probe_np
 
 
-# ``a.sum(axis)``, ``a.all(axis)``, ``a.any()``, ``a.max()``, ``a.min()`` are these reductions behind two
-# Python frames (numpy's ``_methods``): the small path's hot loops call them directly (the same values,
-# a third of the calls; ``axis`` defaults to 0, which is all of a 1-D array)
-rsum, rall, rany, rmax, rmin = (np.add.reduce, np.logical_and.reduce, np.logical_or.reduce, np.maximum.reduce,
-                                np.minimum.reduce)
+# ``a.sum(axis)``, ``a.all(axis)``, ``a.any()`` are these reductions behind two Python frames (numpy's
+# ``_methods``): the small path's hot code calls them directly (the same values, a third of the calls;
+# ``axis`` defaults to 0, which is all of a 1-D array)
+rsum, rall, rany = np.add.reduce, np.logical_and.reduce, np.logical_or.reduce
 
 
 def all_true(b: np.ndarray) -> bool:
