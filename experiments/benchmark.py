@@ -215,7 +215,23 @@ def study_block_ms(steps: int, device: str) -> float:
 # ---- the small end: one controller, one run ---------------------------------------------------------
 
 PEER_MS = 7.0
-"""The peer implementation's (CasADi + fatrop) milliseconds per learning step of one run (6.1-7.1 measured)."""
+"""The peer implementation's (CasADi + fatrop) milliseconds per learning step of one run, measured
+once (6.1-7.1): the figure used when the peer is not installed here (:mod:`experiments.peer`)."""
+
+
+def peer_ms(smoke: bool):
+    """``(ms per step, how it was had)``: the peer timed in this run (:func:`experiments.peer.peer_timing`,
+    twice, the median of the two) where it is installed and no solve failed, else :data:`PEER_MS`."""
+    from experiments import peer
+    if smoke or not peer.available():
+        return PEER_MS, f"not installed here: its figure measured once, {PEER_MS} ms"
+    timings = [peer.peer_timing() for _ in range(2)]
+    failed = sum(t.failed for t in timings)
+    ms = statistics.median(t.ms_per_step for t in timings)
+    text = f"timed in this run: {' and '.join(f'{t.ms_per_step:.2f}' for t in timings)} ms per step"
+    if failed:
+        return PEER_MS, text + f", {failed} failed solves: not a healthy step; its figure measured once, {PEER_MS} ms"
+    return ms, text
 
 
 class torch_path_only:
@@ -345,9 +361,10 @@ def case_trainer(case, runs, config):
                    [r.seed for r in runs], config, true_model=case.true_model, backend=case.backend)
 
 
-def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int) -> List[Dict]:
+def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, peer: float = PEER_MS) -> List[Dict]:
     """Milliseconds per run-step of learning (wall per step / R) after ``warm`` steps, per R; for
-    R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks)."""
+    R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks);
+    ``peer``: the peer's ms per step that ``x_faster_than_peer`` divides."""
     cfg = TrainerConfig(steps=10_000)         # an upper bound of the steps run here (the records are sized by it)
     k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
     rows = []
@@ -375,7 +392,7 @@ def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int) -> List
         ms = statistics.median(lib)
         rows.append({"problem": case.name, "R": R, "ms_per_run_step": ms,
                      "torch_path_ms_per_run_step": statistics.median(tor) if tor else None,
-                     "x_faster_than_peer": PEER_MS / ms})
+                     "x_faster_than_peer": peer / ms})
     return rows
 
 
@@ -471,9 +488,11 @@ def _run(args, backends) -> int:
     Rs = {"paper": [1, 14] if smoke else [1, 14, 140, 1400],
           "pointmass": [1] if smoke else ([1, 14] if quick else [1, 14, 140, 1400])}
     warm, steps = (12, 5) if smoke else ((20, 10) if quick else (100, 40))
-    srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3)]
+    peer, peer_text = peer_ms(smoke)
+    srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3, peer)]
     print(f"\nLearning: ms per run-step (wall per step of R runs / R, after {warm} steps; torch path = every solve "
-          f"batched in torch, interleaved; the peer implementation, CasADi + fatrop: {PEER_MS} ms per step of one run):\n")
+          f"batched in torch, interleaved; the peer implementation, mpcrl with CasADi + fatrop, one run of the paper's "
+          f"problem: {peer:.2f} ms per step, {peer_text}):\n")
     print("| problem | runs R | ms per run-step | torch path ms per run-step | x faster than the peer |")
     print("|---|---|---|---|---|")
     for r in srows:
@@ -508,7 +527,7 @@ def _run(args, backends) -> int:
     if not quick and workers > 1:
         per_run_workers = learning_step_workers(R_best, workers, 40, args.device, study_backend)
         print(f"\nR = {R_best} in {workers} worker processes (the study's default): "
-              f"{per_run_workers:.3f} ms per run-step ({PEER_MS / per_run_workers:.1f}x faster than the peer)")
+              f"{per_run_workers:.3f} ms per run-step ({peer / per_run_workers:.1f}x faster than the peer)")
     block_steps = 10 if smoke else (100 if quick else 400)
     study_ms = study_block_ms(block_steps, args.device)
     print(f"\nA default-study block (14 runs: its scenarios x strategies, 1 seed, {block_steps} steps, {workers} "
@@ -524,7 +543,7 @@ def _run(args, backends) -> int:
     print(f"\nheadline (paper problem, one run of this benchmark): policy at batch 1 {p1['library_ms']:.3f} ms = "
           f"{p1['ratio_vs_daqp']:.2f}x DAQP looped on the same QPs (torch path {p1['torch_ratio_vs_daqp']:.1f}x); "
           f"one learning run {r1['ms_per_run_step']:.3f} ms per step ({r1['x_faster_than_peer']:.1f}x faster than the "
-          f"peer's {PEER_MS} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
+          f"peer's {peer:.2f} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
           f"{us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); default-study block "
           f"{study_ms:.3f} ms per run-step; load average at the end {load1}")
     if args.json is not None:
@@ -534,7 +553,8 @@ def _run(args, backends) -> int:
                    "ms_per_step_R1": r1["ms_per_run_step"], "ms_per_step_R1_torch_path": r1["torch_path_ms_per_run_step"],
                    f"ms_per_run_step_R{rb['R']}": rb["ms_per_run_step"], "ms_per_run_step": headline,
                    "ms_per_run_step_workers": per_run_workers, "workers": workers, "runs": rb["R"],
-                   "us_per_qp": us_warm, "study_ms_per_run_step": study_ms, "study_block_steps": block_steps,
+                   "us_per_qp": us_warm, "peer_ms_per_step": peer, "peer": peer_text,
+                   "study_ms_per_run_step": study_ms, "study_block_steps": block_steps,
                    "daqp_us_per_qp": us_daqp, "backend": study_backend, "device": device_name,
                    "cold_daqp_us_per_qp": ref, "measured_full_study_s": measured, "machine": machine,
                    "load_average": {"start": load0, "end": load1}, "policy": prows, "run_steps": srows,
