@@ -370,6 +370,31 @@ def test_results_pickle_and_read_lazily():
     assert torch.equal(back.states, res.states) and back.qp.H.shape == res.qp.H.shape
     assert [f.name for f in dataclasses.fields(res)][:3] == ["value", "action", "states"]
     assert res.failures() == ""
+    assert torch.equal(back.value, res.value)
+
+
+def test_the_value_made_when_first_read_is_the_value_of_the_solution():
+    """The host path's value is made when first read (a controller reads only the action): it is the
+    torch path's value, bit for bit the value made at once from the same arrays, in the result's
+    dtype, whatever the caller did to the inputs and slacks tensors (which view the solution) first."""
+    from torch_rlmpc.qp import small
+    from torch_rlmpc.qp.condensed import objective_of
+    s = random_states(4, 3)
+    mpc = ParametricMPC("poor")
+    th = mpc.theta().detach().unsqueeze(0).expand(4, -1)
+    with torch.no_grad():
+        qp, sol = small.solve_host(th, s, None, mpc.problem, mpc.backend)
+        now = objective_of(qp.H, qp.q, qp.k.w, qp.k.rho, qp.const, sol.u, sol.sigma)
+        res = mpc(s)
+        assert "value" not in res.__dict__           # not made yet
+        res.inputs.zero_()
+        res.slacks.zero_()
+        assert np.array_equal(res.value.numpy(), now) and "value" in res.__dict__
+        ref = solve_mpc(th, s, None, mpc.problem, "active", small_batch=False)
+        assert float((res.value - ref.value).abs().max()) <= 1e-9
+        res32 = ParametricMPC("poor", dtype=torch.float32)(s.float())
+        assert res32.value.dtype == torch.float32               # (its inputs rounded to float32: 1e-6 relative)
+        assert float(((res32.value.double() - ref.value) / ref.value.abs().clamp(min=1.0)).abs().max()) <= 1e-5
 
 
 _coord = st.one_of(st.floats(-1.6, 1.6, allow_nan=False), st.sampled_from([0.0, 1.0, -1.0]),

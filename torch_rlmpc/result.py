@@ -72,25 +72,36 @@ class MPCResult:
 
 class LazyResult(MPCResult):
     """An :class:`MPCResult` whose ``states``, ``slacks``, ``qp`` and ``solution`` are made when first
-    read, by ``make(*args) -> (states, slacks, qp, solution)`` (a controller in the loop reads only
-    the action). Pickles as a plain :class:`MPCResult`."""
+    read, by ``make(*args) -> (states, slacks, qp, solution)``, and whose ``value`` is made when first
+    read by ``value_make(*value_args)`` (a controller in the loop reads only the action and the
+    active set). Pickles as a plain :class:`MPCResult`."""
 
     _LAZY = ("states", "slacks", "qp", "solution")
 
-    def __init__(self, *, value, action, inputs, status, residual, reason, active_cache, make, args):
-        self.__dict__ = {"value": value, "action": action, "inputs": inputs, "status": status, "residual": residual,
-                         "reason": reason, "active_cache": active_cache, "_lazy": (make, args)}   # (no update call)
+    def __init__(self, *, action, inputs, status, residual, reason, active_cache, make, args, value_make,
+                 value_args):
+        self.__dict__ = {"action": action, "inputs": inputs, "status": status, "residual": residual,
+                         "reason": reason, "active_cache": active_cache, "_lazy": (make, args),
+                         "_lazy_value": (value_make, value_args)}   # (no update call)
 
     def _fill(self):
         d = self.__dict__
         if "_lazy" in d:
             make, args = d.pop("_lazy")
             d["states"], d["slacks"], d["qp"], d["solution"] = make(*args)
+        if "_lazy_value" in d:
+            make, args = d.pop("_lazy_value")
+            d["value"] = make(*args)
 
     def __getattr__(self, name):          # only called for attributes not set yet
-        if name in LazyResult._LAZY and "_lazy" in self.__dict__:
+        d = self.__dict__
+        if name == "value" and "_lazy_value" in d:
+            make, args = d.pop("_lazy_value")
+            d["value"] = value = make(*args)
+            return value
+        if name in LazyResult._LAZY and "_lazy" in d:
             self._fill()
-            return self.__dict__[name]
+            return d[name]
         raise AttributeError(name)
 
     def __reduce__(self):

@@ -97,23 +97,34 @@ def host_result(qp: SmallQP, sol: HostSolution, dtype: torch.dtype, lam: Optiona
     OK, batch n = ``qp.n``): :func:`mpc_result` for a :class:`~torch_rlmpc.qp.status.HostSolution`.
     ``lam (n, m)``: ``small.canonical_duals(qp, sol.lam)`` where the caller has them (made here if None).
 
-    Value, action, inputs, status, residual, reason and the active set are made at once; the
+    Action, inputs, status, residual, reason and the active set are made at once; the value, the
     predicted states, slacks, the QP and the raw solution when first read (the same tensors the
-    batched path gives, made only for a caller that reads them)."""
+    batched path gives, made only for a caller that reads them: a controller in the loop reads the
+    action and the active set)."""
     k = qp.k
     n = qp.n
     u, sigma, slack = sol.u, sol.sigma, sol.slack
     if lam is None:
         lam = small.canonical_duals(qp, sol.lam)
     active = active_rows(qp, lam, slack)
-    value = objective_of(qp.H, qp.q, k.w, k.rho, qp.const, u, sigma)
-    inputs, value_t, res_t, active_t = _ts(inputs_of(u, qp.action, k.nu), value, sol.residual, active)
+    inputs, res_t, active_t = _ts(inputs_of(u, qp.action, k.nu), sol.residual, active)
     if dtype != torch.float64:
-        inputs, value_t, res_t = inputs.to(dtype), value_t.to(dtype), res_t.to(dtype)
+        inputs, res_t = inputs.to(dtype), res_t.to(dtype)
     zeros_i = torch.zeros(n, dtype=torch.int64)
-    return LazyResult(value=value_t, action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
+    # the value's own copies of u and sigma: the inputs (and the lazy slacks) tensors view them, and
+    # a caller may edit those in place before it reads the value
+    return LazyResult(action=inputs[:, 0, :], inputs=inputs, status=zeros_i, residual=res_t,
                       reason=zeros_i, active_cache=active_t, make=_lazy_parts,
-                      args=(qp, u, sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback, dtype))
+                      args=(qp, u, sigma, lam, sol.mask, sol.residual, sol.bound, sol.iterations, sol.fallback, dtype),
+                      value_make=_lazy_value, value_args=(qp.H, qp.q, k.w, k.rho, qp.const, u.copy(), sigma.copy(),
+                                                          dtype))
+
+
+def _lazy_value(H, q, w, rho, const, u, sigma, dtype) -> Tensor:
+    """The value ``(n,)`` of a :class:`~torch_rlmpc.result.LazyResult`: :func:`~torch_rlmpc.qp.condensed.objective_of`
+    of the host arrays, as a tensor of ``dtype``."""
+    value = _t(objective_of(H, q, w, rho, const, u, sigma))
+    return value if dtype == torch.float64 else value.to(dtype)
 
 
 def _lazy_parts(qp: SmallQP, u, sigma, lam, mask, residual, bound, iters, fallback, dtype):

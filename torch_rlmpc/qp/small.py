@@ -154,8 +154,13 @@ def host_qp(theta: Tensor, state: Tensor, action: Optional[Tensor], problem: Lin
         if p.declined:
             raise Decline
         qp = build_shared(p, s, a)
-        # a sum of finite numbers that overflows declines too (harmless: the torch path decides)
-        if not np.isfinite(rsum(qp.q, None) + rsum(qp.hu, None) + rsum(qp.hl, None) + rsum(qp.const, None)):
+        # a sum of finite numbers that overflows declines too (harmless: the torch path decides); one
+        # QP's q, hu and hl are in its dh (with the finite constants w and hconst): one sum
+        if qp.dh is not None:
+            total = rsum(qp.dh, None) + qp.const[0]
+        else:
+            total = rsum(qp.q, None) + rsum(qp.hu, None) + rsum(qp.hl, None) + rsum(qp.const, None)
+        if not np.isfinite(total):
             raise Decline
     else:
         qp = build(th, s, a, problem)
