@@ -29,7 +29,7 @@ def test_stable_desc_order_is_argsort_and_keeps_ties_in_order_as_torch_does():
     assert np.array_equal(NP.stable_desc_order(F), TORCH.stable_desc_order(torch.from_numpy(F)).numpy())
 
 
-def test_take_and_put_cols_are_take_and_put_along_axis():
+def test_take_cols_is_take_along_axis():
     rng, E = _data()
     idx = rng.integers(0, 7, size=(5, 4))
     assert np.array_equal(NP.take_cols(E, idx), np.take_along_axis(E, idx, axis=1), equal_nan=True)
@@ -37,14 +37,6 @@ def test_take_and_put_cols_are_take_and_put_along_axis():
     assert np.array_equal(NP.take_cols(C, idx), np.take_along_axis(C, idx[..., None], axis=1))
     assert np.array_equal(NP.take_cols(C, idx), TORCH.take_cols(torch.from_numpy(C), torch.from_numpy(idx)).numpy())
     assert np.array_equal(NP.take_cols(E[:1], idx), np.take_along_axis(E[:1], idx, axis=1))   # one shared row
-    order = NP.stable_desc_order(E[[0, 2, 3, 4]])[:, :4]                 # distinct per row, as the callers'
-    vals = rng.standard_normal((4, 4))
-    ref = np.zeros((4, 7))
-    np.put_along_axis(ref, order, vals, axis=1)
-    out = NP.put_cols(E[[0, 2, 3, 4]], order, vals)
-    assert np.array_equal(out, ref) and out.dtype == ref.dtype and out.flags.c_contiguous
-    assert np.array_equal(out, TORCH.put_cols(torch.zeros(4, 7, dtype=torch.float64), torch.from_numpy(order),
-                                              torch.from_numpy(vals)).numpy())
 
 
 def test_eye_is_a_cached_read_only_identity_and_namespace_of_takes_subclasses():

@@ -163,14 +163,6 @@ class _Numpy:
         return tuple(map(a.__getitem__, _CUTS[sizes]))
 
     @staticmethod
-    def put_cols(shape_like, idx, vals):
-        """Zeros of ``shape_like``'s shape and dtype ``(n, m)`` with ``vals (n, k)`` at ``[i, idx[i]]``
-        (fancy assignment, as ``np.put_along_axis`` does it)."""
-        out = np.zeros(shape_like.shape, dtype=shape_like.dtype)
-        out[np.arange(out.shape[0])[:, None], idx] = vals
-        return out
-
-    @staticmethod
     def arange(k, like):
         return np.arange(k)
 
@@ -298,10 +290,6 @@ class _Torch:
 
     split_cols = functools.partial(torch.Tensor.split_with_sizes, dim=1)
     """``split_cols(a, sizes)``: one call for all the views."""
-
-    @staticmethod
-    def put_cols(shape_like, idx, vals):
-        return torch.zeros_like(shape_like).scatter(1, idx, vals)
 
     @staticmethod
     def arange(k, like):
