@@ -301,8 +301,10 @@ class LinearMPCProblem:
         """theta ``(*batch, p)`` from named parameters ``name -> (*batch, *shape)``."""
         if "param_ndims" not in self._cache:       # (name, len(shape)) in theta's order
             self._cache["param_ndims"] = tuple((name, len(shape)) for name, shape in self.param_shapes.items())
-        # each as (*batch, size): a vector parameter of no batch is that already (V0, f, b, x_lb, x_ub)
-        return torch.cat([t if (t := params[name]).ndim == nd == 1 else t.reshape(*t.shape[: t.ndim - nd], -1)
+        # each as (*batch, size): a vector parameter of no batch is that already (V0, f, b, x_lb, x_ub), a
+        # matrix of no batch its reshape(-1) (the module's own parameters: no shape arithmetic)
+        return torch.cat([t if (t := params[name]).ndim == nd == 1 else
+                          (t.reshape(-1) if t.ndim == nd else t.reshape(*t.shape[: t.ndim - nd], -1))
                           for name, nd in self._cache["param_ndims"]], dim=-1)
 
     def unflatten(self, theta: Tensor) -> Dict[str, Tensor]:
