@@ -219,19 +219,39 @@ PEER_MS = 7.0
 once (6.1-7.1): the figure used when the peer is not installed here (:mod:`experiments.peer`)."""
 
 
-def peer_ms(smoke: bool):
-    """``(ms per step, how it was had)``: the peer timed in this run (:func:`experiments.peer.peer_timing`,
-    twice, the median of the two) where it is installed and no solve failed, else :data:`PEER_MS`."""
-    from experiments import peer
-    if smoke or not peer.available():
-        return PEER_MS, f"not installed here: its figure measured once, {PEER_MS} ms"
-    timings = [peer.peer_timing() for _ in range(2)]
-    failed = sum(t.failed for t in timings)
-    ms = statistics.median(t.ms_per_step for t in timings)
-    text = f"timed in this run: {' and '.join(f'{t.ms_per_step:.2f}' for t in timings)} ms per step"
-    if failed:
-        return PEER_MS, text + f", {failed} failed solves: not a healthy step; its figure measured once, {PEER_MS} ms"
-    return ms, text
+class PeerClock:
+    """The peer's milliseconds per step (:func:`experiments.peer.peer_timing`), timed between the
+    library's R = 1 blocks (the machine's speed drifts within a run: a ratio of paired blocks, not of
+    blocks a minute apart) where the peer is installed; else :data:`PEER_MS`."""
+
+    def __init__(self, smoke: bool):
+        from experiments import peer
+        self.available = peer.available()
+        self.live = not smoke and self.available
+        self.times: List[float] = []
+        self.failed = 0
+
+    def time(self) -> float:
+        """Time the peer once; returns its ms per step."""
+        from experiments import peer
+        t = peer.peer_timing()
+        self.times.append(t.ms_per_step)
+        self.failed += t.failed
+        return t.ms_per_step
+
+    @property
+    def ms(self) -> float:
+        """The median of the timings (none, or a failed solve among them: :data:`PEER_MS`)."""
+        return statistics.median(self.times) if self.times and not self.failed else PEER_MS
+
+    def text(self) -> str:
+        if not self.times:
+            why = "not timed in a smoke run" if self.available else "not installed here"
+            return f"{why}: its figure measured once, {PEER_MS} ms"
+        text = f"timed in this run between the R = 1 blocks: {', '.join(f'{t:.2f}' for t in self.times)} ms per step"
+        if self.failed:
+            text += f", {self.failed} failed solves: not a healthy step; its figure measured once, {PEER_MS} ms"
+        return text
 
 
 class torch_path_only:
@@ -327,12 +347,14 @@ def policy_rows(case, batches: List[int], steps: int, reps: int, cvx_batches=(1,
     looped over the same QPs, each interleaved ``reps`` times (medians); cvxpylayers where installed."""
     rows = []
     for B in batches:
-        n_steps = steps if B <= 16 else max(3, steps // 4)
+        # batch 1: at least 60 steps and 5 repetitions (a block of 10 solves is a millisecond: timer noise,
+        # and its cold first solve a tenth of it)
+        n_steps = max(steps, 60) if B == 1 else (steps if B <= 16 else max(3, steps // 4))
         states, mpc = trajectories(case, B, n_steps)
         qps = _dense_qps(mpc, states)
         lib, tor, dq = [], [], []
         _closed_loop_ms(mpc, states)
-        for _ in range(reps):
+        for _ in range(max(reps, 5) if B == 1 else reps):
             lib.append(_closed_loop_ms(mpc, states))
             dq.append(_daqp_ms(qps))
             with torch_path_only():
@@ -361,12 +383,14 @@ def case_trainer(case, runs, config):
                    [r.seed for r in runs], config, true_model=case.true_model, backend=case.backend)
 
 
-def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, peer: float = PEER_MS) -> List[Dict]:
+def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, clock: Optional[PeerClock] = None) -> List[Dict]:
     """Milliseconds per run-step of learning (wall per step / R) after ``warm`` steps, per R; for
-    R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks);
-    ``peer``: the peer's ms per step that ``x_faster_than_peer`` divides."""
+    R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks).
+    ``clock``: the peer, timed after each R = 1 block of the paper's problem where it is live;
+    ``x_faster_than_peer`` is then the median of the paired ratios there, and the peer's median over
+    the other rows (without a clock: :data:`PEER_MS`)."""
     cfg = TrainerConfig(steps=10_000)         # an upper bound of the steps run here (the records are sized by it)
-    k = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
+    k_steps = max(cfg.update_every, (steps // cfg.update_every) * cfg.update_every)
     rows = []
     for R in Rs:
         runs = case_runs(case, R)
@@ -377,13 +401,18 @@ def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, peer: f
             tr_t = case_trainer(case, runs, cfg)
             with torch_path_only():
                 tr_t.run(warm)
-        lib, tor = [], []
+        lib, tor, paired = [], [], []
+        k = k_steps
         if R > 140:                    # one block of the least steps: the whole batch is one solve per kind
             k = cfg.update_every
+        elif R == 1:                   # at least 100 steps a block: a block of 10 is 10-20 ms, timer noise
+            k = max(k, 100 // cfg.update_every * cfg.update_every)
         for _ in range(reps if R <= 140 else 1):
             t0 = time.perf_counter()
             tr.run(tr.t + k)
             lib.append((time.perf_counter() - t0) / k / R * 1e3)
+            if clock is not None and clock.live and R == 1 and case.name == "paper":
+                paired.append(clock.time() / lib[-1])
             if tr_t is not None:
                 with torch_path_only():
                     t0 = time.perf_counter()
@@ -392,7 +421,8 @@ def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, peer: f
         ms = statistics.median(lib)
         rows.append({"problem": case.name, "R": R, "ms_per_run_step": ms,
                      "torch_path_ms_per_run_step": statistics.median(tor) if tor else None,
-                     "x_faster_than_peer": peer / ms})
+                     "x_faster_than_peer": statistics.median(paired) if paired else
+                     (clock.ms if clock is not None else PEER_MS) / ms})
     return rows
 
 
@@ -488,11 +518,12 @@ def _run(args, backends) -> int:
     Rs = {"paper": [1, 14] if smoke else [1, 14, 140, 1400],
           "pointmass": [1] if smoke else ([1, 14] if quick else [1, 14, 140, 1400])}
     warm, steps = (12, 5) if smoke else ((20, 10) if quick else (100, 40))
-    peer, peer_text = peer_ms(smoke)
-    srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3, peer)]
+    clock = PeerClock(smoke)
+    srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3, clock)]
+    peer = clock.ms
     print(f"\nLearning: ms per run-step (wall per step of R runs / R, after {warm} steps; torch path = every solve "
           f"batched in torch, interleaved; the peer implementation, mpcrl with CasADi + fatrop, one run of the paper's "
-          f"problem: {peer:.2f} ms per step, {peer_text}):\n")
+          f"problem: {peer:.2f} ms per step, {clock.text()}{'; paper R = 1: the median of the paired ratios' if clock.times else ''}):\n")
     print("| problem | runs R | ms per run-step | torch path ms per run-step | x faster than the peer |")
     print("|---|---|---|---|---|")
     for r in srows:
@@ -553,7 +584,7 @@ def _run(args, backends) -> int:
                    "ms_per_step_R1": r1["ms_per_run_step"], "ms_per_step_R1_torch_path": r1["torch_path_ms_per_run_step"],
                    f"ms_per_run_step_R{rb['R']}": rb["ms_per_run_step"], "ms_per_run_step": headline,
                    "ms_per_run_step_workers": per_run_workers, "workers": workers, "runs": rb["R"],
-                   "us_per_qp": us_warm, "peer_ms_per_step": peer, "peer": peer_text,
+                   "us_per_qp": us_warm, "peer_ms_per_step": peer, "peer": clock.text(),
                    "study_ms_per_run_step": study_ms, "study_block_steps": block_steps,
                    "daqp_us_per_qp": us_daqp, "backend": study_backend, "device": device_name,
                    "cold_daqp_us_per_qp": ref, "measured_full_study_s": measured, "machine": machine,
