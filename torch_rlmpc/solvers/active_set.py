@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 
 from torch_rlmpc.solvers import pdas_compiled
+from torch_rlmpc.solvers.arrays import QPArrays
 from torch_rlmpc.solvers.daqp_backend import daqp_active_sets, daqp_active_sets_host
 from torch_rlmpc.solvers.ipm import solve_ipm
 from torch_rlmpc.qp.kkt import (QPSolution, SolveStatus, normalise, pdas_mask, relative_parts, relative_residual,
@@ -101,10 +102,14 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             # active set, then the exact solve on the set it found and the check
             j = rest.nonzero().squeeze(-1)
             sub = qp.select(j)
-            guess, found = daqp_active_sets(sub)
+            if compiled:          # the host entry's straggler pass, on the sub-batch's numpy views
+                found_np, part = daqp_pass(QPArrays(sub), tol, c)
+                found = torch.from_numpy(found_np)
+                uu, ss, ll, res, num, ok, ex, guess = (torch.from_numpy(a) for a in part[:8])
+            else:
+                guess, found = daqp_active_sets(sub)
             if bool(found.any()):
                 if compiled:                                # the exact solve and check: one pass of the loop
-                    uu, ss, ll, res, num, ok, ex, guess, _ = pdas_compiled.solve_batch(sub, guess, tol, c, 1)
                     passed = found & ok
                     ex = ex[passed]
                 else:
@@ -172,6 +177,15 @@ def _iterate(qp: MPCQP, mask: Tensor, tol: float, max_iter: int, c: float):
     return u, sigma, lam, residual, bound, solved, exact, solved_on, iters
 
 
+def daqp_pass(arrays, tol: float, c: float):
+    """The stragglers' pass of both entries: DAQP's active sets of the QPs of ``arrays`` (a
+    :class:`~torch_rlmpc.qp.small_qp.SmallQP` or :class:`~torch_rlmpc.solvers.arrays.QPArrays`), then one
+    pass of the compiled loop on them (the exact solve and its check): ``(found (n,), solve_arrays's
+    tuple)``; a QP DAQP found no set for keeps its pass's (unsolved or not) result, and is not taken."""
+    guess, found = daqp_active_sets_host(arrays)
+    return found, pdas_compiled.solve_arrays(arrays, guess, tol, c, 1)
+
+
 def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int,
                       c: float, use_daqp: bool, fallback: bool = True) -> Optional[HostSolution]:
     """The small-batch host entry: certified exact solutions of every QP of the batch, or None.
@@ -195,12 +209,8 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
         if not use_daqp:
             return None
         j = np.flatnonzero(~ok)
-        sub = qp if n == 1 else select_qp(qp, j)
-        guess, found = daqp_active_sets_host(sub)
-        if not all_true(found):
-            return None
-        part = pdas_compiled.solve_arrays(sub, guess, tol, c, 1)
-        if not all_true(part[5] & part[6]):
+        found, part = daqp_pass(qp if n == 1 else select_qp(qp, j), tol, c)
+        if not all_true(found) or not all_true(part[5] & part[6]):
             return None
         for full, p in zip((u, s, lam, res, num, act, slack), (part[0], part[1], part[2], part[3], part[4], part[7],
                                                                part[9])):
