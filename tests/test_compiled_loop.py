@@ -242,3 +242,29 @@ def test_a_shared_theta_reads_its_one_copy():
     assert a[8] == b[8] and a[5].any()
     for x, y in zip(a[:8] + a[9:], b[:8] + b[9:]):
         assert np.array_equal(x, y)
+
+
+def test_a_host_entry_that_would_decline_every_batch_is_not_asked(monkeypatch):
+    """``Backend.hosts()``: the active backend's host entry is the compiled loop, so with
+    ``compiled=False`` (or without numba) the dispatch sends its small batches straight to the torch
+    entry, without building their host QPs first; the results are the torch path's."""
+    from torch_rlmpc import ParametricMPC, get_backend
+    from torch_rlmpc.qp import small
+    from torch_rlmpc.solve import solve_mpc
+    s = torch.tensor([[0.3, -0.2], [0.9, 0.4]], dtype=torch.float64)
+    ref = ParametricMPC("poor", backend=ActiveSetBackend(compiled=False))
+    th = ref.theta().detach().unsqueeze(0).expand(2, -1)
+    want = solve_mpc(th, s, None, ref.problem, ActiveSetBackend(compiled=False), small_batch=False)
+    assert ActiveSetBackend().hosts() and get_backend("daqp").hosts()
+    assert not ActiveSetBackend(compiled=False).hosts() and not small.has_host_entry(ActiveSetBackend(compiled=False))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a host QP was built for an entry that declines it")
+    monkeypatch.setattr(small, "host_qp", refuse)
+    with torch.no_grad():
+        got = ref(s)
+    assert torch.equal(got.status, want.status) and torch.equal(got.action, want.action)
+    monkeypatch.setattr(pdas_compiled, "AVAILABLE", False)
+    assert not ActiveSetBackend().hosts() and not get_backend("daqp").hosts()
+    with torch.no_grad():
+        assert bool(ParametricMPC("poor", backend="daqp")(s).ok.all())

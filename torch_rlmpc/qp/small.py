@@ -60,8 +60,10 @@ torch path along closed-loop trajectories (one thread, docs/speed.md): the paper
 
 def has_host_entry(backend) -> bool:
     """Whether a backend (:class:`~torch_rlmpc.solvers.registry.Backend`) declares ``small_batch`` and
-    has a host entry ``solve_host``; one without is solved by its batched torch entry."""
-    return backend.small_batch and backend.solve_host is not None
+    has a host entry ``solve_host`` that takes batches in its configuration (``backend.hosts()``: the
+    active backend with ``compiled=False`` or without numba has none); one without is solved by its
+    batched torch entry."""
+    return backend.small_batch and backend.solve_host is not None and backend.hosts()
 
 
 def eligible(n: int, device, backend, needs_grad: bool, problem: Optional[LinearMPCProblem] = None) -> bool:

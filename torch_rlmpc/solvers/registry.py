@@ -39,6 +39,7 @@ from typing import Callable, ClassVar, Dict, Mapping, Optional, Type, Union
 import torch
 from torch import Tensor
 
+from torch_rlmpc.solvers import pdas_compiled
 from torch_rlmpc.solvers.active_set import solve_active, solve_active_host
 from torch_rlmpc.validation import check_warm_start, dense_bytes, dense_chunk
 from torch_rlmpc.solvers.daqp_backend import daqp_active_sets
@@ -122,6 +123,12 @@ class Backend:
     :class:`~torch_rlmpc.qp.status.HostSolution`), or None to leave the batch to :meth:`solve`.
     None here: no host entry (a class that defines ``_solve`` and not ``solve_host`` gets None too,
     so that an inherited host entry never stands in for a new algorithm)."""
+
+    def hosts(self) -> bool:
+        """Whether :attr:`solve_host` takes batches in this configuration (the dispatch sends none to
+        an entry that would decline them all: the batch goes straight to :meth:`solve`). Here: a host
+        entry is defined."""
+        return self.solve_host is not None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -219,6 +226,10 @@ class ActiveSetBackend(Backend):
         return solve_active(qp, self.tol, self.accept_tol, self.max_iter, self.c, self.use_daqp, self.ipm_max_iter,
                             warm_start, self.compiled, self.compiled_max_iter)
 
+    def hosts(self) -> bool:
+        """The host entry is the compiled loop: it takes batches with ``compiled`` and numba installed."""
+        return self.compiled and pdas_compiled.AVAILABLE
+
     def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
         """The same method on the host (:func:`~torch_rlmpc.solvers.active_set.solve_active_host`: the
         compiled loop's ``compiled_max_iter`` iterations, then DAQP's sets): ``warm_start`` an ``(n, m)``
@@ -264,6 +275,10 @@ class DAQPBackend(Backend):
             return QPSolution(u=u, sigma=sigma, lam=lam, residual=residual, iterations=0,
                               status=status_of(residual, self.accept_tol, ~(found & ok)), mask=mask,
                               exact=found & ok & well)
+
+    def hosts(self) -> bool:
+        """The host entry runs through the compiled loop: it takes batches with numba installed."""
+        return pdas_compiled.AVAILABLE
 
     def solve_host(self, qp: SmallQP, warm_start=None) -> Optional[HostSolution]:
         """DAQP's active sets on the host (:func:`~torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`),
