@@ -5,6 +5,8 @@ point NLP solver: an independent formulation (uncondensed, no slack ridge) of th
 pi(s) must be the library's to the solvers' tolerances, and so V(s): fatrop's reported objective
 sits 1.3e-5 below the cost of its own point, on every state tried (the point's cost is the
 library's value to 1e-12), so V is compared at 1e-4."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -31,6 +33,7 @@ def test_the_peers_mpc_is_the_librarys_mpc():
 
 
 def test_the_peer_learns_and_is_timed_without_failures():
-    t = peer.peer_timing(short=3, long=13)
-    assert t is not None and t.steps == 13 and t.failed == 0
-    assert 0.0 < t.ms_per_step < 1e3
+    seconds, failed = peer._episode_seconds(13, 0)
+    assert seconds > 0.0 and failed == 0
+    t = peer.peer_timing(short=3, long=13)            # (a difference of two timings: its sign is noise's)
+    assert t is not None and t.steps == 13 and t.failed == 0 and math.isfinite(t.ms_per_step)
