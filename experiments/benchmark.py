@@ -29,6 +29,7 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
+from experiments import peer
 from experiments.cases import RunSpec, get_case
 from experiments.compare import DEFAULT_SEEDS, DEFAULT_STEPS
 from experiments.study.checks import check_device
@@ -225,7 +226,6 @@ class PeerClock:
     blocks a minute apart) where the peer is installed; else :data:`PEER_MS`."""
 
     def __init__(self, smoke: bool):
-        from experiments import peer
         self.available = peer.available()
         self.live = not smoke and self.available
         self.times: List[float] = []
@@ -233,7 +233,6 @@ class PeerClock:
 
     def time(self) -> float:
         """Time the peer once; returns its ms per step."""
-        from experiments import peer
         t = peer.peer_timing()
         self.times.append(t.ms_per_step)
         self.failed += t.failed
@@ -520,10 +519,10 @@ def _run(args, backends) -> int:
     warm, steps = (12, 5) if smoke else ((20, 10) if quick else (100, 40))
     clock = PeerClock(smoke)
     srows = [r for c in cases for r in run_step_rows(c, Rs[c.name], warm, steps, 1 if smoke else 3, clock)]
-    peer = clock.ms
+    peer_ms = clock.ms
     print(f"\nLearning: ms per run-step (wall per step of R runs / R, after {warm} steps; torch path = every solve "
           f"batched in torch, interleaved; the peer implementation, mpcrl with CasADi + fatrop, one run of the paper's "
-          f"problem: {peer:.2f} ms per step, {clock.text()}{'; paper R = 1: the median of the paired ratios' if clock.times else ''}):\n")
+          f"problem: {peer_ms:.2f} ms per step, {clock.text()}{'; paper R = 1: the median of the paired ratios' if clock.times else ''}):\n")
     print("| problem | runs R | ms per run-step | torch path ms per run-step | x faster than the peer |")
     print("|---|---|---|---|---|")
     for r in srows:
@@ -558,7 +557,7 @@ def _run(args, backends) -> int:
     if not quick and workers > 1:
         per_run_workers = learning_step_workers(R_best, workers, 40, args.device, study_backend)
         print(f"\nR = {R_best} in {workers} worker processes (the study's default): "
-              f"{per_run_workers:.3f} ms per run-step ({peer / per_run_workers:.1f}x faster than the peer)")
+              f"{per_run_workers:.3f} ms per run-step ({peer_ms / per_run_workers:.1f}x faster than the peer)")
     block_steps = 10 if smoke else (100 if quick else 400)
     study_ms = study_block_ms(block_steps, args.device)
     print(f"\nA default-study block (14 runs: its scenarios x strategies, 1 seed, {block_steps} steps, {workers} "
@@ -574,7 +573,7 @@ def _run(args, backends) -> int:
     print(f"\nheadline (paper problem, one run of this benchmark): policy at batch 1 {p1['library_ms']:.3f} ms = "
           f"{p1['ratio_vs_daqp']:.2f}x DAQP looped on the same QPs (torch path {p1['torch_ratio_vs_daqp']:.1f}x); "
           f"one learning run {r1['ms_per_run_step']:.3f} ms per step ({r1['x_faster_than_peer']:.1f}x faster than the "
-          f"peer's {peer:.2f} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
+          f"peer's {peer_ms:.2f} ms); R = {rb['R']}: {rb['ms_per_run_step']:.3f} ms per run-step; study QPs: active warm "
           f"{us_warm:.1f} us per QP vs DAQP looped {us_daqp:.1f} ({us_warm / us_daqp:.2f}x); default-study block "
           f"{study_ms:.3f} ms per run-step; load average at the end {load1}")
     if args.json is not None:
@@ -584,7 +583,7 @@ def _run(args, backends) -> int:
                    "ms_per_step_R1": r1["ms_per_run_step"], "ms_per_step_R1_torch_path": r1["torch_path_ms_per_run_step"],
                    f"ms_per_run_step_R{rb['R']}": rb["ms_per_run_step"], "ms_per_run_step": headline,
                    "ms_per_run_step_workers": per_run_workers, "workers": workers, "runs": rb["R"],
-                   "us_per_qp": us_warm, "peer_ms_per_step": peer, "peer": clock.text(),
+                   "us_per_qp": us_warm, "peer_ms_per_step": peer_ms, "peer": clock.text(),
                    "study_ms_per_run_step": study_ms, "study_block_steps": block_steps,
                    "daqp_us_per_qp": us_daqp, "backend": study_backend, "device": device_name,
                    "cold_daqp_us_per_qp": ref, "measured_full_study_s": measured, "machine": machine,

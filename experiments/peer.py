@@ -118,8 +118,9 @@ def _episode_seconds(steps: int, seed: int) -> Tuple[float, int]:
     from mpcrl.optim import NewtonMethod
 
     mpc, init = _mpc()
-    pars = LearnableParametersDict(LearnableParameter(name, np.shape(mpc.parameters[name]), np.reshape(
-        v, np.shape(mpc.parameters[name]))) for name, v in init.items())
+    shapes = {name: mpc.parameters[name].shape for name in init}
+    pars = LearnableParametersDict(LearnableParameter(name, shapes[name], np.reshape(v, shapes[name]))
+                                   for name, v in init.items())
     agent = LstdQLearningAgent(mpc=mpc, learnable_parameters=pars, discount_factor=paper.PROBLEM.gamma,
                                update_strategy=1, optimizer=NewtonMethod(learning_rate=STEP_SIZE),
                                hessian_type="approx", remove_bounds_on_initial_action=True)

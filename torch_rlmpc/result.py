@@ -90,15 +90,18 @@ class LazyResult(MPCResult):
             make, args = d.pop("_lazy")
             d["states"], d["slacks"], d["qp"], d["solution"] = make(*args)
         if "_lazy_value" in d:
-            make, args = d.pop("_lazy_value")
-            d["value"] = make(*args)
+            self._fill_value()
+
+    def _fill_value(self):
+        d = self.__dict__
+        make, args = d.pop("_lazy_value")
+        d["value"] = value = make(*args)
+        return value
 
     def __getattr__(self, name):          # only called for attributes not set yet
         d = self.__dict__
         if name == "value" and "_lazy_value" in d:
-            make, args = d.pop("_lazy_value")
-            d["value"] = value = make(*args)
-            return value
+            return self._fill_value()
         if name in LazyResult._LAZY and "_lazy" in d:
             self._fill()
             return d[name]

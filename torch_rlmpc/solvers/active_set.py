@@ -103,21 +103,20 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
             j = rest.nonzero().squeeze(-1)
             sub = qp.select(j)
             if compiled:          # the host entry's straggler pass, on the sub-batch's numpy views
-                found_np, part = daqp_pass(QPArrays(sub), tol, c)
-                found = torch.from_numpy(found_np)
+                found, part = daqp_pass(QPArrays(sub), tol, c)
                 uu, ss, ll, res, num, ok, ex, guess = (torch.from_numpy(a) for a in part[:8])
+                passed = torch.from_numpy(found) & ok
+                ex = ex[passed]
             else:
                 guess, found = daqp_active_sets(sub)
-            if bool(found.any()):
-                if compiled:                                # the exact solve and check: one pass of the loop
-                    passed = found & ok
-                    ex = ex[passed]
-                else:
+                passed = found
+                if bool(found.any()):
                     guess = normalise(sub, guess)
                     uu, ss, ll, ok, fac = solve_reduced(sub, guess, check=False)
                     res, num = relative_residual(sub, uu, ss, ll, with_bound=True)
                     passed = found & ok & (res <= tol)
                     ex = fac.well_at(passed)
+            if bool(passed.any()):
                 k = j[passed]
                 u[k], sigma[k], lam[k], residual[k], bound[k] = uu[passed], ss[passed], ll[passed], res[passed], num[passed]
                 solved[k], solved_on[k], exact[k] = True, guess[passed], ex

@@ -235,7 +235,7 @@ class ActiveSetBackend(Backend):
         compiled loop's ``compiled_max_iter`` iterations, then DAQP's sets): ``warm_start`` an ``(n, m)``
         bool numpy array or None; None where the batch is declined (always with ``compiled=False``:
         the torch loop then solves it)."""
-        if not self.compiled:
+        if not self.hosts():
             return None
         return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.compiled_max_iter, self.c,
                                  self.use_daqp)
