@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 from torch import Tensor
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from .helpers import PROBLEM, examples, perturbed_theta, random_states, scenario_theta
@@ -544,3 +544,35 @@ def test_a_results_active_set_is_its_own():
         c = mpc(s, warm_start=first.solution.mask)
     assert torch.equal(b.solution.mask, kept) and torch.equal(c.solution.mask, kept)
     assert torch.equal(c.value, b.value) and int(c.status[0]) == 0
+
+
+@settings(max_examples=examples(40), deadline=None, derandomize=True)
+@given(case=st.sampled_from([c[0] for c in CASES]), fixed=st.booleans(), n=st.sampled_from([1, 2, 10, 32]),
+       seed=st.integers(0, 2 ** 16), scale=st.sampled_from([1e-3, 1.0, 1e3]))
+def test_a_shared_thetas_qps_are_built_from_its_affine_maps_as_numpy_builds_them(case, fixed, n, seed, scale):
+    """The compiled build of a shared theta's QPs (:func:`~torch_rlmpc.qp.small_qp.affine_data`) gives
+    the floats of the maps' numpy formulas bit for bit (its products are BLAS's, as numpy's ``@``), and
+    the QPs of the whole batch build (:func:`~torch_rlmpc.qp.small_qp.build`, every state's own
+    condensing) to rounding; one QP's ``dh`` is :func:`~torch_rlmpc.qp.small_qp.one_rhs`'s."""
+    from torch_rlmpc.qp import small_qp
+    _, pb, theta = next(c for c in CASES if c[0] == case)
+    th = theta().numpy()[None].copy()
+    p = small_qp.shared_param(th, pb, fixed)
+    assume(not p.declined)
+    rng = np.random.default_rng(seed)
+    s = rng.standard_normal((n, pb.nx)) * scale
+    a = rng.uniform(np.asarray(pb.u_lower), np.asarray(pb.u_upper), size=(n, pb.nu)) if fixed else None
+    qp = small_qp.build_shared(p, s, a)
+    q0, e = p.qp0, (s if a is None else np.concatenate([s, a], -1))
+    formula = {"q": q0.q + e @ p.Qe, "hu": q0.hu + e @ p.Hue, "hl": q0.hl + e @ p.Hle,
+               "c": (p.c0 + e @ p.Ce).reshape(qp.c.shape),
+               "const": q0.const + e @ p.kl + np.add.reduce((e @ p.Kq) * e, -1)}
+    whole = small_qp.build(th, s, a, pb)
+    for name, value in formula.items():
+        assert np.array_equal(getattr(qp, name), value), name
+        ref = getattr(whole, name)
+        assert np.allclose(getattr(qp, name), ref, rtol=1e-10, atol=1e-10 * (1.0 + np.abs(ref).max())), name
+    if n == 1:
+        assert np.array_equal(qp.dh, small_qp.one_rhs(dataclasses.replace(qp, dh=None)))
+    else:
+        assert qp.dh is None

@@ -24,22 +24,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from torch_rlmpc.qp.jit import AVAILABLE, njit
 from torch_rlmpc.qp.reduced import PROBE_PHI
 from torch_rlmpc.qp.tolerances import RANK_TOL, SCHUR_REG
 from torch_rlmpc.solvers.arrays import QPArrays
 from torch_rlmpc.transforms import numpy_of
 
-try:                                    # an optional dependency: the torch loop is used without it
-    from numba import njit
-    AVAILABLE = True
-except ImportError:                     # pragma: no cover - exercised where numba is not installed
-    AVAILABLE = False
-
-    def njit(*args, **kwargs):
-        """No compilation: the plain Python functions (the same code, slow)."""
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
 
 @njit(cache=True)
 def _cholesky(A, L, k):
