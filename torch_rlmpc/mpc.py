@@ -253,7 +253,8 @@ class ParametricMPC(nn.Module):
         and device, and whether a ``torch.func`` transform is active."""
         pb = self.problem
         transformed = transform_active()
-        self._refuse_vmap(call, state, action, theta)
+        if transformed:
+            self._refuse_vmap(call, state, action, theta)
         A = self._parameters["A"]                 # self.A (functional_call swaps it here), without __getattr__
         dtype, device = A.dtype, A.device
         if device.type != "cpu":

@@ -319,17 +319,25 @@ class Trainer:
         every = self._every_alive()
         live = slice(None) if every else torch.from_numpy(self.alive)
         ok = np.zeros(self.R, dtype=bool)
-        plan = self.plan.clone()
-        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
+        # the last plan shifted by one step: the SQP's first iterate (one QP needs none), and the plan
+        # of a run whose solve failed
+        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1) if self.hook.kind == "model" else None
+        res = None
         if every or bool(live.any()):
-            # the last plan shifted by one step: the SQP's first iterate (one QP needs none)
             res = self._solve(self.theta if every else self.theta[live.to(self.device)], self.state[live], None,
-                              self.last_active[live], inputs=shifted[live] if self.hook.kind == "model" else None)
+                              self.last_active[live], inputs=None if shifted is None else shifted[live])
             self.last_active[live] = res.active.cpu()
             ok[self.alive] = res.ok.cpu().numpy()
-            plan[live] = res.inputs.cpu()
         ok &= ~self._faults(self.R)
-        self.plan = torch.where(torch.from_numpy(ok)[:, None, None], plan, shifted)
+        if every and bool(np.logical_and.reduce(ok)):
+            self.plan = res.inputs.cpu()          # (every run solved: the plans are the solves' inputs)
+        else:
+            if shifted is None:
+                shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
+            plan = self.plan.clone()
+            if res is not None:
+                plan[live] = res.inputs.cpu()
+            self.plan = torch.where(torch.from_numpy(ok)[:, None, None], plan, shifted)
         u = self.plan[:, 0].clone()
         if not every:
             u[~live] = 0.0

@@ -355,7 +355,7 @@ def s_psd(S: np.ndarray, k: Consts) -> bool:
     ok = store.get(key) if key is not None else None
     if ok is None:
         try:
-            np.linalg.cholesky(s_psd_matrix(S.reshape(-1, k.nx, k.nx)))
+            cholesky(s_psd_matrix(S.reshape(-1, k.nx, k.nx)))
             ok = True
         except np.linalg.LinAlgError:
             ok = False
