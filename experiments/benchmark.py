@@ -342,8 +342,8 @@ def _cvxpylayers_ms(qps, reps: int) -> Optional[float]:
 
 
 def policy_rows(case, batches: List[int], steps: int, reps: int, cvx_batches=(1, 256)) -> List[Dict]:
-    """Policy latency per batch: the library (its automatic path), the batched torch path, DAQP
-    looped over the same QPs, each interleaved ``reps`` times (medians); cvxpylayers where installed."""
+    """Policy latency per batch: the library (its automatic path), the batched torch path, DAQP looped over
+    the same QPs, interleaved ``reps`` times (medians; the ratio: of the pairs'); cvxpylayers where installed."""
     rows = []
     for B in batches:
         # batch 1: at least 60 steps and 5 repetitions (a block of 10 solves is a millisecond: timer noise,
@@ -363,7 +363,7 @@ def policy_rows(case, batches: List[int], steps: int, reps: int, cvx_batches=(1,
         med = {k: statistics.median(v) for k, v in (("lib", lib), ("torch", tor), ("daqp", dq))}
         cvx = _cvxpylayers_ms(qps[:3], 1) if B in cvx_batches else None
         rows.append({"problem": case.name, "batch": B, "library_ms": med["lib"], "torch_path_ms": med["torch"],
-                     "daqp_ms": med["daqp"], "ratio_vs_daqp": med["lib"] / med["daqp"],
+                     "daqp_ms": med["daqp"], "ratio_vs_daqp": statistics.median(a / b for a, b in zip(lib, dq)),
                      "torch_ratio_vs_daqp": med["torch"] / med["daqp"], "cvxpylayers_ms": cvx, "ok_fraction": ok})
     return rows
 
@@ -385,7 +385,7 @@ def case_trainer(case, runs, config):
 def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, clock: Optional[PeerClock] = None) -> List[Dict]:
     """Milliseconds per run-step of learning (wall per step / R) after ``warm`` steps, per R; for
     R <= 16 also with every solve on the torch path, interleaved (medians of ``reps`` blocks).
-    ``clock``: the peer, timed after each R = 1 block of the paper's problem where it is live;
+    ``clock``: the peer, timed after each R = 1 block (5 at least) of the paper's problem where live;
     ``x_faster_than_peer`` is then the median of the paired ratios there, and the peer's median over
     the other rows (without a clock: :data:`PEER_MS`)."""
     cfg = TrainerConfig(steps=10_000)         # an upper bound of the steps run here (the records are sized by it)
@@ -406,16 +406,19 @@ def run_step_rows(case, Rs: List[int], warm: int, steps: int, reps: int, clock: 
             k = cfg.update_every
         elif R == 1:                   # at least 100 steps a block: a block of 10 is 10-20 ms, timer noise
             k = max(k, 100 // cfg.update_every * cfg.update_every)
-        for _ in range(reps if R <= 140 else 1):
+        paired_peer = clock is not None and clock.live and R == 1 and case.name == "paper"
+        for _ in range(max(reps, 5) if paired_peer else (reps if R <= 140 else 1)):
             t0 = time.perf_counter()
-            tr.run(tr.t + k)
+            for _ in range(k):          # steps (run() would add its history, made from every record, per block)
+                tr.step()
             lib.append((time.perf_counter() - t0) / k / R * 1e3)
-            if clock is not None and clock.live and R == 1 and case.name == "paper":
+            if paired_peer:
                 paired.append(clock.time() / lib[-1])
             if tr_t is not None:
                 with torch_path_only():
                     t0 = time.perf_counter()
-                    tr_t.run(tr_t.t + k)
+                    for _ in range(k):
+                        tr_t.step()
                     tor.append((time.perf_counter() - t0) / k / R * 1e3)
         ms = statistics.median(lib)
         rows.append({"problem": case.name, "R": R, "ms_per_run_step": ms,
