@@ -119,8 +119,8 @@ def _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work):
         pen[j] = 1.0 if ((up or lo) and not nn) else 0.0
         sg[j] = -1.0 if lo else 1.0
         hr[j] = hl[j] if lo else hu[j]
-    for a in range(nu):
-        for b in range(nu):
+    for a in range(nu):          # the lower triangle (all that _cholesky reads; Hp is symmetric)
+        for b in range(a + 1):
             s = 0.0
             for j in range(m2):
                 if pen[j] != 0.0:
@@ -203,8 +203,8 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
                 Z[a, e] = C[e, a]
             _forward(L, Z[:, e], nu)
         dmax = 0.0
-        for e in range(ke):                                  # S = Z'Z, mu = Z' z0 - d (the rhs)
-            for f in range(ke):
+        for e in range(ke):                                  # S = Z'Z (its lower triangle), mu = Z' z0 - d
+            for f in range(e + 1):
                 s = 0.0
                 for a in range(nu):
                     s += Z[a, e] * Z[a, f]
