@@ -113,24 +113,28 @@ def _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work):
     the slack rows' penalty weights ``pen``, signs ``sg`` and right-hand sides ``hr``, ``Hp``,
     ``z0 = -qv``, the equality rows ``C`` and their right-hand sides ``d`` (state rows in equality
     mode, then held input bounds: the compact order). Returns their number."""
-    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y = work
+    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
+    npen = 0
     for j in range(m2):
         up, lo, nn = mask[j], mask[m2 + j], mask[2 * m2 + j]
         pen[j] = 1.0 if ((up or lo) and not nn) else 0.0
         sg[j] = -1.0 if lo else 1.0
         hr[j] = hl[j] if lo else hu[j]
+        if pen[j] != 0.0:
+            rows[npen] = j                      # the penalised rows, in order
+            npen += 1
     for a in range(nu):          # the lower triangle (all that _cholesky reads; Hp is symmetric)
         for b in range(a + 1):
             s = 0.0
-            for j in range(m2):
-                if pen[j] != 0.0:
-                    s += T[j, a] * (pen[j] * T[j, b])
+            for r in range(npen):
+                j = rows[r]
+                s += T[j, a] * (pen[j] * T[j, b])
             Hp[a, b] = H[a, b] + rho * s
     for a in range(nu):
         s = 0.0
-        for j in range(m2):
-            if pen[j] != 0.0:
-                s += (pen[j] * (w[j] - rho * hr[j])) * (sg[j] * T[j, a])
+        for r in range(npen):
+            j = rows[r]
+            s += (pen[j] * (w[j] - rho * hr[j])) * (sg[j] * T[j, a])
         z0[a] = -(q[a] + s)
     ke = 0
     for j in range(m2):
@@ -155,7 +159,7 @@ def _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work):
 def _assemble(w, rho, T, mask, m2, nu, u, sig, lam, work):
     """The slacks ``sig (m2,)`` and duals ``lam (m,)`` of the solution ``u`` and the equality rows'
     multipliers ``work``'s ``mu`` (:func:`torch_rlmpc.qp.reduced.assemble`, :func:`~torch_rlmpc.qp.reduced.duals`)."""
-    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y = work
+    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
     e = 0
     for j in range(m2):
         s = 0.0
@@ -188,7 +192,7 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
     fills ``u (nu,)``, ``sig (m2,)``, ``lam (m,)``; returns ``(ok, well)``: both factorisations
     succeeded (with the ridge where the Schur complement is singular), and no ridge was needed and
     the Schur complement is well conditioned."""
-    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y = work
+    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
     ke = _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work)
     if not _cholesky(Hp, L, nu):
         return False, False
@@ -338,7 +342,7 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
     most = 0
     work = (np.empty((nu, nu)), np.empty((nu, nu)), np.empty((K, nu)), np.empty((nu, K)), np.empty((K, K)),
             np.empty((K, K)), np.empty(m2), np.empty(m2), np.empty(m2), np.empty(K), np.empty(nu), np.empty(K),
-            np.empty(max(nu, K)))
+            np.empty(max(nu, K)), np.empty(m2, dtype=np.int64))
     up_ok = np.empty(m2, dtype=np.bool_)
     lo_ok = np.empty(m2, dtype=np.bool_)
     for j in range(m2):
