@@ -202,20 +202,20 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
         for a in range(nu):
             y[a] = z0[a]
     else:
-        for e in range(ke):                                  # Z = L^-1 C'  (nu x ke), column e
+        for e in range(ke):                                  # Z = L^-1 C' (nu x ke), kept as Z' (rows)
             for a in range(nu):
-                Z[a, e] = C[e, a]
-            _forward(L, Z[:, e], nu)
+                Z[e, a] = C[e, a]
+            _forward(L, Z[e], nu)
         dmax = 0.0
         for e in range(ke):                                  # S = Z'Z (its lower triangle), mu = Z' z0 - d
             for f in range(e + 1):
                 s = 0.0
                 for a in range(nu):
-                    s += Z[a, e] * Z[a, f]
+                    s += Z[e, a] * Z[f, a]
                 S[e, f] = s
             s = 0.0
             for a in range(nu):
-                s += Z[a, e] * z0[a]
+                s += Z[e, a] * z0[a]
             mu[e] = s - d[e]
             dmax = max(dmax, abs(S[e, e]))
         if not _cholesky(S, Ls, ke):
@@ -241,7 +241,7 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
         for a in range(nu):
             s = z0[a]
             for e in range(ke):
-                s -= Z[a, e] * mu[e]
+                s -= Z[e, a] * mu[e]
             y[a] = s
     _backward(L, y, nu)
     for a in range(nu):
@@ -340,7 +340,7 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
     exact = np.zeros(n, dtype=np.bool_)
     slk = np.zeros((n, m))
     most = 0
-    work = (np.empty((nu, nu)), np.empty((nu, nu)), np.empty((K, nu)), np.empty((nu, K)), np.empty((K, K)),
+    work = (np.empty((nu, nu)), np.empty((nu, nu)), np.empty((K, nu)), np.empty((K, nu)), np.empty((K, K)),
             np.empty((K, K)), np.empty(m2), np.empty(m2), np.empty(m2), np.empty(K), np.empty(nu), np.empty(K),
             np.empty(max(nu, K)), np.empty(m2, dtype=np.int64))
     up_ok = np.empty(m2, dtype=np.bool_)
