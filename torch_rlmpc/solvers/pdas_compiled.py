@@ -270,15 +270,17 @@ def _residual(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, u, sig, lam, m2
         if not (all_valid or valid[i]):
             if abs(lam[i]) > num:
                 num = abs(lam[i])
+    for j in range(m2):                  # the state rows' net duals (slack holds them for the loop below)
+        lu = lam[j] if (all_valid or valid[j]) else 0.0
+        ll = lam[m2 + j] if (all_valid or valid[m2 + j]) else 0.0
+        slack[j] = lu - ll
     for a in range(nu):
         s = q[a]
         for b in range(nu):
             s += H[a, b] * u[b]
         g = 0.0
         for j in range(m2):
-            lu = lam[j] if (all_valid or valid[j]) else 0.0
-            ll = lam[m2 + j] if (all_valid or valid[m2 + j]) else 0.0
-            g += (lu - ll) * T[j, a]
+            g += slack[j] * T[j, a]
         lbu = lam[b0 + a] if (all_valid or valid[b0 + a]) else 0.0
         lbl = lam[b0 + nu + a] if (all_valid or valid[b0 + nu + a]) else 0.0
         r = s + g + lbu - lbl
