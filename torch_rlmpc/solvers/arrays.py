@@ -15,7 +15,7 @@ class QPArrays:
     """The arrays of an :class:`~torch_rlmpc.qp.condensed.MPCQP` under :class:`~torch_rlmpc.qp.small_qp.SmallQP`'s
     names: ``H (n1, nu, nu)``, ``q (n, nu)``, ``w (1 or n, m2)``, ``T (n1, m2, nu)``, ``hu``, ``hl (n, m2)``,
     ``ub``, ``lb (nu,)``, ``valid (m,)``, ``has_up``, ``has_lo (m2,)`` (the present state rows), ``rho``,
-    ``all_valid``, ``n``, ``m2``, ``nu``. A torch QP has no kind's or shared theta's cache: ``k``,
+    ``all_valid``, ``n``, ``m2``, ``nu``, ``layout`` (its :class:`~torch_rlmpc.problem.RowLayout`). A torch QP has no kind's or shared theta's cache: ``k``,
     ``param`` and ``dh`` are None."""
 
     k = None
@@ -23,7 +23,7 @@ class QPArrays:
     dh = None
 
     def __init__(self, qp):
-        self.n, self.m2, self.nu = qp.n, qp.m2, qp.nu
+        self.n, self.m2, self.nu, self.layout = qp.n, qp.m2, qp.nu, qp.layout
         self.H, self.q, self.T, self.hu, self.hl = (numpy_of(t) for t in (qp.H, qp.q, qp.T, qp.hu, qp.hl))
         w = qp.w
         self.w = numpy_of(w[:1] if w.dim() == 2 and w.shape[0] > 1 and w.stride(0) == 0 else w)   # (an expanded row)
