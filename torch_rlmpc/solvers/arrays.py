@@ -15,8 +15,8 @@ class QPArrays:
     """The arrays of an :class:`~torch_rlmpc.qp.condensed.MPCQP` under :class:`~torch_rlmpc.qp.small_qp.SmallQP`'s
     names: ``H (n1, nu, nu)``, ``q (n, nu)``, ``w (1 or n, m2)``, ``T (n1, m2, nu)``, ``hu``, ``hl (n, m2)``,
     ``ub``, ``lb (nu,)``, ``valid (m,)``, ``has_up``, ``has_lo (m2,)`` (the present state rows), ``rho``,
-    ``all_valid``, ``n``, ``m2``, ``nu``, ``layout`` (its :class:`~torch_rlmpc.problem.RowLayout`). A torch QP has no kind's or shared theta's cache: ``k``,
-    ``param`` and ``dh`` are None."""
+    ``all_valid``, ``n``, ``m2``, ``nu``, ``layout`` (its :class:`~torch_rlmpc.problem.RowLayout`). A torch
+    QP has no kind's or shared theta's cache: ``k``, ``param`` and ``dh`` are None."""
 
     k = None
     param = None
