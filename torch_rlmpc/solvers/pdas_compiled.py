@@ -33,7 +33,9 @@ from torch_rlmpc.transforms import numpy_of
 
 @njit(cache=True)
 def _cholesky(A, L, k):
-    """Lower Cholesky factor of ``A[:k, :k]`` into ``L[:k, :k]``; False where a pivot is not positive."""
+    """Lower Cholesky factor of ``A[:k, :k]`` into the lower triangle of ``L[:k, :k]`` (reads A's lower
+    triangle; the upper triangles are neither read nor written: :func:`_forward` and :func:`_backward`
+    read the lower); False where a pivot is not positive."""
     for j in range(k):
         d = A[j, j]
         for p in range(j):
@@ -47,8 +49,6 @@ def _cholesky(A, L, k):
             for p in range(j):
                 s -= L[i, p] * L[j, p]
             L[i, j] = s / ljj
-        for i in range(j):
-            L[i, j] = 0.0
     return True
 
 
