@@ -282,35 +282,25 @@ def build_shared(p: Param, state: np.ndarray, action: Optional[np.ndarray]) -> S
     q0 = p.qp0
     e = state if action is None else np.concatenate([state, action], -1)
     n = e.shape[0]
-    q, hu, hl, c, ekl, quad, dh = affine_data(e, q0.q, p.Qe, q0.hu, p.Hue, q0.hl, p.Hle, p.c0, p.Ce, p.kl, p.Kq,
-                                              q0.k.w, q0.k.hconst)
+    q, hu, hl, c, ekl, quad = affine_data(e, q0.q, p.Qe, q0.hu, p.Hue, q0.hl, p.Hle, p.c0, p.Ce, p.kl, p.Kq)
     qp = SmallQP(H=q0.H, q=q, const=q0.const + ekl + rsum(quad, -1), T=q0.T, hu=hu, hl=hl,
                  c=c.reshape(n, *q0.c.shape[1:]), Tfull=q0.Tfull, const_rows=q0.const_rows, k=q0.k,
                  theta=q0.theta, action=action, param=p)
     if n == 1:
-        qp.dh = dh                  # (read by DAQP and the canonical duals of the one QP: one_rhs's)
+        one_rhs(qp)                 # (read by DAQP and the canonical duals of the one QP)
     return qp
 
 
 @njit(cache=True)
-def affine_data(e, q0, Qe, hu0, Hue, hl0, Hle, c0, Ce, kl, Kq, w, hconst):
+def affine_data(e, q0, Qe, hu0, Hue, hl0, Hle, c0, Ce, kl, Kq):
     """The data of a shared theta's QPs that depend on ``e (n, ne)`` (``s``, or ``[s; a]``), from the
-    maps of its :class:`Param`: ``(q0 + e Qe, hu0 + e Hue, hl0 + e Hle, c0 + e Ce, e kl, (e Kq) * e, dh)``,
-    ``dh`` a single QP's ``[q, w, hu, hl, hconst]`` (:func:`one_rhs`; empty for n > 1). The products
-    are BLAS's, as numpy's ``@`` calls them, so the floats are numpy's; the constant's quadratic part
-    is summed by the caller (numpy's order of summation). Compiled where numba is installed (one call
-    in place of a dozen numpy operations): the same code either way (:mod:`torch_rlmpc.qp.jit`)."""
-    q = q0 + np.dot(e, Qe)
-    hu = hu0 + np.dot(e, Hue)
-    hl = hl0 + np.dot(e, Hle)
-    c = c0 + np.dot(e, Ce)
-    ekl = np.dot(e, kl)
-    quad = np.dot(e, Kq) * e
-    if e.shape[0] == 1:
-        dh = np.concatenate((q[0], w, hu[0], hl[0], hconst))
-    else:
-        dh = np.empty(0)
-    return q, hu, hl, c, ekl, quad, dh
+    maps of its :class:`Param`: ``(q0 + e Qe, hu0 + e Hue, hl0 + e Hle, c0 + e Ce, e kl, (e Kq) * e)``.
+    The products are BLAS's, as numpy's ``@`` calls them, so the floats are numpy's; the constant's
+    quadratic part is summed by the caller (numpy's order of summation). Compiled where numba is
+    installed (one call in place of a dozen numpy operations): the same code either way
+    (:mod:`torch_rlmpc.qp.jit`)."""
+    return (q0 + np.dot(e, Qe), hu0 + np.dot(e, Hue), hl0 + np.dot(e, Hle), c0 + np.dot(e, Ce), np.dot(e, kl),
+            np.dot(e, Kq) * e)
 
 
 def check_data(qp: SmallQP, theta_checked: bool = False) -> None:
