@@ -321,7 +321,7 @@ class Trainer:
         ok = np.zeros(self.R, dtype=bool)
         # the last plan shifted by one step: the SQP's first iterate (one QP needs none), and the plan
         # of a run whose solve failed
-        shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1) if self.hook.kind == "model" else None
+        shifted = self._shifted_plan() if self.hook.kind == "model" else None
         res = None
         if every or bool(live.any()):
             res = self._solve(self.theta if every else self.theta[live.to(self.device)], self.state[live], None,
@@ -333,7 +333,7 @@ class Trainer:
             self.plan = res.inputs.cpu()          # (every run solved: the plans are the solves' inputs)
         else:
             if shifted is None:
-                shifted = torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
+                shifted = self._shifted_plan()
             plan = self.plan.clone()
             if res is not None:
                 plan[live] = res.inputs.cpu()
@@ -348,6 +348,10 @@ class Trainer:
             u = u + torch.tensor(np.stack([draw(g) for g in self.explore_rngs]), dtype=torch.float64)
         lo, hi = self._u_bounds
         return torch.maximum(torch.minimum(u, hi), lo), ~ok & self.alive
+
+    def _shifted_plan(self) -> Tensor:
+        """``(R, N, nu)``: the last plan moved one step on, its last input repeated."""
+        return torch.cat([self.plan[:, 1:], self.plan[:, -1:]], dim=1)
 
     # ---- learning --------------------------------------------------------------------------------
     def _no_update(self) -> Dict[str, np.ndarray]:
