@@ -146,12 +146,11 @@ def _daqp_rows(qp) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where each row's dual sits in DAQP's multipliers (simple bounds on ``z = [u, sigma]``, then the
     present state rows) and its sign, the simple bounds' upper ends ``[ub, DAQP_INF]`` and every
     row's lower end ``[lb, 0, -DAQP_INF]``: ``(src (m,), sign (m,), upper0 (nz,), lower (nz + k,))``, k
-    the present state rows; absent rows read a zero sign. Made once: a :class:`~torch_rlmpc.qp.small_qp.SmallQP`'s
-    kept on its kind, a torch QP's (:class:`~torch_rlmpc.solvers.arrays.QPArrays`) by its row layout and
-    input bounds (what they are a function of)."""
-    k = qp.k                                # (None for QPArrays: kept by their layout and input bounds)
-    key = None if k is not None else (qp.layout, qp.ub.tobytes(), qp.lb.tobytes())
-    out = k.__dict__.get("_daqp_rows") if k is not None else _ROWS.get(key)
+    the present state rows; absent rows read a zero sign. Made once per row layout and input bounds,
+    what they are a function of (a :class:`~torch_rlmpc.qp.small_qp.SmallQP`'s and a torch QP's,
+    :class:`~torch_rlmpc.solvers.arrays.QPArrays`, alike)."""
+    key = (qp.layout, qp.ub.tobytes(), qp.lb.tobytes())
+    out = _ROWS.get(key)
     if out is None:
         m2, n_u, nz, m = qp.m2, qp.nu, qp.nu + qp.m2, qp.valid.shape[0]
         vu, vl = qp.valid[:m2], qp.valid[m2:2 * m2]
@@ -164,15 +163,12 @@ def _daqp_rows(qp) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         src[3 * m2 + n_u:], sgn[3 * m2 + n_u:] = np.arange(n_u), -1.0
         lower = np.concatenate([qp.lb, np.zeros(m2), np.full(nvu + int(vl.sum()), -DAQP_INF)])
         out = (src, sgn, np.concatenate([qp.ub, np.full(m2, DAQP_INF)]), lower)
-        if k is not None:
-            k.__dict__["_daqp_rows"] = out
-        else:
-            if len(_ROWS) >= ROWS_CACHE:
-                _ROWS.pop(next(iter(_ROWS)))
-            _ROWS[key] = out
+        if len(_ROWS) >= ROWS_CACHE:
+            _ROWS.pop(next(iter(_ROWS)))
+        _ROWS[key] = out
     return out
 
 
 ROWS_CACHE = 16
-"""Row maps (:func:`_daqp_rows`) of torch QPs kept, by their row layout and input bounds."""
+"""Row maps (:func:`_daqp_rows`) kept, by row layout and input bounds."""
 _ROWS: dict = {}
