@@ -113,7 +113,7 @@ def _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work):
     the slack rows' penalty weights ``pen``, signs ``sg`` and right-hand sides ``hr``, ``Hp``,
     ``z0 = -qv``, the equality rows ``C`` and their right-hand sides ``d`` (state rows in equality
     mode, then held input bounds: the compact order). Returns their number."""
-    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
+    Hp, L, C, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
     npen = 0
     for j in range(m2):
         up, lo, nn = mask[j], mask[m2 + j], mask[2 * m2 + j]
@@ -159,7 +159,7 @@ def _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work):
 def _assemble(w, rho, T, mask, m2, nu, u, sig, lam, work):
     """The slacks ``sig (m2,)`` and duals ``lam (m,)`` of the solution ``u`` and the equality rows'
     multipliers ``work``'s ``mu`` (:func:`torch_rlmpc.qp.reduced.assemble`, :func:`~torch_rlmpc.qp.reduced.duals`)."""
-    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
+    Hp, L, C, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
     e = 0
     for j in range(m2):
         s = 0.0
@@ -192,7 +192,7 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
     fills ``u (nu,)``, ``sig (m2,)``, ``lam (m,)``; returns ``(ok, well)``: both factorisations
     succeeded (with the ridge where the Schur complement is singular), and no ridge was needed and
     the Schur complement is well conditioned."""
-    Hp, L, C, Z, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
+    Hp, L, C, S, Ls, pen, hr, sg, d, z0, mu, y, rows = work
     ke = _system(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, work)
     if not _cholesky(Hp, L, nu):
         return False, False
@@ -202,10 +202,9 @@ def _solve_on(H, q, w, rho, T, hu, hl, ub, lb, mask, m2, nu, u, sig, lam, work):
         for a in range(nu):
             y[a] = z0[a]
     else:
-        for e in range(ke):                                  # Z = L^-1 C' (nu x ke), kept as Z' (rows)
-            for a in range(nu):
-                Z[e, a] = C[e, a]
-            _forward(L, Z[e], nu)
+        for e in range(ke):                                  # Z = L^-1 C' (nu x ke), made in place as Z' (C's rows)
+            _forward(L, C[e], nu)
+        Z = C
         dmax = 0.0
         for e in range(ke):                                  # S = Z'Z (its lower triangle), mu = Z' z0 - d
             for f in range(e + 1):
@@ -342,7 +341,7 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
     exact = np.zeros(n, dtype=np.bool_)
     slk = np.zeros((n, m))
     most = 0
-    work = (np.empty((nu, nu)), np.empty((nu, nu)), np.empty((K, nu)), np.empty((K, nu)), np.empty((K, K)),
+    work = (np.empty((nu, nu)), np.empty((nu, nu)), np.empty((K, nu)), np.empty((K, K)),
             np.empty((K, K)), np.empty(m2), np.empty(m2), np.empty(m2), np.empty(K), np.empty(nu), np.empty(K),
             np.empty(max(nu, K)), np.empty(m2, dtype=np.int64))
     up_ok = np.empty(m2, dtype=np.bool_)
