@@ -170,14 +170,14 @@ def test_uncompiled_form_is_the_same_code():
     gives the compiled loop's results (the fallback, if there were one, could only be this code)."""
     qp = _paper_qp(12, 35, True)
     warm = _warm(qp, "garbage", 3)
-    out_c = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 3)
+    out_c = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 3, 4)      # (the rule, then one row at a time)
     saved = {name: getattr(pdas_compiled, name) for name in
              ("pdas_batch", "_solve_on", "_system", "_assemble", "_residual", "_normalise", "_cholesky",
-              "_forward", "_backward")}
+              "_forward", "_backward", "_flip")}
     try:
         for name, f in saved.items():
             setattr(pdas_compiled, name, f.py_func)
-        out_p = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 3)
+        out_p = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 3, 4)
     finally:
         for name, f in saved.items():
             setattr(pdas_compiled, name, f)
@@ -222,7 +222,10 @@ def test_setting_round_trips():
     be = ActiveSetBackend(compiled=False, max_iter=4)
     again = get_backend(be.to_dict())
     assert again.compiled is False and again.max_iter == 4 and again.compiled_max_iter == 10
+    assert again.host_flips == 10 and get_backend(ActiveSetBackend(host_flips=3).to_dict()).host_flips == 3
     assert ActiveSetBackend().compiled is True
+    with pytest.raises(ValueError, match="host_flips must be a positive integer"):
+        ActiveSetBackend(host_flips=0)
 
 
 def test_a_shared_theta_reads_its_one_copy():
@@ -268,3 +271,89 @@ def test_a_host_entry_that_would_decline_every_batch_is_not_asked(monkeypatch):
     assert not ActiveSetBackend().hosts() and not get_backend("daqp").hosts()
     with torch.no_grad():
         assert bool(ParametricMPC("poor", backend="daqp")(s).ok.all())
+
+
+def test_flip_changes_the_row_that_disagrees_most():
+    """``_flip``: the one row whose score (positive: the rule holds it) disagrees with the set by the
+    most; rows that agree, a zero score and NaN are never taken; False where nothing disagrees."""
+    trial = np.array([True, False, False, True, False])
+    score = np.array([-0.5, 2.0, -9.0, 3.0, np.nan])     # rows 0 and 1 disagree; 1 by more
+    assert pdas_compiled._flip(trial, score)
+    assert trial.tolist() == [True, True, False, True, False]
+    assert pdas_compiled._flip(trial, score) and trial.tolist() == [False, True, False, True, False]
+    assert not pdas_compiled._flip(trial, score)         # every row agrees now (NaN is no disagreement)
+    zero = np.array([False, True])                       # row 1 disagrees with a score of 0: not taken
+    assert not pdas_compiled._flip(zero, np.array([0.0, 0.0])) and zero.tolist() == [False, True]
+    agree = np.array([False, True])
+    assert not pdas_compiled._flip(agree, np.array([-1.0, 1.0])) and agree.tolist() == [False, True]
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10_000), off=st.integers(1, 3), with_action=st.booleans())
+def test_property_one_row_at_a_time_ends_on_the_exact_solution(seed, off, with_action):
+    """Guesses ``off`` present rows away from each QP's own active set, the rule given one solve
+    (``max_iter = 1``: every guess it does not solve goes on to the second phase): a QP the first
+    phase solves is left as it was, bit for bit; every QP the second solves is exact, passes the
+    check and is the oracle's solution; and the phase solves some (the test has content)."""
+    n = 24
+    qp = _paper_qp(n, seed, with_action)
+    sol = solve(qp, ActiveSetBackend(compiled=True, host_flips=1))
+    assert (sol.status == SolveStatus.OK).all()
+    own = active_mask(qp, sol.u, sol.sigma, sol.lam)
+    g = np.random.default_rng(seed)
+    guess = own.clone()
+    present = np.flatnonzero(qp.valid.numpy())
+    for i in range(n):
+        rows = g.choice(present, size=off, replace=False)
+        guess[i, rows] = ~guess[i, rows]
+    first = pdas_compiled.solve_batch(qp, guess, 1e-12, 1.0, 1, 0)
+    both = pdas_compiled.solve_batch(qp, guess, 1e-12, 1.0, 1, 10)
+    s0, s1 = first[5] & first[6], both[5] & both[6]
+    assert bool((s1 | ~s0).all())                        # the second phase loses nothing
+    for a, b in zip(first[:8], both[:8]):               # ... and leaves what the first solved alone
+        assert torch.equal(a[s0], b[s0])
+    new = s1 & ~s0
+    assert int(new.sum()) >= n // 4
+    _, ref_z = exact_values(qp)
+    u, res = both[0], both[3]
+    assert bool((res[new] <= 1e-12).all())
+    assert np.max(np.abs(u[new].numpy() - ref_z[new.numpy(), :qp.nu])) < 1e-9
+    assert torch.allclose(u[new], sol.u[new], atol=1e-12, rtol=0)
+
+
+def test_the_host_entry_puts_the_closed_loops_wandering_guesses_right(monkeypatch):
+    """Along the paper's closed loop, warm-started from the previous solve, the rule wanders on a
+    few guesses a row or two off (10 solves, no pass). With ``host_flips`` the host entry solves them
+    itself, on the set DAQP finds: the same actions and sets as with DAQP's pass, and DAQP not called."""
+    from experiments.cases import get_case
+    from torch_rlmpc.solvers import daqp_backend
+    case = get_case("paper")
+    ref = ParametricMPC(case.problem, **case.scenarios["nominal"], backend=ActiveSetBackend(host_flips=1))
+    env = case.make_env(case.x0)
+    x = torch.from_numpy(env.reset(seed=0)[0]).unsqueeze(0)
+    states, warms, ws = [], [], None
+    with torch.no_grad():
+        for _ in range(60):
+            res = ref(x, warm_start=ws)
+            states.append(x), warms.append(ws)
+            ws = res.active
+            x = torch.from_numpy(env.step(res.action[0].numpy())[0]).unsqueeze(0)
+    wander = []
+    for s, w in zip(states, warms):
+        qp = build_qp(ref.theta().detach().unsqueeze(0), s, None, ref.problem)
+        guess = torch.zeros(1, qp.m, dtype=torch.bool) if w is None else w
+        if not bool(pdas_compiled.solve_batch(qp, guess, 1e-12, 1.0, 10)[5][0]):
+            wander.append((s, w))
+    assert len(wander) >= 2
+    calls = []
+    real = daqp_backend.daqp_active_sets_host
+    monkeypatch.setattr(active_set, "daqp_active_sets_host", lambda qp: calls.append(1) or real(qp))
+    fixed = ParametricMPC(case.problem, **case.scenarios["nominal"])          # host_flips at its default
+    assert fixed.backend.host_flips > 1
+    with torch.no_grad():
+        for s, w in wander:
+            a, b = ref(s, warm_start=w), fixed(s, warm_start=w)
+            assert bool(a.ok.all()) and bool(b.ok.all())
+            assert torch.equal(a.active, b.active) and torch.allclose(a.action, b.action, atol=1e-13, rtol=0)
+            assert torch.allclose(a.value, b.value, atol=1e-12, rtol=1e-12)
+    assert len(calls) == len(wander)                    # DAQP for the reference only

@@ -289,8 +289,9 @@ def test_kkt_check_flags_a_truncated_solve():
         res = mpc(random_states(16, seed=15))
     assert (res.status != SolveStatus.OK).any()
     # the active-set backend hands what it does not finish to the (here truncated) interior point,
-    # whose unfinished samples are flagged too
-    mpc = ParametricMPC(backend=ActiveSetBackend(max_iter=1, use_daqp=False, ipm_max_iter=3))
+    # whose unfinished samples are flagged too (host_flips=1: the host entry's one-row-at-a-time
+    # phase, which would finish these, off)
+    mpc = ParametricMPC(backend=ActiveSetBackend(max_iter=1, use_daqp=False, ipm_max_iter=3, host_flips=1))
     with torch.no_grad():
         res = mpc(random_states(16, seed=15))
     fb = res.solution.fallback

@@ -60,7 +60,7 @@ from torch_rlmpc.qp.xp import no_grad
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
                  use_daqp: bool = True, ipm_max_iter: int = 60, warm_start: Optional[Tensor] = None,
-                 compiled: bool = False, compiled_max_iter: int = 10) -> QPSolution:
+                 compiled: bool = False, compiled_max_iter: int = 10, compiled_flips: int = 0) -> QPSolution:
     """Batched primal-dual active-set solve with DAQP and interior point fallbacks.
 
     Args:
@@ -76,7 +76,8 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         compiled: run the iterations in the compiled loop
             (:func:`torch_rlmpc.solvers.pdas_compiled.pdas_batch`) where it applies (:func:`compiled_applies`:
             a CPU float64 batch, numba installed); the fallbacks are the same.
-        compiled_max_iter: the compiled loop's iterations (in place of ``max_iter``).
+        compiled_max_iter: the compiled loop's iterations (in place of ``max_iter``); compiled_flips:
+            then its one-row-at-a-time solves of a QP still unsolved (``pdas_batch``'s ``flips``).
     Returns:
         :class:`~torch_rlmpc.qp.kkt.QPSolution` whose ``fallback (n,)`` marks the samples solved by the
         interior point.
@@ -92,7 +93,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         compiled = compiled and compiled_applies(qp)      # (a sub-batch has the same device and dtype)
         if compiled:
             u, sigma, lam, residual, bound, solved, exact, solved_on, iters = pdas_compiled.solve_batch(
-                qp, mask, tol, c, compiled_max_iter)
+                qp, mask, tol, c, compiled_max_iter, compiled_flips)
         else:
             u, sigma, lam, residual, bound, solved, exact, solved_on, iters = _iterate(qp, normalise(qp, mask), tol,
                                                                                       max_iter, c)
@@ -186,12 +187,13 @@ def daqp_pass(arrays, tol: float, c: float):
 
 
 def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float, accept_tol: float, max_iter: int,
-                      c: float, use_daqp: bool, fallback: bool = True) -> Optional[HostSolution]:
+                      c: float, use_daqp: bool, fallback: bool = True, flips: int = 0) -> Optional[HostSolution]:
     """The small-batch host entry: certified exact solutions of every QP of the batch, or None.
 
     The compiled loop (:func:`~torch_rlmpc.solvers.pdas_compiled.solve_arrays`, the torch entry's
     kernel) runs ``max_iter`` exact solves from the warm start ``(n, m)`` bool (None: the
-    unconstrained solution); a QP that did not pass exactly gets DAQP's active set
+    unconstrained solution), then at most ``flips`` changing one row each; a QP that did not pass
+    exactly gets DAQP's active set
     (:func:`~torch_rlmpc.solvers.daqp_backend.daqp_active_sets_host`) and one more pass on it. None
     (the batch declined: the torch entry solves it) where numba is not installed, where a QP still
     does not pass at ``tol`` on a well-posed set, or where its largest violation exceeds
@@ -201,7 +203,7 @@ def solve_active_host(qp: SmallQP, warm_start: Optional[np.ndarray], tol: float,
         return None
     n, m = qp.n, qp.k.m
     out = pdas_compiled.solve_arrays(qp, np.zeros((n, m), dtype=bool) if warm_start is None else warm_start,
-                                     tol, c, max_iter)
+                                     tol, c, max_iter, flips)
     u, s, lam, res, num, solved, exact, act, iters, slack = out
     ok = solved & exact
     if not all_true(ok):

@@ -317,11 +317,32 @@ def _residual(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, u, sig, lam, m2
 
 
 @njit(cache=True)
-def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, max_iter):
+def _flip(trial, score) -> bool:
+    """Change the one row of ``trial (m,)`` whose ``score (m,)`` (``lam - c slack``: positive where the
+    rule holds the row) disagrees with it by the most, in place; False where none disagrees."""
+    best, size = -1, 0.0
+    for p in range(trial.shape[0]):
+        if (score[p] > 0.0) != trial[p] and abs(score[p]) > size:
+            best, size = p, abs(score[p])
+    if best < 0:
+        return False
+    trial[best] = not trial[best]
+    return True
+
+
+@njit(cache=True)
+def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, max_iter, flips):
     """The active-set loop over a batch of n QPs (:class:`~torch_rlmpc.qp.condensed.MPCQP`'s arrays:
     ``H (n or 1, nu, nu)``, ``q (n, nu)``, ``w (n or 1, m2)``, ``T (n or 1, m2, nu)``, ``hu``, ``hl (n, m2)``,
     ``ub``, ``lb (nu,)``, ``valid (m,)``), from the warm starts ``mask (n, m)`` (edited in place: on
     return each solved QP's active set).
+
+    A QP that the rule does not solve in ``max_iter`` exact solves starts again from its warm start
+    for at most ``flips`` more, changing one row per solve: the row whose score ``lam - c slack``
+    disagrees with the set by the most (:func:`_flip`). The rule changes every disagreeing row at
+    once, which from a guess a row or two off can wander (measured: on the paper's closed loop, 5 of
+    60 QPs unsolved in 10 solves, 3 of them in 30; one row at a time solved each in 2 to 4, on the
+    set DAQP finds).
 
     Returns, per QP, the solution ``u (n, nu)``, ``sig (n, m2)``, ``lam (n, m)``, its residual ``res (n,)``
     and numerator ``num (n,)`` (inf where unsolved), ``solved (n,)`` (it passed), ``exact (n,)``
@@ -378,44 +399,57 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
         for a in range(nu):
             dh = max(dh, abs(ub[a]), abs(lb[a]))
         dscale = 1.0 + dq + dh
-        for p in range(m):
-            trial[p] = mask[i, p]
-        _normalise(trial, score, False, up_ok, lo_ok, const, cup, clo, m2, nu)
         solved[i] = False
         exact[i] = False
-        it = 0
-        while it < max_iter:
-            it += 1
-            ok, well = _solve_on(Hi, qi, wi, rho, Ti, hui, hli, ub, lb, trial, m2, nu, u[i], sig[i], lam[i], work)
-            if not ok:
+        total = 0
+        for single in (False, True):          # the rule, then (unsolved) one row at a time
+            limit = flips if single else max_iter
+            if solved[i] or limit <= 0:
                 break
-            r, nm = _residual(Hi, qi, wi, rho, Ti, hui, hli, ub, lb, valid, all_valid, u[i], sig[i], lam[i],
-                              m2, nu, slack, dscale)
-            if r <= tol:
-                solved[i] = True
-                exact[i] = well
-                res[i], num[i] = r, nm
-                for p in range(m):
-                    slk[i, p] = slack[p]
-                break
-            if it < max_iter:
-                for p in range(m):
-                    score[p] = lam[i, p] - c * slack[p]
-                    trial[p] = score[p] > 0.0
-                _normalise(trial, score, True, up_ok, lo_ok, const, cup, clo, m2, nu)
-        most = max(most, it)
+            for p in range(m):
+                trial[p] = mask[i, p]
+            _normalise(trial, score, False, up_ok, lo_ok, const, cup, clo, m2, nu)
+            it = 0
+            while it < limit:
+                it += 1
+                ok, well = _solve_on(Hi, qi, wi, rho, Ti, hui, hli, ub, lb, trial, m2, nu, u[i], sig[i], lam[i],
+                                     work)
+                if not ok:
+                    break
+                r, nm = _residual(Hi, qi, wi, rho, Ti, hui, hli, ub, lb, valid, all_valid, u[i], sig[i], lam[i],
+                                  m2, nu, slack, dscale)
+                if r <= tol:
+                    solved[i] = True
+                    exact[i] = well
+                    res[i], num[i] = r, nm
+                    for p in range(m):
+                        slk[i, p] = slack[p]
+                    break
+                if it < limit:
+                    for p in range(m):
+                        score[p] = lam[i, p] - c * slack[p]
+                    if single:
+                        if not _flip(trial, score):
+                            break
+                        _normalise(trial, score, False, up_ok, lo_ok, const, cup, clo, m2, nu)
+                    else:
+                        for p in range(m):
+                            trial[p] = score[p] > 0.0
+                        _normalise(trial, score, True, up_ok, lo_ok, const, cup, clo, m2, nu)
+            total += it
+        most = max(most, total)
         for p in range(m):
             mask[i, p] = trial[p]
     return u, sig, lam, res, num, solved, exact, slk, most
 
 
-def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
+def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int, flips: int = 0):
     """:func:`pdas_batch` on a QP's numpy arrays (the small path's
     :class:`~torch_rlmpc.qp.small_qp.SmallQP`, or the :class:`~torch_rlmpc.solvers.arrays.QPArrays` of an
     :class:`~torch_rlmpc.qp.condensed.MPCQP`) from the warm starts ``mask (n, m)`` bool (normalised or not):
     ``(u (n, n_u), sigma (n, m2), lam (n, m), residual (n,), bound (n,), solved (n,), exact (n,),
     active (n, m), iterations, slack (n, m))``, iterations the exact solves of the longest-running QP.
-    Unsolved QPs have an infinite residual and bound."""
+    Unsolved QPs have an infinite residual and bound. ``flips``: the second phase's solves (0: none)."""
     act = np.array(mask, dtype=np.bool_)
     w = qp.w
     if w.ndim == 1:
@@ -423,12 +457,12 @@ def solve_arrays(qp, mask: np.ndarray, tol: float, c: float, max_iter: int):
     a = np.ascontiguousarray
     u, sig, lam, res, num, solved, exact, slk, iters = pdas_batch(
         a(qp.H), a(qp.q), a(w), float(qp.rho), a(qp.T), a(qp.hu), a(qp.hl), a(qp.ub), a(qp.lb), a(qp.valid),
-        bool(qp.all_valid), act, float(tol), float(c), int(max_iter))
+        bool(qp.all_valid), act, float(tol), float(c), int(max_iter), int(flips))
     return u, sig, lam, res, num, solved, exact, act, iters, slk
 
 
-def solve_batch(qp, mask, tol: float, c: float, max_iter: int):
+def solve_batch(qp, mask, tol: float, c: float, max_iter: int, flips: int = 0):
     """:func:`solve_arrays` on a torch :class:`~torch_rlmpc.qp.condensed.MPCQP` (CPU, float64) and a
     ``mask (n, m)`` bool tensor: the same tuple, its arrays as tensors (their memory)."""
-    out = solve_arrays(QPArrays(qp), numpy_of(mask), tol, c, max_iter)
+    out = solve_arrays(QPArrays(qp), numpy_of(mask), tol, c, max_iter, flips)
     return tuple(torch.from_numpy(o) for o in out[:8]) + (out[8],)

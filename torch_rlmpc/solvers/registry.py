@@ -212,6 +212,16 @@ class ActiveSetBackend(Backend):
     """The compiled loop's iterations before a QP goes to DAQP. There an iteration costs one QP's
     arithmetic, not a batch's dispatch, so more of them pay (measured on the study's QPs: 9.3% are
     left after 3 iterations, 3.3% after 12; a 70-run study shard's step 7-9% faster at 10 than at 3)."""
+    host_flips: int = 10
+    """On the host entry (small batches): then at most this many exact solves of a QP the rule left
+    unsolved, from its warm start again, one row changed per solve
+    (:func:`~torch_rlmpc.solvers.pdas_compiled.pdas_batch`'s ``flips``), before DAQP (1: the warm
+    start's solve again, in effect none). From a guess a row or two off the rule can wander where one
+    row at a time needs 2 to 4 solves, each a fraction of DAQP's (the paper's closed loop: 5 of 60
+    policy QPs; the policy at batch 1 0.82x the time). The torch entry sends its stragglers to DAQP
+    directly, as before: its batches are the studies', whose published results were made so, and
+    one row at a time ends on another optimal set of a degenerate QP now and then (2 of 2142
+    stragglers in the first 150 steps of a 70-run study shard), which moves the studies' runs."""
 
     name: ClassVar[str] = "active"
     warm_start: ClassVar[bool] = True
@@ -238,7 +248,7 @@ class ActiveSetBackend(Backend):
         if not self.hosts():
             return None
         return solve_active_host(qp, warm_start, self.tol, self.accept_tol, self.compiled_max_iter, self.c,
-                                 self.use_daqp)
+                                 self.use_daqp, flips=self.host_flips)
 
 
 @dataclass
