@@ -317,6 +317,31 @@ def _residual(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, u, sig, lam, m2
 
 
 @njit(cache=True)
+def _rows_and_scale(q, w, T, hu, hl, ub, lb, const, cup, clo, m2, nu) -> float:
+    """One QP's constant state rows and the signs of their right-hand sides, into ``const``, ``cup``,
+    ``clo (m2,)`` (what the normalisation reads), and the residual's data scale
+    ``1 + max |[q, w]| + max |[hu, hl, ub, lb]|`` (:func:`_residual`)."""
+    for j in range(m2):
+        s = 0.0
+        for a in range(nu):
+            s += abs(T[j, a])
+        const[j] = s == 0.0
+        cup[j] = hu[j] < 0.0
+        clo[j] = hl[j] < 0.0
+    dq = 0.0
+    for a in range(nu):
+        dq = max(dq, abs(q[a]))
+    for j in range(m2):
+        dq = max(dq, abs(w[j]))
+    dh = 0.0
+    for j in range(m2):
+        dh = max(dh, abs(hu[j]), abs(hl[j]))
+    for a in range(nu):
+        dh = max(dh, abs(ub[a]), abs(lb[a]))
+    return 1.0 + dq + dh
+
+
+@njit(cache=True)
 def _flip(trial, score) -> bool:
     """Change the one row of ``trial (m,)`` whose ``score (m,)`` (``lam - c slack``: positive where the
     rule holds the row) disagrees with it by the most, in place; False where none disagrees."""
@@ -381,24 +406,7 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
         Ti = T[i if T.shape[0] > 1 else 0]
         wi = w[i if w.shape[0] > 1 else 0]
         qi, hui, hli = q[i], hu[i], hl[i]
-        for j in range(m2):
-            s = 0.0
-            for a in range(nu):
-                s += abs(Ti[j, a])
-            const[j] = s == 0.0
-            cup[j] = hui[j] < 0.0
-            clo[j] = hli[j] < 0.0
-        dq = 0.0
-        for a in range(nu):
-            dq = max(dq, abs(qi[a]))
-        for j in range(m2):
-            dq = max(dq, abs(wi[j]))
-        dh = 0.0
-        for j in range(m2):
-            dh = max(dh, abs(hui[j]), abs(hli[j]))
-        for a in range(nu):
-            dh = max(dh, abs(ub[a]), abs(lb[a]))
-        dscale = 1.0 + dq + dh
+        dscale = _rows_and_scale(qi, wi, Ti, hui, hli, ub, lb, const, cup, clo, m2, nu)
         solved[i] = False
         exact[i] = False
         total = 0
