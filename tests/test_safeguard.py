@@ -167,8 +167,8 @@ def test_bounds_hold_at_every_step_of_every_strategy(strategy):
 def test_the_guard_rolls_back_only_to_parameters_inside_the_bounds():
     tr = _trainer("rl", 80, bounds={"B": (0.0, None)}, alpha=1.0, lambda_q=1e-2, update_every=1,
                   max_model_step_norm=math.inf, max_step_norm=math.inf, safeguard="none", guard_window=10)
-    tr.guard.low = torch.tensor([-0.05, -0.05], dtype=torch.float64)      # a tight box: rollbacks happen
-    tr.guard.high = torch.tensor([0.05, 0.05], dtype=torch.float64)
+    tr.guard.low = np.array([-0.05, -0.05])      # a tight box: rollbacks happen
+    tr.guard.high = np.array([0.05, 0.05])
     tr.guard.enabled = True
     tr.run(callback=lambda t: None)
     assert tr.guard.rollbacks.sum() > 0

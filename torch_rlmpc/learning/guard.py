@@ -53,9 +53,9 @@ class SafetyGuard:
     def __init__(self, theta: Tensor, box: Optional[Tuple[Sequence[float], Sequence[float]]], window: int,
                  cost_factor: float, shrink: float, cost_window: int = 100, measure_target: bool = False):
         R = theta.shape[0]
-        self.low = None if box is None else torch.tensor(box[0], dtype=torch.float64)
-        self.high = None if box is None else torch.tensor(box[1], dtype=torch.float64)
-        if box is not None and not bool(torch.isfinite(torch.cat([self.low, self.high])).any()):
+        self.low = None if box is None else np.array(box[0], dtype=np.float64)
+        self.high = None if box is None else np.array(box[1], dtype=np.float64)
+        if box is not None and not _any(np.isfinite(np.concatenate([self.low, self.high]))):
             self.low = self.high = None
         self.window, self.cost_factor, self.shrink = int(window), float(cost_factor), float(shrink)
         self.enabled = self.low is not None or math.isfinite(self.cost_factor)
@@ -84,10 +84,11 @@ class SafetyGuard:
         back where a trigger fired."""
         if not self.enabled:
             return theta
+        xn = x.numpy()                                  # (CPU states: numpy's comparisons, the same bools)
         if self.low is not None:
-            over = ((x < self.low) | (x > self.high) | ~torch.isfinite(x)).any(-1).numpy()
+            over = _any((xn < self.low) | (xn > self.high) | ~np.isfinite(xn), -1)
         else:
-            over = ~torch.isfinite(x).all(-1).numpy()
+            over = ~np.logical_and.reduce(np.isfinite(xn), -1)
         self.window_ok &= ~over
         c = cost.numpy()
         c_inf = _nan_to_num(c, np.inf)               # a lost cost counts as infinite

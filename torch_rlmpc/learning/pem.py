@@ -26,10 +26,12 @@ from __future__ import annotations
 import math
 from typing import Dict, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from torch_rlmpc.problem import LinearMPCProblem
+from torch_rlmpc.qp.xp import namespace_of
 from torch_rlmpc.validation import check_entry_dict, check_entry_tensor
 
 
@@ -43,9 +45,14 @@ def model_index(problem: LinearMPCProblem) -> Tensor:
     return torch.tensor(rows, dtype=torch.long)
 
 
-def regressors(s: Tensor, a: Tensor) -> Tensor:
-    """``z = (s, a, 1)``: ``(..., nx), (..., nu) -> (..., d)``."""
-    return torch.cat([s, a, torch.ones_like(s[..., :1])], dim=-1)
+def regressors(s, a):
+    """``z = (s, a, 1)``: ``(..., nx), (..., nu) -> (..., d)`` (tensors, or numpy arrays alike)."""
+    xp = namespace_of(s)
+    return xp.cat([s, a, xp.full((*s.shape[:-1], 1), 1.0, s)], -1)
+
+
+_total = np.add.reduce
+_QUIET = np.errstate(over="ignore", invalid="ignore")
 
 
 def psd_root(G: Tensor, rtol: float) -> Tuple[Tensor, Tensor, Tensor]:
@@ -81,16 +88,24 @@ class PEMWindow:
 
     def add(self, s: Tensor, a: Tensor, s2: Tensor, live: Tensor) -> None:
         """Take one transition per run: ``s (R, nx)``, ``a (R, nu)``, ``s2 (R, nx)``; runs with
-        ``live (R,)`` False keep their statistics."""
+        ``live (R,)`` False keep their statistics (CPU tensors).
+
+        The update is elementwise, made on the tensors' numpy views (the same floats; a tenth of the
+        cost of torch's operations at a step's sizes)."""
+        s, a, s2 = s.numpy(), a.numpy(), s2.numpy()
         z = regressors(s, a)
         lam = self.forgetting
-        G = lam * self.G + z.unsqueeze(-1) * z.unsqueeze(-2)
-        Y = lam * self.Y + z.unsqueeze(-1) * s2.unsqueeze(-2)
-        Syy = lam * self.Syy + (s2 * s2).sum(-1)
+        with _QUIET:                    # (a lost run's NaN or overflow is tested below, as torch does)
+            G = lam * self.G.numpy() + z[:, :, None] * z[:, None, :]
+            Y = lam * self.Y.numpy() + z[:, :, None] * s2[:, None, :]
+            # (torch's own sum over the coordinates: from 5 of them on, numpy's order of summation differs)
+            Syy = lam * self.Syy.numpy() + torch.from_numpy(s2 * s2).sum(-1).numpy()
+            # every run live and every statistic finite (a finite total says so; NaN, inf or an
+            # overflowing total take the run-by-run test): all of them are taken
+            every = bool(live.all()) and math.isfinite(_total(G, None) + _total(Y, None) + _total(Syy))
+        G, Y, Syy = torch.from_numpy(G), torch.from_numpy(Y), torch.from_numpy(Syy)
         self._fit = None
-        # every run live and every statistic finite (a finite total says so; NaN, inf or an overflowing
-        # total take the run-by-run test): all of them are taken
-        if bool(live.all()) and bool(torch.isfinite(G.sum() + Y.sum() + Syy.sum())):
+        if every:
             self.G, self.Y, self.Syy = G, Y, Syy
             return
         ok = (live & torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
