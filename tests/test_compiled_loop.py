@@ -352,8 +352,11 @@ def test_the_host_entry_puts_the_closed_loops_wandering_guesses_right(monkeypatc
     assert fixed.backend.host_flips > 1
     with torch.no_grad():
         for s, w in wander:
-            a, b = ref(s, warm_start=w), fixed(s, warm_start=w)
+            a = ref(s, warm_start=w)
+            n_ref = len(calls)
+            b = fixed(s, warm_start=w)
+            assert len(calls) == n_ref                  # the default host entry did not call DAQP
             assert bool(a.ok.all()) and bool(b.ok.all())
             assert torch.equal(a.active, b.active) and torch.allclose(a.action, b.action, atol=1e-13, rtol=0)
             assert torch.allclose(a.value, b.value, atol=1e-12, rtol=1e-12)
-    assert len(calls) == len(wander)                    # DAQP for the reference only
+    assert calls                                        # ... where the reference's did

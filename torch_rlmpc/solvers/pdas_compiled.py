@@ -13,7 +13,9 @@ equations, with no per-operation dispatch. Per QP and iteration:
 
 What differs from the torch loop is the rounding (a factorisation and products written as loops,
 not batched LAPACK and BLAS calls): values agree to about 1e-13 relative, and the pass/fail of a
-sample can differ only where its residual sits at ``tol`` to rounding.
+sample can differ only where its residual sits at ``tol`` to rounding. With ``flips`` (the host
+entry's ``ActiveSetBackend.host_flips``) a QP the rule leaves unsolved gets a second phase the torch
+loop has not: from its warm start again, one row changed per solve (:func:`pdas_batch`).
 
 The kernel is compiled at its first call (a few seconds; cached on disk next to this file, so a
 later process loads it). Without numba the module imports, :data:`AVAILABLE` is False and the
