@@ -173,7 +173,7 @@ def test_uncompiled_form_is_the_same_code():
     out_c = pdas_compiled.solve_batch(qp, warm, 1e-12, 1.0, 3, 4)      # (the rule, then one row at a time)
     saved = {name: getattr(pdas_compiled, name) for name in
              ("pdas_batch", "_solve_on", "_system", "_assemble", "_residual", "_normalise", "_cholesky",
-              "_forward", "_backward", "_flip", "_rows_and_scale")}
+              "_forward", "_backward", "_flip", "_rows_and_scale", "_second_start")}
     try:
         for name, f in saved.items():
             setattr(pdas_compiled, name, f.py_func)

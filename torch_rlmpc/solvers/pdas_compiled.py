@@ -358,6 +358,20 @@ def _flip(trial, score) -> bool:
 
 
 @njit(cache=True)
+def _second_start(trial, trial0, score0, limit, up_ok, lo_ok, const, cup, clo, m2, nu) -> int:
+    """The second phase's first set, into ``trial``: the rule's first set ``trial0`` (its solve, the
+    phase's first, is the rule's as it was) with one row changed by its scores ``score0``
+    (:func:`_flip`), normalised. Returns the phase's limit: 1 where no row disagrees."""
+    for p in range(trial.shape[0]):
+        trial[p] = trial0[p]
+    if limit > 1:
+        if not _flip(trial, score0):
+            return 1
+        _normalise(trial, score0, False, up_ok, lo_ok, const, cup, clo, m2, nu)
+    return limit
+
+
+@njit(cache=True)
 def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, max_iter, flips):
     """The active-set loop over a batch of n QPs (:class:`~torch_rlmpc.qp.condensed.MPCQP`'s arrays:
     ``H (n or 1, nu, nu)``, ``q (n, nu)``, ``w (n or 1, m2)``, ``T (n or 1, m2, nu)``, ``hu``, ``hl (n, m2)``,
@@ -366,17 +380,15 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
 
     A QP that the rule does not solve in ``max_iter`` exact solves starts again from its warm start
     for at most ``flips`` more, changing one row per solve: the row whose score ``lam - c slack``
-    disagrees with the set by the most (:func:`_flip`). The rule changes every disagreeing row at
-    once, which from a guess a row or two off can wander (measured: on the paper's closed loop, 5 of
-    60 QPs unsolved in 10 solves, 3 of them in 30; one row at a time solved each in 2 to 4, on the
-    set DAQP finds).
+    disagrees with the set by the most (:func:`_flip`); the first, on the warm start's set, is the
+    rule's first, not made again. (The rule changes every disagreeing row at once, which from a
+    guess a row or two off can wander: ``ActiveSetBackend.host_flips`` gives the measurements.)
 
     Returns, per QP, the solution ``u (n, nu)``, ``sig (n, m2)``, ``lam (n, m)``, its residual ``res (n,)``
     and numerator ``num (n,)`` (inf where unsolved), ``solved (n,)`` (it passed), ``exact (n,)``
     (well-posed), its slacks ``slk (n, m)`` (``h - G z``, 0 on absent rows) and the exact solves of the
     longest-running QP. A QP whose reduced system does not factor stops there unsolved, as in the
-    torch loop. (The outputs are made here: a call from Python then costs one dispatch, not the
-    allocations as well.)"""
+    torch loop. (The outputs are made here: a call from Python costs one dispatch, no allocations.)"""
     n, m2, nu = q.shape[0], T.shape[1], T.shape[2]
     m = 3 * m2 + 2 * nu
     K = m2 + nu
@@ -403,23 +415,27 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
     slack = np.empty(m)
     score = np.empty(m)
     trial = np.empty(m, dtype=np.bool_)
+    score0 = np.empty(m)                            # the warm start's set and scores (the second phase's start)
+    trial0 = np.empty(m, dtype=np.bool_)
     for i in range(n):
         Hi = H[i if H.shape[0] > 1 else 0]          # (arrays of a shared theta: leading dimension 1)
         Ti = T[i if T.shape[0] > 1 else 0]
         wi = w[i if w.shape[0] > 1 else 0]
         qi, hui, hli = q[i], hu[i], hl[i]
         dscale = _rows_and_scale(qi, wi, Ti, hui, hli, ub, lb, const, cup, clo, m2, nu)
-        solved[i] = False
-        exact[i] = False
-        total = 0
+        total, first = 0, False               # (first: the warm start's set factorised, and did not pass)
         for single in (False, True):          # the rule, then (unsolved) one row at a time
             limit = flips if single else max_iter
-            if solved[i] or limit <= 0:
+            if solved[i] or limit <= 0 or (single and not first):
                 break
-            for p in range(m):
-                trial[p] = mask[i, p]
-            _normalise(trial, score, False, up_ok, lo_ok, const, cup, clo, m2, nu)
             it = 0
+            if single:                        # its first solve is the rule's first: taken as it was
+                it = 1
+                limit = _second_start(trial, trial0, score0, limit, up_ok, lo_ok, const, cup, clo, m2, nu)
+            else:
+                for p in range(m):
+                    trial[p] = mask[i, p]
+                _normalise(trial, score, False, up_ok, lo_ok, const, cup, clo, m2, nu)
             while it < limit:
                 it += 1
                 ok, well = _solve_on(Hi, qi, wi, rho, Ti, hui, hli, ub, lb, trial, m2, nu, u[i], sig[i], lam[i],
@@ -435,9 +451,13 @@ def pdas_batch(H, q, w, rho, T, hu, hl, ub, lb, valid, all_valid, mask, tol, c, 
                     for p in range(m):
                         slk[i, p] = slack[p]
                     break
-                if it < limit:
+                for p in range(m):
+                    score[p] = lam[i, p] - c * slack[p]
+                if it == 1 and not single:
+                    first = True
                     for p in range(m):
-                        score[p] = lam[i, p] - c * slack[p]
+                        trial0[p], score0[p] = trial[p], score[p]
+                if it < limit:
                     if single:
                         if not _flip(trial, score):
                             break
