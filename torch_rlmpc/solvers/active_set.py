@@ -60,7 +60,7 @@ from torch_rlmpc.qp.xp import no_grad
 
 def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_iter: int = 3, c: float = 1.0,
                  use_daqp: bool = True, ipm_max_iter: int = 60, warm_start: Optional[Tensor] = None,
-                 compiled: bool = False, compiled_max_iter: int = 10, compiled_flips: int = 0) -> QPSolution:
+                 compiled: bool = False, compiled_max_iter: int = 10) -> QPSolution:
     """Batched primal-dual active-set solve with DAQP and interior point fallbacks.
 
     Args:
@@ -76,8 +76,8 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         compiled: run the iterations in the compiled loop
             (:func:`torch_rlmpc.solvers.pdas_compiled.pdas_batch`) where it applies (:func:`compiled_applies`:
             a CPU float64 batch, numba installed); the fallbacks are the same.
-        compiled_max_iter: the compiled loop's iterations (in place of ``max_iter``); compiled_flips:
-            then its one-row-at-a-time solves of a QP still unsolved (``pdas_batch``'s ``flips``).
+        compiled_max_iter: the compiled loop's iterations (in place of ``max_iter``); its second
+            phase is the host entry's (``pdas_batch``'s ``flips``), not taken here.
     Returns:
         :class:`~torch_rlmpc.qp.kkt.QPSolution` whose ``fallback (n,)`` marks the samples solved by the
         interior point.
@@ -93,7 +93,7 @@ def solve_active(qp: MPCQP, tol: float = 1e-12, accept_tol: float = 1e-6, max_it
         compiled = compiled and compiled_applies(qp)      # (a sub-batch has the same device and dtype)
         if compiled:
             u, sigma, lam, residual, bound, solved, exact, solved_on, iters = pdas_compiled.solve_batch(
-                qp, mask, tol, c, compiled_max_iter, compiled_flips)
+                qp, mask, tol, c, compiled_max_iter)
         else:
             u, sigma, lam, residual, bound, solved, exact, solved_on, iters = _iterate(qp, normalise(qp, mask), tol,
                                                                                       max_iter, c)
