@@ -90,8 +90,8 @@ class PEMWindow:
         """Take one transition per run: ``s (R, nx)``, ``a (R, nu)``, ``s2 (R, nx)``; runs with
         ``live (R,)`` False keep their statistics (CPU tensors).
 
-        The update is elementwise, made on the tensors' numpy views (the same floats; a tenth of the
-        cost of torch's operations at a step's sizes)."""
+        The update is elementwise, made on the tensors' numpy views: the same floats, without torch's
+        per-operation cost, which dominates at a step's sizes (at R = 1: 25 us a call, 40 in torch)."""
         s, a, s2 = s.numpy(), a.numpy(), s2.numpy()
         z = regressors(s, a)
         lam = self.forgetting
